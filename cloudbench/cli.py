@@ -1,0 +1,132 @@
+"""`cloudbench` command line: scenes, methods, render, run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cloudbench import imageio, provenance
+from cloudbench.errors import CloudbenchError
+
+
+def cmd_scenes(args) -> int:
+    from scenes import available_scenes, load_scene
+
+    for name in available_scenes():
+        scene = load_scene(name)
+        nx, ny, nz = scene.resolution
+        print(f"{name:18s} {nx}x{ny}x{nz}  needs: {', '.join(scene.needs):24s} {scene.description}")
+    return 0
+
+
+def cmd_methods(args) -> int:
+    from methods import get_method, method_names
+
+    for name in method_names():
+        cls = get_method(name)
+        print(f"{name}: {cls.summary}")
+        for p in cls.params:
+            print(f"    {p.describe()}")
+    return 0
+
+
+def render_to_dir(scene, method_name: str, params: dict, out: Path, *, warmup=None, frames=None) -> dict:
+    """Render with the shared measuring protocol and write radiance.exr, transmittance.exr, preview.png and
+    render.json into `out`, all or nothing. Returns the render.json record."""
+    from methods import get_method, render
+
+    cls = get_method(method_name)
+    cls.resolve_params(params)  # fail on a bad parameter before any work
+    with imageio.AtomicDir(out) as target:  # checks the folder is writable before rendering
+        result = render(cls, scene, params, warmup=warmup, frames=frames)
+        record = {
+            "method": method_name,
+            "params": result.params,
+            "scene": {"name": scene.name, "content_hash": scene.content_hash(), **scene.source},
+            "timings": result.timings,
+            "stats": result.stats,
+            "nan_count": int(np.count_nonzero(~np.isfinite(result.radiance))),
+            "negative_count": int(np.count_nonzero(result.radiance < 0)),
+            "versions": provenance.versions(),
+            "commit": provenance.commit(),
+            "cpu": provenance.cpu(),
+            "date": provenance.now(),
+        }
+        imageio.write_exr(target.path("radiance.exr"), result.radiance)
+        imageio.write_exr(target.path("transmittance.exr"), result.transmittance)
+        imageio.write_png(target.path("preview.png"), imageio.preview(scene, result.radiance, result.transmittance))
+        target.path("render.json").write_text(json.dumps(record, indent=2, default=_json_default) + "\n")
+    record["_result"] = result
+    return record
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def cmd_render(args) -> int:
+    from methods import get_method
+    from scenes import load_scene
+
+    scene = load_scene(args.scene, args.set)
+    params = get_method(args.method).parse_params(args.param)
+    out = Path(args.output or f"results/render/{scene.name}-{args.method}")
+    record = render_to_dir(scene, args.method, params, out, warmup=args.warmup, frames=args.frames)
+    t = record["timings"]
+    print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height}): "
+          f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}), "
+          f"memory {record['stats']['memory_bytes']} B -> {out}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from experiments import get_experiment
+
+    return get_experiment(args.experiment).main(quick=args.quick, output=args.output)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cloudbench", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("scenes", help="list the scenes and what each needs").set_defaults(func=cmd_scenes)
+    sub.add_parser("methods", help="list the methods and their parameters").set_defaults(func=cmd_methods)
+    r = sub.add_parser("render", help="render one scene with one method")
+    r.add_argument("scene", help="scene name in scenes/ or path to a .toml file")
+    r.add_argument("-m", "--method", required=True)
+    r.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="method parameter")
+    r.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="scene override by dotted key, TOML value: -s camera.resolution=[96,96]")
+    r.add_argument("-o", "--output", help="output folder (default results/render/SCENE-METHOD)")
+    r.add_argument("--warmup", type=int, help="warm-up frames (default: the method's)")
+    r.add_argument("--frames", type=int, help="timed frames (default: the method's)")
+    r.set_defaults(func=cmd_render)
+    run = sub.add_parser("run", help="run an experiment from experiments/")
+    run.add_argument("experiment")
+    run.add_argument("--quick", action="store_true", help="CI-sized version")
+    run.add_argument("-o", "--output", help="results folder (default results/EXPERIMENT)")
+    run.set_defaults(func=cmd_run)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CloudbenchError as exc:
+        print(f"cloudbench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cloudbench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

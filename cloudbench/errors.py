@@ -1,0 +1,17 @@
+"""One family of user-facing errors: the CLI prints their message on one line and exits non-zero."""
+
+
+class CloudbenchError(Exception):
+    """An error caused by the input (scene, parameter, file, environment), not by a bug."""
+
+
+class SceneError(CloudbenchError, ValueError):
+    """A scene file, override or volume file is malformed; the message names the key or file and the value."""
+
+
+class ParameterError(CloudbenchError, ValueError):
+    """An unknown method, unknown parameter or a parameter value outside its declared range."""
+
+
+class EnvironmentError_(CloudbenchError):
+    """The machine lacks something a method needs (a GL context, a Mitsuba variant)."""

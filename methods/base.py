@@ -1,0 +1,194 @@
+"""The method interface: declared parameters, one scene in, radiance and transmittance out.
+
+A method is a subclass of `Method` that declares its parameters and
+implements `setup` (compile, upload: timed apart) and `frame` (one image:
+timed over repeated frames). `render()` is the one measuring protocol
+(DESIGN 5) every method goes through, so timings are comparable.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from cloudbench.errors import ParameterError
+
+
+@dataclass(frozen=True)
+class Param:
+    """A declared method parameter: the CLI, sweeps and validation all read this."""
+
+    name: str
+    type: type  # int, float, str or bool
+    default: Any
+    help: str
+    choices: tuple | None = None
+    lo: float | None = None  # inclusive bounds
+    hi: float | None = None
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            rng = " | ".join(str(c) for c in self.choices)
+        elif self.lo is not None or self.hi is not None:
+            lo = "-inf" if self.lo is None else self.type(self.lo)
+            hi = "inf" if self.hi is None else self.type(self.hi)
+            rng = f"[{lo}, {hi}]"
+        else:
+            rng = "any"
+        return f"{self.name}: {self.type.__name__} = {self.default!r} ({rng}) {self.help}"
+
+    def parse(self, text: str):
+        """Value from command-line text, then validated."""
+        try:
+            if self.type is bool:
+                low = text.strip().lower()
+                if low not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError
+                value = low in ("true", "1", "yes")
+            elif self.type is int:
+                value = int(text)
+            elif self.type is float:
+                value = _parse_float(text)
+            else:
+                value = text
+        except ValueError:
+            raise ParameterError(f"parameter {self.name} = {text!r}: not a {self.type.__name__}") from None
+        return self.validate(value)
+
+    def validate(self, value):
+        if self.type is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if self.type is int and isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if self.type is str and not isinstance(value, str):
+            value = str(value)
+        if not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
+            raise ParameterError(f"parameter {self.name} = {value!r}: must be a {self.type.__name__}")
+        if self.type is float and not math.isfinite(value):
+            raise ParameterError(f"parameter {self.name} = {value!r}: must be finite")
+        if self.choices is not None and value not in self.choices:
+            raise ParameterError(f"parameter {self.name} = {value!r}: must be one of "
+                                 f"{', '.join(map(str, self.choices))}")
+        if self.lo is not None and value < self.lo:
+            raise ParameterError(f"parameter {self.name} = {value!r}: must be >= {self.lo:g}")
+        if self.hi is not None and value > self.hi:
+            raise ParameterError(f"parameter {self.name} = {value!r}: must be <= {self.hi:g}")
+        return value
+
+
+def _parse_float(text: str) -> float:
+    text = text.strip()
+    if "/" in text:  # ratios read naturally as fractions: ratio=1/3
+        num, den = text.split("/", 1)
+        return float(num) / float(den)
+    return float(text)
+
+
+@dataclass
+class RenderResult:
+    radiance: np.ndarray  # float32 (height, width, 3), linear RGB over black, world units (W sr^-1 m^-2 per E)
+    transmittance: np.ndarray  # float32 (height, width): view transmittance through the volume
+    timings: dict  # setup_ms, frame_ms (median), frame_ms_spread, frames, frame_ms_all, ...
+    stats: dict  # passes, memory_bytes, renderer, and whatever else the method reports
+    params: dict
+
+
+class Method:
+    """Base class. Subclasses set `name`, `summary`, `params` and implement `setup` and `frame`."""
+
+    name: ClassVar[str]
+    summary: ClassVar[str]
+    params: ClassVar[tuple[Param, ...]] = ()
+    # Measuring protocol defaults: a reference renders once; a real-time method warms up, then repeats.
+    warmup_frames: ClassVar[int] = 0
+    timed_frames: ClassVar[int] = 1
+
+    def __init__(self, scene, **params):
+        self.scene = scene
+        self.p = self.resolve_params(params)
+        self.passes: list[str] = []  # names of the passes that ran (stats.passes)
+        self.memory: dict[str, int] = {}  # resource name -> bytes it occupies (stats.memory_bytes)
+
+    @classmethod
+    def resolve_params(cls, given: dict) -> dict:
+        declared = {p.name: p for p in cls.params}
+        unknown = sorted(set(given) - set(declared))
+        if unknown:
+            raise ParameterError(f"method {cls.name}: unknown parameter {unknown[0]!r} "
+                                 f"(declared: {', '.join(declared) or 'none'})")
+        return {name: (p.validate(given[name]) if name in given else p.default) for name, p in declared.items()}
+
+    @classmethod
+    def parse_params(cls, items) -> dict:
+        """`['slices=64', 'ratio=1/3']` -> validated dict (names checked, values parsed by their type)."""
+        declared = {p.name: p for p in cls.params}
+        out = {}
+        for item in items or ():
+            if "=" not in item:
+                raise ParameterError(f"method parameter {item!r}: expected NAME=VALUE")
+            key, text = (s.strip() for s in item.split("=", 1))
+            if key not in declared:
+                raise ParameterError(f"method {cls.name}: unknown parameter {key!r} "
+                                     f"(declared: {', '.join(declared) or 'none'})")
+            out[key] = declared[key].parse(text)
+        return out
+
+    # -- to implement
+    def setup(self) -> None:
+        """Compile, upload, allocate. Timed as setup_ms, apart from frames."""
+
+    def frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """Render one image: (radiance (h, w, 3) float32, transmittance (h, w) float32)."""
+        raise NotImplementedError
+
+    def finish(self) -> None:
+        """Wait until the frame is really done (glFinish); frame timing stops after it."""
+
+    def extra_stats(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        """Release resources."""
+
+    # -- shared protocol
+    def stats(self) -> dict:
+        return {"passes": list(dict.fromkeys(self.passes)), "memory_bytes": int(sum(self.memory.values())),
+                "memory": dict(self.memory), **self.extra_stats()}
+
+
+def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
+           frames: int | None = None) -> RenderResult:
+    """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread)."""
+    method = method_cls(scene, **(params or {}))
+    warmup = method_cls.warmup_frames if warmup is None else warmup
+    frames = method_cls.timed_frames if frames is None else frames
+    if frames < 1:
+        raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
+    try:
+        t0 = time.perf_counter()
+        method.setup()
+        method.finish()
+        setup_ms = (time.perf_counter() - t0) * 1e3
+        for _ in range(warmup):
+            method.frame()
+            method.finish()
+        times = []
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            radiance, transmittance = method.frame()
+            method.finish()
+            times.append((time.perf_counter() - t0) * 1e3)
+        median = statistics.median(times)
+        q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
+        timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
+                   "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,
+                   "spread_kind": "interquartile range"}
+        return RenderResult(np.asarray(radiance, np.float32), np.asarray(transmittance, np.float32), timings,
+                            method.stats(), dict(method.p))
+    finally:
+        method.close()

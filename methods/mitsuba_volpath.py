@@ -1,0 +1,129 @@
+"""`mitsuba`: Mitsuba 3 volumetric path tracing, the ground truth.
+
+The scene maps one to one: the density grid becomes a `gridvolume` (indexed
+[z, y, x], cell-centred, trilinear, clamped) scaled by the extinction, inside
+a `cube` with a `null` BSDF; the sun a `directional` emitter (its `direction`
+is the way light travels, so minus ours); the camera a `perspective` sensor
+with a box pixel filter. Single scattering is `max_depth = 2`: one scattering
+event plus the emitter sample from it. That value is not assumed; the test
+suite checks depths 1, 2, 3 against the analytic slab.
+
+View transmittance comes from the film's alpha channel: with no environment
+emitter, alpha = 1 - T per sample (a Bernoulli estimate, so it carries noise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cloudbench.env import import_mitsuba
+from cloudbench.errors import EnvironmentError_
+
+from .base import Method, Param
+
+# The camera ray is re-spawned at the null boundary a little past it, skipping a thin layer of medium
+# (measured 0.8% low on a dense slab). A boundary cube 2% larger than the grid box moves that layer
+# into vacuum; the medium itself still ends at the grid box.
+_BOUNDARY_MARGIN = 0.02
+
+
+def _pick_variant(mi, wanted: str) -> str:
+    if wanted != "auto":
+        return wanted
+    import drjit as dr
+
+    return "cuda_ad_rgb" if dr.has_backend(dr.JitBackend.CUDA) else "llvm_ad_rgb"
+
+
+class MitsubaVolpath(Method):
+    name = "mitsuba"
+    summary = "Mitsuba 3 volpath path tracer: single or multiple scattering ground truth"
+    params = (
+        Param("scattering", str, "single", "single = one scattering event; multiple = all orders",
+              choices=("single", "multiple")),
+        Param("spp", int, 64, "samples per pixel", lo=1, hi=1 << 20),
+        Param("seed", int, 0, "sampler seed", lo=0, hi=2**31 - 1),
+        Param("max_depth", int, 0, "override volpath max_depth (0 = from scattering: 2 single, -1 multiple)",
+              lo=-1, hi=1 << 16),
+        Param("estimate_noise", bool, False, "render a second seed and report the noise floor (stats)"),
+        Param("variant", str, "auto", "Mitsuba variant", choices=("auto", "llvm_ad_rgb", "cuda_ad_rgb")),
+    )
+
+    def depth(self) -> int:
+        if self.p["max_depth"] != 0:
+            return self.p["max_depth"]
+        return 2 if self.p["scattering"] == "single" else -1
+
+    def setup(self):
+        mi = import_mitsuba()
+        variant = _pick_variant(mi, self.p["variant"])
+        try:
+            mi.set_variant(variant)
+        except (ImportError, AttributeError, RuntimeError) as exc:
+            raise EnvironmentError_(f"method mitsuba: variant {variant!r} is not usable here ({exc})") from None
+        self.mi, self.variant = mi, variant
+        self.mi_scene = mi.load_dict(self.scene_dict())
+        self.memory["density_grid"] = self.scene.density.nbytes
+        self.passes.append(f"volpath(max_depth={self.depth()})")
+
+    def scene_dict(self) -> dict:
+        mi, s, cam = self.mi, self.scene, self.scene.camera
+        T = mi.ScalarTransform4f
+        size = s.box_max - s.box_min
+        centre = (s.box_max + s.box_min) / 2
+        grid_to_world = T().translate(s.box_min.tolist()).scale(size.tolist())  # unit cube -> box
+        cube_to_world = T().translate(centre.tolist()).scale((size / 2 * (1 + _BOUNDARY_MARGIN)).tolist())
+        zyx = np.ascontiguousarray(s.density.transpose(2, 1, 0))[..., None]
+        phase = {"type": "isotropic"} if s.medium.phase == "isotropic" else {"type": "hg", "g": s.medium.hg_g}
+        medium = {
+            "type": "heterogeneous",
+            "albedo": {"type": "rgb", "value": s.medium.albedo.tolist()},
+            "sigma_t": {"type": "gridvolume", "grid": mi.VolumeGrid(zyx), "to_world": grid_to_world,
+                        "filter_type": "trilinear"},
+            "scale": float(s.medium.extinction),
+            "phase": phase,
+        }
+        doc = {
+            "type": "scene",
+            # rr_depth above max_depth: Russian roulette would only add noise to single scattering
+            "integrator": {"type": "volpath", "max_depth": self.depth(),
+                           "rr_depth": 1 << 16 if self.depth() > 0 else 5},
+            "sensor": {
+                "type": "perspective", "fov_axis": "y", "fov": float(cam.fov),
+                "to_world": T().look_at(origin=cam.position.tolist(), target=cam.look_at.tolist(),
+                                        up=cam.up.tolist()),
+                "film": {"type": "hdrfilm", "width": cam.width, "height": cam.height, "pixel_format": "rgba",
+                         "rfilter": {"type": "box"}, "sample_border": False},
+                "sampler": {"type": "independent", "sample_count": self.p["spp"]},
+            },
+            "volume": {"type": "cube", "to_world": cube_to_world, "bsdf": {"type": "null"}, "interior": medium},
+        }
+        if s.sun is not None:
+            doc["sun"] = {"type": "directional", "direction": (-s.sun.direction).tolist(),
+                          "irradiance": {"type": "rgb", "value": s.sun.irradiance.tolist()}}
+        return doc
+
+    def _render(self, seed: int):
+        img = np.array(self.mi.render(self.mi_scene, spp=self.p["spp"], seed=seed), dtype=np.float32)
+        if img.ndim != 3 or img.shape[2] != 4:
+            raise RuntimeError(f"mitsuba returned an image of shape {img.shape}, expected (h, w, 4)")
+        return img[..., :3], np.clip(1.0 - img[..., 3], 0.0, 1.0)
+
+    def frame(self):
+        radiance, transmittance = self._render(self.p["seed"])
+        self._last = radiance
+        return radiance, transmittance
+
+    def noise_floor(self, first: np.ndarray) -> dict:
+        """Noise of one render: ||a - b|| / sqrt(2) between two seeds, relative to ||a||, and per pixel."""
+        second, _ = self._render(self.p["seed"] + 1)
+        diff = (first.astype(np.float64) - second) / np.sqrt(2.0)
+        norm = float(np.linalg.norm(first))
+        return {"noise_rel_l2": float(np.linalg.norm(diff) / norm) if norm > 0 else 0.0,
+                "noise_rmse": float(np.sqrt(np.mean(diff**2)))}
+
+    def extra_stats(self):
+        out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth()}
+        if self.p["estimate_noise"] and getattr(self, "_last", None) is not None:
+            out.update(self.noise_floor(self._last))
+        return out

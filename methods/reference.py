@@ -1,0 +1,162 @@
+"""`reference`: deterministic quadrature of the single-scattering integral, written with Dr.Jit.
+
+Along each camera ray (clipped to the box outside which the filtered density
+is zero) the path is cut into equal steps of at most `step`; within a step the
+extinction is taken at its midpoint and the view attenuation is integrated
+exactly (`T_v (1 - a)`), so a homogeneous medium is exact along the view ray.
+The sun's optical depth at each step midpoint is marched along a shadow ray
+with the same rule. Errors are second order in the step (tests check that
+they shrink 4x when the step halves). Albedo, phase and sun irradiance are
+constant along a ray, so the kernel integrates one scalar per pixel,
+
+    J = sum_k T_v,k (1 - a_k) T_s(x_k),   L = albedo * p(w . l) * E * J,
+
+and returns the exact view transmittance T_v alongside.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cloudbench.env import import_drjit
+
+from .base import Method, Param
+from .geometry import occupied_box, ray_box
+
+# Marching stops once the remaining view transmittance or the sun's transmittance is negligible:
+# T below exp(-25) ~ 1.4e-11 changes radiance by less than 1e-10 of the sun's own contribution.
+_TAU_CUTOFF = 25.0
+
+
+class Reference(Method):
+    name = "reference"
+    summary = "deterministic single-scattering quadrature (Dr.Jit); exact view transmittance"
+    params = (
+        Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.2/max sigma_t)", lo=0.0),
+        Param("shadow_step", float, 0.0, "shadow-ray step in world units; 0 = same as step", lo=0.0),
+        Param("backend", str, "auto", "Dr.Jit backend", choices=("auto", "llvm", "cuda")),
+    )
+
+    def auto_step(self) -> float:
+        s = self.scene
+        sigma_max = s.medium.extinction * float(s.density.max())
+        h = float(s.voxel_size.min()) / 2.0
+        if sigma_max > 0:
+            h = min(h, 0.2 / sigma_max)  # at most 0.2 optical thickness per step
+        return h
+
+    def setup(self):
+        dr = import_drjit()
+        self.dr = dr
+        backend = self.p["backend"]
+        if backend == "auto":
+            backend = "cuda" if dr.has_backend(dr.JitBackend.CUDA) else "llvm"
+        self.backend = backend
+        self.m = __import__(f"drjit.{backend}", fromlist=["Float"])
+        s = self.scene
+        self.step = self.p["step"] or self.auto_step()
+        self.shadow_step = self.p["shadow_step"] or self.step
+        self.occupied = occupied_box(s.density, s.box_min, s.box_max)
+        zyx = np.ascontiguousarray(s.density.transpose(2, 1, 0)).ravel()
+        self.grid = self.m.Float(zyx)
+        self.memory["density_grid"] = zyx.nbytes
+        self.passes.append("quadrature")
+
+    def frame(self):
+        s, cam = self.scene, self.scene.camera
+        h, w = cam.height, cam.width
+        dirs = cam.pixel_directions().reshape(-1, 3)
+        if self.occupied is None:  # empty volume: nothing scatters, nothing attenuates
+            return np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
+        t0, t1 = ray_box(cam.position, dirs, *self.occupied)
+        J, T = self._integrate(dirs, t0, t1)
+        if s.sun is None:
+            radiance = np.zeros((h * w, 3))
+        else:
+            cos_theta = dirs @ s.sun.direction
+            k = s.medium.albedo[None, :] * s.medium.phase_value(cos_theta)[:, None] * s.sun.irradiance[None, :]
+            radiance = k * J[:, None]
+        return radiance.reshape(h, w, 3).astype(np.float32), T.reshape(h, w).astype(np.float32)
+
+    def _integrate(self, dirs, t0, t1):
+        dr, m = self.dr, self.m
+        s = self.scene
+        Float, UInt32, Array3f = m.Float, m.UInt32, m.Array3f
+        # Python floats, not numpy scalars: numpy would try to convert the symbolic Dr.Jit operand
+        res = [int(n) for n in s.resolution]
+        box_min, box_max = [float(c) for c in s.box_min], [float(c) for c in s.box_max]
+        occ_min, occ_max = ([float(c) for c in b] for b in self.occupied)
+        grid = self.grid
+        sigma_scale = float(s.medium.extinction)
+        has_sun = s.sun is not None
+        l = [float(c) for c in (s.sun.direction if has_sun else np.zeros(3))]
+
+        def density(p):
+            # cell-centred trilinear filtering, clamped at the faces (OpenGL LINEAR + CLAMP_TO_EDGE)
+            idx, frac = [], []
+            for a in range(3):
+                u = (p[a] - box_min[a]) / (box_max[a] - box_min[a]) * res[a] - 0.5
+                u = dr.clip(u, 0.0, float(res[a] - 1))
+                i0 = dr.minimum(UInt32(dr.floor(u)), int(res[a] - 1))
+                i1 = dr.minimum(i0 + 1, int(res[a] - 1))
+                idx.append((i0, i1))
+                frac.append(u - Float(i0))
+            nx, ny = int(res[0]), int(res[1])
+            out = Float(0.0)
+            for cz, wz in ((idx[2][0], 1.0 - frac[2]), (idx[2][1], frac[2])):
+                for cy, wy in ((idx[1][0], 1.0 - frac[1]), (idx[1][1], frac[1])):
+                    row = (cz * ny + cy) * nx
+                    v0 = dr.gather(Float, grid, row + idx[0][0])
+                    v1 = dr.gather(Float, grid, row + idx[0][1])
+                    out += wz * wy * dr.lerp(v0, v1, frac[0])
+            return out
+
+        def exit_distance(p, d):
+            t = Float(1e30)
+            for a in range(3):
+                if abs(d[a]) > 1e-12:
+                    bound = occ_max[a] if d[a] > 0 else occ_min[a]
+                    t = dr.minimum(t, (bound - p[a]) / d[a])
+            return dr.maximum(t, 0.0)
+
+        step, shadow_step = float(self.step), float(self.shadow_step)
+
+        cutoff_T = float(np.exp(-_TAU_CUTOFF))
+        sun_dir = Array3f(*(float(c) for c in l))
+
+        def shadow_depth(x):
+            s_len = exit_distance(x, l)
+            ns = UInt32(dr.ceil(s_len / shadow_step))
+            ds = s_len / dr.maximum(Float(ns), 1.0)
+
+            def body(k, tau):
+                return k + 1, tau + sigma_scale * density(x + sun_dir * ((Float(k) + 0.5) * ds)) * ds
+
+            _, tau = dr.while_loop((UInt32(0), Float(0.0)), lambda k, tau: (k < ns) & (tau < _TAU_CUTOFF), body)
+            return tau
+
+        def march(o, d, t_start, t_end):
+            length = dr.maximum(t_end - t_start, 0.0)
+            n = UInt32(dr.ceil(length / step))
+            dt = length / dr.maximum(Float(n), 1.0)
+
+            def body(i, T, J):
+                x = o + d * (t_start + (Float(i) + 0.5) * dt)
+                a = dr.exp(-sigma_scale * density(x) * dt)
+                if has_sun:
+                    J = J + T * (1.0 - a) * dr.exp(-shadow_depth(x))
+                return i + 1, T * a, J
+
+            _, T, J = dr.while_loop((UInt32(0), Float(1.0), Float(0.0)),
+                                    lambda i, T, J: (i < n) & (T > cutoff_T), body)
+            return J, T
+
+        o = Array3f(*[Float(np.full(len(dirs), c)) for c in s.camera.position])
+        d = Array3f(*[Float(dirs[:, a]) for a in range(3)])
+        J, T = march(o, d, Float(t0), Float(t1))
+        T = dr.select(T < np.exp(-_TAU_CUTOFF), 0.0, T)
+        return np.array(J, dtype=np.float64), np.array(T, dtype=np.float64)
+
+    def extra_stats(self):
+        return {"renderer": f"Dr.Jit {self.dr.__version__} ({self.backend})", "step": self.step,
+                "shadow_step": self.shadow_step}

@@ -1,0 +1,133 @@
+"""Procedural density grids.
+
+Each generator is a function of the grid resolution, a seed and its own
+options; it samples a continuous field at cell centres, so the same seed at
+another resolution gives the same cloud, sampled more or less finely. Fields
+are defined in a frame whose extents follow the resolution's aspect (cubic
+voxels): the longest axis spans [-1, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Generator:
+    name: str
+    make: Callable[..., np.ndarray]
+    help: str
+    options: dict[str, tuple[type, object, str]] = field(default_factory=dict)  # key -> (type, default, help)
+
+
+def _cell_centres(resolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    res = np.asarray(resolution, dtype=np.float64)
+    half = res / res.max()  # half-extent of the frame along each axis
+    axes = [((np.arange(n) + 0.5) / n * 2.0 - 1.0) * h for n, h in zip(resolution, half)]
+    return np.meshgrid(*[a.astype(np.float32) for a in axes], indexing="ij")
+
+
+def _value_noise(x, y, z, frequency: float, rng: np.random.Generator) -> np.ndarray:
+    """Smooth value noise in [0, 1] on a periodic lattice of `frequency` cells across [-1, 1]."""
+    n = max(int(np.ceil(frequency * 2)) + 1, 2)
+    lattice = rng.random((n, n, n), dtype=np.float32)
+    coords = []
+    for c in (x, y, z):
+        u = (c + 1.0) * frequency
+        i = np.floor(u).astype(np.int64)
+        f = u - i
+        coords.append((i % n, (i + 1) % n, f * f * (3.0 - 2.0 * f)))  # C1 smoothstep weights
+    (x0, x1, fx), (y0, y1, fy), (z0, z1, fz) = coords
+    def lerp(a, b, t):
+        return a + (b - a) * t
+    c00 = lerp(lattice[x0, y0, z0], lattice[x1, y0, z0], fx)
+    c10 = lerp(lattice[x0, y1, z0], lattice[x1, y1, z0], fx)
+    c01 = lerp(lattice[x0, y0, z1], lattice[x1, y0, z1], fx)
+    c11 = lerp(lattice[x0, y1, z1], lattice[x1, y1, z1], fx)
+    return lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz)
+
+
+def _fbm(x, y, z, base_frequency: float, octaves: int, rng: np.random.Generator) -> np.ndarray:
+    """Fractal sum of value noise, normalised to about [-0.5, 0.5]."""
+    total = np.zeros_like(x)
+    amplitude, norm = 1.0, 0.0
+    for k in range(octaves):
+        total += amplitude * (_value_noise(x, y, z, base_frequency * 2.0**k, rng) - 0.5)
+        norm += amplitude
+        amplitude *= 0.5
+    return total / norm
+
+
+def cumulus(resolution, seed: int = 7) -> np.ndarray:
+    """A fair-weather cumulus: a union of billows stacked into a dome, with smaller billows on the
+    upper surface of larger ones (cauliflower tops), a flat base, and soft, noise-eroded edges."""
+    rng = np.random.default_rng(seed)
+    x, y, z = _cell_centres(resolution)
+    z_half = float(z.max() + (z.max() - z.min()) / (2 * max(resolution[2] - 1, 1)))
+    base = -0.55 * z_half  # cloud base height in the frame: the condensation level
+
+    # Primary billows: a ring around a central tower, bigger and higher towards the middle.
+    spheres = [(0.0, 0.0, base + 0.22, 0.30), (0.06, 0.03, base + 0.42, 0.22)]  # the central tower
+    for k in range(7):
+        ang = 2 * np.pi * k / 7 + rng.uniform(-0.3, 0.3)
+        dist = rng.uniform(0.32, 0.58)
+        r = rng.uniform(0.19, 0.26) * (1.2 - 0.6 * dist)
+        spheres.append((dist * np.cos(ang), dist * 0.8 * np.sin(ang), base + 0.5 * r + rng.uniform(0.0, 0.06), r))
+    # Smaller billows on the upper hemisphere of the larger ones, twice over (cauliflower tops).
+    for scale, count in ((0.5, 8), (0.45, 3)):
+        for cx, cy, cz, r in list(spheres):
+            if r < 0.06:
+                continue
+            for _ in range(count):
+                phi = rng.uniform(0, 2 * np.pi)
+                cos_t = rng.uniform(0.2, 1.0)  # upper hemisphere only: tops bulge, the base stays flat
+                sin_t = np.sqrt(1 - cos_t**2)
+                rr = r * scale * rng.uniform(0.75, 1.15)
+                d = r * 0.9
+                spheres.append((cx + d * sin_t * np.cos(phi), cy + d * sin_t * np.sin(phi), cz + d * cos_t, rr))
+
+    # Smooth union of sphere distances (log-sum-exp), evaluated only near each sphere.
+    k_smooth = 0.02
+    acc = np.zeros_like(x)
+    for cx, cy, cz, r in spheres:
+        reach = r + 8 * k_smooth
+        sl = tuple(_axis_slice(c, reach, a) for c, a in zip((cx, cy, cz), (x[:, 0, 0], y[0, :, 0], z[0, 0, :])))
+        d = np.sqrt((x[sl] - cx) ** 2 + (y[sl] - cy) ** 2 + (z[sl] - cz) ** 2) - r
+        acc[sl] += np.exp(-d / k_smooth)
+    sdf = -k_smooth * np.log(acc + 1e-30)
+
+    # Billowy erosion: fractal displacement, weak at the base, strong on top.
+    height = np.clip((z - base) / 0.6, 0.0, 1.0)
+    sdf = sdf + (0.03 + 0.05 * height) * _fbm(x, y, z, 4.0, 4, rng)
+    # Flat base: a soft cut at the condensation level.
+    sdf = np.maximum(sdf, (base - z) * 1.0)
+
+    edge = 0.04  # width of the soft edge, frame units
+    t = np.clip(-sdf / edge, 0.0, 1.0)
+    density = t * t * (3.0 - 2.0 * t)
+    density *= 0.8 + 0.4 * (_fbm(x, y, z, 6.0, 3, rng) + 0.5)  # interior variation, mean about 1
+    return np.clip(density, 0.0, None).astype(np.float32)
+
+
+def _axis_slice(centre: float, reach: float, coords: np.ndarray) -> slice:
+    lo = int(np.searchsorted(coords, centre - reach, side="left"))
+    hi = int(np.searchsorted(coords, centre + reach, side="right"))
+    return slice(lo, max(hi, lo))
+
+
+def homogeneous(resolution, seed: int = 0, density: float = 1.0) -> np.ndarray:
+    """Constant density: with clamped trilinear filtering, constant everywhere inside the box."""
+    return np.full(tuple(resolution), density, dtype=np.float32)
+
+
+GENERATORS: dict[str, Generator] = {
+    g.name: g
+    for g in (
+        Generator("cumulus", cumulus, "procedural cumulus (billowy, cauliflower top, flat base), seeded"),
+        Generator("homogeneous", homogeneous, "constant density filling the box (Beer-Lambert box, slab)",
+                  {"density": (float, 1.0, "density value, >= 0")}),
+    )
+}

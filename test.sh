@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# Quick start, second command: set up (if needed), then run the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")"
+bash setup.sh
+exec .venv/bin/python -m pytest -q "$@"
