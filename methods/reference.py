@@ -34,6 +34,8 @@ class Reference(Method):
     params = (
         Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.2/max sigma_t)", lo=0.0),
         Param("shadow_step", float, 0.0, "shadow-ray step in world units; 0 = same as step", lo=0.0),
+        Param("pixel_samples", int, 1, "n: stratified n x n rays per pixel, averaged (box filter, as Mitsuba); "
+              "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
         Param("backend", str, "auto", "Dr.Jit backend", choices=("auto", "llvm", "cuda")),
     )
 
@@ -65,18 +67,21 @@ class Reference(Method):
     def frame(self):
         s, cam = self.scene, self.scene.camera
         h, w = cam.height, cam.width
-        dirs = cam.pixel_directions().reshape(-1, 3)
+        n_sub = self.p["pixel_samples"] ** 2
+        dirs = cam.pixel_directions(self.p["pixel_samples"]).reshape(-1, 3)
         if self.occupied is None:  # empty volume: nothing scatters, nothing attenuates
             return np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
         t0, t1 = ray_box(cam.position, dirs, *self.occupied)
         J, T = self._integrate(dirs, t0, t1)
         if s.sun is None:
-            radiance = np.zeros((h * w, 3))
+            radiance = np.zeros((h * w * n_sub, 3))
         else:
             cos_theta = dirs @ s.sun.direction
             k = s.medium.albedo[None, :] * s.medium.phase_value(cos_theta)[:, None] * s.sun.irradiance[None, :]
             radiance = k * J[:, None]
-        return radiance.reshape(h, w, 3).astype(np.float32), T.reshape(h, w).astype(np.float32)
+        radiance = radiance.reshape(h, w, n_sub, 3).mean(axis=2)
+        T = T.reshape(h, w, n_sub).mean(axis=2)
+        return radiance.astype(np.float32), T.astype(np.float32)
 
     def _integrate(self, dirs, t0, t1):
         dr, m = self.dr, self.m

@@ -80,15 +80,25 @@ class Camera:
         """`v` of DESIGN 3: from the scene toward the eye, minus the camera's forward axis."""
         return -self.forward
 
-    def pixel_directions(self) -> np.ndarray:
-        """Unit ray directions through pixel centres, (height, width, 3); row 0 is the top of the image."""
+    def pixel_directions(self, subsamples: int = 1) -> np.ndarray:
+        """Unit ray directions, (height, width, 3) through pixel centres; row 0 is the top of the image.
+        With `subsamples` = n > 1, (height, width, n * n, 3) on a stratified n x n grid inside each pixel,
+        whose mean is the box-filtered pixel that a path tracer estimates."""
+        n = int(subsamples)
+        offsets = (np.arange(n) + 0.5) / n  # sub-pixel positions in [0, 1)
         tan_half = math.tan(math.radians(self.fov) / 2.0)
         aspect = self.width / self.height
-        sx = ((np.arange(self.width) + 0.5) / self.width * 2.0 - 1.0) * tan_half * aspect
-        sy = (1.0 - (np.arange(self.height) + 0.5) / self.height * 2.0) * tan_half
+        px = (np.arange(self.width)[:, None] + offsets[None, :]).ravel()  # (w * n)
+        py = (np.arange(self.height)[:, None] + offsets[None, :]).ravel()
+        sx = (px / self.width * 2.0 - 1.0) * tan_half * aspect
+        sy = (1.0 - py / self.height * 2.0) * tan_half
         d = (self.forward[None, None, :] + sx[None, :, None] * self.right[None, None, :]
              + sy[:, None, None] * self.true_up[None, None, :])
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        if n == 1:
+            return d
+        d = d.reshape(self.height, n, self.width, n, 3).transpose(0, 2, 1, 3, 4)
+        return d.reshape(self.height, self.width, n * n, 3)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,100 @@
+"""Shared test helpers: scenes built in a few lines, and analytic expectations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from methods.geometry import ray_box
+from scenes import scene_from_dict
+
+
+def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,
+               phase="isotropic", hg_g=None, sun=(0.3, -0.5, 0.81), irradiance=1.0, position=(0.9, -2.6, 1.1),
+               look_at=(0.0, 0.0, 0.0), fov=40.0, resolution=(32, 32), name="test"):
+    """A scene from keyword arguments; `density` is an [x, y, z] array (default: a constant 2x2x2 grid)."""
+    density = np.ones((2, 2, 2), np.float32) if density is None else density
+    doc = {
+        "description": "built by a test",
+        "volume": {"box_min": list(box_min), "box_max": list(box_max)},
+        "medium": {"extinction": extinction, "albedo": albedo, "phase": phase},
+        "camera": {"position": list(position), "look_at": list(look_at), "fov": fov, "resolution": list(resolution)},
+    }
+    if hg_g is not None:
+        doc["medium"]["hg_g"] = hg_g
+    if sun is not None:
+        doc["sun"] = {"direction": list(sun), "irradiance": irradiance}
+    return scene_from_dict(doc, name=name, density=density)
+
+
+def beer_lambert(scene, subsamples: int = 1) -> np.ndarray:
+    """Closed-form transmittance exp(-sigma_t * chord) of a homogeneous box, (h, w): at pixel centres, or
+    averaged over n x n stratified sub-pixel rays (what a box-filtered path tracer estimates)."""
+    dirs = scene.camera.pixel_directions(subsamples)
+    t0, t1 = ray_box(scene.camera.position, dirs, scene.box_min, scene.box_max)
+    T = np.exp(-scene.medium.extinction * float(scene.density.mean()) * np.maximum(t1 - t0, 0.0))
+    return T if subsamples == 1 else T.mean(axis=-1)
+
+
+def slab_single_scattering(scene) -> np.ndarray:
+    """Closed-form single scattering from a homogeneous slab (box spanning z), camera above, sun above:
+    L = albedo p E mu0 / (mu + mu0) (1 - exp(-tau (1/mu + 1/mu0))), per pixel and channel."""
+    d = scene.camera.pixel_directions()
+    mu, mu0 = -d[..., 2], scene.sun.direction[2]
+    tau = scene.medium.extinction * float(scene.density.mean()) * (scene.box_max[2] - scene.box_min[2])
+    p = scene.medium.phase_value(d @ scene.sun.direction)
+    shape = mu0 / (mu + mu0) * (1.0 - np.exp(-tau * (1.0 / mu + 1.0 / mu0))) * p
+    return shape[..., None] * scene.medium.albedo * scene.sun.irradiance
+
+
+def trilinear_numpy(density: np.ndarray, box_min, box_max, points: np.ndarray) -> np.ndarray:
+    """Independent implementation of the scene model's filter: cell-centred, trilinear, clamped at the
+    faces, zero outside the box. `points` (..., 3) in world units."""
+    res = np.asarray(density.shape)
+    u = (points - np.asarray(box_min)) / (np.asarray(box_max) - np.asarray(box_min)) * res - 0.5
+    inside = np.all((points >= box_min) & (points <= box_max), axis=-1)
+    u = np.clip(u, 0, res - 1)
+    i0 = np.minimum(np.floor(u).astype(int), res - 1)
+    i1 = np.minimum(i0 + 1, res - 1)
+    f = u - i0
+    out = np.zeros(points.shape[:-1])
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                ix = np.where(cx, i1[..., 0], i0[..., 0])
+                iy = np.where(cy, i1[..., 1], i0[..., 1])
+                iz = np.where(cz, i1[..., 2], i0[..., 2])
+                w = (np.where(cx, f[..., 0], 1 - f[..., 0]) * np.where(cy, f[..., 1], 1 - f[..., 1])
+                     * np.where(cz, f[..., 2], 1 - f[..., 2]))
+                out += w * density[ix, iy, iz]
+    return np.where(inside, out, 0.0)
+
+
+def transmittance_numpy(scene, samples: int = 1000, subsamples: int = 1) -> np.ndarray:
+    """View transmittance by a fine midpoint rule over the numpy trilinear filter, (h, w): at pixel centres
+    or averaged over n x n sub-pixel rays."""
+    dirs = scene.camera.pixel_directions(subsamples)
+    t0, t1 = ray_box(scene.camera.position, dirs, scene.box_min, scene.box_max)
+    length = np.maximum(t1 - t0, 0.0)
+    s = (np.arange(samples) + 0.5) / samples
+    t = t0[..., None] + length[..., None] * s  # (h, w, n)
+    pts = scene.camera.position + dirs[..., None, :] * t[..., None]
+    dens = trilinear_numpy(scene.density, scene.box_min, scene.box_max, pts)
+    T = np.exp(-scene.medium.extinction * dens.mean(axis=-1) * length)
+    return T if subsamples == 1 else T.mean(axis=-1)
+
+
+@pytest.fixture(scope="session")
+def render_cached():
+    """Render once per session per (method, scene key, params): several tests share expensive renders."""
+    from methods import get_method, render
+
+    cache = {}
+
+    def _render(method, scene, key, **params):
+        k = (method, key, tuple(sorted(params.items())))
+        if k not in cache:
+            cache[k] = render(get_method(method), scene, params)
+        return cache[k]
+
+    return _render

@@ -1,0 +1,167 @@
+"""The two references against closed forms, against an independent filter, and against each other."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.metrics import rel_l2
+from methods import get_method, render
+from scenes import load_scene
+
+from .conftest import beer_lambert, make_scene, slab_single_scattering, transmittance_numpy
+
+
+def _mitsuba(scene, **params):
+    return render(get_method("mitsuba"), scene, params)
+
+
+def _bernoulli_z(estimate, expected, spp):
+    """z-scores of Mitsuba's alpha-based transmittance, whose per-pixel variance is T (1 - T) / spp."""
+    var = np.clip(expected * (1 - expected), 1.0 / spp, None) / spp  # floor: T in {0, 1} has no variance
+    return (estimate - expected) / np.sqrt(var)
+
+
+# ---------------------------------------------------------------------------- Beer-Lambert
+
+
+def test_reference_transmittance_is_beer_lambert():
+    scene = load_scene("homogeneous_box")
+    expected = beer_lambert(scene)
+    r = render(get_method("reference"), scene)
+    # exact for a homogeneous medium whatever the step; float32 output
+    np.testing.assert_allclose(r.transmittance, expected, atol=2e-6)
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_transmittance_is_beer_lambert():
+    scene = load_scene("homogeneous_box", ["camera.resolution=[48,48]"])
+    spp = 512
+    expected = beer_lambert(scene, subsamples=8)  # Mitsuba's box filter averages over the pixel
+    z = _bernoulli_z(_mitsuba(scene, spp=spp).transmittance, expected, spp)
+    # alpha is a Bernoulli estimate: z-scores are standard normal when unbiased
+    assert abs(z.mean()) * np.sqrt(z.size) < 4.0, "mean transmittance biased"
+    assert (z**2).mean() < 1.5, "per-pixel transmittance errors exceed their Bernoulli noise"
+
+
+# ---------------------------------------------------------------------------- analytic slab
+
+
+def test_reference_slab_converges_second_order():
+    scene = load_scene("slab")
+    exact = slab_single_scattering(scene)
+    errors = []
+    for step in (0.02, 0.01, 0.005):
+        r = render(get_method("reference"), scene, {"step": step})
+        errors.append(float(np.abs(r.radiance - exact).max() / exact.max()))
+    # midpoint rule for the sun's optical depth and exact view attenuation per step: error ~ step^2
+    assert errors[0] / errors[1] > 3.0 and errors[1] / errors[2] > 3.0, errors
+    assert errors[-1] < 2e-4, errors
+
+
+def test_reference_default_step_is_accurate_on_slab():
+    scene = load_scene("slab")
+    r = render(get_method("reference"), scene)
+    # auto step: 0.2 optical thickness per step gives under 0.5% (measured 0.38%)
+    assert rel_l2(r.radiance, slab_single_scattering(scene)) < 5e-3
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_max_depth_two_is_exactly_single_scattering():
+    """max_depth 1 has no scattering, 2 matches the closed form within noise, 3 adds double scattering."""
+    scene = load_scene("slab")
+    exact = slab_single_scattering(scene)
+    means = {}
+    for depth in (1, 2, 3):
+        r = _mitsuba(scene, max_depth=depth, spp=256, estimate_noise=True)
+        means[depth] = (float(r.radiance.mean()), r.stats["noise_rmse"])
+    n_values = exact.size
+    standard_error = means[2][1] / np.sqrt(n_values)  # of the image mean, from two seeds
+    assert means[1][0] == 0.0
+    assert abs(means[2][0] - exact.mean()) < 3 * standard_error, (means, exact.mean(), standard_error)
+    assert means[3][0] > 1.2 * exact.mean(), "depth 3 should add double scattering on a tau = 1 slab"
+
+
+def test_hg_phase_matches_slab_closed_form():
+    """Forward-scattering HG, sun low behind the slab's far side: checks the sign of cos(theta) = w . l."""
+    scene = make_scene(box_min=(-6, -6, -0.1), box_max=(6, 6, 0.1), extinction=5.0, albedo=0.8, phase="hg",
+                       hg_g=0.7, sun=(0.0, 0.9, 0.45), position=(0.05, -1.3, 2.0), fov=30.0, resolution=(32, 32))
+    r = render(get_method("reference"), scene, {"step": 0.005})
+    np.testing.assert_allclose(r.radiance, slab_single_scattering(scene), rtol=1e-3)
+
+
+# ---------------------------------------------------------------------------- grid convention
+
+
+def _convention_scene(**kw):
+    """A coarse grid with strong, asymmetric gradients: a half-voxel shift, an axis flip or a transposed
+    index order each change the optical depth along these oblique rays by far more than the tolerances."""
+    rng = np.random.default_rng(3)
+    density = rng.uniform(0.0, 1.0, size=(5, 4, 3)).astype(np.float32)
+    density[0, :, :] *= 0.1  # make -x thin and +x thick
+    density[:, :, 2] += 1.0  # thick top layer
+    return make_scene(density, box_min=(-0.6, -0.4, -0.3), box_max=(0.4, 0.4, 0.3), extinction=3.0,
+                      position=(0.55, -2.2, 0.9), look_at=(-0.08, 0.0, 0.02), fov=26.0, **kw)
+
+
+def test_reference_grid_convention_matches_independent_filter():
+    scene = _convention_scene(resolution=(24, 24))
+    expected = transmittance_numpy(scene, samples=4000)
+    r = render(get_method("reference"), scene, {"step": 0.002})
+    np.testing.assert_allclose(r.transmittance, expected, atol=2e-4)  # midpoint rule at 4000 vs step 0.002
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_grid_convention_matches_independent_filter():
+    scene = _convention_scene(resolution=(24, 24))
+    spp = 1024
+    expected = transmittance_numpy(scene, samples=600, subsamples=6)
+    z = _bernoulli_z(_mitsuba(scene, spp=spp).transmittance, expected, spp)
+    assert abs(z.mean()) * np.sqrt(z.size) < 4.0, "mean transmittance biased: grid placement differs"
+    assert (z**2).mean() < 1.5, "per-pixel transmittance differs from the cell-centred trilinear model"
+
+
+@pytest.mark.mitsuba
+def test_references_agree_on_radiance_of_convention_grid():
+    """Radiance also runs through the shadow rays' lookups; block means compared within their noise."""
+    scene = _convention_scene(resolution=(32, 32))
+    q = render(get_method("reference"), scene, {"step": 0.002, "pixel_samples": 4}).radiance
+    _assert_agree_within_noise(scene, q, spp=256, block=4)
+
+
+# ---------------------------------------------------------------------------- cumulus
+
+
+def _assert_agree_within_noise(scene, quadrature, spp, block):
+    a = _mitsuba(scene, spp=spp, seed=0).radiance.astype(np.float64)
+    b = _mitsuba(scene, spp=spp, seed=1).radiance.astype(np.float64)
+    h, w = quadrature.shape[:2]
+
+    def blocks(img):
+        return img[: h // block * block, : w // block * block].reshape(h // block, block, w // block, block, 3)
+
+    m, q = blocks((a + b) / 2).mean(axis=(1, 3)), blocks(quadrature).mean(axis=(1, 3))
+    # standard error of a block mean of the two-seed average, from the seeds' difference
+    se = blocks(a - b).std(axis=(1, 3), ddof=1) / 2.0 / block
+    lit = q > 1e-3 * q.max()
+    z = (m - q)[lit] / np.maximum(se[lit], 1e-12)
+    assert np.abs(z).max() < 4.0 and (z**2).mean() < 2.0, (np.abs(z).max(), (z**2).mean())
+    mean_se = np.sqrt((se[lit] ** 2).sum()) / lit.sum()
+    assert abs((m - q)[lit].mean()) < 3 * mean_se, "image means differ by more than three standard errors"
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_and_quadrature_agree_on_cumulus():
+    scene = load_scene("cumulus", ["camera.resolution=[96,96]"])
+    q = render(get_method("reference"), scene, {"pixel_samples": 3}).radiance
+    _assert_agree_within_noise(scene, q, spp=256, block=8)
+
+
+def test_reference_converges_on_cumulus():
+    scene = load_scene("cumulus", ["camera.resolution=[64,64]"])
+    ref = get_method("reference")
+    coarse = render(ref, scene)
+    fine = render(ref, scene, {"step": coarse.stats["step"] / 2})
+    # second order: the default step is within ~4/3 of this difference of the converged answer
+    assert rel_l2(coarse.radiance, fine.radiance) < 3e-3
+    assert np.abs(coarse.transmittance - fine.transmittance).max() < 2e-3
