@@ -163,12 +163,17 @@ class _Table:
             raise SceneError(f"{where}: {prefix or 'scene'} must be a table, got {data!r}")
         self.data, self.prefix, self.where = dict(data), prefix, where
         self.resolved: dict = {}
+        self.raw: dict = {}  # values as written, for messages about keys already taken
 
     def key(self, name: str) -> str:
         return f"{self.prefix}.{name}" if self.prefix else name
 
     def fail(self, name: str, value, why: str):
         raise SceneError(f"{self.where}: {self.key(name)} = {_show(value)}: {why}")
+
+    def reject(self, name: str, why: str):
+        """Fail on a key already taken, quoting it as the user wrote it."""
+        self.fail(name, self.raw.get(name, self.resolved.get(name)), why)
 
     def has(self, name: str) -> bool:
         return name in self.data
@@ -181,6 +186,7 @@ class _Table:
             self.resolved[name] = default
             return _convert_default(default)
         raw = self.data.pop(name)
+        self.raw[name] = raw
         value = self._convert(name, raw, kind)
         for v in np.atleast_1d(value) if kind not in ("str",) else []:
             if lo is not None and (v < lo or (lo_open and v == lo)):
@@ -354,7 +360,7 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
     box_min = vol.take("box_min", "vec3")
     box_max = vol.take("box_max", "vec3")
     if np.any(box_max <= box_min):
-        vol.fail("box_max", box_max.tolist(), f"must exceed box_min = {box_min.tolist()} on every axis")
+        vol.reject("box_max", f"must exceed box_min = {box_min.tolist()} on every axis")
     if density is not None:
         grid = check_density(density, f"{where}: volume")
         vol.resolved["source"] = "array"
@@ -397,7 +403,7 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
         st = _Table(top.data.pop("sun"), "sun", where)
         direction = st.take("direction", "vec3")
         if np.linalg.norm(direction) < 1e-12:
-            st.fail("direction", direction.tolist(), "must not be the zero vector")
+            st.reject("direction", "must not be the zero vector")
         if st.has("irradiance") and (st.has("temperature") or st.has("magnitude")):
             st.fail("irradiance", st.data["irradiance"], "give irradiance or temperature + magnitude, not both")
         if st.has("temperature"):
@@ -419,11 +425,11 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
     width, height = cam.take("resolution", "int2", [512, 512], lo=1, hi=16384)
     forward = look_at - position
     if np.linalg.norm(forward) < 1e-12:
-        cam.fail("look_at", look_at.tolist(), "equals camera.position: the view direction is undefined")
+        cam.reject("look_at", "equals camera.position: the view direction is undefined")
     if np.linalg.norm(up) < 1e-12:
-        cam.fail("up", up.tolist(), "must not be the zero vector")
+        cam.reject("up", "must not be the zero vector")
     if np.linalg.norm(np.cross(forward / np.linalg.norm(forward), up / np.linalg.norm(up))) < 1e-6:
-        cam.fail("up", up.tolist(), "is parallel to the view direction (look_at - position)")
+        cam.reject("up", "is parallel to the view direction (look_at - position)")
     resolved["camera"] = cam.done()
     camera = Camera(position, look_at, up, fov, int(width), int(height))
 

@@ -1,0 +1,94 @@
+"""The command line: what `render` writes, and one clear error with no output for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cloudbench.cli import main
+from cloudbench.errors import ParameterError
+from cloudbench.imageio import read_exr
+from methods import get_method, method_names
+
+SMALL = ["-s", "camera.resolution=[24,16]"]
+
+
+def test_render_writes_the_four_files(tmp_path):
+    out = tmp_path / "r"
+    assert main(["render", "homogeneous_box", "-m", "reference", *SMALL, "-o", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["preview.png", "radiance.exr", "render.json",
+                                                    "transmittance.exr"]
+    radiance, transmittance = read_exr(out / "radiance.exr"), read_exr(out / "transmittance.exr")
+    assert radiance.shape == (16, 24, 3) and radiance.dtype == np.float32 and transmittance.shape == (16, 24)
+    assert 0.0 < transmittance.min() < 1.0 and radiance.max() > 0
+    record = json.loads((out / "render.json").read_text())
+    for key in ("method", "params", "scene", "timings", "stats", "versions", "commit"):
+        assert key in record
+    for key in ("setup_ms", "frame_ms", "frame_ms_spread", "frames"):
+        assert key in record["timings"]
+    for key in ("passes", "memory_bytes", "renderer"):
+        assert key in record["stats"]
+    assert record["scene"]["camera"]["resolution"] == [24, 16]  # the resolved scene, overrides applied
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["render", "homogeneous_box", "-m", "nosuch"], "method 'nosuch': unknown"),
+    (["render", "homogeneous_box", "-m", "reference", "-p", "steps=3"], "unknown parameter 'steps'"),
+    (["render", "homogeneous_box", "-m", "reference", "-p", "step=-1"], "parameter step = -1.0: must be >= 0"),
+    (["render", "homogeneous_box", "-m", "reference", "-p", "step=fast"], "parameter step = 'fast': not a float"),
+    (["render", "homogeneous_box", "-m", "reference", "-s", "camera.fov=190"], "camera.fov = 190: must be < 180"),
+    (["render", "nosuch_scene", "-m", "reference"], "scene 'nosuch_scene': not a scene name"),
+])
+def test_bad_input_one_line_nonzero_no_output(tmp_path, capsys, argv, message):
+    out = tmp_path / "r"
+    assert main([*argv, "-o", str(out)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere; the permission check cannot fail")
+def test_unwritable_output(tmp_path, capsys):
+    tmp_path.chmod(0o500)
+    assert main(["render", "homogeneous_box", "-m", "reference", *SMALL, "-o", str(tmp_path / "r")]) != 0
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_output_path_that_is_a_file(tmp_path, capsys):
+    target = tmp_path / "taken"
+    target.write_text("")
+    assert main(["render", "homogeneous_box", "-m", "reference", *SMALL, "-o", str(target)]) != 0
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_listing_commands(capsys):
+    assert main(["scenes"]) == 0 and "cumulus" in capsys.readouterr().out
+    assert main(["methods"]) == 0
+    out = capsys.readouterr().out
+    for name in method_names():
+        assert f"{name}:" in out
+
+
+def test_console_script_runs():
+    exe = os.path.join(os.path.dirname(sys.executable), "cloudbench")
+    done = subprocess.run([exe, "methods"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "reference" in done.stdout
+
+
+def test_params_are_declared_and_validated():
+    for name in method_names():
+        cls = get_method(name)
+        assert cls.resolve_params({}) == {p.name: p.default for p in cls.params}
+        for p in cls.params:  # every default lies in its declared range
+            p.validate(p.default)
+    ref = get_method("reference")
+    assert ref.parse_params(["step=1/100"]) == {"step": 0.01}
+    with pytest.raises(ParameterError, match="unknown parameter 'bogus'"):
+        ref.resolve_params({"bogus": 1})
+    with pytest.raises(ParameterError, match="must be one of"):
+        ref.resolve_params({"backend": "metal"})

@@ -1,0 +1,201 @@
+"""Scene loader: validation with errors that name the key and the value; volume files; generators."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.errors import SceneError
+from scenes import available_scenes, load_scene, parse_override, scene_from_dict
+from scenes.generators import cumulus
+from scenes.volumes import read_npy, read_vol, write_vol
+
+
+def _doc(**changes):
+    doc = {
+        "description": "d",
+        "volume": {"generator": "homogeneous", "resolution": [2, 2, 2], "box_min": [0, 0, 0], "box_max": [1, 1, 1]},
+        "medium": {"extinction": 1.0, "albedo": 0.5},
+        "sun": {"direction": [0, 0, 1], "irradiance": 1.0},
+        "camera": {"position": [0, -3, 0.5], "look_at": [0.5, 0.5, 0.5], "fov": 40.0, "resolution": [8, 8]},
+    }
+    for dotted, value in changes.items():
+        *path, key = dotted.split("__")
+        node = doc
+        for p in path:
+            node = node[p]
+        if value is None:
+            del node[key]
+        else:
+            node[key] = value
+    return doc
+
+
+def test_shipped_scenes_load():
+    names = available_scenes()
+    assert {"cumulus", "homogeneous_box", "slab"} <= set(names)
+    for name in names:
+        scene = load_scene(name)
+        assert scene.description and scene.density.dtype == np.float32
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"camera__fov": 180.0}, "camera.fov = 180.0: must be < 180"),
+    ({"camera__fov": 0}, "camera.fov = 0: must be > 0"),
+    ({"camera__fov": "wide"}, "camera.fov = 'wide': must be a number"),
+    ({"camera__position": None}, "missing required key camera.position"),
+    ({"camera__zoom": 2}, "camera.zoom = 2: unknown key"),
+    ({"camera__resolution": [8]}, "camera.resolution = [8]: must have 2 elements"),
+    ({"camera__up": [0, 1, 0], "camera__look_at": [0, 0, 0.5]}, "camera.up = [0, 1, 0]: is parallel"),
+    ({"camera__look_at": [0, -3, 0.5]}, "camera.look_at = [0, -3, 0.5]: equals camera.position"),
+    ({"sun__direction": [0, 0, 0]}, "sun.direction = [0, 0, 0]: must not be the zero vector"),
+    ({"medium__albedo": 1.5}, "medium.albedo = 1.5: must be <= 1"),
+    ({"medium__extinction": -1.0}, "medium.extinction = -1.0: must be >= 0"),
+    ({"medium__phase": "rayleigh"}, "medium.phase = 'rayleigh': must be one of"),
+    ({"medium__hg_g": 0.5}, "medium.hg_g = 0.5: only used with phase"),
+    ({"volume__generator": "smoke"}, "volume.generator = 'smoke': must be one of"),
+    ({"volume__resolution": [2, 0, 2]}, "volume.resolution = [2, 0, 2]: must be >= 1"),
+    ({"volume__box_max": [1, 0, 1]}, "volume.box_max = [1, 0, 1]: must exceed box_min"),
+    ({"volume__density": -2.0}, "volume.density = -2.0: must be >= 0"),
+    ({"lights": {}}, "lights = {...}: unknown key"),
+    ({"medium": None}, "missing required table [medium]"),
+])
+def test_validation_names_key_and_value(changes, message):
+    with pytest.raises(SceneError, match=None) as info:
+        scene_from_dict(_doc(**changes))
+    assert message in str(info.value), str(info.value)
+
+
+def test_no_sun_and_background_are_optional():
+    doc = _doc(sun=None)
+    doc["background"] = {"radiance": [0.1, 0.2, 0.3]}
+    scene = scene_from_dict(doc)
+    assert scene.sun is None and scene.needs[0] == "no sun"
+    np.testing.assert_allclose(scene.background, [0.1, 0.2, 0.3])
+
+
+def test_sun_from_colour_temperature():
+    warm = scene_from_dict(_doc(sun={"direction": [0, 0, 1], "temperature": 3000.0, "magnitude": 2.0})).sun
+    cool = scene_from_dict(_doc(sun={"direction": [0, 0, 1], "temperature": 10000.0, "magnitude": 2.0})).sun
+    assert warm.irradiance[0] > warm.irradiance[1] > warm.irradiance[2]  # reddish
+    assert cool.irradiance[2] > cool.irradiance[0]  # bluish
+    luminance = np.array([0.2126, 0.7152, 0.0722])  # sRGB Y weights: magnitude is the luminance
+    assert warm.irradiance @ luminance == pytest.approx(2.0, rel=1e-3)
+    with pytest.raises(SceneError, match="sun.temperature = 500.0"):
+        scene_from_dict(_doc(sun={"direction": [0, 0, 1], "temperature": 500.0}))
+
+
+def test_overrides_are_toml_and_validated():
+    assert parse_override("camera.resolution=[96,96]") == (["camera", "resolution"], [96, 96])
+    assert parse_override("medium.phase=hg") == (["medium", "phase"], "hg")  # bare word: a string
+    scene = load_scene("homogeneous_box", ["camera.resolution=[16,12]", "medium.extinction=5.0"])
+    assert (scene.camera.width, scene.camera.height) == (16, 12) and scene.medium.extinction == 5.0
+    assert scene.source["camera"]["resolution"] == [16, 12]
+    with pytest.raises(SceneError, match="camera.fov = -3"):
+        load_scene("homogeneous_box", ["camera.fov=-3"])
+    with pytest.raises(SceneError, match="expected KEY=VALUE"):
+        load_scene("homogeneous_box", ["camera.fov"])
+
+
+def test_malformed_and_missing_files(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("description = 'x'\n[volume\n")
+    with pytest.raises(SceneError, match="malformed TOML"):
+        load_scene(bad)
+    with pytest.raises(SceneError, match="no such file"):
+        load_scene(tmp_path / "nope.toml")
+    with pytest.raises(SceneError, match="not a scene name"):
+        load_scene("no_such_scene")
+
+
+# ---------------------------------------------------------------------------- volume files
+
+
+def test_vol_round_trip_and_scene_file(tmp_path):
+    grid = np.random.default_rng(0).random((5, 4, 3)).astype(np.float32)
+    write_vol(tmp_path / "g.vol", grid, (0, 0, 0), (1, 2, 3))
+    back, (lo, hi) = read_vol(tmp_path / "g.vol")
+    np.testing.assert_array_equal(back, grid)
+    np.testing.assert_allclose(hi, [1, 2, 3])
+    np.save(tmp_path / "g.npy", grid)
+    for name in ("g.vol", "g.npy"):
+        doc = _doc()
+        doc["volume"] = {"file": name, "box_min": [0, 0, 0], "box_max": [1, 1, 1]}
+        scene = scene_from_dict(doc, base_dir=tmp_path)
+        np.testing.assert_array_equal(scene.density, grid)
+
+
+def test_vol_layout_is_x_fastest(tmp_path):
+    """Mitsuba's layout: ((z * ny + y) * nx + x); the in-memory grid is [x, y, z]."""
+    grid = np.zeros((3, 2, 2), np.float32)
+    grid[2, 0, 0] = 1.0  # x = 2: the third value in the file
+    write_vol(tmp_path / "g.vol", grid)
+    data = np.frombuffer((tmp_path / "g.vol").read_bytes()[48:], dtype="<f4")
+    assert data[2] == 1.0 and data.sum() == 1.0
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda raw: b"", "shorter than the 48-byte .vol header"),
+    (lambda raw: raw[:-4], "truncated or mismatched"),
+    (lambda raw: b"XOL" + raw[3:], "not a Mitsuba .vol file"),
+    (lambda raw: raw[:3] + bytes([2]) + raw[4:], "version 2"),
+])
+def test_bad_vol_files(tmp_path, mutate, message):
+    write_vol(tmp_path / "g.vol", np.ones((2, 2, 2), np.float32))
+    (tmp_path / "g.vol").write_bytes(mutate((tmp_path / "g.vol").read_bytes()))
+    with pytest.raises(SceneError, match=message):
+        read_vol(tmp_path / "g.vol")
+
+
+@pytest.mark.parametrize("value, message", [(np.nan, "non-finite voxels"), (np.inf, "non-finite voxels"),
+                                            (-1.0, "negative voxels")])
+def test_bad_voxels_are_rejected(tmp_path, value, message):
+    grid = np.ones((2, 3, 4), np.float32)
+    grid[1, 2, 3] = value
+    np.save(tmp_path / "g.npy", grid)
+    with pytest.raises(SceneError, match=rf"{message}, first at \[x, y, z\] = \[1, 2, 3\]"):
+        read_npy(tmp_path / "g.npy")
+
+
+def test_bad_npy_files(tmp_path):
+    (tmp_path / "junk.npy").write_bytes(b"not numpy")
+    with pytest.raises(SceneError, match="not a readable .npy"):
+        read_npy(tmp_path / "junk.npy")
+    np.save(tmp_path / "flat.npy", np.ones(8, np.float32))
+    with pytest.raises(SceneError, match="must be a 3-D array"):
+        read_npy(tmp_path / "flat.npy")
+
+
+# ---------------------------------------------------------------------------- generators
+
+
+def test_cumulus_is_deterministic_and_resolution_independent():
+    a = cumulus((64, 64, 32), seed=7)
+    np.testing.assert_array_equal(a, cumulus((64, 64, 32), seed=7))
+    assert not np.array_equal(a, cumulus((64, 64, 32), seed=8))
+    fine = cumulus((128, 128, 64), seed=7)
+    coarse_from_fine = fine.reshape(64, 2, 64, 2, 32, 2).mean(axis=(1, 3, 5))
+    # the same continuous field sampled twice as finely: box-averaged, it matches the coarse grid
+    assert np.abs(coarse_from_fine - a).mean() < 0.1 * a.mean()
+
+
+def test_cumulus_looks_like_a_cumulus():
+    d = cumulus((64, 64, 32), seed=7)
+    occupied = d > 0.5
+    area = occupied.sum(axis=(0, 1))  # horizontal cross-section per height
+    levels = np.nonzero(area)[0]
+    base, top = levels[0], levels[-1]
+    # flat base: the lowest level is already wide; a blob or sphere would start from a point
+    assert area[base] > 0.3 * area.max()
+    # a dome: the cross-section shrinks towards the top
+    assert area[top] < 0.3 * area.max()
+    # soft edges: many voxels between empty and full
+    assert ((d > 0.05) & (d < 0.5)).sum() > 0.1 * occupied.sum()
+    # not touching the box: the cloud fits with margin on every side
+    assert not occupied[[0, -1]].any() and not occupied[:, [0, -1]].any() and not occupied[:, :, -1].any()
+    # billowy, cauliflower top: the column mass has several separate peaks, where a blob has one
+    mass = d.sum(axis=2)
+    windows = np.lib.stride_tricks.sliding_window_view(np.pad(mass, 3), (7, 7))
+    strict = (windows == mass[:, :, None, None]).sum(axis=(2, 3)) == 1  # ties of a symmetric blob don't count
+    peaks = (mass == windows.max(axis=(2, 3))) & strict & (mass > 0.3 * mass.max())
+    assert peaks.sum() >= 4, peaks.sum()
