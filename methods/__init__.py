@@ -15,6 +15,8 @@ from .base import Method, Param, RenderResult, render
 REGISTRY: dict[str, str] = {
     "reference": "methods.reference:Reference",
     "mitsuba": "methods.mitsuba_volpath:MitsubaVolpath",
+    "svs": "methods.svs:SVS",
+    "half_angle": "methods.svs:HalfAngle",
 }
 
 

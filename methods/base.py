@@ -104,6 +104,8 @@ class Method:
     name: ClassVar[str]
     summary: ClassVar[str]
     params: ClassVar[tuple[Param, ...]] = ()
+    # Parameters a registered variant pins (half_angle is svs with ratio 1/2): not settable, but in self.p.
+    fixed_params: ClassVar[dict] = {}
     # Measuring protocol defaults: a reference renders once; a real-time method warms up, then repeats.
     warmup_frames: ClassVar[int] = 0
     timed_frames: ClassVar[int] = 1
@@ -121,7 +123,8 @@ class Method:
         if unknown:
             raise ParameterError(f"method {cls.name}: unknown parameter {unknown[0]!r} "
                                  f"(declared: {', '.join(declared) or 'none'})")
-        return {name: (p.validate(given[name]) if name in given else p.default) for name, p in declared.items()}
+        resolved = {name: (p.validate(given[name]) if name in given else p.default) for name, p in declared.items()}
+        return {**resolved, **cls.fixed_params}
 
     @classmethod
     def parse_params(cls, items) -> dict:
@@ -142,14 +145,22 @@ class Method:
     def setup(self) -> None:
         """Compile, upload, allocate. Timed as setup_ms, apart from frames."""
 
-    def frame(self) -> tuple[np.ndarray, np.ndarray]:
-        """Render one image: (radiance (h, w, 3) float32, transmittance (h, w) float32)."""
+    def frame(self) -> None:
+        """Render one image. Timed; reading it back is not (see `read`)."""
         raise NotImplementedError
 
     def finish(self) -> None:
         """Wait until the frame is really done (glFinish); frame timing stops after it."""
 
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last frame: (radiance (h, w, 3), transmittance (h, w)), row 0 at the top. Not timed."""
+        return self.images
+
     def extra_stats(self) -> dict:
+        return {}
+
+    def extra_timings(self) -> dict:
+        """Method-specific timings (GPU timer queries, cached passes), merged into `timings`."""
         return {}
 
     def close(self) -> None:
@@ -180,14 +191,15 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
         times = []
         for _ in range(frames):
             t0 = time.perf_counter()
-            radiance, transmittance = method.frame()
+            method.frame()
             method.finish()
             times.append((time.perf_counter() - t0) * 1e3)
+        radiance, transmittance = method.read()
         median = statistics.median(times)
         q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
         timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
                    "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,
-                   "spread_kind": "interquartile range"}
+                   "spread_kind": "interquartile range", **method.extra_timings()}
         return RenderResult(np.asarray(radiance, np.float32), np.asarray(transmittance, np.float32), timings,
                             method.stats(), dict(method.p))
     finally:

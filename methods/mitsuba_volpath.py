@@ -110,9 +110,7 @@ class MitsubaVolpath(Method):
         return img[..., :3], np.clip(1.0 - img[..., 3], 0.0, 1.0)
 
     def frame(self):
-        radiance, transmittance = self._render(self.p["seed"])
-        self._last = radiance
-        return radiance, transmittance
+        self.images = self._render(self.p["seed"])
 
     def noise_floor(self, first: np.ndarray) -> dict:
         """Noise of one render: ||a - b|| / sqrt(2) between two seeds, relative to ||a||, and per pixel."""
@@ -124,6 +122,6 @@ class MitsubaVolpath(Method):
 
     def extra_stats(self):
         out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth()}
-        if self.p["estimate_noise"] and getattr(self, "_last", None) is not None:
-            out.update(self.noise_floor(self._last))
+        if self.p["estimate_noise"] and getattr(self, "images", None) is not None:
+            out.update(self.noise_floor(self.images[0]))
         return out

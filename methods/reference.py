@@ -70,7 +70,8 @@ class Reference(Method):
         n_sub = self.p["pixel_samples"] ** 2
         dirs = cam.pixel_directions(self.p["pixel_samples"]).reshape(-1, 3)
         if self.occupied is None:  # empty volume: nothing scatters, nothing attenuates
-            return np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
+            self.images = np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
+            return
         t0, t1 = ray_box(cam.position, dirs, *self.occupied)
         J, T = self._integrate(dirs, t0, t1)
         if s.sun is None:
@@ -81,7 +82,7 @@ class Reference(Method):
             radiance = k * J[:, None]
         radiance = radiance.reshape(h, w, n_sub, 3).mean(axis=2)
         T = T.reshape(h, w, n_sub).mean(axis=2)
-        return radiance.astype(np.float32), T.astype(np.float32)
+        self.images = radiance.astype(np.float32), T.astype(np.float32)
 
     def _integrate(self, dirs, t0, t1):
         dr, m = self.dr, self.m

@@ -1,0 +1,72 @@
+"""Headless OpenGL through moderngl: context, shader sources, float targets and their byte sizes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cloudbench.errors import EnvironmentError_
+
+SHADER_DIR = Path(__file__).resolve().parent / "shaders"
+MESA_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+
+# precision parameter (bits per channel) -> moderngl dtype and bytes per channel
+PRECISION = {8: ("f1", 1), 16: ("f2", 2), 32: ("f4", 4)}
+
+
+def create_context():
+    """A standalone OpenGL 4.3+ core context over EGL: Mesa llvmpipe on a CPU, the driver on a GPU."""
+    try:
+        import moderngl
+    except ImportError as exc:
+        raise EnvironmentError_(f"no GL: moderngl is not importable ({exc})") from None
+    try:
+        ctx = moderngl.create_standalone_context(backend="egl", require=430)
+    except Exception as exc:  # moderngl/glcontext raise bare Exceptions with the EGL error
+        raise EnvironmentError_(f"no GL context over EGL ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
+                                f"on Debian install {MESA_PACKAGES}") from None
+    return ctx
+
+
+def renderer(ctx) -> str:
+    info = ctx.info
+    return f"{info.get('GL_RENDERER', '?')} | {info.get('GL_VERSION', '?')}"
+
+
+def program(ctx, vertex: str, fragment: str, defines: dict | None = None):
+    """Compile shaders from methods/shaders/, with `common.glsl` and #defines spliced in after #version."""
+    common = (SHADER_DIR / "common.glsl").read_text()
+    header = "#version 430 core\n" + "".join(f"#define {k} {int(v)}\n" for k, v in (defines or {}).items())
+
+    def source(name: str, with_common: bool) -> str:
+        return header + (common if with_common else "") + (SHADER_DIR / name).read_text()
+
+    return ctx.program(vertex_shader=source(vertex, False), fragment_shader=source(fragment, True))
+
+
+def texture_bytes(tex) -> int:
+    """Bytes a texture occupies: texels times components times bytes per component."""
+    dims = tex.size if len(tex.size) == 3 else (*tex.size, 1)
+    itemsize = {"f1": 1, "f2": 2, "f4": 4, "u1": 1, "u2": 2, "u4": 4, "i1": 1, "i2": 2, "i4": 4}[tex.dtype]
+    return int(np.prod(dims)) * tex.components * itemsize
+
+
+def read_rgba(fbo, width: int, height: int) -> np.ndarray:
+    """(height, width, 4) float32 with row 0 at the top (GL's row 0 is the bottom)."""
+    raw = fbo.read(components=4, dtype="f4")
+    return np.frombuffer(raw, dtype=np.float32).reshape(height, width, 4)[::-1].copy()
+
+
+def set_uniforms(prog, **values) -> None:
+    """Set uniforms by name; ones the compiler removed for this variant (#defines) are skipped. 4x4
+    numpy matrices are row-major here and uploaded transposed (GLSL is column-major)."""
+    for name, value in values.items():
+        if name not in prog:
+            continue
+        if isinstance(value, np.ndarray) and value.shape == (4, 4):
+            prog[name].write(value.T.astype("f4").tobytes())
+        elif isinstance(value, np.ndarray):
+            prog[name].value = tuple(float(x) for x in value)
+        else:
+            prog[name].value = value

@@ -1,0 +1,68 @@
+// Shared by every slice shader: the scene model's density lookup, the phase function, and the
+// per-slice rules of DESIGN 3. Compile-time options come as #defines from methods/gl.py:
+//   ATTENUATION  0 = exp(-sigma dt), 1 = linear 1 - sigma dt (explicit Euler: negative once sigma dt > 1)
+//   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
+//                3 = analytic (view and sun exponentials both integrated over the interval)
+//   PHASE        0 = isotropic, 1 = Henyey-Greenstein
+
+uniform sampler3D u_volume;      // density at cell centres, LINEAR + CLAMP_TO_EDGE = the scene model
+uniform vec3 u_box_min;
+uniform vec3 u_box_size;
+uniform float u_extinction;      // sigma_t per world unit at density 1
+uniform vec3 u_albedo;
+uniform vec3 u_irradiance;       // sun E, on a plane perpendicular to the rays
+uniform vec3 u_sun;              // l, toward the sun
+uniform float u_hg_g;
+
+const float PI = 3.14159265358979;
+
+float sigma_t(vec3 x) {
+    return u_extinction * texture(u_volume, (x - u_box_min) / u_box_size).r;
+}
+
+float attenuation(float optical_depth) {
+#if ATTENUATION == 1
+    return 1.0 - optical_depth;
+#else
+    return exp(-optical_depth);
+#endif
+}
+
+float phase(float cos_theta) {  // cos_theta = w . l, w the view ray direction
+#if PHASE == 1
+    float g = u_hg_g;
+    return (1.0 - g * g) / (4.0 * PI * pow(1.0 + g * g - 2.0 * g * cos_theta, 1.5));
+#else
+    return 1.0 / (4.0 * PI);
+#endif
+}
+
+// (1 - exp(-z)) / z, stable near 0
+float one_minus_exp_over(float z) {
+    return z < 1e-4 ? 1.0 - 0.5 * z : (1.0 - exp(-z)) / z;
+}
+
+// Scattered radiance of one slice interval toward the eye, before the view attenuation of the slices
+// between it and the eye. sigma: extinction at the slice; dt: eye path in the interval; dl: sun path in
+// the interval; t_sun: sun transmittance where the light enters the interval; back_to_front: the eye is
+// on the far side of the interval from the sun (case (a)), else on the same side (case (b)).
+// Returns (C, a): C scattered RGB, a the interval's view transmittance.
+vec4 slice_terms(float sigma, float dt, float dl, float t_sun, float cos_theta, bool back_to_front) {
+    float a = attenuation(sigma * dt);
+    vec3 source = u_albedo * phase(cos_theta) * u_irradiance;
+#if INTEGRATION == 0
+    vec3 c = source * sigma * dt * t_sun;
+#elif INTEGRATION == 1
+    vec3 c = source * (1.0 - a) * t_sun;
+#elif INTEGRATION == 2
+    vec3 c = source * (1.0 - a) * t_sun * attenuation(0.5 * sigma * dl);
+#else
+    // Constant sigma inside the interval, depth u in [0, d] from the sun side: sun exp(-sigma u / cos_s),
+    // eye exp(-sigma (d - u) / cos_v) (eye beyond the far side) or exp(-sigma u / cos_v) (same side).
+    float x = sigma * dl, y = sigma * dt;  // optical thickness of the interval along sun and eye paths
+    float f = back_to_front ? y * exp(-min(x, y)) * one_minus_exp_over(abs(x - y))
+                            : y * one_minus_exp_over(x + y);
+    vec3 c = source * f * t_sun;
+#endif
+    return vec4(c, a);
+}

@@ -1,0 +1,9 @@
+// Light pass: the slice's attenuation along the sun's path between slices, multiplied into the shadow
+// buffer by blending (dst = dst * src).
+in vec3 v_world;
+uniform float u_light_interval;  // d / cos(theta_s)
+out vec4 out_attenuation;
+
+void main() {
+    out_attenuation = vec4(attenuation(sigma_t(v_world) * u_light_interval));
+}

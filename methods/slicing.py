@@ -1,0 +1,191 @@
+"""Slice geometry, in one place, for every slice method (DESIGN 3).
+
+Notation: `v` points from the scene toward the eye (minus the camera's forward axis), `l` toward the
+sun, `d_l = -l` is the way light travels. The eye axis `e` is oriented so that e . d_l >= 0: e = v in
+case (a) (v . l <= 0, sun behind the cloud, back-to-front compositing) and e = -v in case (b)
+(v . l > 0, sun behind the viewer, front-to-back). The slice normal is n = slerp(e, d_l, r); slices
+are planes perpendicular to n, clipped to the volume box, spaced d = extent_n / N, and processed in
+increasing n . x, which is the order light travels because n . d_l >= 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# The 12 box edges as pairs of corner indices; corner k has coordinates (k & 1, k >> 1 & 1, k >> 2 & 1).
+_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
+
+
+def box_corners(box_min: np.ndarray, box_max: np.ndarray) -> np.ndarray:
+    k = np.arange(8)
+    bits = np.stack([k & 1, (k >> 1) & 1, (k >> 2) & 1], axis=1)
+    return np.where(bits == 1, box_max, box_min).astype(np.float64)
+
+
+def slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
+    """Unit vector a fraction t of the way from unit a to unit b along the great circle."""
+    cos_ab = float(np.clip(np.dot(a, b), -1.0, 1.0))
+    theta = math.acos(cos_ab)
+    if theta < 1e-9:
+        return a.copy()
+    out = (math.sin((1 - t) * theta) * a + math.sin(t * theta) * b) / math.sin(theta)
+    return out / np.linalg.norm(out)
+
+
+@dataclass(frozen=True)
+class SliceAxes:
+    """The orientation of one slicing: normal, case, and the angles the paper names."""
+
+    normal: np.ndarray  # n, unit
+    case: str  # "a" (v . l <= 0, back to front), "b" (v . l > 0, front to back), or "view" (no sun)
+    eye_axis: np.ndarray  # e
+    theta: float  # angle(e, d_l), radians
+    theta_e: float  # angle(n, e)
+    theta_s: float  # angle(n, d_l)
+
+    @property
+    def back_to_front(self) -> bool:
+        return self.case != "b"
+
+
+def slice_axes(view: np.ndarray, sun: np.ndarray | None, ratio: float) -> SliceAxes:
+    """Slice orientation for eye axis `view` (= v) and sun direction `sun` (= l, or None)."""
+    v = view / np.linalg.norm(view)
+    if sun is None:  # nothing to attenuate toward: plain view-aligned slices, back to front
+        return SliceAxes(v, "view", v, 0.0, 0.0, 0.0)
+    l = sun / np.linalg.norm(sun)
+    d_l = -l
+    case = "a" if np.dot(v, l) <= 0.0 else "b"
+    e = v if case == "a" else -v
+    n = slerp(e, d_l, ratio)
+    angle = lambda x, y: math.acos(float(np.clip(np.dot(x, y), -1.0, 1.0)))  # noqa: E731
+    return SliceAxes(n, case, e, angle(e, d_l), angle(n, e), angle(n, d_l))
+
+
+@dataclass(frozen=True)
+class SliceStack:
+    """N planes perpendicular to `normal`, at s_i = s_min + (i + 1/2) d, i = 0 (first processed) .. N-1;
+    slice i stands for the interval [s_min + i d, s_min + (i + 1) d]. Their box-clipped polygons are
+    triangulated into one vertex array: slice i is vertices[first[i] : first[i] + count[i]]."""
+
+    normal: np.ndarray
+    s_min: float
+    spacing: float  # d, world units along the normal
+    vertices: np.ndarray  # (M, 3) float32 world positions, triangles
+    first: np.ndarray  # (N,) int
+    count: np.ndarray  # (N,) int
+
+    @property
+    def n(self) -> int:
+        return len(self.first)
+
+    def plane(self, i: int) -> float:
+        return self.s_min + (i + 0.5) * self.spacing
+
+
+def clip_plane_to_box(normal: np.ndarray, s: float, corners: np.ndarray) -> np.ndarray:
+    """The convex polygon {x in box : n . x = s}, vertices in order around it, (k, 3), k = 0 or 3..6."""
+    h = corners @ normal - s
+    points = []
+    for a, b in _EDGES:
+        if (h[a] < 0) != (h[b] < 0):
+            t = h[a] / (h[a] - h[b])
+            points.append(corners[a] + t * (corners[b] - corners[a]))
+    if len(points) < 3:
+        return np.zeros((0, 3))
+    pts = np.array(points)
+    centre = pts.mean(axis=0)
+    u = pts[0] - centre
+    if np.linalg.norm(u) < 1e-15:
+        return np.zeros((0, 3))
+    u /= np.linalg.norm(u)
+    w = np.cross(normal, u)
+    order = np.argsort(np.arctan2((pts - centre) @ w, (pts - centre) @ u))
+    return pts[order]
+
+
+def slice_stack(normal: np.ndarray, count: int, box_min: np.ndarray, box_max: np.ndarray) -> SliceStack:
+    corners = box_corners(box_min, box_max)
+    proj = corners @ normal
+    s_min, s_max = float(proj.min()), float(proj.max())
+    spacing = (s_max - s_min) / count
+    tris, first, counts = [], [], []
+    total = 0
+    for i in range(count):
+        poly = clip_plane_to_box(normal, s_min + (i + 0.5) * spacing, corners)
+        fan = [np.stack([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
+        first.append(total)
+        counts.append(3 * len(fan))
+        total += 3 * len(fan)
+        tris.extend(fan)
+    vertices = np.concatenate(tris).astype(np.float32) if tris else np.zeros((0, 3), np.float32)
+    return SliceStack(normal, s_min, spacing, vertices, np.array(first), np.array(counts))
+
+
+def light_interval(stack: SliceStack, axes: SliceAxes) -> float:
+    """Distance light travels between consecutive slices: d / cos(theta_s)."""
+    return stack.spacing / max(math.cos(axes.theta_s), 1e-6)
+
+
+def eye_intervals(directions: np.ndarray, normal: np.ndarray, spacing: float) -> np.ndarray:
+    """Per-pixel distance an eye ray travels between consecutive slices: d / |cos(angle(w_p, n))|."""
+    return spacing / np.maximum(np.abs(directions @ normal), 1e-6)
+
+
+@dataclass(frozen=True)
+class LightFrame:
+    """Orthographic projection along d_l fitted to the box: light-space (u, v) in [0, 1]^2 covers the box."""
+
+    d_l: np.ndarray
+    u_axis: np.ndarray
+    v_axis: np.ndarray
+    lo: np.ndarray  # (2,) minimum of (x . u_axis, x . v_axis) over the box corners
+    size: np.ndarray  # (2,) extent
+
+    def uv(self, points: np.ndarray) -> np.ndarray:
+        return (np.stack([points @ self.u_axis, points @ self.v_axis], axis=-1) - self.lo) / self.size
+
+
+def light_frame(sun: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) -> LightFrame:
+    d_l = -sun / np.linalg.norm(sun)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(d_l[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(d_l, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(u, d_l)
+    corners = box_corners(box_min, box_max)
+    proj = np.stack([corners @ u, corners @ v], axis=1)
+    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    return LightFrame(d_l, u, v, lo, hi - lo)
+
+
+def view_projection(camera, box_min: np.ndarray, box_max: np.ndarray) -> np.ndarray:
+    """OpenGL clip-from-world matrix (column-vector convention) for the pinhole camera, with near and
+    far planes fitted around the box."""
+    f, r, u = camera.forward, camera.right, camera.true_up
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = r, u, -f
+    view[:3, 3] = -view[:3, :3] @ camera.position
+    depth = (box_corners(box_min, box_max) - camera.position) @ f
+    far = max(float(depth.max()) * 1.01, 1e-3)
+    near = max(float(depth.min()) * 0.99, far * 1e-5)
+    t = 1.0 / math.tan(math.radians(camera.fov) / 2.0)
+    aspect = camera.width / camera.height
+    proj = np.zeros((4, 4))
+    proj[0, 0], proj[1, 1] = t / aspect, t
+    proj[2, 2], proj[2, 3] = -(far + near) / (far - near), -2.0 * far * near / (far - near)
+    proj[3, 2] = -1.0
+    return proj @ view
+
+
+def light_projection(frame: LightFrame) -> np.ndarray:
+    """Clip-from-world matrix of the orthographic light view: x, y = 2 uv - 1, depth flattened to 0."""
+    m = np.zeros((4, 4))
+    m[0, :3] = 2.0 * frame.u_axis / frame.size[0]
+    m[0, 3] = -2.0 * frame.lo[0] / frame.size[0] - 1.0
+    m[1, :3] = 2.0 * frame.v_axis / frame.size[1]
+    m[1, 3] = -2.0 * frame.lo[1] / frame.size[1] - 1.0
+    m[3, 3] = 1.0
+    return m

@@ -1,0 +1,212 @@
+"""`svs`: Shadow-View Slices (Miyazaki, Dobashi, Nishita), one pass; `half_angle`: the same with r = 1/2.
+
+One stack of slices, normal n = slerp(e, d_l, r), processed in the order light travels. For each slice:
+the eye pass draws it from the camera into the eye buffer, lit by the light-space shadow buffer that
+holds the sun's transmittance accumulated over the slices before it; then the light pass draws it from
+the sun and multiplies its attenuation into the shadow buffer. Case (a) (v . l <= 0) composites back to
+front, S_i = C_i + a_i S_{i-1}; case (b) (v . l > 0) front to back, S_i = S_{i-1} + a*_i C_i with the
+accumulated view transmittance a* kept in the eye buffer's alpha. No shadow volume is ever made.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import gl, slicing
+from .base import Method, Param
+
+INTEGRATION = ("riemann", "exact_step", "exact", "analytic")
+SLICE_PARAMS = (
+    Param("slices", int, 200, "number of slices", lo=1, hi=16384),
+    Param("integration", str, "exact", "per-slice rule (DESIGN 3): riemann is the paper's; exact = exact step "
+          "with the sun half an interval in; analytic = both exponentials integrated", choices=INTEGRATION),
+    Param("attenuation", str, "exp", "per-slice transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
+          choices=("exp", "linear")),
+    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
+    Param("shadow_resolution", int, 512, "shadow buffer size in texels per side", lo=1, hi=8192),
+)
+
+
+class GLSliceMethod(Method):
+    """What every slice method shares: context, volume texture, eye target, uniforms, timer queries."""
+
+    warmup_frames = 2
+    timed_frames = 7
+
+    def defines(self, **extra) -> dict:
+        return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **extra}
+
+    def setup_gl(self):
+        s = self.scene
+        self.ctx = gl.create_context()
+        dtype, _ = gl.PRECISION[self.p["precision"]]
+        zyx = np.ascontiguousarray(s.density.transpose(2, 1, 0), dtype=np.float32)
+        self.volume = self.ctx.texture3d(s.resolution, 1, zyx.tobytes(), dtype="f4")
+        self.volume.repeat_x = self.volume.repeat_y = self.volume.repeat_z = False  # CLAMP_TO_EDGE
+        self.memory["density_texture"] = gl.texture_bytes(self.volume)
+        cam = s.camera
+        self.eye_target = self.ctx.texture((cam.width, cam.height), 4, dtype=dtype)
+        self.eye_fbo = self.ctx.framebuffer([self.eye_target])
+        self.memory["eye_buffer"] = gl.texture_bytes(self.eye_target)
+        self.vbo = None
+        self.gpu_ns: list[int] = []
+
+    def set_common_uniforms(self, prog):
+        s = self.scene
+        gl.set_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
+                        u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
+                        u_eye=s.camera.position, u_volume=0)
+        if s.sun is not None:
+            gl.set_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
+
+    def upload_slices(self, stack: slicing.SliceStack, prog):
+        """One vertex buffer for every slice polygon of the frame; slice i is a range of it."""
+        data = stack.vertices.tobytes()
+        if self.vbo is None or self.vbo.size < len(data):
+            if self.vbo is not None:
+                self.vbo.release()
+            self.vbo = self.ctx.buffer(reserve=max(len(data), 12))
+            self.memory["slice_vertices"] = self.vbo.size
+        self.vbo.write(data)
+        return self.ctx.vertex_array(prog, [(self.vbo, "3f", "in_position")])
+
+    def clear_eye(self, back_to_front: bool):
+        import moderngl
+
+        self.eye_fbo.use()
+        self.eye_fbo.clear(0.0, 0.0, 0.0, 1.0)  # radiance 0, view transmittance 1
+        self.ctx.enable(moderngl.BLEND)
+        self.ctx.blend_func = self.eye_blend(back_to_front)
+
+    @staticmethod
+    def eye_blend(back_to_front: bool):
+        """The fragment writes (C, a). Back to front: S = C + a S, T = a T. Front to back: S = S + a* C,
+        a* = a a* (alpha holds the accumulated view transmittance)."""
+        import moderngl
+
+        if back_to_front:
+            return (moderngl.ONE, moderngl.SRC_ALPHA, moderngl.ZERO, moderngl.SRC_ALPHA)
+        return (moderngl.DST_ALPHA, moderngl.ONE, moderngl.ZERO, moderngl.SRC_ALPHA)
+
+    def timed(self, fn):
+        query = self.ctx.query(time=True)
+        with query:
+            fn()
+        self._pending_query = query
+
+    def finish(self):
+        self.ctx.finish()
+        query = getattr(self, "_pending_query", None)
+        if query is not None:
+            self.gpu_ns.append(query.elapsed)
+            self._pending_query = None
+
+    def read(self):
+        cam = self.scene.camera
+        rgba = gl.read_rgba(self.eye_fbo, cam.width, cam.height)
+        return rgba[..., :3], rgba[..., 3]
+
+    def extra_timings(self):
+        warm = self.gpu_ns[self.warmup_frames:] if len(self.gpu_ns) > self.warmup_frames else self.gpu_ns
+        return {"gpu_ms": float(np.median(warm)) / 1e6 if warm else None}
+
+    def extra_stats(self):
+        return {"renderer": gl.renderer(self.ctx)}
+
+    def close(self):
+        ctx = getattr(self, "ctx", None)
+        if ctx is not None:
+            ctx.release()
+            self.ctx = None
+
+
+class SVS(GLSliceMethod):
+    name = "svs"
+    summary = "Shadow-View Slices: one pass, slices between eye and sun (theta_e : theta_s = 1 : 2)"
+    params = SLICE_PARAMS[:1] + (
+        Param("ratio", float, 1.0 / 3.0, "r = theta_e / (theta_e + theta_s): 0 view-aligned, 1/2 half-angle, "
+              "1 light-aligned", lo=0.0, hi=1.0),
+        Param("eye_interval", str, "per_pixel", "eye path per slice: per_pixel d/|cos(w_p, n)| (paper 3.3) "
+              "or constant d/cos(theta_e)", choices=("per_pixel", "constant")),
+    ) + SLICE_PARAMS[1:]
+
+    def setup(self):
+        self.setup_gl()
+        s = self.scene
+        self.prog_eye = gl.program(self.ctx, "slice.vert", "svs_eye.frag",
+                                   self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant"))
+        self.set_common_uniforms(self.prog_eye)
+        if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
+            dtype, _ = gl.PRECISION[self.p["precision"]]
+            res = self.p["shadow_resolution"]
+            self.shadow = self.ctx.texture((res, res), 1, dtype=dtype)
+            self.shadow.repeat_x = self.shadow.repeat_y = False
+            self.shadow_fbo = self.ctx.framebuffer([self.shadow])
+            self.memory["shadow_buffer"] = gl.texture_bytes(self.shadow)
+            self.prog_light = gl.program(self.ctx, "slice.vert", "light.frag", self.defines())
+            self.set_common_uniforms(self.prog_light)
+            self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
+            gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light))
+            gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
+                            u_light_lo=self.light.lo, u_light_size=self.light.size, u_shadow=1)
+        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None)
+
+    def frame(self):
+        self.timed(self._frame)
+
+    def _frame(self):
+        import moderngl
+
+        s, cam = self.scene, self.scene.camera
+        sun = s.sun.direction if s.sun is not None else None
+        axes = slicing.slice_axes(cam.view_vector, sun, self.p["ratio"])
+        stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
+        eye_vao = self.upload_slices(stack, self.prog_eye)
+        gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+                        u_normal=axes.normal, u_spacing=stack.spacing, u_back_to_front=axes.back_to_front,
+                        u_const_interval=stack.spacing / max(math.cos(axes.theta_e), 1e-6))
+        self.volume.use(0)
+        self.passes.append("eye")
+        if sun is not None:
+            dl = slicing.light_interval(stack, axes)
+            gl.set_uniforms(self.prog_eye, u_light_interval=dl)
+            gl.set_uniforms(self.prog_light, u_light_interval=dl)
+            light_vao = self.ctx.vertex_array(self.prog_light, [(self.vbo, "3f", "in_position")])
+            self.shadow_fbo.use()
+            self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
+            self.shadow.use(1)
+            self.passes.append("shadow")
+        self.clear_eye(axes.back_to_front)
+        for i in range(stack.n):
+            if stack.count[i] == 0:
+                continue
+            first, count = int(stack.first[i]), int(stack.count[i])
+            self.eye_fbo.use()
+            if sun is not None:
+                self.ctx.blend_func = self.eye_blend(axes.back_to_front)
+            eye_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
+            if sun is not None:  # then the slice attenuates the sun for the slices after it
+                self.shadow_fbo.use()
+                self.ctx.blend_func = (moderngl.ZERO, moderngl.SRC_COLOR)
+                light_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
+        self.ctx.disable(moderngl.BLEND)
+        self.axes, self.stack = axes, stack
+
+    def extra_stats(self):
+        out = super().extra_stats()
+        if getattr(self, "axes", None) is not None:
+            out.update(case=self.axes.case, theta_e_deg=math.degrees(self.axes.theta_e),
+                       theta_s_deg=math.degrees(self.axes.theta_s), spacing=self.stack.spacing)
+        return out
+
+
+class HalfAngle(SVS):
+    """Kniss et al. 2003 half-angle slicing: SVS with r = 1/2."""
+
+    name = "half_angle"
+    summary = "half-angle slicing (Kniss et al. 2003): SVS with ratio r = 1/2"
+    params = tuple(p for p in SVS.params if p.name != "ratio")
+    fixed_params = {"ratio": 0.5}
