@@ -17,6 +17,7 @@ REGISTRY: dict[str, str] = {
     "mitsuba": "methods.mitsuba_volpath:MitsubaVolpath",
     "svs": "methods.svs:SVS",
     "half_angle": "methods.svs:HalfAngle",
+    "behrens_ratering": "methods.behrens_ratering:BehrensRatering",
 }
 
 

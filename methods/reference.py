@@ -32,7 +32,8 @@ class Reference(Method):
     name = "reference"
     summary = "deterministic single-scattering quadrature (Dr.Jit); exact view transmittance"
     params = (
-        Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.2/max sigma_t)", lo=0.0),
+        Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.1/max sigma_t, "
+              "smallest extent of the occupied box/128)", lo=0.0),
         Param("shadow_step", float, 0.0, "shadow-ray step in world units; 0 = same as step", lo=0.0),
         Param("pixel_samples", int, 1, "n: stratified n x n rays per pixel, averaged (box filter, as Mitsuba); "
               "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
@@ -40,11 +41,16 @@ class Reference(Method):
     )
 
     def auto_step(self) -> float:
+        """Fine enough that the quadrature's own error is well below the slice methods' at thousands of
+        slices: about 3e-4 relative on cumulus, measured against half the step (tests)."""
         s = self.scene
         sigma_max = s.medium.extinction * float(s.density.max())
         h = float(s.voxel_size.min()) / 2.0
         if sigma_max > 0:
-            h = min(h, 0.2 / sigma_max)  # at most 0.2 optical thickness per step
+            h = min(h, 0.1 / sigma_max)  # at most 0.1 optical thickness per step
+        occupied = occupied_box(s.density, s.box_min, s.box_max)
+        if occupied is not None:  # coarse grids (a homogeneous box is 4^3) still get many steps
+            h = min(h, float((occupied[1] - occupied[0]).min()) / 128.0)
         return h
 
     def setup(self):

@@ -152,7 +152,8 @@ class SVS(GLSliceMethod):
             gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light))
             gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                             u_light_lo=self.light.lo, u_light_size=self.light.size, u_shadow=1)
-        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None)
+        # u_shadow on its own unit even without a sun: two sampler types on one unit invalidate the draw
+        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow=1)
 
     def frame(self):
         self.timed(self._frame)

@@ -11,14 +11,14 @@ from scenes import scene_from_dict
 
 def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,
                phase="isotropic", hg_g=None, sun=(0.3, -0.5, 0.81), irradiance=1.0, position=(0.9, -2.6, 1.1),
-               look_at=(0.0, 0.0, 0.0), fov=40.0, resolution=(32, 32), name="test"):
+               look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=40.0, resolution=(32, 32), name="test"):
     """A scene from keyword arguments; `density` is an [x, y, z] array (default: a constant 2x2x2 grid)."""
     density = np.ones((2, 2, 2), np.float32) if density is None else density
     doc = {
         "description": "built by a test",
         "volume": {"box_min": list(box_min), "box_max": list(box_max)},
         "medium": {"extinction": extinction, "albedo": albedo, "phase": phase},
-        "camera": {"position": list(position), "look_at": list(look_at), "fov": fov, "resolution": list(resolution)},
+        "camera": {"position": list(position), "look_at": list(look_at), "up": list(up), "fov": fov, "resolution": list(resolution)},
     }
     if hg_g is not None:
         doc["medium"]["hg_g"] = hg_g

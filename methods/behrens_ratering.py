@@ -1,0 +1,135 @@
+"""`behrens_ratering`: Behrens and Ratering 1998, two passes with a reconstructed shadow volume.
+
+Pass 1 slices the volume perpendicular to the light, multiplies each slice's attenuation into a
+light-space shadow map, and copies the map after every slice into the next layer of a shadow volume
+(a GPU-side copy through a pixel buffer, as glCopyTexSubImage3D did): layer k holds the sun's
+transmittance on light plane k, layer 0 is the unattenuated sun. Pass 2 slices perpendicular to the
+view and composites back to front, reading density and the shadow volume (trilinear, so the sun's
+transmittance is reconstructed between light planes). With `cache_shadow_volume` the sun is taken as
+static: pass 1 runs once during set-up and frames run pass 2 only.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import gl, slicing
+from .base import Param
+from .svs import INTEGRATION, SLICE_PARAMS, GLSliceMethod
+
+
+class BehrensRatering(GLSliceMethod):
+    name = "behrens_ratering"
+    summary = "Behrens-Ratering two-pass slicing: light slices -> shadow volume, then view slices"
+    params = SLICE_PARAMS[:1] + (
+        Param("light_slices", int, 200, "slices perpendicular to the light in pass 1 (shadow volume layers - 1)",
+              lo=1, hi=4096),
+        Param("cache_shadow_volume", bool, False, "static sun: build the shadow volume once, in set-up"),
+    ) + tuple(
+        Param(p.name, p.type, p.default, p.help, ("riemann", "exact"), p.lo, p.hi) if p.name == "integration"
+        else p for p in SLICE_PARAMS[1:])
+
+    def defines(self, **extra):
+        # In pass 2 the sun's transmittance is read at the sample point itself: the exact rule is the
+        # exact step with no half-interval shift (the shader's exact_step variant).
+        out = super().defines(**extra)
+        out["INTEGRATION"] = INTEGRATION.index("riemann" if self.p["integration"] == "riemann" else "exact_step")
+        return out
+
+    def setup(self):
+        self.setup_gl()
+        s = self.scene
+        self.prog_eye = gl.program(self.ctx, "slice.vert", "br_eye.frag", self.defines())
+        self.set_common_uniforms(self.prog_eye)
+        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow_volume=1)
+        self.shadow_volume_ms = None
+        self.shadow_volume_builds = 0
+        if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
+            return
+        dtype, _ = gl.PRECISION[self.p["precision"]]
+        res, n_light = self.p["shadow_resolution"], self.p["light_slices"]
+        self.shadow = self.ctx.texture((res, res), 1, dtype=dtype)
+        self.shadow_fbo = self.ctx.framebuffer([self.shadow])
+        self.shadow_volume = self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype)
+        self.shadow_volume.repeat_x = self.shadow_volume.repeat_y = self.shadow_volume.repeat_z = False
+        self.pbo = self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1])
+        self.memory.update(shadow_map=gl.texture_bytes(self.shadow),
+                           shadow_volume=gl.texture_bytes(self.shadow_volume), copy_buffer=self.pbo.size)
+        self.prog_light = gl.program(self.ctx, "slice.vert", "light.frag", self.defines())
+        self.set_common_uniforms(self.prog_light)
+        self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
+        self.light_stack = slicing.slice_stack(self.light.d_l, n_light, s.box_min, s.box_max)
+        gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light),
+                        u_light_interval=self.light_stack.spacing)
+        gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
+                        u_light_lo=self.light.lo, u_light_size=self.light.size, u_light_dir=self.light.d_l,
+                        u_light_s0=self.light_stack.s_min, u_light_spacing=self.light_stack.spacing,
+                        u_light_layers=float(n_light + 1), u_shadow_volume=1)
+        self.light_vbo = self.ctx.buffer(self.light_stack.vertices.tobytes())
+        self.memory["light_slice_vertices"] = self.light_vbo.size
+        self.light_vao = self.ctx.vertex_array(self.prog_light, [(self.light_vbo, "3f", "in_position")])
+        self.volume_built = False
+        if self.p["cache_shadow_volume"]:
+            t0 = time.perf_counter()
+            self.build_shadow_volume()
+            self.ctx.finish()
+            self.shadow_volume_ms = (time.perf_counter() - t0) * 1e3
+
+    def build_shadow_volume(self):
+        """Pass 1: light slices in the order light travels; after each, copy the map into the next layer."""
+        import moderngl
+
+        res = self.p["shadow_resolution"]
+        dtype = gl.PRECISION[self.p["precision"]][0]
+        self.volume.use(0)
+        self.shadow_fbo.use()
+        self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
+        self.ctx.enable(moderngl.BLEND)
+        self.ctx.blend_func = (moderngl.ZERO, moderngl.SRC_COLOR)  # map *= slice attenuation
+
+        def copy_layer(k):
+            self.shadow_fbo.read_into(self.pbo, components=1, dtype=dtype, alignment=1)
+            self.shadow_volume.write(self.pbo, viewport=(0, 0, k, res, res, 1), alignment=1)
+
+        copy_layer(0)
+        stack = self.light_stack
+        for i in range(stack.n):
+            if stack.count[i]:
+                self.light_vao.render(moderngl.TRIANGLES, vertices=int(stack.count[i]), first=int(stack.first[i]))
+            copy_layer(i + 1)
+        self.ctx.disable(moderngl.BLEND)
+        self.passes.append("shadow_volume")
+        self.volume_built = True
+        self.shadow_volume_builds += 1
+
+    def frame(self):
+        self.timed(self._frame)
+
+    def _frame(self):
+        import moderngl
+
+        s, cam = self.scene, self.scene.camera
+        if s.sun is not None and not (self.p["cache_shadow_volume"] and self.volume_built):
+            self.build_shadow_volume()
+        axes = slicing.slice_axes(cam.view_vector, None, 0.0)  # view-aligned, back to front
+        stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
+        vao = self.upload_slices(stack, self.prog_eye)
+        gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+                        u_normal=axes.normal, u_spacing=stack.spacing)
+        self.volume.use(0)
+        if s.sun is not None:
+            self.shadow_volume.use(1)
+        self.clear_eye(back_to_front=True)
+        for i in range(stack.n):
+            if stack.count[i]:
+                vao.render(moderngl.TRIANGLES, vertices=int(stack.count[i]), first=int(stack.first[i]))
+        self.ctx.disable(moderngl.BLEND)
+        self.passes.append("eye")
+
+    def extra_stats(self):
+        return {**super().extra_stats(), "shadow_volume_builds": self.shadow_volume_builds}
+
+    def extra_timings(self):
+        return {**super().extra_timings(), "shadow_volume_ms": self.shadow_volume_ms}

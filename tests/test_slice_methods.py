@@ -1,0 +1,214 @@
+"""The slice methods on moderngl against the quadrature reference, at CI size (64 pixels).
+
+Errors are relative L2 on linear radiance. Thresholds carry the measurement they came from; the
+planted regressions they were seen to catch are listed in the closing note of the issue.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cloudbench.metrics import rel_l2
+from methods import get_method, render
+from scenes import load_scene
+
+from .conftest import make_scene
+
+SLICE_METHODS = ("svs", "half_angle", "behrens_ratering")
+RES = "camera.resolution=[64,64]"
+
+
+def _gl(method, scene, **params):
+    if method == "behrens_ratering" and "slices" in params:
+        params.setdefault("light_slices", params["slices"])
+    return render(get_method(method), scene, params, warmup=0, frames=1)
+
+
+def _ref(scene):
+    return render(get_method("reference"), scene)
+
+
+def _sun_at(scene, v_dot_l: float) -> str:
+    """A scene override putting the sun at a given v . l, tilted upward from the view axis."""
+    v = scene.camera.view_vector
+    up = np.array([0.0, 0.0, 1.0]) - v[2] * v
+    up /= np.linalg.norm(up)
+    l = math.sqrt(1 - v_dot_l**2) * up + v_dot_l * v
+    return f"sun.direction=[{l[0]:.9f},{l[1]:.9f},{l[2]:.9f}]"
+
+
+@pytest.fixture(scope="module")
+def cumulus():
+    scene = load_scene("cumulus", [RES])
+    return scene, _ref(scene)
+
+
+# ---------------------------------------------------------------------------- convergence
+
+
+# Defaults (200 slices) on cumulus at 64x64, measured on llvmpipe: svs 1.62%, half_angle 1.46%,
+# behrens_ratering 0.32%. Thresholds sit about 1.5x above, room for another GPU's texture filtering
+# (8-bit sub-texel weights on most hardware) but far below a broken method (the planted regressions
+# gave 10% to 60%).
+DEFAULT_THRESHOLD = {"svs": 0.025, "half_angle": 0.022, "behrens_ratering": 0.006}
+
+
+@pytest.mark.parametrize("method", SLICE_METHODS)
+def test_converges_on_cumulus(cumulus, method):
+    scene, ref = cumulus
+    errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (50, 200)]
+    assert errors[1] < errors[0] / 3, errors  # measured ratios 4.0 (svs) to 24 (BR, light slices too)
+    assert errors[1] < DEFAULT_THRESHOLD[method], errors
+    default = _gl(method, scene)
+    assert rel_l2(default.radiance, ref.radiance) < DEFAULT_THRESHOLD[method]
+    assert np.abs(default.transmittance - ref.transmittance).mean() < 1e-3
+
+
+@pytest.mark.parametrize("method", SLICE_METHODS)
+def test_converges_on_homogeneous_box(method):
+    scene = load_scene("homogeneous_box", [RES])
+    ref = _ref(scene)
+    errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (50, 200)]
+    # hard box edges make slicing first order here: measured 3.1% -> 0.76% (svs)
+    assert errors[1] < errors[0] / 3 and errors[1] < 0.012, errors
+
+
+def test_integration_rules_match_design_table_on_half_space():
+    """DESIGN 3's table: homogeneous half-space lit and viewed along the slice normal, x = sigma d = 0.5.
+    Sun behind the viewer (v . l = 1, case (b)), so n = d_l = -v and every rule's ratio is closed form."""
+    sigma, depth, n = 10.0, 2.0, 40  # tau = 20: a half-space to 1e-17
+    scene = make_scene(box_min=(-1, -1, -depth), box_max=(1, 1, 0), extinction=sigma, albedo=1.0, sun=(0, 0, 1),
+                       position=(0, 0, 3.0), look_at=(0, 0, -1), up=(0, 1, 0), fov=2.0, resolution=(8, 8))
+    x = sigma * depth / n
+    expected = {"riemann": 2 * x / (1 - math.exp(-2 * x)), "exact_step": 2 / (1 + math.exp(-x)),
+                "exact": 1 / math.cosh(x / 2), "analytic": 1.0}
+    exact = 1.0 / (4 * math.pi) / 2  # albedo p E mu0 / (mu + mu0), mu = mu0 = 1
+    for rule, ratio in expected.items():
+        r = _gl("svs", scene, slices=n, integration=rule)
+        assert r.stats["case"] == "b"
+        assert r.radiance[3:5, 3:5].mean() / exact == pytest.approx(ratio, rel=2e-4), rule
+
+
+def test_analytic_rule_is_exact_back_to_front():
+    """Case (a): a slab lit from below, seen from above (v . l = -1). Single scattering is closed form,
+    L = albedo p(0) E tau exp(-tau), and the analytic rule is exact for constant density at any count."""
+    sigma, thick = 4.0, 0.5
+    scene = make_scene(box_min=(-1, -1, -thick), box_max=(1, 1, 0), extinction=sigma, albedo=1.0, sun=(0, 0, -1),
+                       position=(0, 0, 3.0), look_at=(0, 0, -1), up=(0, 1, 0), fov=2.0, resolution=(8, 8))
+    tau = sigma * thick
+    exact = 1.0 / (4 * math.pi) * tau * math.exp(-tau)
+    for n in (5, 40):
+        r = _gl("svs", scene, slices=n, integration="analytic")
+        assert r.stats["case"] == "a"
+        assert r.radiance[3:5, 3:5].mean() / exact == pytest.approx(1.0, rel=5e-4), n
+
+
+# ---------------------------------------------------------------------------- the case switch
+
+
+@pytest.mark.parametrize("method", ("svs", "half_angle"))
+def test_no_blow_up_at_the_case_switch(method):
+    base = load_scene("cumulus", [RES])
+    near = {s: load_scene("cumulus", [RES, _sun_at(base, s)]) for s in (-0.02, 0.02)}
+    far = {s: load_scene("cumulus", [RES, _sun_at(base, s)]) for s in (-math.sin(math.radians(20)),
+                                                                       math.sin(math.radians(20)))}
+    refs = {s: _ref(sc) for s, sc in {**near, **far}.items()}
+    imgs = {s: _gl(method, sc) for s, sc in {**near, **far}.items()}
+    err = {s: rel_l2(imgs[s].radiance, refs[s].radiance) for s in refs}
+    assert imgs[-0.02].stats["case"] == "a" and imgs[0.02].stats["case"] == "b"
+    # Measured (svs): 2.43% / 2.25% at v.l = -/+0.02, 1.36% / 1.52% at 20 degrees away. The error grows
+    # smoothly toward the switch because theta_s -> 2/3 * 90 degrees lengthens the light interval
+    # (1/cos theta_s: 1.46 -> 2.0); what must not happen is a jump or a blow-up.
+    worst_far = max(err[s] for s in far)
+    for s in near:
+        assert err[s] < 2.0 * worst_far, err
+    assert abs(err[-0.02] - err[0.02]) < 0.25 * max(err[-0.02], err[0.02]), err  # no jump across it
+    # both sides converge to the same image: they differ by no more than their errors (plus the
+    # references' own difference, since the sun moved by 2.3 degrees)
+    gap = rel_l2(imgs[-0.02].radiance, imgs[0.02].radiance)
+    assert gap <= err[-0.02] + err[0.02] + rel_l2(refs[-0.02].radiance, refs[0.02].radiance)
+    # and at the switch more slices still help
+    fine = _gl(method, near[0.02], slices=800)
+    assert rel_l2(fine.radiance, refs[0.02].radiance) < err[0.02] / 3
+
+
+# ---------------------------------------------------------------------------- variants
+
+
+def test_svs_with_ratio_half_is_half_angle(cumulus):
+    scene, _ = cumulus
+    a = _gl("svs", scene, ratio=0.5).radiance
+    b = _gl("half_angle", scene).radiance
+    assert np.array_equal(a, b)
+    assert get_method("half_angle").resolve_params({})["ratio"] == 0.5
+    assert "ratio" not in {p.name for p in get_method("half_angle").params}
+
+
+def test_per_pixel_eye_interval_matters_only_at_wide_fov():
+    def errors(fov, distance):
+        scene = load_scene("cumulus", [RES, f"camera.fov={fov}", f"camera.position=[0.1,{-distance},0.2]"])
+        ref = _ref(scene)
+        per_pixel, constant = _gl("svs", scene), _gl("svs", scene, eye_interval="constant")
+        return (rel_l2(per_pixel.radiance, ref.radiance), rel_l2(constant.radiance, ref.radiance),
+                rel_l2(per_pixel.radiance, constant.radiance))
+
+    pp, const, _ = errors(90.0, 1.9)  # measured 1.7% against 3.6%
+    assert pp < 0.7 * const, (pp, const)
+    _, _, gap = errors(10.0, 14.0)  # measured 0.28%: the interval varies by 0.4% across a 10 degree view
+    assert gap < 0.006
+
+
+# ---------------------------------------------------------------------------- leave out what is not needed
+
+
+@pytest.mark.parametrize("method", SLICE_METHODS)
+def test_no_sun_makes_no_shadow_resources(method):
+    import dataclasses
+
+    scene = load_scene("cumulus", [RES])
+    unlit = dataclasses.replace(scene, sun=None, source={k: v for k, v in scene.source.items() if k != "sun"})
+    r = _gl(method, unlit)
+    assert r.stats["passes"] == ["eye"]
+    assert not any("shadow" in name for name in r.stats["memory"]), r.stats["memory"]
+    assert np.count_nonzero(r.radiance) == 0
+    ref = _ref(unlit)
+    assert np.abs(r.transmittance - ref.transmittance).max() < 0.02  # measured 0.004 (svs, 200 slices)
+
+
+def test_behrens_ratering_reports_and_caches_its_shadow_volume(cumulus):
+    scene, ref = cumulus
+    params = {"shadow_resolution": 64, "light_slices": 50}
+    live = render(get_method("behrens_ratering"), scene, params, warmup=0, frames=2)
+    cached = render(get_method("behrens_ratering"), scene, {**params, "cache_shadow_volume": True},
+                    warmup=0, frames=2)
+    assert live.stats["memory"]["shadow_volume"] == 64 * 64 * 51 * 4
+    assert live.stats["shadow_volume_builds"] == 2 and cached.stats["shadow_volume_builds"] == 1
+    assert cached.timings["shadow_volume_ms"] > 0 and live.timings["shadow_volume_ms"] is None
+    assert np.array_equal(live.radiance, cached.radiance)
+
+
+def test_svs_makes_no_shadow_volume(cumulus):
+    scene, _ = cumulus
+    r = _gl("svs", scene, shadow_resolution=128)
+    assert r.stats["passes"] == ["eye", "shadow"]
+    assert r.stats["memory"]["shadow_buffer"] == 128 * 128 * 4
+    assert "shadow_volume" not in r.stats["memory"]
+    assert r.stats["renderer"]
+
+
+def test_gl_render_imports_neither_mitsuba_nor_drjit(tmp_path):
+    code = ("import sys; from cloudbench.cli import main; "
+            f"rc = main(['render', 'homogeneous_box', '-m', 'svs', '-s', 'camera.resolution=[16,16]', "
+            f"'--warmup', '0', '--frames', '1', '-o', {str(tmp_path)!r}]); "
+            "heavy = [m for m in ('mitsuba', 'drjit') if m in sys.modules]; "
+            "print('heavy:', heavy); sys.exit(rc or bool(heavy))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (tmp_path / "radiance.exr").exists()
