@@ -178,7 +178,7 @@ def test_no_sun_makes_no_shadow_resources(method):
     assert not any("shadow" in name for name in r.stats["memory"]), r.stats["memory"]
     assert np.count_nonzero(r.radiance) == 0
     ref = _ref(unlit)
-    assert np.abs(r.transmittance - ref.transmittance).max() < 0.02  # measured 0.004 (svs, 200 slices)
+    assert np.abs(r.transmittance - ref.transmittance).max() < 0.02  # measured 0.0021 (svs and BR, 200 slices)
 
 
 def test_behrens_ratering_reports_and_caches_its_shadow_volume(cumulus):
