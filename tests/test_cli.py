@@ -83,7 +83,7 @@ def test_console_script_runs():
 def test_params_are_declared_and_validated():
     for name in method_names():
         cls = get_method(name)
-        assert cls.resolve_params({}) == {p.name: p.default for p in cls.params}
+        assert cls.resolve_params({}) == {**{p.name: p.default for p in cls.params}, **cls.fixed_params}
         for p in cls.params:  # every default lies in its declared range
             p.validate(p.default)
     ref = get_method("reference")
