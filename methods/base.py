@@ -189,6 +189,7 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
             method.frame()
             method.finish()
         times = []
+        method.measured_frames = frames  # the last `frames` frames are the timed ones
         for _ in range(frames):
             t0 = time.perf_counter()
             method.frame()

@@ -41,7 +41,7 @@ class BehrensRatering(GLSliceMethod):
     def setup(self):
         self.setup_gl()
         s = self.scene
-        self.prog_eye = gl.program(self.ctx, "slice.vert", "br_eye.frag", self.defines())
+        self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "br_eye.frag", self.defines()))
         self.set_common_uniforms(self.prog_eye)
         gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow_volume=1)
         self.shadow_volume_ms = None
@@ -50,14 +50,14 @@ class BehrensRatering(GLSliceMethod):
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
         res, n_light = self.p["shadow_resolution"], self.p["light_slices"]
-        self.shadow = self.ctx.texture((res, res), 1, dtype=dtype)
-        self.shadow_fbo = self.ctx.framebuffer([self.shadow])
-        self.shadow_volume = self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype)
+        self.shadow = self.own(self.ctx.texture((res, res), 1, dtype=dtype))
+        self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
+        self.shadow_volume = self.own(self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype))
         self.shadow_volume.repeat_x = self.shadow_volume.repeat_y = self.shadow_volume.repeat_z = False
-        self.pbo = self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1])
+        self.pbo = self.own(self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1]))
         self.memory.update(shadow_map=gl.texture_bytes(self.shadow),
                            shadow_volume=gl.texture_bytes(self.shadow_volume), copy_buffer=self.pbo.size)
-        self.prog_light = gl.program(self.ctx, "slice.vert", "light.frag", self.defines())
+        self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
         self.set_common_uniforms(self.prog_light)
         self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
         self.light_stack = slicing.slice_stack(self.light.d_l, n_light, s.box_min, s.box_max)
@@ -67,9 +67,9 @@ class BehrensRatering(GLSliceMethod):
                         u_light_lo=self.light.lo, u_light_size=self.light.size, u_light_dir=self.light.d_l,
                         u_light_s0=self.light_stack.s_min, u_light_spacing=self.light_stack.spacing,
                         u_light_layers=float(n_light + 1), u_shadow_volume=1)
-        self.light_vbo = self.ctx.buffer(self.light_stack.vertices.tobytes())
+        self.light_vbo = self.own(self.ctx.buffer(self.light_stack.vertices.tobytes()))
         self.memory["light_slice_vertices"] = self.light_vbo.size
-        self.light_vao = self.ctx.vertex_array(self.prog_light, [(self.light_vbo, "3f", "in_position")])
+        self.light_vao = self.own(self.ctx.vertex_array(self.prog_light, [(self.light_vbo, "3f", "in_position")]))
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
             t0 = time.perf_counter()
@@ -115,7 +115,7 @@ class BehrensRatering(GLSliceMethod):
             self.build_shadow_volume()
         axes = slicing.slice_axes(cam.view_vector, None, 0.0)  # view-aligned, back to front
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
-        vao = self.upload_slices(stack, self.prog_eye)
+        (vao,) = self.upload_slices(stack, self.prog_eye)
         gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
                         u_normal=axes.normal, u_spacing=stack.spacing)
         self.volume.use(0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -70,3 +71,50 @@ def set_uniforms(prog, **values) -> None:
             prog[name].value = tuple(float(x) for x in value)
         else:
             prog[name].value = value
+
+
+# ---------------------------------------------------------------------------- sharing across renders
+
+_shared: dict | None = None
+
+
+@contextlib.contextmanager
+def sharing():
+    """Within this block, GL methods share one context and one uploaded density texture per scene, so a
+    sweep over slice counts uploads its volume once. Outside it every render owns its resources."""
+    global _shared
+    if _shared is not None:  # nested: the outer block owns the resources
+        yield
+        return
+    _shared = {"ctx": None, "volumes": {}}
+    try:
+        yield
+    finally:
+        for tex in _shared["volumes"].values():
+            tex.release()
+        if _shared["ctx"] is not None:
+            _shared["ctx"].release()
+        _shared = None
+
+
+def acquire_context():
+    """(context, shared?)"""
+    if _shared is None:
+        return create_context(), False
+    if _shared["ctx"] is None:
+        _shared["ctx"] = create_context()
+    return _shared["ctx"], True
+
+
+def acquire_volume(ctx, scene):
+    """The scene's density as a 3-D float texture, LINEAR + CLAMP_TO_EDGE (the scene model). (tex, shared?)"""
+    key = scene.content_hash()
+    if _shared is not None and key in _shared["volumes"]:
+        return _shared["volumes"][key], True
+    zyx = np.ascontiguousarray(scene.density.transpose(2, 1, 0), dtype=np.float32)
+    tex = ctx.texture3d(scene.resolution, 1, zyx.tobytes(), dtype="f4")
+    tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+    if _shared is not None:
+        _shared["volumes"][key] = tex
+        return tex, True
+    return tex, False

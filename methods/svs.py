@@ -41,18 +41,22 @@ class GLSliceMethod(Method):
 
     def setup_gl(self):
         s = self.scene
-        self.ctx = gl.create_context()
-        dtype, _ = gl.PRECISION[self.p["precision"]]
-        zyx = np.ascontiguousarray(s.density.transpose(2, 1, 0), dtype=np.float32)
-        self.volume = self.ctx.texture3d(s.resolution, 1, zyx.tobytes(), dtype="f4")
-        self.volume.repeat_x = self.volume.repeat_y = self.volume.repeat_z = False  # CLAMP_TO_EDGE
+        self.owned = []  # GL objects this render made and releases; a shared context and volume are not
+        self.ctx, self.ctx_shared = gl.acquire_context()
+        self.volume, self.volume_shared = gl.acquire_volume(self.ctx, s)
         self.memory["density_texture"] = gl.texture_bytes(self.volume)
+        dtype, _ = gl.PRECISION[self.p["precision"]]
         cam = s.camera
-        self.eye_target = self.ctx.texture((cam.width, cam.height), 4, dtype=dtype)
-        self.eye_fbo = self.ctx.framebuffer([self.eye_target])
+        self.eye_target = self.own(self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
+        self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
         self.memory["eye_buffer"] = gl.texture_bytes(self.eye_target)
-        self.vbo = None
+        self.vbo, self.vaos = None, {}
+        self.query, self.query_pending = None, False
         self.gpu_ns: list[int] = []
+
+    def own(self, obj):
+        self.owned.append(obj)
+        return obj
 
     def set_common_uniforms(self, prog):
         s = self.scene
@@ -62,16 +66,19 @@ class GLSliceMethod(Method):
         if s.sun is not None:
             gl.set_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
 
-    def upload_slices(self, stack: slicing.SliceStack, prog):
-        """One vertex buffer for every slice polygon of the frame; slice i is a range of it."""
+    def upload_slices(self, stack: slicing.SliceStack, *progs):
+        """One vertex buffer for every slice polygon of the frame (slice i is a range of it), and a vertex
+        array per program over it, made again only when the buffer has to grow."""
         data = stack.vertices.tobytes()
         if self.vbo is None or self.vbo.size < len(data):
-            if self.vbo is not None:
-                self.vbo.release()
-            self.vbo = self.ctx.buffer(reserve=max(len(data), 12))
+            for obj in [self.vbo, *self.vaos.values()] if self.vbo is not None else []:
+                self.owned.remove(obj)
+                obj.release()
+            self.vbo = self.own(self.ctx.buffer(reserve=max(len(data), 12)))
+            self.vaos = {id(p): self.own(self.ctx.vertex_array(p, [(self.vbo, "3f", "in_position")])) for p in progs}
             self.memory["slice_vertices"] = self.vbo.size
         self.vbo.write(data)
-        return self.ctx.vertex_array(prog, [(self.vbo, "3f", "in_position")])
+        return [self.vaos[id(p)] for p in progs]
 
     def clear_eye(self, back_to_front: bool):
         import moderngl
@@ -92,17 +99,18 @@ class GLSliceMethod(Method):
         return (moderngl.DST_ALPHA, moderngl.ONE, moderngl.ZERO, moderngl.SRC_ALPHA)
 
     def timed(self, fn):
-        query = self.ctx.query(time=True)
-        with query:
+        """Run a frame's GL work inside a GPU timer query (one query object, reused every frame)."""
+        if self.query is None:
+            self.query = self.ctx.query(time=True)
+        with self.query:
             fn()
-        self._pending_query = query
+        self.query_pending = True
 
     def finish(self):
         self.ctx.finish()
-        query = getattr(self, "_pending_query", None)
-        if query is not None:
-            self.gpu_ns.append(query.elapsed)
-            self._pending_query = None
+        if self.query_pending:
+            self.gpu_ns.append(self.query.elapsed)
+            self.query_pending = False
 
     def read(self):
         cam = self.scene.camera
@@ -110,17 +118,26 @@ class GLSliceMethod(Method):
         return rgba[..., :3], rgba[..., 3]
 
     def extra_timings(self):
-        warm = self.gpu_ns[self.warmup_frames:] if len(self.gpu_ns) > self.warmup_frames else self.gpu_ns
-        return {"gpu_ms": float(np.median(warm)) / 1e6 if warm else None}
+        timed = self.gpu_ns[-getattr(self, "measured_frames", len(self.gpu_ns)):]
+        return {"gpu_ms": float(np.median(timed)) / 1e6 if timed else None}
 
     def extra_stats(self):
-        return {"renderer": gl.renderer(self.ctx)}
+        reused = [name for name, flag in (("context", self.ctx_shared), ("density_texture", self.volume_shared))
+                  if flag]
+        return {"renderer": gl.renderer(self.ctx), "reused": reused}
 
     def close(self):
         ctx = getattr(self, "ctx", None)
-        if ctx is not None:
+        if ctx is None:
+            return
+        for obj in reversed(self.owned):
+            obj.release()
+        self.owned = []
+        if not self.volume_shared:
+            self.volume.release()
+        if not self.ctx_shared:
             ctx.release()
-            self.ctx = None
+        self.ctx = None
 
 
 class SVS(GLSliceMethod):
@@ -136,17 +153,17 @@ class SVS(GLSliceMethod):
     def setup(self):
         self.setup_gl()
         s = self.scene
-        self.prog_eye = gl.program(self.ctx, "slice.vert", "svs_eye.frag",
-                                   self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant"))
+        self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "svs_eye.frag",
+                                            self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant")))
         self.set_common_uniforms(self.prog_eye)
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.p["shadow_resolution"]
-            self.shadow = self.ctx.texture((res, res), 1, dtype=dtype)
+            self.shadow = self.own(self.ctx.texture((res, res), 1, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
-            self.shadow_fbo = self.ctx.framebuffer([self.shadow])
+            self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
             self.memory["shadow_buffer"] = gl.texture_bytes(self.shadow)
-            self.prog_light = gl.program(self.ctx, "slice.vert", "light.frag", self.defines())
+            self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
             self.set_common_uniforms(self.prog_light)
             self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
             gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light))
@@ -165,7 +182,8 @@ class SVS(GLSliceMethod):
         sun = s.sun.direction if s.sun is not None else None
         axes = slicing.slice_axes(cam.view_vector, sun, self.p["ratio"])
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
-        eye_vao = self.upload_slices(stack, self.prog_eye)
+        progs = (self.prog_eye, self.prog_light) if sun is not None else (self.prog_eye,)
+        eye_vao, *light = self.upload_slices(stack, *progs)
         gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
                         u_normal=axes.normal, u_spacing=stack.spacing, u_back_to_front=axes.back_to_front,
                         u_const_interval=stack.spacing / max(math.cos(axes.theta_e), 1e-6))
@@ -175,7 +193,7 @@ class SVS(GLSliceMethod):
             dl = slicing.light_interval(stack, axes)
             gl.set_uniforms(self.prog_eye, u_light_interval=dl)
             gl.set_uniforms(self.prog_light, u_light_interval=dl)
-            light_vao = self.ctx.vertex_array(self.prog_light, [(self.vbo, "3f", "in_position")])
+            light_vao = light[0]
             self.shadow_fbo.use()
             self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
             self.shadow.use(1)
