@@ -88,9 +88,9 @@ def cmd_render(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from experiments import get_experiment
+    from experiments import main as run_main
 
-    return get_experiment(args.experiment).main(quick=args.quick, output=args.output)
+    return run_main(args.experiment, quick=args.quick, output=args.output)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,56 +1,84 @@
-"""The main job: the default scene (`cumulus`, the paper's figure 4) rendered by every registered method
-with its default parameters, each compared with the `reference` quadrature.
-
-Writes results/fig4/<method>/{radiance,transmittance}.exr, preview.png, render.json, a table
-(table.csv) and report.md. `--quick` renders at 128x128 for CI.
-"""
+"""The paper's figure 4: `cumulus` (128x128x64), SVS with 200 slices at 512x512, beside Behrens-Ratering
+(with and without the cached shadow volume), half-angle, and Mitsuba single and multiple scattering, all
+scored against the single-scattering quadrature. The main job of the README's first command."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import numpy as np
 
-import pandas as pd
+from cloudbench.runner import Cell
 
-from cloudbench.cli import render_to_dir
-from cloudbench.metrics import rel_l2, rmse
+from .common import markdown, ok_rows, resolution
 
+TITLE = "the paper's figure 4 (cumulus, 200 slices, 512x512) for every method"
+SAVE_IMAGES = True
 SCENE = "cumulus"
 
 
-def main(quick: bool = False, output: str | None = None) -> int:
-    from methods import method_names
+def cells(quick: bool) -> list[Cell]:
+    res = [resolution(quick, full=512, small=96)]
+    spp = 16 if quick else 64
+    return [Cell.make(SCENE, m, p, res) for m, p in [
+        ("svs", {"slices": 200}),
+        ("half_angle", {"slices": 200}),
+        ("behrens_ratering", {"slices": 200, "light_slices": 200}),
+        ("behrens_ratering", {"slices": 200, "light_slices": 200, "cache_shadow_volume": True}),
+        ("mitsuba", {"scattering": "single", "spp": spp}),
+        ("mitsuba", {"scattering": "multiple", "spp": spp}),
+    ]]
+
+
+def _label(row) -> str:
+    if row["method"] == "mitsuba":
+        return f"mitsuba {row['param_scattering']}"
+    return row["variant"]
+
+
+def report(table, out, quick):
+    t = ok_rows(table)
+    t["label"] = t.apply(_label, axis=1)
+    t["fps"] = 1000.0 / t["frame_ms"]
+    cols = ["label", "fps", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
+            "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "reference_noise", "memory_bytes"]
+    lines = ["Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
+             "scattering row shows model error, not discretisation error); `reference_noise` is the "
+             "quadrature's estimated own error. Frame times are wall time after glFinish on this machine "
+             "(`gpu_ms`: GL timer query).", "", markdown(t[cols]), ""]
+    grid = _image_grid(t, out)
+    if grid:
+        lines += [grid, "", "The images in row order of the table, then the reference; the second row shows "
+                  "|image - reference| in linear radiance, scaled by 10.", ""]
+    return lines
+
+
+def _image_grid(t, out):
+    from cloudbench.imageio import display_srgb
+
+    from .common import figure
+
+    renders = out / "renders"
+    keys = [(row["label"], renders / row["cell_key"] / "radiance.npy") for _, row in t.iterrows()]
+    keys = [(label, p) for label, p in keys if p.exists()]
+    if not keys:  # report rebuilt without the (uncommitted) renders: keep the committed figure
+        return ""
+    from cloudbench.runner import reference_for
     from scenes import load_scene
 
-    out = Path(output or ("results/fig4-quick" if quick else "results/fig4"))
-    overrides = ["camera.resolution=[128,128]"] if quick else []
-    scene = load_scene(SCENE, overrides)
-    order = ["reference"] + [m for m in method_names() if m != "reference"]
-    records = {}
-    for name in order:
-        params = {"estimate_noise": True} if name == "mitsuba" else {}
-        records[name] = render_to_dir(scene, name, params, out / name)
-        print(f"  {name:12s} frame {records[name]['timings']['frame_ms']:9.1f} ms")
-    ref = records["reference"]["_result"]
-    rows = []
-    for name, rec in records.items():
-        res = rec["_result"]
-        rows.append({"scene": SCENE, "method": name, "rel_l2": rel_l2(res.radiance, ref.radiance),
-                     "rmse": rmse(res.radiance, ref.radiance),
-                     "transmittance_mae": float(abs(res.transmittance - ref.transmittance).mean()),
-                     "reference_noise": rec["stats"].get("noise_rel_l2", 0.0),
-                     "frame_ms": rec["timings"]["frame_ms"], "setup_ms": rec["timings"]["setup_ms"],
-                     "memory_bytes": rec["stats"]["memory_bytes"], "renderer": rec["stats"].get("renderer", ""),
-                     "commit": rec["commit"]})
-    table = pd.DataFrame(rows)
-    tmp = out / ".table.csv.tmp"
-    table.to_csv(tmp, index=False)
-    tmp.replace(out / "table.csv")
-    lines = [f"# fig4: `{SCENE}` at {scene.camera.width}x{scene.camera.height}", "",
-             "Every registered method with its default parameters; errors against the `reference` "
-             "quadrature (linear radiance). `reference_noise` is Mitsuba's own noise floor (two seeds).", "",
-             table.to_markdown(index=False, floatfmt=".4g"), "",
-             " ".join(f"![{n}]({n}/preview.png)" for n in records), ""]
-    (out / "report.md").write_text("\n".join(lines))
-    print(table.to_string(index=False))
-    print(f"wrote {out}/report.md")
-    return 0
+    scene = load_scene(SCENE, [t["scene_overrides"].iloc[0]] if t["scene_overrides"].iloc[0] else [])
+    ref = reference_for(scene)
+    images = [(label, np.load(p)) for label, p in keys] + [("reference", ref.radiance)]
+
+    def draw(fig, ax):
+        ax.remove()
+        n = len(images)
+        for i, (label, img) in enumerate(images):
+            a = fig.add_subplot(2, n, i + 1)
+            a.imshow(display_srgb(img, scene.exposure))
+            a.set_title(label, fontsize=7)
+            a.axis("off")
+            b = fig.add_subplot(2, n, n + i + 1)
+            b.imshow(np.clip(np.abs(img - ref.radiance).max(axis=2) * 10 * 2**scene.exposure, 0, 1), cmap="magma",
+                     vmin=0, vmax=1)
+            b.axis("off")
+
+    return figure(out / "fig4_images.png", draw, size=(2.0 * len(images), 4.4))

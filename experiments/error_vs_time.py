@@ -1,0 +1,51 @@
+"""Error against run time: slice counts 16 to 1024 for every slice method, samples per pixel for Mitsuba,
+step for the quadrature, on `cumulus`; log-log with the Pareto front, and the time each method needs
+to reach stated error targets."""
+
+from __future__ import annotations
+
+from cloudbench.runner import Cell
+
+from .common import SLICE_METHODS, error_vs_time_plot, markdown, ok_rows, resolution, time_to_reach
+
+TITLE = "error against median frame time for every method on cumulus"
+SCENE = "cumulus"
+TARGETS = (0.05, 0.02, 0.01)
+
+
+def cells(quick: bool) -> list[Cell]:
+    res = [resolution(quick)]
+    counts = (16, 64, 256) if quick else (16, 32, 64, 128, 256, 512, 1024)
+    out = []
+    for method in SLICE_METHODS:
+        for n in counts:
+            p = {"slices": n, "light_slices": n} if method == "behrens_ratering" else {"slices": n}
+            out.append(Cell.make(SCENE, method, p, res))
+            if method == "behrens_ratering":
+                out.append(Cell.make(SCENE, method, {**p, "cache_shadow_volume": True}, res))
+    for spp in ((4, 16) if quick else (4, 16, 64, 256)):
+        out.append(Cell.make(SCENE, "mitsuba", {"spp": spp}, res))
+    # the quadrature at coarser steps than the cached reference (which is at half the auto step)
+    from scenes import load_scene
+
+    from methods.reference import Reference
+
+    scene = load_scene(SCENE, res)
+    h = Reference(scene).auto_step()
+    for k in ((8,) if quick else (16, 8, 4, 2)):
+        out.append(Cell.make(SCENE, "reference", {"step": h * k}, res))
+    return out
+
+
+def report(table, out, quick):
+    t = ok_rows(table)
+    lines = [error_vs_time_plot(t, out / "error_vs_time.png", "cumulus: error against frame time"), "",
+             "Relative L2 error of linear radiance against the quadrature reference, over median frame time "
+             "(wall time after glFinish on this machine). The dashed line joins the runs no other run beats on "
+             "both axes.", "", "Time to reach each error target (ms, smallest median frame time of any run at or "
+             "below it; blank: never reached in this sweep):", "", markdown(time_to_reach(t, TARGETS)), "",
+             "All runs:", ""]
+    cols = ["variant", "param_slices", "param_spp", "param_step", "rel_l2", "flip", "frame_ms", "frame_ms_spread",
+            "memory_bytes"]
+    lines.append(markdown(t[[c for c in cols if c in t]].sort_values(["variant", "frame_ms"])))
+    return lines

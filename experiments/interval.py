@@ -1,0 +1,43 @@
+"""Per-pixel against constant eye interval (paper section 3.3) as the field of view widens; the camera
+moves in so the cloud keeps filling the view."""
+
+from __future__ import annotations
+
+import math
+
+from cloudbench.runner import Cell
+
+from .common import figure, markdown, ok_rows, resolution
+
+TITLE = "per-pixel against constant eye interval over the field of view"
+SCENE = "cumulus"
+
+
+def _camera(fov: float) -> list[str]:
+    distance = max(1.0 / math.tan(math.radians(fov) / 2.0) + 0.9, 1.15)  # outside the box (y = -1)
+    return [f"camera.fov={fov}", f"camera.position=[0.1,{-distance:.4f},0.2]"]
+
+
+def cells(quick: bool) -> list[Cell]:
+    res = resolution(quick)
+    fovs = (10.0, 90.0) if quick else (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0, 120.0)
+    return [Cell.make(SCENE, "svs", {"eye_interval": mode}, [res, *_camera(fov)], {"fov": fov})
+            for fov in fovs for mode in ("per_pixel", "constant")]
+
+
+def report(table, out, quick):
+    t = ok_rows(table)
+
+    def draw(fig, ax):
+        for mode, g in t.groupby("param_eye_interval"):
+            g = g.sort_values("fov")
+            ax.semilogy(g["fov"], g["rel_l2"], marker="o", label=mode)
+        ax.set_xlabel("vertical field of view [deg]")
+        ax.set_ylabel("relative L2 error")
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+
+    wide = t.pivot_table(index="fov", columns="param_eye_interval", values="rel_l2").reset_index()
+    return [figure(out / "interval.png", draw), "",
+            "SVS at its defaults with the eye interval per pixel, d / |cos(w_p, n)|, and constant, "
+            "d / cos(theta_e): they agree at a narrow view and part as the view widens.", "", markdown(wide), ""]

@@ -1,0 +1,46 @@
+"""Shadow memory against error: Behrens-Ratering's shadow volume and SVS's shadow buffer over their
+resolution (and BR's layer count), with the bytes each allocates."""
+
+from __future__ import annotations
+
+from cloudbench.runner import Cell
+
+from .common import figure, markdown, ok_rows, resolution
+
+TITLE = "error against shadow memory: BR shadow volume and SVS shadow buffer"
+SCENE = "cumulus"
+
+
+def cells(quick: bool) -> list[Cell]:
+    res = [resolution(quick)]
+    sizes = (32, 128) if quick else (16, 32, 64, 128, 256, 512, 1024)
+    out = []
+    for n in sizes:
+        out.append(Cell.make(SCENE, "svs", {"shadow_resolution": n}, res))
+        for layers in ((200,) if quick else (50, 200)):
+            out.append(Cell.make(SCENE, "behrens_ratering", {"shadow_resolution": n, "light_slices": layers}, res))
+    return out
+
+
+def report(table, out, quick):
+    t = ok_rows(table)
+    t["series"] = t.apply(lambda r: "svs shadow buffer" if r["method"] == "svs" else
+                          f"BR shadow volume, {int(r['param_light_slices'])} layers", axis=1)
+
+    def draw(fig, ax):
+        for series, g in t.groupby("series"):
+            g = g.sort_values("memory_bytes")
+            ax.loglog(g["memory_bytes"] / 2**20, g["rel_l2"], marker="o", label=series)
+            for _, r in g.iterrows():
+                ax.annotate(str(int(r["param_shadow_resolution"])), (r["memory_bytes"] / 2**20, r["rel_l2"]),
+                            fontsize=6, alpha=0.7)
+        ax.set_xlabel("memory allocated by the method [MiB] (labels: shadow resolution)")
+        ax.set_ylabel("relative L2 error")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+
+    cols = ["series", "param_shadow_resolution", "rel_l2", "memory_bytes", "frame_ms"]
+    return [figure(out / "shadow_memory.png", draw), "",
+            "Error against all the memory each method allocates (density texture, eye buffer, shadow buffer or "
+            "volume), over the shadow resolution: SVS needs one light-space buffer, BR a volume of them.", "",
+            markdown(t[cols].sort_values(["series", "param_shadow_resolution"])), ""]
