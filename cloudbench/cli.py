@@ -93,6 +93,41 @@ def cmd_run(args) -> int:
     return run_main(args.experiment, quick=args.quick, output=args.output)
 
 
+def cmd_check(args) -> int:
+    from cloudbench.check import THRESHOLDS, run_check
+
+    table = run_check(Path(args.thresholds) if args.thresholds else THRESHOLDS)
+    return 0 if (table["result"] == "pass").all() else 1
+
+
+def cmd_report(args) -> int:
+    import pandas as pd
+
+    from experiments import EXPERIMENTS, output_dir, write_report
+
+    names = args.experiment or list(EXPERIMENTS)
+    wrote = 0
+    for name in names:
+        out = output_dir(name, args.quick)
+        if not (out / "table.parquet").exists():
+            if args.experiment:
+                raise CloudbenchError(f"experiment {name!r}: no stored table at {out / 'table.parquet'}")
+            continue
+        print(f"wrote {write_report(name, pd.read_parquet(out / 'table.parquet'), out, args.quick)}")
+        wrote += 1
+    if not wrote:
+        raise CloudbenchError("no stored experiment tables under results/ to report on")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from cloudbench.sweep import run_sweep
+
+    out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference)
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cloudbench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -113,6 +148,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quick", action="store_true", help="CI-sized version")
     run.add_argument("-o", "--output", help="results folder (default results/EXPERIMENT)")
     run.set_defaults(func=cmd_run)
+    sw = sub.add_parser("sweep", help="sweep any declared parameters of one method on one scene")
+    sw.add_argument("scene")
+    sw.add_argument("-m", "--method", required=True)
+    sw.add_argument("-p", "--param", action="append", default=[], metavar="NAME=V1,V2,...",
+                    help="values to sweep (the grid is their product)")
+    sw.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE", help="scene override")
+    sw.add_argument("-o", "--output", help="results folder (default results/sweep/SCENE-METHOD)")
+    sw.add_argument("--reference", default="reference", choices=("reference", "mitsuba"),
+                    help="what errors are measured against")
+    sw.set_defaults(func=cmd_sweep)
+    ck = sub.add_parser("check", help="CI accuracy thresholds: exit non-zero on any breach")
+    ck.add_argument("--thresholds", help="thresholds file (default experiments/thresholds.toml)")
+    ck.set_defaults(func=cmd_check)
+    rp = sub.add_parser("report", help="rebuild experiment reports from their stored tables")
+    rp.add_argument("experiment", nargs="*")
+    rp.add_argument("--quick", action="store_true", help="the quick runs' reports")
+    rp.set_defaults(func=cmd_report)
     return parser
 
 

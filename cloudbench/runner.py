@@ -184,7 +184,7 @@ def _provenance() -> dict:
 def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
               progress: bool = True, image_dir: Path | None = None) -> pd.DataFrame:
     """Run every cell not yet in out/table.parquet; returns the full table."""
-    from methods import get_method, gl, render
+    from methods import gl
     from scenes import load_scene
 
     table = ResultTable(out)
@@ -205,24 +205,34 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     bar = _progress(len(pending), enabled=progress, desc=out.name)
     with gl.sharing():
         for cell, scene, key in pending:
-            cls = get_method(cell.method)
-            ref_method, ref_params = cell.reference
-            ref = reference_for(scene, ref_method, dict(ref_params))
-            try:
-                result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
-            except CloudbenchError as exc:  # a method that refuses a case says why; the row records it
-                table.append({"scene": scene.name, "method": cell.method, "cell_key": key,
-                              "repetition": cell.repetition, "status": f"refused: {exc}",
-                              **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
-                              **dict(cell.labels), **_provenance()})
-                bar.update(1)
-                continue
-            table.append(_row(cell, scene, key, result, ref, cls))
-            if image_dir is not None:
+            row, result, ref = evaluate(cell, scene, key, warmup=warmup, frames=frames)
+            table.append(row)
+            if image_dir is not None and result is not None:
                 _save_images(Path(image_dir) / key, scene, result, ref)
             bar.update(1)
     bar.close()
     return table.frame
+
+
+def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None):
+    """Render one cell and score it against its (cached) reference: (row, result, reference). A method that
+    refuses the case (a CloudbenchError before rendering) gives a row whose status says why."""
+    from methods import get_method, render
+    from scenes import load_scene
+
+    scene = scene if scene is not None else load_scene(cell.scene, list(cell.overrides))
+    key = key or cell.key(scene.content_hash())
+    cls = get_method(cell.method)
+    ref_method, ref_params = cell.reference
+    ref = reference_for(scene, ref_method, dict(ref_params))
+    try:
+        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
+    except CloudbenchError as exc:
+        row = {"scene": scene.name, "method": cell.method, "cell_key": key, "repetition": cell.repetition,
+               "status": f"refused: {exc}", **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
+               **dict(cell.labels), **_provenance()}
+        return row, None, ref
+    return _row(cell, scene, key, result, ref, cls), result, ref
 
 
 def _save_images(folder: Path, scene, result, ref: Reference) -> None:

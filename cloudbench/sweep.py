@@ -1,0 +1,58 @@
+"""`cloudbench sweep`: any method, any declared parameters, as a grid over the shared runner."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+from cloudbench.errors import ParameterError
+from cloudbench.provenance import ROOT
+
+
+def parse_grid(method_cls, items) -> dict:
+    """['slices=16,64', 'ratio=1/4,1/2'] -> {'slices': [16, 64], 'ratio': [0.25, 0.5]}, each value validated."""
+    declared = {p.name: p for p in method_cls.params}
+    grid = {}
+    for item in items:
+        if "=" not in item:
+            raise ParameterError(f"sweep parameter {item!r}: expected NAME=V1,V2,...")
+        name, values = (s.strip() for s in item.split("=", 1))
+        if name not in declared:
+            raise ParameterError(f"method {method_cls.name}: unknown parameter {name!r} "
+                                 f"(declared: {', '.join(declared) or 'none'})")
+        grid[name] = [declared[name].parse(v) for v in values.split(",") if v.strip()]
+        if not grid[name]:
+            raise ParameterError(f"sweep parameter {name}: no values given")
+    return grid
+
+
+def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = "reference") -> Path:
+    import pandas as pd
+
+    from cloudbench.runner import Cell, atomic_text, run_cells
+    from experiments.common import error_vs_time_plot, markdown, ok_rows
+    from methods import get_method
+    from scenes import load_scene
+
+    cls = get_method(method)
+    grid = parse_grid(cls, params)
+    loaded = load_scene(scene, list(overrides))  # validate the scene before any work
+    out = Path(output) if output else ROOT / "results" / "sweep" / f"{loaded.name}-{method}"
+    names = list(grid)
+    ref = (reference, {"spp": 1024} if reference == "mitsuba" else {})
+    cells = [Cell.make(scene, method, dict(zip(names, combo)), tuple(overrides), reference=ref)
+             for combo in itertools.product(*grid.values())] if grid else [
+        Cell.make(scene, method, {}, tuple(overrides), reference=ref)]
+    table = run_cells(cells, out)
+    t = ok_rows(table)
+    cols = [f"param_{n}" for n in names] + ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "frame_ms",
+                                            "frame_ms_spread", "memory_bytes"]
+    t = t.assign(variant=t.apply(lambda r: ", ".join(f"{n}={r[f'param_{n}']}" for n in names[1:]) or method,
+                                 axis=1)) if len(t) else t
+    lines = [f"# sweep: {method} on {loaded.name}", "",
+             f"Grid: {', '.join(f'{n} = {v}' for n, v in grid.items()) or 'defaults'}; errors against `{reference}`.",
+             "", error_vs_time_plot(t, out / "error_vs_time.png", f"{method} on {loaded.name}"), "",
+             markdown(pd.DataFrame(t[[c for c in cols if c in t]])), ""]
+    with atomic_text(out / "report.md") as f:
+        f.write("\n".join(lines))
+    return out

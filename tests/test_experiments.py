@@ -1,0 +1,193 @@
+"""Runner, reference cache, sweep, report and the CI accuracy gate."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cloudbench import metrics, runner
+from cloudbench.check import load_thresholds, run_check
+from cloudbench.errors import CloudbenchError
+from cloudbench.runner import Cell, reference_for, run_cells
+from scenes import load_scene
+
+SMALL = ("camera.resolution=[24,24]",)
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    folder = tmp_path / "cache"
+    monkeypatch.setattr(runner, "CACHE_DIR", folder)
+    return folder
+
+
+def test_metrics_on_known_images():
+    ref = np.full((8, 8, 3), 0.5)
+    img = ref.copy()
+    img[0, 0] = 0.6
+    assert metrics.rel_l2(img, ref) == pytest.approx(np.sqrt(3 * 0.01) / np.linalg.norm(ref))
+    assert metrics.rmse(ref, ref) == 0 and metrics.psnr(ref, ref) == np.inf
+    assert metrics.psnr(img, ref) == pytest.approx(20 * np.log10(0.5 / np.sqrt(3 * 0.01 / 192)))
+    srgb = np.full((8, 8, 3), 0.5)
+    assert metrics.delta_e_2000(srgb, srgb).max() == 0
+    assert metrics.flip(srgb, srgb) == pytest.approx(0, abs=1e-6)
+    other = srgb.copy()
+    other[..., 0] = 0.9
+    assert metrics.delta_e_2000(other, srgb).min() > 10 and metrics.flip(other, srgb) > 0.1
+
+
+def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
+    cells = [Cell.make("homogeneous_box", "svs", {"slices": n}, SMALL) for n in (8, 16)]
+    table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    assert len(table) == 2 and set(table["param_slices"]) == {8, 16}
+    for column in ("scene", "method", "param_slices", "param_ratio", "rel_l2", "rmse", "psnr", "delta_e_mean",
+                   "delta_e_p95", "flip", "transmittance_mae", "reference_noise", "frame_ms", "frame_ms_spread",
+                   "setup_ms", "memory_bytes", "nan_count", "negative_count", "renderer", "commit", "versions",
+                   "cpu", "date"):
+        assert column in table, column
+    assert len(list(cache.iterdir())) == 1  # one scene, one reference
+    # a rerun renders nothing and no reference: make rendering impossible and run again with one new cell
+    import methods.reference
+
+    monkeypatch.setattr(methods.reference.Reference, "frame", lambda self: (_ for _ in ()).throw(AssertionError))
+    more = cells + [Cell.make("homogeneous_box", "svs", {"slices": 32}, SMALL)]
+    table = run_cells(more, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    assert len(table) == 3 and table["cell_key"].is_unique
+    assert pd.read_csv(tmp_path / "exp" / "table.csv").shape[0] == 3
+
+
+def test_reference_cache_key_follows_scene_content(cache):
+    a = reference_for(load_scene("homogeneous_box", SMALL))
+    b = reference_for(load_scene("homogeneous_box", SMALL + ("medium.extinction=3.0",)))
+    assert len(list(cache.iterdir())) == 2 and not np.array_equal(a.radiance, b.radiance)
+    again = reference_for(load_scene("homogeneous_box", SMALL))
+    assert np.array_equal(again.radiance, a.radiance) and again.noise == a.noise
+    assert 0 < a.noise < 1e-3  # Richardson estimate of the quadrature's own error
+
+
+def test_failed_reference_is_not_cached(cache, monkeypatch):
+    import methods.reference
+
+    def broken(self):
+        raise CloudbenchError("planted failure")
+
+    monkeypatch.setattr(methods.reference.Reference, "frame", broken)
+    with pytest.raises(CloudbenchError, match="planted failure"):
+        reference_for(load_scene("homogeneous_box", SMALL))
+    assert not cache.exists() or not any(p.name.endswith(".npz") for p in cache.rglob("*"))
+
+
+def test_corrupt_cache_entry_is_rerendered(cache):
+    scene = load_scene("homogeneous_box", SMALL)
+    good = reference_for(scene)
+    (entry,) = cache.iterdir()
+    (entry / "images.npz").write_bytes(b"garbage")
+    again = reference_for(scene)
+    assert np.array_equal(again.radiance, good.radiance)
+
+
+def test_pareto_front():
+    t = np.array([1.0, 2.0, 3.0, 4.0])
+    e = np.array([0.5, 0.6, 0.1, 0.2])
+    assert runner.pareto_front(t, e).tolist() == [True, False, True, False]
+
+
+def test_sweep_and_report(tmp_path, cache):
+    from cloudbench.cli import main
+
+    out = tmp_path / "sw"
+    assert main(["sweep", "homogeneous_box", "-m", "svs", "-p", "slices=8,16", "-p", "ratio=1/4,1/2",
+                 "-s", SMALL[0], "-o", str(out)]) == 0
+    table = pd.read_parquet(out / "table.parquet")
+    assert len(table) == 4 and sorted(set(table["param_ratio"])) == [0.25, 0.5]
+    assert (out / "error_vs_time.png").exists() and "param_ratio" in (out / "report.md").read_text()
+    assert main(["sweep", "homogeneous_box", "-m", "svs", "-p", "slicez=8", "-o", str(out)]) == 2
+
+
+def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
+    """Kill a sweep with SIGKILL after some rows are written, rerun it, and compare with the full grid."""
+    out, cache_dir = tmp_path / "sw", tmp_path / "cache"
+    env = {**os.environ, "CLOUDBENCH_CACHE": str(cache_dir)}
+    argv = [sys.executable, "-m", "cloudbench.cli", "sweep", "homogeneous_box", "-m", "svs", "-p",
+            "slices=4,6,8,10,12,14,16,18,20,22,24,26", "-s", "camera.resolution=[16,16]", "-o", str(out)]
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            cwd=Path(__file__).resolve().parent.parent)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if (out / "table.parquet").exists() and len(pd.read_parquet(out / "table.parquet")) >= 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = pd.read_parquet(out / "table.parquet")
+    assert 3 <= len(partial) < 12, "the kill should land mid-sweep"
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parent.parent)
+    assert done.returncode == 0, done.stderr[-2000:]
+    table = pd.read_parquet(out / "table.parquet")
+    assert sorted(table["param_slices"]) == list(range(4, 27, 2))  # nothing lost, nothing twice
+    assert table["cell_key"].is_unique
+    assert set(partial["cell_key"]) <= set(table["cell_key"])
+    assert len(pd.read_csv(out / "table.csv")) == 12
+    (entry,) = [p for p in cache_dir.iterdir() if not p.name.startswith(".")]  # the cache entry is whole
+    with np.load(entry / "images.npz") as data:
+        assert np.isfinite(data["radiance"]).all()
+
+
+# ---------------------------------------------------------------------------- the CI gate
+
+
+def test_thresholds_file_is_valid_and_commented():
+    cases = load_thresholds()
+    assert len(cases) >= 6 and {c["method"] for c in cases} >= {"svs", "half_angle", "behrens_ratering"}
+    text = (runner.ROOT / "experiments" / "thresholds.toml").read_text()
+    for line in text.splitlines():
+        if line.startswith("max ="):
+            assert "# measured" in line, f"every maximum says how it was set: {line}"
+
+
+def _breaches() -> set:
+    table = run_check(verbose=False)
+    return set(table.loc[table["result"] != "pass", "check"])
+
+
+def test_check_passes_unmodified():
+    assert _breaches() == set()
+
+
+def test_check_catches_constant_eye_interval(monkeypatch):
+    from methods.svs import SVS
+
+    original = SVS.defines
+    monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "EYE_INTERVAL": 1})
+    assert "svs-wide-fov" in _breaches()
+
+
+def test_check_catches_wrong_blend_order(monkeypatch):
+    from methods.svs import GLSliceMethod
+
+    original = GLSliceMethod.eye_blend
+    monkeypatch.setattr(GLSliceMethod, "eye_blend", staticmethod(lambda back_to_front: original(not back_to_front)))
+    assert {"svs-default", "svs-back-to-front"} <= _breaches()
+
+
+def test_check_catches_half_voxel_offset(monkeypatch):
+    from methods import gl
+    from methods.svs import GLSliceMethod
+
+    original = GLSliceMethod.set_common_uniforms
+
+    def shifted(self, prog):
+        original(self, prog)
+        gl.set_uniforms(prog, u_box_min=self.scene.box_min + self.scene.voxel_size / 2)
+
+    monkeypatch.setattr(GLSliceMethod, "set_common_uniforms", shifted)
+    assert {"svs-convention-grid", "br-convention-grid-transmittance"} <= _breaches()
