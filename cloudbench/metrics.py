@@ -57,9 +57,14 @@ def flip(srgb: np.ndarray, srgb_reference: np.ndarray) -> float:
 
 def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
     """Every error column of a result row, for one image against its reference."""
+    radiance = np.asarray(radiance, np.float64)
+    return _compare(scene, radiance, transmittance, ref_radiance, ref_transmittance)
+
+
+@np.errstate(over="ignore", invalid="ignore")  # the paper's Riemann rule on stiff media overflows: reported, not warned
+def _compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
     from cloudbench.imageio import preview
 
-    radiance = np.asarray(radiance, np.float64)
     finite = np.isfinite(radiance)
     safe = np.where(finite, radiance, 0.0)
     test_srgb, ref_srgb = preview(scene, safe, transmittance), preview(scene, ref_radiance, ref_transmittance)

@@ -162,7 +162,7 @@ def _row(cell: Cell, scene, key: str, result, ref: Reference, cls) -> dict:
     from cloudbench.metrics import compare
 
     row = {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
-           "scene_overrides": " ".join(cell.overrides), "status": "ok"}
+           "scene_overrides": json.dumps(list(cell.overrides)), "status": "ok"}
     row.update({f"param_{k}": v for k, v in result.params.items()})
     row.update(dict(cell.labels))
     row.update(compare(scene, result.radiance, result.transmittance, ref.radiance, ref.transmittance))
@@ -229,7 +229,7 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
         result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
     except CloudbenchError as exc:
         row = {"scene": scene.name, "method": cell.method, "cell_key": key, "repetition": cell.repetition,
-               "status": f"refused: {exc}", **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
+               "scene_overrides": json.dumps(list(cell.overrides)), "status": f"refused: {exc}", **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
                **dict(cell.labels), **_provenance()}
         return row, None, ref
     return _row(cell, scene, key, result, ref, cls), result, ref

@@ -17,7 +17,7 @@ from cloudbench.errors import ParameterError
 from cloudbench.provenance import ROOT
 
 EXPERIMENTS = {name: f"experiments.{name}" for name in
-               ("fig4", "error_vs_time", "angle_ratio", "sun_angle", "interval", "shadow_memory")}
+               ("fig4", "error_vs_time", "angle_ratio", "sun_angle", "interval", "shadow_memory", "stability")}
 DEFAULT_TIMING = {"quick": (1, 2), "full": (2, 7)}
 
 
@@ -65,6 +65,14 @@ def write_report(name: str, table, out: Path, quick: bool) -> Path:
 
 
 def main(name: str, quick: bool, output: str | None) -> int:
+    import pandas as pd
+
     out = run_experiment(name, quick, output)
     print(f"wrote {out / 'report.md'}")
+    verdict = getattr(get_experiment(name), "verdict", None)
+    if verdict is not None:
+        problems = verdict(pd.read_parquet(out / "table.parquet"))
+        for line in problems:
+            print(f"{name}: FAIL {line}")
+        return 1 if problems else 0
     return 0

@@ -4,6 +4,8 @@ scored against the single-scattering quadrature. The main job of the README's fi
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from cloudbench.runner import Cell
@@ -64,7 +66,7 @@ def _image_grid(t, out):
     from cloudbench.runner import reference_for
     from scenes import load_scene
 
-    scene = load_scene(SCENE, [t["scene_overrides"].iloc[0]] if t["scene_overrides"].iloc[0] else [])
+    scene = load_scene(SCENE, json.loads(t["scene_overrides"].iloc[0]))
     ref = reference_for(scene)
     images = [(label, np.load(p)) for label, p in keys] + [("reference", ref.radiance)]
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from cloudbench.env import import_mitsuba
-from cloudbench.errors import EnvironmentError_
+from cloudbench.errors import EnvironmentError_, ParameterError
 
 from .base import Method, Param
 
@@ -54,7 +54,28 @@ class MitsubaVolpath(Method):
             return self.p["max_depth"]
         return 2 if self.p["scattering"] == "single" else -1
 
+    # Delta tracking takes about (max sigma_t x path length) majorant steps per ray: past this it would run
+    # for hours on a 2-core machine, so such a scene is refused before rendering.
+    MAX_MAJORANT_DEPTH = 2e4
+
+    def check_scene(self):
+        s = self.scene
+        depth = s.medium.extinction * float(s.density.max()) * float(np.linalg.norm(s.box_max - s.box_min))
+        if depth > self.MAX_MAJORANT_DEPTH:
+            raise ParameterError(
+                f"method mitsuba refuses scene {s.name!r}: max sigma_t x box diagonal = {depth:.3g} majorant steps "
+                f"per ray (limit {self.MAX_MAJORANT_DEPTH:g}); delta tracking would not finish in reasonable time")
+
     def setup(self):
+        self.check_scene()
+        s = self.scene
+        margin = (s.box_max - s.box_min) * _BOUNDARY_MARGIN / 2
+        if np.all(s.camera.position > s.box_min - margin) and np.all(s.camera.position < s.box_max + margin):
+            # Giving the sensor the medium is the documented way, but on a dense box it gave 1.8x the
+            # quadrature's radiance with fireflies (extinction 20, max_depth 2): refused until understood.
+            raise ParameterError(f"method mitsuba refuses scene {s.name!r}: camera.position = "
+                                 f"{s.camera.position.tolist()} is inside the volume box (or its boundary margin); "
+                                 f"in-medium cameras are not verified for Mitsuba here")
         mi = import_mitsuba()
         variant = _pick_variant(mi, self.p["variant"])
         try:

@@ -33,7 +33,7 @@ class Reference(Method):
     summary = "deterministic single-scattering quadrature (Dr.Jit); exact view transmittance"
     params = (
         Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.1/max sigma_t, "
-              "smallest extent of the occupied box/128)", lo=0.0),
+              "smallest occupied extent/128), at least the occupied diagonal/4096", lo=0.0),
         Param("shadow_step", float, 0.0, "shadow-ray step in world units; 0 = same as step", lo=0.0),
         Param("pixel_samples", int, 1, "n: stratified n x n rays per pixel, averaged (box filter, as Mitsuba); "
               "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
@@ -49,8 +49,12 @@ class Reference(Method):
         if sigma_max > 0:
             h = min(h, 0.1 / sigma_max)  # at most 0.1 optical thickness per step
         occupied = occupied_box(s.density, s.box_min, s.box_max)
-        if occupied is not None:  # coarse grids (a homogeneous box is 4^3) still get many steps
-            h = min(h, float((occupied[1] - occupied[0]).min()) / 128.0)
+        if occupied is not None:
+            extent = occupied[1] - occupied[0]
+            h = min(h, float(extent.min()) / 128.0)  # coarse grids (a homogeneous box is 4^3) still get many steps
+            # Stiff media (density x 1e4) would ask for millions of steps per ray; past 4096 steps across the
+            # occupied box the exact-step rule stays bounded (every term lies in [0, 1]), only less accurate.
+            h = max(h, float(np.linalg.norm(extent)) / 4096.0)
         return h
 
     def setup(self):
@@ -94,12 +98,21 @@ class Reference(Method):
         dr, m = self.dr, self.m
         s = self.scene
         Float, UInt32, Array3f = m.Float, m.UInt32, m.Array3f
-        # Python floats, not numpy scalars: numpy would try to convert the symbolic Dr.Jit operand
+        # Scene constants enter the kernel as opaque variables, not literals, so one compiled kernel serves
+        # every scene of the same structure (a sweep over suns or densities compiles once).
+        def const(v, kind=Float):
+            return dr.opaque(kind, v)
+
         res = [int(n) for n in s.resolution]
-        box_min, box_max = [float(c) for c in s.box_min], [float(c) for c in s.box_max]
+        size = s.box_max - s.box_min
+        scale = [const(float(res[a] / size[a])) for a in range(3)]  # world -> cell units
+        offset = [const(float(s.box_min[a] * res[a] / size[a] + 0.5)) for a in range(3)]  # cell centres at +0.5
+        top_f = [const(float(res[a] - 1)) for a in range(3)]
+        top_i = [const(res[a] - 1, UInt32) for a in range(3)]
+        nx, ny = const(res[0], UInt32), const(res[1], UInt32)
         occ_min, occ_max = ([float(c) for c in b] for b in self.occupied)
         grid = self.grid
-        sigma_scale = float(s.medium.extinction)
+        sigma_scale = const(float(s.medium.extinction))
         has_sun = s.sun is not None
         l = [float(c) for c in (s.sun.direction if has_sun else np.zeros(3))]
 
@@ -107,13 +120,11 @@ class Reference(Method):
             # cell-centred trilinear filtering, clamped at the faces (OpenGL LINEAR + CLAMP_TO_EDGE)
             idx, frac = [], []
             for a in range(3):
-                u = (p[a] - box_min[a]) / (box_max[a] - box_min[a]) * res[a] - 0.5
-                u = dr.clip(u, 0.0, float(res[a] - 1))
-                i0 = dr.minimum(UInt32(dr.floor(u)), int(res[a] - 1))
-                i1 = dr.minimum(i0 + 1, int(res[a] - 1))
+                u = dr.clip(p[a] * scale[a] - offset[a], 0.0, top_f[a])
+                i0 = dr.minimum(UInt32(dr.floor(u)), top_i[a])
+                i1 = dr.minimum(i0 + 1, top_i[a])
                 idx.append((i0, i1))
                 frac.append(u - Float(i0))
-            nx, ny = int(res[0]), int(res[1])
             out = Float(0.0)
             for cz, wz in ((idx[2][0], 1.0 - frac[2]), (idx[2][1], frac[2])):
                 for cy, wy in ((idx[1][0], 1.0 - frac[1]), (idx[1][1], frac[1])):
@@ -127,14 +138,14 @@ class Reference(Method):
             t = Float(1e30)
             for a in range(3):
                 if abs(d[a]) > 1e-12:
-                    bound = occ_max[a] if d[a] > 0 else occ_min[a]
-                    t = dr.minimum(t, (bound - p[a]) / d[a])
+                    bound = const(occ_max[a] if d[a] > 0 else occ_min[a])
+                    t = dr.minimum(t, (bound - p[a]) / const(d[a]))
             return dr.maximum(t, 0.0)
 
-        step, shadow_step = float(self.step), float(self.shadow_step)
+        step, shadow_step = const(float(self.step)), const(float(self.shadow_step))
 
         cutoff_T = float(np.exp(-_TAU_CUTOFF))
-        sun_dir = Array3f(*(float(c) for c in l))
+        sun_dir = Array3f(*(const(c) for c in l))
 
         def shadow_depth(x):
             s_len = exit_distance(x, l)

@@ -10,6 +10,7 @@ an override is checked exactly like a key in the file.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -319,12 +320,23 @@ def apply_overrides(doc: dict, overrides) -> dict:
                 raise SceneError(f"scene override {'.'.join(parts)}: {part} is not a table")
             node = child
         node[parts[-1]] = value
-        # `file` and `generator` exclude each other: overriding one replaces the other.
+        # `file` and `generator` exclude each other: overriding one replaces the other, with the keys
+        # only a generator reads (a file carries its own resolution)
         if parts == ["volume", "file"]:
-            doc["volume"].pop("generator", None)
+            for key in ["generator", "resolution", "seed"] + [k for g in GENERATORS.values() for k in g.options]:
+                doc["volume"].pop(key, None)
         elif parts == ["volume", "generator"]:
             doc["volume"].pop("file", None)
     return doc
+
+
+@functools.lru_cache(maxsize=8)
+def _generate(name: str, resolution: tuple, seed: int, options: tuple, where: str) -> np.ndarray:
+    """Generators are deterministic, and a 128x128x64 cumulus takes 1.5 s: scene variants (a sweep over
+    suns or cameras) share one read-only grid."""
+    grid = check_density(GENERATORS[name].make(resolution, seed, **dict(options)), f"{where}: generator {name}")
+    grid.flags.writeable = False
+    return grid
 
 
 _OPTIONAL_TABLES = ("volume", "medium", "sun", "camera", "background", "display")
@@ -383,7 +395,7 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
             vol.fail("resolution", res.tolist(), "more than 1024^3 voxels")
         seed = vol.take("seed", "int", 0, lo=0)
         options = {k: vol.take(k, {float: "float", int: "int"}[t], d, lo=0.0) for k, (t, d, _) in gen.options.items()}
-        grid = check_density(gen.make(tuple(int(n) for n in res), seed, **options), f"{where}: generator {gen_name}")
+        grid = _generate(gen_name, tuple(int(n) for n in res), seed, tuple(sorted(options.items())), where)
     else:
         raise SceneError(f"{where}: [volume] needs a generator ({', '.join(GENERATORS)}) or a file")
     resolved["volume"] = vol.done()

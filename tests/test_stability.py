@@ -1,0 +1,94 @@
+"""Stiff and extreme cases: the defaults stay finite, non-negative and bounded; the paper's formulation
+fails where DESIGN 3 says it does; the suite's assertion catches a planted NaN."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.metrics import rel_l2
+from cloudbench.runner import Cell, run_cells
+from experiments import stability
+from methods import get_method, render
+from scenes import load_scene
+
+RES = "camera.resolution=[32,32]"
+
+
+def _svs(scene, **params):
+    return render(get_method("svs"), scene, params, warmup=0, frames=1)
+
+
+@pytest.fixture(scope="module")
+def stiff():
+    return load_scene("cumulus", [RES, "medium.extinction=3000.0"])  # 100x: per-slice optical thickness ~40
+
+
+def test_defaults_are_stable_on_stiff_media(stiff):
+    bound = stability.single_scattering_bound(stiff)
+    for method in ("svs", "half_angle", "behrens_ratering", "reference"):
+        r = render(get_method(method), stiff, {}, warmup=0, frames=1)
+        assert np.isfinite(r.radiance).all() and (r.radiance >= 0).all(), method
+        assert r.radiance.max() <= bound * (1 + 1e-4), method
+        assert np.isfinite(r.transmittance).all() and r.transmittance.min() >= 0, method
+
+
+def test_linear_attenuation_goes_negative_when_stiff(stiff):
+    r = _svs(stiff, attenuation="linear")  # explicit Euler: 1 - sigma dt < 0 once sigma dt > 1
+    assert (r.radiance < 0).any() or not np.isfinite(r.radiance).all()
+
+
+def test_riemann_sum_is_unbounded_when_stiff(stiff):
+    bound = stability.single_scattering_bound(stiff)
+    # C = sigma dt p E T_s exceeds the bound once sigma dt > 1 (measured 3.7x the bound here)
+    assert _svs(stiff, integration="riemann").radiance.max() > 2 * bound
+    assert _svs(stiff, integration="exact").radiance.max() <= bound
+
+
+def test_eight_bit_buffers_stop_converging():
+    scene = load_scene("cumulus", [RES])
+    ref = render(get_method("reference"), scene)
+    err = {(bits, n): rel_l2(_svs(scene, precision=bits, slices=n).radiance, ref.radiance)
+           for bits in (8, 32) for n in (200, 800)}
+    assert err[(32, 800)] < err[(32, 200)] / 3  # float targets converge
+    assert err[(8, 800)] > err[(8, 200)]  # 8 bits: each slice's attenuation rounds toward 1, more slices is worse
+
+
+def test_mitsuba_refuses_what_it_cannot_do():
+    from cloudbench.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="majorant steps per ray"):
+        render(get_method("mitsuba"), load_scene("cumulus", [RES, "medium.extinction=3e5"]))
+    with pytest.raises(ParameterError, match="inside the volume box"):
+        render(get_method("mitsuba"), load_scene("cumulus", [RES, "camera.position=[0.75,-0.8,0.3]"]))
+
+
+def test_suite_verdict_catches_a_planted_nan(tmp_path, monkeypatch):
+    cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "slices_factor": 1})
+             for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
+    table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
+    assert stability.verdict(table) == []
+
+    from methods.svs import GLSliceMethod
+
+    original = GLSliceMethod.read
+
+    def with_nan(self):
+        radiance, transmittance = original(self)
+        radiance = radiance.copy()
+        radiance[0, 0, 0] = np.nan
+        return radiance, transmittance
+
+    monkeypatch.setattr(GLSliceMethod, "read", with_nan)
+    table = run_cells(cells, tmp_path / "bad", warmup=0, frames=1, progress=False)
+    problems = stability.verdict(table)
+    assert len(problems) == 2 and "1 NaN/Inf" in problems[0]
+
+
+def test_suite_covers_the_design_cases():
+    names = " | ".join(c.name for c in stability.cases(False, RES))
+    for needle in ("density x0.0001", "density x10000", "empty volume", "single voxel", "thin sheet", "grazing",
+                   "v.l=+1", "v.l=-1", "v.l=+1e-3", "v.l=-1e-3", "fov 5", "fov 120", "box face", "inside the box",
+                   "1 slices", "2 slices", "4096 slices", "albedo 0", "albedo 1", "g=+0.99", "g=-0.99",
+                   "8-bit", "16-bit", "linear attenuation", "riemann"):
+        assert needle in names, needle
