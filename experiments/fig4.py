@@ -39,6 +39,8 @@ def _label(row) -> str:
 def report(table, out, quick):
     t = ok_rows(table)
     t["label"] = t.apply(_label, axis=1)
+    order = ["svs", "half_angle", "behrens_ratering", "behrens_ratering (cached)", "mitsuba single", "mitsuba multiple"]
+    t = t.assign(_o=t["label"].map({k: i for i, k in enumerate(order)})).sort_values("_o").drop(columns="_o")
     t["fps"] = 1000.0 / t["frame_ms"]
     cols = ["label", "fps", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
             "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "reference_noise", "memory_bytes"]
