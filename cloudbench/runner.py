@@ -225,6 +225,8 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
     cls = get_method(cell.method)
     ref_method, ref_params = cell.reference
     ref = reference_for(scene, ref_method, dict(ref_params))
+    if cls.offline:  # experiment timing settings are for the real-time methods
+        warmup = frames = None
     try:
         result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
     except CloudbenchError as exc:

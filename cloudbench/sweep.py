@@ -11,18 +11,12 @@ from cloudbench.provenance import ROOT
 
 def parse_grid(method_cls, items) -> dict:
     """['slices=16,64', 'ratio=1/4,1/2'] -> {'slices': [16, 64], 'ratio': [0.25, 0.5]}, each value validated."""
-    declared = {p.name: p for p in method_cls.params}
     grid = {}
     for item in items:
-        if "=" not in item:
-            raise ParameterError(f"sweep parameter {item!r}: expected NAME=V1,V2,...")
-        name, values = (s.strip() for s in item.split("=", 1))
-        if name not in declared:
-            raise ParameterError(f"method {method_cls.name}: unknown parameter {name!r} "
-                                 f"(declared: {', '.join(declared) or 'none'})")
-        grid[name] = [declared[name].parse(v) for v in values.split(",") if v.strip()]
-        if not grid[name]:
-            raise ParameterError(f"sweep parameter {name}: no values given")
+        p, values = method_cls.split_assignment(item, "NAME=V1,V2,...")
+        grid[p.name] = [p.parse(v) for v in values.split(",") if v.strip()]
+        if not grid[p.name]:
+            raise ParameterError(f"sweep parameter {p.name}: no values given")
     return grid
 
 

@@ -34,9 +34,11 @@ def cells(quick: bool) -> list[Cell]:
 
 def report(table, out, quick):
     t = ok_rows(table)
+    # the grid holds 1/3 exactly beside its 4-decimal neighbour 0.3333: one column in the heat map
+    t["param_ratio"] = t["param_ratio"].round(3)
     n_fixed = 128 if 128 in set(t["param_slices"]) else int(t["param_slices"].min())
     fixed = t[t["param_slices"] == n_fixed]
-    heat = fixed.pivot_table(index="sun_angle", columns="param_ratio", values="rel_l2")
+    heat = fixed.pivot_table(index="sun_angle", columns="param_ratio", values="rel_l2", aggfunc="mean")
 
     def draw_heat(fig, ax):
         im = ax.imshow(np.log10(heat.to_numpy()), aspect="auto", origin="lower", cmap="viridis",
@@ -44,10 +46,10 @@ def report(table, out, quick):
         ax.set_xticks(range(len(heat.columns)), [f"{c:.2f}" for c in heat.columns], rotation=60, fontsize=7)
         ax.set_yticks(range(len(heat.index)), [f"{a:g}" for a in heat.index])
         for r, name in ((1 / 3, "svs"), (0.5, "half")):
-            cols = list(np.round(heat.columns, 4))
-            if round(r, 4) in cols:
-                ax.axvline(cols.index(round(r, 4)), color="w", ls="--", lw=1)
-                ax.text(cols.index(round(r, 4)), len(heat.index) - 0.6, name, color="w", fontsize=8, ha="center")
+            cols = list(np.round(heat.columns, 3))
+            if round(r, 3) in cols:
+                ax.axvline(cols.index(round(r, 3)), color="w", ls="--", lw=1)
+                ax.text(cols.index(round(r, 3)), -0.4, name, color="w", fontsize=8, ha="center")
         ax.set_xlabel("ratio r")
         ax.set_ylabel("angle between v and l [deg]")
         ax.set_title(f"log10 relative L2 error, {n_fixed} slices")
@@ -66,7 +68,8 @@ def report(table, out, quick):
 
     best = t.loc[t.groupby(["sun_angle", "param_slices"])["rel_l2"].idxmin(),
                  ["sun_angle", "param_slices", "param_ratio", "rel_l2"]]
-    at = {r: t[np.isclose(t["param_ratio"], r)].set_index(["sun_angle", "param_slices"])["rel_l2"] for r in (1 / 3, 0.5)}
+    at = {r: t[np.isclose(t["param_ratio"], round(r, 3))].groupby(["sun_angle", "param_slices"])["rel_l2"].mean()
+          for r in (1 / 3, 0.5)}
     best = best.set_index(["sun_angle", "param_slices"]).assign(rel_l2_at_one_third=at[1 / 3], rel_l2_at_half=at[0.5])
     return [figure(out / "angle_ratio_heatmap.png", draw_heat), "",
             "Error over r and the sun angle at a fixed slice count; dashed lines mark SVS (1/3) and half-angle (1/2).",

@@ -18,7 +18,7 @@ import numpy as np
 
 from cloudbench.runner import Cell
 
-from .common import figure, markdown, ok_rows, sun_at_angle
+from .common import figure, markdown, sun_at_angle
 
 TITLE = "stiff and extreme cases: NaN, negative, bounded, convergent"
 SCENE = "cumulus"

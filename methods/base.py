@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -109,6 +109,9 @@ class Method:
     # Measuring protocol defaults: a reference renders once; a real-time method warms up, then repeats.
     warmup_frames: ClassVar[int] = 0
     timed_frames: ClassVar[int] = 1
+    # An offline method (a path tracer, a quadrature) renders once whatever an experiment asks of the
+    # real-time ones: repeating a 50 s frame seven times measures nothing new.
+    offline: ClassVar[bool] = True
 
     def __init__(self, scene, **params):
         self.scene = scene
@@ -117,28 +120,36 @@ class Method:
         self.memory: dict[str, int] = {}  # resource name -> bytes it occupies (stats.memory_bytes)
 
     @classmethod
+    def param(cls, name: str) -> Param:
+        """The declared parameter `name`, or an error listing the declared ones."""
+        for p in cls.params:
+            if p.name == name:
+                return p
+        raise ParameterError(f"method {cls.name}: unknown parameter {name!r} "
+                             f"(declared: {', '.join(p.name for p in cls.params) or 'none'})")
+
+    @classmethod
     def resolve_params(cls, given: dict) -> dict:
-        declared = {p.name: p for p in cls.params}
-        unknown = sorted(set(given) - set(declared))
-        if unknown:
-            raise ParameterError(f"method {cls.name}: unknown parameter {unknown[0]!r} "
-                                 f"(declared: {', '.join(declared) or 'none'})")
-        resolved = {name: (p.validate(given[name]) if name in given else p.default) for name, p in declared.items()}
+        for name in sorted(given):
+            cls.param(name)
+        resolved = {p.name: (p.validate(given[p.name]) if p.name in given else p.default) for p in cls.params}
         return {**resolved, **cls.fixed_params}
+
+    @classmethod
+    def split_assignment(cls, item: str, what: str = "NAME=VALUE") -> tuple[Param, str]:
+        """`'slices=64'` -> (the declared Param, '64')."""
+        if "=" not in item:
+            raise ParameterError(f"method parameter {item!r}: expected {what}")
+        key, text = (s.strip() for s in item.split("=", 1))
+        return cls.param(key), text
 
     @classmethod
     def parse_params(cls, items) -> dict:
         """`['slices=64', 'ratio=1/3']` -> validated dict (names checked, values parsed by their type)."""
-        declared = {p.name: p for p in cls.params}
         out = {}
         for item in items or ():
-            if "=" not in item:
-                raise ParameterError(f"method parameter {item!r}: expected NAME=VALUE")
-            key, text = (s.strip() for s in item.split("=", 1))
-            if key not in declared:
-                raise ParameterError(f"method {cls.name}: unknown parameter {key!r} "
-                                     f"(declared: {', '.join(declared) or 'none'})")
-            out[key] = declared[key].parse(text)
+            p, text = cls.split_assignment(item)
+            out[p.name] = p.parse(text)
         return out
 
     # -- to implement

@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 
 from . import gl, slicing
 from .base import Param
-from .svs import INTEGRATION, SLICE_PARAMS, GLSliceMethod
+from .gl import INTEGRATION, SLICE_PARAMS, GLSliceMethod
 
 
 class BehrensRatering(GLSliceMethod):
