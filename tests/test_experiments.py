@@ -120,10 +120,14 @@ def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
             "slices=4,6,8,10,12,14,16,18,20,22,24,26", "-s", "camera.resolution=[16,16]", "-o", str(out)]
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             cwd=Path(__file__).resolve().parent.parent)
+    def rows_so_far() -> int:
+        try:  # the writer replaces the file under a reader that opens it twice: retry such a read
+            return len(pd.read_parquet(out / "table.parquet"))
+        except (OSError, ValueError):
+            return 0
+
     deadline = time.time() + 120
-    while time.time() < deadline:
-        if (out / "table.parquet").exists() and len(pd.read_parquet(out / "table.parquet")) >= 3:
-            break
+    while time.time() < deadline and rows_so_far() < 3:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
