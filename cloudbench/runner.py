@@ -259,7 +259,7 @@ def _progress(total: int, enabled: bool, desc: str):
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="cell")
+    return tqdm(total=total, desc=desc, unit="cell", disable=None)  # None: no bar when not on a terminal (CI logs)
 
 
 def pareto_front(times: np.ndarray, errors: np.ndarray) -> np.ndarray:
