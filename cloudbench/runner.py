@@ -3,8 +3,8 @@
 An experiment is a list of cells (scene, overrides, method, parameters, repetition, extra label
 columns). The runner renders each cell with the shared measuring protocol, compares it with its
 reference, and appends one row to a tidy table that is rewritten atomically (Parquet and CSV) after
-every cell, so an interrupted run resumes where it stopped: a cell whose key is in the table is not
-run again. References are rendered once and cached on disk under a key made from the scene's content
+every cell, so an interrupted run resumes where it stopped: a cell whose key is in the table (from the same
+commit) is not run again. References are rendered once and cached on disk under a key made from the scene's content
 and the reference's parameters; a failed render is never cached. Cells that share a scene and a GL
 method share one context and one uploaded volume.
 """
@@ -188,6 +188,14 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     from scenes import load_scene
 
     table = ResultTable(out)
+    if "commit" in table.frame and len(table.frame):
+        # Resume only what this code rendered: rows from another commit (a committed full run, an older
+        # checkout) describe other code, so they are dropped and their cells rendered again.
+        stale = table.frame["commit"] != provenance.commit()
+        if stale.any():
+            print(f"{out.name}: {int(stale.sum())} rows from other commits "
+                  f"({', '.join(sorted(set(table.frame.loc[stale, 'commit'])))}) are replaced by this run")
+            table.frame = table.frame[~stale].reset_index(drop=True)
     done = table.keys()
     scenes: dict = {}
 

@@ -46,12 +46,13 @@ def report(table, out, quick):
             "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "reference_noise", "memory_bytes"]
     lines = ["Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
              "scattering row shows model error, not discretisation error); `reference_noise` is the "
-             "quadrature's estimated own error. Frame times are wall time after glFinish on this machine "
-             "(`gpu_ms`: GL timer query).", "", markdown(t[cols]), ""]
+             "quadrature's estimated own error. Frame times are wall time after glFinish on this machine, the "
+             "meaningful time on a software rasteriser; `gpu_ms` is the GL timer query, which llvmpipe does not "
+             "honour (it returns before deferred rasterisation has run).", "", markdown(t[cols]), ""]
     grid = _image_grid(t, out)
     if grid:
         lines += [grid, "", "The images in row order of the table, then the reference; the second row shows "
-                  "|image - reference| in linear radiance, scaled by 10.", ""]
+                  "|image - reference| in linear radiance at the scene's exposure, scaled by 10.", ""]
     return lines
 
 

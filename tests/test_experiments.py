@@ -64,6 +64,17 @@ def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
     assert pd.read_csv(tmp_path / "exp" / "table.csv").shape[0] == 3
 
 
+def test_rows_from_another_commit_are_rendered_again(tmp_path, cache):
+    cells = [Cell.make("homogeneous_box", "svs", {"slices": 8}, SMALL)]
+    table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    stale = runner.ResultTable(tmp_path / "exp")
+    stale.frame["commit"] = "0123456789ab"
+    stale.frame["rel_l2"] = -1.0  # a marker the real render cannot produce
+    stale.write()
+    table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    assert len(table) == 1 and table["rel_l2"].iloc[0] > 0 and table["commit"].iloc[0] != "0123456789ab"
+
+
 def test_reference_cache_key_follows_scene_content(cache):
     a = reference_for(load_scene("homogeneous_box", SMALL))
     b = reference_for(load_scene("homogeneous_box", SMALL + ("medium.extinction=3.0",)))
