@@ -158,7 +158,7 @@ class ResultTable:
 # ---------------------------------------------------------------------------- running
 
 
-def _row(cell: Cell, scene, key: str, result, ref: Reference, cls) -> dict:
+def _row(cell: Cell, scene, key: str, result, ref: Reference) -> dict:
     from cloudbench.metrics import compare
 
     row = {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
@@ -213,10 +213,10 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     bar = _progress(len(pending), enabled=progress, desc=out.name)
     with gl.sharing():
         for cell, scene, key in pending:
-            row, result, ref = evaluate(cell, scene, key, warmup=warmup, frames=frames)
+            row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames)
             table.append(row)
             if image_dir is not None and result is not None:
-                _save_images(Path(image_dir) / key, scene, result, ref)
+                _save_images(Path(image_dir) / key, scene, result)
             bar.update(1)
     bar.close()
     return table.frame
@@ -242,10 +242,10 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
                "scene_overrides": json.dumps(list(cell.overrides)), "status": f"refused: {exc}", **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
                **dict(cell.labels), **_provenance()}
         return row, None, ref
-    return _row(cell, scene, key, result, ref, cls), result, ref
+    return _row(cell, scene, key, result, ref), result, ref
 
 
-def _save_images(folder: Path, scene, result, ref: Reference) -> None:
+def _save_images(folder: Path, scene, result) -> None:
     from cloudbench import imageio
 
     with imageio.AtomicDir(folder) as target:

@@ -27,7 +27,7 @@ from .base import Method, Param
 _BOUNDARY_MARGIN = 0.02
 
 
-def _pick_variant(mi, wanted: str) -> str:
+def _pick_variant(wanted: str) -> str:
     if wanted != "auto":
         return wanted
     import drjit as dr
@@ -77,7 +77,7 @@ class MitsubaVolpath(Method):
                                  f"{s.camera.position.tolist()} is inside the volume box (or its boundary margin); "
                                  f"in-medium cameras are not verified for Mitsuba here")
         mi = import_mitsuba()
-        variant = _pick_variant(mi, self.p["variant"])
+        variant = _pick_variant(self.p["variant"])
         try:
             mi.set_variant(variant)
         except (ImportError, AttributeError, RuntimeError) as exc:

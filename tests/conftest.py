@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from methods.geometry import ray_box
 from scenes import scene_from_dict
@@ -82,19 +81,3 @@ def transmittance_numpy(scene, samples: int = 1000, subsamples: int = 1) -> np.n
     dens = trilinear_numpy(scene.density, scene.box_min, scene.box_max, pts)
     T = np.exp(-scene.medium.extinction * dens.mean(axis=-1) * length)
     return T if subsamples == 1 else T.mean(axis=-1)
-
-
-@pytest.fixture(scope="session")
-def render_cached():
-    """Render once per session per (method, scene key, params): several tests share expensive renders."""
-    from methods import get_method, render
-
-    cache = {}
-
-    def _render(method, scene, key, **params):
-        k = (method, key, tuple(sorted(params.items())))
-        if k not in cache:
-            cache[k] = render(get_method(method), scene, params)
-        return cache[k]
-
-    return _render
