@@ -45,7 +45,7 @@ class SVS(GLSliceMethod):
             self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
             gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light))
             gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
-                            u_light_lo=self.light.lo, u_light_size=self.light.size, u_shadow=1)
+                            u_light_lo=self.light.lo, u_light_size=self.light.size)
         # u_shadow on its own unit even without a sun: two sampler types on one unit invalidate the draw
         gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow=1)
 
@@ -76,17 +76,18 @@ class SVS(GLSliceMethod):
             self.shadow.use(1)
             self.passes.append("shadow")
         self.clear_eye(axes.back_to_front)
+        eye_blend, light_blend = self.eye_blend(axes.back_to_front), (moderngl.ZERO, moderngl.SRC_COLOR)
         for i in range(stack.n):
             if stack.count[i] == 0:
                 continue
             first, count = int(stack.first[i]), int(stack.count[i])
             self.eye_fbo.use()
             if sun is not None:
-                self.ctx.blend_func = self.eye_blend(axes.back_to_front)
+                self.ctx.blend_func = eye_blend
             eye_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
             if sun is not None:  # then the slice attenuates the sun for the slices after it
                 self.shadow_fbo.use()
-                self.ctx.blend_func = (moderngl.ZERO, moderngl.SRC_COLOR)
+                self.ctx.blend_func = light_blend  # shadow *= slice attenuation
                 light_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
         self.ctx.disable(moderngl.BLEND)
         self.axes, self.stack = axes, stack
