@@ -143,15 +143,6 @@ class Scene:
         h.update(np.ascontiguousarray(self.density).tobytes())
         return h.hexdigest()[:16]
 
-    def with_density(self, density: np.ndarray) -> "Scene":
-        return _replace(self, density=check_density(density, f"scene {self.name!r}: density"))
-
-
-def _replace(scene: Scene, **changes) -> Scene:
-    from dataclasses import replace
-
-    return replace(scene, **changes)
-
 
 # ---------------------------------------------------------------------------- validation
 

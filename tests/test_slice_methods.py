@@ -18,6 +18,8 @@ from cloudbench.metrics import rel_l2
 from methods import get_method, render
 from scenes import load_scene
 
+from experiments.common import sun_at_angle
+
 from .conftest import make_scene
 
 SLICE_METHODS = ("svs", "half_angle", "behrens_ratering")
@@ -34,13 +36,9 @@ def _ref(scene):
     return render(get_method("reference"), scene)
 
 
-def _sun_at(scene, v_dot_l: float) -> str:
+def _sun_at(v_dot_l: float) -> str:
     """A scene override putting the sun at a given v . l, tilted upward from the view axis."""
-    v = scene.camera.view_vector
-    up = np.array([0.0, 0.0, 1.0]) - v[2] * v
-    up /= np.linalg.norm(up)
-    l = math.sqrt(1 - v_dot_l**2) * up + v_dot_l * v
-    return f"sun.direction=[{l[0]:.9f},{l[1]:.9f},{l[2]:.9f}]"
+    return sun_at_angle("cumulus", math.degrees(math.acos(v_dot_l)), [RES])
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +112,8 @@ def test_analytic_rule_is_exact_back_to_front():
 
 @pytest.mark.parametrize("method", ("svs", "half_angle"))
 def test_no_blow_up_at_the_case_switch(method):
-    base = load_scene("cumulus", [RES])
-    near = {s: load_scene("cumulus", [RES, _sun_at(base, s)]) for s in (-0.02, 0.02)}
-    far = {s: load_scene("cumulus", [RES, _sun_at(base, s)]) for s in (-math.sin(math.radians(20)),
+    near = {s: load_scene("cumulus", [RES, _sun_at(s)]) for s in (-0.02, 0.02)}
+    far = {s: load_scene("cumulus", [RES, _sun_at(s)]) for s in (-math.sin(math.radians(20)),
                                                                        math.sin(math.radians(20)))}
     refs = {s: _ref(sc) for s, sc in {**near, **far}.items()}
     imgs = {s: _gl(method, sc) for s, sc in {**near, **far}.items()}
