@@ -9,16 +9,16 @@ from pathlib import Path
 
 import pandas as pd
 
+from cloudbench import plugins
 from cloudbench.errors import CloudbenchError
-from cloudbench.provenance import ROOT
 
-THRESHOLDS = ROOT / "experiments" / "thresholds.toml"
 _KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max"}
 METRICS = ("rel_l2", "rmse", "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "nan_count",
            "negative_count")
 
 
-def load_thresholds(path: Path = THRESHOLDS) -> list[dict]:
+def load_thresholds(path: Path | None = None) -> list[dict]:
+    path = path or plugins.thresholds_file()
     try:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
@@ -26,8 +26,6 @@ def load_thresholds(path: Path = THRESHOLDS) -> list[dict]:
     cases = doc.get("check", [])
     if set(doc) - {"check"} or not cases:
         raise CloudbenchError(f"thresholds file {str(path)!r}: expected [[check]] tables only")
-    from methods import get_method
-
     for i, case in enumerate(cases):
         where = f"thresholds file {str(path)!r}, check {i + 1} ({case.get('name', '?')})"
         unknown = set(case) - _KEYS
@@ -36,27 +34,30 @@ def load_thresholds(path: Path = THRESHOLDS) -> list[dict]:
             raise CloudbenchError(f"{where}: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
         if case["metric"] not in METRICS:
             raise CloudbenchError(f"{where}: metric = {case['metric']!r}: must be one of {', '.join(METRICS)}")
-        get_method(case["method"]).resolve_params(case.get("params", {}))  # names and ranges checked now
+        plugins.get_method(case["method"]).resolve_params(case.get("params", {}))  # names and ranges checked now
     return cases
 
 
-def run_check(path: Path = THRESHOLDS, verbose: bool = True) -> pd.DataFrame:
-    from cloudbench.runner import Cell, evaluate
-    from methods import gl
+def run_check(path: Path | None = None, verbose: bool = True) -> pd.DataFrame:
+    """Every case rendered and scored; `result` is pass, BREACH, or REFUSED (a gate case is meant to render,
+    so a refusal fails it too). A missing back end is an error, not a row."""
+    from cloudbench.runner import Cell, evaluate, sessions
 
+    cases = load_thresholds(path)
+    cells = [Cell.make(c["scene"], c["method"], c.get("params", {}), c.get("overrides", ())) for c in cases]
     rows = []
-    with gl.sharing():
-        for case in load_thresholds(path):
-            cell = Cell.make(case["scene"], case["method"], case.get("params", {}), case.get("overrides", ()))
+    with sessions(cells):
+        for case, cell in zip(cases, cells):
             row, _, _ = evaluate(cell, warmup=0, frames=1)
             value = row.get(case["metric"], math.nan)
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
+            result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"
             rows.append({"check": case["name"], "method": case["method"], "metric": case["metric"], "value": value,
-                         "max": case["max"], "margin": case["max"] / value if value else math.inf,
-                         "result": "pass" if ok else "BREACH"})
+                         "max": case["max"], "margin": case["max"] / value if value else math.inf, "result": result})
     table = pd.DataFrame(rows)
     if verbose:
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
-        bad = int((table["result"] != "pass").sum())
-        print(f"check: {len(table) - bad} within thresholds, {bad} breached")
+        refused = int((table["result"] == "REFUSED").sum())
+        bad = int((table["result"] == "BREACH").sum())
+        print(f"check: {len(table) - bad - refused} within thresholds, {bad} breached, {refused} refused")
     return table

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudbench import imageio, provenance
+from cloudbench import atomic, imageio, plugins, provenance
 from cloudbench.errors import CloudbenchError
 
 
 def cmd_scenes(args) -> int:
-    from scenes import available_scenes, load_scene
+    from cloudbench.scene import available_scenes, load_scene
 
     for name in available_scenes():
         scene = load_scene(name)
@@ -24,25 +24,26 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_methods(args) -> int:
-    from methods import get_method, method_names
-
-    for name in method_names():
-        cls = get_method(name)
-        print(f"{name}: {cls.summary}")
+    for name in plugins.method_names():
+        cls = plugins.get_method(name)
+        print(f"{name}: [{cls.kind}] {cls.summary}")
         for p in cls.params:
             print(f"    {p.describe()}")
+        for reason, when in cls.refusals.items():
+            print(f"    refuses ({reason}): {when}")
     return 0
 
 
 def render_to_dir(scene, method_name: str, params: dict, out: Path, *, warmup=None, frames=None) -> dict:
     """Render with the shared measuring protocol and write radiance.exr, transmittance.exr, preview.png and
     render.json into `out`, all or nothing. Returns the render.json record."""
-    from methods import get_method, render
+    from cloudbench.method import render
 
-    cls = get_method(method_name)
+    cls = plugins.get_method(method_name)
     cls.resolve_params(params)  # fail on a bad parameter before any work
-    with imageio.AtomicDir(out) as target:  # checks the folder is writable before rendering
-        result = render(cls, scene, params, warmup=warmup, frames=frames)
+    with atomic.AtomicDir(out) as target:  # checks the folder is writable before rendering
+        with cls.session():
+            result = render(cls, scene, params, warmup=warmup, frames=frames)
         record = {
             "method": method_name,
             "params": result.params,
@@ -73,11 +74,10 @@ def _json_default(obj):
 
 
 def cmd_render(args) -> int:
-    from methods import get_method
-    from scenes import load_scene
+    from cloudbench.scene import load_scene
 
     scene = load_scene(args.scene, args.set)
-    params = get_method(args.method).parse_params(args.param)
+    params = plugins.get_method(args.method).parse_params(args.param)
     out = Path(args.output or f"results/render/{scene.name}-{args.method}")
     record = render_to_dir(scene, args.method, params, out, warmup=args.warmup, frames=args.frames)
     t = record["timings"]
@@ -88,24 +88,24 @@ def cmd_render(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from experiments import main as run_main
+    from cloudbench.experiment import main as run_main
 
     return run_main(args.experiment, quick=args.quick, output=args.output)
 
 
 def cmd_check(args) -> int:
-    from cloudbench.check import THRESHOLDS, run_check
+    from cloudbench.check import run_check
 
-    table = run_check(Path(args.thresholds) if args.thresholds else THRESHOLDS)
+    table = run_check(Path(args.thresholds) if args.thresholds else None)
     return 0 if (table["result"] == "pass").all() else 1
 
 
 def cmd_report(args) -> int:
     import pandas as pd
 
-    from experiments import EXPERIMENTS, output_dir, write_report
+    from cloudbench.experiment import output_dir, write_report
 
-    names = args.experiment or list(EXPERIMENTS)
+    names = args.experiment or plugins.experiment_names()
     wrote = 0
     for name in names:
         out = output_dir(name, args.quick)
@@ -113,6 +113,7 @@ def cmd_report(args) -> int:
             if args.experiment:
                 raise CloudbenchError(f"experiment {name!r}: no stored table at {out / 'table.parquet'}")
             continue
+        plugins.get_experiment(name)  # an unknown name is an error, not a missing table
         print(f"wrote {write_report(name, pd.read_parquet(out / 'table.parquet'), out, args.quick)}")
         wrote += 1
     if not wrote:
@@ -143,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--warmup", type=int, help="warm-up frames (default: the method's)")
     r.add_argument("--frames", type=int, help="timed frames (default: the method's)")
     r.set_defaults(func=cmd_render)
-    run = sub.add_parser("run", help="run an experiment from experiments/")
+    run = sub.add_parser("run", help=f"run an experiment: {', '.join(plugins.experiment_names())}")
     run.add_argument("experiment")
     run.add_argument("--quick", action="store_true", help="CI-sized version")
     run.add_argument("-o", "--output", help="results folder (default results/EXPERIMENT)")
@@ -155,7 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="values to sweep (the grid is their product)")
     sw.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE", help="scene override")
     sw.add_argument("-o", "--output", help="results folder (default results/sweep/SCENE-METHOD)")
-    sw.add_argument("--reference", default="reference", choices=("reference", "mitsuba"),
+    sw.add_argument("--reference", default="reference",
+                    choices=plugins.method_names("reference") + plugins.method_names("path_tracer"),
                     help="what errors are measured against")
     sw.set_defaults(func=cmd_sweep)
     ck = sub.add_parser("check", help="CI accuracy thresholds: exit non-zero on any breach")

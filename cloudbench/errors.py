@@ -15,3 +15,12 @@ class ParameterError(CloudbenchError, ValueError):
 
 class EnvironmentError_(CloudbenchError):
     """The machine lacks something a method needs (a GL context, a Mitsuba variant)."""
+
+
+class Refused(CloudbenchError):
+    """A method declined a scene before set-up, for a reason it declares (`Method.refusals`). The runner
+    records it as a "refused" row; everywhere else it is an error like any other."""
+
+    def __init__(self, method: str, reason: str, message: str):
+        super().__init__(f"method {method} refuses: {message}")
+        self.method, self.reason, self.message = method, reason, message

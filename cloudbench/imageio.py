@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
@@ -48,38 +47,3 @@ def write_png(path: str | os.PathLike, srgb: np.ndarray) -> None:
 
 def preview(scene, radiance, transmittance) -> np.ndarray:
     return display_srgb(radiance, scene.exposure, transmittance, scene.background)
-
-
-class AtomicDir:
-    """Write files into a folder so that either all of them appear or none changes: each file is written
-    under a hidden temporary name and renamed into place only when every file succeeded."""
-
-    def __init__(self, folder: str | os.PathLike):
-        self.folder = Path(folder)
-        self.pending: list[tuple[Path, Path]] = []
-
-    def path(self, name: str) -> Path:
-        final = self.folder / name
-        tmp = self.folder / f".{name}.{os.getpid()}.tmp{final.suffix}"
-        self.pending.append((tmp, final))
-        return tmp
-
-    def __enter__(self):
-        from cloudbench.errors import CloudbenchError
-
-        try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            probe = self.folder / f".write-probe.{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as exc:
-            raise CloudbenchError(f"output folder {str(self.folder)!r}: not writable ({exc.strerror})") from None
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            for tmp, final in self.pending:
-                os.replace(tmp, final)
-        for tmp, _ in self.pending:
-            tmp.unlink(missing_ok=True)
-        return False

@@ -9,13 +9,21 @@ import platform
 import subprocess
 from pathlib import Path
 
+# The source checkout, when the package runs from one (an editable install); an installed copy has none.
 ROOT = Path(__file__).resolve().parent.parent
 _PACKAGES = ("cloudbench", "numpy", "moderngl", "mitsuba", "drjit", "colour-science", "pandas")
 
 
 @functools.lru_cache(maxsize=1)
 def commit() -> str:
+    """The checkout's commit (with -dirty for uncommitted changes to tracked files), or "unknown" for a
+    package that does not run from its own checkout: a copy in site-packages must not report the commit of
+    a repository it happens to sit inside."""
     try:
+        top = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--show-toplevel"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        if not top or Path(top).resolve() != ROOT:
+            return "unknown"
         out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                              text=True, timeout=10)
         sha = out.stdout.strip() or "unknown"
@@ -49,4 +57,4 @@ def cpu() -> str:
 
 
 def now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")

@@ -1,12 +1,16 @@
-"""The one runner every experiment goes through.
+"""The one runner every experiment goes through: cells in, one row per cell out, in a resumable table.
 
 An experiment is a list of cells (scene, overrides, method, parameters, repetition, extra label
-columns). The runner renders each cell with the shared measuring protocol, compares it with its
-reference, and appends one row to a tidy table that is rewritten atomically (Parquet and CSV) after
-every cell, so an interrupted run resumes where it stopped: a cell whose key is in the table (from the same
-commit) is not run again. References are rendered once and cached on disk under a key made from the scene's content
-and the reference's parameters; a failed render is never cached. Cells that share a scene and a GL
-method share one context and one uploaded volume.
+columns). The runner renders each cell with the shared measuring protocol, compares it with its cached
+reference (`refcache`), and appends one row to a tidy table that is rewritten atomically (Parquet and
+CSV) after every cell, so an interrupted run resumes where it stopped: a cell whose key is in the table
+(from the same commit) is not run again. Each method's `session` is held around the whole run, so
+renders of one method can share resources (a GL context, uploaded volumes) and a missing back end fails
+before any work.
+
+A row is "ok" or "refused"; refused only when the method declared, before set-up, that it does not
+render the case (`Method.refuse`). Every other failure (no GL, an internal error, a bad setting) stops
+the run with its message; the rows written before it stay and a rerun resumes after them.
 """
 
 from __future__ import annotations
@@ -14,23 +18,15 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import math
-import os
-import shutil
-import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from cloudbench import provenance
-from cloudbench.errors import CloudbenchError
-
-ROOT = provenance.ROOT
-CACHE_DIR = Path(os.environ.get("CLOUDBENCH_CACHE", ROOT / "results" / "cache"))
-# Bumped when a reference's code changes what it computes, so stale cached images are not reused.
-REFERENCE_CODE_VERSION = 1
+from cloudbench import atomic, plugins, provenance
+from cloudbench.errors import Refused
+from cloudbench.method import render
 
 
 @dataclass(frozen=True)
@@ -53,71 +49,6 @@ class Cell:
     def key(self, scene_hash: str) -> str:
         blob = json.dumps([scene_hash, self.method, self.params, self.repetition, self.reference], default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-# ---------------------------------------------------------------------------- reference cache
-
-
-@dataclass
-class Reference:
-    radiance: np.ndarray
-    transmittance: np.ndarray
-    noise: float  # relative L2 noise floor (Mitsuba: two seeds; quadrature: Richardson error estimate)
-    meta: dict = field(default_factory=dict)
-
-
-def _reference_key(scene, method: str, params: dict) -> str:
-    blob = json.dumps([scene.content_hash(), method, sorted(params.items()), REFERENCE_CODE_VERSION], default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:20]
-
-
-def reference_for(scene, method: str = "reference", params: dict | None = None, cache_dir: Path | None = None,
-                  use_cache: bool = True) -> Reference:
-    """The reference image of a scene, from the cache or rendered (and then cached, atomically)."""
-    from methods import get_method, render
-
-    params = dict(params or {})
-    cache_dir = Path(cache_dir or CACHE_DIR)
-    folder = cache_dir / _reference_key(scene, method, params)
-    if use_cache and (folder / "meta.json").exists():
-        try:
-            with np.load(folder / "images.npz") as data:
-                meta = json.loads((folder / "meta.json").read_text())
-                return Reference(data["radiance"], data["transmittance"], meta["noise"], meta)
-        except (OSError, ValueError, KeyError):
-            shutil.rmtree(folder, ignore_errors=True)  # a corrupt entry is re-rendered, not trusted
-    cls = get_method(method)
-    if method == "mitsuba":
-        r = render(cls, scene, {**params, "estimate_noise": True})
-        radiance, transmittance, noise = r.radiance, r.transmittance, r.stats["noise_rel_l2"]
-    else:
-        # deterministic quadrature, second order in its step: render at the step and at half of it, keep
-        # the finer image, and estimate its remaining error by Richardson: (coarse - fine) / 3
-        coarse = render(cls, scene, params)
-        step = coarse.stats["step"]
-        r = render(cls, scene, {**params, "step": step / 2, "shadow_step": coarse.stats["shadow_step"] / 2})
-        radiance, transmittance = r.radiance, r.transmittance
-        from cloudbench.metrics import rel_l2
-
-        noise = rel_l2(coarse.radiance, radiance) / 3.0
-    if not (np.isfinite(radiance).all() and np.isfinite(transmittance).all()):
-        raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite; not cached")
-    meta = {"noise": float(noise), "method": method, "params": params, "scene": scene.name,
-            "scene_hash": scene.content_hash(), "timings": r.timings, "commit": provenance.commit(),
-            "date": provenance.now()}
-    if use_cache:
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=cache_dir))
-        try:
-            np.savez(tmp / "images.npz", radiance=radiance, transmittance=transmittance)
-            (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
-            try:
-                os.rename(tmp, folder)  # atomic: a reader sees the whole entry or none
-            except OSError:  # another run cached it first
-                pass
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return Reference(radiance, transmittance, float(noise), meta)
 
 
 # ---------------------------------------------------------------------------- result table
@@ -147,27 +78,29 @@ class ResultTable:
         self.write()
 
     def write(self) -> None:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        for path, writer in ((self.parquet, lambda p: self.frame.to_parquet(p, index=False)),
-                             (self.csv, lambda p: self.frame.to_csv(p, index=False))):
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            writer(tmp)
-            os.replace(tmp, path)
+        with atomic.atomic_path(self.parquet) as tmp:
+            self.frame.to_parquet(tmp, index=False)
+        with atomic.atomic_path(self.csv) as tmp:
+            self.frame.to_csv(tmp, index=False)
 
 
 # ---------------------------------------------------------------------------- running
 
 
-def _row(cell: Cell, scene, key: str, result, ref: Reference) -> dict:
+def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
+    """The columns every row has, rendered or refused: what the cell is and where it came from."""
+    return {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
+            "scene_overrides": json.dumps(list(cell.overrides)), **{f"param_{k}": v for k, v in params.items()},
+            **dict(cell.labels), "reference_method": cell.reference[0]}
+
+
+def _row(cell: Cell, scene, key: str, result, ref) -> dict:
     from cloudbench.metrics import compare
 
-    row = {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
-           "scene_overrides": json.dumps(list(cell.overrides)), "status": "ok"}
-    row.update({f"param_{k}": v for k, v in result.params.items()})
-    row.update(dict(cell.labels))
+    row = {**_identity(cell, scene, key, result.params), "status": "ok"}
     row.update(compare(scene, result.radiance, result.transmittance, ref.radiance, ref.transmittance))
     t, s = result.timings, result.stats
-    row.update({"reference_method": cell.reference[0], "reference_noise": ref.noise,
+    row.update({"reference_noise": ref.noise,
                 "frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
                 "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),
@@ -176,16 +109,31 @@ def _row(cell: Cell, scene, key: str, result, ref: Reference) -> dict:
     return row
 
 
+def _refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:
+    params = plugins.get_method(cell.method).resolve_params(dict(cell.params))
+    return {**_identity(cell, scene, key, params), "status": "refused", "refused_by": refused.method,
+            "refusal": refused.reason, "refusal_reason": refused.message, **_provenance()}
+
+
 def _provenance() -> dict:
     return {"commit": provenance.commit(), "versions": json.dumps(provenance.versions()), "cpu": provenance.cpu(),
             "date": provenance.now()}
 
 
+@contextlib.contextmanager
+def sessions(cells: list[Cell]):
+    """Hold the session of every method the cells use, as renderer or as reference, for the whole block."""
+    names = dict.fromkeys(name for c in cells for name in (c.method, c.reference[0]))
+    with contextlib.ExitStack() as stack:
+        for name in names:
+            stack.enter_context(plugins.get_method(name).session())
+        yield
+
+
 def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
               progress: bool = True, image_dir: Path | None = None) -> pd.DataFrame:
     """Run every cell not yet in out/table.parquet; returns the full table."""
-    from methods import gl
-    from scenes import load_scene
+    from cloudbench.scene import load_scene
 
     table = ResultTable(out)
     if "commit" in table.frame and len(table.frame):
@@ -210,8 +158,10 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     pending = [(c, s, k) for c, s, k in pending if k not in done]
     # group cells by scene then method, so each group uploads its volume once
     pending.sort(key=lambda item: (item[1].content_hash(), item[0].method))
+    if not pending:
+        return table.frame
     bar = _progress(len(pending), enabled=progress, desc=out.name)
-    with gl.sharing():
+    with sessions([c for c, _, _ in pending]):
         for cell, scene, key in pending:
             row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames)
             table.append(row)
@@ -223,32 +173,30 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
 
 
 def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None):
-    """Render one cell and score it against its (cached) reference: (row, result, reference). A method that
-    refuses the case (a CloudbenchError before rendering) gives a row whose status says why."""
-    from methods import get_method, render
-    from scenes import load_scene
+    """Render one cell and score it against its (cached) reference: (row, result, reference). A declared
+    refusal, of the method or of its reference, gives a "refused" row (result and reference None); any
+    other error propagates."""
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
 
     scene = scene if scene is not None else load_scene(cell.scene, list(cell.overrides))
     key = key or cell.key(scene.content_hash())
-    cls = get_method(cell.method)
-    ref_method, ref_params = cell.reference
-    ref = reference_for(scene, ref_method, dict(ref_params))
+    cls = plugins.get_method(cell.method)
     if cls.offline:  # experiment timing settings are for the real-time methods
         warmup = frames = None
+    ref_method, ref_params = cell.reference
     try:
         result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
-    except CloudbenchError as exc:
-        row = {"scene": scene.name, "method": cell.method, "cell_key": key, "repetition": cell.repetition,
-               "scene_overrides": json.dumps(list(cell.overrides)), "status": f"refused: {exc}", **{f"param_{k}": v for k, v in cls.resolve_params(dict(cell.params)).items()},
-               **dict(cell.labels), **_provenance()}
-        return row, None, ref
+        ref = reference_for(scene, ref_method, dict(ref_params))
+    except Refused as refused:
+        return _refused_row(cell, scene, key, refused), None, None
     return _row(cell, scene, key, result, ref), result, ref
 
 
 def _save_images(folder: Path, scene, result) -> None:
     from cloudbench import imageio
 
-    with imageio.AtomicDir(folder) as target:
+    with atomic.AtomicDir(folder) as target:
         np.save(target.path("radiance.npy"), result.radiance)
         np.save(target.path("transmittance.npy"), result.transmittance)
         imageio.write_png(target.path("preview.png"), imageio.preview(scene, result.radiance, result.transmittance))
@@ -268,25 +216,3 @@ def _progress(total: int, enabled: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="cell", disable=None)  # None: no bar when not on a terminal (CI logs)
-
-
-def pareto_front(times: np.ndarray, errors: np.ndarray) -> np.ndarray:
-    """Mask of points not dominated in (time, error): nothing else is both faster and more accurate."""
-    order = np.argsort(times, kind="stable")
-    mask = np.zeros(len(times), bool)
-    best = math.inf
-    for i in order:
-        if errors[i] < best:
-            mask[i] = True
-            best = errors[i]
-    return mask
-
-
-@contextlib.contextmanager
-def atomic_text(path: Path):
-    """Write a text file (a report) atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        yield f
-    os.replace(tmp, path)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import itertools
 from pathlib import Path
 
+from cloudbench import plugins
 from cloudbench.errors import ParameterError
-from cloudbench.provenance import ROOT
 
 
 def parse_grid(method_cls, items) -> dict:
@@ -23,30 +23,34 @@ def parse_grid(method_cls, items) -> dict:
 def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = "reference") -> Path:
     import pandas as pd
 
-    from cloudbench.runner import Cell, atomic_text, run_cells
-    from experiments.common import error_vs_time_plot, markdown, ok_rows
-    from methods import get_method
-    from scenes import load_scene
+    from cloudbench import atomic, report
+    from cloudbench.runner import Cell, run_cells
+    from cloudbench.scene import load_scene
 
-    cls = get_method(method)
+    cls = plugins.get_method(method)
     grid = parse_grid(cls, params)
     loaded = load_scene(scene, list(overrides))  # validate the scene before any work
-    out = Path(output) if output else ROOT / "results" / "sweep" / f"{loaded.name}-{method}"
+    out = Path(output) if output else Path("results") / "sweep" / f"{loaded.name}-{method}"
     names = list(grid)
     ref = (reference, {"spp": 1024} if reference == "mitsuba" else {})
     cells = [Cell.make(scene, method, dict(zip(names, combo)), tuple(overrides), reference=ref)
              for combo in itertools.product(*grid.values())] if grid else [
         Cell.make(scene, method, {}, tuple(overrides), reference=ref)]
     table = run_cells(cells, out)
-    t = ok_rows(table)
+    t = report.ok_rows(table)
     cols = [f"param_{n}" for n in names] + ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "frame_ms",
                                             "frame_ms_spread", "memory_bytes"]
     t = t.assign(variant=t.apply(lambda r: ", ".join(f"{n}={r[f'param_{n}']}" for n in names[1:]) or method,
                                  axis=1)) if len(t) else t
     lines = [f"# sweep: {method} on {loaded.name}", "",
              f"Grid: {', '.join(f'{n} = {v}' for n, v in grid.items()) or 'defaults'}; errors against `{reference}`.",
-             "", error_vs_time_plot(t, out / "error_vs_time.png", f"{method} on {loaded.name}"), "",
-             markdown(pd.DataFrame(t[[c for c in cols if c in t]])), ""]
-    with atomic_text(out / "report.md") as f:
+             ""]
+    if len(t):
+        lines += [report.error_vs_time_plot(t, out / "error_vs_time.png", f"{method} on {loaded.name}"), "",
+                  report.markdown(pd.DataFrame(t[[c for c in cols if c in t]])), ""]
+    else:
+        lines += [f"No row was rendered: all {len(table)} rows are refused.", ""]
+    lines += report.refusal_summary(table) + report.footer(table)
+    with atomic.open_text(out / "report.md") as f:
         f.write("\n".join(lines))
     return out

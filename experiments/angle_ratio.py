@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import figure, markdown, ok_rows, resolution, sun_at_angle
+from .common import resolution, sun_at_angle
 
-TITLE = "SVS error over the angle ratio r for several sun angles"
 SCENE = "cumulus"
 
 
@@ -77,3 +78,10 @@ def report(table, out, quick):
             "The same as curves, for every slice count: how the best r moves with the sun angle and the count.", "",
             "Best ratio per sun angle and slice count, against r = 1/3 and r = 1/2:", "",
             markdown(best.reset_index()), ""]
+
+
+EXPERIMENT = Experiment(
+    title="SVS error over the angle ratio r for several sun angles",
+    cells=cells,
+    report=report,
+)

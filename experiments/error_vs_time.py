@@ -4,11 +4,12 @@ to reach stated error targets."""
 
 from __future__ import annotations
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import error_vs_time_plot, markdown, ok_rows, time_to_reach
 from cloudbench.runner import Cell
 
-from .common import SLICE_METHODS, error_vs_time_plot, markdown, ok_rows, resolution, time_to_reach
+from .common import resolution, slice_methods
 
-TITLE = "error against median frame time for every method on cumulus"
 SCENE = "cumulus"
 TARGETS = (0.05, 0.02, 0.01)
 
@@ -17,7 +18,7 @@ def cells(quick: bool) -> list[Cell]:
     res = [resolution(quick)]
     counts = (16, 64, 256) if quick else (16, 32, 64, 128, 256, 512, 1024)
     out = []
-    for method in SLICE_METHODS:
+    for method in slice_methods():
         for n in counts:
             p = {"slices": n, "light_slices": n} if method == "behrens_ratering" else {"slices": n}
             out.append(Cell.make(SCENE, method, p, res))
@@ -26,12 +27,10 @@ def cells(quick: bool) -> list[Cell]:
     for spp in ((4, 16) if quick else (4, 16, 64, 256)):
         out.append(Cell.make(SCENE, "mitsuba", {"spp": spp}, res))
     # the quadrature at coarser steps than the cached reference (which is at half the auto step)
-    from scenes import load_scene
+    from cloudbench import plugins
+    from cloudbench.scene import load_scene
 
-    from methods.reference import Reference
-
-    scene = load_scene(SCENE, res)
-    h = Reference(scene).auto_step()
+    h = plugins.get_method("reference")(load_scene(SCENE, res)).auto_step()
     for k in ((8,) if quick else (16, 8, 4, 2)):
         out.append(Cell.make(SCENE, "reference", {"step": h * k}, res))
     return out
@@ -49,3 +48,10 @@ def report(table, out, quick):
             "memory_bytes"]
     lines.append(markdown(t[[c for c in cols if c in t]].sort_values(["variant", "frame_ms"])))
     return lines
+
+
+EXPERIMENT = Experiment(
+    title="error against median frame time for every method on cumulus",
+    cells=cells,
+    report=report,
+)

@@ -8,12 +8,12 @@ import json
 
 import numpy as np
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import markdown, ok_rows, resolution
+from .common import resolution
 
-TITLE = "the paper's figure 4 (cumulus, 200 slices, 512x512) for every method"
-SAVE_IMAGES = True
 SCENE = "cumulus"
 
 
@@ -59,15 +59,13 @@ def report(table, out, quick):
 def _image_grid(t, out):
     from cloudbench.imageio import display_srgb
 
-    from .common import figure
-
     renders = out / "renders"
     keys = [(row["label"], renders / row["cell_key"] / "radiance.npy") for _, row in t.iterrows()]
     keys = [(label, p) for label, p in keys if p.exists()]
     if not keys:  # report rebuilt without the (uncommitted) renders: keep the committed figure
         return ""
-    from cloudbench.runner import reference_for
-    from scenes import load_scene
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
 
     scene = load_scene(SCENE, json.loads(t["scene_overrides"].iloc[0]))
     ref = reference_for(scene)
@@ -87,3 +85,11 @@ def _image_grid(t, out):
             b.axis("off")
 
     return figure(out / "fig4_images.png", draw, size=(2.0 * len(images), 4.4))
+
+
+EXPERIMENT = Experiment(
+    title="the paper's figure 4 (cumulus, 200 slices, 512x512) for every method",
+    cells=cells,
+    report=report,
+    save_images=True,
+)

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import figure, markdown, ok_rows, resolution
+from .common import resolution
 
-TITLE = "per-pixel against constant eye interval over the field of view"
 SCENE = "cumulus"
 
 
@@ -41,3 +42,10 @@ def report(table, out, quick):
     return [figure(out / "interval.png", draw), "",
             "SVS at its defaults with the eye interval per pixel, d / |cos(w_p, n)|, and constant, "
             "d / cos(theta_e): they agree at a narrow view and part as the view widens.", "", markdown(wide), ""]
+
+
+EXPERIMENT = Experiment(
+    title="per-pixel against constant eye interval over the field of view",
+    cells=cells,
+    report=report,
+)

@@ -3,11 +3,12 @@ resolution (and BR's layer count), with the bytes each allocates."""
 
 from __future__ import annotations
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import figure, markdown, ok_rows, resolution
+from .common import resolution
 
-TITLE = "error against shadow memory: BR shadow volume and SVS shadow buffer"
 SCENE = "cumulus"
 
 
@@ -44,3 +45,10 @@ def report(table, out, quick):
             "Error against all the memory each method allocates (density texture, eye buffer, shadow buffer or "
             "volume), over the shadow resolution: SVS needs one light-space buffer, BR a volume of them.", "",
             markdown(t[cols].sort_values(["series", "param_shadow_resolution"])), ""]
+
+
+EXPERIMENT = Experiment(
+    title="error against shadow memory: BR shadow volume and SVS shadow buffer",
+    cells=cells,
+    report=report,
+)

@@ -1,10 +1,12 @@
-"""Numerical stability on the stiff and extreme cases of DESIGN 6, for every method.
+"""Numerical stability on the stiff and extreme cases of docs/design.md §6, for every method.
 
 Each case is a scene variant (and, for the paper-formulation variants, method parameters). Every method
 renders it at its defaults unless the case is about a parameter; slice methods also render it at 4x
 their slices, to see whether the error falls. A row passes when the image is finite, non-negative and
-bounded by the single-scattering bound albedo * max p * E (no single-scattered radiance can exceed it),
-or when the method refused the case before rendering and said why.
+bounded by the single-scattering bound albedo * max p * E (no single-scattered radiance can exceed it).
+A case states which methods it expects to refuse it and for which declared reason: such a row is not
+applicable (counted apart, never a pass); any other refusal fails the suite, and so does a suite where
+nothing rendered.
 """
 
 from __future__ import annotations
@@ -12,21 +14,17 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from cloudbench import plugins
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown
 from cloudbench.runner import Cell
 
-from .common import figure, markdown, sun_at_angle
+from .common import slice_methods, sun_at_angle
 
-TITLE = "stiff and extreme cases: NaN, negative, bounded, convergent"
 SCENE = "cumulus"
-METHODS = ("svs", "half_angle", "behrens_ratering", "reference", "mitsuba")
-SLICE = ("svs", "half_angle", "behrens_ratering")
-SAVE_IMAGES = True
-TIMING = {"quick": (0, 1), "full": (0, 1)}
-VOLUME_DIR = Path(__file__).resolve().parent.parent / "scenes" / "data"
 
 
 @dataclass(frozen=True)
@@ -34,17 +32,25 @@ class Case:
     name: str
     overrides: tuple = ()
     params: dict = field(default_factory=dict)  # method parameters, for slice methods only
-    methods: tuple = METHODS
+    methods: tuple | None = None  # None: every registered method
     default_config: bool = True  # False: a paper-formulation or precision variant, expected to misbehave
+    refusals: dict = field(default_factory=dict)  # method -> the declared reason it is expected to refuse with
 
 
 def _volume_file(name: str) -> str:
-    return f'volume.file="{VOLUME_DIR / name}"'
+    """A grid shipped in the scenes' data folder: single_voxel.npy is 16x16x8 zeros with [8, 8, 4] = 1;
+    thin_sheet.npy is 32x32x16 zeros with [4:28, 4:28, 8] = 1, one voxel thick (the thinnest support the
+    filter allows)."""
+    return f'volume.file="{plugins.package_path(plugins.SCENES, "data", name)}"'
 
 
 def cases(quick: bool, res: str) -> list[Case]:
     angle = lambda a: sun_at_angle(SCENE, a, [res])  # noqa: E731
-    out = [Case(f"density x{scale:g}", (f"medium.extinction={30.0 * scale:g}",))
+    slice_only = tuple(slice_methods())
+    # delta tracking through 1e4 x the density needs about 1e6 majorant steps per ray
+    stiff = {"mitsuba": "stiff_majorant"}
+    in_medium = {"mitsuba": "camera_in_medium"}
+    out = [Case(f"density x{scale:g}", (f"medium.extinction={30.0 * scale:g}",), refusals=stiff if scale > 1e3 else {})
            for scale in ((1e-4, 1.0, 1e4) if quick else (1e-4, 1e-2, 1.0, 1e2, 1e4))]
     out += [
         Case("empty volume", ("volume.generator=\"homogeneous\"", "volume.density=0.0", "volume.resolution=[4,4,4]",
@@ -59,54 +65,43 @@ def cases(quick: bool, res: str) -> list[Case]:
              {"ratio": 0.0}, ("svs",), False),
         Case("fov 5", ("camera.fov=5.0", "camera.position=[0.6,-22.0,0.9]")),
         Case("fov 120", ("camera.fov=120.0", "camera.position=[0.1,-1.2,0.2]")),
-        Case("camera on the box face", ("camera.position=[0.1,-1.0,0.2]",)),
-        Case("camera inside the box", ("camera.position=[0.75,-0.8,0.3]", "camera.look_at=[0.0,0.0,0.0]")),
+        Case("camera on the box face", ("camera.position=[0.1,-1.0,0.2]",), refusals=in_medium),
+        Case("camera inside the box", ("camera.position=[0.75,-0.8,0.3]", "camera.look_at=[0.0,0.0,0.0]"),
+             refusals=in_medium),
         Case("albedo 0", ("medium.albedo=0.0",)),
         Case("albedo 1", ("medium.albedo=1.0",)),
         Case("hg g=+0.99", ("medium.phase=\"hg\"", "medium.hg_g=0.99")),
         Case("hg g=-0.99", ("medium.phase=\"hg\"", "medium.hg_g=-0.99")),
     ]
     for n in (1, 2, 4096):
-        out.append(Case(f"{n} slices", (), {"slices": n}, SLICE))
+        out.append(Case(f"{n} slices", (), {"slices": n}, slice_only))
     for bits in (8, 16):
-        out.append(Case(f"{bits}-bit buffers", (), {"precision": bits}, SLICE, False))
+        out.append(Case(f"{bits}-bit buffers", (), {"precision": bits}, slice_only, False))
     for scale in ((1.0, 1e2) if quick else (1.0, 1e2, 1e4)):
         dens = (f"medium.extinction={30.0 * scale:g}",)
-        out.append(Case(f"linear attenuation, density x{scale:g}", dens, {"attenuation": "linear"}, SLICE, False))
-        out.append(Case(f"riemann, density x{scale:g}", dens, {"integration": "riemann"}, SLICE, False))
+        out.append(Case(f"linear attenuation, density x{scale:g}", dens, {"attenuation": "linear"}, slice_only, False))
+        out.append(Case(f"riemann, density x{scale:g}", dens, {"integration": "riemann"}, slice_only, False))
         if scale != 1.0:
-            out.append(Case(f"8-bit buffers, density x{scale:g}", dens, {"precision": 8}, SLICE, False))
+            out.append(Case(f"8-bit buffers, density x{scale:g}", dens, {"precision": 8}, slice_only, False))
     return out
 
 
-def write_volumes() -> None:
-    """The two hand-made grids of the suite, shipped under scenes/data (regenerated if missing)."""
-    VOLUME_DIR.mkdir(parents=True, exist_ok=True)
-    if not (VOLUME_DIR / "single_voxel.npy").exists():
-        grid = np.zeros((16, 16, 8), np.float32)
-        grid[8, 8, 4] = 1.0
-        np.save(VOLUME_DIR / "single_voxel.npy", grid)
-    if not (VOLUME_DIR / "thin_sheet.npy").exists():
-        grid = np.zeros((32, 32, 16), np.float32)
-        grid[4:28, 4:28, 8] = 1.0  # one voxel thick: the shortest support the filter allows
-        np.save(VOLUME_DIR / "thin_sheet.npy", grid)
-
-
 def cells(quick: bool) -> list[Cell]:
-    write_volumes()
     n = 40 if quick else 96
     res = f"camera.resolution=[{n},{n}]"
     spp = 16 if quick else 64
+    slice_only = set(slice_methods())
     out = []
     for case in cases(quick, res):
-        for method in case.methods:
-            params = dict(case.params) if method in SLICE else {}
+        for method in case.methods or plugins.method_names():
+            params = dict(case.params) if method in slice_only else {}
             if method == "mitsuba":
                 params = {"spp": spp}
-            labels = {"case": case.name, "default_config": case.default_config, "slices_factor": 1}
+            labels = {"case": case.name, "default_config": case.default_config, "slices_factor": 1,
+                      "expected_refusal": case.refusals.get(method, "")}
             out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
-            if method in SLICE and "slices" not in params and not (quick and method == "behrens_ratering"):
+            if method in slice_only and "slices" not in params and not (quick and method == "behrens_ratering"):
                 base = params.get("slices", 200)
                 finer = {**params, "slices": 4 * base}
                 if method == "behrens_ratering":
@@ -125,10 +120,15 @@ def single_scattering_bound(scene) -> float:
 
 
 def judge(table):
-    """Add `bound`, `bounded`, `passes` and, for slice methods, `converges` (error at 4x slices lower)."""
-    from scenes import load_scene
+    """Add `bound`, `bounded`, `passes` (rendered and within all three), `not_applicable` (refused for the
+    reason the case expects), `unexpected_refusal` and, for slice methods, `converges` (error at 4x slices
+    lower)."""
+    from cloudbench.scene import load_scene
 
     t = table.copy()
+    for column in ("refusal", "expected_refusal", "max_radiance", "nan_count", "negative_count", "rel_l2"):
+        if column not in t:  # a table with no refused row, or no rendered one, lacks the other kind's columns
+            t[column] = np.nan
     bounds = {}
     for ov in set(t["scene_overrides"].dropna()):
         bounds[ov] = single_scattering_bound(load_scene(SCENE, json.loads(ov)))
@@ -138,8 +138,11 @@ def judge(table):
     t["bounded"] = ok & (t["max_radiance"] <= t["bound"] * (1 + 1e-4) + 1e-6)
     t["finite"] = ok & (t["nan_count"] == 0)
     t["non_negative"] = ok & (t["negative_count"] == 0)
-    t["refused"] = t["status"].str.startswith("refused")
-    t["passes"] = t["refused"] | (t["finite"] & t["non_negative"] & t["bounded"])
+    refused = t["status"] == "refused"
+    expected = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
+    t["not_applicable"] = refused & (expected != "") & (t["refusal"] == expected)
+    t["unexpected_refusal"] = refused & ~t["not_applicable"]
+    t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
     coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])["rel_l2"]
     fine = t[t["slices_factor"] == 4].set_index(["case", "method"])["rel_l2"]
     conv = (fine < coarse.reindex(fine.index)).rename("converges")
@@ -148,24 +151,41 @@ def judge(table):
 
 
 def verdict(table) -> list[str]:
-    """The suite's assertion: every method at its default configuration passes every case."""
+    """The suite's assertion: every method at its default configuration passes every case it is meant to
+    render; a refusal counts only where the case expects it, for the reason it names."""
     t = judge(table)
-    bad = t[(t["slices_factor"] == 1) & t["default_config"].astype(bool) & ~t["passes"]]
-    return [f"{r['method']} on '{r['case']}': status {r['status']}, {r['nan_count']} NaN/Inf, {r['negative_count']} "
-            f"negative, max {r['max_radiance']:.4g} against bound {r['bound']:.4g}" for _, r in bad.iterrows()]
+    if not (t["status"] == "ok").any():
+        return [f"nothing rendered: all {len(t)} rows are refused"]
+    base = t[(t["slices_factor"] == 1) & t["default_config"].astype(bool)]
+    problems = [f"{r['method']} on '{r['case']}': refused ({r['refusal']}: {r['refusal_reason']}), but the case "
+                f"expects {'refusal ' + repr(r['expected_refusal']) if r['expected_refusal'] else 'a render'}"
+                for _, r in base[base["unexpected_refusal"]].iterrows()]
+    bad = base[(base["status"] == "ok") & ~base["passes"]]
+    return problems + [f"{r['method']} on '{r['case']}': {r['nan_count']:.0f} NaN/Inf, {r['negative_count']:.0f} "
+                       f"negative, max {r['max_radiance']:.4g} against bound {r['bound']:.4g}"
+                       for _, r in bad.iterrows()]
 
 
 def report(table, out, quick):
     t = judge(table)
     base = t[t["slices_factor"] == 1]
-    summary = base.pivot_table(index="case", columns="method", values="passes", aggfunc="all")
+    verdicts = base.assign(result=np.select([base["passes"], base["not_applicable"]], ["pass", "n/a"], "FAIL"))
+    summary = verdicts.pivot_table(index="case", columns="method", values="result", aggfunc="first")
     default = base[base["default_config"].astype(bool)]
-    failures = base[~base["passes"]]
-    cols = ["case", "method", "status", "nan_count", "negative_count", "max_radiance", "bound", "rel_l2", "converges"]
-    lines = [f"{int(default['passes'].sum())} of {len(default)} (case, method) pairs at the default configuration "
-             f"pass (finite, non-negative, bounded by albedo * max p * E, or refused with a reason); "
-             f"{int(base['passes'].sum())} of {len(base)} including the paper-formulation and precision variants.",
-             "", "Pass (True) per case and method:", "", markdown(summary.reset_index().fillna("")), "",
+    failures = base[~base["passes"] & ~base["not_applicable"]]
+    cols = ["case", "method", "status", "refusal", "nan_count", "negative_count", "max_radiance", "bound", "rel_l2",
+            "converges"]
+
+    def counts(rows):
+        applicable = rows[~rows["not_applicable"]]
+        return (f"{int(applicable['passes'].sum())} of {len(applicable)} pass, {int(rows['not_applicable'].sum())} "
+                f"not applicable")
+
+    lines = [f"(case, method) pairs at the default configuration: {counts(default)} (finite, non-negative, "
+             f"bounded by albedo * max p * E; not applicable: refused for the reason the case declares). "
+             f"Including the paper-formulation and precision variants: {counts(base)}.",
+             "", "Result per case and method (pass, n/a = declared refusal, FAIL):", "",
+             markdown(summary.reset_index().fillna("")), "",
              "Every row at the base slice count (`converges`: error at 4x slices is lower):", "",
              markdown(base[cols].sort_values(["case", "method"])), ""]
     if len(failures):
@@ -178,8 +198,8 @@ def report(table, out, quick):
 
 def _worst_grid(base, out, count=6):
     from cloudbench.imageio import display_srgb
-    from cloudbench.runner import reference_for
-    from scenes import load_scene
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
 
     ok = base[(base["status"] == "ok") & np.isfinite(base["rel_l2"]) & (base["method"] != "reference")]
     worst = ok.sort_values("rel_l2", ascending=False).head(count)
@@ -203,3 +223,13 @@ def _worst_grid(base, out, count=6):
                 a.axis("off")
 
     return figure(out / "stability_worst.png", draw, size=(2.2 * len(items), 4.8))
+
+
+EXPERIMENT = Experiment(
+    title="stiff and extreme cases: NaN, negative, bounded, convergent",
+    cells=cells,
+    report=report,
+    timing={"quick": (0, 1), "full": (0, 1)},
+    save_images=True,
+    verdict=verdict,
+)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import SLICE_METHODS, figure, markdown, ok_rows, resolution, sun_at_angle
+from .common import resolution, slice_methods, sun_at_angle
 
-TITLE = "error and frame time against the view-sun angle, through the case switch"
 SCENE = "cumulus"
 
 
@@ -17,7 +18,7 @@ def cells(quick: bool) -> list[Cell]:
     out = []
     for angle in angles:
         over = [res, sun_at_angle(SCENE, angle, [res])]
-        for method in SLICE_METHODS:
+        for method in slice_methods():
             out.append(Cell.make(SCENE, method, {}, over, {"sun_angle": angle}))
     return out
 
@@ -45,3 +46,10 @@ def report(table, out, quick):
             figure(out / "sun_angle_time.png", draw("frame_ms", "median frame time [ms]")), "",
             "Frame time over the same sweep: the slice polygons change with the slice normal.", "",
             markdown(t[cols].sort_values(["variant", "sun_angle"])), ""]
+
+
+EXPERIMENT = Experiment(
+    title="error and frame time against the view-sun angle, through the case switch",
+    cells=cells,
+    report=report,
+)

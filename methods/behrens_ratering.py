@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import time
 
+from cloudbench.method import Param
 
 from . import gl, slicing
-from .base import Param
-from .gl import INTEGRATION, SLICE_PARAMS, GLSliceMethod
+from .slice_method import INTEGRATION, SLICE_PARAMS, GLSliceMethod
 
 
 class BehrensRatering(GLSliceMethod):
@@ -27,8 +27,13 @@ class BehrensRatering(GLSliceMethod):
               lo=1, hi=4096),
         Param("cache_shadow_volume", bool, False, "static sun: build the shadow volume once, in set-up"),
     ) + tuple(
-        Param(p.name, p.type, p.default, p.help, ("riemann", "exact"), p.lo, p.hi) if p.name == "integration"
-        else p for p in SLICE_PARAMS[1:])
+        Param(p.name, p.type, p.default, "view-slice rule: riemann is the paper's; exact = exact view step with "
+              "the sun's transmittance read from the shadow volume at the sample point", ("riemann", "exact"))
+        if p.name == "integration" else p for p in SLICE_PARAMS[1:])
+
+    @classmethod
+    def label(cls, params):
+        return f"{cls.name} (cached)" if params.get("cache_shadow_volume") else cls.name
 
     def defines(self, **extra):
         # In pass 2 the sun's transmittance is read at the sample point itself: the exact rule is the

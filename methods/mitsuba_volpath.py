@@ -17,14 +17,18 @@ from __future__ import annotations
 import numpy as np
 
 from cloudbench.env import import_mitsuba
-from cloudbench.errors import EnvironmentError_, ParameterError
-
-from .base import Method, Param
+from cloudbench.errors import EnvironmentError_
+from cloudbench.method import Method, Param, ReferenceImage, Refusal, render
 
 # The camera ray is re-spawned at the null boundary a little past it, skipping a thin layer of medium
 # (measured 0.8% low on a dense slab). A boundary cube 2% larger than the grid box moves that layer
 # into vacuum; the medium itself still ends at the grid box.
 _BOUNDARY_MARGIN = 0.02
+
+
+# Delta tracking takes about (max sigma_t x path length) majorant steps per ray: past this it would run
+# for hours on a 2-core machine, so such a scene is refused before rendering.
+MAX_MAJORANT_DEPTH = 2e4
 
 
 def _pick_variant(wanted: str) -> str:
@@ -38,6 +42,13 @@ def _pick_variant(wanted: str) -> str:
 class MitsubaVolpath(Method):
     name = "mitsuba"
     summary = "Mitsuba 3 volpath path tracer: single or multiple scattering ground truth"
+    kind = "path_tracer"
+    refusals = {
+        "stiff_majorant": f"max sigma_t x box diagonal above {MAX_MAJORANT_DEPTH:g} majorant steps per ray: "
+                          "delta tracking would not finish in reasonable time",
+        "camera_in_medium": "camera inside the volume box or its boundary margin: in-medium cameras are not "
+                            "verified against the quadrature",
+    }
     params = (
         Param("scattering", str, "single", "single = one scattering event; multiple = all orders",
               choices=("single", "multiple")),
@@ -54,28 +65,34 @@ class MitsubaVolpath(Method):
             return self.p["max_depth"]
         return 2 if self.p["scattering"] == "single" else -1
 
-    # Delta tracking takes about (max sigma_t x path length) majorant steps per ray: past this it would run
-    # for hours on a 2-core machine, so such a scene is refused before rendering.
-    MAX_MAJORANT_DEPTH = 2e4
-
-    def check_scene(self):
+    def refuse(self) -> Refusal | None:
         s = self.scene
         depth = s.medium.extinction * float(s.density.max()) * float(np.linalg.norm(s.box_max - s.box_min))
-        if depth > self.MAX_MAJORANT_DEPTH:
-            raise ParameterError(
-                f"method mitsuba refuses scene {s.name!r}: max sigma_t x box diagonal = {depth:.3g} majorant steps "
-                f"per ray (limit {self.MAX_MAJORANT_DEPTH:g}); delta tracking would not finish in reasonable time")
-
-    def setup(self):
-        self.check_scene()
-        s = self.scene
+        if depth > MAX_MAJORANT_DEPTH:
+            return Refusal("stiff_majorant", f"scene {s.name!r}: max sigma_t x box diagonal = {depth:.3g} majorant "
+                           f"steps per ray (limit {MAX_MAJORANT_DEPTH:g}); delta tracking would not finish in "
+                           f"reasonable time")
         margin = (s.box_max - s.box_min) * _BOUNDARY_MARGIN / 2
         if np.all(s.camera.position > s.box_min - margin) and np.all(s.camera.position < s.box_max + margin):
             # Giving the sensor the medium is the documented way, but on a dense box it gave 1.8x the
             # quadrature's radiance with fireflies (extinction 20, max_depth 2): refused until understood.
-            raise ParameterError(f"method mitsuba refuses scene {s.name!r}: camera.position = "
-                                 f"{s.camera.position.tolist()} is inside the volume box (or its boundary margin); "
-                                 f"in-medium cameras are not verified for Mitsuba here")
+            return Refusal("camera_in_medium", f"scene {s.name!r}: camera.position = {s.camera.position.tolist()} "
+                           f"is inside the volume box (or its boundary margin); in-medium cameras are not verified "
+                           f"for Mitsuba here")
+        return None
+
+    @classmethod
+    def session(cls):
+        import_mitsuba()  # a missing Mitsuba or LLVM fails the run here, before any work
+        return super().session()
+
+    @classmethod
+    def reference(cls, scene, params: dict) -> ReferenceImage:
+        """The image at `params`, its noise floor from a second seed."""
+        r = render(cls, scene, {**params, "estimate_noise": True})
+        return ReferenceImage(r.radiance, r.transmittance, r.stats["noise_rel_l2"], r.timings)
+
+    def setup(self):
         mi = import_mitsuba()
         variant = _pick_variant(self.p["variant"])
         try:
@@ -143,6 +160,6 @@ class MitsubaVolpath(Method):
 
     def extra_stats(self):
         out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth()}
-        if self.p["estimate_noise"] and getattr(self, "images", None) is not None:
+        if self.p["estimate_noise"] and self.images is not None:
             out.update(self.noise_floor(self.images[0]))
         return out

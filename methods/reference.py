@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from cloudbench.env import import_drjit
+from cloudbench.method import Method, Param, ReferenceImage, render
 
-from .base import Method, Param
 from .geometry import occupied_box, ray_box
 
 # Marching stops once the remaining view transmittance or the sun's transmittance is negligible:
@@ -31,6 +31,7 @@ _TAU_CUTOFF = 25.0
 class Reference(Method):
     name = "reference"
     summary = "deterministic single-scattering quadrature (Dr.Jit); exact view transmittance"
+    kind = "reference"
     params = (
         Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.1/max sigma_t, "
               "smallest occupied extent/128), at least the occupied diagonal/4096", lo=0.0),
@@ -39,6 +40,18 @@ class Reference(Method):
               "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
         Param("backend", str, "auto", "Dr.Jit backend", choices=("auto", "llvm", "cuda")),
     )
+
+    @classmethod
+    def reference(cls, scene, params: dict) -> ReferenceImage:
+        """Second order in its step: rendered at the step and at half of it, the finer image kept, its remaining
+        error estimated by Richardson, (coarse - fine) / 3."""
+        from cloudbench.metrics import rel_l2
+
+        coarse = render(cls, scene, params)
+        fine = render(cls, scene, {**params, "step": coarse.stats["step"] / 2,
+                                   "shadow_step": coarse.stats["shadow_step"] / 2})
+        return ReferenceImage(fine.radiance, fine.transmittance, rel_l2(coarse.radiance, fine.radiance) / 3.0,
+                              fine.timings)
 
     def auto_step(self) -> float:
         """Fine enough that the quadrature's own error is well below the slice methods' at thousands of

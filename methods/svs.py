@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import math
 
+from cloudbench.method import Param
+
 from . import gl, slicing
-from .base import Param
-from .gl import SLICE_PARAMS, GLSliceMethod
+from .slice_method import SLICE_PARAMS, GLSliceMethod
 
 
 class SVS(GLSliceMethod):
@@ -30,6 +31,7 @@ class SVS(GLSliceMethod):
     def setup(self):
         self.setup_gl()
         s = self.scene
+        self.axes = self.stack = None  # the last frame's slicing, for stats
         self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "svs_eye.frag",
                                             self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant")))
         self.set_common_uniforms(self.prog_eye)
@@ -94,7 +96,7 @@ class SVS(GLSliceMethod):
 
     def extra_stats(self):
         out = super().extra_stats()
-        if getattr(self, "axes", None) is not None:
+        if self.axes is not None:
             out.update(case=self.axes.case, theta_e_deg=math.degrees(self.axes.theta_e),
                        theta_s_deg=math.degrees(self.axes.theta_s), spacing=self.stack.spacing)
         return out

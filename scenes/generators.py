@@ -9,18 +9,9 @@ voxels): the longest axis spans [-1, 1].
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable
-
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Generator:
-    name: str
-    make: Callable[..., np.ndarray]
-    help: str
-    options: dict[str, tuple[type, object, str]] = field(default_factory=dict)  # key -> (type, default, help)
+from cloudbench.scene import Generator
 
 
 def _cell_centres(resolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

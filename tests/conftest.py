@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from methods.geometry import ray_box
-from scenes import scene_from_dict
+from cloudbench.methods.geometry import ray_box
+from cloudbench.scene import scene_from_dict
 
 
 def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,
@@ -17,7 +17,8 @@ def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0
         "description": "built by a test",
         "volume": {"box_min": list(box_min), "box_max": list(box_max)},
         "medium": {"extinction": extinction, "albedo": albedo, "phase": phase},
-        "camera": {"position": list(position), "look_at": list(look_at), "up": list(up), "fov": fov, "resolution": list(resolution)},
+        "camera": {"position": list(position), "look_at": list(look_at), "up": list(up), "fov": fov,
+                   "resolution": list(resolution)},
     }
     if hg_g is not None:
         doc["medium"]["hg_g"] = hg_g

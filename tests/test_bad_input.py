@@ -57,7 +57,7 @@ def test_bad_npy_volume(tmp_path, capsys, grid, message):
 
 
 def test_truncated_vol(tmp_path, capsys):
-    from scenes.volumes import write_vol
+    from cloudbench.scene.volumes import write_vol
 
     write_vol(tmp_path / "grid.vol", np.ones((3, 3, 3), np.float32))
     (tmp_path / "grid.vol").write_bytes((tmp_path / "grid.vol").read_bytes()[:-7])

@@ -13,7 +13,7 @@ import pytest
 from cloudbench.cli import main
 from cloudbench.errors import ParameterError
 from cloudbench.imageio import read_exr
-from methods import get_method, method_names
+from cloudbench.plugins import get_method, method_names
 
 SMALL = ["-s", "camera.resolution=[24,16]"]
 

@@ -13,11 +13,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cloudbench import metrics, runner
+from cloudbench import metrics, plugins, refcache, report, runner
 from cloudbench.check import load_thresholds, run_check
 from cloudbench.errors import CloudbenchError
-from cloudbench.runner import Cell, reference_for, run_cells
-from scenes import load_scene
+from cloudbench.refcache import reference_for
+from cloudbench.runner import Cell, run_cells
+from cloudbench.scene import load_scene
 
 SMALL = ("camera.resolution=[24,24]",)
 
@@ -25,7 +26,7 @@ SMALL = ("camera.resolution=[24,24]",)
 @pytest.fixture()
 def cache(tmp_path, monkeypatch):
     folder = tmp_path / "cache"
-    monkeypatch.setattr(runner, "CACHE_DIR", folder)
+    monkeypatch.setattr(refcache, "CACHE_DIR", folder)
     return folder
 
 
@@ -55,9 +56,10 @@ def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
         assert column in table, column
     assert len(list(cache.iterdir())) == 1  # one scene, one reference
     # a rerun renders nothing and no reference: make rendering impossible and run again with one new cell
-    import methods.reference
+    import cloudbench.methods.reference
 
-    monkeypatch.setattr(methods.reference.Reference, "frame", lambda self: (_ for _ in ()).throw(AssertionError))
+    monkeypatch.setattr(cloudbench.methods.reference.Reference, "frame",
+                        lambda self: (_ for _ in ()).throw(AssertionError))
     more = cells + [Cell.make("homogeneous_box", "svs", {"slices": 32}, SMALL)]
     table = run_cells(more, tmp_path / "exp", warmup=0, frames=1, progress=False)
     assert len(table) == 3 and table["cell_key"].is_unique
@@ -85,12 +87,12 @@ def test_reference_cache_key_follows_scene_content(cache):
 
 
 def test_failed_reference_is_not_cached(cache, monkeypatch):
-    import methods.reference
+    import cloudbench.methods.reference
 
     def broken(self):
         raise CloudbenchError("planted failure")
 
-    monkeypatch.setattr(methods.reference.Reference, "frame", broken)
+    monkeypatch.setattr(cloudbench.methods.reference.Reference, "frame", broken)
     with pytest.raises(CloudbenchError, match="planted failure"):
         reference_for(load_scene("homogeneous_box", SMALL))
     assert not cache.exists() or not any(p.name.endswith(".npz") for p in cache.rglob("*"))
@@ -108,7 +110,7 @@ def test_corrupt_cache_entry_is_rerendered(cache):
 def test_pareto_front():
     t = np.array([1.0, 2.0, 3.0, 4.0])
     e = np.array([0.5, 0.6, 0.1, 0.2])
-    assert runner.pareto_front(t, e).tolist() == [True, False, True, False]
+    assert report.pareto_front(t, e).tolist() == [True, False, True, False]
 
 
 def test_sweep_and_report(tmp_path, cache):
@@ -163,7 +165,7 @@ def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
 def test_thresholds_file_is_valid_and_commented():
     cases = load_thresholds()
     assert len(cases) >= 6 and {c["method"] for c in cases} >= {"svs", "half_angle", "behrens_ratering"}
-    text = (runner.ROOT / "experiments" / "thresholds.toml").read_text()
+    text = plugins.thresholds_file().read_text()
     for line in text.splitlines():
         if line.startswith("max ="):
             assert "# measured" in line, f"every maximum says how it was set: {line}"
@@ -179,7 +181,7 @@ def test_check_passes_unmodified():
 
 
 def test_check_catches_constant_eye_interval(monkeypatch):
-    from methods.svs import SVS
+    from cloudbench.methods.svs import SVS
 
     original = SVS.defines
     monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "EYE_INTERVAL": 1})
@@ -187,7 +189,7 @@ def test_check_catches_constant_eye_interval(monkeypatch):
 
 
 def test_check_catches_wrong_blend_order(monkeypatch):
-    from methods.svs import GLSliceMethod
+    from cloudbench.methods.slice_method import GLSliceMethod
 
     original = GLSliceMethod.eye_blend
     monkeypatch.setattr(GLSliceMethod, "eye_blend", staticmethod(lambda back_to_front: original(not back_to_front)))
@@ -195,8 +197,8 @@ def test_check_catches_wrong_blend_order(monkeypatch):
 
 
 def test_check_catches_half_voxel_offset(monkeypatch):
-    from methods import gl
-    from methods.svs import GLSliceMethod
+    from cloudbench.methods import gl
+    from cloudbench.methods.slice_method import GLSliceMethod
 
     original = GLSliceMethod.set_common_uniforms
 

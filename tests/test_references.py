@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cloudbench.method import render
 from cloudbench.metrics import rel_l2
-from methods import get_method, render
-from scenes import load_scene
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
 
 from .conftest import beer_lambert, make_scene, slab_single_scattering, transmittance_numpy
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from cloudbench.errors import SceneError
-from scenes import available_scenes, load_scene, parse_override, scene_from_dict
-from scenes.generators import cumulus
-from scenes.volumes import read_npy, read_vol, write_vol
+from cloudbench.scene import available_scenes, load_scene, parse_override, scene_from_dict
+from cloudbench.scene.volumes import read_npy, read_vol, write_vol
+from cloudbench.scenes.generators import cumulus
 
 
 def _doc(**changes):

@@ -14,11 +14,11 @@ import sys
 import numpy as np
 import pytest
 
+from cloudbench.experiments.common import sun_at_angle
+from cloudbench.method import render
 from cloudbench.metrics import rel_l2
-from methods import get_method, render
-from scenes import load_scene
-
-from experiments.common import sun_at_angle
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
 
 from .conftest import make_scene
 

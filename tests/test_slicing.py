@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from methods import slicing
-from scenes import load_scene
+from cloudbench.methods import slicing
+from cloudbench.scene import load_scene
 
 BOX = (np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 0.5]))
 

@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cloudbench.experiments import stability
+from cloudbench.method import render
 from cloudbench.metrics import rel_l2
+from cloudbench.plugins import get_method
 from cloudbench.runner import Cell, run_cells
-from experiments import stability
-from methods import get_method, render
-from scenes import load_scene
+from cloudbench.scene import load_scene
 
 RES = "camera.resolution=[32,32]"
 
@@ -55,11 +56,11 @@ def test_eight_bit_buffers_stop_converging():
 
 
 def test_mitsuba_refuses_what_it_cannot_do():
-    from cloudbench.errors import ParameterError
+    from cloudbench.errors import Refused
 
-    with pytest.raises(ParameterError, match="majorant steps per ray"):
+    with pytest.raises(Refused, match="majorant steps per ray"):
         render(get_method("mitsuba"), load_scene("cumulus", [RES, "medium.extinction=3e5"]))
-    with pytest.raises(ParameterError, match="inside the volume box"):
+    with pytest.raises(Refused, match="inside the volume box"):
         render(get_method("mitsuba"), load_scene("cumulus", [RES, "camera.position=[0.75,-0.8,0.3]"]))
 
 
@@ -69,7 +70,7 @@ def test_suite_verdict_catches_a_planted_nan(tmp_path, monkeypatch):
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
     assert stability.verdict(table) == []
 
-    from methods.svs import GLSliceMethod
+    from cloudbench.methods.slice_method import GLSliceMethod
 
     original = GLSliceMethod.read
 

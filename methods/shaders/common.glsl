@@ -1,5 +1,5 @@
 // Shared by every slice shader: the scene model's density lookup, the phase function, and the
-// per-slice rules of DESIGN 3. Compile-time options come as #defines from methods/gl.py:
+// per-slice rules of docs/design.md §3. Compile-time options come as #defines from methods/slice_method.py:
 //   ATTENUATION  0 = exp(-sigma dt), 1 = linear 1 - sigma dt (explicit Euler: negative once sigma dt > 1)
 //   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
 //                3 = analytic (view and sun exponentials both integrated over the interval)

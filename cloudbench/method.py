@@ -1,22 +1,24 @@
 """The method interface: declared parameters, one scene in, radiance and transmittance out.
 
-A method is a subclass of `Method` that declares its parameters and
-implements `setup` (compile, upload: timed apart) and `frame` (one image:
-timed over repeated frames). `render()` is the one measuring protocol
-(DESIGN 5) every method goes through, so timings are comparable.
+A method is a subclass of `Method` that declares its parameters and the cases it refuses, and
+implements `setup` (compile, upload: timed apart) and `frame` (one image: timed over repeated frames).
+`render()` is the one measuring protocol (docs/design.md §5) every method goes through, so timings are
+comparable. Whether a method can render a scene is declared before set-up (`refuse`); anything that goes
+wrong after that (no GL context, an internal error) is an error, never a refusal.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import statistics
 import time
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-from cloudbench.errors import ParameterError
+from cloudbench.errors import ParameterError, Refused
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,24 @@ def _parse_float(text: str) -> float:
     return float(text)
 
 
+class Refusal(NamedTuple):
+    """Why a method does not render a scene: `reason`, one of the keys the method declares in `refusals`,
+    and a message that names the scene value behind it."""
+
+    reason: str
+    message: str
+
+
+@dataclass
+class ReferenceImage:
+    """A method's image used as the reference of a scene, with its own error estimate."""
+
+    radiance: np.ndarray
+    transmittance: np.ndarray
+    noise: float  # relative L2 error estimate of the image itself (noise floor, discretisation error)
+    timings: dict
+
+
 @dataclass
 class RenderResult:
     radiance: np.ndarray  # float32 (height, width, 3), linear RGB over black, world units (W sr^-1 m^-2 per E)
@@ -99,10 +119,16 @@ class RenderResult:
 
 
 class Method:
-    """Base class. Subclasses set `name`, `summary`, `params` and implement `setup` and `frame`."""
+    """Base class. Subclasses set `name`, `summary`, `kind`, `params` (and `refusals` with `refuse`) and
+    implement `setup` and `frame`."""
 
     name: ClassVar[str]
     summary: ClassVar[str]
+    # What family the method belongs to: experiments select methods by kind from the registry.
+    kind: ClassVar[str] = "other"  # "slice", "reference" (deterministic), "path_tracer"
+    # Every reason the method may refuse a scene, declared: reason -> when it applies. Only these make a
+    # result row "refused" (docs/design.md §8); reports and verdicts count such rows as not applicable.
+    refusals: ClassVar[dict[str, str]] = {}
     params: ClassVar[tuple[Param, ...]] = ()
     # Parameters a registered variant pins (half_angle is svs with ratio 1/2): not settable, but in self.p.
     fixed_params: ClassVar[dict] = {}
@@ -118,6 +144,8 @@ class Method:
         self.p = self.resolve_params(params)
         self.passes: list[str] = []  # names of the passes that ran (stats.passes)
         self.memory: dict[str, int] = {}  # resource name -> bytes it occupies (stats.memory_bytes)
+        self.images: tuple[np.ndarray, np.ndarray] | None = None  # the last frame, for the default `read`
+        self.measured_frames = 0  # how many of the last frames the protocol times (set by `render`)
 
     @classmethod
     def param(cls, name: str) -> Param:
@@ -152,7 +180,30 @@ class Method:
             out[p.name] = p.parse(text)
         return out
 
+    @classmethod
+    def label(cls, params: dict) -> str:
+        """The series name of a result with these parameters in plots and tables (a variant that behaves as
+        another method, e.g. a cached shadow volume, can be its own series)."""
+        return cls.name
+
     # -- to implement
+    def refuse(self) -> Refusal | None:
+        """Called before set-up: a `Refusal` (reason declared in `refusals`) if this method does not render
+        this scene with these parameters, else None. Must not touch a back end."""
+        return None
+
+    @classmethod
+    def session(cls):
+        """A context the runner holds around every render of this method in one run (e.g. a GL context
+        and uploaded volumes that renders share). Entered before the first render, so a missing back end
+        fails the run before any work."""
+        return contextlib.nullcontext()
+
+    @classmethod
+    def reference(cls, scene, params: dict) -> ReferenceImage:
+        """Render `scene` as a reference, with an estimate of the image's own error."""
+        raise ParameterError(f"method {cls.name} cannot serve as a reference: it gives no estimate of its own error")
+
     def setup(self) -> None:
         """Compile, upload, allocate. Timed as setup_ms, apart from frames."""
 
@@ -191,6 +242,14 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
     frames = method_cls.timed_frames if frames is None else frames
     if frames < 1:
         raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
+    if warmup < 0:
+        raise ParameterError(f"warmup = {warmup}: must be >= 0")
+    refusal = method.refuse()
+    if refusal is not None:
+        if refusal.reason not in method_cls.refusals:
+            raise RuntimeError(f"method {method_cls.name} refused with undeclared reason {refusal.reason!r} "
+                               f"(declared: {', '.join(method_cls.refusals) or 'none'})")
+        raise Refused(method_cls.name, refusal.reason, refusal.message)
     try:
         t0 = time.perf_counter()
         method.setup()

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cloudbench import atomic
 from cloudbench.errors import SceneError
 
 _VOL_HEADER = struct.Struct("<3sBiiiii6f")  # magic, version, encoding, nx, ny, nz, channels, bbox
@@ -76,7 +77,7 @@ def write_vol(path: str | os.PathLike, density: np.ndarray, box_min=(0, 0, 0), b
     nx, ny, nz = density.shape
     header = _VOL_HEADER.pack(b"VOL", 3, _VOL_FLOAT32, nx, ny, nz, 1, *map(float, box_min), *map(float, box_max))
     payload = header + np.ascontiguousarray(density.transpose(2, 1, 0), dtype="<f4").tobytes()
-    _atomic_write_bytes(Path(path), payload)
+    atomic.write_bytes(path, payload)
 
 
 def read_npy(path: str | os.PathLike) -> np.ndarray:
@@ -88,12 +89,3 @@ def read_npy(path: str | os.PathLike) -> np.ndarray:
     except (ValueError, OSError, EOFError) as exc:
         raise SceneError(f"volume file {str(path)!r}: not a readable .npy array ({exc})") from None
     return check_density(arr, f"volume file {str(path)!r}")
-
-
-def _atomic_write_bytes(path: Path, payload: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(payload)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

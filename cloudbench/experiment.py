@@ -1,0 +1,75 @@
+"""Experiments: a declaration (`Experiment`) over the shared runner, and running one into its folder.
+
+An experiment module in the `experiments/` plug-in folder defines `EXPERIMENT = Experiment(...)` and has
+one entry in that folder's `REGISTRY`. The runner does the rest: resumable table, reference cache,
+progress, the report, and the verdict when the experiment has one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from cloudbench import atomic, plugins, report
+
+DEFAULT_TIMING = {"quick": (1, 2), "full": (2, 7)}  # (warm-up frames, timed frames) of real-time methods
+
+
+@dataclass(frozen=True)
+class Experiment:
+    title: str  # one line
+    cells: Callable[[bool], list]  # cells(quick) -> list[Cell]; `quick` sizes the grid for CI on 2 cores
+    report: Callable[[pd.DataFrame, Path, bool], list[str]]  # (rendered rows, folder, quick) -> markdown lines
+    timing: dict = field(default_factory=lambda: dict(DEFAULT_TIMING))
+    save_images: bool = False  # keep every render under renders/ (for image grids)
+    # verdict(table) -> problems: a non-empty list fails `cloudbench run` (a suite with an assertion)
+    verdict: Callable[[pd.DataFrame], list[str]] | None = None
+
+
+def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
+    """results/NAME under the working directory; quick runs go beside the full results, never over them."""
+    return Path(output) if output else Path("results") / (f"{name}-quick" if quick else name)
+
+
+def run_experiment(name: str, quick: bool = False, output: str | None = None, progress: bool = True) -> Path:
+    from cloudbench.runner import run_cells
+
+    exp = plugins.get_experiment(name)
+    out = output_dir(name, quick, output)
+    warmup, frames = exp.timing["quick" if quick else "full"]
+    table = run_cells(exp.cells(quick), out, warmup=warmup, frames=frames, progress=progress,
+                      image_dir=out / "renders" if exp.save_images else None)
+    write_report(name, table, out, quick)
+    return out
+
+
+def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path:
+    exp = plugins.get_experiment(name)
+    lines = [f"# {name}: {exp.title}", ""]
+    if quick:
+        lines += ["*Quick (CI-sized) run: small images, few cells; numbers are for checking the pipeline, "
+                  "not for quoting.*", ""]
+    rendered = report.ok_rows(table)
+    if len(rendered):
+        lines += exp.report(table, out, quick)
+    else:
+        lines += [f"No row was rendered: all {len(table)} rows are refused, so there is nothing to plot.", ""]
+    lines += report.refusal_summary(table) + report.footer(table)
+    with atomic.open_text(out / "report.md") as f:
+        f.write("\n".join(lines))
+    return out / "report.md"
+
+
+def main(name: str, quick: bool, output: str | None) -> int:
+    out = run_experiment(name, quick, output)
+    print(f"wrote {out / 'report.md'}")
+    exp = plugins.get_experiment(name)
+    if exp.verdict is not None:
+        problems = exp.verdict(pd.read_parquet(out / "table.parquet"))
+        for line in problems:
+            print(f"{name}: FAIL {line}")
+        return 1 if problems else 0
+    return 0

@@ -1,0 +1,188 @@
+"""Loading a scene: a TOML file by name (the shipped scene folder) or path, overrides applied, every key
+validated (docs/design.md §8), the volume read or generated, and the model built."""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cloudbench import plugins
+from cloudbench.errors import SceneError
+
+from .model import Camera, Medium, Scene, Sun, sun_rgb_from_temperature
+from .schema import Table, apply_overrides
+from .volumes import check_density, read_npy, read_vol
+
+
+@dataclass(frozen=True)
+class Generator:
+    """A procedural volume: `make(resolution, seed, **options) -> float32 [x, y, z]`. It should sample a
+    continuous field at cell centres, so that any resolution gives the same cloud."""
+
+    name: str
+    make: Callable[..., np.ndarray]
+    help: str
+    options: dict[str, tuple[type, object, str]] = field(default_factory=dict)  # key -> (type, default, help)
+
+
+def available_scenes() -> list[str]:
+    return sorted(p.stem for p in plugins.scene_dir().glob("*.toml"))
+
+
+def resolve_scene_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise SceneError(f"scene file {str(p)!r}: no such file")
+        return p
+    candidate = plugins.scene_dir() / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        raise SceneError(f"scene {str(name_or_path)!r}: not a scene name ({', '.join(available_scenes())}) "
+                         f"nor a file")
+    return candidate
+
+
+def _generator_keys() -> list[str]:
+    """Keys only a generator reads: an override of volume.file drops them (a file has its own resolution)."""
+    return ["generator", "resolution", "seed"] + [k for g in plugins.generators().values() for k in g.options]
+
+
+@functools.lru_cache(maxsize=8)
+def _generate(name: str, resolution: tuple, seed: int, options: tuple, where: str) -> np.ndarray:
+    """Generators are deterministic, and a 128x128x64 cumulus takes 1.5 s: scene variants (a sweep over
+    suns or cameras) share one read-only grid."""
+    made = plugins.generators()[name].make(resolution, seed, **dict(options))
+    grid = check_density(made, f"{where}: generator {name}")
+    grid.flags.writeable = False
+    return grid
+
+
+_OPTIONAL_TABLES = ("volume", "medium", "sun", "camera", "background", "display")
+
+
+def _pop_table(top: Table, name: str) -> dict:
+    if name not in top.data:
+        raise SceneError(f"{top.where}: missing required table [{name}]")
+    return top.data.pop(name)
+
+
+def load_scene(name_or_path: str | Path, overrides=()) -> Scene:
+    path = resolve_scene_path(name_or_path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"scene file {str(path)!r}: malformed TOML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"scene file {str(path)!r}: cannot read ({exc})") from None
+    doc = apply_overrides(doc, overrides, _generator_keys())
+    return scene_from_dict(doc, name=path.stem, base_dir=path.parent, path=path)
+
+
+def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None, path: Path | None = None,
+                    density: np.ndarray | None = None) -> Scene:
+    """Validate a scene document. `density` (array [x, y, z]) stands in for [volume] generator/file, so that
+    tests can build scenes in a few lines."""
+    where = f"scene {name!r}" if path is None else f"scene file {str(path)!r}"
+    top = Table(doc, "", where)
+    description = top.take("description", "str")
+    resolved: dict = {"description": description}
+
+    vol = Table(_pop_table(top, "volume"), "volume", where)
+    box_min = vol.take("box_min", "vec3")
+    box_max = vol.take("box_max", "vec3")
+    if np.any(box_max <= box_min):
+        vol.reject("box_max", f"must exceed box_min = {box_min.tolist()} on every axis")
+    if density is not None:
+        grid = check_density(density, f"{where}: volume")
+        vol.resolved["source"] = "array"
+    elif vol.has("file") and vol.has("generator"):
+        vol.fail("file", vol.data["file"], "give either volume.file or volume.generator, not both")
+    elif vol.has("file"):
+        rel = vol.take("file", "str")
+        fpath = (base_dir or Path.cwd()) / rel
+        if fpath.suffix == ".vol":
+            grid, _ = read_vol(fpath)  # the scene's box overrides the file's bounding box
+        elif fpath.suffix == ".npy":
+            grid = read_npy(fpath)
+        else:
+            vol.fail("file", rel, "must end in .vol (Mitsuba grid) or .npy (NumPy array [x, y, z])")
+    elif vol.has("generator"):
+        gen_name = vol.take("generator", "str", choices=tuple(plugins.generators()))
+        gen = plugins.generators()[gen_name]
+        res = vol.take("resolution", "int3", lo=1)
+        if int(np.prod(res)) > 1024**3:
+            vol.fail("resolution", res.tolist(), "more than 1024^3 voxels")
+        seed = vol.take("seed", "int", 0, lo=0)
+        options = {k: vol.take(k, {float: "float", int: "int"}[t], d, lo=0.0) for k, (t, d, _) in gen.options.items()}
+        grid = _generate(gen_name, tuple(int(n) for n in res), seed, tuple(sorted(options.items())), where)
+    else:
+        raise SceneError(f"{where}: [volume] needs a generator ({', '.join(plugins.generators())}) or a file")
+    resolved["volume"] = vol.done()
+
+    med = Table(_pop_table(top, "medium"), "medium", where)
+    extinction = med.take("extinction", "float", lo=0.0)
+    albedo = med.take("albedo", "rgb", lo=0.0, hi=1.0)
+    phase = med.take("phase", "str", "isotropic", choices=("isotropic", "hg"))
+    hg_g = med.take("hg_g", "float", 0.0, lo=-1.0, hi=1.0, lo_open=True, hi_open=True) if phase == "hg" else 0.0
+    if phase != "hg" and med.has("hg_g"):
+        med.fail("hg_g", med.data["hg_g"], "only used with phase = \"hg\"")
+    resolved["medium"] = med.done()
+    medium = Medium(extinction, np.asarray(albedo, np.float64), phase, hg_g)
+
+    sun = None
+    if "sun" in top.data:
+        st = Table(top.data.pop("sun"), "sun", where)
+        direction = st.take("direction", "vec3")
+        if np.linalg.norm(direction) < 1e-12:
+            st.reject("direction", "must not be the zero vector")
+        if st.has("irradiance") and (st.has("temperature") or st.has("magnitude")):
+            st.fail("irradiance", st.data["irradiance"], "give irradiance or temperature + magnitude, not both")
+        if st.has("temperature"):
+            temperature = st.take("temperature", "float", lo=1667.0, hi=25000.0)  # range of Kang et al. 2002
+            magnitude = st.take("magnitude", "float", 1.0, lo=0.0)
+            irradiance = sun_rgb_from_temperature(temperature, magnitude)
+        else:
+            irradiance = st.take("irradiance", "rgb", lo=0.0)
+        resolved["sun"] = st.done()
+        resolved["sun"]["direction"] = (direction / np.linalg.norm(direction)).tolist()
+        resolved["sun"]["irradiance_rgb"] = np.asarray(irradiance).tolist()
+        sun = Sun(direction / np.linalg.norm(direction), np.asarray(irradiance, np.float64))
+
+    cam = Table(_pop_table(top, "camera"), "camera", where)
+    position = cam.take("position", "vec3")
+    look_at = cam.take("look_at", "vec3")
+    up = cam.take("up", "vec3", [0.0, 0.0, 1.0])
+    fov = cam.take("fov", "float", 40.0, lo=0.0, hi=180.0, lo_open=True, hi_open=True)
+    width, height = cam.take("resolution", "int2", [512, 512], lo=1, hi=16384)
+    forward = look_at - position
+    if np.linalg.norm(forward) < 1e-12:
+        cam.reject("look_at", "equals camera.position: the view direction is undefined")
+    if np.linalg.norm(up) < 1e-12:
+        cam.reject("up", "must not be the zero vector")
+    if np.linalg.norm(np.cross(forward / np.linalg.norm(forward), up / np.linalg.norm(up))) < 1e-6:
+        cam.reject("up", "is parallel to the view direction (look_at - position)")
+    resolved["camera"] = cam.done()
+    camera = Camera(position, look_at, up, fov, int(width), int(height))
+
+    background = None
+    if "background" in top.data:
+        bt = Table(top.data.pop("background"), "background", where)
+        background = np.asarray(bt.take("radiance", "rgb", lo=0.0), np.float64)
+        resolved["background"] = bt.done()
+
+    exposure = 0.0
+    if "display" in top.data:
+        dt = Table(top.data.pop("display"), "display", where)
+        exposure = dt.take("exposure", "float", 0.0, lo=-30.0, hi=30.0)
+        resolved["display"] = dt.done()
+
+    top.resolved.update({k: None for k in _OPTIONAL_TABLES})  # so an unknown-key error lists the tables
+    top.done()
+    return Scene(name=name, description=description, density=grid, box_min=box_min, box_max=box_max,
+                 medium=medium, sun=sun, camera=camera, background=background, exposure=exposure,
+                 source=resolved, path=path)

@@ -1,0 +1,138 @@
+"""The scene model: the one description of a cloud, its light and its camera that every method reads
+the same way (docs/design.md §2)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Medium:
+    extinction: float  # sigma_t per world unit at density 1
+    albedo: np.ndarray  # single-scattering albedo, RGB
+    phase: str  # "isotropic" | "hg"
+    hg_g: float = 0.0  # Henyey-Greenstein asymmetry, used when phase == "hg"
+
+    def phase_value(self, cos_theta):
+        """Phase function [1/sr] for cos(theta) = w . l (theta = 0: looking straight at the sun)."""
+        cos_theta = np.asarray(cos_theta, dtype=np.float64)
+        if self.phase == "isotropic":
+            return np.full_like(cos_theta, 1.0 / (4.0 * math.pi))
+        g = self.hg_g
+        return (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * cos_theta) ** 1.5)
+
+
+@dataclass(frozen=True)
+class Sun:
+    direction: np.ndarray  # unit vector from the scene toward the sun
+    irradiance: np.ndarray  # RGB, on a plane perpendicular to the rays
+
+
+@dataclass(frozen=True)
+class Camera:
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    fov: float  # vertical field of view, degrees
+    width: int
+    height: int
+
+    @property
+    def forward(self) -> np.ndarray:
+        f = self.look_at - self.position
+        return f / np.linalg.norm(f)
+
+    @property
+    def right(self) -> np.ndarray:
+        r = np.cross(self.forward, self.up)
+        return r / np.linalg.norm(r)
+
+    @property
+    def true_up(self) -> np.ndarray:
+        return np.cross(self.right, self.forward)
+
+    @property
+    def view_vector(self) -> np.ndarray:
+        """`v` of docs/design.md §3: from the scene toward the eye, minus the camera's forward axis."""
+        return -self.forward
+
+    def pixel_directions(self, subsamples: int = 1) -> np.ndarray:
+        """Unit ray directions, (height, width, 3) through pixel centres; row 0 is the top of the image.
+        With `subsamples` = n > 1, (height, width, n * n, 3) on a stratified n x n grid inside each pixel,
+        whose mean is the box-filtered pixel that a path tracer estimates."""
+        n = int(subsamples)
+        offsets = (np.arange(n) + 0.5) / n  # sub-pixel positions in [0, 1)
+        tan_half = math.tan(math.radians(self.fov) / 2.0)
+        aspect = self.width / self.height
+        px = (np.arange(self.width)[:, None] + offsets[None, :]).ravel()  # (w * n)
+        py = (np.arange(self.height)[:, None] + offsets[None, :]).ravel()
+        sx = (px / self.width * 2.0 - 1.0) * tan_half * aspect
+        sy = (1.0 - py / self.height * 2.0) * tan_half
+        d = (self.forward[None, None, :] + sx[None, :, None] * self.right[None, None, :]
+             + sy[:, None, None] * self.true_up[None, None, :])
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        if n == 1:
+            return d
+        d = d.reshape(self.height, n, self.width, n, 3).transpose(0, 2, 1, 3, 4)
+        return d.reshape(self.height, self.width, n * n, 3)
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    description: str
+    density: np.ndarray  # float32 [x, y, z], values at cell centres, filtered trilinearly
+    box_min: np.ndarray  # world box the grid fills
+    box_max: np.ndarray
+    medium: Medium
+    sun: Sun | None
+    camera: Camera
+    background: np.ndarray | None  # RGB radiance behind the volume, None = black
+    exposure: float  # stops applied before display encoding (previews, CIEDE2000, FLIP)
+    source: dict  # the resolved TOML (overrides applied, defaults filled): what render.json records
+    path: Path | None = None
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.density.shape)
+
+    @property
+    def voxel_size(self) -> np.ndarray:
+        return (self.box_max - self.box_min) / np.asarray(self.resolution)
+
+    @property
+    def needs(self) -> list[str]:
+        """What the scene asks of a method, for `cloudbench scenes` and for leaving out passes."""
+        out = ["sun" if self.sun is not None else "no sun"]
+        if self.background is not None:
+            out.append("background")
+        if self.medium.phase == "hg":
+            out.append(f"hg g={self.medium.hg_g:g}")
+        return out
+
+    def content_hash(self) -> str:
+        """Key for caches: changes whenever anything that affects an image changes."""
+        h = hashlib.sha256()
+        physical = {k: v for k, v in self.source.items() if k != "description"}
+        h.update(json.dumps(physical, sort_keys=True, default=str).encode())
+        h.update(np.ascontiguousarray(self.density).tobytes())
+        return h.hexdigest()[:16]
+
+
+
+def sun_rgb_from_temperature(temperature: float, magnitude: float) -> np.ndarray:
+    """Linear sRGB of a Planckian source at `temperature` K, scaled so its luminance Y equals `magnitude`."""
+    import colour
+
+    xy = colour.temperature.CCT_to_xy_Kang2002(temperature)
+    rgb = colour.XYZ_to_sRGB(colour.xy_to_XYZ(xy), apply_cctf_encoding=False)
+    # Very low temperatures fall outside sRGB; clipping the negative lobe keeps irradiance physical.
+    rgb = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, None)
+    luminance = float(np.dot(colour.RGB_COLOURSPACES["sRGB"].matrix_RGB_to_XYZ[1], rgb))
+    return rgb * (magnitude / luminance)
