@@ -1,4 +1,4 @@
-"""Image error metrics (DESIGN 5), in one module so every table computes them alike.
+"""Image error metrics (docs/design.md §5), in one module so every table computes them alike.
 
 Linear metrics (relative L2, RMSE, PSNR) are on radiance over black. Perceptual ones (CIEDE2000 from
 colour-science, FLIP from flip-evaluator) are on display-referred sRGB at the scene's one fixed

@@ -4,13 +4,14 @@ sizes, error checks, and the resources that renders in one session share."""
 from __future__ import annotations
 
 import contextlib
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from cloudbench.errors import EnvironmentError_
 
-SHADER_DIR = Path(__file__).resolve().parent / "shaders"  # package data, installed beside this module
+SHADER_DIR = Path(str(resources.files(__package__).joinpath("shaders")))  # package data
 MESA_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
 
 # precision parameter (bits per channel) -> moderngl dtype and bytes per channel

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from cloudbench.env import import_drjit
+from cloudbench.errors import EnvironmentError_
 from cloudbench.method import Method, Param, ReferenceImage, render
 
 from .geometry import occupied_box, ray_box
@@ -40,6 +41,14 @@ class Reference(Method):
               "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
         Param("backend", str, "auto", "Dr.Jit backend", choices=("auto", "llvm", "cuda")),
     )
+
+    @classmethod
+    def session(cls):
+        dr = import_drjit()  # a Dr.Jit without a usable backend (no LLVM) fails the run here, before any work
+        if not (dr.has_backend(dr.JitBackend.LLVM) or dr.has_backend(dr.JitBackend.CUDA)):
+            raise EnvironmentError_("method reference: Dr.Jit has neither an LLVM nor a CUDA backend (on Debian "
+                                    "install libllvm19; DRJIT_LIBLLVM_PATH selects the library)")
+        return super().session()
 
     @classmethod
     def reference(cls, scene, params: dict) -> ReferenceImage:

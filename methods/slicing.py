@@ -1,4 +1,4 @@
-"""Slice geometry, in one place, for every slice method (DESIGN 3).
+"""Slice geometry, in one place, for every slice method (docs/design.md §3).
 
 Notation: `v` points from the scene toward the eye (minus the camera's forward axis), `l` toward the
 sun, `d_l = -l` is the way light travels. The eye axis `e` is oriented so that e . d_l >= 0: e = v in

@@ -14,15 +14,16 @@ import sys
 import numpy as np
 import pytest
 
+from cloudbench.check import load_thresholds
 from cloudbench.experiments.common import sun_at_angle
 from cloudbench.method import render
 from cloudbench.metrics import rel_l2
-from cloudbench.plugins import get_method
+from cloudbench.plugins import get_method, method_names
 from cloudbench.scene import load_scene
 
 from .conftest import make_scene
 
-SLICE_METHODS = ("svs", "half_angle", "behrens_ratering")
+SLICE_METHODS = tuple(method_names("slice"))
 RES = "camera.resolution=[64,64]"
 
 
@@ -50,11 +51,15 @@ def cumulus():
 # ---------------------------------------------------------------------------- convergence
 
 
-# Defaults (200 slices) on cumulus at 64x64, measured on llvmpipe: svs 1.62%, half_angle 1.46%,
-# behrens_ratering 0.32%. Thresholds sit about 1.5x above, room for another GPU's texture filtering
-# (8-bit sub-texel weights on most hardware) but far below a broken method (the planted regressions
-# gave 10% to 60%).
-DEFAULT_THRESHOLD = {"svs": 0.025, "half_angle": 0.022, "behrens_ratering": 0.006}
+# The accuracy of each default at 64x64 is the CI gate's (experiments/thresholds.toml, with the value
+# measured on llvmpipe beside each maximum); the tests read it from there rather than repeat it.
+DEFAULT_CHECK = {"svs": "svs-default", "half_angle": "half-angle-default", "behrens_ratering": "br-default"}
+
+
+def _threshold(method: str) -> float:
+    (case,) = [c for c in load_thresholds() if c["name"] == DEFAULT_CHECK[method]]
+    assert case["scene"] == "cumulus" and case["metric"] == "rel_l2" and case["overrides"] == [RES]
+    return case["max"]
 
 
 @pytest.mark.parametrize("method", SLICE_METHODS)
@@ -62,9 +67,9 @@ def test_converges_on_cumulus(cumulus, method):
     scene, ref = cumulus
     errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (50, 200)]
     assert errors[1] < errors[0] / 3, errors  # measured ratios 4.0 (svs) to 24 (BR, light slices too)
-    assert errors[1] < DEFAULT_THRESHOLD[method], errors
+    assert errors[1] < _threshold(method), errors
     default = _gl(method, scene)
-    assert rel_l2(default.radiance, ref.radiance) < DEFAULT_THRESHOLD[method]
+    assert rel_l2(default.radiance, ref.radiance) < _threshold(method)
     assert np.abs(default.transmittance - ref.transmittance).mean() < 1e-3
 
 
@@ -78,7 +83,7 @@ def test_converges_on_homogeneous_box(method):
 
 
 def test_integration_rules_match_design_table_on_half_space():
-    """DESIGN 3's table: homogeneous half-space lit and viewed along the slice normal, x = sigma d = 0.5.
+    """The table of docs/design.md §3: homogeneous half-space lit and viewed along the slice normal, x = sigma d = 0.5.
     Sun behind the viewer (v . l = 1, case (b)), so n = d_l = -v and every rule's ratio is closed form."""
     sigma, depth, n = 10.0, 2.0, 40  # tau = 20: a half-space to 1e-17
     scene = make_scene(box_min=(-1, -1, -depth), box_max=(1, 1, 0), extinction=sigma, albedo=1.0, sun=(0, 0, 1),

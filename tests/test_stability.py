@@ -1,5 +1,5 @@
 """Stiff and extreme cases: the defaults stay finite, non-negative and bounded; the paper's formulation
-fails where DESIGN 3 says it does; the suite's assertion catches a planted NaN."""
+fails where docs/design.md §3 says it does; the suite's assertion catches a planted NaN."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from cloudbench.experiments import stability
 from cloudbench.method import render
 from cloudbench.metrics import rel_l2
-from cloudbench.plugins import get_method
+from cloudbench.plugins import get_method, method_names
 from cloudbench.runner import Cell, run_cells
 from cloudbench.scene import load_scene
 
@@ -27,7 +27,7 @@ def stiff():
 
 def test_defaults_are_stable_on_stiff_media(stiff):
     bound = stability.single_scattering_bound(stiff)
-    for method in ("svs", "half_angle", "behrens_ratering", "reference"):
+    for method in (*method_names("slice"), "reference"):
         r = render(get_method(method), stiff, {}, warmup=0, frames=1)
         assert np.isfinite(r.radiance).all() and (r.radiance >= 0).all(), method
         assert r.radiance.max() <= bound * (1 + 1e-4), method

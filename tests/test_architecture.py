@@ -1,0 +1,187 @@
+"""The harness's contracts: a missing back end fails a run instead of hiding in its rows; only a refusal a
+method declares is a refused row, and it counts as not applicable, never as a pass; every registered
+method meets the interface."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cloudbench import experiment, refcache
+from cloudbench.check import run_check
+from cloudbench.cli import main
+from cloudbench.errors import EnvironmentError_, Refused
+from cloudbench.experiments import stability
+from cloudbench.method import Method, Refusal, render
+from cloudbench.plugins import get_method, method_names
+from cloudbench.runner import Cell, run_cells
+from cloudbench.scene import load_scene
+
+from .conftest import make_scene
+
+RES = "camera.resolution=[24,24]"
+INSIDE = ("camera.position=[0.75,-0.8,0.3]", "camera.look_at=[0.0,0.0,0.0]")  # inside cumulus's box
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setattr(refcache, "CACHE_DIR", tmp_path / "cache")
+    return tmp_path / "cache"
+
+
+# ---------------------------------------------------------------------------- nothing ran: the run fails
+
+
+@pytest.mark.parametrize("argv", [["run", "stability", "--quick"], ["run", "fig4", "--quick"], ["check"]])
+def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
+    """EGL made unavailable: every command that would render a slice method exits non-zero, says why, and
+    leaves no report behind (the runs before this design reported 99 of 99 passing)."""
+    out = tmp_path / "out"
+    env = {**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": "/nonexistent", "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
+    full = [*argv, "-o", str(out)] if argv[0] == "run" else argv
+    done = subprocess.run([sys.executable, "-m", "cloudbench.cli", *full], capture_output=True, text=True,
+                          timeout=300, env=env, cwd=tmp_path)
+    assert done.returncode != 0, done.stdout[-2000:]
+    assert "no GL context" in done.stderr, done.stderr[-2000:]
+    assert not (out / "report.md").exists()
+    if out.exists() and (out / "table.parquet").exists():
+        assert len(pd.read_parquet(out / "table.parquet")) == 0 or "refused" not in set(
+            pd.read_parquet(out / "table.parquet")["status"])
+
+
+def test_without_llvm_a_run_fails_naming_it(tmp_path):
+    env = {**os.environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so", "CLOUDBENCH_CACHE": str(tmp_path / "c")}
+    done = subprocess.run([sys.executable, "-m", "cloudbench.cli", "run", "interval", "--quick", "-o",
+                           str(tmp_path / "out")], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert done.returncode != 0 and "neither an LLVM nor a CUDA backend" in done.stderr, done.stderr[-2000:]
+    assert not (tmp_path / "out" / "report.md").exists()
+
+
+def test_an_error_after_the_refusal_check_is_not_a_row(tmp_path, cache, monkeypatch):
+    from cloudbench.methods.svs import SVS
+
+    def broken(self):
+        raise EnvironmentError_("planted: the GL driver went away")
+
+    monkeypatch.setattr(SVS, "setup", broken)
+    cells = [Cell.make("homogeneous_box", "reference", {}, (RES,)), Cell.make("homogeneous_box", "svs", {}, (RES,))]
+    with pytest.raises(EnvironmentError_, match="planted"):
+        run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    table = pd.read_parquet(tmp_path / "exp" / "table.parquet")  # the row before the failure stays
+    assert list(table["method"]) == ["reference"] and list(table["status"]) == ["ok"]
+
+
+def test_an_undeclared_refusal_is_an_error():
+    class Sloppy(Method):
+        name, summary = "sloppy", "refuses for a reason it never declared"
+
+        def refuse(self):
+            return Refusal("mood", "not today")
+
+    with pytest.raises(RuntimeError, match="undeclared reason 'mood'"):
+        render(Sloppy, make_scene())
+
+
+# ---------------------------------------------------------------------------- declared refusals: not applicable
+
+
+def _inside_cells(expected: str):
+    labels = {"case": "camera inside the box", "default_config": True, "slices_factor": 1}
+    return [Cell.make("cumulus", m, {"spp": 4} if m == "mitsuba" else {}, (RES, *INSIDE),
+                      {**labels, "expected_refusal": expected if m == "mitsuba" else ""})
+            for m in ("mitsuba", "svs")]
+
+
+def test_declared_refusal_counts_as_not_applicable_not_as_a_pass(tmp_path, cache):
+    table = run_cells(_inside_cells("camera_in_medium"), tmp_path / "exp", warmup=0, frames=1, progress=False)
+    mitsuba = table[table["method"] == "mitsuba"].iloc[0]
+    assert mitsuba["status"] == "refused" and mitsuba["refusal"] == "camera_in_medium"
+    assert "inside the volume box" in mitsuba["refusal_reason"]
+    judged = stability.judge(table).set_index("method")
+    assert judged.loc["mitsuba", "not_applicable"] and not judged.loc["mitsuba", "passes"]
+    assert judged.loc["svs", "passes"] and not judged.loc["svs", "not_applicable"]
+    assert stability.verdict(table) == []
+    lines = "\n".join(stability.report(table, tmp_path / "exp", quick=True))
+    assert "1 of 1 pass, 1 not applicable" in lines
+
+
+def test_refusal_the_case_does_not_expect_fails_the_suite(tmp_path, cache):
+    table = run_cells(_inside_cells(""), tmp_path / "exp", warmup=0, frames=1, progress=False)
+    (problem,) = stability.verdict(table)
+    assert "mitsuba on 'camera inside the box': refused (camera_in_medium" in problem
+
+
+def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
+    cells = [Cell.make("cumulus", "mitsuba", {"spp": 4}, (RES, *INSIDE), {"case": "inside", "default_config": True,
+                                                                           "slices_factor": 1})]
+    table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
+    report = experiment.write_report("fig4", table, tmp_path / "exp", quick=True).read_text()
+    assert "all 1 rows are refused" in report and "camera_in_medium" in report
+    assert stability.verdict(table) == ["nothing rendered: all 1 rows are refused"]
+
+
+def test_the_gate_fails_a_refused_case(tmp_path):
+    path = tmp_path / "thresholds.toml"
+    path.write_text('[[check]]\nname = "inside"\nscene = "cumulus"\nmethod = "mitsuba"\nparams = { spp = 4 }\n'
+                    f'overrides = ["{RES}", "{INSIDE[0]}"]\nmetric = "rel_l2"\nmax = 1.0  # measured: refused\n')
+    assert list(run_check(path, verbose=False)["result"]) == ["REFUSED"]
+    assert main(["check", "--thresholds", str(path)]) == 1
+
+
+def test_render_command_reports_a_refusal_as_an_error(tmp_path, capsys):
+    argv = ["render", "cumulus", "-m", "mitsuba", "-s", RES, *[a for o in INSIDE for a in ("-s", o)],
+            "-o", str(tmp_path / "r")]
+    assert main(argv) == 2
+    assert "method mitsuba refuses" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
+
+
+# ---------------------------------------------------------------------------- every registered method
+
+
+def _conformance_params(name: str) -> dict:
+    return {"spp": 4} if name == "mitsuba" else {}  # a path tracer at its default 64 spp is slow for a test
+
+
+@pytest.mark.parametrize("name", method_names())
+def test_every_method_meets_the_interface(name):
+    cls = get_method(name)
+    assert cls.name == name and cls.summary and cls.kind in ("slice", "reference", "path_tracer")
+    assert all(isinstance(k, str) and v for k, v in cls.refusals.items())
+    scene = load_scene("homogeneous_box", ["camera.resolution=[12,8]"])
+    r = render(cls, scene, _conformance_params(name), warmup=0, frames=1)
+    assert r.radiance.shape == (8, 12, 3) and r.radiance.dtype == np.float32
+    assert r.transmittance.shape == (8, 12) and r.transmittance.dtype == np.float32
+    assert np.isfinite(r.radiance).all() and r.radiance.min() >= 0 and r.radiance.max() > 0
+    assert 0 <= r.transmittance.min() < 1 and r.transmittance.max() <= 1
+    for key in ("setup_ms", "frame_ms", "frame_ms_spread", "frames", "warmup_frames", "frame_ms_all"):
+        assert key in r.timings, key
+    assert r.stats["passes"] and r.stats["renderer"]
+    assert r.stats["memory_bytes"] == sum(r.stats["memory"].values()) > 0  # every method declares its memory
+    assert r.params == cls.resolve_params(_conformance_params(name))
+    assert isinstance(cls.label(r.params), str)
+
+
+@pytest.mark.parametrize("name", method_names())
+def test_every_method_leaves_out_the_shadow_without_a_sun(name):
+    scene = make_scene(sun=None, resolution=(12, 8))
+    r = render(get_method(name), scene, _conformance_params(name), warmup=0, frames=1)
+    assert np.count_nonzero(r.radiance) == 0
+    assert not any("shadow" in k for k in r.stats["memory"]) and not any("shadow" in p for p in r.stats["passes"])
+    assert r.transmittance.min() < 0.5  # the volume is there and still attenuates
+
+
+def test_refusals_are_declared_for_what_mitsuba_refuses():
+    cls = get_method("mitsuba")
+    assert set(cls.refusals) == {"stiff_majorant", "camera_in_medium"}
+    inside = cls(load_scene("cumulus", [RES, *INSIDE]))
+    stiff = cls(load_scene("cumulus", [RES, "medium.extinction=3e5"]))
+    assert inside.refuse().reason == "camera_in_medium" and stiff.refuse().reason == "stiff_majorant"
+    assert cls(load_scene("cumulus", [RES])).refuse() is None
+    with pytest.raises(Refused):
+        render(cls, load_scene("cumulus", [RES, *INSIDE]))
