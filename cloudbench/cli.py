@@ -108,12 +108,12 @@ def cmd_report(args) -> int:
     names = args.experiment or plugins.experiment_names()
     wrote = 0
     for name in names:
+        plugins.get_experiment(name)  # an unknown name is an error of its own, before looking for its table
         out = output_dir(name, args.quick)
         if not (out / "table.parquet").exists():
             if args.experiment:
                 raise CloudbenchError(f"experiment {name!r}: no stored table at {out / 'table.parquet'}")
             continue
-        plugins.get_experiment(name)  # an unknown name is an error, not a missing table
         print(f"wrote {write_report(name, pd.read_parquet(out / 'table.parquet'), out, args.quick)}")
         wrote += 1
     if not wrote:
@@ -122,10 +122,16 @@ def cmd_report(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    import pandas as pd
+
+    from cloudbench.report import ok_rows
     from cloudbench.sweep import run_sweep
 
     out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference)
     print(f"wrote {out / 'report.md'}")
+    if not len(ok_rows(pd.read_parquet(out / "table.parquet"))):  # refusals are the user's to read; none ok fails
+        print("cloudbench: sweep: no cell rendered (every one refused)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -156,8 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="values to sweep (the grid is their product)")
     sw.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE", help="scene override")
     sw.add_argument("-o", "--output", help="results folder (default results/sweep/SCENE-METHOD)")
-    sw.add_argument("--reference", default="reference",
-                    choices=plugins.method_names("reference") + plugins.method_names("path_tracer"),
+    sw.add_argument("--reference", default=plugins.DEFAULT_REFERENCE,
                     help="what errors are measured against")
     sw.set_defaults(func=cmd_sweep)
     ck = sub.add_parser("check", help="CI accuracy thresholds: exit non-zero on any breach")

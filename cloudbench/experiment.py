@@ -22,7 +22,8 @@ DEFAULT_TIMING = {"quick": (1, 2), "full": (2, 7)}  # (warm-up frames, timed fra
 class Experiment:
     title: str  # one line
     cells: Callable[[bool], list]  # cells(quick) -> list[Cell]; `quick` sizes the grid for CI on 2 cores
-    report: Callable[[pd.DataFrame, Path, bool], list[str]]  # (rendered rows, folder, quick) -> markdown lines
+    report: Callable[[pd.DataFrame, Path, bool], list[str]]  # (table, folder, quick) -> markdown lines; called
+    # only when some row rendered (report.ok_rows selects them)
     timing: dict = field(default_factory=lambda: dict(DEFAULT_TIMING))
     save_images: bool = False  # keep every render under renders/ (for image grids)
     # verdict(table) -> problems: a non-empty list fails `cloudbench run` (a suite with an assertion)
@@ -56,7 +57,7 @@ def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path
     if len(rendered):
         lines += exp.report(table, out, quick)
     else:
-        lines += [f"No row was rendered: all {len(table)} rows are refused, so there is nothing to plot.", ""]
+        lines += [f"No row was rendered ({len(table)} rows, none ok), so there is nothing to plot.", ""]
     lines += report.refusal_summary(table) + report.footer(table)
     with atomic.open_text(out / "report.md") as f:
         f.write("\n".join(lines))
@@ -67,9 +68,9 @@ def main(name: str, quick: bool, output: str | None) -> int:
     out = run_experiment(name, quick, output)
     print(f"wrote {out / 'report.md'}")
     exp = plugins.get_experiment(name)
-    if exp.verdict is not None:
-        problems = exp.verdict(pd.read_parquet(out / "table.parquet"))
-        for line in problems:
-            print(f"{name}: FAIL {line}")
-        return 1 if problems else 0
-    return 0
+    table = pd.read_parquet(out / "table.parquet")
+    # an experiment's verdict covers refusals itself; every other run fails on one its cells did not expect
+    problems = exp.verdict(table) if exp.verdict is not None else report.refusal_problems(table)
+    for line in problems:
+        print(f"{name}: FAIL {line}")
+    return 1 if problems else 0

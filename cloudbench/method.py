@@ -126,6 +126,8 @@ class Method:
     summary: ClassVar[str]
     # What family the method belongs to: experiments select methods by kind from the registry.
     kind: ClassVar[str] = "other"  # "slice", "reference" (deterministic), "path_tracer"
+    # Parameters to render with when a sweep scores against this method (a path tracer's sample count).
+    reference_params: ClassVar[dict] = {}
     # Every reason the method may refuse a scene, declared: reason -> when it applies. Only these make a
     # result row "refused" (docs/design.md §8); reports and verdicts count such rows as not applicable.
     refusals: ClassVar[dict[str, str]] = {}
@@ -251,27 +253,34 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
                                f"(declared: {', '.join(method_cls.refusals) or 'none'})")
         raise Refused(method_cls.name, refusal.reason, refusal.message)
     try:
-        t0 = time.perf_counter()
-        method.setup()
-        method.finish()
-        setup_ms = (time.perf_counter() - t0) * 1e3
-        for _ in range(warmup):
-            method.frame()
-            method.finish()
-        times = []
-        method.measured_frames = frames  # the last `frames` frames are the timed ones
-        for _ in range(frames):
-            t0 = time.perf_counter()
-            method.frame()
-            method.finish()
-            times.append((time.perf_counter() - t0) * 1e3)
-        radiance, transmittance = method.read()
-        median = statistics.median(times)
-        q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
-        timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
-                   "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,
-                   "spread_kind": "interquartile range", **method.extra_timings()}
-        return RenderResult(np.asarray(radiance, np.float32), np.asarray(transmittance, np.float32), timings,
-                            method.stats(), dict(method.p))
+        return _measure(method, warmup, frames)
+    except Refused as exc:  # refusing is decided before set-up, in refuse(), or it is not a refusal
+        raise RuntimeError(f"method {method_cls.name} raised Refused after set-up began: {exc}") from exc
     finally:
         method.close()
+
+
+def _measure(method: Method, warmup: int, frames: int) -> RenderResult:
+    """Set-up timed apart, warm-up frames, then timed frames: median and interquartile range."""
+    t0 = time.perf_counter()
+    method.setup()
+    method.finish()
+    setup_ms = (time.perf_counter() - t0) * 1e3
+    for _ in range(warmup):
+        method.frame()
+        method.finish()
+    times = []
+    method.measured_frames = frames  # the last `frames` frames are the timed ones
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        method.frame()
+        method.finish()
+        times.append((time.perf_counter() - t0) * 1e3)
+    radiance, transmittance = method.read()
+    median = statistics.median(times)
+    q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
+    timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
+               "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,
+               "spread_kind": "interquartile range", **method.extra_timings()}
+    return RenderResult(np.asarray(radiance, np.float32), np.asarray(transmittance, np.float32), timings,
+                        method.stats(), dict(method.p))

@@ -46,39 +46,67 @@ def delta_e_2000(srgb: np.ndarray, srgb_reference: np.ndarray) -> np.ndarray:
     return np.asarray(colour.delta_E(lab(srgb), lab(srgb_reference), method="CIE 2000"))
 
 
-def flip(srgb: np.ndarray, srgb_reference: np.ndarray) -> float:
-    """Mean LDR-FLIP between display-referred sRGB images in [0, 1]."""
+def flip_map(srgb: np.ndarray, srgb_reference: np.ndarray) -> np.ndarray:
+    """Per-pixel LDR-FLIP between display-referred sRGB images in [0, 1], (h, w)."""
     import flip_evaluator
 
-    _, mean, _ = flip_evaluator.evaluate(np.ascontiguousarray(srgb_reference, np.float32),
-                                         np.ascontiguousarray(srgb, np.float32), "LDR", applyMagma=False)
-    return float(mean)
+    error_map, _, _ = flip_evaluator.evaluate(np.ascontiguousarray(srgb_reference, np.float32),
+                                              np.ascontiguousarray(srgb, np.float32), "LDR", applyMagma=False)
+    return np.asarray(error_map, np.float64).reshape(srgb.shape[:2])
+
+
+def flip(srgb: np.ndarray, srgb_reference: np.ndarray) -> float:
+    """Mean LDR-FLIP between display-referred sRGB images in [0, 1]."""
+    return float(flip_map(srgb, srgb_reference).mean())
+
+
+# The cloud's pixels: where the reference's view transmittance shows at least 1% attenuation. Metrics over
+# the whole frame average in the black background around a cloud (cumulus covers about a fifth of the
+# fig4 frame); the `_cloud` columns are the same metrics over these pixels only.
+CLOUD_TRANSMITTANCE = 0.99
+# The columns that depend on the image's values, NaN for a row whose image has a NaN, Inf or negative pixel.
+ERROR_COLUMNS = ("rel_l2", "rmse", "psnr", "delta_e_mean", "delta_e_p95", "flip")
 
 
 def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
-    """Every error column of a result row, for one image against its reference."""
-    radiance = np.asarray(radiance, np.float64)
-    return _compare(scene, radiance, transmittance, ref_radiance, ref_transmittance)
-
-
-@np.errstate(over="ignore", invalid="ignore")  # the paper's Riemann rule on stiff media overflows: reported, not warned
-def _compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
+    """Every error column of a result row, for one image against its reference: over the frame and, with
+    the suffix `_cloud`, over the cloud's pixels. An image with any non-finite or negative pixel gets NaN
+    in every error column (nothing is cleaned before measuring, so no metric can hide it); `nan_count` and
+    `negative_count` say what it had."""
     from cloudbench.imageio import preview
 
-    finite = np.isfinite(radiance)
-    safe = np.where(finite, radiance, 0.0)
-    test_srgb, ref_srgb = preview(scene, safe, transmittance), preview(scene, ref_radiance, ref_transmittance)
-    de = delta_e_2000(test_srgb, ref_srgb)
-    return {
-        "rel_l2": rel_l2(safe, ref_radiance) if finite.all() else math.inf,
-        "rmse": rmse(safe, ref_radiance) if finite.all() else math.inf,
-        "psnr": psnr(safe, ref_radiance) if finite.all() else -math.inf,
-        "delta_e_mean": float(de.mean()),
-        "delta_e_p95": float(np.percentile(de, 95)),
-        "flip": flip(test_srgb, ref_srgb),
-        "transmittance_mae": float(np.abs(np.nan_to_num(transmittance, nan=1e9) - ref_transmittance).mean()),
+    radiance = np.asarray(radiance, np.float64)
+    transmittance = np.asarray(transmittance, np.float64)
+    ref_radiance = np.asarray(ref_radiance, np.float64)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(radiance)
+        negative = radiance < 0
+    valid = bool(finite.all() and not negative.any() and np.isfinite(transmittance).all())
+    cloud = np.asarray(ref_transmittance) < CLOUD_TRANSMITTANCE
+    ref_display = ref_radiance * 2.0**scene.exposure
+    out = {
         "nan_count": int(np.count_nonzero(~finite)),
-        "negative_count": int(np.count_nonzero(radiance < 0)),
-        "max_radiance": float(np.nanmax(radiance)) if finite.any() else math.nan,
+        "negative_count": int(np.count_nonzero(negative)),
+        "max_radiance": float(np.nanmax(radiance)) if not np.isnan(radiance).all() else math.nan,  # +Inf shows
         "reference_max_radiance": float(np.max(ref_radiance)),
+        "cloud_fraction": float(cloud.mean()),
+        # share of the reference's pixels whose display value (before the background) saturates at 1:
+        # perceptual metrics cannot see errors there
+        "reference_clipped_fraction": float((ref_display.max(axis=-1) > 1.0).mean()),
+        "transmittance_mae": float(np.abs(transmittance - ref_transmittance).mean()) if valid else math.nan,
     }
+    if not valid:
+        return {**out, **{name: math.nan for name in ERROR_COLUMNS},
+                **{f"{name}_cloud": math.nan for name in ERROR_COLUMNS}}
+    test_srgb, ref_srgb = preview(scene, radiance, transmittance), preview(scene, ref_radiance, ref_transmittance)
+    de, fl = delta_e_2000(test_srgb, ref_srgb), flip_map(test_srgb, ref_srgb)
+    for suffix, mask in (("", np.ones_like(cloud)), ("_cloud", cloud)):
+        if not mask.any():  # no cloud in the frame: nothing to measure there
+            out.update({f"{name}{suffix}": math.nan for name in ERROR_COLUMNS})
+            continue
+        img, ref = radiance[mask], ref_radiance[mask]
+        out.update({f"rel_l2{suffix}": rel_l2(img, ref), f"rmse{suffix}": rmse(img, ref),
+                    f"psnr{suffix}": psnr(img, ref), f"delta_e_mean{suffix}": float(de[mask].mean()),
+                    f"delta_e_p95{suffix}": float(np.percentile(de[mask], 95)),
+                    f"flip{suffix}": float(fl[mask].mean())})
+    return out

@@ -18,6 +18,8 @@ from pathlib import Path
 from cloudbench.errors import ParameterError
 
 METHODS = "cloudbench.methods"
+# The method every error is measured against unless a cell names another (an entry of the methods' REGISTRY).
+DEFAULT_REFERENCE = "reference"
 SCENES = "cloudbench.scenes"
 EXPERIMENTS = "cloudbench.experiments"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import hashlib
 import importlib.metadata
 import platform
 import subprocess
@@ -16,14 +17,15 @@ _PACKAGES = ("cloudbench", "numpy", "moderngl", "mitsuba", "drjit", "colour-scie
 
 @functools.lru_cache(maxsize=1)
 def commit() -> str:
-    """The checkout's commit (with -dirty for uncommitted changes to tracked files), or "unknown" for a
-    package that does not run from its own checkout: a copy in site-packages must not report the commit of
-    a repository it happens to sit inside."""
+    """The checkout's commit (with -dirty for uncommitted changes to tracked files). A package that does not
+    run from its own checkout (a copy in site-packages must not report the commit of a repository it happens
+    to sit inside) is identified by its version and a hash of its installed files instead, so that resuming
+    a table still means resuming only rows this very code made."""
     try:
         top = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--show-toplevel"], capture_output=True,
                              text=True, timeout=10).stdout.strip()
         if not top or Path(top).resolve() != ROOT:
-            return "unknown"
+            return _installed_identity()
         out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                              text=True, timeout=10)
         sha = out.stdout.strip() or "unknown"
@@ -31,7 +33,16 @@ def commit() -> str:
                                capture_output=True, text=True, timeout=10).stdout.strip()
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return _installed_identity()
+
+
+def _installed_identity() -> str:
+    package = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(p for p in package.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
+        digest.update(str(path.relative_to(package)).encode())
+        digest.update(path.read_bytes())
+    return f"installed-{versions()['cloudbench']}-{digest.hexdigest()[:12]}"
 
 
 @functools.lru_cache(maxsize=1)

@@ -37,7 +37,7 @@ def _key(scene, method: str, params: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def reference_for(scene, method: str = "reference", params: dict | None = None, use_cache: bool = True
+def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict | None = None, use_cache: bool = True
                   ) -> ReferenceImage:
     """The reference image of a scene, from the cache or rendered (and then cached, atomically)."""
     params = dict(params or {})

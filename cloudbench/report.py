@@ -4,6 +4,7 @@ Pareto front, error against time, and the provenance and refusal footer."""
 from __future__ import annotations
 
 import math
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,12 @@ import pandas as pd
 
 from cloudbench import plugins
 
-MARKERS = "os^vDxP*<>hX"  # one per series, in the order the series appear
+MARKERS = "os^vDxP*<>hX"
+
+
+def marker(series: str) -> str:
+    """A plot marker for a series, the same in every figure."""
+    return MARKERS[zlib.crc32(series.encode()) % len(MARKERS)]
 
 
 def variant_label(row) -> str:
@@ -40,6 +46,25 @@ def refusal_summary(table: pd.DataFrame) -> list[str]:
     counts = refused.groupby(["refused_by", "refusal"]).size().rename("rows").reset_index()
     return [f"{len(refused)} of {len(table)} rows are refused (not applicable: the method declared before set-up "
             f"that it does not render the case):", "", markdown(counts), ""]
+
+
+def expected(row) -> bool:
+    """A refused row is expected when the cell said which declared reason its method would give
+    (an `expected_refusal` label) and the method itself refused for that reason."""
+    reason = row.get("expected_refusal")
+    return isinstance(reason, str) and reason != "" and row.get("refused_by") == row["method"] \
+        and row.get("refusal") == reason
+
+
+def refusal_problems(table: pd.DataFrame) -> list[str]:
+    """What fails a run outright: nothing rendered, or a row that is neither rendered nor a refusal its
+    cell expected."""
+    if not len(ok_rows(table)):
+        return [f"nothing rendered: none of the {len(table)} rows is ok"]
+    bad = [r for _, r in table[table["status"] != "ok"].iterrows() if not expected(r)]
+    return [f"{r['method']} on {r['scene']} {r['scene_overrides']}: status {r['status']} "
+            f"({r.get('refused_by')} {r.get('refusal')}: {r.get('refusal_reason')}), which the cell does not expect"
+            for r in bad]
 
 
 def pareto_front(times: np.ndarray, errors: np.ndarray) -> np.ndarray:
@@ -78,9 +103,9 @@ def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", 
     """Log-log error against median frame time, one series per variant, the Pareto front marked."""
 
     def draw(fig, ax):
-        for i, (variant, g) in enumerate(t.groupby("variant")):
+        for variant, g in t.groupby("variant"):
             g = g.sort_values(time)
-            ax.loglog(g[time], g[error], marker=MARKERS[i % len(MARKERS)], label=variant, alpha=0.85)
+            ax.loglog(g[time], g[error], marker=marker(variant), label=variant, alpha=0.85)
         front = t[pareto_front(t[time].to_numpy(), t[error].to_numpy())].sort_values(time)
         ax.loglog(front[time], front[error], "k--", lw=1.0, label="Pareto front")
         ax.set_xlabel("median frame time [ms]" if time == "frame_ms" else time)

@@ -37,11 +37,11 @@ class Cell:
     overrides: tuple = ()  # scene overrides, dotted KEY=VALUE
     labels: tuple = ()  # extra (column, value) pairs for plots: v_dot_l, fov, ...
     repetition: int = 0
-    reference: tuple = ("reference", ())  # (method, sorted params) of the reference this cell is scored on
+    reference: tuple = (plugins.DEFAULT_REFERENCE, ())  # (method, sorted params) the cell is scored against
 
     @staticmethod
-    def make(scene, method, params=None, overrides=(), labels=None, repetition=0, reference=("reference", {})):
-        ref_method, ref_params = reference
+    def make(scene, method, params=None, overrides=(), labels=None, repetition=0, reference=None):
+        ref_method, ref_params = reference or (plugins.DEFAULT_REFERENCE, {})
         return Cell(scene, method, tuple(sorted((params or {}).items())), tuple(overrides),
                     tuple(sorted((labels or {}).items())), repetition,
                     (ref_method, tuple(sorted(ref_params.items()))))

@@ -20,7 +20,8 @@ def parse_grid(method_cls, items) -> dict:
     return grid
 
 
-def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = "reference") -> Path:
+def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = plugins.DEFAULT_REFERENCE
+              ) -> Path:
     import pandas as pd
 
     from cloudbench import atomic, report
@@ -32,7 +33,7 @@ def run_sweep(scene: str, method: str, params, overrides, output=None, reference
     loaded = load_scene(scene, list(overrides))  # validate the scene before any work
     out = Path(output) if output else Path("results") / "sweep" / f"{loaded.name}-{method}"
     names = list(grid)
-    ref = (reference, {"spp": 1024} if reference == "mitsuba" else {})
+    ref = (reference, dict(plugins.get_method(reference).reference_params))
     cells = [Cell.make(scene, method, dict(zip(names, combo)), tuple(overrides), reference=ref)
              for combo in itertools.product(*grid.values())] if grid else [
         Cell.make(scene, method, {}, tuple(overrides), reference=ref)]

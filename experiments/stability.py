@@ -126,7 +126,8 @@ def judge(table):
     from cloudbench.scene import load_scene
 
     t = table.copy()
-    for column in ("refusal", "expected_refusal", "max_radiance", "nan_count", "negative_count", "rel_l2"):
+    for column in ("refusal", "refused_by", "refusal_reason", "expected_refusal", "max_radiance", "nan_count",
+                   "negative_count", "rel_l2"):
         if column not in t:  # a table with no refused row, or no rendered one, lacks the other kind's columns
             t[column] = np.nan
     bounds = {}
@@ -140,8 +141,10 @@ def judge(table):
     t["non_negative"] = ok & (t["negative_count"] == 0)
     refused = t["status"] == "refused"
     expected = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
-    t["not_applicable"] = refused & (expected != "") & (t["refusal"] == expected)
-    t["unexpected_refusal"] = refused & ~t["not_applicable"]
+    t["expected_refusal"] = expected
+    by_itself = t["refused_by"] == t["method"]
+    t["not_applicable"] = refused & by_itself & (expected != "") & (t["refusal"] == expected)
+    t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
     coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])["rel_l2"]
     fine = t[t["slices_factor"] == 4].set_index(["case", "method"])["rel_l2"]
@@ -157,8 +160,9 @@ def verdict(table) -> list[str]:
     if not (t["status"] == "ok").any():
         return [f"nothing rendered: all {len(t)} rows are refused"]
     base = t[(t["slices_factor"] == 1) & t["default_config"].astype(bool)]
-    problems = [f"{r['method']} on '{r['case']}': refused ({r['refusal']}: {r['refusal_reason']}), but the case "
-                f"expects {'refusal ' + repr(r['expected_refusal']) if r['expected_refusal'] else 'a render'}"
+    problems = [f"{r['method']} on '{r['case']}': status {r['status']} ({r['refused_by']} {r['refusal']}: "
+                f"{r['refusal_reason']}), but the case expects "
+                f"{'refusal ' + repr(r['expected_refusal']) if r['expected_refusal'] else 'a render'}"
                 for _, r in base[base["unexpected_refusal"]].iterrows()]
     bad = base[(base["status"] == "ok") & ~base["passes"]]
     return problems + [f"{r['method']} on '{r['case']}': {r['nan_count']:.0f} NaN/Inf, {r['negative_count']:.0f} "

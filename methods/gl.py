@@ -94,8 +94,7 @@ def sharing():
     finally:
         for tex in _shared["volumes"].values():
             tex.release()
-        if _shared["ctx"] is not None:
-            _shared["ctx"].release()
+        _shared["ctx"].release()
         _shared = None
 
 
@@ -103,8 +102,6 @@ def acquire_context():
     """(context, shared?)"""
     if _shared is None:
         return create_context(), False
-    if _shared["ctx"] is None:
-        _shared["ctx"] = create_context()
     return _shared["ctx"], True
 
 

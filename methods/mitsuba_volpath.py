@@ -43,6 +43,7 @@ class MitsubaVolpath(Method):
     name = "mitsuba"
     summary = "Mitsuba 3 volpath path tracer: single or multiple scattering ground truth"
     kind = "path_tracer"
+    reference_params = {"spp": 1024}  # a sweep's reference: noise about 1/4 of the default 64 spp
     refusals = {
         "stiff_majorant": f"max sigma_t x box diagonal above {MAX_MAJORANT_DEPTH:g} majorant steps per ray: "
                           "delta tracking would not finish in reasonable time",
@@ -83,7 +84,12 @@ class MitsubaVolpath(Method):
 
     @classmethod
     def session(cls):
-        import_mitsuba()  # a missing Mitsuba or LLVM fails the run here, before any work
+        mi = import_mitsuba()  # a missing Mitsuba or LLVM fails the run here, before any work
+        variant = _pick_variant("auto")
+        try:
+            mi.set_variant(variant)
+        except (ImportError, AttributeError, RuntimeError) as exc:
+            raise EnvironmentError_(f"method mitsuba: variant {variant!r} is not usable here ({exc})") from None
         return super().session()
 
     @classmethod

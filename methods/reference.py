@@ -11,7 +11,8 @@ constant along a ray, so the kernel integrates one scalar per pixel,
 
     J = sum_k T_v,k (1 - a_k) T_s(x_k),   L = albedo * p(w . l) * E * J,
 
-and returns the exact view transmittance T_v alongside.
+and returns the view transmittance T_v alongside: a product of midpoint-rule step attenuations, exact
+for a homogeneous medium, second order otherwise.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ _TAU_CUTOFF = 25.0
 
 class Reference(Method):
     name = "reference"
-    summary = "deterministic single-scattering quadrature (Dr.Jit); exact view transmittance"
+    summary = "deterministic single-scattering quadrature (Dr.Jit); midpoint-rule view transmittance"
     kind = "reference"
     params = (
         Param("step", float, 0.0, "march step in world units; 0 = auto: min(voxel/2, 0.1/max sigma_t, "
@@ -203,5 +204,9 @@ class Reference(Method):
         return np.array(J, dtype=np.float64), np.array(T, dtype=np.float64)
 
     def extra_stats(self):
+        # The auto step's floor (diagonal / 4096) can override the 0.1-per-step bound on stiff media: what a
+        # step really spans is reported, not assumed (cumulus x100: about 1.7).
+        sigma_max = self.scene.medium.extinction * float(self.scene.density.max())
         return {"renderer": f"Dr.Jit {self.dr.__version__} ({self.backend})", "step": self.step,
-                "shadow_step": self.shadow_step}
+                "shadow_step": self.shadow_step, "max_step_optical_thickness": sigma_max * self.step,
+                "max_shadow_step_optical_thickness": sigma_max * self.shadow_step}

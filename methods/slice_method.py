@@ -35,6 +35,7 @@ class GLSliceMethod(Method):
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
         self.ctx = None  # set up by setup_gl; None again after close
+        self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
         self.gpu_ns: list[int] = []  # timer query results, one per frame
 

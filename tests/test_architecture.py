@@ -19,6 +19,7 @@ from cloudbench.errors import EnvironmentError_, Refused
 from cloudbench.experiments import stability
 from cloudbench.method import Method, Refusal, render
 from cloudbench.plugins import get_method, method_names
+from cloudbench.report import refusal_problems as report_problems
 from cloudbench.runner import Cell, run_cells
 from cloudbench.scene import load_scene
 
@@ -55,7 +56,8 @@ def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
 
 
 def test_without_llvm_a_run_fails_naming_it(tmp_path):
-    env = {**os.environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so", "CLOUDBENCH_CACHE": str(tmp_path / "c")}
+    env = {**os.environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so", "CLOUDBENCH_CACHE": str(tmp_path / "c"),
+           "CUDA_VISIBLE_DEVICES": ""}  # on a GPU machine CUDA would stand in for the missing LLVM
     done = subprocess.run([sys.executable, "-m", "cloudbench.cli", "run", "interval", "--quick", "-o",
                            str(tmp_path / "out")], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert done.returncode != 0 and "neither an LLVM nor a CUDA backend" in done.stderr, done.stderr[-2000:]
@@ -113,7 +115,8 @@ def test_declared_refusal_counts_as_not_applicable_not_as_a_pass(tmp_path, cache
 def test_refusal_the_case_does_not_expect_fails_the_suite(tmp_path, cache):
     table = run_cells(_inside_cells(""), tmp_path / "exp", warmup=0, frames=1, progress=False)
     (problem,) = stability.verdict(table)
-    assert "mitsuba on 'camera inside the box': refused (camera_in_medium" in problem
+    assert "mitsuba on 'camera inside the box': status refused (mitsuba camera_in_medium" in problem
+    assert problem.endswith("but the case expects a render")
 
 
 def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
@@ -121,8 +124,9 @@ def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
                                                                            "slices_factor": 1})]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
     report = experiment.write_report("fig4", table, tmp_path / "exp", quick=True).read_text()
-    assert "all 1 rows are refused" in report and "camera_in_medium" in report
+    assert "1 rows, none ok" in report and "camera_in_medium" in report
     assert stability.verdict(table) == ["nothing rendered: all 1 rows are refused"]
+    assert report_problems(table) == ["nothing rendered: none of the 1 rows is ok"]
 
 
 def test_the_gate_fails_a_refused_case(tmp_path):
@@ -185,3 +189,26 @@ def test_refusals_are_declared_for_what_mitsuba_refuses():
     assert cls(load_scene("cumulus", [RES])).refuse() is None
     with pytest.raises(Refused):
         render(cls, load_scene("cumulus", [RES, *INSIDE]))
+
+
+def test_registry_kinds_select_the_methods_experiments_expect():
+    """Experiments and tests take their method lists from the registry by kind: a wrong or missing `kind`
+    must not quietly empty them."""
+    assert method_names("slice") == ["svs", "half_angle", "behrens_ratering"]
+    assert method_names("reference") == ["reference"] and method_names("path_tracer") == ["mitsuba"]
+
+
+def test_the_import_contract_covers_every_framework_module():
+    import tomllib
+    from pathlib import Path
+
+    import cloudbench
+
+    root = Path(cloudbench.__file__).parent
+    modules = {f"cloudbench.{p.stem}" for p in root.glob("*.py") if p.stem not in ("__init__", "__main__")}
+    modules |= {f"cloudbench.{p.name}" for p in root.iterdir() if (p / "__init__.py").exists()
+                and p.name not in ("methods", "scenes", "experiments")}  # an installed copy holds the plug-ins
+    doc = tomllib.loads((root.parent / "pyproject.toml").read_text())
+    (forbidden,) = [c for c in doc["tool"]["importlinter"]["contracts"] if c["type"] == "forbidden"]
+    assert set(forbidden["source_modules"]) == modules
+    assert set(forbidden["forbidden_modules"]) == {"cloudbench.methods", "cloudbench.scenes", "cloudbench.experiments"}

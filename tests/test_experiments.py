@@ -45,6 +45,30 @@ def test_metrics_on_known_images():
     assert metrics.delta_e_2000(other, srgb).min() > 10 and metrics.flip(other, srgb) > 0.1
 
 
+def test_metrics_see_the_cloud_and_refuse_to_clean_bad_pixels():
+    """Over the cloud's pixels the error is not diluted by the background; a NaN or a negative block makes
+    every error metric NaN (before, both were cleaned away and scored alike, mean CIEDE2000 1.41)."""
+    scene = load_scene("cumulus", ["camera.resolution=[48,48]"])
+    ref = reference_for(scene)
+    image = ref.radiance * 1.1  # 10% too bright, on the cloud only: the background is 0 in both
+    m = metrics.compare(scene, image, ref.transmittance, ref.radiance, ref.transmittance)
+    cloud = ref.transmittance < metrics.CLOUD_TRANSMITTANCE
+    assert m["cloud_fraction"] == pytest.approx(cloud.mean()) and 0.1 < m["cloud_fraction"] < 0.5
+    assert m["rel_l2"] == pytest.approx(0.1, rel=1e-6) and m["rel_l2_cloud"] == pytest.approx(0.1, rel=1e-3)
+    # perceptual metrics average zero error over the background: over the cloud they are larger by about
+    # 1 / cloud_fraction
+    assert m["delta_e_mean_cloud"] > 1.5 * m["delta_e_mean"] > 0
+    assert m["flip_cloud"] > 1.5 * m["flip"] > 0
+    assert 0 <= m["reference_clipped_fraction"] <= 1
+    for planted in (np.nan, np.inf, -0.05):
+        bad = ref.radiance.copy()
+        bad[20:24, 20:24] = planted
+        row = metrics.compare(scene, bad, ref.transmittance, ref.radiance, ref.transmittance)
+        for name in metrics.ERROR_COLUMNS:
+            assert np.isnan(row[name]) and np.isnan(row[f"{name}_cloud"]), (planted, name)
+        assert row["nan_count"] + row["negative_count"] == 48, planted
+
+
 def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
     cells = [Cell.make("homogeneous_box", "svs", {"slices": n}, SMALL) for n in (8, 16)]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)

@@ -166,3 +166,17 @@ def test_reference_converges_on_cumulus():
     # second order: the default step is within ~4/3 of this difference of the converged answer
     assert rel_l2(coarse.radiance, fine.radiance) < 3e-3
     assert np.abs(coarse.transmittance - fine.transmittance).max() < 2e-3
+
+
+def test_quadrature_reports_the_optical_thickness_its_steps_span():
+    """The auto step keeps 0.1 optical thickness per step until its floor (occupied diagonal / 4096) takes
+    over on stiff media; the stats say what a step really spans instead of the docstring's promise."""
+    for extinction, bound in ((30.0, 0.1), (3000.0, None)):
+        scene = load_scene("cumulus", ["camera.resolution=[8,8]", f"medium.extinction={extinction}"])
+        r = render(get_method("reference"), scene)
+        sigma_max = extinction * float(scene.density.max())
+        assert r.stats["max_step_optical_thickness"] == pytest.approx(sigma_max * r.stats["step"])
+        if bound is not None:
+            assert r.stats["max_step_optical_thickness"] <= bound * (1 + 1e-9)
+        else:  # x100: the floor wins, measured 1.7 per step
+            assert r.stats["max_step_optical_thickness"] > 1.0

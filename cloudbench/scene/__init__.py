@@ -1,8 +1,8 @@
 """The scene model (`model`), its document schema (`schema`), volume files (`volumes`) and the loader."""
 
-from .loader import Generator, available_scenes, load_scene, resolve_scene_path, scene_from_dict
+from .loader import Generator, apply_overrides, available_scenes, load_scene, resolve_scene_path, scene_from_dict
 from .model import Camera, Medium, Scene, Sun
-from .schema import apply_overrides, parse_override
+from .schema import parse_override
 
 __all__ = ["Camera", "Generator", "Medium", "Scene", "Sun", "apply_overrides", "available_scenes", "load_scene",
            "parse_override", "resolve_scene_path", "scene_from_dict"]

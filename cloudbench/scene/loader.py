@@ -14,8 +14,9 @@ import numpy as np
 from cloudbench import plugins
 from cloudbench.errors import SceneError
 
+from . import schema
 from .model import Camera, Medium, Scene, Sun, sun_rgb_from_temperature
-from .schema import Table, apply_overrides
+from .schema import Table
 from .volumes import check_density, read_npy, read_vol
 
 
@@ -52,6 +53,11 @@ def _generator_keys() -> list[str]:
     return ["generator", "resolution", "seed"] + [k for g in plugins.generators().values() for k in g.options]
 
 
+def apply_overrides(doc: dict, overrides) -> dict:
+    """The scene document with dotted overrides applied (see `schema.apply_overrides`)."""
+    return schema.apply_overrides(doc, overrides, _generator_keys())
+
+
 @functools.lru_cache(maxsize=8)
 def _generate(name: str, resolution: tuple, seed: int, options: tuple, where: str) -> np.ndarray:
     """Generators are deterministic, and a 128x128x64 cumulus takes 1.5 s: scene variants (a sweep over
@@ -79,7 +85,7 @@ def load_scene(name_or_path: str | Path, overrides=()) -> Scene:
         raise SceneError(f"scene file {str(path)!r}: malformed TOML ({exc})") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"scene file {str(path)!r}: cannot read ({exc})") from None
-    doc = apply_overrides(doc, overrides, _generator_keys())
+    doc = apply_overrides(doc, overrides)
     return scene_from_dict(doc, name=path.stem, base_dir=path.parent, path=path)
 
 
