@@ -49,11 +49,11 @@ def refusal_summary(table: pd.DataFrame) -> list[str]:
 
 
 def expected(row) -> bool:
-    """A refused row is expected when the cell said which declared reason its method would give
-    (an `expected_refusal` label) and the method itself refused for that reason."""
-    reason = row.get("expected_refusal")
-    return isinstance(reason, str) and reason != "" and row.get("refused_by") == row["method"] \
-        and row.get("refusal") == reason
+    """A refused row is expected when the cell said which declared reason its method would give (an
+    `expected_refusal` label, alternatives joined by |) and the method itself refused for one of them."""
+    reasons = row.get("expected_refusal")
+    return isinstance(reasons, str) and row.get("refused_by") == row["method"] \
+        and row.get("refusal") in reasons.split("|")
 
 
 def refusal_problems(table: pd.DataFrame) -> list[str]:

@@ -105,6 +105,9 @@ def _row(cell: Cell, scene, key: str, result, ref) -> dict:
                 "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),
                 "slice_case": s.get("case"), "renderer": s.get("renderer", "")})
+    # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
+    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes")
+                and isinstance(v, (bool, int, float, str))})
     row.update(_provenance())
     return row
 

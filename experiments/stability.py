@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import pandas as pd
 
 from cloudbench import plugins
 from cloudbench.experiment import Experiment
@@ -46,6 +47,7 @@ def _volume_file(name: str) -> str:
 
 def cases(quick: bool, res: str) -> list[Case]:
     angle = lambda a: sun_at_angle(SCENE, a, [res])  # noqa: E731
+    wide = lambda a: sun_at_angle(SCENE, a, [res, "camera.fov=120.0", "camera.position=[0.1,-1.2,0.2]"])  # noqa: E731
     slice_only = tuple(slice_methods())
     # delta tracking through 1e4 x the density needs about 1e6 majorant steps per ray
     stiff = {"mitsuba": "stiff_majorant"}
@@ -65,6 +67,9 @@ def cases(quick: bool, res: str) -> list[Case]:
              {"ratio": 0.0}, ("svs",), False),
         Case("fov 5", ("camera.fov=5.0", "camera.position=[0.6,-22.0,0.9]")),
         Case("fov 120", ("camera.fov=120.0", "camera.position=[0.1,-1.2,0.2]")),
+        # a wide field near the switch: there the requested normal would composite some pixels in reverse
+        *[Case(f"fov 120, sun {a:g} deg from the view", ("camera.fov=120.0", "camera.position=[0.1,-1.2,0.2]",
+                                                        wide(a))) for a in (85.0, 95.0)],
         Case("camera on the box face", ("camera.position=[0.1,-1.0,0.2]",), refusals=in_medium),
         Case("camera inside the box", ("camera.position=[0.75,-0.8,0.3]", "camera.look_at=[0.0,0.0,0.0]"),
              refusals=in_medium),
@@ -75,6 +80,12 @@ def cases(quick: bool, res: str) -> list[Case]:
     ]
     for n in (1, 2, 4096):
         out.append(Case(f"{n} slices", (), {"slices": n}, slice_only))
+    # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
+    # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
+    out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
+                    refusals={"behrens_ratering": "device_limit|memory_budget"}))
+    out.append(Case("shadow volume over the memory budget", (), {"light_slices": 1200, "memory_budget_mb": 1024.0},
+                    ("behrens_ratering",), refusals={"behrens_ratering": "memory_budget"}))
     for bits in (8, 16):
         out.append(Case(f"{bits}-bit buffers", (), {"precision": bits}, slice_only, False))
     for scale in ((1.0, 1e2) if quick else (1.0, 1e2, 1e4)):
@@ -101,7 +112,8 @@ def cells(quick: bool) -> list[Cell]:
                       "expected_refusal": case.refusals.get(method, "")}
             out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
-            if method in slice_only and "slices" not in params and not (quick and method == "behrens_ratering"):
+            if (method in slice_only and "slices" not in params and "light_slices" not in params
+                    and not case.refusals and not (quick and method == "behrens_ratering")):
                 base = params.get("slices", 200)
                 finer = {**params, "slices": 4 * base}
                 if method == "behrens_ratering":
@@ -143,7 +155,8 @@ def judge(table):
     expected = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
     t["expected_refusal"] = expected
     by_itself = t["refused_by"] == t["method"]
-    t["not_applicable"] = refused & by_itself & (expected != "") & (t["refusal"] == expected)
+    reason_expected = pd.Series([r in e.split("|") for r, e in zip(t["refusal"], expected)], index=t.index)
+    t["not_applicable"] = refused & by_itself & (expected != "") & reason_expected
     t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
     coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])["rel_l2"]

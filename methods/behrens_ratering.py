@@ -42,6 +42,14 @@ class BehrensRatering(GLSliceMethod):
         out["INTEGRATION"] = INTEGRATION.index("riemann" if self.p["integration"] == "riemann" else "exact_step")
         return out
 
+    def planned_textures(self):
+        out = super().planned_textures()
+        if self.scene.sun is not None:
+            res, bits = self.p["shadow_resolution"], gl.PRECISION[self.p["precision"]][1]
+            out.update(shadow_map=((res, res), bits), shadow_volume=((res, res, self.p["light_slices"] + 1), bits),
+                       copy_buffer=((res * res,), bits))
+        return out
+
     def setup(self):
         self.setup_gl()
         s = self.scene
@@ -54,13 +62,13 @@ class BehrensRatering(GLSliceMethod):
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
         res, n_light = self.p["shadow_resolution"], self.p["light_slices"]
-        self.shadow = self.own(self.ctx.texture((res, res), 1, dtype=dtype))
+        self.shadow = self.allocate("shadow_map", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
         self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
-        self.shadow_volume = self.own(self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype))
+        self.shadow_volume = self.allocate("shadow_volume",
+                                           lambda: self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype))
         self.shadow_volume.repeat_x = self.shadow_volume.repeat_y = self.shadow_volume.repeat_z = False
-        self.pbo = self.own(self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1]))
-        self.memory.update(shadow_map=gl.texture_bytes(self.shadow),
-                           shadow_volume=gl.texture_bytes(self.shadow_volume), copy_buffer=self.pbo.size)
+        self.pbo = self.allocate("copy_buffer",
+                                 lambda: self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1]))
         self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
         self.set_common_uniforms(self.prog_light)
         self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
@@ -117,7 +125,7 @@ class BehrensRatering(GLSliceMethod):
         s, cam = self.scene, self.scene.camera
         if s.sun is not None and not (self.p["cache_shadow_volume"] and self.volume_built):
             self.build_shadow_volume()
-        axes = slicing.slice_axes(cam.view_vector, None, 0.0)  # view-aligned, back to front
+        axes = self.frame_axes(None, 0.0)  # view-aligned, back to front: in order for every pixel
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
         (vao,) = self.upload_slices(stack, self.prog_eye)
         gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),

@@ -4,6 +4,7 @@ sizes, error checks, and the resources that renders in one session share."""
 from __future__ import annotations
 
 import contextlib
+import functools
 from importlib import resources
 from pathlib import Path
 
@@ -30,6 +31,45 @@ def create_context():
         raise EnvironmentError_(f"no GL context over EGL ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
                                 f"on Debian install {MESA_PACKAGES}") from None
     return ctx
+
+
+# What a method may allocate when `memory_budget_mb` is 0. Core GL cannot ask a device for its memory, so
+# the default is a stated assumption; anything the driver still rejects is caught by `check` (GL_OUT_OF_MEMORY).
+SOFTWARE_BUDGET_MB = 1536  # llvmpipe: one texture of 2 GiB or more fails with GL_OUT_OF_MEMORY (measured)
+HARDWARE_BUDGET_MB = 8192
+
+
+@functools.lru_cache(maxsize=1)
+def device_limits() -> dict:
+    """The device's texture size limits and default memory budget, from the session's context or a
+    temporary one (one device per process)."""
+    ctx, shared = acquire_context()
+    try:
+        info = ctx.info
+        software = "llvmpipe" in str(info.get("GL_RENDERER", "")).lower()
+        return {"max_texture_size": int(info["GL_MAX_TEXTURE_SIZE"]),
+                "max_3d_texture_size": int(info["GL_MAX_3D_TEXTURE_SIZE"]),
+                "budget_mb": SOFTWARE_BUDGET_MB if software else HARDWARE_BUDGET_MB,
+                "renderer": renderer(ctx)}
+    finally:
+        if not shared:
+            ctx.release()
+
+
+def check(ctx, what: str) -> None:
+    """Fail on the context's error state: GL reports a failed allocation or draw only there, and an image
+    rendered after one is silently wrong (a shadow volume that was never allocated renders black)."""
+    err = ctx.error
+    if err != "GL_NO_ERROR":
+        raise EnvironmentError_(f"GL error {err} {what}")
+
+
+def describe(obj) -> str:
+    """`1024x1024x511 texels, 1 x f4 = 2044.0 MiB` for an error message."""
+    if hasattr(obj, "components"):
+        dims = "x".join(map(str, obj.size))
+        return f"{dims} texels, {obj.components} x {obj.dtype} = {texture_bytes(obj) / 2**20:.1f} MiB"
+    return f"{getattr(obj, 'size', '?')} bytes"
 
 
 def renderer(ctx) -> str:

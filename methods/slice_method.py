@@ -3,11 +3,14 @@ the blending of both cases, timer queries and resource accounting. Geometry come
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from cloudbench.method import Method, Param
+from cloudbench.method import Method, Param, Refusal
 
 from . import gl, slicing
+from .geometry import ray_box
 from .gl import PRECISION, acquire_context, acquire_volume, read_rgba, renderer, set_uniforms, texture_bytes
 
 # The per-slice rules of docs/design.md §3, in the order of the shader's INTEGRATION define.
@@ -21,6 +24,8 @@ SLICE_PARAMS = (
           choices=("exp", "linear")),
     Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
     Param("shadow_resolution", int, 512, "shadow buffer size in texels per side", lo=1, hi=8192),
+    Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
+          f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )
 
 
@@ -31,6 +36,10 @@ class GLSliceMethod(Method):
     warmup_frames = 2
     timed_frames = 7
     offline = False
+    refusals = {
+        "device_limit": "a texture larger than the device allows (GL_MAX_TEXTURE_SIZE, GL_MAX_3D_TEXTURE_SIZE)",
+        "memory_budget": "buffers that together exceed memory_budget_mb",
+    }
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
@@ -38,11 +47,42 @@ class GLSliceMethod(Method):
         self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
         self.gpu_ns: list[int] = []  # timer query results, one per frame
+        self.ordered: slicing.OrderedAxes | None = None  # the last frame's slicing and its order check
+        self._visible_dirs: np.ndarray | None = None
 
     @classmethod
     def session(cls):
         """Renders inside one session share a context and each scene's uploaded density texture."""
         return gl.sharing()
+
+    def planned_textures(self) -> dict[str, tuple[tuple, int]]:
+        """Every texture and buffer the render will make, before it makes any: name -> (dims, bytes per element);
+        one dimension is a buffer, which the texture size limits do not bound."""
+        cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
+        return {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
+
+    def refuse(self) -> Refusal | None:
+        limits = gl.device_limits()
+        planned = self.planned_textures()
+        for name, (dims, _) in planned.items():
+            key = "max_3d_texture_size" if len(dims) == 3 else "max_texture_size"
+            if len(dims) > 1 and max(dims) > limits[key]:
+                return Refusal("device_limit", f"{name} of {'x'.join(map(str, dims))} texels exceeds the device's "
+                               f"GL_{key.upper()} = {limits[key]} ({limits['renderer']})")
+        budget = self.p["memory_budget_mb"] or limits["budget_mb"]
+        total = sum(math.prod(dims) * size for dims, size in planned.values()) / 2**20
+        if total > budget:
+            biggest = max(planned, key=lambda n: math.prod(planned[n][0]) * planned[n][1])
+            return Refusal("memory_budget", f"buffers of {total:.0f} MiB (largest: {biggest}, "
+                           f"{'x'.join(map(str, planned[biggest][0]))} texels) exceed memory_budget_mb = {budget:g}")
+        return None
+
+    def allocate(self, name: str, make):
+        """Make one GL object, fail naming it and its size if the driver did not, and account its bytes."""
+        obj = make()
+        gl.check(self.ctx, f"allocating {name} ({gl.describe(obj)}) for method {self.name}")
+        self.memory[name] = texture_bytes(obj) if hasattr(obj, "components") else int(obj.size)
+        return self.own(obj)
 
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
@@ -51,15 +91,40 @@ class GLSliceMethod(Method):
     def setup_gl(self):
         s = self.scene
         self.ctx, self.ctx_shared = acquire_context()
+        gl.check(self.ctx, "left over by an earlier render in this context")
         self.volume, self.volume_shared = acquire_volume(self.ctx, s)
+        gl.check(self.ctx, f"uploading density_texture ({gl.describe(self.volume)})")
         self.memory["density_texture"] = texture_bytes(self.volume)
         dtype, _ = PRECISION[self.p["precision"]]
         cam = s.camera
-        self.eye_target = self.own(self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
+        self.eye_target = self.allocate("eye_buffer", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
-        self.memory["eye_buffer"] = texture_bytes(self.eye_target)
         self.vbo, self.vaos = None, {}
         self.query, self.query_pending = None, False
+
+    def frame_axes(self, sun, ratio: float) -> slicing.SliceAxes:
+        """The frame's slice orientation, bent toward the eye axis where `ratio` would composite some pixel
+        that sees the box out of order (docs/design.md §3); the check is redone only when view or sun move."""
+        cam = self.scene.camera
+        key = (tuple(cam.view_vector), None if sun is None else tuple(sun), ratio)
+        if self.ordered is None or self._ordered_key != key:
+            if self._visible_dirs is None:
+                dirs = cam.pixel_directions()
+                t0, t1 = ray_box(cam.position, dirs, self.scene.box_min, self.scene.box_max)
+                self._visible_dirs = dirs[t1 > t0]
+            self.ordered = slicing.ordered_slice_axes(cam.view_vector, sun, ratio, self._visible_dirs)
+            self._ordered_key = key
+        return self.ordered.axes
+
+    def extra_stats(self):
+        out = {"renderer": renderer(self.ctx), "reused": [name for name, flag in (
+            ("context", self.ctx_shared), ("density_texture", self.volume_shared)) if flag]}
+        if self.ordered is not None:
+            axes = self.ordered.axes
+            out.update(case=axes.case, ratio_used=self.ordered.ratio_used,
+                       order_violation_fraction=self.ordered.violation_fraction,
+                       theta_e_deg=math.degrees(axes.theta_e), theta_s_deg=math.degrees(axes.theta_s))
+        return out
 
     def own(self, obj):
         self.owned.append(obj)
@@ -115,6 +180,7 @@ class GLSliceMethod(Method):
 
     def finish(self):
         self.ctx.finish()
+        gl.check(self.ctx, f"after set-up or a frame of method {self.name}")
         if self.query_pending:
             self.gpu_ns.append(self.query.elapsed)
             self.query_pending = False
@@ -128,15 +194,13 @@ class GLSliceMethod(Method):
         timed = self.gpu_ns[-self.measured_frames:] if self.measured_frames else self.gpu_ns
         return {"gpu_ms": float(np.median(timed)) / 1e6 if timed else None}
 
-    def extra_stats(self):
-        reused = [name for name, flag in (("context", self.ctx_shared), ("density_texture", self.volume_shared))
-                  if flag]
-        return {"renderer": renderer(self.ctx), "reused": reused}
-
     def close(self):
         ctx = self.ctx
         if ctx is None:
             return
+        # Unbind this render's framebuffer before deleting it: moderngl restores the last bound framebuffer
+        # after making a new one, and binding a deleted name is GL_INVALID_OPERATION in a shared context.
+        ctx.detect_framebuffer(0).use()
         for obj in reversed(self.owned):
             obj.release()
         self.owned = []

@@ -130,6 +130,56 @@ def light_interval(stack: SliceStack, axes: SliceAxes) -> float:
     return stack.spacing / max(math.cos(axes.theta_s), 1e-6)
 
 
+# The least |cos(w, n)| a pixel's ray may have: at 0 the ray runs inside a slice and its eye interval
+# d / |cos| is unbounded. sin(10 degrees) keeps it under 5.8 d. Measured (homogeneous box, fov 120, sun 85
+# degrees from the view, half_angle, 64x64): relative L2 over the 6.7% of box pixels the requested ratio
+# composites in reverse is 1.83 unbent; bent to a 2 / 5 / 10 / 20 degree margin it is 0.58 / 0.34 / 0.25 /
+# 0.11 at 200 slices and 0.23 / 0.092 / 0.064 / 0.032 at 800 (ratio used 0.40 / 0.36 / 0.28 / 0.11).
+ORDER_MARGIN = math.sin(math.radians(10.0))
+
+
+def order_margins(axes: SliceAxes, directions: np.ndarray) -> np.ndarray:
+    """How well each pixel ray w keeps the compositing order: slices are processed in increasing n . x,
+    which runs back to front along w when n . w < 0 (case (a), view-aligned) and front to back when n . w > 0
+    (case (b)). Positive: in order; <= 0: that pixel would composite its slices in reverse."""
+    sign = -1.0 if axes.back_to_front else 1.0
+    return sign * (directions @ axes.normal)
+
+
+@dataclass(frozen=True)
+class OrderedAxes:
+    """The slicing a frame uses, and how the requested one would have done: `violation_fraction` of the
+    pixels that see the box would have been composited out of order at `ratio_requested`."""
+
+    axes: SliceAxes
+    ratio_requested: float
+    ratio_used: float
+    violation_fraction: float
+
+
+def ordered_slice_axes(view: np.ndarray, sun: np.ndarray | None, ratio: float, directions: np.ndarray,
+                       margin: float = ORDER_MARGIN) -> OrderedAxes:
+    """`slice_axes` with the normal bent toward the eye axis (the ratio lowered, by bisection) just far enough
+    that every pixel ray in `directions` (those that see the box) keeps the compositing order with
+    |cos(w, n)| >= margin. At r = 0 the normal is the eye axis itself, in order for every pixel of a view
+    narrower than 180 degrees, so the search always ends."""
+    wanted = slice_axes(view, sun, ratio)
+    if len(directions) == 0:
+        return OrderedAxes(wanted, ratio, ratio, 0.0)
+    margins = order_margins(wanted, directions)
+    violation = float(np.mean(margins <= 0.0))
+    if margins.min() >= margin:
+        return OrderedAxes(wanted, ratio, ratio, violation)
+    lo, hi = 0.0, ratio  # lo keeps the order, hi does not
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if order_margins(slice_axes(view, sun, mid), directions).min() >= margin:
+            lo = mid
+        else:
+            hi = mid
+    return OrderedAxes(slice_axes(view, sun, lo), ratio, lo, violation)
+
+
 def eye_intervals(directions: np.ndarray, normal: np.ndarray, spacing: float) -> np.ndarray:
     """Per-pixel distance an eye ray travels between consecutive slices: d / |cos(angle(w_p, n))|."""
     return spacing / np.maximum(np.abs(directions @ normal), 1e-6)

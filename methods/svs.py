@@ -28,20 +28,26 @@ class SVS(GLSliceMethod):
               "or constant d/cos(theta_e)", choices=("per_pixel", "constant")),
     ) + SLICE_PARAMS[1:]
 
+    def planned_textures(self):
+        out = super().planned_textures()
+        if self.scene.sun is not None:
+            res = self.p["shadow_resolution"]
+            out["shadow_buffer"] = ((res, res), gl.PRECISION[self.p["precision"]][1])
+        return out
+
     def setup(self):
         self.setup_gl()
         s = self.scene
-        self.axes = self.stack = None  # the last frame's slicing, for stats
+        self.stack = None  # the last frame's slices, for stats
         self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "svs_eye.frag",
                                             self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant")))
         self.set_common_uniforms(self.prog_eye)
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.p["shadow_resolution"]
-            self.shadow = self.own(self.ctx.texture((res, res), 1, dtype=dtype))
+            self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
-            self.memory["shadow_buffer"] = gl.texture_bytes(self.shadow)
             self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
             self.set_common_uniforms(self.prog_light)
             self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
@@ -59,7 +65,7 @@ class SVS(GLSliceMethod):
 
         s, cam = self.scene, self.scene.camera
         sun = s.sun.direction if s.sun is not None else None
-        axes = slicing.slice_axes(cam.view_vector, sun, self.p["ratio"])
+        axes = self.frame_axes(sun, self.p["ratio"])
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
         progs = (self.prog_eye, self.prog_light) if sun is not None else (self.prog_eye,)
         eye_vao, *light = self.upload_slices(stack, *progs)
@@ -92,13 +98,12 @@ class SVS(GLSliceMethod):
                 self.ctx.blend_func = light_blend  # shadow *= slice attenuation
                 light_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
         self.ctx.disable(moderngl.BLEND)
-        self.axes, self.stack = axes, stack
+        self.stack = stack
 
     def extra_stats(self):
         out = super().extra_stats()
-        if self.axes is not None:
-            out.update(case=self.axes.case, theta_e_deg=math.degrees(self.axes.theta_e),
-                       theta_s_deg=math.degrees(self.axes.theta_s), spacing=self.stack.spacing)
+        if self.stack is not None:
+            out["spacing"] = self.stack.spacing
         return out
 
 

@@ -214,3 +214,31 @@ def test_gl_render_imports_neither_mitsuba_nor_drjit(tmp_path):
                           cwd=os.path.dirname(os.path.dirname(__file__)))
     assert done.returncode == 0, done.stdout + done.stderr
     assert (tmp_path / "radiance.exr").exists()
+
+
+@pytest.mark.parametrize("angle, measured", [(85.0, 0.248), (95.0, 0.157)])
+def test_wide_field_near_the_switch_composites_every_pixel_in_order(angle, measured):
+    """At fov 120 with the sun near the case switch, half-angle's normal puts some pixels' rays on the other
+    side of the slices: the committed code composited 6.7% (85 degrees) and 2.4% (95 degrees) of the box's
+    pixels in reverse, relative L2 1.83 and 1.24 there, not improved by more slices. The normal is now bent
+    toward the eye axis until every pixel that sees the box keeps the order with |cos(w, n)| >= sin 10 deg."""
+    from cloudbench.methods import slicing
+    from cloudbench.methods.geometry import ray_box
+
+    base = [RES, "camera.fov=120.0", "camera.position=[0.1,-0.9,0.15]"]
+    scene = load_scene("homogeneous_box", [*base, sun_at_angle("homogeneous_box", angle, base)])
+    ref = _ref(scene)
+    dirs = scene.camera.pixel_directions()
+    t0, t1 = ray_box(scene.camera.position, dirs, scene.box_min, scene.box_max)
+    wanted = slicing.slice_axes(scene.camera.view_vector, scene.sun.direction, 0.5)
+    reversed_ = (t1 > t0) & (slicing.order_margins(wanted, dirs) <= 0)
+    assert reversed_.mean() > 0.01  # the case does reach the problem
+    r = _gl("half_angle", scene)
+    assert r.stats["order_violation_fraction"] == pytest.approx(reversed_.sum() / (t1 > t0).sum())
+    assert r.stats["ratio_used"] < 0.5
+    used = slicing.slice_axes(scene.camera.view_vector, scene.sun.direction, r.stats["ratio_used"])
+    assert slicing.order_margins(used, dirs[t1 > t0]).min() >= slicing.ORDER_MARGIN - 1e-9
+    err = rel_l2(r.radiance[reversed_], ref.radiance[reversed_])
+    assert err < 1.5 * measured, err  # tolerance: another GPU's filtering; the unbent code gives 1.2 to 1.8
+    fine = _gl("half_angle", scene, slices=800)  # measured 0.064 and 0.063: those pixels converge now
+    assert rel_l2(fine.radiance[reversed_], ref.radiance[reversed_]) < err / 2.5

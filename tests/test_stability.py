@@ -91,5 +91,39 @@ def test_suite_covers_the_design_cases():
     for needle in ("density x0.0001", "density x10000", "empty volume", "single voxel", "thin sheet", "grazing",
                    "v.l=+1", "v.l=-1", "v.l=+1e-3", "v.l=-1e-3", "fov 5", "fov 120", "box face", "inside the box",
                    "1 slices", "2 slices", "4096 slices", "albedo 0", "albedo 1", "g=+0.99", "g=-0.99",
-                   "8-bit", "16-bit", "linear attenuation", "riemann"):
+                   "8-bit", "16-bit", "linear attenuation", "riemann", "beyond the device", "memory budget"):
         assert needle in names, needle
+
+
+def _br_limit_scene():
+    return load_scene("cumulus", ["camera.resolution=[16,16]"])
+
+
+def test_shadow_volume_beyond_the_device_or_budget_is_refused_not_black():
+    """The committed code rendered these black (relative L2 1.0, transmittance still right): the driver
+    rejected the shadow volume (GL_INVALID_VALUE above GL_MAX_3D_TEXTURE_SIZE, GL_OUT_OF_MEMORY) and nothing
+    read the error."""
+    from cloudbench.errors import Refused
+    from cloudbench.methods import gl
+
+    br, scene = get_method("behrens_ratering"), _br_limit_scene()
+    too_big = min(2 * gl.device_limits()["max_3d_texture_size"], 8192)
+    with pytest.raises(Refused) as refused:
+        render(br, scene, {"shadow_resolution": too_big}, warmup=0, frames=1)
+    assert refused.value.reason in ("device_limit", "memory_budget") and "shadow_volume" in refused.value.message
+    with pytest.raises(Refused, match=r"buffers of 1207 MiB .* exceed memory_budget_mb = 1024") as refused:
+        render(br, scene, {"light_slices": 1200, "memory_budget_mb": 1024.0}, warmup=0, frames=1)
+    assert refused.value.reason == "memory_budget"
+
+
+def test_a_failed_allocation_fails_the_render_naming_the_resource(monkeypatch):
+    from cloudbench.errors import EnvironmentError_
+    from cloudbench.methods import gl
+
+    limit = gl.device_limits()["max_3d_texture_size"]
+    if limit >= 8192:
+        pytest.skip(f"GL_MAX_3D_TEXTURE_SIZE = {limit}: no shadow_resolution the parameter allows exceeds it")
+    br = get_method("behrens_ratering")
+    monkeypatch.setattr(br, "refuse", lambda self: None)  # past the declared refusal, as a driver could be
+    with pytest.raises(EnvironmentError_, match=rf"GL_INVALID_VALUE allocating shadow_volume \({limit + 1}x"):
+        render(br, _br_limit_scene(), {"shadow_resolution": limit + 1, "light_slices": 4}, warmup=0, frames=1)
