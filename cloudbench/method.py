@@ -13,7 +13,7 @@ import contextlib
 import math
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -107,6 +107,7 @@ class ReferenceImage:
     transmittance: np.ndarray
     noise: float  # relative L2 error estimate of the image itself (noise floor, discretisation error)
     timings: dict
+    stats: dict = field(default_factory=dict)  # how the estimate was made (convergence ratio, step, ...)
 
 
 @dataclass

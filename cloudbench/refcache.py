@@ -23,7 +23,7 @@ from cloudbench.method import ReferenceImage
 # Where entries go: CLOUDBENCH_CACHE, else results/cache under the working directory. Tests set CACHE_DIR.
 CACHE_DIR: Path | None = None
 # Bumped when a reference's code changes what it computes, so stale cached images are not reused.
-REFERENCE_CODE_VERSION = 1
+REFERENCE_CODE_VERSION = 2  # 2: the quadrature's reference is at a quarter of its step
 
 
 def cache_dir() -> Path:
@@ -46,15 +46,16 @@ def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict |
         try:
             with np.load(folder / "images.npz") as data:
                 meta = json.loads((folder / "meta.json").read_text())
-                return ReferenceImage(data["radiance"], data["transmittance"], meta["noise"], meta["timings"])
+                return ReferenceImage(data["radiance"], data["transmittance"], meta["noise"], meta["timings"],
+                                      meta["stats"])
         except (OSError, ValueError, KeyError):
             shutil.rmtree(folder, ignore_errors=True)  # a corrupt entry is re-rendered, not trusted
     ref = plugins.get_method(method).reference(scene, params)
     if not (np.isfinite(ref.radiance).all() and np.isfinite(ref.transmittance).all()):
         raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite; not cached")
     meta = {"noise": float(ref.noise), "method": method, "params": params, "scene": scene.name,
-            "scene_hash": scene.content_hash(), "timings": ref.timings, "commit": provenance.commit(),
-            "date": provenance.now()}
+            "scene_hash": scene.content_hash(), "timings": ref.timings, "stats": ref.stats,
+            "commit": provenance.commit(), "date": provenance.now()}
 
     def build(tmp: Path):
         np.savez(tmp / "images.npz", radiance=ref.radiance, transmittance=ref.transmittance)

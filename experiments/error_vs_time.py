@@ -41,11 +41,18 @@ def report(table, out, quick):
     lines = [error_vs_time_plot(t, out / "error_vs_time.png", "cumulus: error against frame time"), "",
              "Relative L2 error of linear radiance against the quadrature reference, over median frame time "
              "(wall time after glFinish on this machine). The dashed line joins the runs no other run beats on "
-             "both axes.", "", "Time to reach each error target (ms, smallest median frame time of any run at or "
+             "both axes.", "",
+             "Where each curve's floor comes from: SVS and half-angle keep second order out to the highest slice "
+             "count because their shadow buffer grows with the slices (default shadow_resolution = 0: 2.5 x "
+             "slices, rounded up to a power of two); Behrens-Ratering's flattens near 0.002 from about 400 "
+             "slices, the floor of its 512-texel shadow volume (docs/design.md §3.7); Mitsuba's is its noise, "
+             "falling as 1/sqrt(spp); the quadrature at coarser steps converges to the reference, whose own "
+             f"estimated error is {float(t['reference_noise'].max()):.2g} (`reference_noise`).", "",
+             "Time to reach each error target (ms, smallest median frame time of any run at or "
              "below it; blank: never reached in this sweep):", "", markdown(time_to_reach(t, TARGETS)), "",
              "All runs:", ""]
-    cols = ["variant", "param_slices", "param_spp", "param_step", "rel_l2", "flip", "frame_ms", "frame_ms_spread",
-            "memory_bytes"]
+    cols = ["variant", "param_slices", "param_spp", "param_step", "stat_shadow_resolution", "rel_l2", "rel_l2_cloud",
+            "flip_cloud", "frame_ms", "frame_ms_spread", "memory_bytes"]
     lines.append(markdown(t[[c for c in cols if c in t]].sort_values(["variant", "frame_ms"])))
     return lines
 

@@ -43,8 +43,14 @@ def report(table, out, quick):
     t = t.assign(_o=t["label"].map({k: i for i, k in enumerate(order)})).sort_values("_o").drop(columns="_o")
     t["fps"] = 1000.0 / t["frame_ms"]
     cols = ["label", "fps", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
-            "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "reference_noise", "memory_bytes"]
-    lines = ["Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
+            "rel_l2_cloud", "delta_e_mean", "delta_e_mean_cloud", "delta_e_p95_cloud", "flip", "flip_cloud",
+            "transmittance_mae", "reference_noise", "memory_bytes"]
+    share = float(t["cloud_fraction"].iloc[0])
+    clipped = float(t["reference_clipped_fraction"].max())
+    lines = [f"The cloud covers {share:.0%} of the frame: the `_cloud` columns measure over those pixels only "
+             f"(reference view transmittance below 0.99); the others average in the black background. "
+             f"{clipped:.1%} of the reference's pixels clip at the scene's display exposure.", "",
+             "Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
              "scattering row shows model error, not discretisation error); `reference_noise` is the "
              "quadrature's estimated own error. Frame times are wall time after glFinish on this machine, the "
              "meaningful time on a software rasteriser; `gpu_ms` is the GL timer query, which llvmpipe does not "

@@ -39,9 +39,13 @@ def report(table, out, quick):
         ax.legend()
 
     wide = t.pivot_table(index="fov", columns="param_eye_interval", values="rel_l2").reset_index()
+    bent = t[t["param_eye_interval"] == "per_pixel"][["fov", "stat_ratio_used", "stat_order_violation_fraction"]]
     return [figure(out / "interval.png", draw), "",
             "SVS at its defaults with the eye interval per pixel, d / |cos(w_p, n)|, and constant, "
-            "d / cos(theta_e): they agree at a narrow view and part as the view widens.", "", markdown(wide), ""]
+            "d / cos(theta_e): they agree at a narrow view and part as the view widens.", "", markdown(wide), "",
+            "The ratio each field of view was rendered with: where r = 1/3 would composite some pixels out of "
+            "order (`stat_order_violation_fraction` of those that see the box), the normal is bent toward the "
+            "eye axis (docs/design.md §3.3).", "", markdown(bent.sort_values("fov")), ""]
 
 
 EXPERIMENT = Experiment(

@@ -131,10 +131,16 @@ def single_scattering_bound(scene) -> float:
     return float(m.albedo.max() * p_max * scene.sun.irradiance.max())
 
 
+# "converges": at 4x the slices the error falls at no less than this share of the order the method's rule
+# promises (error ~ slices^-order), or is already below CONVERGED, about 30 times the quadrature's own error.
+CONVERGENCE_SHARE = 0.75
+CONVERGED = 1e-3
+
+
 def judge(table):
     """Add `bound`, `bounded`, `passes` (rendered and within all three), `not_applicable` (refused for the
-    reason the case expects), `unexpected_refusal` and, for slice methods, `converges` (error at 4x slices
-    lower)."""
+    reason the case expects), `unexpected_refusal` and, for slice methods, `observed_order` and
+    `converges` (see CONVERGENCE_SHARE)."""
     from cloudbench.scene import load_scene
 
     t = table.copy()
@@ -159,10 +165,17 @@ def judge(table):
     t["not_applicable"] = refused & by_itself & (expected != "") & reason_expected
     t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
-    coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])["rel_l2"]
-    fine = t[t["slices_factor"] == 4].set_index(["case", "method"])["rel_l2"]
-    conv = (fine < coarse.reindex(fine.index)).rename("converges")
-    t = t.merge(conv.reset_index(), on=["case", "method"], how="left")
+    coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])
+    fine = t[t["slices_factor"] == 4].set_index(["case", "method"])
+    if len(fine):
+        base = coarse.reindex(fine.index)
+        order = np.log(base["rel_l2"] / fine["rel_l2"]) / np.log(4.0)
+        promised = base["stat_order"] if "stat_order" in base else np.nan
+        conv = pd.DataFrame({"observed_order": order, "promised_order": promised,
+                             "converges": (order >= CONVERGENCE_SHARE * promised) | (fine["rel_l2"] <= CONVERGED)})
+        t = t.merge(conv.reset_index(), on=["case", "method"], how="left")
+    else:
+        t["observed_order"] = t["promised_order"] = t["converges"] = np.nan
     return t
 
 
@@ -191,7 +204,7 @@ def report(table, out, quick):
     default = base[base["default_config"].astype(bool)]
     failures = base[~base["passes"] & ~base["not_applicable"]]
     cols = ["case", "method", "status", "refusal", "nan_count", "negative_count", "max_radiance", "bound", "rel_l2",
-            "converges"]
+            "observed_order", "promised_order", "converges"]
 
     def counts(rows):
         applicable = rows[~rows["not_applicable"]]
@@ -203,7 +216,9 @@ def report(table, out, quick):
              f"Including the paper-formulation and precision variants: {counts(base)}.",
              "", "Result per case and method (pass, n/a = declared refusal, FAIL):", "",
              markdown(summary.reset_index().fillna("")), "",
-             "Every row at the base slice count (`converges`: error at 4x slices is lower):", "",
+             f"Every row at the base slice count (`observed_order`: log4 of the error ratio at 4x the slices; "
+             f"`converges`: at least {CONVERGENCE_SHARE:g} of the order the rule promises, or an error at 4x below "
+             f"{CONVERGED:g}):", "",
              markdown(base[cols].sort_values(["case", "method"])), ""]
     if len(failures):
         lines += ["Failures:", "", markdown(failures[cols]), ""]

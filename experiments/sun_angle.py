@@ -40,7 +40,8 @@ def report(table, out, quick):
             ax.legend(fontsize=8)
         return _draw
 
-    cols = ["variant", "sun_angle", "slice_case", "rel_l2", "flip", "frame_ms"]
+    cols = ["variant", "sun_angle", "slice_case", "stat_ratio_used", "rel_l2", "rel_l2_cloud", "flip_cloud",
+            "frame_ms"]
     return [figure(out / "sun_angle_error.png", draw("rel_l2", "relative L2 error")), "",
             "Error at the default settings as the sun moves from behind the viewer (0) to straight ahead (180).", "",
             figure(out / "sun_angle_time.png", draw("frame_ms", "median frame time [ms]")), "",

@@ -18,6 +18,19 @@ from cloudbench.method import Param
 from . import gl, slicing
 from .slice_method import INTEGRATION, SLICE_PARAMS, GLSliceMethod
 
+_BR_PARAMS = {
+    "integration": Param("integration", str, "exact", "view-slice rule: riemann is the paper's; exact = exact view "
+                         "step with the sun's transmittance read from the shadow volume at the sample point",
+                         ("riemann", "exact")),
+    # The volume's memory grows as resolution^2 x layers, so its resolution is the method's trade of memory
+    # for accuracy, not a free choice: measured on cumulus at 64x64, 200 slices and layers, relative L2
+    # 0.0283 / 0.0080 / 0.0031 / 0.0025 at 128 / 256 / 512 / 1024 (0.05 / 0.21 / 0.84 GB); at 512 the floor
+    # is about 0.0019 whatever the slice count (0.0021 at 400, 0.0019 at 800).
+    "shadow_resolution": Param("shadow_resolution", int, 512, "shadow map and shadow volume texels per side; 0 = "
+                               "the slice methods' auto rule (2.5 x slices, rounded up to a power of two)",
+                               lo=0, hi=8192),
+}
+
 
 class BehrensRatering(GLSliceMethod):
     name = "behrens_ratering"
@@ -26,10 +39,7 @@ class BehrensRatering(GLSliceMethod):
         Param("light_slices", int, 200, "slices perpendicular to the light in pass 1 (shadow volume layers - 1)",
               lo=1, hi=4096),
         Param("cache_shadow_volume", bool, False, "static sun: build the shadow volume once, in set-up"),
-    ) + tuple(
-        Param(p.name, p.type, p.default, "view-slice rule: riemann is the paper's; exact = exact view step with "
-              "the sun's transmittance read from the shadow volume at the sample point", ("riemann", "exact"))
-        if p.name == "integration" else p for p in SLICE_PARAMS[1:])
+    ) + tuple(_BR_PARAMS.get(p.name, p) for p in SLICE_PARAMS[1:])
 
     @classmethod
     def label(cls, params):
@@ -45,7 +55,7 @@ class BehrensRatering(GLSliceMethod):
     def planned_textures(self):
         out = super().planned_textures()
         if self.scene.sun is not None:
-            res, bits = self.p["shadow_resolution"], gl.PRECISION[self.p["precision"]][1]
+            res, bits = self.shadow_resolution(), gl.PRECISION[self.p["precision"]][1]
             out.update(shadow_map=((res, res), bits), shadow_volume=((res, res, self.p["light_slices"] + 1), bits),
                        copy_buffer=((res * res,), bits))
         return out
@@ -61,7 +71,7 @@ class BehrensRatering(GLSliceMethod):
         if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
-        res, n_light = self.p["shadow_resolution"], self.p["light_slices"]
+        res, n_light = self.shadow_resolution(), self.p["light_slices"]
         self.shadow = self.allocate("shadow_map", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
         self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
         self.shadow_volume = self.allocate("shadow_volume",
@@ -93,7 +103,7 @@ class BehrensRatering(GLSliceMethod):
         """Pass 1: light slices in the order light travels; after each, copy the map into the next layer."""
         import moderngl
 
-        res = self.p["shadow_resolution"]
+        res = self.shadow_resolution()
         dtype = gl.PRECISION[self.p["precision"]][0]
         self.volume.use(0)
         self.shadow_fbo.use()

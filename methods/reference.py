@@ -53,15 +53,24 @@ class Reference(Method):
 
     @classmethod
     def reference(cls, scene, params: dict) -> ReferenceImage:
-        """Second order in its step: rendered at the step and at half of it, the finer image kept, its remaining
-        error estimated by Richardson, (coarse - fine) / 3."""
-        from cloudbench.metrics import rel_l2
-
-        coarse = render(cls, scene, params)
-        fine = render(cls, scene, {**params, "step": coarse.stats["step"] / 2,
-                                   "shadow_step": coarse.stats["shadow_step"] / 2})
-        return ReferenceImage(fine.radiance, fine.transmittance, rel_l2(coarse.radiance, fine.radiance) / 3.0,
-                              fine.timings)
+        """Rendered at the step h, h/2 and h/4; the finest image is the reference, its error estimated by
+        Richardson with the convergence ratio the three measure, q = |I_h - I_h/2| / |I_h/2 - I_h/4|:
+        error(I_h/4) ~ |I_h/2 - I_h/4| / (q - 1), or |I_h/2 - I_h/4| itself where q <= 1 (no convergence to
+        extrapolate). The auto step is not yet asymptotic: q is about 3 on cumulus, not the 4 of second order,
+        and grows as the step shrinks, so the estimate errs high (32x32 cumulus, three variants, against
+        h/32: estimated 3.2e-5 / 3.4e-5 / 3.6e-5, true 1.8e-5 / 1.7e-5 / 1.3e-5)."""
+        first = render(cls, scene, params)
+        step, shadow_step = first.stats["step"], first.stats["shadow_step"]
+        images = [first] + [render(cls, scene, {**params, "step": step / k, "shadow_step": shadow_step / k})
+                            for k in (2, 4)]
+        radiance = [np.asarray(r.radiance, np.float64) for r in images]
+        d_coarse, d_fine = (float(np.linalg.norm(a - b)) for a, b in zip(radiance, radiance[1:]))
+        norm = float(np.linalg.norm(radiance[2]))
+        ratio = d_coarse / d_fine if d_fine > 0 else float("inf")
+        error = d_fine / (ratio - 1.0) if ratio > 1.0 else d_fine  # q <= 1: not converging, no extrapolation
+        finest = images[2]
+        return ReferenceImage(finest.radiance, finest.transmittance, error / norm if norm > 0 else 0.0,
+                              finest.timings, {"convergence_ratio": ratio, "step": step / 4})
 
     def auto_step(self) -> float:
         """Fine enough that the quadrature's own error is well below the slice methods' at thousands of

@@ -13,8 +13,10 @@ from . import gl, slicing
 from .geometry import ray_box
 from .gl import PRECISION, acquire_context, acquire_volume, read_rgba, renderer, set_uniforms, texture_bytes
 
-# The per-slice rules of docs/design.md §3, in the order of the shader's INTEGRATION define.
+# The per-slice rules of docs/design.md §3, in the order of the shader's INTEGRATION define, and the order in
+# 1 / slices each promises (half-space table of §3.6: riemann and exact_step are off by O(x), exact by O(x^2)).
 INTEGRATION = ("riemann", "exact_step", "exact", "analytic")
+ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
 SLICE_PARAMS = (
     Param("slices", int, 200, "number of slices", lo=1, hi=16384),
     Param("integration", str, "exact", "per-slice rule (docs/design.md §3): riemann is the paper's; exact_step "
@@ -23,10 +25,22 @@ SLICE_PARAMS = (
     Param("attenuation", str, "exp", "per-slice transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
           choices=("exp", "linear")),
     Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
-    Param("shadow_resolution", int, 512, "shadow buffer size in texels per side", lo=1, hi=8192),
+    Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
+          "2.5 x slices (at most GL_MAX_TEXTURE_SIZE), where the buffer's own error stays under about 2% of the "
+          "slicing error (docs/design.md §3.7)", lo=0, hi=8192),
     Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )
+
+
+# Measured on cumulus (svs and half_angle, 64x64 and 256x256 alike): with R texels per side against 4096,
+# the error at N slices is 1-2% higher at R = 2.56 N (N = 200, 400, 800) and 15-19% higher at R = 1.28 N.
+# The slicing error falls as N^-2 and the buffer's as about R^-2.3, so R must grow with N.
+AUTO_SHADOW_TEXELS_PER_SLICE = 2.5
+
+
+def auto_shadow_resolution(slices: int, max_texture_size: int) -> int:
+    return min(1 << math.ceil(math.log2(AUTO_SHADOW_TEXELS_PER_SLICE * slices)), max_texture_size)
 
 
 class GLSliceMethod(Method):
@@ -54,6 +68,11 @@ class GLSliceMethod(Method):
     def session(cls):
         """Renders inside one session share a context and each scene's uploaded density texture."""
         return gl.sharing()
+
+    def shadow_resolution(self) -> int:
+        """The shadow buffer's texels per side: the parameter, or the rule above where it is 0."""
+        res = self.p["shadow_resolution"]
+        return res or auto_shadow_resolution(self.p["slices"], gl.device_limits()["max_texture_size"])
 
     def planned_textures(self) -> dict[str, tuple[tuple, int]]:
         """Every texture and buffer the render will make, before it makes any: name -> (dims, bytes per element);
@@ -124,6 +143,9 @@ class GLSliceMethod(Method):
             out.update(case=axes.case, ratio_used=self.ordered.ratio_used,
                        order_violation_fraction=self.ordered.violation_fraction,
                        theta_e_deg=math.degrees(axes.theta_e), theta_s_deg=math.degrees(axes.theta_s))
+        if self.scene.sun is not None:
+            out["shadow_resolution"] = self.shadow_resolution()
+        out["order"] = ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1
         return out
 
     def own(self, obj):

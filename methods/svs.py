@@ -31,7 +31,7 @@ class SVS(GLSliceMethod):
     def planned_textures(self):
         out = super().planned_textures()
         if self.scene.sun is not None:
-            res = self.p["shadow_resolution"]
+            res = self.shadow_resolution()
             out["shadow_buffer"] = ((res, res), gl.PRECISION[self.p["precision"]][1])
         return out
 
@@ -44,7 +44,7 @@ class SVS(GLSliceMethod):
         self.set_common_uniforms(self.prog_eye)
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
-            res = self.p["shadow_resolution"]
+            res = self.shadow_resolution()
             self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))

@@ -3,9 +3,21 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from cloudbench import refcache
 from cloudbench.methods.geometry import ray_box
 from cloudbench.scene import scene_from_dict
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _reference_cache(tmp_path_factory):
+    """References the tests render are cached for the session in a folder of their own, never in the
+    checkout's results/cache (tests that check the cache itself point it elsewhere)."""
+    saved = refcache.CACHE_DIR
+    refcache.CACHE_DIR = tmp_path_factory.mktemp("reference-cache")
+    yield
+    refcache.CACHE_DIR = saved
 
 
 def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,

@@ -55,16 +55,17 @@ def test_reference_slab_converges_second_order():
     for step in (0.02, 0.01, 0.005):
         r = render(get_method("reference"), scene, {"step": step})
         errors.append(float(np.abs(r.radiance - exact).max() / exact.max()))
-    # midpoint rule for the sun's optical depth and exact view attenuation per step: error ~ step^2
-    assert errors[0] / errors[1] > 3.0 and errors[1] / errors[2] > 3.0, errors
+    # midpoint rule for the sun's optical depth and exact view attenuation per step: error ~ step^2, so each
+    # halving divides it by 4 (measured 3.99 and 3.87; a first-order rule gives 2)
+    assert errors[0] / errors[1] > 3.5 and errors[1] / errors[2] > 3.5, errors
     assert errors[-1] < 2e-4, errors
 
 
 def test_reference_default_step_is_accurate_on_slab():
     scene = load_scene("slab")
     r = render(get_method("reference"), scene)
-    # auto step: 0.2 optical thickness per step gives under 0.5% (measured 0.38%)
-    assert rel_l2(r.radiance, slab_single_scattering(scene)) < 5e-3
+    # auto step (0.0041 here): measured relative L2 4.5e-5 against the closed form
+    assert rel_l2(r.radiance, slab_single_scattering(scene)) < 1e-4
 
 
 @pytest.mark.mitsuba
@@ -180,3 +181,19 @@ def test_quadrature_reports_the_optical_thickness_its_steps_span():
             assert r.stats["max_step_optical_thickness"] <= bound * (1 + 1e-9)
         else:  # x100: the floor wins, measured 1.7 per step
             assert r.stats["max_step_optical_thickness"] > 1.0
+
+
+def test_quadrature_reference_error_estimate_bounds_its_true_error():
+    """The reference is the quadrature at a quarter of its auto step, its error estimated by Richardson with
+    the convergence ratio measured over three steps. The committed estimate, (coarse - fine) / 3, assumed the
+    ratio 4 of second order where about 3 is measured, and came out below the true error (0.96x)."""
+    R = get_method("reference")
+    scene = load_scene("cumulus", ["camera.resolution=[24,24]"])
+    ref = R.reference(scene, {})
+    h = R(scene).auto_step()
+    truth = render(R, scene, {"step": h / 16, "shadow_step": h / 16}).radiance
+    true = rel_l2(ref.radiance, truth)
+    # measured at 32x32: estimated 3.2e-5 against a true 1.8e-5 (against h / 32); the ratio, 3.0, grows toward 4 as the
+    # step shrinks, so the estimate errs high by a bounded factor
+    assert true <= ref.noise <= 3 * true, (true, ref.noise)
+    assert 2.5 < ref.stats["convergence_ratio"] < 4.0, ref.stats

@@ -37,6 +37,14 @@ def _ref(scene):
     return render(get_method("reference"), scene)
 
 
+def _ref_cached(scene):
+    """The cached reference (at a quarter of the quadrature's step, error about 2e-5): at 800 slices the
+    slice methods' error is 4e-4, where the plain quadrature's own 6e-5 would blur the ratios."""
+    from cloudbench.refcache import reference_for
+
+    return reference_for(scene)
+
+
 def _sun_at(v_dot_l: float) -> str:
     """A scene override putting the sun at a given v . l, tilted upward from the view axis."""
     return sun_at_angle("cumulus", math.degrees(math.acos(v_dot_l)), [RES])
@@ -66,11 +74,41 @@ def _threshold(method: str) -> float:
 def test_converges_on_cumulus(cumulus, method):
     scene, ref = cumulus
     errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (50, 200)]
-    assert errors[1] < errors[0] / 3, errors  # measured ratios 4.0 (svs) to 24 (BR, light slices too)
+    # the exact rule is second order: 4x the slices divide the error by 16 (measured 15.3 svs, 15.2
+    # half_angle, 25 BR with its light slices too); a first-order rule gives 4
+    assert errors[0] / errors[1] > 12, errors
     assert errors[1] < _threshold(method), errors
     default = _gl(method, scene)
     assert rel_l2(default.radiance, ref.radiance) < _threshold(method)
     assert np.abs(default.transmittance - ref.transmittance).mean() < 1e-3
+
+
+BACK_TO_FRONT_SUN = "sun.direction=[-0.054161639,0.722155192,0.689607421]"  # 130 degrees from the view: case (a)
+
+
+@pytest.mark.parametrize("sun", [None, BACK_TO_FRONT_SUN])
+@pytest.mark.parametrize("method", ("svs", "half_angle"))
+def test_second_order_in_the_slice_spacing(method, sun):
+    """Heterogeneous medium, oblique sun, both compositing cases: each halving of the spacing divides the
+    error by about 4 out to 800 slices. With the committed fixed 512-texel shadow buffer the error stalled
+    at about 0.2% (200 -> 800 slices: 6.7x instead of 16x): the auto resolution grows with the slices."""
+    scene = load_scene("cumulus", [RES] + ([sun] if sun else []))
+    ref = _ref_cached(scene)
+    errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (200, 400, 800)]
+    # measured per doubling: 4.15 4.14 (svs), 4.16 4.01 (half_angle); case (a): 4.26 4.02, 4.69 3.53
+    assert all(a / b > 3.2 for a, b in zip(errors, errors[1:])), errors
+    assert errors[0] / errors[2] > 3.5**2, errors  # measured 16.6 to 17.2
+
+
+def test_default_shadow_buffer_does_not_limit_accuracy():
+    """At 800 slices the auto shadow resolution (2048) is as good as 4096 (measured 0.00095 / 0.00094);
+    the committed default, 512, gave 0.00242."""
+    scene = load_scene("cumulus", [RES])
+    ref = _ref_cached(scene)
+    auto = _gl("svs", scene, slices=800)
+    assert auto.stats["shadow_resolution"] == 2048
+    fine = _gl("svs", scene, slices=800, shadow_resolution=4096)
+    assert rel_l2(auto.radiance, ref.radiance) < 1.05 * rel_l2(fine.radiance, ref.radiance)
 
 
 @pytest.mark.parametrize("method", SLICE_METHODS)
