@@ -43,7 +43,8 @@ class BehrensRatering(GLSliceMethod):
 
     @classmethod
     def label(cls, params):
-        return f"{cls.name} (cached)" if params.get("cache_shadow_volume") else cls.name
+        base = super().label(params)
+        return f"{base} (cached)" if params.get("cache_shadow_volume") else base
 
     def defines(self, **extra):
         # In pass 2 the sun's transmittance is read at the sample point itself: the exact rule is the

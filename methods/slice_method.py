@@ -69,6 +69,13 @@ class GLSliceMethod(Method):
         """Renders inside one session share a context and each scene's uploaded density texture."""
         return gl.sharing()
 
+    @classmethod
+    def label(cls, params: dict) -> str:
+        """A shadow resolution other than the method's default is its own series."""
+        default = cls.param("shadow_resolution").default
+        res = params.get("shadow_resolution", default)
+        return cls.name if res == default else f"{cls.name} (shadow {int(res)})"
+
     def shadow_resolution(self) -> int:
         """The shadow buffer's texels per side: the parameter, or the rule above where it is 0."""
         res = self.p["shadow_resolution"]

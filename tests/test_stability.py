@@ -3,7 +3,10 @@ fails where docs/design.md §3 says it does; the suite's assertion catches a pla
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import pandas as pd
 import pytest
 
 from cloudbench.experiments import stability
@@ -127,3 +130,22 @@ def test_a_failed_allocation_fails_the_render_naming_the_resource(monkeypatch):
     monkeypatch.setattr(br, "refuse", lambda self: None)  # past the declared refusal, as a driver could be
     with pytest.raises(EnvironmentError_, match=rf"GL_INVALID_VALUE allocating shadow_volume \({limit + 1}x"):
         render(br, _br_limit_scene(), {"shadow_resolution": limit + 1, "light_slices": 4}, warmup=0, frames=1)
+
+
+def test_converges_means_the_promised_order_not_merely_a_smaller_error():
+    """SVS with r = 0 at a grazing sun went 0.998 -> 0.989 at 4x the slices, a black image, and the suite
+    called it converging. Now the error must fall at 0.75 of the rule's order (or end below 1e-3)."""
+    def rows(coarse, fine, order):
+        common = {"case": "c", "method": "svs", "status": "ok", "scene_overrides": json.dumps([RES]),
+                  "default_config": True, "expected_refusal": "", "stat_order": order, "max_radiance": 0.0,
+                  "nan_count": 0, "negative_count": 0}
+        return pd.DataFrame([{**common, "slices_factor": 1, "rel_l2": coarse},
+                             {**common, "slices_factor": 4, "rel_l2": fine}])
+
+    def converges(coarse, fine, order):
+        return bool(stability.judge(rows(coarse, fine, order)).iloc[0]["converges"])
+
+    assert not converges(0.998, 0.989, 2)
+    assert converges(0.016, 0.016 / 16, 2) and converges(0.016, 0.016 / 3.1, 1)
+    assert not converges(0.016, 0.016 / 4, 2)  # first order where the rule promises second
+    assert converges(0.002, 0.0009, 2)  # already below the absolute level
