@@ -232,3 +232,34 @@ def test_check_catches_half_voxel_offset(monkeypatch):
 
     monkeypatch.setattr(GLSliceMethod, "set_common_uniforms", shifted)
     assert {"svs-convention-grid", "br-convention-grid-transmittance"} <= _breaches()
+
+
+def test_commit_ignores_results_but_not_code(tmp_path):
+    """A full run rewrites committed tables under results/: the next experiment must not call the code it
+    measures modified (the regenerated tables said -dirty), while a changed source file still does."""
+    import shutil
+
+    repo = tmp_path / "repo"
+    shutil.copytree(runner.provenance.ROOT, repo,
+                    ignore=shutil.ignore_patterns(".git", ".venv", "results", "__pycache__", "*.egg-info"))
+    (repo / "results").mkdir()
+    (repo / "results" / "table.csv").write_text("a\n")
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "x")
+
+    def commit():
+        code = "import cloudbench.provenance as p; print(p.commit())"
+        return subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True,
+                              env={**os.environ, "PYTHONPATH": str(repo)}).stdout.strip()
+
+    clean = commit()
+    assert clean and not clean.endswith("-dirty") and not clean.startswith("installed-")
+    (repo / "results" / "table.csv").write_text("b\n")
+    assert commit() == clean
+    (repo / "cloudbench" / "errors.py").write_text((repo / "cloudbench" / "errors.py").read_text() + "\n# edit\n")
+    assert commit() == clean + "-dirty"
