@@ -26,8 +26,8 @@ SLICE_PARAMS = (
           choices=("exp", "linear")),
     Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
     Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
-          "2.5 x slices (at most GL_MAX_TEXTURE_SIZE), where the buffer's own error stays under about 2% of the "
-          "slicing error (docs/design.md §3.7)", lo=0, hi=8192),
+          "2.5 x slices (at most 4096 and GL_MAX_TEXTURE_SIZE), where the buffer's own error stays under about 2% "
+          "of the slicing error (docs/design.md §3.7)", lo=0, hi=8192),
     Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )
@@ -37,10 +37,14 @@ SLICE_PARAMS = (
 # the error at N slices is 1-2% higher at R = 2.56 N (N = 200, 400, 800) and 15-19% higher at R = 1.28 N.
 # The slicing error falls as N^-2 and the buffer's as about R^-2.3, so R must grow with N.
 AUTO_SHADOW_TEXELS_PER_SLICE = 2.5
+# The light pass draws R^2 texels per slice: past 4096 (1024 slices: 11.6 s a frame on llvmpipe) the rule
+# would ask 16384^2 at 4096 slices, hours a frame. Above 1638 slices the buffer's floor shows again.
+AUTO_SHADOW_MAX = 4096
 
 
 def auto_shadow_resolution(slices: int, max_texture_size: int) -> int:
-    return min(1 << math.ceil(math.log2(AUTO_SHADOW_TEXELS_PER_SLICE * slices)), max_texture_size)
+    wanted = 1 << math.ceil(math.log2(AUTO_SHADOW_TEXELS_PER_SLICE * slices))
+    return min(wanted, AUTO_SHADOW_MAX, max_texture_size)
 
 
 class GLSliceMethod(Method):
