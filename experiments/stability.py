@@ -20,7 +20,7 @@ import pandas as pd
 
 from cloudbench import plugins
 from cloudbench.experiment import Experiment
-from cloudbench.report import figure, markdown
+from cloudbench.report import expected, figure, markdown
 from cloudbench.runner import Cell
 
 from .common import slice_methods, sun_at_angle
@@ -158,11 +158,8 @@ def judge(table):
     t["finite"] = ok & (t["nan_count"] == 0)
     t["non_negative"] = ok & (t["negative_count"] == 0)
     refused = t["status"] == "refused"
-    expected = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
-    t["expected_refusal"] = expected
-    by_itself = t["refused_by"] == t["method"]
-    reason_expected = pd.Series([r in e.split("|") for r, e in zip(t["refusal"], expected)], index=t.index)
-    t["not_applicable"] = refused & by_itself & (expected != "") & reason_expected
+    t["not_applicable"] = refused & pd.Series([expected(r) for _, r in t.iterrows()], index=t.index, dtype=bool)
+    t["expected_refusal"] = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
     t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
     coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])

@@ -55,6 +55,24 @@ def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
             pd.read_parquet(out / "table.parquet")["status"])
 
 
+def test_only_an_old_llvm_is_refused_by_name_not_a_crash(monkeypatch):
+    """Debian 12 without libllvm19: Dr.Jit would load LLVM 15 and abort the process at its first kernel."""
+    from cloudbench import env
+    from cloudbench.errors import EnvironmentError_
+
+    monkeypatch.setenv("DRJIT_LIBLLVM_PATH", "")  # empty is unset to configure_llvm; restored afterwards
+    monkeypatch.setattr(env, "_LLVM_CANDIDATES", ())
+    monkeypatch.setattr(env, "_system_llvm_libraries",
+                        lambda: ["/usr/lib/llvm-14/lib/libLLVM-14.so", "/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1"])
+    with pytest.raises(EnvironmentError_, match=r"only LLVM 14, 15.*libllvm19"):
+        env.configure_llvm()
+    assert os.environ["DRJIT_LIBLLVM_PATH"] == ""
+    monkeypatch.setattr(env, "_system_llvm_libraries", lambda: ["/usr/lib/x86_64-linux-gnu/libLLVM-15.so",
+                                                                "/usr/lib/x86_64-linux-gnu/libLLVM-17.so"])
+    monkeypatch.setattr(env.os.path, "exists", lambda p: True)
+    assert env.configure_llvm() == "/usr/lib/x86_64-linux-gnu/libLLVM-17.so"
+
+
 def test_without_llvm_a_run_fails_naming_it(tmp_path):
     env = {**os.environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so", "CLOUDBENCH_CACHE": str(tmp_path / "c"),
            "CUDA_VISIBLE_DEVICES": ""}  # on a GPU machine CUDA would stand in for the missing LLVM
