@@ -228,6 +228,12 @@ class Method:
         """Method-specific timings (GPU timer queries, cached passes), merged into `timings`."""
         return {}
 
+    def after_frames(self, frame_ms: float, floor_frames: int = 0) -> dict:
+        """Called after the timed frames and the read-back, untimed: measure what the frames cost beyond time
+        (a GL method counts its fetches in one more frame) and, with `floor_frames`, time the method's floor.
+        Returns timings to merge."""
+        return {}
+
     def close(self) -> None:
         """Release resources."""
 
@@ -238,8 +244,10 @@ class Method:
 
 
 def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
-           frames: int | None = None) -> RenderResult:
-    """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread)."""
+           frames: int | None = None, floor_frames: int = 0) -> RenderResult:
+    """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread);
+    then, untimed, whatever the method measures after them (`after_frames`: cost counts, the fill-rate
+    floor over `floor_frames` frames)."""
     method = method_cls(scene, **(params or {}))
     warmup = method_cls.warmup_frames if warmup is None else warmup
     frames = method_cls.timed_frames if frames is None else frames
@@ -254,14 +262,14 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
                                f"(declared: {', '.join(method_cls.refusals) or 'none'})")
         raise Refused(method_cls.name, refusal.reason, refusal.message)
     try:
-        return _measure(method, warmup, frames)
+        return _measure(method, warmup, frames, floor_frames)
     except Refused as exc:  # refusing is decided before set-up, in refuse(), or it is not a refusal
         raise RuntimeError(f"method {method_cls.name} raised Refused after set-up began: {exc}") from exc
     finally:
         method.close()
 
 
-def _measure(method: Method, warmup: int, frames: int) -> RenderResult:
+def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0) -> RenderResult:
     """Set-up timed apart, warm-up frames, then timed frames: median and interquartile range."""
     t0 = time.perf_counter()
     method.setup()
@@ -279,9 +287,10 @@ def _measure(method: Method, warmup: int, frames: int) -> RenderResult:
         times.append((time.perf_counter() - t0) * 1e3)
     radiance, transmittance = method.read()
     median = statistics.median(times)
+    after = method.after_frames(median, floor_frames)
     q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
     timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
                "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,
-               "spread_kind": "interquartile range", **method.extra_timings()}
+               "spread_kind": "interquartile range", **method.extra_timings(), **after}
     return RenderResult(np.asarray(radiance, np.float32), np.asarray(transmittance, np.float32), timings,
                         method.stats(), dict(method.p))

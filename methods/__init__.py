@@ -11,4 +11,5 @@ REGISTRY: dict[str, str] = {
     "svs": "cloudbench.methods.svs:SVS",
     "half_angle": "cloudbench.methods.svs:HalfAngle",
     "behrens_ratering": "cloudbench.methods.behrens_ratering:BehrensRatering",
+    "raymarch": "cloudbench.methods.raymarch:Raymarch",
 }

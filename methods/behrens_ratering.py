@@ -64,9 +64,9 @@ class BehrensRatering(GLSliceMethod):
     def setup(self):
         self.setup_gl()
         s = self.scene
-        self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "br_eye.frag", self.defines()))
-        self.set_common_uniforms(self.prog_eye)
-        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow_volume=1)
+        eye = self.make_program("eye", "slice.vert", "br_eye.frag", self.defines())
+        self.set_common_uniforms(eye)
+        gl.set_uniforms(eye, u_has_sun=s.sun is not None, u_shadow_volume=1)
         self.shadow_volume_ms = None
         self.shadow_volume_builds = 0
         if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
@@ -80,19 +80,18 @@ class BehrensRatering(GLSliceMethod):
         self.shadow_volume.repeat_x = self.shadow_volume.repeat_y = self.shadow_volume.repeat_z = False
         self.pbo = self.allocate("copy_buffer",
                                  lambda: self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1]))
-        self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
-        self.set_common_uniforms(self.prog_light)
+        light = self.make_program("light", "slice.vert", "light.frag", self.defines())
+        self.set_common_uniforms(light)
         self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
         self.light_stack = slicing.slice_stack(self.light.d_l, n_light, s.box_min, s.box_max)
-        gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light),
+        gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light),
                         u_light_interval=self.light_stack.spacing)
-        gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
+        gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                         u_light_lo=self.light.lo, u_light_size=self.light.size, u_light_dir=self.light.d_l,
                         u_light_s0=self.light_stack.s_min, u_light_spacing=self.light_stack.spacing,
                         u_light_layers=float(n_light + 1), u_shadow_volume=1)
         self.light_vbo = self.own(self.ctx.buffer(self.light_stack.vertices.tobytes()))
         self.memory["light_slice_vertices"] = self.light_vbo.size
-        self.light_vao = self.own(self.ctx.vertex_array(self.prog_light, [(self.light_vbo, "3f", "in_position")]))
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
             t0 = time.perf_counter()
@@ -107,30 +106,30 @@ class BehrensRatering(GLSliceMethod):
         res = self.shadow_resolution()
         dtype = gl.PRECISION[self.p["precision"]][0]
         self.volume.use(0)
-        self.shadow_fbo.use()
+        self.use_target(self.shadow_fbo)
         self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
         self.ctx.enable(moderngl.BLEND)
         self.ctx.blend_func = (moderngl.ZERO, moderngl.SRC_COLOR)  # map *= slice attenuation
 
         def copy_layer(k):
+            self.counts["copies"] += 1
             self.shadow_fbo.read_into(self.pbo, components=1, dtype=dtype, alignment=1)
             self.shadow_volume.write(self.pbo, viewport=(0, 0, k, res, res, 1), alignment=1)
 
         copy_layer(0)
         stack = self.light_stack
+        light_vao = self.vertex_array(self.prog("light"), self.light_vbo)
         for i in range(stack.n):
             if stack.count[i]:
-                self.light_vao.render(moderngl.TRIANGLES, vertices=int(stack.count[i]), first=int(stack.first[i]))
+                self.draw_slice(light_vao, stack, i)
             copy_layer(i + 1)
         self.ctx.disable(moderngl.BLEND)
         self.passes.append("shadow_volume")
         self.volume_built = True
-        self.shadow_volume_builds += 1
+        if self.variant == "plain":  # the counting and floor frames are not the method's frames
+            self.shadow_volume_builds += 1
 
-    def frame(self):
-        self.timed(self._frame)
-
-    def _frame(self):
+    def draw_frame(self):
         import moderngl
 
         s, cam = self.scene, self.scene.camera
@@ -138,8 +137,8 @@ class BehrensRatering(GLSliceMethod):
             self.build_shadow_volume()
         axes = self.frame_axes(None, 0.0)  # view-aligned, back to front: in order for every pixel
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
-        (vao,) = self.upload_slices(stack, self.prog_eye)
-        gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+        (vao,) = self.upload_slices(stack, "eye")
+        gl.set_uniforms(self.prog("eye"), u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
                         u_normal=axes.normal, u_spacing=stack.spacing)
         self.volume.use(0)
         if s.sun is not None:
@@ -147,7 +146,7 @@ class BehrensRatering(GLSliceMethod):
         self.clear_eye(back_to_front=True)
         for i in range(stack.n):
             if stack.count[i]:
-                vao.render(moderngl.TRIANGLES, vertices=int(stack.count[i]), first=int(stack.first[i]))
+                self.draw_slice(vao, stack, i)
         self.ctx.disable(moderngl.BLEND)
         self.passes.append("eye")
 

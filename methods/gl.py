@@ -77,15 +77,53 @@ def renderer(ctx) -> str:
     return f"{info.get('GL_RENDERER', '?')} | {info.get('GL_VERSION', '?')}"
 
 
+def _source(name: str, header: str, with_common: bool, counting: bool) -> str:
+    """#version, #defines, common.glsl, the shader; a counting variant renames the shader's main and wraps
+    it in one that adds the invocation's counts to cost_counts (common.glsl)."""
+    common = (SHADER_DIR / "common.glsl").read_text() if with_common else ""
+    body = (SHADER_DIR / name).read_text()
+    if not counting:
+        return header + common + body
+    return header + common + "#define main cost_shaded_main\n" + body + _COUNTING_MAIN
+
+
+_COUNTING_MAIN = """
+#undef main
+void main() {
+    cost_shaded_main();
+    atomicAdd(cost_counts[u_count_slot * 3 + 0], 1u);
+    atomicAdd(cost_counts[u_count_slot * 3 + 1], cost_fetch3d);
+    atomicAdd(cost_counts[u_count_slot * 3 + 2], cost_fetch2d);
+}
+"""
+
+
+def _header(defines: dict | None) -> str:
+    # int-like values (flags, indices) or words (an image format)
+    return "#version 430 core\n" + "".join(f"#define {k} {v if isinstance(v, str) else int(v)}\n"
+                                           for k, v in (defines or {}).items())
+
+
 def program(ctx, vertex: str, fragment: str, defines: dict | None = None):
     """Compile shaders from methods/shaders/, with `common.glsl` and #defines spliced in after #version."""
-    common = (SHADER_DIR / "common.glsl").read_text()
-    header = "#version 430 core\n" + "".join(f"#define {k} {int(v)}\n" for k, v in (defines or {}).items())
+    header, counting = _header(defines), bool((defines or {}).get("COUNT_FETCHES"))
+    return ctx.program(vertex_shader=_source(vertex, header, False, False),
+                       fragment_shader=_source(fragment, header, True, counting))
 
-    def source(name: str, with_common: bool) -> str:
-        return header + (common if with_common else "") + (SHADER_DIR / name).read_text()
 
-    return ctx.program(vertex_shader=source(vertex, False), fragment_shader=source(fragment, True))
+def compute_program(ctx, shader: str, defines: dict | None = None):
+    """A compute shader from methods/shaders/, with `common.glsl` and #defines, like `program`."""
+    return ctx.compute_shader(_source(shader, _header(defines), True, bool((defines or {}).get("COUNT_FETCHES"))))
+
+
+def copy_uniforms(source, target) -> None:
+    """Every uniform value of `source` that `target` also has (a variant of the same shaders)."""
+    import moderngl
+
+    for name in source:
+        member = source[name]
+        if isinstance(member, moderngl.Uniform) and name in target:
+            target[name].write(member.read())
 
 
 def texture_bytes(tex) -> int:

@@ -39,47 +39,45 @@ class SVS(GLSliceMethod):
         self.setup_gl()
         s = self.scene
         self.stack = None  # the last frame's slices, for stats
-        self.prog_eye = self.own(gl.program(self.ctx, "slice.vert", "svs_eye.frag",
-                                            self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant")))
-        self.set_common_uniforms(self.prog_eye)
+        eye = self.make_program("eye", "slice.vert", "svs_eye.frag",
+                                self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant"))
+        self.set_common_uniforms(eye)
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.shadow_resolution()
             self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
-            self.prog_light = self.own(gl.program(self.ctx, "slice.vert", "light.frag", self.defines()))
-            self.set_common_uniforms(self.prog_light)
+            light = self.make_program("light", "slice.vert", "light.frag", self.defines())
+            self.set_common_uniforms(light)
             self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
-            gl.set_uniforms(self.prog_light, u_clip_from_world=slicing.light_projection(self.light))
-            gl.set_uniforms(self.prog_eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
+            gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light))
+            gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                             u_light_lo=self.light.lo, u_light_size=self.light.size)
         # u_shadow on its own unit even without a sun: two sampler types on one unit invalidate the draw
-        gl.set_uniforms(self.prog_eye, u_has_sun=s.sun is not None, u_shadow=1)
+        gl.set_uniforms(eye, u_has_sun=s.sun is not None, u_shadow=1)
 
-    def frame(self):
-        self.timed(self._frame)
-
-    def _frame(self):
+    def draw_frame(self):
         import moderngl
 
         s, cam = self.scene, self.scene.camera
         sun = s.sun.direction if s.sun is not None else None
         axes = self.frame_axes(sun, self.p["ratio"])
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
-        progs = (self.prog_eye, self.prog_light) if sun is not None else (self.prog_eye,)
-        eye_vao, *light = self.upload_slices(stack, *progs)
-        gl.set_uniforms(self.prog_eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+        keys = ("eye", "light") if sun is not None else ("eye",)
+        eye_vao, *light = self.upload_slices(stack, *keys)
+        eye = self.prog("eye")
+        gl.set_uniforms(eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
                         u_normal=axes.normal, u_spacing=stack.spacing, u_back_to_front=axes.back_to_front,
                         u_const_interval=stack.spacing / max(math.cos(axes.theta_e), 1e-6))
         self.volume.use(0)
         self.passes.append("eye")
         if sun is not None:
             dl = slicing.light_interval(stack, axes)
-            gl.set_uniforms(self.prog_eye, u_light_interval=dl)
-            gl.set_uniforms(self.prog_light, u_light_interval=dl)
+            gl.set_uniforms(eye, u_light_interval=dl)
+            gl.set_uniforms(self.prog("light"), u_light_interval=dl)
             light_vao = light[0]
-            self.shadow_fbo.use()
+            self.use_target(self.shadow_fbo)
             self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
             self.shadow.use(1)
             self.passes.append("shadow")
@@ -88,15 +86,14 @@ class SVS(GLSliceMethod):
         for i in range(stack.n):
             if stack.count[i] == 0:
                 continue
-            first, count = int(stack.first[i]), int(stack.count[i])
-            self.eye_fbo.use()
+            self.use_target(self.eye_fbo)
             if sun is not None:
                 self.ctx.blend_func = eye_blend
-            eye_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
+            self.draw_slice(eye_vao, stack, i)
             if sun is not None:  # then the slice attenuates the sun for the slices after it
-                self.shadow_fbo.use()
+                self.use_target(self.shadow_fbo)
                 self.ctx.blend_func = light_blend  # shadow *= slice attenuation
-                light_vao.render(moderngl.TRIANGLES, vertices=count, first=first)
+                self.draw_slice(light_vao, stack, i)
         self.ctx.disable(moderngl.BLEND)
         self.stack = stack
 

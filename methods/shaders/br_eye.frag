@@ -15,6 +15,15 @@ uniform float u_light_spacing;
 uniform float u_light_layers;     // light slices + 1
 out vec4 out_color;
 
+#if FLOOR
+void main() {  // the same fetches and the same blending, none of the arithmetic
+    vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
+    float layer = (dot(v_world, u_light_dir) - u_light_s0) / u_light_spacing;
+    float t = FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r;
+    if (u_has_sun) t += FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers)).r;
+    out_color = vec4(vec3(1e-3 * t), 1.0 - 1e-3 * t);
+}
+#else
 void main() {
     vec3 w = normalize(v_world - u_eye);
     float dt = u_spacing / max(abs(dot(w, u_normal)), 1e-6);
@@ -25,7 +34,8 @@ void main() {
     }
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
     float layer = (dot(v_world, u_light_dir) - u_light_s0) / u_light_spacing;  // 0 .. light slices
-    float t_sun = texture(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers)).r;
+    float t_sun = FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers)).r;
     // t_sun is the sun's transmittance at the sample itself, so the exact rule needs no half-interval shift
     out_color = slice_terms(sigma, dt, 0.0, t_sun, dot(w, u_sun), true);
 }
+#endif

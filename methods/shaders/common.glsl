@@ -1,9 +1,26 @@
-// Shared by every slice shader: the scene model's density lookup, the phase function, and the
-// per-slice rules of docs/design.md §3. Compile-time options come as #defines from methods/slice_method.py:
+// Shared by every GL method's shaders: the scene model's density lookup, the phase function, and the
+// per-sample rules of docs/design.md §3 and §9. Compile-time options come as #defines from methods/gl_method.py:
 //   ATTENUATION  0 = exp(-sigma dt), 1 = linear 1 - sigma dt (explicit Euler: negative once sigma dt > 1)
 //   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
 //                3 = analytic (view and sun exponentials both integrated over the interval)
 //   PHASE        0 = isotropic, 1 = Henyey-Greenstein
+//   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
+//                FETCH2D or LOAD3D is counted, and a wrapper main adds the counts to cost_counts
+//   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
+
+#if COUNT_FETCHES
+layout(std430, binding = 7) buffer CostCounts { uint cost_counts[]; };  // per program: invocations, 3-D, 2-D
+uniform int u_count_slot;
+uint cost_fetch3d = 0u;
+uint cost_fetch2d = 0u;
+#define FETCH3D(s, p) (cost_fetch3d++, texture(s, p))
+#define FETCH2D(s, p) (cost_fetch2d++, texture(s, p))
+#define LOAD3D(i, p) (cost_fetch3d++, imageLoad(i, p))
+#else
+#define FETCH3D(s, p) texture(s, p)
+#define FETCH2D(s, p) texture(s, p)
+#define LOAD3D(i, p) imageLoad(i, p)
+#endif
 
 uniform sampler3D u_volume;      // density at cell centres, LINEAR + CLAMP_TO_EDGE = the scene model
 uniform vec3 u_box_min;
@@ -17,7 +34,7 @@ uniform float u_hg_g;
 const float PI = 3.14159265358979;
 
 float sigma_t(vec3 x) {
-    return u_extinction * texture(u_volume, (x - u_box_min) / u_box_size).r;
+    return u_extinction * FETCH3D(u_volume, (x - u_box_min) / u_box_size).r;
 }
 
 float attenuation(float optical_depth) {
@@ -35,6 +52,27 @@ float phase(float cos_theta) {  // cos_theta = w . l, w the view ray direction
 #else
     return 1.0 / (4.0 * PI);
 #endif
+}
+
+// (entry clipped at 0, exit) of o + t d through the box; a miss has exit <= entry
+vec2 box_hits(vec3 o, vec3 d) {
+    vec3 inv = 1.0 / mix(d, vec3(1e-12), lessThan(abs(d), vec3(1e-12)));
+    vec3 ta = (u_box_min - o) * inv, tb = (u_box_min + u_box_size - o) * inv;
+    vec3 lo = min(ta, tb), hi = max(ta, tb);
+    return vec2(max(max(max(lo.x, lo.y), lo.z), 0.0), min(min(hi.x, hi.y), hi.z));
+}
+
+// The sun's transmittance at x inside the box: `steps` midpoint samples from x to the box exit toward the
+// sun, stopped once below min_t (the rest could only lower it, by less than itself). A uniform count:
+// with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
+float sun_march(vec3 x, int steps, float min_t) {
+    float ds = box_hits(x, u_sun).y / float(steps);
+    float t = 1.0;
+    for (int j = 0; j < steps; ++j) {
+        t *= attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);
+        if (t < min_t) break;
+    }
+    return t;
 }
 
 // (1 - exp(-z)) / z, stable near 0

@@ -5,5 +5,9 @@ uniform float u_light_interval;  // d / cos(theta_s)
 out vec4 out_attenuation;
 
 void main() {
+#if FLOOR
+    out_attenuation = vec4(1.0 - 1e-3 * FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r);
+#else
     out_attenuation = vec4(attenuation(sigma_t(v_world) * u_light_interval));
+#endif
 }

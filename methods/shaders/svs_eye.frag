@@ -15,6 +15,14 @@ uniform vec2 u_light_lo;
 uniform vec2 u_light_size;
 out vec4 out_color;
 
+#if FLOOR
+void main() {  // the same fetches and the same blending, none of the arithmetic
+    vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
+    float t = FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r;
+    if (u_has_sun) t += FETCH2D(u_shadow, uv).r;
+    out_color = vec4(vec3(1e-3 * t), 1.0 - 1e-3 * t);
+}
+#else
 void main() {
     vec3 w = normalize(v_world - u_eye);
 #if EYE_INTERVAL == 1
@@ -28,6 +36,7 @@ void main() {
         return;
     }
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
-    float t_sun = texture(u_shadow, uv).r;
+    float t_sun = FETCH2D(u_shadow, uv).r;
     out_color = slice_terms(sigma, dt, u_light_interval, t_sun, dot(w, u_sun), u_back_to_front);
 }
+#endif

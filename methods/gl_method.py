@@ -1,0 +1,320 @@
+"""What every GL method shares (slice methods and the ray marcher): context, density texture, eye target,
+the per-sample rules' parameters, programs and their variants, timer and samples-passed queries, resource
+accounting, and the cost that does not depend on the rasteriser (docs/design.md §11).
+
+Cost. Every frame counts its draw calls, compute dispatches and render-target switches as it issues them,
+and a samples-passed query around the timed frames gives the fragments shaded. After the timed frames one
+untimed *counting frame* runs the same draws with every program compiled with COUNT_FETCHES: each
+invocation counts its 3-D and 2-D texture fetches (and image loads) and adds them, with itself, to a
+storage buffer (`cost_counts`, one slot of three per program). So fetches are counted exactly, not derived;
+the tests check the counts against a count computed from the geometry in numpy on a tiny scene.
+
+Fill-rate floor (slice methods). With `floor_frames` > 0 the protocol also times the same draws with each
+program compiled with FLOOR: a shader that does only the method's fetches and writes through the same
+blending. The frame time over that floor says how much of the cost is the method's arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import numpy as np
+
+from cloudbench.method import Method, Param, Refusal
+
+from . import gl
+from .gl import PRECISION, acquire_context, acquire_volume, read_rgba, renderer, set_uniforms, texture_bytes
+
+# The per-sample rules of docs/design.md §3 and §9, in the order of the shader's INTEGRATION define, and the
+# order in 1 / samples each promises (half-space table of §3: riemann and exact_step are off by O(x),
+# exact by O(x^2)).
+INTEGRATION = ("riemann", "exact_step", "exact", "analytic")
+ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
+
+# Parameters every GL method has, whatever its sampling.
+GL_PARAMS = (
+    Param("attenuation", str, "exp", "per-sample transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
+          choices=("exp", "linear")),
+    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
+    Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
+          f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
+)
+
+COST_SLOT_WORDS = 3  # per program: invocations, 3-D fetches, 2-D fetches
+COST_BINDING = 7  # the storage-buffer binding of cost_counts (common.glsl)
+
+
+class GLMethod(Method):
+    """Context, volume texture, eye target, programs, queries, accounting and cost for one GL render."""
+
+    warmup_frames = 2
+    timed_frames = 7
+    offline = False
+    refusals = {
+        "device_limit": "a texture larger than the device allows (GL_MAX_TEXTURE_SIZE, GL_MAX_3D_TEXTURE_SIZE)",
+        "memory_budget": "buffers that together exceed memory_budget_mb",
+    }
+    has_floor = False  # whether the programs have a FLOOR variant (the slice methods)
+
+    def __init__(self, scene, **params):
+        super().__init__(scene, **params)
+        self.ctx = None  # set up by setup_gl; None again after close
+        self.ctx_shared = self.volume_shared = False
+        self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
+        self.gpu_ns: list[int] = []  # timer query results, one per frame
+        self.samples: list[int] = []  # samples-passed query results, one per frame
+        self.programs: dict[str, object] = {}  # key -> the plain program
+        self._program_specs: dict[str, tuple] = {}
+        self._variants: dict[tuple[str, str], object] = {}  # (key, "count" | "floor") -> program
+        self.variant = "plain"
+        self.vaos: dict[int, object] = {}  # id(program) -> its vertex array over the current buffer
+        self.counts = self._zero_counts()
+        self.cost: dict = {}  # what the counting frame measured (stats)
+        self.floor_ms: float | None = None
+
+    @staticmethod
+    def _zero_counts():
+        return {"draw_calls": 0, "dispatches": 0, "target_switches": 0, "copies": 0}
+
+    @classmethod
+    def session(cls):
+        """Renders inside one session share a context and each scene's uploaded density texture."""
+        return gl.sharing()
+
+    # ------------------------------------------------------------------------ planning and refusing
+
+    def planned_textures(self) -> dict[str, tuple[tuple, int]]:
+        """Every texture and buffer the render will make, before it makes any: name -> (dims, bytes per element);
+        one dimension is a buffer, which the texture size limits do not bound."""
+        cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
+        return {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
+
+    def refuse(self) -> Refusal | None:
+        limits = gl.device_limits()
+        planned = self.planned_textures()
+        for name, (dims, _) in planned.items():
+            key = "max_3d_texture_size" if len(dims) == 3 else "max_texture_size"
+            if len(dims) > 1 and max(dims) > limits[key]:
+                return Refusal("device_limit", f"{name} of {'x'.join(map(str, dims))} texels exceeds the device's "
+                               f"GL_{key.upper()} = {limits[key]} ({limits['renderer']})")
+        budget = self.p["memory_budget_mb"] or limits["budget_mb"]
+        total = sum(math.prod(dims) * size for dims, size in planned.values()) / 2**20
+        if total > budget:
+            biggest = max(planned, key=lambda n: math.prod(planned[n][0]) * planned[n][1])
+            return Refusal("memory_budget", f"buffers of {total:.0f} MiB (largest: {biggest}, "
+                           f"{'x'.join(map(str, planned[biggest][0]))} texels) exceed memory_budget_mb = {budget:g}")
+        return None
+
+    # ------------------------------------------------------------------------ resources
+
+    def allocate(self, name: str, make):
+        """Make one GL object, fail naming it and its size if the driver did not, and account its bytes."""
+        obj = make()
+        gl.check(self.ctx, f"allocating {name} ({gl.describe(obj)}) for method {self.name}")
+        self.memory[name] = texture_bytes(obj) if hasattr(obj, "components") else int(obj.size)
+        return self.own(obj)
+
+    def own(self, obj):
+        self.owned.append(obj)
+        return obj
+
+    def defines(self, **extra) -> dict:
+        return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **extra}
+
+    def setup_gl(self):
+        s = self.scene
+        self.ctx, self.ctx_shared = acquire_context()
+        gl.check(self.ctx, "left over by an earlier render in this context")
+        self.volume, self.volume_shared = acquire_volume(self.ctx, s)
+        gl.check(self.ctx, f"uploading density_texture ({gl.describe(self.volume)})")
+        self.memory["density_texture"] = texture_bytes(self.volume)
+        dtype, _ = PRECISION[self.p["precision"]]
+        cam = s.camera
+        self.eye_target = self.allocate("eye_buffer", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
+        self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
+        self.query, self.query_pending = None, False
+        self._bound_target = None
+
+    def set_common_uniforms(self, prog):
+        s = self.scene
+        set_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
+                     u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
+                     u_eye=s.camera.position, u_volume=0)
+        if s.sun is not None:
+            set_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
+
+    # ------------------------------------------------------------------------ programs and their variants
+
+    def make_program(self, key: str, vertex: str | None, shader: str, defines: dict | None = None):
+        """Compile and keep a program under `key` (vertex None: `shader` is a compute shader). Frame code
+        asks for it with `prog(key)`, which gives the counting or floor variant in those frames."""
+        self._program_specs[key] = (vertex, shader, dict(defines or {}))
+        prog = self.own(self._compile(vertex, shader, defines or {}))
+        self.programs[key] = prog
+        return prog
+
+    def _compile(self, vertex, shader, defines):
+        if vertex is None:
+            return gl.compute_program(self.ctx, shader, defines)
+        return gl.program(self.ctx, vertex, shader, defines)
+
+    def prog(self, key: str):
+        if self.variant == "plain":
+            return self.programs[key]
+        if (key, self.variant) not in self._variants:
+            vertex, shader, defines = self._program_specs[key]
+            extra = {"COUNT_FETCHES": 1} if self.variant == "count" else {"FLOOR": 1}
+            self._variants[key, self.variant] = self.own(self._compile(vertex, shader, {**defines, **extra}))
+        variant = self._variants[key, self.variant]
+        gl.copy_uniforms(self.programs[key], variant)  # set-up uniforms; the frame sets the rest on this one
+        if self.variant == "count":
+            set_uniforms(variant, u_count_slot=list(self.programs).index(key))
+        return variant
+
+    def vertex_array(self, prog, buffer=None):
+        """The program's vertex array over `buffer` (slice polygons, "3f" positions), or with no attributes
+        (a full-screen triangle made from gl_VertexID); made once per program."""
+        if id(prog) not in self.vaos:
+            content = [(buffer, "3f", "in_position")] if buffer is not None else []
+            self.vaos[id(prog)] = self.own(self.ctx.vertex_array(prog, content))
+        return self.vaos[id(prog)]
+
+    # ------------------------------------------------------------------------ issuing work (counted)
+
+    def use_target(self, fbo):
+        if fbo is not self._bound_target:
+            self.counts["target_switches"] += 1
+            self._bound_target = fbo
+        fbo.use()
+
+    def draw(self, vao, vertices: int, first: int = 0):
+        import moderngl
+
+        self.counts["draw_calls"] += 1
+        vao.render(moderngl.TRIANGLES, vertices=vertices, first=first)
+
+    def dispatch(self, prog, x: int, y: int = 1, z: int = 1):
+        self.counts["dispatches"] += 1
+        prog.run(x, y, z)
+
+    # ------------------------------------------------------------------------ frames
+
+    def frame(self):
+        """One frame inside a timer and samples-passed query (one query object, reused every frame)."""
+        if self.query is None:
+            self.query = self.ctx.query(time=True, samples=True)
+        self.counts = self._zero_counts()
+        self._bound_target = None
+        with self.query:
+            self.draw_frame()
+        self.query_pending = True
+
+    def draw_frame(self):
+        """The frame's GL work: every draw through `draw`, `dispatch` and `use_target`, programs by `prog`."""
+        raise NotImplementedError
+
+    def finish(self):
+        self.ctx.finish()
+        gl.check(self.ctx, f"after set-up or a frame of method {self.name}")
+        if self.query_pending:
+            self.gpu_ns.append(self.query.elapsed)
+            self.samples.append(self.query.samples)
+            self.query_pending = False
+
+    def read(self):
+        cam = self.scene.camera
+        rgba = read_rgba(self.eye_fbo, cam.width, cam.height)
+        return rgba[..., :3], rgba[..., 3]
+
+    def after_frames(self, frame_ms: float, floor_frames: int = 0) -> dict:
+        """After the timed frames and the read-back: the counting frame, and the floor frames if asked."""
+        frame_counts = dict(self.counts)
+        self.count_frame()
+        self.cost.update(frame_counts)
+        if floor_frames > 0 and self.has_floor:
+            self.floor_ms = self.floor_frame_ms(floor_frames)
+            return {"floor_frame_ms": self.floor_ms, "fill_rate_floor_ratio": frame_ms / self.floor_ms}
+        return {}
+
+    def count_frame(self):
+        """One untimed frame with the COUNT_FETCHES programs; fills `self.cost`."""
+        slots = len(self.programs)
+        buf = self.ctx.buffer(np.zeros(slots * COST_SLOT_WORDS, np.uint32).tobytes())
+        try:
+            buf.bind_to_storage_buffer(COST_BINDING)
+            self.variant = "count"
+            self.counts = self._zero_counts()
+            self._bound_target = None
+            self.draw_frame()
+            self.ctx.finish()
+            gl.check(self.ctx, f"in the counting frame of method {self.name}")
+            counts = np.frombuffer(buf.read(), np.uint32).reshape(slots, COST_SLOT_WORDS).astype(np.int64)
+        finally:
+            self.variant = "plain"
+            buf.release()
+        compute = [i for i, key in enumerate(self.programs) if self._program_specs[key][0] is None]
+        fragment = [i for i in range(slots) if i not in compute]
+        cam = self.scene.camera
+        fetches = int(counts[:, 1:].sum())
+        self.cost.update({
+            "fragments": self.samples[-1] if self.samples else None,  # samples-passed query, last timed frame
+            "fragments_counted": int(counts[fragment, 0].sum()),
+            "compute_invocations": int(counts[compute, 0].sum()),
+            "texture_fetches_3d": int(counts[:, 1].sum()), "texture_fetches_2d": int(counts[:, 2].sum()),
+            "texture_fetches": fetches, "fetches_per_pixel": fetches / (cam.width * cam.height),
+            "fetch_count": "counted",  # by the counting frame's shader counters, not derived from the geometry
+            **{f"program_fetches_{key}": int(counts[i, 1:].sum()) for i, key in enumerate(self.programs)},
+            **{f"program_invocations_{key}": int(counts[i, 0]) for i, key in enumerate(self.programs)},
+        })
+        self.counts = self._zero_counts()
+
+    def floor_frame_ms(self, frames: int) -> float:
+        """Median wall time of `frames` frames (after one warm-up) with the FLOOR programs."""
+        self.variant = "floor"
+        try:
+            times = []
+            for i in range(frames + 1):
+                t0 = time.perf_counter()
+                self.counts = self._zero_counts()
+                self._bound_target = None
+                self.draw_frame()
+                self.ctx.finish()
+                if i:
+                    times.append((time.perf_counter() - t0) * 1e3)
+            gl.check(self.ctx, f"in the floor frames of method {self.name}")
+        finally:
+            self.variant = "plain"
+        return float(statistics.median(times))
+
+    # ------------------------------------------------------------------------ reporting and closing
+
+    def extra_stats(self):
+        out = {"renderer": renderer(self.ctx), "reused": [name for name, flag in (
+            ("context", self.ctx_shared), ("density_texture", self.volume_shared)) if flag]}
+        out.update(self.cost)
+        return out
+
+    def extra_timings(self):
+        timed = self.gpu_ns[-self.measured_frames:] if self.measured_frames else self.gpu_ns
+        # llvmpipe does not implement timer queries: it answers 2^32 - 1 (measured), which is no time
+        timed = [ns for ns in timed if 0 < ns < 2**32 - 1]
+        return {"gpu_ms": float(np.median(timed)) / 1e6 if timed else None}
+
+    def close(self):
+        ctx = self.ctx
+        if ctx is None:
+            return
+        # Unbind this render's framebuffer before deleting it: moderngl restores the last bound framebuffer
+        # after making a new one, and binding a deleted name is GL_INVALID_OPERATION in a shared context.
+        ctx.detect_framebuffer(0).use()
+        for obj in reversed(self.owned):
+            obj.release()
+        self.owned = []
+        if not self.volume_shared:
+            self.volume.release()
+        if not self.ctx_shared:
+            ctx.release()
+        self.ctx = None

@@ -1,0 +1,167 @@
+"""`raymarch`: GPU ray marching, the method real-time renderers use today (docs/design.md §9).
+
+One full-screen pass: per pixel the view ray is clipped to the box and marched front to back in intervals
+of h = box diagonal / steps (so `steps` compares with `slices`). Each interval is composited with the slice
+methods' own per-sample rule (shared shader code): with `exact` the extinction and the sun's transmittance
+are read at the interval's midpoint and the view step is integrated exactly (Hillaire 2016's
+energy-conserving step), second order in h; `exact_step` and `riemann` read them at the interval's start.
+The sun's transmittance comes from a secondary march toward the sun (`shadow=march`, `light_steps` midpoint
+samples to the box exit) or from a light-transmittance volume (`shadow=volume`) built on the GPU one layer
+at a time each frame (`cache_shadow_volume`: once, in set-up) and read trilinearly. Where the density is
+zero nothing is marched toward the sun (exact: such an interval neither attenuates nor scatters). Marches
+stop once their transmittance is below `min_transmittance`; the bias that adds is bounded and reported.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from cloudbench.method import Param
+
+from . import gl
+from .gl_method import GL_PARAMS, ORDER, GLMethod
+
+_IMAGE_FORMAT = {8: "r8", 16: "r16f", 32: "r32f"}  # the light volume's image format per `precision`
+
+
+class Raymarch(GLMethod):
+    name = "raymarch"
+    kind = "march"
+    summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
+    params = (
+        Param("steps", int, 200, "view samples across the box diagonal: world step = diagonal / steps",
+              lo=1, hi=16384),
+        Param("shadow", str, "march", "sun transmittance: a secondary march per sample, or a light volume",
+              choices=("march", "volume")),
+        Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to box exit", lo=1, hi=4096),
+        Param("shadow_resolution", int, 0, "light volume texels along the box's longest side (others in "
+              "proportion); 0 = the density grid's own resolution", lo=0, hi=2048),
+        Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up"),
+        Param("integration", str, "exact", "per-sample rule: riemann sigma h at the interval's start; exact_step = "
+              "exact view step, sample at the start; exact = exact view step, sample at the midpoint",
+              choices=("riemann", "exact_step", "exact")),
+        Param("jitter", str, "none", "first-sample offset per pixel: none, or hash (a deterministic per-pixel "
+              "shift in [0, 1) of a step: banding becomes noise)", choices=("none", "hash")),
+        Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
+              "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
+              lo=0.0, hi=1.0),
+    ) + GL_PARAMS
+
+    @classmethod
+    def sampling(cls, n: int) -> dict:
+        return {"steps": n}
+
+    @classmethod
+    def label(cls, params: dict) -> str:
+        extras = []
+        if params.get("shadow", "march") == "volume":
+            extras.append("volume, cached" if params.get("cache_shadow_volume") else "volume")
+        if params.get("jitter", "none") != "none":
+            extras.append("jitter")
+        return f"{cls.name} ({', '.join(extras)})" if extras else cls.name
+
+    def uses_volume(self) -> bool:
+        return self.scene.sun is not None and self.p["shadow"] == "volume"
+
+    def light_volume_dims(self) -> tuple[int, int, int]:
+        """Texels per axis: the density grid's, or `shadow_resolution` along the longest box side with the
+        others in proportion (texels about cubic)."""
+        if not self.p["shadow_resolution"]:
+            return tuple(int(n) for n in self.scene.resolution)
+        size = self.scene.box_max - self.scene.box_min
+        scale = self.p["shadow_resolution"] / float(size.max())
+        return tuple(max(1, int(round(float(x) * scale))) for x in size)
+
+    def planned_textures(self):
+        out = super().planned_textures()
+        if self.uses_volume():
+            out["light_volume"] = (self.light_volume_dims(), gl.PRECISION[self.p["precision"]][1])
+        return out
+
+    def step(self) -> float:
+        return float(np.linalg.norm(self.scene.box_max - self.scene.box_min)) / self.p["steps"]
+
+    def setup(self):
+        self.setup_gl()
+        s, cam = self.scene, self.scene.camera
+        use_volume = self.uses_volume()
+        march = self.make_program("march", "fullscreen.vert", "raymarch.frag",
+                                  self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash"))
+        self.set_common_uniforms(march)
+        tan_half = math.tan(math.radians(cam.fov) / 2.0)
+        gl.set_uniforms(march, u_cam_forward=cam.forward, u_cam_right=cam.right, u_cam_up=cam.true_up,
+                        u_screen_scale=np.array([tan_half * cam.width / cam.height, tan_half]),
+                        u_resolution=np.array([float(cam.width), float(cam.height)]), u_step=self.step(),
+                        u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"],
+                        u_has_sun=s.sun is not None, u_light_volume=1)
+        self.passes.append("march")
+        self.shadow_volume_ms = None
+        self.shadow_volume_builds = 0
+        if not use_volume:  # no sun or a secondary march: no light volume and no light pass
+            return
+        dims = self.light_volume_dims()
+        dtype, _ = gl.PRECISION[self.p["precision"]]
+        self.light_volume = self.allocate("light_volume", lambda: self.ctx.texture3d(dims, 1, dtype=dtype))
+        self.light_volume.repeat_x = self.light_volume.repeat_y = self.light_volume.repeat_z = False
+        build = self.make_program("light", None, "light_volume.comp",
+                                  self.defines(IMAGE_FORMAT=_IMAGE_FORMAT[self.p["precision"]]))
+        self.set_common_uniforms(build)
+        gl.set_uniforms(build, u_light_dims=dims, u_cell=(s.box_max - s.box_min) / np.asarray(dims, np.float64),
+                        u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"])
+        self.volume_built = False
+        if self.p["cache_shadow_volume"]:
+            t0 = time.perf_counter()
+            self.build_light_volume()
+            self.ctx.finish()
+            self.shadow_volume_ms = (time.perf_counter() - t0) * 1e3
+
+    def build_light_volume(self):
+        """One dispatch per z layer, each texel a secondary march; a barrier before the march reads it."""
+        dims = self.light_volume_dims()
+        build = self.prog("light")
+        self.volume.use(0)
+        self.light_volume.bind_to_image(0, read=False, write=True)
+        for layer in range(dims[2]):
+            build["u_layer"].value = layer
+            self.dispatch(build, math.ceil(dims[0] / 8), math.ceil(dims[1] / 8))
+        self.ctx.memory_barrier()
+        self.passes.append("light_volume")
+        self.volume_built = True
+        if self.variant == "plain":  # the counting and floor frames are not the method's frames
+            self.shadow_volume_builds += 1
+
+    def draw_frame(self):
+        if self.uses_volume() and not (self.p["cache_shadow_volume"] and self.volume_built):
+            self.build_light_volume()
+        march = self.prog("march")
+        self.volume.use(0)
+        if self.uses_volume():
+            self.light_volume.use(1)
+        self.use_target(self.eye_fbo)
+        self.draw(self.vertex_array(march), 3)
+
+    def termination_bias_bound(self) -> float:
+        """|bias| of stopping at T < eps: the view march drops at most eps x the source (the rest of the
+        integral of sigma T T_s is below eps), the sun march overstates T_s by at most eps; the two have
+        opposite signs, so the larger bounds both: eps x max albedo x max phase x max E."""
+        s, eps = self.scene, self.p["min_transmittance"]
+        if s.sun is None or eps == 0.0:
+            return 0.0
+        m = s.medium
+        peak_phase = float(m.phase_value(1.0 if m.phase != "hg" or m.hg_g >= 0 else -1.0))
+        return eps * float(np.max(m.albedo)) * peak_phase * float(np.max(s.sun.irradiance))
+
+    def extra_stats(self):
+        out = super().extra_stats()
+        out.update(step=self.step(), termination_bias_bound=self.termination_bias_bound(),
+                   order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1,
+                   shadow_volume_builds=self.shadow_volume_builds)
+        if self.uses_volume():
+            out["light_volume_dims"] = "x".join(map(str, self.light_volume_dims()))
+        return out
+
+    def extra_timings(self):
+        return {**super().extra_timings(), "shadow_volume_ms": self.shadow_volume_ms}

@@ -1,0 +1,71 @@
+// Ray marching (docs/design.md §9): per pixel, the view ray clipped to the box and marched front to back
+// in intervals of world length u_step; per interval the extinction and the sun's transmittance are read at
+// the sample point (its start for riemann and exact_step, its midpoint for exact) and composited with the
+// slice methods' per-sample rule (slice_terms, with no light interval: the sample is where the sun is read).
+//   SHADOW  0 = a secondary march of u_light_steps midpoint samples from the sample to the box exit toward
+//               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
+//   JITTER  0 = interval boundaries at t0 + k h; 1 = shifted back by a per-pixel hash in [0, 1) of h
+uniform vec3 u_eye;
+uniform vec3 u_cam_forward;
+uniform vec3 u_cam_right;
+uniform vec3 u_cam_up;
+uniform vec2 u_screen_scale;      // (tan(fov/2) * aspect, tan(fov/2))
+uniform vec2 u_resolution;        // pixels
+uniform float u_step;             // h = box diagonal / steps, world units
+uniform int u_light_steps;
+uniform float u_min_transmittance;  // stop a march once its transmittance is below this (0: never)
+uniform bool u_has_sun;
+uniform sampler3D u_light_volume;
+out vec4 out_color;
+
+float pixel_hash(uvec2 p) {  // a 24-bit integer hash, as a float in [0, 1)
+    uint h = p.x * 1664525u + p.y * 1013904223u;
+    h ^= h >> 16; h *= 0x7feb352du; h ^= h >> 15; h *= 0x846ca68bu; h ^= h >> 16;
+    return float(h >> 8) * (1.0 / 16777216.0);
+}
+
+float sun_transmittance(vec3 x) {
+#if SHADOW == 1
+    return FETCH3D(u_light_volume, (x - u_box_min) / u_box_size).r;
+#else
+    return sun_march(x, u_light_steps, u_min_transmittance);
+#endif
+}
+
+void main() {
+    vec2 ndc = gl_FragCoord.xy / u_resolution * 2.0 - 1.0;
+    vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
+    vec2 hit = box_hits(u_eye, w);
+    float t0 = hit.x, t1 = hit.y;
+    vec3 radiance = vec3(0.0);
+    float T = 1.0;
+#if JITTER == 1
+    float jitter = pixel_hash(uvec2(gl_FragCoord.xy));
+#else
+    float jitter = 0.0;
+#endif
+    int n = t1 > t0 ? int(ceil((t1 - t0) / u_step + jitter)) : 0;
+    float cos_theta = dot(w, u_sun);
+    for (int k = 0; k < n; ++k) {
+        float a = max(t0, t0 + (float(k) - jitter) * u_step);
+        float b = min(t1, t0 + (float(k) + 1.0 - jitter) * u_step);
+        float dt = b - a;
+        if (dt <= 0.0) continue;
+#if INTEGRATION == 2
+        vec3 x = u_eye + 0.5 * (a + b) * w;
+#else
+        vec3 x = u_eye + a * w;
+#endif
+        float sigma = sigma_t(x);
+        if (sigma <= 0.0) continue;  // vacuum: nothing attenuates, nothing scatters, no sun march (exact)
+        if (u_has_sun) {
+            vec4 ca = slice_terms(sigma, dt, 0.0, sun_transmittance(x), cos_theta, true);
+            radiance += T * ca.rgb;
+            T *= ca.a;
+        } else {
+            T *= attenuation(sigma * dt);
+        }
+        if (T < u_min_transmittance) break;  // early ray termination: the rest adds at most T x the source
+    }
+    out_color = vec4(radiance, T);
+}
