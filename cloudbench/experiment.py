@@ -26,6 +26,7 @@ class Experiment:
     # only when some row rendered (report.ok_rows selects them)
     timing: dict = field(default_factory=lambda: dict(DEFAULT_TIMING))
     save_images: bool = False  # keep every render under renders/ (for image grids)
+    floor_frames: int = 0  # > 0: slice methods also time this many frames of their fill-rate floor
     # verdict(table) -> problems: a non-empty list fails `cloudbench run` (a suite with an assertion)
     verdict: Callable[[pd.DataFrame], list[str]] | None = None
 
@@ -42,7 +43,7 @@ def run_experiment(name: str, quick: bool = False, output: str | None = None, pr
     out = output_dir(name, quick, output)
     warmup, frames = exp.timing["quick" if quick else "full"]
     table = run_cells(exp.cells(quick), out, warmup=warmup, frames=frames, progress=progress,
-                      image_dir=out / "renders" if exp.save_images else None)
+                      image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames)
     write_report(name, table, out, quick)
     return out
 

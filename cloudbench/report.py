@@ -99,8 +99,11 @@ def markdown(df: pd.DataFrame, floatfmt=".4g") -> str:
     return df.to_markdown(index=False, floatfmt=floatfmt)
 
 
-def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", time="frame_ms") -> str:
-    """Log-log error against median frame time, one series per variant, the Pareto front marked."""
+def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", time="frame_ms",
+                       xlabel: str | None = None) -> str:
+    """Log-log error against median frame time (or another cost), one series per variant, the Pareto front
+    marked."""
+    t = t[t[time].notna()]
 
     def draw(fig, ax):
         for variant, g in t.groupby("variant"):
@@ -108,7 +111,7 @@ def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", 
             ax.loglog(g[time], g[error], marker=marker(variant), label=variant, alpha=0.85)
         front = t[pareto_front(t[time].to_numpy(), t[error].to_numpy())].sort_values(time)
         ax.loglog(front[time], front[error], "k--", lw=1.0, label="Pareto front")
-        ax.set_xlabel("median frame time [ms]" if time == "frame_ms" else time)
+        ax.set_xlabel(xlabel or ("median frame time [ms]" if time == "frame_ms" else time))
         ax.set_ylabel("relative L2 error" if error == "rel_l2" else error)
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
@@ -117,16 +120,24 @@ def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", 
     return figure(path, draw)
 
 
-def time_to_reach(t: pd.DataFrame, targets=(0.05, 0.02, 0.01), error="rel_l2") -> pd.DataFrame:
-    """Per variant, the least median frame time among rows whose error is at or below each target."""
+def time_to_reach(t: pd.DataFrame, targets=(0.05, 0.02, 0.01), error="rel_l2", cost="frame_ms",
+                  unit="ms") -> pd.DataFrame:
+    """Per variant, the least cost (median frame time, or another cost column) among rows whose error is at
+    or below each target."""
     rows = []
     for variant, g in t.groupby("variant"):
         row = {"method": variant}
         for target in targets:
-            hit = g[g[error] <= target]
-            row[f"ms to {error} <= {target:g}"] = float(hit["frame_ms"].min()) if len(hit) else math.nan
+            hit = g[(g[error] <= target) & g[cost].notna()]
+            row[f"{unit} to {error} <= {target:g}"] = float(hit[cost].min()) if len(hit) else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def pareto_rows(t: pd.DataFrame, cost="frame_ms", error="rel_l2") -> pd.DataFrame:
+    """The rows on the (cost, error) Pareto front, cheapest first."""
+    t = t[t[cost].notna() & t[error].notna()]
+    return t[pareto_front(t[cost].to_numpy(), t[error].to_numpy())].sort_values(cost)
 
 
 def footer(table: pd.DataFrame) -> list[str]:

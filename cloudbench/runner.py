@@ -94,6 +94,12 @@ def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
             **dict(cell.labels), "reference_method": cell.reference[0]}
 
 
+# The cost that does not depend on the rasteriser (docs/design.md §11), per frame, where a method reports it
+COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "texture_fetches", "texture_fetches_3d",
+              "texture_fetches_2d", "fetches_per_pixel")
+COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
+
+
 def _row(cell: Cell, scene, key: str, result, ref) -> dict:
     from cloudbench.metrics import compare
 
@@ -105,8 +111,10 @@ def _row(cell: Cell, scene, key: str, result, ref) -> dict:
                 "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),
                 "slice_case": s.get("case"), "renderer": s.get("renderer", "")})
+    row.update({k: s.get(k) for k in COST_STATS})
+    row.update({k: t.get(k) for k in COST_TIMINGS})
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
-    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes")
+    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS)
                 and isinstance(v, (bool, int, float, str))})
     row.update(_provenance())
     return row
@@ -134,7 +142,7 @@ def sessions(cells: list[Cell]):
 
 
 def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
-              progress: bool = True, image_dir: Path | None = None) -> pd.DataFrame:
+              progress: bool = True, image_dir: Path | None = None, floor_frames: int = 0) -> pd.DataFrame:
     """Run every cell not yet in out/table.parquet; returns the full table."""
     from cloudbench.scene import load_scene
 
@@ -166,7 +174,7 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     bar = _progress(len(pending), enabled=progress, desc=out.name)
     with sessions([c for c, _, _ in pending]):
         for cell, scene, key in pending:
-            row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames)
+            row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames, floor_frames=floor_frames)
             table.append(row)
             if image_dir is not None and result is not None:
                 _save_images(Path(image_dir) / key, scene, result)
@@ -175,7 +183,7 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     return table.frame
 
 
-def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None):
+def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None, floor_frames=0):
     """Render one cell and score it against its (cached) reference: (row, result, reference). A declared
     refusal, of the method or of its reference, gives a "refused" row (result and reference None); any
     other error propagates."""
@@ -189,7 +197,7 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
         warmup = frames = None
     ref_method, ref_params = cell.reference
     try:
-        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames)
+        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames, floor_frames=floor_frames)
         ref = reference_for(scene, ref_method, dict(ref_params))
     except Refused as refused:
         return _refused_row(cell, scene, key, refused), None, None

@@ -14,6 +14,19 @@ def slice_methods() -> list[str]:
     return plugins.method_names(kind="slice")
 
 
+REALTIME_KINDS = ("slice", "march")
+
+
+def realtime_methods() -> list[str]:
+    """The real-time GL methods, slice methods and ray marchers, in registry order."""
+    return [m for m in plugins.method_names() if plugins.get_method(m).kind in REALTIME_KINDS]
+
+
+def sampling(method: str, n: int) -> dict:
+    """The parameters giving `method` n samples along a ray: slices (and light slices), or march steps."""
+    return plugins.get_method(method).sampling(n)
+
+
 def resolution(quick: bool, full: int = 256, small: int = 64) -> str:
     n = small if quick else full
     return f"camera.resolution=[{n},{n}]"

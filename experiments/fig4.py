@@ -1,6 +1,7 @@
 """The paper's figure 4: `cumulus` (128x128x64), SVS with 200 slices at 512x512, beside Behrens-Ratering
-(with and without the cached shadow volume), half-angle, and Mitsuba single and multiple scattering, all
-scored against the single-scattering quadrature. The main job of the README's first command."""
+(with and without the cached shadow volume), half-angle, ray marching with 200 steps (secondary march, light
+volume, cached light volume), and Mitsuba single and multiple scattering, all scored against the
+single-scattering quadrature. The main job of the README's first command."""
 
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def cells(quick: bool) -> list[Cell]:
         ("half_angle", {"slices": 200}),
         ("behrens_ratering", {"slices": 200, "light_slices": 200}),
         ("behrens_ratering", {"slices": 200, "light_slices": 200, "cache_shadow_volume": True}),
+        ("raymarch", {"steps": 200}),
+        ("raymarch", {"steps": 200, "shadow": "volume"}),
+        ("raymarch", {"steps": 200, "shadow": "volume", "cache_shadow_volume": True}),
         ("mitsuba", {"scattering": "single", "spp": spp}),
         ("mitsuba", {"scattering": "multiple", "spp": spp}),
     ]]
@@ -39,12 +43,15 @@ def _label(row) -> str:
 def report(table, out, quick):
     t = ok_rows(table)
     t["label"] = t.apply(_label, axis=1)
-    order = ["svs", "half_angle", "behrens_ratering", "behrens_ratering (cached)", "mitsuba single", "mitsuba multiple"]
+    order = ["svs", "half_angle", "behrens_ratering", "behrens_ratering (cached)", "raymarch", "raymarch (volume)",
+             "raymarch (volume, cached)", "mitsuba single", "mitsuba multiple"]
     t = t.assign(_o=t["label"].map({k: i for i, k in enumerate(order)})).sort_values("_o").drop(columns="_o")
     t["fps"] = 1000.0 / t["frame_ms"]
     cols = ["label", "fps", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
             "rel_l2_cloud", "delta_e_mean", "delta_e_mean_cloud", "delta_e_p95_cloud", "flip", "flip_cloud",
             "transmittance_mae", "reference_noise", "memory_bytes"]
+    cost = ["label", "draw_calls", "target_switches", "fragments", "texture_fetches", "fetches_per_pixel",
+            "floor_frame_ms", "fill_rate_floor_ratio"]
     share = float(t["cloud_fraction"].iloc[0])
     clipped = float(t["reference_clipped_fraction"].max())
     lines = [f"The cloud covers {share:.0%} of the frame: the `_cloud` columns measure over those pixels only "
@@ -54,7 +61,12 @@ def report(table, out, quick):
              "scattering row shows model error, not discretisation error); `reference_noise` is the "
              "quadrature's estimated own error. Frame times are wall time after glFinish on this machine, the "
              "meaningful time on a software rasteriser; `gpu_ms` is the GL timer query, which llvmpipe does not "
-             "honour (it returns before deferred rasterisation has run).", "", markdown(t[cols]), ""]
+             "honour (it returns before deferred rasterisation has run).", "", markdown(t[cols]), "",
+             "What each GL frame costs whatever the rasteriser (docs/design.md §11): draw calls, render-target "
+             "switches, fragments shaded (samples-passed query), texture fetches (3-D and 2-D, counted exactly in "
+             "a separate counting frame) and fetches per image pixel; `fill_rate_floor_ratio` is the frame time "
+             "over the same draws with shaders that only fetch and blend, timed in this run.", "",
+             markdown(t[t["method"] != "mitsuba"][cost]), ""]
     grid = _image_grid(t, out)
     if grid:
         lines += [grid, "", "The images in row order of the table, then the reference; the second row shows "
@@ -98,4 +110,5 @@ EXPERIMENT = Experiment(
     cells=cells,
     report=report,
     save_images=True,
+    floor_frames=3,
 )

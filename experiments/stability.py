@@ -1,9 +1,11 @@
 """Numerical stability on the stiff and extreme cases of docs/design.md §6, for every method.
 
 Each case is a scene variant (and, for the paper-formulation variants, method parameters). Every method
-renders it at its defaults unless the case is about a parameter; slice methods also render it at 4x
-their slices, to see whether the error falls. A row passes when the image is finite, non-negative and
-bounded by the single-scattering bound albedo * max p * E (no single-scattered radiance can exceed it).
+renders it at its defaults unless the case is about a parameter; the real-time methods (slices, ray
+marching) also render it with every discretisation along a ray 4x finer (`Method.refined`: slices and
+light slices, view and light steps), to see whether the error falls. A row passes when the image is
+finite, non-negative and bounded by the single-scattering bound albedo * max p * E (no single-scattered
+radiance can exceed it).
 A case states which methods it expects to refuse it and for which declared reason: such a row is not
 applicable (counted apart, never a pass); any other refusal fails the suite, and so does a suite where
 nothing rendered.
@@ -23,7 +25,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import expected, figure, markdown
 from cloudbench.runner import Cell
 
-from .common import slice_methods, sun_at_angle
+from .common import realtime_methods, sampling, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -32,10 +34,11 @@ SCENE = "cumulus"
 class Case:
     name: str
     overrides: tuple = ()
-    params: dict = field(default_factory=dict)  # method parameters, for slice methods only
+    params: dict = field(default_factory=dict)  # method parameters, for the real-time methods only
     methods: tuple | None = None  # None: every registered method
     default_config: bool = True  # False: a paper-formulation or precision variant, expected to misbehave
     refusals: dict = field(default_factory=dict)  # method -> the declared reason it is expected to refuse with
+    samples: int | None = None  # samples along a ray (slices or steps), for the real-time methods only
 
 
 def _volume_file(name: str) -> str:
@@ -48,7 +51,7 @@ def _volume_file(name: str) -> str:
 def cases(quick: bool, res: str) -> list[Case]:
     angle = lambda a: sun_at_angle(SCENE, a, [res])  # noqa: E731
     wide = lambda a: sun_at_angle(SCENE, a, [res, "camera.fov=120.0", "camera.position=[0.1,-1.2,0.2]"])  # noqa: E731
-    slice_only = tuple(slice_methods())
+    realtime = tuple(realtime_methods())
     # delta tracking through 1e4 x the density needs about 1e6 majorant steps per ray
     stiff = {"mitsuba": "stiff_majorant"}
     in_medium = {"mitsuba": "camera_in_medium"}
@@ -79,7 +82,8 @@ def cases(quick: bool, res: str) -> list[Case]:
         Case("hg g=-0.99", ("medium.phase=\"hg\"", "medium.hg_g=-0.99")),
     ]
     for n in (1, 2, 4096):
-        out.append(Case(f"{n} slices", (), {"slices": n}, slice_only))
+        out.append(Case(f"{n} samples (slices or steps)", (), samples=n, methods=realtime))
+    out.append(Case("light volume (raymarch shadow=volume)", (), {"shadow": "volume"}, ("raymarch",)))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
     out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
@@ -87,13 +91,13 @@ def cases(quick: bool, res: str) -> list[Case]:
     out.append(Case("shadow volume over the memory budget", (), {"light_slices": 1200, "memory_budget_mb": 1024.0},
                     ("behrens_ratering",), refusals={"behrens_ratering": "memory_budget"}))
     for bits in (8, 16):
-        out.append(Case(f"{bits}-bit buffers", (), {"precision": bits}, slice_only, False))
+        out.append(Case(f"{bits}-bit buffers", (), {"precision": bits}, realtime, False))
     for scale in ((1.0, 1e2) if quick else (1.0, 1e2, 1e4)):
         dens = (f"medium.extinction={30.0 * scale:g}",)
-        out.append(Case(f"linear attenuation, density x{scale:g}", dens, {"attenuation": "linear"}, slice_only, False))
-        out.append(Case(f"riemann, density x{scale:g}", dens, {"integration": "riemann"}, slice_only, False))
+        out.append(Case(f"linear attenuation, density x{scale:g}", dens, {"attenuation": "linear"}, realtime, False))
+        out.append(Case(f"riemann, density x{scale:g}", dens, {"integration": "riemann"}, realtime, False))
         if scale != 1.0:
-            out.append(Case(f"8-bit buffers, density x{scale:g}", dens, {"precision": 8}, slice_only, False))
+            out.append(Case(f"8-bit buffers, density x{scale:g}", dens, {"precision": 8}, realtime, False))
     return out
 
 
@@ -101,24 +105,23 @@ def cells(quick: bool) -> list[Cell]:
     n = 40 if quick else 96
     res = f"camera.resolution=[{n},{n}]"
     spp = 16 if quick else 64
-    slice_only = set(slice_methods())
+    realtime = set(realtime_methods())
     out = []
     for case in cases(quick, res):
         for method in case.methods or plugins.method_names():
-            params = dict(case.params) if method in slice_only else {}
+            params = dict(case.params) if method in realtime else {}
+            if method in realtime and case.samples is not None:
+                params.update(sampling(method, case.samples))
             if method == "mitsuba":
                 params = {"spp": spp}
-            labels = {"case": case.name, "default_config": case.default_config, "slices_factor": 1,
+            labels = {"case": case.name, "default_config": case.default_config, "samples_factor": 1,
                       "expected_refusal": case.refusals.get(method, "")}
             out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
-            if (method in slice_only and "slices" not in params and "light_slices" not in params
+            if (method in realtime and case.samples is None
                     and not case.refusals and not (quick and method == "behrens_ratering")):
-                base = params.get("slices", 200)
-                finer = {**params, "slices": 4 * base}
-                if method == "behrens_ratering":
-                    finer["light_slices"] = 4 * base
-                out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "slices_factor": 4}))
+                finer = plugins.get_method(method).refined(params, 4)
+                out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4}))
     return out
 
 
@@ -131,8 +134,8 @@ def single_scattering_bound(scene) -> float:
     return float(m.albedo.max() * p_max * scene.sun.irradiance.max())
 
 
-# "converges": at 4x the slices the error falls at no less than this share of the order the method's rule
-# promises (error ~ slices^-order), or is already below CONVERGED, about 30 times the quadrature's own error.
+# "converges": at 4x the slices or steps the error falls at no less than this share of the order the method's
+# rule promises (error ~ samples^-order), or is already below CONVERGED, about 30 times the quadrature's own error.
 CONVERGENCE_SHARE = 0.75
 CONVERGED = 1e-3
 
@@ -162,8 +165,8 @@ def judge(table):
     t["expected_refusal"] = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
     t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
-    coarse = t[t["slices_factor"] == 1].set_index(["case", "method"])
-    fine = t[t["slices_factor"] == 4].set_index(["case", "method"])
+    coarse = t[t["samples_factor"] == 1].set_index(["case", "method"])
+    fine = t[t["samples_factor"] == 4].set_index(["case", "method"])
     if len(fine):
         base = coarse.reindex(fine.index)
         order = np.log(base["rel_l2"] / fine["rel_l2"]) / np.log(4.0)
@@ -182,7 +185,7 @@ def verdict(table) -> list[str]:
     t = judge(table)
     if not (t["status"] == "ok").any():
         return [f"nothing rendered: all {len(t)} rows are refused"]
-    base = t[(t["slices_factor"] == 1) & t["default_config"].astype(bool)]
+    base = t[(t["samples_factor"] == 1) & t["default_config"].astype(bool)]
     problems = [f"{r['method']} on '{r['case']}': status {r['status']} ({r['refused_by']} {r['refusal']}: "
                 f"{r['refusal_reason']}), but the case expects "
                 f"{'refusal ' + repr(r['expected_refusal']) if r['expected_refusal'] else 'a render'}"
@@ -195,7 +198,7 @@ def verdict(table) -> list[str]:
 
 def report(table, out, quick):
     t = judge(table)
-    base = t[t["slices_factor"] == 1]
+    base = t[t["samples_factor"] == 1]
     verdicts = base.assign(result=np.select([base["passes"], base["not_applicable"]], ["pass", "n/a"], "FAIL"))
     summary = verdicts.pivot_table(index="case", columns="method", values="result", aggfunc="first")
     default = base[base["default_config"].astype(bool)]
@@ -213,7 +216,8 @@ def report(table, out, quick):
              f"Including the paper-formulation and precision variants: {counts(base)}.",
              "", "Result per case and method (pass, n/a = declared refusal, FAIL):", "",
              markdown(summary.reset_index().fillna("")), "",
-             f"Every row at the base slice count (`observed_order`: log4 of the error ratio at 4x the slices; "
+             f"Every row at the base sample count (`observed_order`: log4 of the error ratio at 4x the slices or "
+             f"steps; "
              f"`converges`: at least {CONVERGENCE_SHARE:g} of the order the rule promises, or an error at 4x below "
              f"{CONVERGED:g}):", "",
              markdown(base[cols].sort_values(["case", "method"])), ""]

@@ -6,7 +6,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import resolution, slice_methods, sun_at_angle
+from .common import realtime_methods, resolution, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -18,7 +18,7 @@ def cells(quick: bool) -> list[Cell]:
     out = []
     for angle in angles:
         over = [res, sun_at_angle(SCENE, angle, [res])]
-        for method in slice_methods():
+        for method in realtime_methods():
             out.append(Cell.make(SCENE, method, {}, over, {"sun_angle": angle}))
     return out
 

@@ -42,6 +42,10 @@ class BehrensRatering(GLSliceMethod):
     ) + tuple(_BR_PARAMS.get(p.name, p) for p in SLICE_PARAMS[1:])
 
     @classmethod
+    def sampling(cls, n: int) -> dict:
+        return {"slices": n, "light_slices": n}  # both passes refined together
+
+    @classmethod
     def label(cls, params):
         base = super().label(params)
         return f"{base} (cached)" if params.get("cache_shadow_volume") else base

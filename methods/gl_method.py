@@ -57,6 +57,7 @@ class GLMethod(Method):
         "memory_budget": "buffers that together exceed memory_budget_mb",
     }
     has_floor = False  # whether the programs have a FLOOR variant (the slice methods)
+    samples_param = ""  # the parameter that sets the samples along a ray (slices, steps)
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
@@ -77,6 +78,18 @@ class GLMethod(Method):
     @staticmethod
     def _zero_counts():
         return {"draw_calls": 0, "dispatches": 0, "target_switches": 0, "copies": 0}
+
+    @classmethod
+    def sampling(cls, n: int) -> dict:
+        """The parameters that give `n` samples along a ray (experiments sweep every method by this)."""
+        return {cls.samples_param: n}
+
+    @classmethod
+    def refined(cls, params: dict, factor: int) -> dict:
+        """`params` with every discretisation along a ray `factor` times finer (a convergence check's
+        second point)."""
+        base = cls.resolve_params(params)
+        return {**params, **cls.sampling(factor * base[cls.samples_param])}
 
     @classmethod
     def session(cls):

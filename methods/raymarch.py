@@ -30,6 +30,7 @@ _IMAGE_FORMAT = {8: "r8", 16: "r16f", 32: "r32f"}  # the light volume's image fo
 class Raymarch(GLMethod):
     name = "raymarch"
     kind = "march"
+    samples_param = "steps"
     summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
     params = (
         Param("steps", int, 200, "view samples across the box diagonal: world step = diagonal / steps",
@@ -51,8 +52,11 @@ class Raymarch(GLMethod):
     ) + GL_PARAMS
 
     @classmethod
-    def sampling(cls, n: int) -> dict:
-        return {"steps": n}
+    def refined(cls, params: dict, factor: int) -> dict:
+        """The secondary march is refined with the view march (the light volume's resolution is not: its
+        trilinear floor stays)."""
+        base = cls.resolve_params(params)
+        return {**params, "steps": factor * base["steps"], "light_steps": factor * base["light_steps"]}
 
     @classmethod
     def label(cls, params: dict) -> str:

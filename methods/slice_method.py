@@ -49,17 +49,13 @@ class GLSliceMethod(GLMethod):
 
     kind = "slice"
     has_floor = True
+    samples_param = "slices"
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
         self.ordered: slicing.OrderedAxes | None = None  # the last frame's slicing and its order check
         self._visible_dirs: np.ndarray | None = None
         self.vbo = None
-
-    @classmethod
-    def sampling(cls, n: int) -> dict:
-        """The parameters that give `n` samples along a ray (experiments sweep methods by this)."""
-        return {"slices": n}
 
     @classmethod
     def label(cls, params: dict) -> str:

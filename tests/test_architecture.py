@@ -111,7 +111,7 @@ def test_an_undeclared_refusal_is_an_error():
 
 
 def _inside_cells(expected: str):
-    labels = {"case": "camera inside the box", "default_config": True, "slices_factor": 1}
+    labels = {"case": "camera inside the box", "default_config": True, "samples_factor": 1}
     return [Cell.make("cumulus", m, {"spp": 4} if m == "mitsuba" else {}, (RES, *INSIDE),
                       {**labels, "expected_refusal": expected if m == "mitsuba" else ""})
             for m in ("mitsuba", "svs")]
@@ -139,7 +139,7 @@ def test_refusal_the_case_does_not_expect_fails_the_suite(tmp_path, cache):
 
 def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
     cells = [Cell.make("cumulus", "mitsuba", {"spp": 4}, (RES, *INSIDE), {"case": "inside", "default_config": True,
-                                                                           "slices_factor": 1})]
+                                                                           "samples_factor": 1})]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
     report = experiment.write_report("fig4", table, tmp_path / "exp", quick=True).read_text()
     assert "1 rows, none ok" in report and "camera_in_medium" in report

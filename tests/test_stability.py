@@ -68,7 +68,7 @@ def test_mitsuba_refuses_what_it_cannot_do():
 
 
 def test_suite_verdict_catches_a_planted_nan(tmp_path, monkeypatch):
-    cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "slices_factor": 1})
+    cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "samples_factor": 1})
              for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
     assert stability.verdict(table) == []
@@ -93,8 +93,8 @@ def test_suite_covers_the_design_cases():
     names = " | ".join(c.name for c in stability.cases(False, RES))
     for needle in ("density x0.0001", "density x10000", "empty volume", "single voxel", "thin sheet", "grazing",
                    "v.l=+1", "v.l=-1", "v.l=+1e-3", "v.l=-1e-3", "fov 5", "fov 120", "box face", "inside the box",
-                   "1 slices", "2 slices", "4096 slices", "albedo 0", "albedo 1", "g=+0.99", "g=-0.99",
-                   "8-bit", "16-bit", "linear attenuation", "riemann", "beyond the device", "memory budget"):
+                   "1 samples", "2 samples", "4096 samples", "light volume", "albedo 0", "albedo 1", "g=+0.99",
+                   "g=-0.99", "8-bit", "16-bit", "linear attenuation", "riemann", "beyond the device", "memory budget"):
         assert needle in names, needle
 
 
@@ -139,8 +139,8 @@ def test_converges_means_the_promised_order_not_merely_a_smaller_error():
         common = {"case": "c", "method": "svs", "status": "ok", "scene_overrides": json.dumps([RES]),
                   "default_config": True, "expected_refusal": "", "stat_order": order, "max_radiance": 0.0,
                   "nan_count": 0, "negative_count": 0}
-        return pd.DataFrame([{**common, "slices_factor": 1, "rel_l2": coarse},
-                             {**common, "slices_factor": 4, "rel_l2": fine}])
+        return pd.DataFrame([{**common, "samples_factor": 1, "rel_l2": coarse},
+                             {**common, "samples_factor": 4, "rel_l2": fine}])
 
     def converges(coarse, fine, order):
         return bool(stability.judge(rows(coarse, fine, order)).iloc[0]["converges"])
