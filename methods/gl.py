@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from cloudbench.errors import EnvironmentError_
 
 SHADER_DIR = Path(str(resources.files(__package__).joinpath("shaders")))  # package data
 MESA_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+EGL_DEVICE_VARIABLE = "CLOUDBENCH_EGL_DEVICE"  # EGL device index; unset: the first device EGL offers
 
 # precision parameter (bits per channel) -> moderngl dtype and bytes per channel
 PRECISION = {8: ("f1", 1), 16: ("f2", 2), 32: ("f4", 4)}
@@ -25,8 +27,15 @@ def create_context():
         import moderngl
     except ImportError as exc:
         raise EnvironmentError_(f"no GL: moderngl is not importable ({exc})") from None
+    kwargs = {}
+    if os.environ.get(EGL_DEVICE_VARIABLE):  # which EGL device (GPU) on a machine with several
+        try:
+            kwargs["device_index"] = int(os.environ[EGL_DEVICE_VARIABLE])
+        except ValueError:
+            raise EnvironmentError_(f"{EGL_DEVICE_VARIABLE} = {os.environ[EGL_DEVICE_VARIABLE]!r}: not a device "
+                                    f"index (0, 1, ...)") from None
     try:
-        ctx = moderngl.create_standalone_context(backend="egl", require=430)
+        ctx = moderngl.create_standalone_context(backend="egl", require=430, **kwargs)
     except Exception as exc:  # moderngl/glcontext raise bare Exceptions with the EGL error
         raise EnvironmentError_(f"no GL context over EGL ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
                                 f"on Debian install {MESA_PACKAGES}") from None
@@ -37,6 +46,10 @@ def create_context():
 # the default is a stated assumption; anything the driver still rejects is caught by `check` (GL_OUT_OF_MEMORY).
 SOFTWARE_BUDGET_MB = 1536  # llvmpipe: one texture of 2 GiB or more fails with GL_OUT_OF_MEMORY (measured)
 HARDWARE_BUDGET_MB = 8192
+# llvmpipe ends every loop of a shader invocation once all its loops together have run this many iterations
+# (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS, shared between the loops of a shader), silently: a ray march of
+# 1600 steps x 256 light steps came out with 34 of 4096 pixels wrong (measured). GL cannot report it.
+LLVMPIPE_LOOP_ITERATIONS = 65535
 
 
 @functools.lru_cache(maxsize=1)
@@ -50,6 +63,7 @@ def device_limits() -> dict:
         return {"max_texture_size": int(info["GL_MAX_TEXTURE_SIZE"]),
                 "max_3d_texture_size": int(info["GL_MAX_3D_TEXTURE_SIZE"]),
                 "budget_mb": SOFTWARE_BUDGET_MB if software else HARDWARE_BUDGET_MB,
+                "loop_iterations": LLVMPIPE_LOOP_ITERATIONS if software else None,
                 "renderer": renderer(ctx)}
     finally:
         if not shared:

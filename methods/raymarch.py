@@ -25,6 +25,10 @@ from . import gl
 from .gl_method import GL_PARAMS, ORDER, GLMethod
 
 _IMAGE_FORMAT = {8: "r8", 16: "r16f", 32: "r32f"}  # the light volume's image format per `precision`
+# The auto light volume takes the density grid's resolution, but no fewer texels than this on any axis:
+# trilinear transmittance over grid-sized texels is 24% off on a 5x4x3 grid (convention_grid, relative L2,
+# measured), 0.6% at 64 texels; a thin slab (2x2x2 grid, 0.2 thick) needs them across its thickness.
+LIGHT_VOLUME_MIN = 64
 
 
 class Raymarch(GLMethod):
@@ -38,8 +42,8 @@ class Raymarch(GLMethod):
         Param("shadow", str, "march", "sun transmittance: a secondary march per sample, or a light volume",
               choices=("march", "volume")),
         Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to box exit", lo=1, hi=4096),
-        Param("shadow_resolution", int, 0, "light volume texels along the box's longest side (others in "
-              "proportion); 0 = the density grid's own resolution", lo=0, hi=2048),
+        Param("shadow_resolution", int, 0, "light volume texels on every axis; 0 = the density grid's own "
+              f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048),
         Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up"),
         Param("integration", str, "exact", "per-sample rule: riemann sigma h at the interval's start; exact_step = "
               "exact view step, sample at the start; exact = exact view step, sample at the midpoint",
@@ -71,22 +75,34 @@ class Raymarch(GLMethod):
         return self.scene.sun is not None and self.p["shadow"] == "volume"
 
     def light_volume_dims(self) -> tuple[int, int, int]:
-        """Texels per axis: the density grid's, or `shadow_resolution` along the longest box side with the
-        others in proportion (texels about cubic)."""
-        if not self.p["shadow_resolution"]:
-            return tuple(int(n) for n in self.scene.resolution)
-        size = self.scene.box_max - self.scene.box_min
-        scale = self.p["shadow_resolution"] / float(size.max())
-        return tuple(max(1, int(round(float(x) * scale))) for x in size)
+        """Texels per axis: `shadow_resolution` on every axis, or (auto) the density grid's resolution with
+        at least LIGHT_VOLUME_MIN on every axis."""
+        if self.p["shadow_resolution"]:
+            return (self.p["shadow_resolution"],) * 3
+        return tuple(max(int(n), LIGHT_VOLUME_MIN) for n in self.scene.resolution)
 
     def planned_textures(self):
         out = super().planned_textures()
+        if len(self.march_passes()) > 1:
+            out["march_state"] = out["eye_buffer"]
         if self.uses_volume():
             out["light_volume"] = (self.light_volume_dims(), gl.PRECISION[self.p["precision"]][1])
         return out
 
     def step(self) -> float:
         return float(np.linalg.norm(self.scene.box_max - self.scene.box_min)) / self.p["steps"]
+
+    def march_passes(self) -> list[tuple[int, int]]:
+        """(first interval, count) per pass. A ray crosses at most steps + 1 intervals (a jittered start
+        adds one), each of at most 1 + light_steps loop iterations; where the device ends loops after a
+        number of iterations (llvmpipe), the march is split so no pass can reach it. One pass elsewhere."""
+        intervals = self.p["steps"] + 1
+        limit = gl.device_limits()["loop_iterations"]
+        if limit is None:
+            return [(0, intervals)]
+        per_interval = 1 + (self.p["light_steps"] if self.scene.sun is not None and not self.uses_volume() else 0)
+        per_pass = max(1, (limit - 16) // per_interval)  # 16: the shader's other loop iterations, with room
+        return [(first, min(per_pass, intervals - first)) for first in range(0, intervals, per_pass)]
 
     def setup(self):
         self.setup_gl()
@@ -100,8 +116,14 @@ class Raymarch(GLMethod):
                         u_screen_scale=np.array([tan_half * cam.width / cam.height, tan_half]),
                         u_resolution=np.array([float(cam.width), float(cam.height)]), u_step=self.step(),
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"],
-                        u_has_sun=s.sun is not None, u_light_volume=1)
+                        u_has_sun=s.sun is not None, u_light_volume=1, u_prev=2)
         self.passes.append("march")
+        self.march_plan = self.march_passes()
+        if len(self.march_plan) > 1:  # passes alternate between the eye buffer and this, ending in the eye buffer
+            dtype, _ = gl.PRECISION[self.p["precision"]]
+            self.state = self.allocate("march_state",
+                                       lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
+            self.state_fbo = self.own(self.ctx.framebuffer([self.state]))
         self.shadow_volume_ms = None
         self.shadow_volume_builds = 0
         if not use_volume:  # no sun or a secondary march: no light volume and no light pass
@@ -144,8 +166,16 @@ class Raymarch(GLMethod):
         self.volume.use(0)
         if self.uses_volume():
             self.light_volume.use(1)
-        self.use_target(self.eye_fbo)
-        self.draw(self.vertex_array(march), 3)
+        vao = self.vertex_array(march)
+        plan = self.march_plan
+        for i, (first, count) in enumerate(plan):
+            ends_in_eye = (len(plan) - 1 - i) % 2 == 0
+            target, source = (self.eye_fbo, "state") if ends_in_eye else (self.state_fbo, "eye_target")
+            if i:
+                getattr(self, source).use(2)
+            gl.set_uniforms(march, u_first=first, u_count=count, u_has_prev=i > 0)
+            self.use_target(target)
+            self.draw(vao, 3)
 
     def termination_bias_bound(self) -> float:
         """|bias| of stopping at T < eps: the view march drops at most eps x the source (the rest of the
@@ -161,6 +191,7 @@ class Raymarch(GLMethod):
     def extra_stats(self):
         out = super().extra_stats()
         out.update(step=self.step(), termination_bias_bound=self.termination_bias_bound(),
+                   march_passes=len(self.march_passes()),
                    order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1,
                    shadow_volume_builds=self.shadow_volume_builds)
         if self.uses_volume():

@@ -222,16 +222,28 @@ def test_check_catches_wrong_blend_order(monkeypatch):
 
 def test_check_catches_half_voxel_offset(monkeypatch):
     from cloudbench.methods import gl
-    from cloudbench.methods.slice_method import GLSliceMethod
+    from cloudbench.methods.gl_method import GLMethod
 
-    original = GLSliceMethod.set_common_uniforms
+    original = GLMethod.set_common_uniforms
 
     def shifted(self, prog):
         original(self, prog)
         gl.set_uniforms(prog, u_box_min=self.scene.box_min + self.scene.voxel_size / 2)
 
-    monkeypatch.setattr(GLSliceMethod, "set_common_uniforms", shifted)
-    assert {"svs-convention-grid", "br-convention-grid-transmittance"} <= _breaches()
+    monkeypatch.setattr(GLMethod, "set_common_uniforms", shifted)
+    assert {"svs-convention-grid", "br-convention-grid-transmittance", "raymarch-convention-grid",
+            "raymarch-default", "raymarch-light-volume"} <= _breaches()
+
+
+def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
+    """The exact rule reads extinction and sun at each interval's midpoint; at its start (exact_step's
+    place) the coarse convention grid is 0.012 off (measured), 20x its threshold."""
+    from cloudbench.methods.raymarch import Raymarch
+
+    original = Raymarch.defines
+    monkeypatch.setattr(Raymarch, "defines", lambda self, **kw: {**original(self, **kw), "INTEGRATION": 1}
+                        if "SHADOW" in kw else original(self, **kw))
+    assert "raymarch-convention-grid" in _breaches()
 
 
 def test_commit_ignores_results_but_not_code(tmp_path):

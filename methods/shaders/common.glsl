@@ -5,7 +5,7 @@
 //                3 = analytic (view and sun exponentials both integrated over the interval)
 //   PHASE        0 = isotropic, 1 = Henyey-Greenstein
 //   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
-//                FETCH2D or LOAD3D is counted, and a wrapper main adds the counts to cost_counts
+//                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
 
 #if COUNT_FETCHES
@@ -16,10 +16,12 @@ uint cost_fetch2d = 0u;
 #define FETCH3D(s, p) (cost_fetch3d++, texture(s, p))
 #define FETCH2D(s, p) (cost_fetch2d++, texture(s, p))
 #define LOAD3D(i, p) (cost_fetch3d++, imageLoad(i, p))
+#define TEXEL2D(s, p) (cost_fetch2d++, texelFetch(s, p, 0))
 #else
 #define FETCH3D(s, p) texture(s, p)
 #define FETCH2D(s, p) texture(s, p)
 #define LOAD3D(i, p) imageLoad(i, p)
+#define TEXEL2D(s, p) texelFetch(s, p, 0)
 #endif
 
 uniform sampler3D u_volume;      // density at cell centres, LINEAR + CLAMP_TO_EDGE = the scene model

@@ -5,6 +5,9 @@
 //   SHADOW  0 = a secondary march of u_light_steps midpoint samples from the sample to the box exit toward
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
 //   JITTER  0 = interval boundaries at t0 + k h; 1 = shifted back by a per-pixel hash in [0, 1) of h
+// A pass marches intervals u_first .. u_first + u_count - 1 and carries on from the state (radiance, T) of
+// the pass before it: llvmpipe stops every loop of a shader once they have run 65535 iterations in all,
+// so there the march is split into passes that each stay under it (methods/raymarch.py).
 uniform vec3 u_eye;
 uniform vec3 u_cam_forward;
 uniform vec3 u_cam_right;
@@ -16,6 +19,10 @@ uniform int u_light_steps;
 uniform float u_min_transmittance;  // stop a march once its transmittance is below this (0: never)
 uniform bool u_has_sun;
 uniform sampler3D u_light_volume;
+uniform int u_first;              // the first interval this pass marches
+uniform int u_count;              // how many at most
+uniform bool u_has_prev;          // carry on from u_prev (radiance, T), else start at (0, 1)
+uniform sampler2D u_prev;
 out vec4 out_color;
 
 float pixel_hash(uvec2 p) {  // a 24-bit integer hash, as a float in [0, 1)
@@ -37,16 +44,18 @@ void main() {
     vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
     vec2 hit = box_hits(u_eye, w);
     float t0 = hit.x, t1 = hit.y;
-    vec3 radiance = vec3(0.0);
-    float T = 1.0;
+    vec4 state = u_has_prev ? TEXEL2D(u_prev, ivec2(gl_FragCoord.xy)) : vec4(0.0, 0.0, 0.0, 1.0);
+    vec3 radiance = state.rgb;
+    float T = state.a;
 #if JITTER == 1
     float jitter = pixel_hash(uvec2(gl_FragCoord.xy));
 #else
     float jitter = 0.0;
 #endif
     int n = t1 > t0 ? int(ceil((t1 - t0) / u_step + jitter)) : 0;
+    n = T < u_min_transmittance ? 0 : min(n, u_first + u_count);  // an earlier pass may have stopped the ray
     float cos_theta = dot(w, u_sun);
-    for (int k = 0; k < n; ++k) {
+    for (int k = u_first; k < n; ++k) {
         float a = max(t0, t0 + (float(k) - jitter) * u_step);
         float b = min(t1, t0 + (float(k) + 1.0 - jitter) * u_step);
         float dt = b - a;

@@ -1,0 +1,101 @@
+"""The cost that does not depend on the rasteriser (docs/design.md §11): the counting frame's fragment and
+fetch counts against counts computed in numpy from the geometry on tiny scenes, and the samples-passed
+query against the counter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.method import render
+from cloudbench.methods import slicing
+from cloudbench.methods.geometry import ray_box
+from cloudbench.plugins import get_method
+
+from .conftest import make_scene
+
+W, H = 24, 16
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return make_scene(resolution=(W, H))
+
+
+def _covered(clip_from_world: np.ndarray, triangles: np.ndarray, width: int, height: int) -> int:
+    """Pixel centres inside the projected triangles (GL's rule up to ties on shared edges)."""
+    xyzw = np.c_[triangles, np.ones(len(triangles))] @ clip_from_world.T
+    screen = (xyzw[:, :2] / xyzw[:, 3:] + 1.0) / 2.0 * np.array([width, height])
+    px, py = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    total = 0
+    for a, b, c in screen.reshape(-1, 3, 2):
+        def edge(p, q):
+            return (q[0] - p[0]) * (py - p[1]) - (q[1] - p[1]) * (px - p[0])
+        e = np.stack([edge(a, b), edge(b, c), edge(c, a)])
+        total += int((np.all(e >= 0, axis=0) | np.all(e <= 0, axis=0)).sum())
+    return total
+
+
+def test_raymarch_fetches_match_the_interval_count(tiny):
+    """Homogeneous box, no early termination: every interval a ray crosses costs one density fetch and
+    light_steps more toward the sun."""
+    steps, light = 20, 5
+    r = render(get_method("raymarch"), tiny, {"steps": steps, "light_steps": light, "min_transmittance": 0.0},
+               warmup=0, frames=1)
+    cam = tiny.camera
+    t0, t1 = ray_box(cam.position, cam.pixel_directions(), tiny.box_min, tiny.box_max)
+    h = np.linalg.norm(tiny.box_max - tiny.box_min) / steps
+    intervals = np.where(t1 > t0, np.ceil((t1 - t0) / h), 0).sum()
+    assert r.stats["texture_fetches_3d"] == intervals * (1 + light) and r.stats["texture_fetches_2d"] == 0
+    assert r.stats["fragments"] == r.stats["fragments_counted"] == W * H * r.stats["march_passes"]
+    assert r.stats["draw_calls"] == r.stats["march_passes"]
+
+
+def test_raymarch_light_volume_fetches(tiny):
+    r = render(get_method("raymarch"), tiny, {"steps": 20, "shadow": "volume", "shadow_resolution": 8,
+                                              "light_steps": 3, "min_transmittance": 0.0}, warmup=0, frames=1)
+    # one dispatch per layer of 8 x 8 texels, each texel marching 3 steps; the march reads the volume once
+    # per interval besides the density
+    assert r.stats["dispatches"] == 8 and r.stats["compute_invocations"] == 8 * 8 * 8
+    assert r.stats["program_fetches_light"] == 8 * 8 * 8 * 3
+    assert r.stats["program_fetches_march"] % 2 == 0 and r.stats["program_fetches_march"] > 0
+
+
+def test_svs_fragments_and_fetches_match_the_geometry(tiny):
+    svs = get_method("svs")
+    slices, res = 8, 32
+    r = render(svs, tiny, {"slices": slices, "shadow_resolution": res}, warmup=0, frames=1)
+    m = svs(tiny, slices=slices, shadow_resolution=res)
+    axes = m.frame_axes(tiny.sun.direction, m.p["ratio"])
+    stack = slicing.slice_stack(axes.normal, slices, tiny.box_min, tiny.box_max)
+    eye = _covered(slicing.view_projection(tiny.camera, tiny.box_min, tiny.box_max), stack.vertices, W, H)
+    light_frame = slicing.light_frame(tiny.sun.direction, tiny.box_min, tiny.box_max)
+    light = _covered(slicing.light_projection(light_frame), stack.vertices, res, res)
+    s = r.stats
+    assert abs(s["program_invocations_eye"] - eye) <= 0.01 * eye, (s["program_invocations_eye"], eye)
+    assert abs(s["program_invocations_light"] - light) <= 0.01 * light, (s["program_invocations_light"], light)
+    assert s["fragments"] == s["fragments_counted"] == s["program_invocations_eye"] + s["program_invocations_light"]
+    # the eye pass reads density and shadow buffer, the light pass density only
+    assert s["texture_fetches_3d"] == s["program_invocations_eye"] + s["program_invocations_light"]
+    assert s["texture_fetches_2d"] == s["program_invocations_eye"]
+    drawn = int((stack.count > 0).sum())
+    assert s["draw_calls"] == 2 * drawn and s["target_switches"] == 1 + 2 * drawn
+
+
+def test_behrens_ratering_counts_both_passes(tiny):
+    br = get_method("behrens_ratering")
+    r = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16}, warmup=0, frames=1)
+    s = r.stats
+    assert s["copies"] == 5 + 1  # layer 0 and one per light slice
+    assert s["texture_fetches_3d"] == 2 * s["program_invocations_eye"] + s["program_invocations_light"]
+    assert s["fragments"] == s["fragments_counted"]
+    cached = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16, "cache_shadow_volume": True},
+                    warmup=0, frames=1).stats
+    assert cached["program_invocations_light"] == 0 and cached["copies"] == 0  # pass 1 ran in set-up only
+
+
+def test_floor_frames_time_the_fetch_only_shaders(tiny):
+    r = render(get_method("svs"), tiny, {"slices": 16}, warmup=0, frames=1, floor_frames=2)
+    assert r.timings["floor_frame_ms"] > 0
+    assert r.timings["fill_rate_floor_ratio"] == pytest.approx(r.timings["frame_ms"] / r.timings["floor_frame_ms"])
+    assert "floor_frame_ms" not in render(get_method("raymarch"), tiny, {}, warmup=0, frames=1, floor_frames=2).timings

@@ -1,0 +1,66 @@
+"""gpu/timing.py runs where only numpy and moderngl are: a pack made by hand, a run with every other
+dependency made unimportable, and a table whose errors are scored against the packed references."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cloudbench.method import render
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
+
+ROOT = Path(__file__).resolve().parent.parent
+OVERRIDES = ["camera.resolution=[16,16]"]
+
+# what a numpy-and-moderngl machine lacks; importing any of them fails the run
+BLOCK = """
+import sys, importlib.abc
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in {'pandas', 'mitsuba', 'drjit', 'colour', 'matplotlib', 'scipy', 'pyarrow', 'tqdm'}:
+            raise ImportError(f'{name} is not on the GPU machine')
+sys.meta_path.insert(0, Block())
+sys.argv = ['gpu/timing.py', 'run', '--folder', sys.argv[1]]
+import runpy
+runpy.run_path('gpu/timing.py', run_name='__main__')
+"""
+
+
+def test_gpu_run_needs_only_numpy_and_moderngl(tmp_path):
+    scene = load_scene("homogeneous_box", OVERRIDES)
+    key = scene.content_hash()
+    reference = render(get_method("raymarch"), scene, {"steps": 400}, warmup=0, frames=1)
+    pack = tmp_path / "pack"
+    pack.mkdir()
+    np.savez_compressed(pack / f"{key}.npz", radiance=reference.radiance, transmittance=reference.transmittance)
+    cells = [{"experiment": "fig4", "scene": "homogeneous_box", "method": m, "params": p, "overrides": OVERRIDES,
+              "labels": {}, "scene_hash": key, "reference_noise": 0.0}
+             for m, p in (("svs", {"slices": 16}), ("raymarch", {"steps": 400}))]
+    (pack / "manifest.json").write_text(json.dumps({"cells": cells, "quick": False, "commit": "test", "date": "-"}))
+    done = subprocess.run([sys.executable, "-c", BLOCK, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = list(csv.DictReader((tmp_path / "table.csv").open()))
+    assert [r["method"] for r in rows] == ["svs", "raymarch"]
+    assert float(rows[1]["rel_l2"]) == 0.0 and 0 < float(rows[0]["rel_l2"]) < 0.1  # scored against the pack
+    assert all(r["renderer"] and float(r["frame_ms"]) > 0 and int(r["draw_calls"]) > 0 for r in rows)
+    assert float(rows[0]["fill_rate_floor_ratio"]) > 0 and rows[1]["fill_rate_floor_ratio"] == ""
+    assert (tmp_path / "report.md").read_text().startswith("# GPU timings of the GL methods")
+
+
+def test_gpu_run_refuses_a_pack_for_another_scene(tmp_path):
+    pack = tmp_path / "pack"
+    pack.mkdir()
+    cells = [{"experiment": "fig4", "scene": "homogeneous_box", "method": "svs", "params": {}, "overrides": OVERRIDES,
+              "labels": {}, "scene_hash": "0" * 16, "reference_noise": 0.0}]
+    (pack / "manifest.json").write_text(json.dumps({"cells": cells, "quick": False, "commit": "abc", "date": "-"}))
+    done = subprocess.run([sys.executable, "gpu/timing.py", "run", "--folder", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "not the scene of the packed reference" in done.stderr
+    assert not (tmp_path / "table.csv").exists()

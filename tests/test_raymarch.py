@@ -1,0 +1,107 @@
+"""The ray marcher (docs/design.md §9): convergence to the quadrature, the closed-form slab, what it leaves
+out without a sun, early termination within its stated bias, jitter, the light volume cache, and the
+passes that keep llvmpipe's loop limit from truncating rays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.method import render
+from cloudbench.metrics import rel_l2
+from cloudbench.plugins import get_method
+from cloudbench.refcache import reference_for
+from cloudbench.scene import load_scene
+
+from .conftest import make_scene, slab_single_scattering
+
+RAYMARCH = get_method("raymarch")
+
+
+def _march(scene, **params):
+    return render(RAYMARCH, scene, params, warmup=0, frames=1)
+
+
+@pytest.fixture(scope="module")
+def cumulus():
+    scene = load_scene("cumulus", ["camera.resolution=[96,96]"])
+    return scene, reference_for(scene)
+
+
+@pytest.mark.parametrize("shadow", ["march", "volume"])
+def test_converges_to_the_quadrature(cumulus, shadow):
+    """Done-when of issue 10: at least 4x from 50 to 200 steps, at most 2% at 200. Measured (llvmpipe):
+    march 0.138 -> 0.0070, volume 0.130 -> 0.0178 (its floor: trilinear transmittance between texels)."""
+    scene, ref = cumulus
+    coarse, fine = (rel_l2(_march(scene, steps=n, shadow=shadow).radiance, ref.radiance) for n in (50, 200))
+    assert coarse >= 4 * fine and fine <= 0.02, (coarse, fine)
+
+
+def test_refined_view_and_light_march_reach_the_quadrature(cumulus):
+    """With both marches fine the only difference left is the quadrature's own: 7e-5 measured at 1600 x 256
+    (which needs several passes on llvmpipe)."""
+    scene, ref = cumulus
+    assert rel_l2(_march(scene, steps=1600, light_steps=256).radiance, ref.radiance) < 5e-4
+
+
+@pytest.mark.parametrize("shadow", ["march", "volume"])
+def test_slab_matches_closed_form(shadow):
+    """The slab is 0.2 thick in a box 17 across its diagonal: 200 steps put about two samples across it
+    (1.8% off, measured); 1000 steps, 0.08% (march). The light volume has 64 texels across its thickness."""
+    scene = load_scene("slab")
+    exact = slab_single_scattering(scene)
+    r = _march(scene, steps=1000, shadow=shadow)
+    assert rel_l2(r.radiance, exact) < 0.005
+
+
+def test_no_sun_makes_no_light_volume_and_no_light_pass():
+    scene = make_scene(sun=None, resolution=(16, 16))
+    r = _march(scene, shadow="volume")
+    assert r.stats["passes"] == ["march"] and "light_volume" not in r.stats["memory"]
+    assert float(np.abs(r.radiance).max()) == 0.0 and r.transmittance.min() < 0.9
+    assert r.stats["program_invocations_march"] == 16 * 16 and "program_invocations_light" not in r.stats
+
+
+def test_early_termination_stays_within_its_bound(cumulus):
+    scene, _ = cumulus
+    exact = _march(scene, min_transmittance=0.0)
+    early = _march(scene, min_transmittance=1e-2)  # large enough that the bias is visible at all
+    bound = early.stats["termination_bias_bound"]
+    difference = float(np.abs(early.radiance - exact.radiance).max())
+    assert 0 < difference <= bound, (difference, bound)
+    assert early.stats["texture_fetches"] < exact.stats["texture_fetches"]
+    assert exact.stats["termination_bias_bound"] == 0.0
+
+
+def test_jitter_is_deterministic_and_trades_banding_for_noise(cumulus):
+    scene, ref = cumulus
+    plain = _march(scene, steps=50)
+    a, b = _march(scene, steps=50, jitter="hash"), _march(scene, steps=50, jitter="hash")
+    assert np.array_equal(a.radiance, b.radiance) and not np.array_equal(a.radiance, plain.radiance)
+    # the same number of samples: neither much better nor much worse on average
+    assert 0.5 < rel_l2(a.radiance, ref.radiance) / rel_l2(plain.radiance, ref.radiance) < 2.0
+
+
+def test_cached_light_volume_is_built_once(cumulus):
+    scene, _ = cumulus
+    live = render(RAYMARCH, scene, {"shadow": "volume"}, warmup=1, frames=2)
+    cached = render(RAYMARCH, scene, {"shadow": "volume", "cache_shadow_volume": True}, warmup=1, frames=2)
+    assert live.stats["shadow_volume_builds"] == 3 and cached.stats["shadow_volume_builds"] == 1
+    assert cached.timings["shadow_volume_ms"] > 0 and live.timings["shadow_volume_ms"] is None
+    assert np.array_equal(live.radiance, cached.radiance)
+    assert live.stats["memory"]["light_volume"] == 128 * 128 * 64 * 4
+
+
+def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeypatch):
+    from cloudbench.methods import gl
+
+    if gl.device_limits()["loop_iterations"] is None:
+        pytest.skip("this device has no loop limit: the march is one pass")
+    scene, ref = cumulus
+    params = {"steps": 1600, "light_steps": 256}
+    split = _march(scene, **params)
+    assert split.stats["march_passes"] > 1
+    # planted: one pass over the whole march, as before the split; llvmpipe cuts the longest rays short
+    monkeypatch.setattr(RAYMARCH, "march_passes", lambda self: [(0, self.p["steps"] + 1)])
+    whole = _march(scene, **params)
+    assert rel_l2(whole.radiance, ref.radiance) > 20 * rel_l2(split.radiance, ref.radiance)
