@@ -119,14 +119,18 @@ class RenderResult:
     params: dict
 
 
+# slice: GL slicing; march: GL ray marching; reference: deterministic, with an error estimate; path_tracer
+KINDS = ("slice", "march", "reference", "path_tracer", "other")
+
+
 class Method:
     """Base class. Subclasses set `name`, `summary`, `kind`, `params` (and `refusals` with `refuse`) and
     implement `setup` and `frame`."""
 
     name: ClassVar[str]
     summary: ClassVar[str]
-    # What family the method belongs to: experiments select methods by kind from the registry.
-    kind: ClassVar[str] = "other"  # "slice", "reference" (deterministic), "path_tracer"
+    # What family the method belongs to (one of KINDS): experiments select methods by kind from the registry.
+    kind: ClassVar[str] = "other"
     # Parameters to render with when a sweep scores against this method (a path tracer's sample count).
     reference_params: ClassVar[dict] = {}
     # Every reason the method may refuse a scene, declared: reason -> when it applies. Only these make a
@@ -228,10 +232,10 @@ class Method:
         """Method-specific timings (GPU timer queries, cached passes), merged into `timings`."""
         return {}
 
-    def after_frames(self, frame_ms: float, floor_frames: int = 0) -> dict:
-        """Called after the timed frames and the read-back, untimed: measure what the frames cost beyond time
-        (a GL method counts its fetches in one more frame) and, with `floor_frames`, time the method's floor.
-        Returns timings to merge."""
+    def after_frames(self, frame_ms: float, floor_frames: int = 0, count: bool = False) -> dict:
+        """Called after the timed frames and the read-back, untimed: with `count`, measure what a frame costs
+        beyond time (a GL method counts its fetches in one more frame, about three frames' time on llvmpipe);
+        with `floor_frames`, time the method's floor. Returns timings to merge."""
         return {}
 
     def close(self) -> None:
@@ -244,10 +248,10 @@ class Method:
 
 
 def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
-           frames: int | None = None, floor_frames: int = 0) -> RenderResult:
+           frames: int | None = None, floor_frames: int = 0, count: bool = False) -> RenderResult:
     """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread);
-    then, untimed, whatever the method measures after them (`after_frames`: cost counts, the fill-rate
-    floor over `floor_frames` frames)."""
+    then, untimed, whatever the method measures after them (`after_frames`: with `count` the counted cost,
+    which every result row has; the fill-rate floor over `floor_frames` frames)."""
     method = method_cls(scene, **(params or {}))
     warmup = method_cls.warmup_frames if warmup is None else warmup
     frames = method_cls.timed_frames if frames is None else frames
@@ -262,14 +266,14 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
                                f"(declared: {', '.join(method_cls.refusals) or 'none'})")
         raise Refused(method_cls.name, refusal.reason, refusal.message)
     try:
-        return _measure(method, warmup, frames, floor_frames)
+        return _measure(method, warmup, frames, floor_frames, count)
     except Refused as exc:  # refusing is decided before set-up, in refuse(), or it is not a refusal
         raise RuntimeError(f"method {method_cls.name} raised Refused after set-up began: {exc}") from exc
     finally:
         method.close()
 
 
-def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0) -> RenderResult:
+def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0, count: bool = False) -> RenderResult:
     """Set-up timed apart, warm-up frames, then timed frames: median and interquartile range."""
     t0 = time.perf_counter()
     method.setup()
@@ -287,7 +291,7 @@ def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0) ->
         times.append((time.perf_counter() - t0) * 1e3)
     radiance, transmittance = method.read()
     median = statistics.median(times)
-    after = method.after_frames(median, floor_frames)
+    after = method.after_frames(median, floor_frames, count)
     q = np.percentile(times, [25, 75]) if len(times) > 1 else (median, median)
     timings = {"setup_ms": setup_ms, "frame_ms": median, "frame_ms_spread": float(q[1] - q[0]),
                "frames": frames, "warmup_frames": warmup, "frame_ms_all": times,

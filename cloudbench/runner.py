@@ -197,7 +197,8 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
         warmup = frames = None
     ref_method, ref_params = cell.reference
     try:
-        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames, floor_frames=floor_frames)
+        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames, floor_frames=floor_frames,
+                        count=True)
         ref = reference_for(scene, ref_method, dict(ref_params))
     except Refused as refused:
         return _refused_row(cell, scene, key, refused), None, None

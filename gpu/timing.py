@@ -120,7 +120,7 @@ def run(quick: bool, out: Path) -> None:
                              f"(pack from {manifest['commit']}); pack again")
         ref = np.load(out / "pack" / f"{cell['scene_hash']}.npz")
         r = render(cls, scene, cell["params"], warmup=WARMUP, frames=FRAMES,
-                   floor_frames=FLOOR_FRAMES if cls.kind == "slice" else 0)
+                   floor_frames=FLOOR_FRAMES if cls.kind == "slice" else 0, count=True)
         t, s = r.timings, r.stats
         rows.append({"experiment": cell["experiment"], "label": cls.label(cell["params"]), "method": cls.name,
                      "params": json.dumps(cell["params"], sort_keys=True), "overrides": json.dumps(cell["overrides"]),

@@ -91,24 +91,29 @@ def renderer(ctx) -> str:
     return f"{info.get('GL_RENDERER', '?')} | {info.get('GL_VERSION', '?')}"
 
 
-def _source(name: str, header: str, with_common: bool, counting: bool) -> str:
+def _source(name: str, header: str, with_common: bool, counting: bool, compute: bool = False) -> str:
     """#version, #defines, common.glsl, the shader; a counting variant renames the shader's main and wraps
     it in one that adds the invocation's counts to cost_counts (common.glsl)."""
     common = (SHADER_DIR / "common.glsl").read_text() if with_common else ""
     body = (SHADER_DIR / name).read_text()
     if not counting:
         return header + common + body
-    return header + common + "#define main cost_shaded_main\n" + body + _COUNTING_MAIN
+    lane = "gl_LocalInvocationIndex" if compute else "uint(gl_FragCoord.x) * 7u + uint(gl_FragCoord.y) * 13u"
+    return header + common + "#define main cost_shaded_main\n" + body + _COUNTING_MAIN.replace("LANE", lane)
 
 
-_COUNTING_MAIN = """
+# Counts go to one of COST_SPREAD slots per program, picked by pixel or invocation: every invocation adding
+# to the same three words serialises on one cache line (measured: the counting frame took 2.5-3x a frame).
+COST_SPREAD = 64
+_COUNTING_MAIN = f"""
 #undef main
-void main() {
+void main() {{
     cost_shaded_main();
-    atomicAdd(cost_counts[u_count_slot * 3 + 0], 1u);
-    atomicAdd(cost_counts[u_count_slot * 3 + 1], cost_fetch3d);
-    atomicAdd(cost_counts[u_count_slot * 3 + 2], cost_fetch2d);
-}
+    uint base = (uint(u_count_slot) * {COST_SPREAD}u + ((LANE) & {COST_SPREAD - 1}u)) * 3u;
+    atomicAdd(cost_counts[base], 1u);
+    if (cost_fetch3d != 0u) atomicAdd(cost_counts[base + 1u], cost_fetch3d);
+    if (cost_fetch2d != 0u) atomicAdd(cost_counts[base + 2u], cost_fetch2d);
+}}
 """
 
 
@@ -127,7 +132,8 @@ def program(ctx, vertex: str, fragment: str, defines: dict | None = None):
 
 def compute_program(ctx, shader: str, defines: dict | None = None):
     """A compute shader from methods/shaders/, with `common.glsl` and #defines, like `program`."""
-    return ctx.compute_shader(_source(shader, _header(defines), True, bool((defines or {}).get("COUNT_FETCHES"))))
+    return ctx.compute_shader(_source(shader, _header(defines), True, bool((defines or {}).get("COUNT_FETCHES")),
+                                      compute=True))
 
 
 def copy_uniforms(source, target) -> None:

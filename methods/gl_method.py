@@ -3,8 +3,9 @@ the per-sample rules' parameters, programs and their variants, timer and samples
 accounting, and the cost that does not depend on the rasteriser (docs/design.md §11).
 
 Cost. Every frame counts its draw calls, compute dispatches and render-target switches as it issues them,
-and a samples-passed query around the timed frames gives the fragments shaded. After the timed frames one
-untimed *counting frame* runs the same draws with every program compiled with COUNT_FETCHES: each
+and a samples-passed query around the timed frames gives the fragments shaded. Where the protocol asks
+(`render(count=True)`, as the runner does for every row), after the timed frames one untimed *counting
+frame* runs the same draws with every program compiled with COUNT_FETCHES: each
 invocation counts its 3-D and 2-D texture fetches (and image loads) and adds them, with itself, to a
 storage buffer (`cost_counts`, one slot of three per program). So fetches are counted exactly, not derived;
 the tests check the counts against a count computed from the geometry in numpy on a tiny scene.
@@ -42,7 +43,7 @@ GL_PARAMS = (
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )
 
-COST_SLOT_WORDS = 3  # per program: invocations, 3-D fetches, 2-D fetches
+COST_SLOT_WORDS = 3  # per program and spread slot (gl.COST_SPREAD): invocations, 3-D fetches, 2-D fetches
 COST_BINDING = 7  # the storage-buffer binding of cost_counts (common.glsl)
 
 
@@ -242,11 +243,12 @@ class GLMethod(Method):
         rgba = read_rgba(self.eye_fbo, cam.width, cam.height)
         return rgba[..., :3], rgba[..., 3]
 
-    def after_frames(self, frame_ms: float, floor_frames: int = 0) -> dict:
-        """After the timed frames and the read-back: the counting frame, and the floor frames if asked."""
+    def after_frames(self, frame_ms: float, floor_frames: int = 0, count: bool = False) -> dict:
+        """After the timed frames and the read-back: the counting frame if asked, and the floor frames."""
         frame_counts = dict(self.counts)
-        self.count_frame()
-        self.cost.update(frame_counts)
+        if count:
+            self.count_frame()
+        self.cost.update(frame_counts, fragments=self.samples[-1] if self.samples else None)
         if floor_frames > 0 and self.has_floor:
             self.floor_ms = self.floor_frame_ms(floor_frames)
             return {"floor_frame_ms": self.floor_ms, "fill_rate_floor_ratio": frame_ms / self.floor_ms}
@@ -255,7 +257,7 @@ class GLMethod(Method):
     def count_frame(self):
         """One untimed frame with the COUNT_FETCHES programs; fills `self.cost`."""
         slots = len(self.programs)
-        buf = self.ctx.buffer(np.zeros(slots * COST_SLOT_WORDS, np.uint32).tobytes())
+        buf = self.ctx.buffer(np.zeros(slots * gl.COST_SPREAD * COST_SLOT_WORDS, np.uint32).tobytes())
         try:
             buf.bind_to_storage_buffer(COST_BINDING)
             self.variant = "count"
@@ -264,7 +266,8 @@ class GLMethod(Method):
             self.draw_frame()
             self.ctx.finish()
             gl.check(self.ctx, f"in the counting frame of method {self.name}")
-            counts = np.frombuffer(buf.read(), np.uint32).reshape(slots, COST_SLOT_WORDS).astype(np.int64)
+            counts = np.frombuffer(buf.read(), np.uint32).reshape(slots, gl.COST_SPREAD, COST_SLOT_WORDS)
+            counts = counts.astype(np.int64).sum(axis=1)
         finally:
             self.variant = "plain"
             buf.release()
@@ -273,7 +276,6 @@ class GLMethod(Method):
         cam = self.scene.camera
         fetches = int(counts[:, 1:].sum())
         self.cost.update({
-            "fragments": self.samples[-1] if self.samples else None,  # samples-passed query, last timed frame
             "fragments_counted": int(counts[fragment, 0].sum()),
             "compute_invocations": int(counts[compute, 0].sum()),
             "texture_fetches_3d": int(counts[:, 1].sum()), "texture_fetches_2d": int(counts[:, 2].sum()),

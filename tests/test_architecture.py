@@ -17,7 +17,7 @@ from cloudbench.check import run_check
 from cloudbench.cli import main
 from cloudbench.errors import EnvironmentError_, Refused
 from cloudbench.experiments import stability
-from cloudbench.method import Method, Refusal, render
+from cloudbench.method import KINDS, Method, Refusal, render
 from cloudbench.plugins import get_method, method_names
 from cloudbench.report import refusal_problems as report_problems
 from cloudbench.runner import Cell, run_cells
@@ -173,7 +173,7 @@ def _conformance_params(name: str) -> dict:
 @pytest.mark.parametrize("name", method_names())
 def test_every_method_meets_the_interface(name):
     cls = get_method(name)
-    assert cls.name == name and cls.summary and cls.kind in ("slice", "reference", "path_tracer")
+    assert cls.name == name and cls.summary and cls.kind in KINDS and cls.kind != "other"
     assert all(isinstance(k, str) and v for k, v in cls.refusals.items())
     scene = load_scene("homogeneous_box", ["camera.resolution=[12,8]"])
     r = render(cls, scene, _conformance_params(name), warmup=0, frames=1)

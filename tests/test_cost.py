@@ -41,7 +41,7 @@ def test_raymarch_fetches_match_the_interval_count(tiny):
     light_steps more toward the sun."""
     steps, light = 20, 5
     r = render(get_method("raymarch"), tiny, {"steps": steps, "light_steps": light, "min_transmittance": 0.0},
-               warmup=0, frames=1)
+               warmup=0, frames=1, count=True)
     cam = tiny.camera
     t0, t1 = ray_box(cam.position, cam.pixel_directions(), tiny.box_min, tiny.box_max)
     h = np.linalg.norm(tiny.box_max - tiny.box_min) / steps
@@ -52,8 +52,8 @@ def test_raymarch_fetches_match_the_interval_count(tiny):
 
 
 def test_raymarch_light_volume_fetches(tiny):
-    r = render(get_method("raymarch"), tiny, {"steps": 20, "shadow": "volume", "shadow_resolution": 8,
-                                              "light_steps": 3, "min_transmittance": 0.0}, warmup=0, frames=1)
+    params = {"steps": 20, "shadow": "volume", "shadow_resolution": 8, "light_steps": 3, "min_transmittance": 0.0}
+    r = render(get_method("raymarch"), tiny, params, warmup=0, frames=1, count=True)
     # one dispatch per layer of 8 x 8 texels, each texel marching 3 steps; the march reads the volume once
     # per interval besides the density
     assert r.stats["dispatches"] == 8 and r.stats["compute_invocations"] == 8 * 8 * 8
@@ -64,7 +64,7 @@ def test_raymarch_light_volume_fetches(tiny):
 def test_svs_fragments_and_fetches_match_the_geometry(tiny):
     svs = get_method("svs")
     slices, res = 8, 32
-    r = render(svs, tiny, {"slices": slices, "shadow_resolution": res}, warmup=0, frames=1)
+    r = render(svs, tiny, {"slices": slices, "shadow_resolution": res}, warmup=0, frames=1, count=True)
     m = svs(tiny, slices=slices, shadow_resolution=res)
     axes = m.frame_axes(tiny.sun.direction, m.p["ratio"])
     stack = slicing.slice_stack(axes.normal, slices, tiny.box_min, tiny.box_max)
@@ -84,18 +84,19 @@ def test_svs_fragments_and_fetches_match_the_geometry(tiny):
 
 def test_behrens_ratering_counts_both_passes(tiny):
     br = get_method("behrens_ratering")
-    r = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16}, warmup=0, frames=1)
+    r = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16}, warmup=0, frames=1, count=True)
     s = r.stats
     assert s["copies"] == 5 + 1  # layer 0 and one per light slice
     assert s["texture_fetches_3d"] == 2 * s["program_invocations_eye"] + s["program_invocations_light"]
     assert s["fragments"] == s["fragments_counted"]
     cached = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16, "cache_shadow_volume": True},
-                    warmup=0, frames=1).stats
+                    warmup=0, frames=1, count=True).stats
     assert cached["program_invocations_light"] == 0 and cached["copies"] == 0  # pass 1 ran in set-up only
 
 
 def test_floor_frames_time_the_fetch_only_shaders(tiny):
-    r = render(get_method("svs"), tiny, {"slices": 16}, warmup=0, frames=1, floor_frames=2)
+    r = render(get_method("svs"), tiny, {"slices": 16}, warmup=0, frames=1, floor_frames=2, count=True)
     assert r.timings["floor_frame_ms"] > 0
     assert r.timings["fill_rate_floor_ratio"] == pytest.approx(r.timings["frame_ms"] / r.timings["floor_frame_ms"])
-    assert "floor_frame_ms" not in render(get_method("raymarch"), tiny, {}, warmup=0, frames=1, floor_frames=2).timings
+    march = render(get_method("raymarch"), tiny, {}, warmup=0, frames=1, floor_frames=2)
+    assert "floor_frame_ms" not in march.timings and "texture_fetches" not in march.stats  # not counted

@@ -19,7 +19,7 @@ RAYMARCH = get_method("raymarch")
 
 
 def _march(scene, **params):
-    return render(RAYMARCH, scene, params, warmup=0, frames=1)
+    return render(RAYMARCH, scene, params, warmup=0, frames=1, count=True)
 
 
 @pytest.fixture(scope="module")
