@@ -36,22 +36,17 @@ WARMUP, FRAMES, FLOOR_FRAMES = 2, 7, 3
 
 
 def _import_checkout():
-    """cloudbench from this checkout: the plug-in folders become cloudbench.methods / scenes / experiments
-    as an install would map them (pyproject's package-dir)."""
+    """cloudbench from this checkout, whatever is installed: the plug-in folders become
+    cloudbench.methods / scenes / experiments as an install would map them (pyproject's package-dir)."""
     sys.path.insert(0, str(ROOT))
     import cloudbench
 
-    for name, folder in (("methods", "methods"), ("scenes", "scenes"), ("experiments", "experiments")):
+    if Path(cloudbench.__file__).resolve().parent != ROOT / "cloudbench":
+        raise SystemExit(f"cloudbench imports from {cloudbench.__file__}, not from this checkout {ROOT}")
+    for name in ("methods", "scenes", "experiments"):
         full = f"cloudbench.{name}"
-        if full in sys.modules:
-            continue
-        try:
-            importlib.import_module(full)
-            continue
-        except ImportError:
-            pass
-        spec = importlib.util.spec_from_file_location(full, ROOT / folder / "__init__.py",
-                                                      submodule_search_locations=[str(ROOT / folder)])
+        spec = importlib.util.spec_from_file_location(full, ROOT / name / "__init__.py",
+                                                      submodule_search_locations=[str(ROOT / name)])
         module = importlib.util.module_from_spec(spec)
         sys.modules[full] = module
         spec.loader.exec_module(module)
@@ -97,7 +92,7 @@ COLUMNS = ("experiment", "label", "method", "params", "overrides", "rel_l2", "re
 def run(quick: bool, out: Path) -> None:
     import numpy as np
 
-    from cloudbench import atomic, plugins, provenance
+    from cloudbench import plugins, provenance
     from cloudbench.method import render
     from cloudbench.metrics import rel_l2
     from cloudbench.scene import load_scene
@@ -132,16 +127,22 @@ def run(quick: bool, out: Path) -> None:
                      "commit": provenance.commit(), "pack_commit": manifest["commit"], "date": provenance.now()})
         print(f"[{i + 1}/{len(manifest['cells'])}] {rows[-1]['label']} {cell['params']}: "
               f"{t['frame_ms']:.2f} ms, rel_l2 {rows[-1]['rel_l2']:.4g}", flush=True)
+        _write_table(rows, out)  # after every cell: a run cut short keeps what it measured
     for session in sessions.values():
         session.__exit__(None, None, None)
+    elapsed = time.perf_counter() - started
+    _report(rows, elapsed, quick, out)
+    print(f"wrote {out / 'table.csv'} and {out / 'report.md'} ({len(rows)} rows in {elapsed:.0f} s)")
+
+
+def _write_table(rows, out):
+    from cloudbench import atomic
+
     with atomic.atomic_path(out / "table.csv") as tmp:
         with open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, COLUMNS)
             writer.writeheader()
             writer.writerows(rows)
-    elapsed = time.perf_counter() - started
-    _report(rows, elapsed, quick, out)
-    print(f"wrote {out / 'table.csv'} and {out / 'report.md'} ({len(rows)} rows in {elapsed:.0f} s)")
 
 
 def _report(rows, elapsed, quick, out):

@@ -103,16 +103,23 @@ def _source(name: str, header: str, with_common: bool, counting: bool, compute: 
 
 
 # Counts go to one of COST_SPREAD slots per program, picked by pixel or invocation: every invocation adding
-# to the same three words serialises on one cache line (measured: the counting frame took 2.5-3x a frame).
+# to the same words serialises on one cache line. Each count is 64 bits, (low, high) words with the carry
+# taken by the add that wraps the low word: SVS at 4096 slices shades about 9e9 light fragments a frame.
 COST_SPREAD = 64
+COST_WORDS = 6  # per program and slot: invocations, 3-D fetches, 2-D fetches, each (low, high)
 _COUNTING_MAIN = f"""
 #undef main
+void cost_add(uint i, uint x) {{
+    if (x == 0u) return;
+    uint old = atomicAdd(cost_counts[i], x);
+    if (old > 0xFFFFFFFFu - x) atomicAdd(cost_counts[i + 1u], 1u);
+}}
 void main() {{
     cost_shaded_main();
-    uint base = (uint(u_count_slot) * {COST_SPREAD}u + ((LANE) & {COST_SPREAD - 1}u)) * 3u;
-    atomicAdd(cost_counts[base], 1u);
-    if (cost_fetch3d != 0u) atomicAdd(cost_counts[base + 1u], cost_fetch3d);
-    if (cost_fetch2d != 0u) atomicAdd(cost_counts[base + 2u], cost_fetch2d);
+    uint base = (uint(u_count_slot) * {COST_SPREAD}u + ((LANE) & {COST_SPREAD - 1}u)) * {COST_WORDS}u;
+    cost_add(base, 1u);
+    cost_add(base + 2u, cost_fetch3d);
+    cost_add(base + 4u, cost_fetch2d);
 }}
 """
 

@@ -43,7 +43,6 @@ GL_PARAMS = (
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )
 
-COST_SLOT_WORDS = 3  # per program and spread slot (gl.COST_SPREAD): invocations, 3-D fetches, 2-D fetches
 COST_BINDING = 7  # the storage-buffer binding of cost_counts (common.glsl)
 
 
@@ -69,8 +68,9 @@ class GLMethod(Method):
         self.samples: list[int] = []  # samples-passed query results, one per frame
         self.programs: dict[str, object] = {}  # key -> the plain program
         self._program_specs: dict[str, tuple] = {}
-        self._variants: dict[tuple[str, str], object] = {}  # (key, "count" | "floor") -> program
+        self._variants: dict[tuple[str, str], object] = {}  # (key, "count" | "floor" | "floor_count") -> program
         self.variant = "plain"
+        self._synced: set[str] = set()  # programs whose variant got the plain one's uniforms in this frame
         self.vaos: dict[int, object] = {}  # id(program) -> its vertex array over the current buffer
         self.counts = self._zero_counts()
         self.cost: dict = {}  # what the counting frame measured (stats)
@@ -180,11 +180,14 @@ class GLMethod(Method):
             return self.programs[key]
         if (key, self.variant) not in self._variants:
             vertex, shader, defines = self._program_specs[key]
-            extra = {"COUNT_FETCHES": 1} if self.variant == "count" else {"FLOOR": 1}
+            extra = {"count": {"COUNT_FETCHES": 1}, "floor": {"FLOOR": 1},
+                     "floor_count": {"FLOOR": 1, "COUNT_FETCHES": 1}}[self.variant]
             self._variants[key, self.variant] = self.own(self._compile(vertex, shader, {**defines, **extra}))
         variant = self._variants[key, self.variant]
-        gl.copy_uniforms(self.programs[key], variant)  # set-up uniforms; the frame sets the rest on this one
-        if self.variant == "count":
+        if key not in self._synced:  # once per counting or floor frame: the set-up uniforms; the frame sets the
+            gl.copy_uniforms(self.programs[key], variant)  # rest on this program, and a second call keeps them
+            self._synced.add(key)
+        if self.variant in ("count", "floor_count"):
             set_uniforms(variant, u_count_slot=list(self.programs).index(key))
         return variant
 
@@ -245,29 +248,29 @@ class GLMethod(Method):
 
     def after_frames(self, frame_ms: float, floor_frames: int = 0, count: bool = False) -> dict:
         """After the timed frames and the read-back: the counting frame if asked, and the floor frames."""
-        frame_counts = dict(self.counts)
+        self.cost.update(self.counts, fragments=self.samples[-1] if self.samples else None)  # the last timed frame
         if count:
             self.count_frame()
-        self.cost.update(frame_counts, fragments=self.samples[-1] if self.samples else None)
         if floor_frames > 0 and self.has_floor:
             self.floor_ms = self.floor_frame_ms(floor_frames)
             return {"floor_frame_ms": self.floor_ms, "fill_rate_floor_ratio": frame_ms / self.floor_ms}
         return {}
 
-    def count_frame(self):
-        """One untimed frame with the COUNT_FETCHES programs; fills `self.cost`."""
+    def count_frame(self, floor: bool = False):
+        """One untimed frame with the COUNT_FETCHES programs (of the FLOOR ones with `floor`: the tests check
+        that they fetch what the method does); fills `self.cost`."""
         slots = len(self.programs)
-        buf = self.ctx.buffer(np.zeros(slots * gl.COST_SPREAD * COST_SLOT_WORDS, np.uint32).tobytes())
+        buf = self.ctx.buffer(np.zeros(slots * gl.COST_SPREAD * gl.COST_WORDS, np.uint32).tobytes())
         try:
             buf.bind_to_storage_buffer(COST_BINDING)
-            self.variant = "count"
+            self.variant, self._synced = ("floor_count" if floor else "count"), set()
             self.counts = self._zero_counts()
             self._bound_target = None
             self.draw_frame()
             self.ctx.finish()
             gl.check(self.ctx, f"in the counting frame of method {self.name}")
-            counts = np.frombuffer(buf.read(), np.uint32).reshape(slots, gl.COST_SPREAD, COST_SLOT_WORDS)
-            counts = counts.astype(np.int64).sum(axis=1)
+            words = np.frombuffer(buf.read(), np.uint32).reshape(slots, gl.COST_SPREAD, 3, 2).astype(np.int64)
+            counts = (words[..., 0] + (words[..., 1] << 32)).sum(axis=1)  # (slots, 3): 64-bit counts
         finally:
             self.variant = "plain"
             buf.release()
@@ -276,8 +279,10 @@ class GLMethod(Method):
         cam = self.scene.camera
         fetches = int(counts[:, 1:].sum())
         self.cost.update({
+            # the samples-passed query is read as 32 bits; the counter is 64
+            "fragments_query": self.cost.get("fragments"), "fragments": int(counts[fragment, 0].sum()),
             "fragments_counted": int(counts[fragment, 0].sum()),
-            "compute_invocations": int(counts[compute, 0].sum()),
+            "compute_invocations": int(counts[compute, 0].sum()),  # dispatched, idle lanes of a group included
             "texture_fetches_3d": int(counts[:, 1].sum()), "texture_fetches_2d": int(counts[:, 2].sum()),
             "texture_fetches": fetches, "fetches_per_pixel": fetches / (cam.width * cam.height),
             "fetch_count": "counted",  # by the counting frame's shader counters, not derived from the geometry
@@ -292,6 +297,7 @@ class GLMethod(Method):
         try:
             times = []
             for i in range(frames + 1):
+                self._synced = set()
                 t0 = time.perf_counter()
                 self.counts = self._zero_counts()
                 self._bound_target = None

@@ -83,8 +83,9 @@ class Raymarch(GLMethod):
 
     def planned_textures(self):
         out = super().planned_textures()
-        if len(self.march_passes()) > 1:
-            out["march_state"] = out["eye_buffer"]
+        cam = self.scene.camera
+        for k in range(min(len(self.march_passes()) - 1, 2)):
+            out[f"march_state_{k}"] = ((cam.width, cam.height), 16)
         if self.uses_volume():
             out["light_volume"] = (self.light_volume_dims(), gl.PRECISION[self.p["precision"]][1])
         return out
@@ -94,14 +95,18 @@ class Raymarch(GLMethod):
 
     def march_passes(self) -> list[tuple[int, int]]:
         """(first interval, count) per pass. A ray crosses at most steps + 1 intervals (a jittered start
-        adds one), each of at most 1 + light_steps loop iterations; where the device ends loops after a
-        number of iterations (llvmpipe), the march is split so no pass can reach it. One pass elsewhere."""
+        adds one). llvmpipe counts every pass through a loop's head, the failing exit test too: an interval
+        costs one view iteration and, with a secondary march, light_steps + 1 more (measured: the largest
+        safe pass is 65535 / (light_steps + 2) intervals, to the interval). Where the device ends loops
+        after a number of iterations (llvmpipe), the march is split so no pass can reach it; one pass
+        elsewhere."""
         intervals = self.p["steps"] + 1
         limit = gl.device_limits()["loop_iterations"]
         if limit is None:
             return [(0, intervals)]
-        per_interval = 1 + (self.p["light_steps"] if self.scene.sun is not None and not self.uses_volume() else 0)
-        per_pass = max(1, (limit - 16) // per_interval)  # 16: the shader's other loop iterations, with room
+        marches_sun = self.scene.sun is not None and not self.uses_volume()
+        per_interval = 1 + (self.p["light_steps"] + 1 if marches_sun else 0)
+        per_pass = max(1, (limit - 16) // per_interval)  # 16: the view loop's own exit test, with room
         return [(first, min(per_pass, intervals - first)) for first in range(0, intervals, per_pass)]
 
     def setup(self):
@@ -119,11 +124,12 @@ class Raymarch(GLMethod):
                         u_has_sun=s.sun is not None, u_light_volume=1, u_prev=2)
         self.passes.append("march")
         self.march_plan = self.march_passes()
-        if len(self.march_plan) > 1:  # passes alternate between the eye buffer and this, ending in the eye buffer
-            dtype, _ = gl.PRECISION[self.p["precision"]]
-            self.state = self.allocate("march_state",
-                                       lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
-            self.state_fbo = self.own(self.ctx.framebuffer([self.state]))
+        # Split passes carry (radiance, T) in float buffers whatever `precision` is (only the image is stored
+        # at that precision): two alternate from the third pass on; the last pass writes the eye buffer.
+        self.states = []
+        for k in range(min(len(self.march_plan) - 1, 2)):
+            tex = self.allocate(f"march_state_{k}", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype="f4"))
+            self.states.append((tex, self.own(self.ctx.framebuffer([tex]))))
         self.shadow_volume_ms = None
         self.shadow_volume_builds = 0
         if not use_volume:  # no sun or a secondary march: no light volume and no light pass
@@ -167,26 +173,36 @@ class Raymarch(GLMethod):
         if self.uses_volume():
             self.light_volume.use(1)
         vao = self.vertex_array(march)
+        import moderngl
+
+        self.ctx.disable(moderngl.BLEND)  # the pass writes its state; a shared context may have blending on
         plan = self.march_plan
         for i, (first, count) in enumerate(plan):
-            ends_in_eye = (len(plan) - 1 - i) % 2 == 0
-            target, source = (self.eye_fbo, "state") if ends_in_eye else (self.state_fbo, "eye_target")
-            if i:
-                getattr(self, source).use(2)
+            target = self.eye_fbo if i == len(plan) - 1 else self.states[i % 2][1]
+            if len(plan) > 1:  # the state the pass carries on from; pass 0 reads none, but binds no buffer it writes
+                (self.states[(i - 1) % 2][0] if i else self.eye_target).use(2)
             gl.set_uniforms(march, u_first=first, u_count=count, u_has_prev=i > 0)
             self.use_target(target)
             self.draw(vao, 3)
 
     def termination_bias_bound(self) -> float:
-        """|bias| of stopping at T < eps: the view march drops at most eps x the source (the rest of the
-        integral of sigma T T_s is below eps), the sun march overstates T_s by at most eps; the two have
-        opposite signs, so the larger bounds both: eps x max albedo x max phase x max E."""
+        """|radiance bias| of stopping at T < eps: the view march drops at most eps x the source (the rest of
+        sum T (1 - a) T_s is below eps), the sun march overstates T_s by at most eps; the two have opposite
+        signs, so the larger bounds both: eps x max albedo x max phase x max E. The Riemann rule's terms
+        sigma dt exceed 1 - a by up to x / (1 - exp(-x)), x = max sigma x h; linear attenuation can make T
+        negative, and then nothing is bounded (NaN). The view transmittance is off by at most eps."""
         s, eps = self.scene, self.p["min_transmittance"]
         if s.sun is None or eps == 0.0:
             return 0.0
+        if self.p["attenuation"] == "linear":
+            return math.nan
         m = s.medium
         peak_phase = float(m.phase_value(1.0 if m.phase != "hg" or m.hg_g >= 0 else -1.0))
-        return eps * float(np.max(m.albedo)) * peak_phase * float(np.max(s.sun.irradiance))
+        bound = eps * float(np.max(m.albedo)) * peak_phase * float(np.max(s.sun.irradiance))
+        if self.p["integration"] == "riemann":
+            x = m.extinction * float(s.density.max()) * self.step()
+            bound *= max(1.0, x / -math.expm1(-x)) if x > 0 else 1.0
+        return bound
 
     def extra_stats(self):
         out = super().extra_stats()

@@ -42,12 +42,9 @@ def test_raymarch_fetches_match_the_interval_count(tiny):
     steps, light = 20, 5
     r = render(get_method("raymarch"), tiny, {"steps": steps, "light_steps": light, "min_transmittance": 0.0},
                warmup=0, frames=1, count=True)
-    cam = tiny.camera
-    t0, t1 = ray_box(cam.position, cam.pixel_directions(), tiny.box_min, tiny.box_max)
-    h = np.linalg.norm(tiny.box_max - tiny.box_min) / steps
-    intervals = np.where(t1 > t0, np.ceil((t1 - t0) / h), 0).sum()
+    intervals = _intervals(tiny, steps)
     assert r.stats["texture_fetches_3d"] == intervals * (1 + light) and r.stats["texture_fetches_2d"] == 0
-    assert r.stats["fragments"] == r.stats["fragments_counted"] == W * H * r.stats["march_passes"]
+    assert r.stats["fragments_query"] == r.stats["fragments_counted"] == W * H * r.stats["march_passes"]
     assert r.stats["draw_calls"] == r.stats["march_passes"]
 
 
@@ -58,7 +55,14 @@ def test_raymarch_light_volume_fetches(tiny):
     # per interval besides the density
     assert r.stats["dispatches"] == 8 and r.stats["compute_invocations"] == 8 * 8 * 8
     assert r.stats["program_fetches_light"] == 8 * 8 * 8 * 3
-    assert r.stats["program_fetches_march"] % 2 == 0 and r.stats["program_fetches_march"] > 0
+    assert r.stats["program_fetches_march"] == 2 * _intervals(tiny, 20)
+
+
+def _intervals(scene, steps) -> int:
+    cam = scene.camera
+    t0, t1 = ray_box(cam.position, cam.pixel_directions(), scene.box_min, scene.box_max)
+    h = np.linalg.norm(scene.box_max - scene.box_min) / steps
+    return int(np.where(t1 > t0, np.ceil((t1 - t0) / h), 0).sum())
 
 
 def test_svs_fragments_and_fetches_match_the_geometry(tiny):
@@ -74,7 +78,8 @@ def test_svs_fragments_and_fetches_match_the_geometry(tiny):
     s = r.stats
     assert abs(s["program_invocations_eye"] - eye) <= 0.01 * eye, (s["program_invocations_eye"], eye)
     assert abs(s["program_invocations_light"] - light) <= 0.01 * light, (s["program_invocations_light"], light)
-    assert s["fragments"] == s["fragments_counted"] == s["program_invocations_eye"] + s["program_invocations_light"]
+    shaded = s["program_invocations_eye"] + s["program_invocations_light"]
+    assert s["fragments_query"] == s["fragments_counted"] == shaded
     # the eye pass reads density and shadow buffer, the light pass density only
     assert s["texture_fetches_3d"] == s["program_invocations_eye"] + s["program_invocations_light"]
     assert s["texture_fetches_2d"] == s["program_invocations_eye"]
@@ -88,10 +93,28 @@ def test_behrens_ratering_counts_both_passes(tiny):
     s = r.stats
     assert s["copies"] == 5 + 1  # layer 0 and one per light slice
     assert s["texture_fetches_3d"] == 2 * s["program_invocations_eye"] + s["program_invocations_light"]
-    assert s["fragments"] == s["fragments_counted"]
+    assert s["fragments_query"] == s["fragments_counted"]
     cached = render(br, tiny, {"slices": 6, "light_slices": 5, "shadow_resolution": 16, "cache_shadow_volume": True},
                     warmup=0, frames=1, count=True).stats
     assert cached["program_invocations_light"] == 0 and cached["copies"] == 0  # pass 1 ran in set-up only
+
+
+@pytest.mark.parametrize("name", ["svs", "behrens_ratering"])
+def test_floor_shaders_fetch_what_the_method_fetches(tiny, name):
+    """The fill-rate floor is only a floor if its shaders make the method's fetches: counted in a frame
+    of FLOOR programs, per program, they equal the method's own counting frame."""
+    m = get_method(name)(tiny, slices=12, shadow_resolution=32)
+    try:
+        m.setup()
+        m.frame()
+        m.finish()
+        m.count_frame()
+        plain = {k: v for k, v in m.cost.items() if k.startswith("program_")}
+        m.count_frame(floor=True)
+        floor = {k: v for k, v in m.cost.items() if k.startswith("program_")}
+    finally:
+        m.close()
+    assert floor == plain and len(plain) == 4 and all(plain.values())
 
 
 def test_floor_frames_time_the_fetch_only_shaders(tiny):

@@ -92,6 +92,39 @@ def test_cached_light_volume_is_built_once(cumulus):
     assert live.stats["memory"]["light_volume"] == 128 * 128 * 64 * 4
 
 
+def _passes_of(n):
+    return lambda self: [(first, min(n, self.p["steps"] + 1 - first)) for first in range(0, self.p["steps"] + 1, n)]
+
+
+def test_pass_plan_counts_every_loop_iteration(monkeypatch):
+    """An optically thin box, where every interval marches the sun and no ray stops early: the default plan
+    must equal passes of 200 intervals (far from the limit). Counting 1 + light_steps iterations an
+    interval, as the first plan did, left most pixels up to 2% off here (the loop's failing exit test
+    counts too); this test fails on that plan."""
+    from cloudbench.methods import gl
+
+    if gl.device_limits()["loop_iterations"] is None:
+        pytest.skip("this device has no loop limit: the march is one pass")
+    scene = make_scene(extinction=0.05, resolution=(16, 16))
+    params = {"steps": 4096, "light_steps": 32, "min_transmittance": 0.0}
+    planned = _march(scene, **params)
+    monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(200))
+    safe = _march(scene, **params)
+    assert planned.stats["march_passes"] > 1
+    assert np.allclose(planned.radiance, safe.radiance, rtol=1e-5, atol=0)
+
+
+def test_split_passes_carry_their_state_at_full_precision(cumulus, monkeypatch):
+    """With 8-bit buffers only the final image is quantised: the state between passes is float (carried
+    at 8 bits, 21 passes were 1.7% off one pass)."""
+    scene, _ = cumulus
+    one = _march(scene, steps=400, precision=8)
+    monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(20))
+    split = _march(scene, steps=400, precision=8)
+    assert split.stats["march_passes"] == 21 and "march_state_1" in split.stats["memory"]
+    assert float(np.abs(split.radiance - one.radiance).max()) <= 1.0 / 255 + 1e-6
+
+
 def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeypatch):
     from cloudbench.methods import gl
 
@@ -102,6 +135,6 @@ def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeyp
     split = _march(scene, **params)
     assert split.stats["march_passes"] > 1
     # planted: one pass over the whole march, as before the split; llvmpipe cuts the longest rays short
-    monkeypatch.setattr(RAYMARCH, "march_passes", lambda self: [(0, self.p["steps"] + 1)])
+    monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(10**6))
     whole = _march(scene, **params)
     assert rel_l2(whole.radiance, ref.radiance) > 20 * rel_l2(split.radiance, ref.radiance)

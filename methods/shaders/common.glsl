@@ -68,7 +68,7 @@ vec2 box_hits(vec3 o, vec3 d) {
 // sun, stopped once below min_t (the rest could only lower it, by less than itself). A uniform count:
 // with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
 float sun_march(vec3 x, int steps, float min_t) {
-    float ds = box_hits(x, u_sun).y / float(steps);
+    float ds = max(box_hits(x, u_sun).y, 0.0) / float(steps);  // rounding may put x just outside a face
     float t = 1.0;
     for (int j = 0; j < steps; ++j) {
         t *= attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);
