@@ -146,5 +146,8 @@ def footer(table: pd.DataFrame) -> list[str]:
         return sorted(set(table[column].dropna())) if column in table else []
 
     renderers = "; ".join(r for r in values("renderer") if r)
-    return ["", "---", f"Rows: {len(table)}. Commit(s): {', '.join(values('commit'))}. Renderer(s): {renderers}. "
-            f"CPU: {', '.join(values('cpu')) or '?'}.", ""]
+    warned = [w for w in values("reference_warning") if w]
+    warning = ([f"**Reference noise not to be trusted** ({len(warned)} distinct): " + " | ".join(warned), ""]
+               if warned else [])
+    return ["", "---", *warning, f"Rows: {len(table)}. Commit(s): {', '.join(values('commit'))}. "
+            f"Renderer(s): {renderers}. CPU: {', '.join(values('cpu')) or '?'}.", ""]

@@ -106,7 +106,7 @@ def _row(cell: Cell, scene, key: str, result, ref) -> dict:
     row = {**_identity(cell, scene, key, result.params), "status": "ok"}
     row.update(compare(scene, result.radiance, result.transmittance, ref.radiance, ref.transmittance))
     t, s = result.timings, result.stats
-    row.update({"reference_noise": ref.noise,
+    row.update({"reference_noise": ref.noise, "reference_warning": ref.stats.get("noise_warning", ""),
                 "frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
                 "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),

@@ -60,7 +60,7 @@ class BehrensRatering(GLSliceMethod):
     def planned_textures(self):
         out = super().planned_textures()
         if self.scene.sun is not None:
-            res, bits = self.shadow_resolution(), gl.PRECISION[self.p["precision"]][1]
+            res, bits = self.shadow_resolution(), self.light_channels() * gl.PRECISION[self.p["precision"]][1]
             out.update(shadow_map=((res, res), bits), shadow_volume=((res, res, self.p["light_slices"] + 1), bits),
                        copy_buffer=((res * res,), bits))
         return out
@@ -76,14 +76,15 @@ class BehrensRatering(GLSliceMethod):
         if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
-        res, n_light = self.shadow_resolution(), self.p["light_slices"]
-        self.shadow = self.allocate("shadow_map", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
+        res, n_light, channels = self.shadow_resolution(), self.p["light_slices"], self.light_channels()
+        self.shadow = self.allocate("shadow_map", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
         self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
         self.shadow_volume = self.allocate("shadow_volume",
-                                           lambda: self.ctx.texture3d((res, res, n_light + 1), 1, dtype=dtype))
+                                           lambda: self.ctx.texture3d((res, res, n_light + 1), channels, dtype=dtype))
         self.shadow_volume.repeat_x = self.shadow_volume.repeat_y = self.shadow_volume.repeat_z = False
         self.pbo = self.allocate("copy_buffer",
-                                 lambda: self.ctx.buffer(reserve=res * res * gl.PRECISION[self.p["precision"]][1]))
+                                 lambda: self.ctx.buffer(reserve=res * res * channels
+                                                         * gl.PRECISION[self.p["precision"]][1]))
         light = self.make_program("light", "slice.vert", "light.frag", self.defines())
         self.set_common_uniforms(light)
         self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
@@ -117,7 +118,7 @@ class BehrensRatering(GLSliceMethod):
 
         def copy_layer(k):
             self.counts["copies"] += 1
-            self.shadow_fbo.read_into(self.pbo, components=1, dtype=dtype, alignment=1)
+            self.shadow_fbo.read_into(self.pbo, components=self.light_channels(), dtype=dtype, alignment=1)
             self.shadow_volume.write(self.pbo, viewport=(0, 0, k, res, res, 1), alignment=1)
 
         copy_layer(0)

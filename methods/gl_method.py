@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from cloudbench.errors import ParameterError
 from cloudbench.method import Method, Param, Refusal
 
 from . import gl
@@ -45,6 +46,27 @@ GL_PARAMS = (
 
 COST_BINDING = 7  # the storage-buffer binding of cost_counts (common.glsl)
 
+# Wrenninge's octave approximation of multiple scattering (docs/design.md §10), for every GL method:
+# L = sum_i L_1(sigma_s a^i, sun path extinction sigma_t b^i, anisotropy g c^i); the view keeps sigma_t.
+# Each octave's sun transmittance is one channel of the light buffer, volume or march (four at most).
+OCTAVE_PARAMS = (
+    Param("scattering", str, "single", "single = single scattering (the paper's); octaves = Wrenninge's octave "
+          "approximation of multiple scattering", choices=("single", "octaves")),
+    Param("octaves", int, 3, "octaves N (scattering = octaves): one light channel each", lo=1, hi=4),
+    Param("octave_scattering", float, 0.5, "a: octave i scatters with sigma_s a^i", lo=0.0, hi=1.0),
+    Param("octave_extinction", float, 0.5, "b: octave i's sun path has extinction sigma_t b^i (a <= b: no "
+          "energy created)", lo=0.0, hi=1.0),
+    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0),
+)
+
+
+def octave_label(params: dict) -> str:
+    """The series suffix of the octave approximation ('' for single scattering)."""
+    if params.get("scattering", "single") != "octaves":
+        return ""
+    n, a, b, c = (params.get(k, p.default) for k, p in ((p.name, p) for p in OCTAVE_PARAMS[1:]))
+    return f" + {n} octaves ({a:g}, {b:g}, {c:g})"
+
 
 class GLMethod(Method):
     """Context, volume texture, eye target, programs, queries, accounting and cost for one GL render."""
@@ -61,6 +83,10 @@ class GLMethod(Method):
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
+        if self.octaves() and self.p["octave_scattering"] > self.p["octave_extinction"]:
+            raise ParameterError(f"method {self.name}: octave_scattering = {self.p['octave_scattering']:g} exceeds "
+                                 f"octave_extinction = {self.p['octave_extinction']:g}; a <= b or the octaves "
+                                 f"create energy (Wrenninge 2013)")
         self.ctx = None  # set up by setup_gl; None again after close
         self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
@@ -134,9 +160,17 @@ class GLMethod(Method):
         self.owned.append(obj)
         return obj
 
+    def octaves(self) -> int:
+        """Octaves rendered: 0 for single scattering (and for a method without the octave parameters)."""
+        return self.p["octaves"] if self.p.get("scattering") == "octaves" else 0
+
+    def light_channels(self) -> int:
+        """Channels of the sun's transmittance in light buffers and volumes: one per octave, or one."""
+        return 4 if self.octaves() else 1
+
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **extra}
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", "OCTAVES": self.octaves(), **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -159,6 +193,9 @@ class GLMethod(Method):
                      u_eye=s.camera.position, u_volume=0)
         if s.sun is not None:
             set_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
+        if self.octaves():
+            set_uniforms(prog, u_octave=np.array([self.p["octave_scattering"], self.p["octave_extinction"],
+                                                  self.p["octave_phase"]]))
 
     # ------------------------------------------------------------------------ programs and their variants
 

@@ -8,11 +8,23 @@ with a box pixel filter. Single scattering is `max_depth = 2`: one scattering
 event plus the emitter sample from it. That value is not assumed; the test
 suite checks depths 1, 2, 3 against the analytic slab.
 
+Multiple scattering runs with Russian roulette off (`rr_depth = 0`): at albedo 0.99 roulette from depth 5
+multiplies a surviving path's throughput by 0.99 / 0.95 per event, and the image is fireflies (5.5%
+noise at 8192 spp on cumulus, one pixel 3.76 against about 0.43, measured); without it the noise falls
+as 1 / sqrt(spp) at 1.2x the time per sample. Depth is capped at MULTIPLE_DEPTH, which no path at these
+albedos reaches.
+
 View transmittance comes from the film's alpha channel: with no environment
 emitter, alpha = 1 - T per sample (a Bernoulli estimate, so it carries noise).
+
+The noise estimate (`estimate_noise`) renders a second estimate as four quarter-spp seeds: the noise of
+one image is |first - second| / sqrt(2), and the four quarters say whether it falls as 1 / sqrt(spp) and
+whether a few pixels carry it (a heavy tail); either is a warning in the stats, not a small number.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 
@@ -29,6 +41,13 @@ _BOUNDARY_MARGIN = 0.02
 # Delta tracking takes about (max sigma_t x path length) majorant steps per ray: past this it would run
 # for hours on a 2-core machine, so such a scene is refused before rendering.
 MAX_MAJORANT_DEPTH = 2e4
+MULTIPLE_DEPTH = 1 << 16  # "all orders": volpath's max_depth for multiple scattering
+
+# Heavy-tail and scaling checks of the noise estimate (noise_statistics): with 1 / sqrt(spp) noise a quarter
+# of the samples has twice the noise; Gaussian pixel noise puts about 1% of the squared difference in the
+# largest 0.1% of pixels (inhomogeneous images more), fireflies most of it.
+SPP_SCALING_RANGE = (1.5, 2.7)
+TAIL_SHARE_LIMIT = 0.25
 
 
 def _pick_variant(wanted: str) -> str:
@@ -55,8 +74,10 @@ class MitsubaVolpath(Method):
               choices=("single", "multiple")),
         Param("spp", int, 64, "samples per pixel", lo=1, hi=1 << 20),
         Param("seed", int, 0, "sampler seed", lo=0, hi=2**31 - 1),
-        Param("max_depth", int, 0, "override volpath max_depth (0 = from scattering: 2 single, -1 multiple)",
-              lo=-1, hi=1 << 16),
+        Param("max_depth", int, 0, "override volpath max_depth (0 = from scattering: 2 single, "
+              f"{MULTIPLE_DEPTH} multiple; -1 unlimited)", lo=-1, hi=1 << 16),
+        Param("rr_depth", int, 0, "Russian roulette from this depth; 0 = off (rr_depth above max_depth): with "
+              "roulette at albedo 0.99 the multiple-scattering image is fireflies", lo=0, hi=1 << 16),
         Param("estimate_noise", bool, False, "render a second seed and report the noise floor (stats)"),
         Param("variant", str, "auto", "Mitsuba variant", choices=("auto", "llvm_ad_rgb", "cuda_ad_rgb")),
     )
@@ -64,7 +85,10 @@ class MitsubaVolpath(Method):
     def depth(self) -> int:
         if self.p["max_depth"] != 0:
             return self.p["max_depth"]
-        return 2 if self.p["scattering"] == "single" else -1
+        return 2 if self.p["scattering"] == "single" else MULTIPLE_DEPTH
+
+    def rr_depth(self) -> int:
+        return self.p["rr_depth"] or max(self.depth(), MULTIPLE_DEPTH) + 1
 
     def refuse(self) -> Refusal | None:
         s = self.scene
@@ -96,7 +120,11 @@ class MitsubaVolpath(Method):
     def reference(cls, scene, params: dict) -> ReferenceImage:
         """The image at `params`, its noise floor from a second seed."""
         r = render(cls, scene, {**params, "estimate_noise": True})
-        return ReferenceImage(r.radiance, r.transmittance, r.stats["noise_rel_l2"], r.timings)
+        stats = {k: r.stats[k] for k in ("noise_rel_l2", "spp_scaling", "tail_share", "noise_warning", "max_depth",
+                                         "rr_depth") if k in r.stats}
+        if "noise_warning" in stats:
+            warnings.warn(f"mitsuba reference of scene {scene.name!r}: {stats['noise_warning']}", stacklevel=2)
+        return ReferenceImage(r.radiance, r.transmittance, r.stats["noise_rel_l2"], r.timings, stats)
 
     def setup(self):
         mi = import_mitsuba()
@@ -129,9 +157,8 @@ class MitsubaVolpath(Method):
         }
         doc = {
             "type": "scene",
-            # rr_depth above max_depth: Russian roulette would only add noise to single scattering
-            "integrator": {"type": "volpath", "max_depth": self.depth(),
-                           "rr_depth": 1 << 16 if self.depth() > 0 else 5},
+            # rr_depth above max_depth unless asked: roulette adds noise, and fireflies at high albedo
+            "integrator": {"type": "volpath", "max_depth": self.depth(), "rr_depth": self.rr_depth()},
             "sensor": {
                 "type": "perspective", "fov_axis": "y", "fov": float(cam.fov),
                 "to_world": T().look_at(origin=cam.position.tolist(), target=cam.look_at.tolist(),
@@ -157,15 +184,62 @@ class MitsubaVolpath(Method):
         self.images = self._render(self.p["seed"])
 
     def noise_floor(self, first: np.ndarray) -> dict:
-        """Noise of one render: ||a - b|| / sqrt(2) between two seeds, relative to ||a||, and per pixel."""
-        second, _ = self._render(self.p["seed"] + 1)
-        diff = (first.astype(np.float64) - second) / np.sqrt(2.0)
-        norm = float(np.linalg.norm(first))
-        return {"noise_rel_l2": float(np.linalg.norm(diff) / norm) if norm > 0 else 0.0,
-                "noise_rmse": float(np.sqrt(np.mean(diff**2)))}
+        """Noise of one render from a second estimate made of four quarter-spp seeds (noise_statistics)."""
+        if self.p["spp"] < 4:
+            quarters = [self._render(self.p["seed"] + 1)[0]]
+        else:
+            saved = self.p["spp"]
+            self.p["spp"] = saved // 4
+            try:
+                quarters = [self._render(self.p["seed"] + 1 + k)[0] for k in range(4)]
+            finally:
+                self.p["spp"] = saved
+        return noise_statistics(first, quarters, saved_spp_ratio(self.p["spp"]))
 
     def extra_stats(self):
-        out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth()}
+        out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth(),
+               "rr_depth": self.rr_depth()}
         if self.p["estimate_noise"] and self.images is not None:
             out.update(self.noise_floor(self.images[0]))
         return out
+
+
+def saved_spp_ratio(spp: int) -> float:
+    """spp of the first image over that of a quarter (4 unless spp is not a multiple of 4)."""
+    return spp / max(spp // 4, 1)
+
+
+def noise_statistics(first: np.ndarray, quarters: list, quarter_ratio: float = 4.0) -> dict:
+    """The noise of `first` from a second, independent estimate: the mean of `quarters` (four renders of a
+    quarter of first's samples each, or one render of as many). Returns noise_rel_l2 (||first - second||
+    / sqrt(2) over ||first||), noise_rmse, and with four quarters spp_scaling (noise of a quarter over
+    noise of first: 2 for 1 / sqrt(spp)), tail_share (the share of ||first - second||^2 in the largest 0.1%
+    of pixels) and noise_warning where either says the number is not to be trusted."""
+    first = np.asarray(first, np.float64)
+    second = np.mean([np.asarray(q, np.float64) for q in quarters], axis=0)
+    diff = (first - second) / np.sqrt(2.0)
+    norm = float(np.linalg.norm(first))
+    out = {"noise_rel_l2": float(np.linalg.norm(diff) / norm) if norm > 0 else 0.0,
+           "noise_rmse": float(np.sqrt(np.mean(diff**2)))}
+    if len(quarters) != 4 or norm == 0:
+        return out
+    q = [np.asarray(x, np.float64) for x in quarters]
+    quarter_noise = np.sqrt((np.sum((q[0] - q[1]) ** 2) + np.sum((q[2] - q[3]) ** 2)) / 4.0)
+    one_noise = float(np.linalg.norm(diff))
+    scaling = float(quarter_noise / one_noise) if one_noise > 0 else float("nan")
+    per_pixel = np.sum(diff**2, axis=-1).ravel() if diff.ndim == 3 else (diff**2).ravel()
+    top = max(1, per_pixel.size // 1000)
+    tail = float(np.sort(per_pixel)[-top:].sum() / per_pixel.sum()) if per_pixel.sum() > 0 else 0.0
+    out.update(spp_scaling=scaling, tail_share=tail)
+    expected = float(np.sqrt(quarter_ratio))
+    low, high = (r * expected / 2.0 for r in SPP_SCALING_RANGE)
+    problems = []
+    if not low <= scaling <= high:
+        problems.append(f"noise of a quarter of the samples is {scaling:.2f}x that of all, not {expected:.2f}x "
+                        f"(1 / sqrt(spp))")
+    if tail > TAIL_SHARE_LIMIT:
+        problems.append(f"the largest {top} pixel differences carry {tail:.0%} of the noise (a heavy tail: "
+                        f"fireflies)")
+    if problems:
+        out["noise_warning"] = "; ".join(problems)
+    return out

@@ -22,9 +22,11 @@ import numpy as np
 from cloudbench.method import Param
 
 from . import gl
-from .gl_method import GL_PARAMS, ORDER, GLMethod
+from .gl_method import GL_PARAMS, OCTAVE_PARAMS, ORDER, GLMethod, octave_label
 
-_IMAGE_FORMAT = {8: "r8", 16: "r16f", 32: "r32f"}  # the light volume's image format per `precision`
+# the light volume's image format per `precision` and channels (one, or one per octave)
+_IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8", (16, 4): "rgba16f",
+                 (32, 4): "rgba32f"}
 # The auto light volume takes the density grid's resolution, but no fewer texels than this on any axis:
 # trilinear transmittance over grid-sized texels is 24% off on a 5x4x3 grid (convention_grid, relative L2,
 # measured), 0.6% at 64 texels; a thin slab (2x2x2 grid, 0.2 thick) needs them across its thickness.
@@ -53,7 +55,7 @@ class Raymarch(GLMethod):
         Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
               "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
               lo=0.0, hi=1.0),
-    ) + GL_PARAMS
+    ) + GL_PARAMS + OCTAVE_PARAMS
 
     @classmethod
     def refined(cls, params: dict, factor: int) -> dict:
@@ -69,7 +71,7 @@ class Raymarch(GLMethod):
             extras.append("volume, cached" if params.get("cache_shadow_volume") else "volume")
         if params.get("jitter", "none") != "none":
             extras.append("jitter")
-        return f"{cls.name} ({', '.join(extras)})" if extras else cls.name
+        return (f"{cls.name} ({', '.join(extras)})" if extras else cls.name) + octave_label(params)
 
     def uses_volume(self) -> bool:
         return self.scene.sun is not None and self.p["shadow"] == "volume"
@@ -87,7 +89,8 @@ class Raymarch(GLMethod):
         for k in range(min(len(self.march_passes()) - 1, 2)):
             out[f"march_state_{k}"] = ((cam.width, cam.height), 16)
         if self.uses_volume():
-            out["light_volume"] = (self.light_volume_dims(), gl.PRECISION[self.p["precision"]][1])
+            out["light_volume"] = (self.light_volume_dims(),
+                                   self.light_channels() * gl.PRECISION[self.p["precision"]][1])
         return out
 
     def step(self) -> float:
@@ -136,10 +139,11 @@ class Raymarch(GLMethod):
             return
         dims = self.light_volume_dims()
         dtype, _ = gl.PRECISION[self.p["precision"]]
-        self.light_volume = self.allocate("light_volume", lambda: self.ctx.texture3d(dims, 1, dtype=dtype))
+        channels = self.light_channels()
+        self.light_volume = self.allocate("light_volume", lambda: self.ctx.texture3d(dims, channels, dtype=dtype))
         self.light_volume.repeat_x = self.light_volume.repeat_y = self.light_volume.repeat_z = False
         build = self.make_program("light", None, "light_volume.comp",
-                                  self.defines(IMAGE_FORMAT=_IMAGE_FORMAT[self.p["precision"]]))
+                                  self.defines(IMAGE_FORMAT=_IMAGE_FORMAT[self.p["precision"], channels]))
         self.set_common_uniforms(build)
         gl.set_uniforms(build, u_light_dims=dims, u_cell=(s.box_max - s.box_min) / np.asarray(dims, np.float64),
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"])

@@ -12,7 +12,7 @@ from cloudbench.method import Param
 
 from . import gl, slicing
 from .geometry import ray_box
-from .gl_method import GL_PARAMS, INTEGRATION, ORDER, GLMethod
+from .gl_method import GL_PARAMS, INTEGRATION, OCTAVE_PARAMS, ORDER, GLMethod, octave_label
 
 __all__ = ["INTEGRATION", "ORDER", "SLICE_PARAMS", "GLSliceMethod", "auto_shadow_resolution"]
 
@@ -27,7 +27,7 @@ SLICE_PARAMS = (
           "2.5 x slices (at most 4096 and GL_MAX_TEXTURE_SIZE), where the buffer's own error stays under about 2% "
           "of the slicing error (docs/design.md §3.7)", lo=0, hi=8192),
     GL_PARAMS[2],  # memory_budget_mb
-)
+) + OCTAVE_PARAMS
 
 
 # Measured on cumulus (svs and half_angle, 64x64 and 256x256 alike): with R texels per side against 4096,
@@ -62,7 +62,7 @@ class GLSliceMethod(GLMethod):
         """A shadow resolution other than the method's default is its own series."""
         default = cls.param("shadow_resolution").default
         res = params.get("shadow_resolution", default)
-        return cls.name if res == default else f"{cls.name} (shadow {int(res)})"
+        return (cls.name if res == default else f"{cls.name} (shadow {int(res)})") + octave_label(params)
 
     def shadow_resolution(self) -> int:
         """The shadow buffer's texels per side: the parameter, or the rule above where it is 0."""

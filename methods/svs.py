@@ -32,7 +32,7 @@ class SVS(GLSliceMethod):
         out = super().planned_textures()
         if self.scene.sun is not None:
             res = self.shadow_resolution()
-            out["shadow_buffer"] = ((res, res), gl.PRECISION[self.p["precision"]][1])
+            out["shadow_buffer"] = ((res, res), self.light_channels() * gl.PRECISION[self.p["precision"]][1])
         return out
 
     def setup(self):
@@ -45,7 +45,8 @@ class SVS(GLSliceMethod):
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.shadow_resolution()
-            self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), 1, dtype=dtype))
+            channels = self.light_channels()  # one sun transmittance per octave
+            self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
             light = self.make_program("light", "slice.vert", "light.frag", self.defines())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -48,15 +50,24 @@ def beer_lambert(scene, subsamples: int = 1) -> np.ndarray:
     return T if subsamples == 1 else T.mean(axis=-1)
 
 
-def slab_single_scattering(scene) -> np.ndarray:
+def slab_single_scattering(scene, sun_scale: float = 1.0, g: float | None = None) -> np.ndarray:
     """Closed-form single scattering from a homogeneous slab (box spanning z), camera above, sun above:
-    L = albedo p E mu0 / (mu + mu0) (1 - exp(-tau (1/mu + 1/mu0))), per pixel and channel."""
+    L = albedo p E mu0 / (mu0 + b mu) (1 - exp(-tau (1/mu + b/mu0))), per pixel and channel, with the
+    sun path's extinction scaled by b = `sun_scale` (1: single scattering) and HG anisotropy `g`."""
     d = scene.camera.pixel_directions()
     mu, mu0 = -d[..., 2], scene.sun.direction[2]
     tau = scene.medium.extinction * float(scene.density.mean()) * (scene.box_max[2] - scene.box_min[2])
-    p = scene.medium.phase_value(d @ scene.sun.direction)
-    shape = mu0 / (mu + mu0) * (1.0 - np.exp(-tau * (1.0 / mu + 1.0 / mu0))) * p
+    medium = scene.medium if g is None else dataclasses.replace(scene.medium, hg_g=g)
+    p = medium.phase_value(d @ scene.sun.direction)
+    b = sun_scale
+    shape = mu0 / (mu0 + b * mu) * (1.0 - np.exp(-tau * (1.0 / mu + b / mu0))) * p
     return shape[..., None] * scene.medium.albedo * scene.sun.irradiance
+
+
+def slab_octaves(scene, n: int, a: float, b: float, c: float) -> np.ndarray:
+    """Wrenninge's octaves on the slab in closed form: sum over i < n of a^i times single scattering with
+    the sun path's extinction scaled by b^i and anisotropy g c^i."""
+    return sum(a**i * slab_single_scattering(scene, b**i, scene.medium.hg_g * c**i) for i in range(n))
 
 
 def trilinear_numpy(density: np.ndarray, box_min, box_max, points: np.ndarray) -> np.ndarray:

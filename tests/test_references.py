@@ -197,3 +197,31 @@ def test_quadrature_reference_error_estimate_bounds_its_true_error():
     # step shrinks, so the estimate errs high by a bounded factor
     assert true <= ref.noise <= 3 * true, (true, ref.noise)
     assert 2.5 < ref.stats["convergence_ratio"] < 4.0, ref.stats
+
+
+# ---------------------------------------------------------------------------- the path tracer's noise check
+
+
+def test_noise_check_passes_gaussian_noise_and_flags_a_heavy_tail():
+    """Synthetic estimates with 1 / sqrt(spp) noise (a quarter of the samples: twice the noise) pass; a
+    firefly planted in one pixel, or noise that does not fall with the samples, is a warning, whatever
+    small noise number it also gives."""
+    from cloudbench.methods.mitsuba_volpath import noise_statistics
+
+    rng = np.random.default_rng(7)
+    base = rng.uniform(0.1, 0.5, (64, 64, 3))
+    sigma = 0.01
+
+    def estimate(scale):
+        return base + rng.normal(0.0, sigma * scale, base.shape)
+
+    first, quarters = estimate(1.0), [estimate(2.0) for _ in range(4)]
+    clean = noise_statistics(first, quarters)
+    assert "noise_warning" not in clean and 1.8 < clean["spp_scaling"] < 2.2 and clean["tail_share"] < 0.05
+    assert clean["noise_rel_l2"] == pytest.approx(sigma * np.sqrt(base.size) / np.linalg.norm(first), rel=0.05)
+    firefly = first.copy()
+    firefly[10, 20] += 3.0  # one pixel 3.0 too bright, as with roulette at albedo 0.99
+    flagged = noise_statistics(firefly, quarters)
+    assert "heavy tail" in flagged["noise_warning"] and flagged["tail_share"] > 0.5
+    stuck = noise_statistics(first, [estimate(1.0) for _ in range(4)])  # quarters as noisy as the whole
+    assert "1 / sqrt(spp)" in stuck["noise_warning"]

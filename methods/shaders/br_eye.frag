@@ -34,7 +34,7 @@ void main() {
     }
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
     float layer = (dot(v_world, u_light_dir) - u_light_s0) / u_light_spacing;  // 0 .. light slices
-    float t_sun = FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers)).r;
+    vec4 t_sun = FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers));  // octave channels
     // t_sun is the sun's transmittance at the sample itself, so the exact rule needs no half-interval shift
     out_color = slice_terms(sigma, dt, 0.0, t_sun, dot(w, u_sun), true);
 }

@@ -4,6 +4,8 @@
 //   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
 //                3 = analytic (view and sun exponentials both integrated over the interval)
 //   PHASE        0 = isotropic, 1 = Henyey-Greenstein
+//   OCTAVES      0 = single scattering; N = 1..4 octaves of multiple scattering (docs/design.md §10), their
+//                sun transmittances in the channels of the light buffer, volume or march
 //   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
@@ -32,6 +34,7 @@ uniform vec3 u_albedo;
 uniform vec3 u_irradiance;       // sun E, on a plane perpendicular to the rays
 uniform vec3 u_sun;              // l, toward the sun
 uniform float u_hg_g;
+uniform vec3 u_octave;           // (a, b, c) of the octaves: scattering, sun extinction, anisotropy per octave
 
 const float PI = 3.14159265358979;
 
@@ -47,12 +50,27 @@ float attenuation(float optical_depth) {
 #endif
 }
 
-float phase(float cos_theta) {  // cos_theta = w . l, w the view ray direction
+float phase_g(float cos_theta, float g) {  // cos_theta = w . l, w the view ray direction
 #if PHASE == 1
-    float g = u_hg_g;
     return (1.0 - g * g) / (4.0 * PI * pow(1.0 + g * g - 2.0 * g * cos_theta, 1.5));
 #else
     return 1.0 / (4.0 * PI);
+#endif
+}
+
+float phase(float cos_theta) {
+    return phase_g(cos_theta, u_hg_g);
+}
+
+// The sun's attenuation over an optical depth, per octave channel: channel i with extinction x b^i
+// (OCTAVES; channel 0 is single scattering's), or the one value in every channel.
+vec4 sun_attenuation(float optical_depth) {
+#if OCTAVES
+    float b = u_octave.y;
+    return vec4(attenuation(optical_depth), attenuation(optical_depth * b), attenuation(optical_depth * b * b),
+                attenuation(optical_depth * b * b * b));
+#else
+    return vec4(attenuation(optical_depth));
 #endif
 }
 
@@ -67,12 +85,17 @@ vec2 box_hits(vec3 o, vec3 d) {
 // The sun's transmittance at x inside the box: `steps` midpoint samples from x to the box exit toward the
 // sun, stopped once below min_t (the rest could only lower it, by less than itself). A uniform count:
 // with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
-float sun_march(vec3 x, int steps, float min_t) {
+// Per octave channel (sun_attenuation); it stops once every channel in use is below min_t.
+vec4 sun_march(vec3 x, int steps, float min_t) {
     float ds = max(box_hits(x, u_sun).y, 0.0) / float(steps);  // rounding may put x just outside a face
-    float t = 1.0;
+    vec4 t = vec4(1.0);
     for (int j = 0; j < steps; ++j) {
-        t *= attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);
-        if (t < min_t) break;
+        t *= sun_attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);
+        float live = t.x;  // the octaves' sun paths have less extinction: the last channel in use lasts longest
+#if OCTAVES > 1
+        live = max(live, t[OCTAVES - 1]);
+#endif
+        if (live < min_t) break;
     }
     return t;
 }
@@ -82,27 +105,48 @@ float one_minus_exp_over(float z) {
     return z < 1e-4 ? 1.0 - 0.5 * z : (1.0 - exp(-z)) / z;
 }
 
-// Scattered radiance of one slice interval toward the eye, before the view attenuation of the slices
-// between it and the eye. sigma: extinction at the slice; dt: eye path in the interval; dl: sun path in
-// the interval; t_sun: sun transmittance where the light enters the interval; back_to_front: the eye is
-// on the far side of the interval from the sun (case (a)), else on the same side (case (b)).
-// Returns (C, a): C scattered RGB, a the interval's view transmittance.
-vec4 slice_terms(float sigma, float dt, float dl, float t_sun, float cos_theta, bool back_to_front) {
-    float a = attenuation(sigma * dt);
-    vec3 source = u_albedo * phase(cos_theta) * u_irradiance;
+// One octave's scattered radiance of one interval toward the eye, before the view attenuation of the
+// intervals between it and the eye. sigma: extinction at the sample; dt: eye path in the interval; dl: sun
+// path in the interval; t_sun: sun transmittance where the light enters the interval; back_to_front: the
+// eye is on the far side of the interval from the sun (case (a)), else on the same side (case (b)); a: the
+// interval's view transmittance. The octave scatters albedo x `scatter` of what it extinguishes, its sun
+// path inside the interval has extinction sigma x `sun_scale` and its phase anisotropy is g; single
+// scattering is (1, 1, u_hg_g).
+vec3 scattered(float sigma, float dt, float dl, float t_sun, float cos_theta, bool back_to_front, float a,
+               float scatter, float sun_scale, float g) {
+    vec3 source = u_albedo * scatter * phase_g(cos_theta, g) * u_irradiance;
 #if INTEGRATION == 0
-    vec3 c = source * sigma * dt * t_sun;
+    return source * sigma * dt * t_sun;
 #elif INTEGRATION == 1
-    vec3 c = source * (1.0 - a) * t_sun;
+    return source * (1.0 - a) * t_sun;
 #elif INTEGRATION == 2
-    vec3 c = source * (1.0 - a) * t_sun * attenuation(0.5 * sigma * dl);
+    return source * (1.0 - a) * t_sun * attenuation(0.5 * sigma * sun_scale * dl);
 #else
     // Constant sigma inside the interval, depth u in [0, d] from the sun side: sun exp(-sigma u / cos_s),
     // eye exp(-sigma (d - u) / cos_v) (eye beyond the far side) or exp(-sigma u / cos_v) (same side).
-    float x = sigma * dl, y = sigma * dt;  // optical thickness of the interval along sun and eye paths
+    float x = sigma * sun_scale * dl, y = sigma * dt;  // optical thickness along sun and eye paths
     float f = back_to_front ? y * exp(-min(x, y)) * one_minus_exp_over(abs(x - y))
                             : y * one_minus_exp_over(x + y);
-    vec3 c = source * f * t_sun;
+    return source * f * t_sun;
+#endif
+}
+
+// Returns (C, a): C the scattered RGB of the interval, a its view transmittance. Single scattering reads
+// t_sun.x; with OCTAVES = N (Wrenninge 2013's octaves, docs/design.md §10) octave i reads t_sun[i], the
+// sun's transmittance with extinction x b^i, and scatters with a^i and anisotropy g c^i.
+vec4 slice_terms(float sigma, float dt, float dl, vec4 t_sun, float cos_theta, bool back_to_front) {
+    float a = attenuation(sigma * dt);
+#if OCTAVES
+    vec3 c = vec3(0.0);
+    float scatter = 1.0, sun_scale = 1.0, g = u_hg_g;
+    for (int i = 0; i < OCTAVES; ++i) {
+        c += scattered(sigma, dt, dl, t_sun[i], cos_theta, back_to_front, a, scatter, sun_scale, g);
+        scatter *= u_octave.x;
+        sun_scale *= u_octave.y;
+        g *= u_octave.z;
+    }
+#else
+    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, u_hg_g);
 #endif
     return vec4(c, a);
 }

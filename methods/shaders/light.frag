@@ -8,6 +8,6 @@ void main() {
 #if FLOOR
     out_attenuation = vec4(1.0 - 1e-3 * FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r);
 #else
-    out_attenuation = vec4(attenuation(sigma_t(v_world) * u_light_interval));
+    out_attenuation = sun_attenuation(sigma_t(v_world) * u_light_interval);  // per octave channel
 #endif
 }

@@ -13,5 +13,5 @@ void main() {
     ivec3 idx = ivec3(gl_GlobalInvocationID.xy, u_layer);
     if (idx.x >= u_light_dims.x || idx.y >= u_light_dims.y) return;
     vec3 x = u_box_min + (vec3(idx) + 0.5) * u_cell;
-    imageStore(u_light_image, idx, vec4(sun_march(x, u_light_steps, u_min_transmittance)));
+    imageStore(u_light_image, idx, sun_march(x, u_light_steps, u_min_transmittance));
 }

@@ -31,9 +31,9 @@ float pixel_hash(uvec2 p) {  // a 24-bit integer hash, as a float in [0, 1)
     return float(h >> 8) * (1.0 / 16777216.0);
 }
 
-float sun_transmittance(vec3 x) {
+vec4 sun_transmittance(vec3 x) {  // .x, or one channel per octave
 #if SHADOW == 1
-    return FETCH3D(u_light_volume, (x - u_box_min) / u_box_size).r;
+    return FETCH3D(u_light_volume, (x - u_box_min) / u_box_size);
 #else
     return sun_march(x, u_light_steps, u_min_transmittance);
 #endif

@@ -36,7 +36,7 @@ void main() {
         return;
     }
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
-    float t_sun = FETCH2D(u_shadow, uv).r;
+    vec4 t_sun = FETCH2D(u_shadow, uv);  // .x, or one channel per octave
     out_color = slice_terms(sigma, dt, u_light_interval, t_sun, dot(w, u_sun), u_back_to_front);
 }
 #endif
