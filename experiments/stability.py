@@ -84,6 +84,9 @@ def cases(quick: bool, res: str) -> list[Case]:
     for n in (1, 2, 4096):
         out.append(Case(f"{n} samples (slices or steps)", (), samples=n, methods=realtime))
     out.append(Case("light volume (raymarch shadow=volume)", (), {"shadow": "volume"}, ("raymarch",)))
+    octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
+    out.append(Case("octaves (4, a = b = 0.9), albedo 1", ("medium.albedo=1.0",), octaves, realtime))
+    out.append(Case("octaves (4, a = b = 0.9), density x100", ("medium.extinction=3000",), octaves, realtime))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
     out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
@@ -125,13 +128,23 @@ def cells(quick: bool) -> list[Cell]:
     return out
 
 
-def single_scattering_bound(scene) -> float:
+def single_scattering_bound(scene, g: float | None = None) -> float:
     """albedo * max phase * E: a bound on single-scattered radiance, since integral T sigma dt <= 1."""
     if scene.sun is None:
         return 0.0
     m = scene.medium
-    p_max = 1 / (4 * math.pi) if m.phase == "isotropic" else (1 + abs(m.hg_g)) / (4 * math.pi * (1 - abs(m.hg_g)) ** 2)
+    g = m.hg_g if g is None else g
+    p_max = 1 / (4 * math.pi) if m.phase == "isotropic" else (1 + abs(g)) / (4 * math.pi * (1 - abs(g)) ** 2)
     return float(m.albedo.max() * p_max * scene.sun.irradiance.max())
+
+
+def radiance_bound(scene, params: dict) -> float:
+    """The bound of the row's model: single scattering's, or with octaves (docs/design.md §10)
+    sum_i a^i albedo max p(g c^i) E, each octave being single scattering with less light."""
+    if params.get("scattering") != "octaves":
+        return single_scattering_bound(scene)
+    n, a, c = int(params["octaves"]), float(params["octave_scattering"]), float(params["octave_phase"])
+    return sum(a**i * single_scattering_bound(scene, scene.medium.hg_g * c**i) for i in range(n))
 
 
 # "converges": at 4x the slices or steps the error falls at no less than this share of the order the method's
@@ -151,10 +164,11 @@ def judge(table):
                    "negative_count", "rel_l2"):
         if column not in t:  # a table with no refused row, or no rendered one, lacks the other kind's columns
             t[column] = np.nan
-    bounds = {}
-    for ov in set(t["scene_overrides"].dropna()):
-        bounds[ov] = single_scattering_bound(load_scene(SCENE, json.loads(ov)))
-    t["bound"] = t["scene_overrides"].map(bounds)
+    scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
+    model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase")
+             if c in t]
+    t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c[len("param_"):]: r[c] for c in model})
+                  for _, r in t.iterrows()]
     ok = t["status"] == "ok"
     # 1e-6 absolute: float32 rounding on images whose bound is about 0.1
     t["bounded"] = ok & (t["max_radiance"] <= t["bound"] * (1 + 1e-4) + 1e-6)

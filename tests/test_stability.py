@@ -93,8 +93,9 @@ def test_suite_covers_the_design_cases():
     names = " | ".join(c.name for c in stability.cases(False, RES))
     for needle in ("density x0.0001", "density x10000", "empty volume", "single voxel", "thin sheet", "grazing",
                    "v.l=+1", "v.l=-1", "v.l=+1e-3", "v.l=-1e-3", "fov 5", "fov 120", "box face", "inside the box",
-                   "1 samples", "2 samples", "4096 samples", "light volume", "albedo 0", "albedo 1", "g=+0.99",
-                   "g=-0.99", "8-bit", "16-bit", "linear attenuation", "riemann", "beyond the device", "memory budget"):
+                   "1 samples", "2 samples", "4096 samples", "light volume", "octaves (4", "albedo 0", "albedo 1",
+                   "g=+0.99", "g=-0.99", "8-bit", "16-bit", "linear attenuation", "riemann", "beyond the device",
+                   "memory budget"):
         assert needle in names, needle
 
 
@@ -149,3 +150,16 @@ def test_converges_means_the_promised_order_not_merely_a_smaller_error():
     assert converges(0.016, 0.016 / 16, 2) and converges(0.016, 0.016 / 3.1, 1)
     assert not converges(0.016, 0.016 / 4, 2)  # first order where the rule promises second
     assert converges(0.002, 0.0009, 2)  # already below the absolute level
+
+
+def test_octave_rows_are_held_to_the_octave_bound(tmp_path):
+    """The octaves add light, so their rows are bounded by sum_i a^i albedo max p_i E, not single
+    scattering's bound, which a bright octave image exceeds."""
+    octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
+    over = ("camera.resolution=[24,24]", "medium.albedo=1.0", "medium.extinction=300")
+    cells = [Cell.make("cumulus", "raymarch", octaves, over, {"case": "octaves", "default_config": True,
+                                                             "samples_factor": 1})]
+    judged = stability.judge(run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)).iloc[0]
+    single = stability.single_scattering_bound(load_scene("cumulus", list(over)))
+    assert judged["bound"] == pytest.approx(single * (1 + 0.9 + 0.81 + 0.729))
+    assert judged["max_radiance"] > single and judged["passes"]
