@@ -225,3 +225,16 @@ def test_noise_check_passes_gaussian_noise_and_flags_a_heavy_tail():
     assert "heavy tail" in flagged["noise_warning"] and flagged["tail_share"] > 0.5
     stuck = noise_statistics(first, [estimate(1.0) for _ in range(4)])  # quarters as noisy as the whole
     assert "1 / sqrt(spp)" in stuck["noise_warning"]
+
+
+def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_one_over_sqrt_spp():
+    """With roulette off (the default) the noise of a quarter of the samples is twice that of all of them
+    and no handful of pixels carries it; albedo 0.99 is where roulette made fireflies."""
+    scene = load_scene("cumulus", ["camera.resolution=[24,24]", "medium.albedo=0.99"])
+    r = _mitsuba(scene, scattering="multiple", spp=256, estimate_noise=True)
+    assert r.stats["rr_depth"] > r.stats["max_depth"] >= 1 << 16
+    assert "noise_warning" not in r.stats, r.stats.get("noise_warning")
+    assert 1.5 < r.stats["spp_scaling"] < 2.7 and r.stats["tail_share"] < 0.25  # measured 1.96, 0.089
+    # planted: roulette from depth 5, as before; measured scaling 1.25 (noise twice as high, not falling)
+    with_roulette = _mitsuba(scene, scattering="multiple", spp=256, estimate_noise=True, rr_depth=5)
+    assert "1 / sqrt(spp)" in with_roulette.stats["noise_warning"]
