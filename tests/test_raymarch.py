@@ -30,8 +30,9 @@ def cumulus():
 
 @pytest.mark.parametrize("shadow", ["march", "volume"])
 def test_converges_to_the_quadrature(cumulus, shadow):
-    """Done-when of issue 10: at least 4x from 50 to 200 steps, at most 2% at 200. Measured (llvmpipe):
-    march 0.138 -> 0.0070, volume 0.130 -> 0.0178 (its floor: trilinear transmittance between texels)."""
+    """Done-when of issue 10: at least 4x from 50 to 200 steps, at most 2% at 200. Measured at 64x64
+    (llvmpipe): march 0.138 -> 0.0070, volume 0.130 -> 0.0178 (its floor: trilinear transmittance between
+    texels)."""
     scene, ref = cumulus
     coarse, fine = (rel_l2(_march(scene, steps=n, shadow=shadow).radiance, ref.radiance) for n in (50, 200))
     assert coarse >= 4 * fine and fine <= 0.02, (coarse, fine)
