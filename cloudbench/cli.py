@@ -43,7 +43,7 @@ def render_to_dir(scene, method_name: str, params: dict, out: Path, *, warmup=No
     cls.resolve_params(params)  # fail on a bad parameter before any work
     with atomic.AtomicDir(out) as target:  # checks the folder is writable before rendering
         with cls.session():
-            result = render(cls, scene, params, warmup=warmup, frames=frames)
+            result = render(cls, scene, params, warmup=warmup, frames=frames, count=True)  # the cost in stats
         record = {
             "method": method_name,
             "params": result.params,
