@@ -25,7 +25,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import expected, figure, markdown
 from cloudbench.runner import Cell
 
-from .common import realtime_methods, sampling, sun_at_angle
+from .common import realtime_methods, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -114,7 +114,9 @@ def cells(quick: bool) -> list[Cell]:
         for method in case.methods or plugins.method_names():
             params = dict(case.params) if method in realtime else {}
             if method in realtime and case.samples is not None:
-                params.update(sampling(method, case.samples))
+                # the samples along a view ray only (BR's light slices stay: 4096 of them would make a shadow
+                # volume beyond GL_MAX_3D_TEXTURE_SIZE, a refusal, not the case)
+                params[plugins.get_method(method).samples_param] = case.samples
             if method == "mitsuba":
                 params = {"spp": spp}
             labels = {"case": case.name, "default_config": case.default_config, "samples_factor": 1,
