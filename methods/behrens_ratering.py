@@ -11,8 +11,6 @@ static: pass 1 runs once during set-up and frames run pass 2 only.
 
 from __future__ import annotations
 
-import time
-
 from cloudbench.method import Param
 
 from . import gl, slicing
@@ -99,10 +97,7 @@ class BehrensRatering(GLSliceMethod):
         self.memory["light_slice_vertices"] = self.light_vbo.size
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
-            t0 = time.perf_counter()
-            self.build_shadow_volume()
-            self.ctx.finish()
-            self.shadow_volume_ms = (time.perf_counter() - t0) * 1e3
+            self.shadow_volume_ms = self.timed_build(self.build_shadow_volume)
 
     def build_shadow_volume(self):
         """Pass 1: light slices in the order light travels; after each, copy the map into the next layer."""

@@ -160,6 +160,13 @@ class GLMethod(Method):
         self.owned.append(obj)
         return obj
 
+    def timed_build(self, build) -> float:
+        """Run a set-up pass a static sun allows to cache (a shadow or light volume); its wall ms."""
+        t0 = time.perf_counter()
+        build()
+        self.ctx.finish()
+        return (time.perf_counter() - t0) * 1e3
+
     def octaves(self) -> int:
         """Octaves rendered: 0 for single scattering (and for a method without the octave parameters)."""
         return self.p["octaves"] if self.p.get("scattering") == "octaves" else 0

@@ -15,7 +15,6 @@ stop once their transmittance is below `min_transmittance`; the bias that adds i
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -149,10 +148,7 @@ class Raymarch(GLMethod):
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"])
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
-            t0 = time.perf_counter()
-            self.build_light_volume()
-            self.ctx.finish()
-            self.shadow_volume_ms = (time.perf_counter() - t0) * 1e3
+            self.shadow_volume_ms = self.timed_build(self.build_light_volume)
 
     def build_light_volume(self):
         """One dispatch per z layer, each texel a secondary march; a barrier before the march reads it."""
