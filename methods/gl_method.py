@@ -60,12 +60,47 @@ OCTAVE_PARAMS = (
 )
 
 
+# Kniss et al. 2003's indirect term and the sideways spread of light (docs/design.md §10), for the methods
+# whose light buffer propagates slice to slice (svs, half_angle): a second light buffer whose channels are
+# blurred as they propagate. The blur's variance per axis grows as spread^2 mean free paths^2 (at density 1)
+# per unit optical depth crossed: zero in empty space, independent of the slice count.
+SPREAD_MAX = 16.0
+KNISS_PARAMS = (
+    Param("indirect_scattering", float, 1.0, "Kniss: the indirect light scatters albedo x this of what it "
+          "extinguishes, isotropically", lo=0.0, hi=1.0),
+    Param("indirect_extinction_r", float, 0.25, "Kniss: scale of sigma_t on the indirect light's path, red",
+          lo=0.0, hi=1.0),
+    Param("indirect_extinction_g", float, 0.25, "Kniss: the same, green", lo=0.0, hi=1.0),
+    Param("indirect_extinction_b", float, 0.25, "Kniss: the same, blue", lo=0.0, hi=1.0),
+    Param("indirect_spread", float, 1.0, "Kniss: sideways spread of the indirect light (its blur's standard "
+          "deviation: spread mean free paths at density 1 x sqrt(optical depth crossed))", lo=0.0, hi=SPREAD_MAX),
+)
+OCTAVE_SPREAD_PARAM = Param(
+    "octave_spread", float, 0.0, "octaves: sideways spread of octave i's light, blurred as it propagates (standard "
+    "deviation i x spread mean free paths at density 1 x sqrt(optical depth crossed)); 0 = none, no second buffer",
+    lo=0.0, hi=SPREAD_MAX)
+
+
+def spreading_params() -> tuple:
+    """The scattering choices and parameters of a method with a propagating light buffer."""
+    choices = (*OCTAVE_PARAMS[0].choices, "kniss")
+    scattering = Param("scattering", str, "single", OCTAVE_PARAMS[0].help + "; kniss = Kniss et al. 2003's "
+                       "blurred indirect term", choices=choices)
+    return (scattering, *OCTAVE_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS)
+
+
 def octave_label(params: dict) -> str:
-    """The series suffix of the octave approximation ('' for single scattering)."""
-    if params.get("scattering", "single") != "octaves":
+    """The series suffix of the multiple-scattering approximation ('' for single scattering)."""
+    mode = params.get("scattering", "single")
+    if mode == "kniss":
+        w, r, g, b, s = (params.get(p.name, p.default) for p in KNISS_PARAMS)
+        ext = f"{r:g}" if r == g == b else f"{r:g}/{g:g}/{b:g}"
+        return f" + Kniss ({w:g}, {ext}, spread {s:g})"
+    if mode != "octaves":
         return ""
-    n, a, b, c = (params.get(k, p.default) for k, p in ((p.name, p) for p in OCTAVE_PARAMS[1:]))
-    return f" + {n} octaves ({a:g}, {b:g}, {c:g})"
+    n, a, b, c = (params.get(p.name, p.default) for p in OCTAVE_PARAMS[1:])
+    spread = params.get("octave_spread", 0.0)
+    return f" + {n} octaves ({a:g}, {b:g}, {c:g})" + (f", spread {spread:g}" if spread else "")
 
 
 class GLMethod(Method):
@@ -171,13 +206,36 @@ class GLMethod(Method):
         """Octaves rendered: 0 for single scattering (and for a method without the octave parameters)."""
         return self.p["octaves"] if self.p.get("scattering") == "octaves" else 0
 
+    def kniss(self) -> bool:
+        return self.p.get("scattering") == "kniss"
+
     def light_channels(self) -> int:
-        """Channels of the sun's transmittance in light buffers and volumes: one per octave, or one."""
-        return 4 if self.octaves() else 1
+        """Channels of the sun's transmittance in light buffers and volumes: one per octave (Kniss: the direct
+        sun and the indirect RGB), or one."""
+        return 4 if self.octaves() or self.kniss() else 1
+
+    def light_extinction(self) -> np.ndarray:
+        """Per light channel, the scale of sigma_t on its sun path: b^i for octave i; Kniss: 1, then the
+        indirect extinctions; single scattering: 1."""
+        if self.octaves():
+            return self.p["octave_extinction"] ** np.arange(4.0)
+        if self.kniss():
+            return np.array([1.0, *(self.p[f"indirect_extinction_{c}"] for c in "rgb")])
+        return np.ones(4)
+
+    def spread(self) -> np.ndarray | None:
+        """Per light channel, the sideways spread (in mean free paths at density 1 per sqrt(optical depth)),
+        or None where no channel spreads (then there is no second light buffer)."""
+        if self.octaves() and self.p.get("octave_spread", 0.0) > 0:
+            return self.p["octave_spread"] * np.arange(4.0)  # octave i spreads i times as wide; 0 is single's
+        if self.kniss() and self.p["indirect_spread"] > 0:
+            return self.p["indirect_spread"] * np.array([0.0, 1.0, 1.0, 1.0])
+        return None
 
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", "OCTAVES": self.octaves(), **extra}
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", "OCTAVES": self.octaves(),
+            "KNISS": int(self.kniss()), **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -203,6 +261,9 @@ class GLMethod(Method):
         if self.octaves():
             set_uniforms(prog, u_octave=np.array([self.p["octave_scattering"], self.p["octave_extinction"],
                                                   self.p["octave_phase"]]))
+        if self.kniss():
+            set_uniforms(prog, u_indirect=float(self.p["indirect_scattering"]))
+        set_uniforms(prog, u_light_extinction=self.light_extinction())
 
     # ------------------------------------------------------------------------ programs and their variants
 

@@ -6,6 +6,8 @@
 //   PHASE        0 = isotropic, 1 = Henyey-Greenstein
 //   OCTAVES      0 = single scattering; N = 1..4 octaves of multiple scattering (docs/design.md §10), their
 //                sun transmittances in the channels of the light buffer, volume or march
+//   KNISS        Kniss et al. 2003's indirect term (slice methods): channel 0 the direct sun, channels 1-3
+//                the blurred, chromatically attenuated indirect light (docs/design.md §10)
 //   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
@@ -35,6 +37,8 @@ uniform vec3 u_irradiance;       // sun E, on a plane perpendicular to the rays
 uniform vec3 u_sun;              // l, toward the sun
 uniform float u_hg_g;
 uniform vec3 u_octave;           // (a, b, c) of the octaves: scattering, sun extinction, anisotropy per octave
+uniform vec4 u_light_extinction; // per light channel: the scale of sigma_t on its sun path (1 single)
+uniform float u_indirect;        // KNISS: the indirect term scatters albedo x this of what it extinguishes
 
 const float PI = 3.14159265358979;
 
@@ -62,13 +66,17 @@ float phase(float cos_theta) {
     return phase_g(cos_theta, u_hg_g);
 }
 
-// The sun's attenuation over an optical depth, per octave channel: channel i with extinction x b^i
-// (OCTAVES; channel 0 is single scattering's), or the one value in every channel.
+// The sun's attenuation over an optical depth, per light channel: channel i with extinction x
+// u_light_extinction[i] (b^i for octave i, the indirect extinctions for KNISS; channel 0 is single
+// scattering's), or the one value in every channel.
 vec4 sun_attenuation(float optical_depth) {
-#if OCTAVES
-    float b = u_octave.y;
-    return vec4(attenuation(optical_depth), attenuation(optical_depth * b), attenuation(optical_depth * b * b),
-                attenuation(optical_depth * b * b * b));
+#if OCTAVES || KNISS
+    vec4 tau = optical_depth * u_light_extinction;
+#if ATTENUATION == 1
+    return 1.0 - tau;
+#else
+    return exp(-tau);
+#endif
 #else
     return vec4(attenuation(optical_depth));
 #endif
@@ -145,6 +153,13 @@ vec4 slice_terms(float sigma, float dt, float dl, vec4 t_sun, float cos_theta, b
         sun_scale *= u_octave.y;
         g *= u_octave.z;
     }
+#elif KNISS
+    // The direct sun with the phase function, plus the indirect light, scattered isotropically (Kniss:
+    // the indirect light has lost its direction) with its own per-channel sun-path extinction.
+    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, u_hg_g);
+    for (int k = 0; k < 3; ++k)
+        c[k] += scattered(sigma, dt, dl, t_sun[k + 1], cos_theta, back_to_front, a, u_indirect,
+                          u_light_extinction[k + 1], 0.0)[k];
 #else
     vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, u_hg_g);
 #endif
