@@ -64,8 +64,28 @@ def flip(srgb: np.ndarray, srgb_reference: np.ndarray) -> float:
 # the whole frame average in the black background around a cloud (cumulus covers about a fifth of the
 # fig4 frame); the `_cloud` columns are the same metrics over these pixels only.
 CLOUD_TRANSMITTANCE = 0.99
+# Bands of the reference's view transmittance, from the cloud's core (opaque) to its rims (nearly clear): the
+# `bias_BAND` columns are the signed error over the band's pixels relative to their reference radiance,
+# sum(image - reference) / sum(reference), so a model that is too bright at the rims and too dark in the
+# core shows opposite signs even where their rel-L2 would be the same.
+VIEW_TRANSMITTANCE_BANDS = (("core", 0.0, 0.01), ("inner", 0.01, 0.1), ("outer", 0.1, 0.5), ("rim", 0.5, 0.99))
 # The columns that depend on the image's values, NaN for a row whose image has a NaN, Inf or negative pixel.
 ERROR_COLUMNS = ("rel_l2", "rmse", "psnr", "delta_e_mean", "delta_e_p95", "flip")
+BIAS_COLUMNS = ("mean_ratio", *(f"bias_{name}" for name, _, _ in VIEW_TRANSMITTANCE_BANDS))
+
+
+def signed_errors(radiance: np.ndarray, ref_radiance: np.ndarray, ref_transmittance: np.ndarray) -> dict:
+    """mean_ratio (image mean over reference mean) and the signed error per view-transmittance band (NaN
+    where a band has no pixel or no reference light)."""
+    per_pixel, ref_pixel = radiance.sum(axis=-1), ref_radiance.sum(axis=-1)
+    total = float(ref_pixel.sum())
+    out = {"mean_ratio": float(per_pixel.sum()) / total if total > 0 else math.nan}
+    t = np.asarray(ref_transmittance)
+    for name, lo, hi in VIEW_TRANSMITTANCE_BANDS:
+        band = (t >= lo) & (t < hi)
+        ref_sum = float(ref_pixel[band].sum())
+        out[f"bias_{name}"] = float((per_pixel[band] - ref_pixel[band]).sum()) / ref_sum if ref_sum > 0 else math.nan
+    return out
 
 
 def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
@@ -96,8 +116,9 @@ def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> 
         "transmittance_mae": float(np.abs(transmittance - ref_transmittance).mean()) if valid else math.nan,
     }
     if not valid:
-        return {**out, **{name: math.nan for name in ERROR_COLUMNS},
+        return {**out, **{name: math.nan for name in (*ERROR_COLUMNS, *BIAS_COLUMNS)},
                 **{f"{name}_cloud": math.nan for name in ERROR_COLUMNS}}
+    out.update(signed_errors(radiance, ref_radiance, ref_transmittance))
     test_srgb, ref_srgb = preview(scene, radiance, transmittance), preview(scene, ref_radiance, ref_transmittance)
     de, fl = delta_e_2000(test_srgb, ref_srgb), flip_map(test_srgb, ref_srgb)
     for suffix, mask in (("", np.ones_like(cloud)), ("_cloud", cloud)):

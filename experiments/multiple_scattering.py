@@ -1,7 +1,27 @@
 """Multiple scattering: how far each real-time method's approximation of a cloud's brightness is from
-Mitsuba's path-traced multiple scattering (docs/design.md §10)."""
+Mitsuba's path-traced multiple scattering (docs/design.md §10).
+
+Six settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), each isotropic and
+with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering and Wrenninge's octaves at
+their literature values (N = 3, a = b = c = 0.5); `svs` and `half_angle` also Kniss's indirect term and
+octaves whose light spreads sideways. Each approximation's parameters are fitted on setting A of its
+phase function (`calibrate`, a grid search) and reported on B and C, where they were not fitted.
+"""
 
 from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+
+import numpy as np
+
+from cloudbench.experiment import Experiment
+from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows
+from cloudbench.runner import Cell
+
+from .common import realtime_methods
 
 SCENE = "cumulus"
 
@@ -14,6 +34,12 @@ _GEOMETRY = {
 }
 _PHASE = {"iso": [], "hg": ["medium.phase=\"hg\"", "medium.hg_g=0.8"]}
 SETTINGS = {f"{g}-{p}": go + po for g, go in _GEOMETRY.items() for p, po in _PHASE.items()}
+FIT_ON = {"iso": "A-iso", "hg": "A-hg"}  # where each phase function's parameters are fitted
+FIT_METHOD = "svs"  # the fits render with this method (the approximations' parameters are the method's own)
+SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
+LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
+              "octave_phase": 0.5}  # Wrenninge 2013 / Hillaire 2016
+FIT_VERSION = 1  # bumped when the fit's grids or objective change, so a cached fit is not reused
 
 
 def size(quick: bool) -> int:
@@ -21,11 +47,320 @@ def size(quick: bool) -> int:
 
 
 def reference(quick: bool) -> tuple[str, dict]:
-    """Mitsuba multiple scattering, Russian roulette off (the method's default): at 64x64 and 4096 spp
-    its noise is about 1.4% (5.7% at 256 spp, falling as 1 / sqrt(spp)), small beside the errors measured."""
+    """Mitsuba multiple scattering, Russian roulette off (the method's default). At 64x64 and 4096 spp the
+    noise is 1.4% isotropic and about 5% with g = 0.8 (forward scattering makes the sun's sample noisier)."""
     return "mitsuba", {"scattering": "multiple", "spp": 256 if quick else 4096}
 
 
 def overrides(setting: str, quick: bool) -> list[str]:
     n = size(quick)
     return [f"camera.resolution=[{n},{n}]", *SETTINGS[setting]]
+
+
+def samples(quick: bool) -> tuple[int, ...]:
+    """Samples along a ray for the error-against-cost sweep on A-iso; the other settings use the default."""
+    return (200,) if quick else (50, 100, 200, 400)
+
+
+# ---------------------------------------------------------------------------- calibration
+
+def _grids(quick: bool, phase: str) -> dict:
+    if quick:
+        b, c, s, k = (0.5, 0.9), (0.5,) if phase == "iso" else (0.5, 1.0), (1.0, 4.0), (0.1, 0.5)
+    else:
+        b = (0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+        c = (0.5,) if phase == "iso" else (0.25, 0.5, 0.75, 1.0)  # c does nothing without anisotropy
+        s, k = (0.5, 1.0, 2.0, 4.0, 8.0), (0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
+    return {"b": b, "c": c, "spread": s, "k": k, "kniss_spread": (0.0, *s), "a_steps": 41, "w_steps": 81}
+
+
+def _rel(image, ref) -> float:
+    return float(np.linalg.norm(image - ref) / np.linalg.norm(ref))
+
+
+def _octave_images(render, params: dict) -> list[np.ndarray]:
+    """The four octaves' images at (b, c, spread) of `params`: the image of N octaves at a = b minus that
+    of N - 1, over b^(N-1). Every (N, a) image is then sum_i a^i I_i with no new render (a enters only as
+    the octaves' weights)."""
+    b = params["octave_extinction"]
+    totals = [render({**params, "octaves": n, "octave_scattering": b}) for n in (1, 2, 3, 4)]
+    return [totals[0]] + [(totals[i] - totals[i - 1]) / b**i for i in (1, 2, 3)]
+
+
+def _best_octaves(images, ref, b, a_steps):
+    """(rel-L2, N, a) minimising over N = 1..4 and a in [0, b]."""
+    best = (math.inf, 1, 0.0)
+    for a in np.linspace(0.0, b, a_steps):
+        total = np.zeros_like(images[0])
+        for n in range(1, 5):
+            total = total + a ** (n - 1) * images[n - 1]
+            best = min(best, (_rel(total, ref), n, float(a)))
+    return best
+
+
+def calibrate(phase: str, quick: bool) -> dict:
+    """Grid-search each approximation's parameters on setting FIT_ON[phase] with FIT_METHOD: approximation ->
+    {"params": ..., "rel_l2": ...}. Cached by content (scene, reference, grids, method, version)."""
+    from cloudbench import atomic, plugins
+    from cloudbench.method import render as render_method
+    from cloudbench.refcache import cache_dir, reference_for
+    from cloudbench.scene import load_scene
+
+    setting, grids = FIT_ON[phase], _grids(quick, phase)
+    scene = load_scene(SCENE, overrides(setting, quick))
+    ref_method, ref_params = reference(quick)
+    blob = json.dumps([scene.content_hash(), ref_method, sorted(ref_params.items()), grids, FIT_METHOD,
+                       FIT_VERSION], default=str)
+    path = cache_dir() / f"fit-{hashlib.sha256(blob.encode()).hexdigest()[:20]}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    method = plugins.get_method(FIT_METHOD)
+    with plugins.get_method(ref_method).session():
+        ref = reference_for(scene, ref_method, ref_params).radiance.astype(np.float64)
+    renders = 0
+
+    def render(params):
+        nonlocal renders
+        renders += 1
+        return render_method(method, scene, params, warmup=0, frames=1).radiance.astype(np.float64)
+
+    out = {}
+    with method.session():
+        single = render({})
+        out["single"] = {"params": {}, "rel_l2": _rel(single, ref)}
+        # octaves: (b, c) on the grid, (N, a) exactly from the octave images
+        best = (math.inf,)
+        for b, c in itertools.product(grids["b"], grids["c"]):
+            imgs = _octave_images(render, {"scattering": "octaves", "octave_extinction": b, "octave_phase": c})
+            err, n, a = _best_octaves(imgs, ref, b, grids["a_steps"])
+            best = min(best, (err, n, a, b, c))
+        err, n, a, b, c = best
+        out["octaves"] = {"params": {"scattering": "octaves", "octaves": n, "octave_scattering": round(a, 4),
+                                     "octave_extinction": b, "octave_phase": c}, "rel_l2": err}
+        # octaves with sideways spread: around the octaves' best b, their c, the spread on its grid
+        near_b = sorted({x for x in grids["b"] if abs(x - b) <= 0.1 + 1e-9})
+        best = (math.inf,)
+        for b2, s in itertools.product(near_b, grids["spread"]):
+            imgs = _octave_images(render, {"scattering": "octaves", "octave_extinction": b2, "octave_phase": c,
+                                           "octave_spread": s})
+            e2, n2, a2 = _best_octaves(imgs, ref, b2, grids["a_steps"])
+            best = min(best, (e2, n2, a2, b2, s))
+        e2, n2, a2, b2, s = best
+        out["octaves_spread"] = {"params": {"scattering": "octaves", "octaves": n2, "octave_scattering": round(a2, 4),
+                                            "octave_extinction": b2, "octave_phase": c, "octave_spread": s},
+                                 "rel_l2": e2}
+        # Kniss: the image is single + w x indirect, so w comes exactly from one render per (k, spread)
+        best = (math.inf,)
+        w_max = method.param("indirect_scattering").hi
+        for k, s in itertools.product(grids["k"], grids["kniss_spread"]):
+            p = {"scattering": "kniss", "indirect_scattering": 1.0, "indirect_spread": s,
+                 **{f"indirect_extinction_{ch}": k for ch in "rgb"}}
+            indirect = render(p) - single
+            for w in np.linspace(0.0, w_max, grids["w_steps"]):
+                best = min(best, (_rel(single + w * indirect, ref), float(w), k, s))
+        err, w, k, s = best
+        out["kniss"] = {"params": {"scattering": "kniss", "indirect_scattering": round(w, 4), "indirect_spread": s,
+                                   **{f"indirect_extinction_{ch}": k for ch in "rgb"}}, "rel_l2": err}
+    out["_fit"] = {"setting": setting, "method": FIT_METHOD, "renders": renders, "grids": grids}
+    atomic.write_bytes(path, json.dumps(out, indent=1).encode())
+    return out
+
+
+# ---------------------------------------------------------------------------- cells and report
+
+def approximations(method: str, fits: dict) -> list[tuple[str, dict]]:
+    """(label, params) of every approximation `method` renders, fitted ones from `fits`."""
+    out = [("single", {}), ("octaves (literature)", dict(LITERATURE)), ("octaves (fitted)", fits["octaves"]["params"])]
+    if method in SPREADING:
+        out += [("kniss (defaults)", {"scattering": "kniss"}), ("kniss (fitted)", fits["kniss"]["params"]),
+                ("octaves + spread (fitted)", fits["octaves_spread"]["params"])]
+    return out
+
+
+def cells(quick: bool) -> list[Cell]:
+    from cloudbench import plugins
+
+    ref = reference(quick)
+    fits = {phase: calibrate(phase, quick) for phase in FIT_ON}
+    out = []
+    for setting in SETTINGS:
+        phase = setting.split("-")[1]
+        for method in realtime_methods():
+            sampler = plugins.get_method(method)
+            counts = samples(quick) if setting == "A-iso" else (None,)
+            for (label, params), n in itertools.product(approximations(method, fits[phase]), counts):
+                sampled = {**params, **(sampler.sampling(n) if n else {})}
+                out.append(Cell.make(SCENE, method, sampled, overrides(setting, quick), reference=ref,
+                                     labels={"setting": setting, "approximation": label,
+                                             "fitted_on": FIT_ON[phase] if "fitted" in label else ""}))
+    return out
+
+
+def _denoised(t):
+    """rel-L2 with the reference's own noise taken out (independent noise adds in quadrature)."""
+    return np.sqrt(np.maximum(t["rel_l2"] ** 2 - t["reference_noise"] ** 2, 0.0))
+
+
+def _default_rows(t):
+    """The rows at each method's default sampling (the settings other than A-iso have only those)."""
+    from cloudbench import plugins
+
+    def is_default(row):
+        m = plugins.get_method(row["method"])
+        return row[f"param_{m.samples_param}"] == m.param(m.samples_param).default
+
+    return t[t.apply(is_default, axis=1)]
+
+
+def report(table, out, quick):
+    from cloudbench import plugins
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
+
+    t = ok_rows(table)
+    t["rel_l2_denoised"] = _denoised(t)
+    t["series"] = t["method"] + " " + t["approximation"]
+    d = _default_rows(t)
+    single = d[d["approximation"] == "single"].set_index(["method", "setting"])["rel_l2"]
+    d = d.assign(cut=[single.get((m, s), math.nan) / e for m, s, e in zip(d["method"], d["setting"], d["rel_l2"])])
+
+    # the references: noise and the brightness multiple scattering adds
+    ref_method, ref_params = reference(quick)
+    refs = []
+    with plugins.get_method(ref_method).session():
+        for setting in SETTINGS:
+            scene = load_scene(SCENE, overrides(setting, quick))
+            multiple, quad = reference_for(scene, ref_method, ref_params), reference_for(scene)
+            stats = multiple.stats
+            refs.append({"setting": setting, "reference_noise": multiple.noise,
+                         "spp_scaling": stats.get("spp_scaling"), "tail_share": stats.get("tail_share"),
+                         "mean_multiple_over_single": float(multiple.radiance.mean() / quad.radiance.mean()),
+                         "reference_ms": multiple.timings.get("frame_ms")})
+    lines = [f"Reference: Mitsuba `volpath`, multiple scattering with Russian roulette off, {ref_params['spp']} spp "
+             f"at {size(quick)}x{size(quick)}; its noise from four quarter-spp seeds (`spp_scaling` 2 means it "
+             "falls as 1 / sqrt(spp); `tail_share` is the share of the squared difference in the largest 0.1% of "
+             "pixels). `mean_multiple_over_single`: the image mean of multiple over single scattering (the "
+             "quadrature): the brightness every single-scattering method misses.", "", markdown(pd_frame(refs)), ""]
+
+    fit_rows = []
+    for label in ("octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)"):
+        for setting in FIT_ON.values():
+            r = d[(d["approximation"] == label) & (d["setting"] == setting) & (d["method"] == FIT_METHOD)]
+            if len(r):
+                r = r.iloc[0]
+                keys = _FIT_KEYS["kniss" if "kniss" in label else "spread" if "spread" in label else "octaves"]
+                params = {k: r[f"param_{k}"] for k in keys}
+                fit_rows.append({"approximation": label, "fitted on": setting, "parameters": _params_text(params)})
+    lines += ["Fitted parameters: a grid search on the setting named, rendered with `svs`, minimising rel-L2 "
+              "against the reference; (N, a) of the octaves and Kniss's weight come exactly from per-octave and "
+              "indirect images (no render per value). Every other setting of the same phase function reuses them "
+              "unchanged.", "", markdown(pd_frame(fit_rows)), ""]
+
+    wide = d.pivot_table(index="series", columns="setting", values="rel_l2")
+    cut = d.pivot_table(index="series", columns="setting", values="cut")
+    lines += ["rel-L2 against the reference at each method's default sampling (200 slices or steps):", "",
+              wide.reset_index().to_markdown(index=False, floatfmt=".3f"), "",
+              "Cut: single scattering's rel-L2 over the approximation's (same method and setting):", "",
+              cut.reset_index().to_markdown(index=False, floatfmt=".2f"), ""]
+    lines += _goal_lines(d)
+    bias_cols = ["series", "setting", "mean_ratio", "bias_core", "bias_inner", "bias_outer", "bias_rim", "rel_l2",
+                 "rel_l2_denoised"]
+    svs = d[d["method"] == FIT_METHOD].sort_values(["setting", "approximation"])
+    lines += ["Where each approximation is too bright or too dark (`svs`): the signed error in bands of the "
+              "reference's view transmittance T, sum(image - reference) / sum(reference) over the band's pixels: "
+              "core T < 0.01, inner 0.01-0.1, outer 0.1-0.5, rim 0.5-0.99; `mean_ratio` is the image mean over "
+              "the reference's. `rel_l2_denoised` takes the reference's noise out in quadrature.", "",
+              markdown(svs[bias_cols]), ""]
+    sweep = t[t["setting"] == "A-iso"].assign(variant=lambda x: x["series"])
+    lines += [error_vs_time_plot(sweep, out / "ms_error_vs_time.png", "A-iso: error against frame time"), "",
+              "A-iso, every method and approximation over " + ", ".join(map(str, samples(quick))) + " samples per ray.",
+              ""]
+    if sweep["texture_fetches"].notna().any():
+        lines += [error_vs_time_plot(sweep, out / "ms_error_vs_fetches.png", "A-iso: error against texture fetches",
+                                     time="fetches_per_pixel", xlabel="texture fetches per pixel (counted)"), ""]
+    grid = _image_grid(d, out, quick)
+    if grid:
+        lines += [grid, "", "`svs` at 200 slices per setting (rows), each approximation and the reference "
+                  "(columns); under each image its signed difference from the reference, (image - reference) / "
+                  "max(reference), red too bright, blue too dark, full scale +-0.5.", ""]
+    return lines
+
+
+_OCTAVE_KEYS = ("octaves", "octave_scattering", "octave_extinction", "octave_phase")
+_FIT_KEYS = {"octaves": _OCTAVE_KEYS, "spread": (*_OCTAVE_KEYS, "octave_spread"),
+             # the fit gives the three indirect extinctions one value: a grey cloud has no colour to fit
+             "kniss": ("indirect_scattering", "indirect_extinction_r", "indirect_spread")}
+
+
+def _params_text(params: dict) -> str:
+    return ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in params.items())
+
+
+def pd_frame(rows):
+    import pandas as pd
+
+    return pd.DataFrame(rows)
+
+
+def _goal_lines(d) -> list[str]:
+    """How far the best approximation is from the issue's goal: 5x on its fitted setting, 3x elsewhere."""
+    lines = []
+    fitted = d[d["approximation"].str.contains("fitted") & (d["method"] == FIT_METHOD)]
+    for phase, setting in FIT_ON.items():
+        rows = fitted[fitted["setting"].str.endswith(phase)]
+        if not len(rows):
+            continue
+        per = rows.pivot_table(index="approximation", columns="setting", values="cut")
+        best = per[setting].idxmax()
+        others = [s for s in per.columns if s != setting]
+        worst_other = per.loc[best, others].min() if others else math.nan
+        lines.append(f"- **{phase}**: the best fitted approximation on {setting} is `{best}`, a cut of "
+                     f"{per.loc[best, setting]:.2f}x there (goal 5x) and at least {worst_other:.2f}x on "
+                     f"{', '.join(others)} (goal 3x).")
+    return (["Against the goal (an approximation that cuts single scattering's rel-L2 5x where it was fitted and "
+             "3x where it was not), `svs`:", "", *lines, ""] if lines else [])
+
+
+def _image_grid(d, out, quick):
+    from cloudbench.imageio import display_srgb
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
+
+    renders = out / "renders"
+    rows = d[d["method"] == FIT_METHOD]
+    labels = ["single", "octaves (literature)", "octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)"]
+    entries = []
+    for setting in SETTINGS:
+        r = rows[rows["setting"] == setting].set_index("approximation")
+        paths = [renders / r.loc[label, "cell_key"] / "radiance.npy" if label in r.index else None for label in labels]
+        if not all(p is not None and p.exists() for p in paths):
+            return ""  # report rebuilt without the (uncommitted) renders: keep the committed figure
+        entries.append((setting, [np.load(p) for p in paths]))
+    ref_method, ref_params = reference(quick)
+
+    def draw(fig, ax):
+        ax.remove()
+        ncol = len(labels) + 1
+        for i, (setting, images) in enumerate(entries):
+            scene = load_scene(SCENE, overrides(setting, quick))
+            ref = reference_for(scene, ref_method, ref_params).radiance
+            scale = float(ref.max())
+            for j, (label, img) in enumerate([*zip(labels, images), ("reference", ref)]):
+                top = fig.add_subplot(2 * len(entries), ncol, 2 * i * ncol + j + 1)
+                top.imshow(display_srgb(img, scene.exposure))
+                top.set_title(f"{setting}: {label}" if j == 0 else label, fontsize=6)
+                top.axis("off")
+                bottom = fig.add_subplot(2 * len(entries), ncol, (2 * i + 1) * ncol + j + 1)
+                signed = (img - ref).mean(axis=-1) / scale
+                bottom.imshow(signed, cmap="RdBu_r", vmin=-0.5, vmax=0.5)
+                bottom.axis("off")
+
+    return figure(out / "ms_images.png", draw, size=(1.6 * (len(labels) + 1), 3.0 * len(entries)))
+
+
+EXPERIMENT = Experiment(
+    title="multiple-scattering approximations of every real-time method against Mitsuba's path-traced truth",
+    cells=cells,
+    report=report,
+    save_images=True,
+)

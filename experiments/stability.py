@@ -87,6 +87,13 @@ def cases(quick: bool, res: str) -> list[Case]:
     octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
     out.append(Case("octaves (4, a = b = 0.9), albedo 1", ("medium.albedo=1.0",), octaves, realtime))
     out.append(Case("octaves (4, a = b = 0.9), density x100", ("medium.extinction=3000",), octaves, realtime))
+    # the second light buffer's spread pass (svs, half_angle): the widest spread the parameters allow
+    spreading = ("svs", "half_angle")
+    spread = {**octaves, "octave_spread": 16.0}
+    kniss = {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 16.0}
+    for label, params in (("octaves + spread 16", spread), ("Kniss (w = 4, spread 16)", kniss)):
+        out.append(Case(f"{label}, albedo 1", ("medium.albedo=1.0",), params, spreading))
+        out.append(Case(f"{label}, density x100", ("medium.extinction=3000",), params, spreading))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
     out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
@@ -141,9 +148,16 @@ def single_scattering_bound(scene, g: float | None = None) -> float:
 
 
 def radiance_bound(scene, params: dict) -> float:
-    """The bound of the row's model: single scattering's, or with octaves (docs/design.md §10)
-    sum_i a^i albedo max p(g c^i) E, each octave being single scattering with less light."""
-    if params.get("scattering") != "octaves":
+    """The bound of the row's model: single scattering's; with octaves (docs/design.md §10)
+    sum_i a^i albedo max p(g c^i) E, each octave being single scattering with less light (spread or not: the
+    blur is a convex combination, so every channel stays at or below 1); with Kniss's term single
+    scattering's plus w albedo E / (4 pi), its isotropic indirect light being at most the sun."""
+    mode = params.get("scattering")
+    if mode == "kniss":
+        indirect = 0.0 if scene.sun is None else (float(params["indirect_scattering"]) * scene.medium.albedo.max()
+                                                  * scene.sun.irradiance.max() / (4 * math.pi))
+        return single_scattering_bound(scene) + indirect
+    if mode != "octaves":
         return single_scattering_bound(scene)
     n, a, c = int(params["octaves"]), float(params["octave_scattering"]), float(params["octave_phase"])
     return sum(a**i * single_scattering_bound(scene, scene.medium.hg_g * c**i) for i in range(n))
@@ -167,8 +181,8 @@ def judge(table):
         if column not in t:  # a table with no refused row, or no rendered one, lacks the other kind's columns
             t[column] = np.nan
     scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
-    model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase")
-             if c in t]
+    model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase",
+                         "param_indirect_scattering") if c in t]
     t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c[len("param_"):]: r[c] for c in model})
                   for _, r in t.iterrows()]
     ok = t["status"] == "ok"
@@ -228,7 +242,8 @@ def report(table, out, quick):
                 f"not applicable")
 
     lines = [f"(case, method) pairs at the default configuration: {counts(default)} (finite, non-negative, "
-             f"bounded by albedo * max p * E; not applicable: refused for the reason the case declares). "
+             f"bounded by the model's radiance bound, albedo * max p * E for single scattering, see "
+             f"`radiance_bound`; not applicable: refused for the reason the case declares). "
              f"Including the paper-formulation and precision variants: {counts(base)}.",
              "", "Result per case and method (pass, n/a = declared refusal, FAIL):", "",
              markdown(summary.reset_index().fillna("")), "",

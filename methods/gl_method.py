@@ -67,7 +67,7 @@ OCTAVE_PARAMS = (
 SPREAD_MAX = 16.0
 KNISS_PARAMS = (
     Param("indirect_scattering", float, 1.0, "Kniss: the indirect light scatters albedo x this of what it "
-          "extinguishes, isotropically", lo=0.0, hi=1.0),
+          "extinguishes, isotropically (above 1 it adds light, as the octaves' sum of a^i does)", lo=0.0, hi=4.0),
     Param("indirect_extinction_r", float, 0.25, "Kniss: scale of sigma_t on the indirect light's path, red",
           lo=0.0, hi=1.0),
     Param("indirect_extinction_g", float, 0.25, "Kniss: the same, green", lo=0.0, hi=1.0),

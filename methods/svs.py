@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from cloudbench.method import Param
 
 from . import gl, slicing

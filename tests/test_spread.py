@@ -1,0 +1,140 @@
+"""Light that spreads sideways (svs, half_angle; docs/design.md §10): the spread pass's blur has the variance
+it states, a spread pass with no spread is the blended light pass, Kniss's indirect term maps its channels
+as declared, the second buffer exists only where used, and the calibration's octave images add up."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.errors import ParameterError
+from cloudbench.method import render
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
+
+from .conftest import make_scene
+
+SPREADING = ["svs", "half_angle"]
+OCTAVES = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.8, "octave_extinction": 0.8}
+
+
+def _render(method, scene, **params):
+    return render(get_method(method), scene, params, warmup=0, frames=1)
+
+
+@pytest.fixture(scope="module")
+def small_cumulus():
+    return load_scene("cumulus", ["camera.resolution=[32,32]", 'medium.phase="hg"', "medium.hg_g=0.6"])
+
+
+def test_spread_variance_grows_as_stated():
+    """A dark line written into the light buffer, carried down through a homogeneous box by light-aligned
+    slices (sun and eye straight above): channel i's line comes out blurred with variance (i s mfp)^2 x the
+    optical depth crossed, in texels^2, as the parameter says. Tolerance 3%: the variance is exact per
+    slice, and the slices' spacing times their count covers the box height to within a slice."""
+    extinction, density, res, spread = 8.0, 0.5, 128, 0.25
+    scene = make_scene(np.full((4, 4, 4), density, np.float32), box_min=(-1, -1, -0.5), box_max=(1, 1, 0.5),
+                       extinction=extinction, sun=(0.0, 0.0, 1.0), position=(0.0, 0.01, 5.0), up=(0.0, 1.0, 0.0))
+    method = get_method("svs")(scene, slices=64, ratio=1.0, shadow_resolution=res, octave_spread=spread,
+                               **{**OCTAVES, "octave_scattering": 1.0, "octave_extinction": 1.0})
+    try:
+        method.setup()
+        line = np.ones((res, res, 4), np.float32)
+        line[:, res // 2, :] = 0.0  # one texel column (u = res / 2) dark, in every channel
+
+        def clear_to_line(*_):
+            method.shadow.write(line.tobytes())
+
+        method.shadow_fbo.clear = clear_to_line
+        method.draw_frame()
+        method.ctx.finish()
+        light = np.frombuffer(method.shadow.read(), np.float32).reshape(res, res, 4)
+        assert method.light.size[0] == pytest.approx(2.0) and method.light.size[1] == pytest.approx(2.0)
+    finally:
+        method.close()
+    u = np.arange(res, dtype=np.float64)
+    mfp_texels = (1.0 / extinction) / (2.0 / res)
+    depth = extinction * density * 1.0  # box height 1
+    for i in range(4):
+        profile = (light[:, :, i].max() - light[:, :, i]).mean(axis=0).astype(np.float64)
+        mean = (profile * u).sum() / profile.sum()
+        variance = (profile * (u - mean) ** 2).sum() / profile.sum()
+        assert mean == pytest.approx(res // 2, abs=1e-3)
+        assert variance == pytest.approx((i * spread * mfp_texels) ** 2 * depth, rel=0.03, abs=1e-4), i
+
+
+@pytest.mark.parametrize("method", SPREADING)
+def test_a_spread_pass_without_spread_is_the_blended_light_pass(small_cumulus, method):
+    """The spread pass and its copy (a second buffer, no blending) at a spread too small to move light:
+    the image of the blended light pass, to float rounding."""
+    blended = _render(method, small_cumulus, **OCTAVES)
+    spread = _render(method, small_cumulus, **OCTAVES, octave_spread=1e-9)
+    assert "spread_buffer" in spread.stats["memory"] and "spread_buffer" not in blended.stats["memory"]
+    assert np.allclose(spread.radiance, blended.radiance, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("method", SPREADING)
+def test_kniss_channels(small_cumulus, method):
+    """w = 0 is single scattering; with one indirect extinction per colour only that colour changes, and
+    less extinction gives more indirect light (channel 1 is red, 3 blue: a swap shows)."""
+    single = _render(method, small_cumulus)
+    kniss = {"scattering": "kniss", "indirect_spread": 2.0}
+    off = _render(method, small_cumulus, **kniss, indirect_scattering=0.0)
+    assert np.allclose(off.radiance, single.radiance, rtol=1e-5, atol=1e-7)
+    grey = _render(method, small_cumulus, **kniss, indirect_extinction_r=0.3, indirect_extinction_g=0.3,
+                   indirect_extinction_b=0.3).radiance
+    assert np.array_equal(grey[..., 0], grey[..., 2])
+    red = _render(method, small_cumulus, **kniss, indirect_extinction_r=0.05, indirect_extinction_g=0.3,
+                  indirect_extinction_b=0.3).radiance
+    assert np.array_equal(red[..., 2], grey[..., 2])
+    assert red[..., 0].mean() > 1.05 * grey[..., 0].mean()
+    assert grey.mean() > 1.1 * single.radiance.mean()
+
+
+@pytest.mark.parametrize("method", SPREADING)
+def test_second_buffer_only_where_used(method):
+    scene = make_scene(resolution=(16, 16))
+    assert "spread_buffer" not in _render(method, scene).stats["memory"]
+    assert "spread_buffer" not in _render(method, scene, **OCTAVES).stats["memory"]
+    assert "spread_buffer" not in _render(method, scene, scattering="kniss", indirect_spread=0.0).stats["memory"]
+    used = _render(method, scene, scattering="kniss").stats["memory"]
+    assert used["spread_buffer"] == used["shadow_buffer"]
+    no_sun = make_scene(sun=None, resolution=(16, 16))
+    memory = _render(method, no_sun, **OCTAVES, octave_spread=2.0).stats["memory"]
+    assert not {"spread_buffer", "shadow_buffer"} & set(memory)
+
+
+@pytest.mark.parametrize("method", ["behrens_ratering", "raymarch"])
+def test_kniss_is_refused_where_no_light_buffer_propagates(method):
+    with pytest.raises(ParameterError, match="scattering"):
+        get_method(method)(make_scene(), scattering="kniss")
+    assert "octave_spread" not in {p.name for p in get_method(method).params}
+
+
+@pytest.mark.parametrize("params", [{**OCTAVES, "octave_spread": 16.0},
+                                    {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 16.0}])
+def test_spread_stays_under_its_bound_at_albedo_one(params):
+    from cloudbench.experiments.stability import radiance_bound
+
+    scene = load_scene("cumulus", ["camera.resolution=[32,32]", "medium.albedo=1.0", "sun.direction=[-0.3,0.2,0.93]"])
+    r = _render("svs", scene, **params)
+    assert np.isfinite(r.radiance).all() and r.radiance.min() >= 0.0
+    assert r.radiance.max() <= radiance_bound(scene, get_method("svs").resolve_params(params)) * (1 + 1e-4)
+
+
+def test_octave_images_add_up_to_a_render(small_cumulus):
+    """The calibration's shortcut: four renders at a = b give the octaves' images, and any (N, a) is their
+    weighted sum; it must equal a direct render (float32 rounding, amplified by 1 / b^3)."""
+    from cloudbench.experiments.multiple_scattering import _octave_images
+
+    svs = get_method("svs")
+
+    def render_image(params):
+        return _render("svs", small_cumulus, **params).radiance.astype(np.float64)
+
+    base = {"scattering": "octaves", "octave_extinction": 0.7, "octave_phase": 0.6, "octave_spread": 1.0}
+    images = _octave_images(render_image, base)
+    direct = render_image({**base, "octaves": 3, "octave_scattering": 0.4})
+    summed = images[0] + 0.4 * images[1] + 0.16 * images[2]
+    assert np.allclose(summed, direct, rtol=1e-4, atol=1e-6)
+    assert svs.param("octave_scattering").hi == 1.0
