@@ -1,5 +1,6 @@
 """`cloudbench check`: CI accuracy thresholds. Each case renders at CI size, is scored against its cached
-quadrature reference, and must keep its metric at or below the stated maximum."""
+reference (the quadrature, or the case's `reference = {method, params}`), and must keep its metric at or
+below the stated maximum."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pandas as pd
 from cloudbench import plugins
 from cloudbench.errors import CloudbenchError
 
-_KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max"}
+_KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max", "reference"}
 METRICS = ("rel_l2", "rmse", "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "nan_count",
            "negative_count")
 
@@ -35,7 +36,16 @@ def load_thresholds(path: Path | None = None) -> list[dict]:
         if case["metric"] not in METRICS:
             raise CloudbenchError(f"{where}: metric = {case['metric']!r}: must be one of {', '.join(METRICS)}")
         plugins.get_method(case["method"]).resolve_params(case.get("params", {}))  # names and ranges checked now
+        ref = case.get("reference", {"method": plugins.DEFAULT_REFERENCE})
+        if not isinstance(ref, dict) or set(ref) - {"method", "params"} or "method" not in ref:
+            raise CloudbenchError(f"{where}: reference = {ref!r}: expected {{method = NAME, params = {{...}}}}")
+        plugins.get_method(ref["method"]).resolve_params(ref.get("params", {}))
     return cases
+
+
+def _reference(case: dict):
+    ref = case.get("reference")
+    return None if ref is None else (ref["method"], dict(ref.get("params", {})))
 
 
 def run_check(path: Path | None = None, verbose: bool = True) -> pd.DataFrame:
@@ -44,7 +54,8 @@ def run_check(path: Path | None = None, verbose: bool = True) -> pd.DataFrame:
     from cloudbench.runner import Cell, evaluate, sessions
 
     cases = load_thresholds(path)
-    cells = [Cell.make(c["scene"], c["method"], c.get("params", {}), c.get("overrides", ())) for c in cases]
+    cells = [Cell.make(c["scene"], c["method"], c.get("params", {}), c.get("overrides", ()),
+                       reference=_reference(c)) for c in cases]
     rows = []
     with sessions(cells):
         for case, cell in zip(cases, cells):

@@ -246,6 +246,14 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     assert "raymarch-convention-grid" in _breaches()
 
 
+def test_check_catches_lost_light_channels(monkeypatch):
+    """Octaves and Kniss with a light buffer of one channel: the shader reads 0 for the channels it lacks."""
+    from cloudbench.methods.gl_method import GLMethod
+
+    monkeypatch.setattr(GLMethod, "light_channels", lambda self: 1)
+    assert {"svs-octaves-multiple", "svs-kniss-multiple"} <= _breaches()
+
+
 def test_commit_ignores_results_but_not_code(tmp_path):
     """A full run rewrites committed tables under results/: the next experiment must not call the code it
     measures modified (the regenerated tables said -dirty), while a changed source file still does."""
