@@ -16,6 +16,7 @@ the run with its message; the rows written before it stay and a rerun resumes af
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
@@ -38,17 +39,22 @@ class Cell:
     labels: tuple = ()  # extra (column, value) pairs for plots: v_dot_l, fov, ...
     repetition: int = 0
     reference: tuple = (plugins.DEFAULT_REFERENCE, ())  # (method, sorted params) the cell is scored against
+    # k > 1: render k x k samples per pixel (the camera at k times the resolution, box-averaged down) before
+    # scoring: a path tracer's pixel is a box-filtered area, a GL method's a point at its centre
+    supersample: int = 1
 
     @staticmethod
-    def make(scene, method, params=None, overrides=(), labels=None, repetition=0, reference=None):
+    def make(scene, method, params=None, overrides=(), labels=None, repetition=0, reference=None, supersample=1):
         ref_method, ref_params = reference or (plugins.DEFAULT_REFERENCE, {})
         return Cell(scene, method, tuple(sorted((params or {}).items())), tuple(overrides),
                     tuple(sorted((labels or {}).items())), repetition,
-                    (ref_method, tuple(sorted(ref_params.items()))))
+                    (ref_method, tuple(sorted(ref_params.items()))), int(supersample))
 
     def key(self, scene_hash: str) -> str:
-        blob = json.dumps([scene_hash, self.method, self.params, self.repetition, self.reference], default=str)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        parts = [scene_hash, self.method, self.params, self.repetition, self.reference]
+        if self.supersample != 1:  # the keys of cells without it stay what they were
+            parts.append(self.supersample)
+        return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------- result table
@@ -91,7 +97,7 @@ def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
     """The columns every row has, rendered or refused: what the cell is and where it came from."""
     return {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
             "scene_overrides": json.dumps(list(cell.overrides)), **{f"param_{k}": v for k, v in params.items()},
-            **dict(cell.labels), "reference_method": cell.reference[0]}
+            **dict(cell.labels), "reference_method": cell.reference[0], "supersample": cell.supersample}
 
 
 # The cost that does not depend on the rasteriser (docs/design.md §11), per frame, where a method reports it
@@ -197,12 +203,31 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
         warmup = frames = None
     ref_method, ref_params = cell.reference
     try:
-        result = render(cls, scene, dict(cell.params), warmup=warmup, frames=frames, floor_frames=floor_frames,
-                        count=True)
+        result = render(cls, supersampled(scene, cell), dict(cell.params), warmup=warmup, frames=frames,
+                        floor_frames=floor_frames, count=True)
         ref = reference_for(scene, ref_method, dict(ref_params))
     except Refused as refused:
         return _refused_row(cell, scene, key, refused), None, None
+    if cell.supersample > 1:
+        result = dataclasses.replace(result, radiance=box_down(result.radiance, cell.supersample),
+                                     transmittance=box_down(result.transmittance, cell.supersample))
     return _row(cell, scene, key, result, ref), result, ref
+
+
+def supersampled(scene, cell: Cell):
+    """The scene a cell renders: `scene`, or with supersampling the same at k times its resolution."""
+    from cloudbench.scene import load_scene
+
+    if cell.supersample == 1:
+        return scene
+    k, cam = cell.supersample, scene.camera
+    return load_scene(cell.scene, [*cell.overrides, f"camera.resolution=[{k * cam.width},{k * cam.height}]"])
+
+
+def box_down(image: np.ndarray, k: int) -> np.ndarray:
+    """The mean of each k x k block: (h k, w k, ...) -> (h, w, ...)."""
+    h, w = image.shape[0] // k, image.shape[1] // k
+    return image.reshape(h, k, w, k, *image.shape[2:]).mean(axis=(1, 3), dtype=np.float64).astype(image.dtype)
 
 
 def _save_images(folder: Path, scene, result) -> None:

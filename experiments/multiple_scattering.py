@@ -19,7 +19,7 @@ import numpy as np
 
 from cloudbench.experiment import Experiment
 from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows
-from cloudbench.runner import Cell
+from cloudbench.runner import Cell, box_down
 
 from .common import realtime_methods
 
@@ -39,7 +39,11 @@ FIT_METHOD = "svs"  # the fits render with this method (the approximations' para
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
               "octave_phase": 0.5}  # Wrenninge 2013 / Hillaire 2016
-FIT_VERSION = 1  # bumped when the fit's grids or objective change, so a cached fit is not reused
+FIT_VERSION = 2  # bumped when the fit's grids or objective change, so a cached fit is not reused
+# The reference's pixels are box-filtered areas, the GL methods' points at their centres: at 64x64 that
+# alone is 0.061 rel-L2 on cumulus (the quadrature at pixel centres against its 4x4 box average, measured)
+# and lifts the fitted octaves from 0.232 to 0.253. Every render here takes 4 x 4 samples per pixel.
+SUPERSAMPLE = 4
 
 
 def size(quick: bool) -> int:
@@ -110,11 +114,13 @@ def calibrate(phase: str, quick: bool) -> dict:
     scene = load_scene(SCENE, overrides(setting, quick))
     ref_method, ref_params = reference(quick)
     blob = json.dumps([scene.content_hash(), ref_method, sorted(ref_params.items()), grids, FIT_METHOD,
-                       FIT_VERSION], default=str)
+                       SUPERSAMPLE, FIT_VERSION], default=str)
     path = cache_dir() / f"fit-{hashlib.sha256(blob.encode()).hexdigest()[:20]}.json"
     if path.exists():
         return json.loads(path.read_text())
     method = plugins.get_method(FIT_METHOD)
+    fine = load_scene(SCENE, overrides(setting, quick) + [f"camera.resolution=[{SUPERSAMPLE * scene.camera.width},"
+                                                          f"{SUPERSAMPLE * scene.camera.height}]"])
     with plugins.get_method(ref_method).session():
         ref = reference_for(scene, ref_method, ref_params).radiance.astype(np.float64)
     renders = 0
@@ -122,7 +128,8 @@ def calibrate(phase: str, quick: bool) -> dict:
     def render(params):
         nonlocal renders
         renders += 1
-        return render_method(method, scene, params, warmup=0, frames=1).radiance.astype(np.float64)
+        image = render_method(method, fine, params, warmup=0, frames=1).radiance
+        return box_down(image, SUPERSAMPLE).astype(np.float64)
 
     out = {}
     with method.session():
@@ -192,7 +199,8 @@ def cells(quick: bool) -> list[Cell]:
                 sampled = {**params, **(sampler.sampling(n) if n else {})}
                 out.append(Cell.make(SCENE, method, sampled, overrides(setting, quick), reference=ref,
                                      labels={"setting": setting, "approximation": label,
-                                             "fitted_on": FIT_ON[phase] if "fitted" in label else ""}))
+                                             "fitted_on": FIT_ON[phase] if "fitted" in label else ""},
+                                     supersample=SUPERSAMPLE))
     return out
 
 
@@ -240,7 +248,11 @@ def report(table, out, quick):
              f"at {size(quick)}x{size(quick)}; its noise from four quarter-spp seeds (`spp_scaling` 2 means it "
              "falls as 1 / sqrt(spp); `tail_share` is the share of the squared difference in the largest 0.1% of "
              "pixels). `mean_multiple_over_single`: the image mean of multiple over single scattering (the "
-             "quadrature): the brightness every single-scattering method misses.", "", markdown(pd_frame(refs)), ""]
+             "quadrature): the brightness every single-scattering method misses.", "", markdown(pd_frame(refs)), "",
+             f"Every real-time image is rendered with {SUPERSAMPLE}x{SUPERSAMPLE} samples per pixel (at "
+             f"{SUPERSAMPLE} times the resolution, box-averaged down), as the reference's pixels are box-filtered "
+             "areas: at pixel centres the cloud's edges alone would add 0.06 rel-L2 at 64x64. Frame times and "
+             "fetches per pixel are those of the supersampled render.", ""]
 
     fit_rows = []
     for label in ("octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)"):
