@@ -90,6 +90,28 @@ def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
     assert pd.read_csv(tmp_path / "exp" / "table.csv").shape[0] == 3
 
 
+def test_a_supersampled_cell_scores_the_box_average_of_a_finer_render(cache):
+    from cloudbench.method import render
+
+    cell = Cell.make("homogeneous_box", "svs", {"slices": 16}, ("camera.resolution=[8,6]",), supersample=3)
+    row, result, _ = runner.evaluate(cell, warmup=0, frames=1)
+    fine = render(plugins.get_method("svs"), load_scene("homogeneous_box", ["camera.resolution=[24,18]"]),
+                  {"slices": 16}, warmup=0, frames=1)
+    assert result.radiance.shape == (6, 8, 3) and result.transmittance.shape == (6, 8)
+    assert np.allclose(result.radiance, fine.radiance.reshape(6, 3, 8, 3, 3).mean(axis=(1, 3)), rtol=1e-6)
+    assert np.allclose(result.transmittance, fine.transmittance.reshape(6, 3, 8, 3).mean(axis=(1, 3)), rtol=1e-6)
+    assert row["supersample"] == 3
+    # against the quadrature's 3 x 3 rays per pixel (a box filter, as Mitsuba's) the supersampled cell is the
+    # closer; against its pixel centres, the plain one
+    box = ("reference", {"pixel_samples": 3})
+    over = ("homogeneous_box", "svs", {"slices": 16}, ("camera.resolution=[8,6]",))
+    errors = {(k, ref[0] if ref else "centre"): runner.evaluate(Cell.make(*over, reference=ref, supersample=k),
+                                                                warmup=0, frames=1)[0]["rel_l2"]
+              for k in (1, 3) for ref in (None, box)}
+    assert errors[3, "reference"] < 0.5 * errors[1, "reference"] and errors[1, "centre"] < errors[3, "centre"]
+    assert cell.key("h") != Cell.make(*over).key("h")
+
+
 def test_rows_from_another_commit_are_rendered_again(tmp_path, cache):
     cells = [Cell.make("homogeneous_box", "svs", {"slices": 8}, SMALL)]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
