@@ -39,7 +39,7 @@ FIT_METHOD = "svs"  # the fits render with this method (the approximations' para
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
               "octave_phase": 0.5}  # Wrenninge 2013 / Hillaire 2016
-FIT_VERSION = 2  # bumped when the fit's grids or objective change, so a cached fit is not reused
+FIT_VERSION = 3  # bumped when the fit's grids or objective change, so a cached fit is not reused
 # The reference's pixels are box-filtered areas, the GL methods' points at their centres: at 64x64 that
 # alone is 0.061 rel-L2 on cumulus (the quadrature at pixel centres against its 4x4 box average, measured)
 # and lifts the fitted octaves from 0.232 to 0.253. Every render here takes 4 x 4 samples per pixel.
@@ -63,7 +63,7 @@ def overrides(setting: str, quick: bool) -> list[str]:
 
 def samples(quick: bool) -> tuple[int, ...]:
     """Samples along a ray for the error-against-cost sweep on A-iso; the other settings use the default."""
-    return (200,) if quick else (50, 100, 200, 400)
+    return (200,) if quick else (25, 50, 100, 200)  # BR's 4-channel volume at 400 exceeds the memory budget
 
 
 # ---------------------------------------------------------------------------- calibration
@@ -74,7 +74,7 @@ def _grids(quick: bool, phase: str) -> dict:
     else:
         b = (0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
         c = (0.5,) if phase == "iso" else (0.25, 0.5, 0.75, 1.0)  # c does nothing without anisotropy
-        s, k = (0.5, 1.0, 2.0, 4.0, 8.0), (0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
+        s, k = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0), (0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
     return {"b": b, "c": c, "spread": s, "k": k, "kniss_spread": (0.0, *s), "a_steps": 41, "w_steps": 81}
 
 
@@ -105,7 +105,7 @@ def _best_octaves(images, ref, b, a_steps):
 def calibrate(phase: str, quick: bool) -> dict:
     """Grid-search each approximation's parameters on setting FIT_ON[phase] with FIT_METHOD: approximation ->
     {"params": ..., "rel_l2": ...}. Cached by content (scene, reference, grids, method, version)."""
-    from cloudbench import atomic, plugins
+    from cloudbench import atomic, plugins, provenance
     from cloudbench.method import render as render_method
     from cloudbench.refcache import cache_dir, reference_for
     from cloudbench.scene import load_scene
@@ -113,8 +113,9 @@ def calibrate(phase: str, quick: bool) -> dict:
     setting, grids = FIT_ON[phase], _grids(quick, phase)
     scene = load_scene(SCENE, overrides(setting, quick))
     ref_method, ref_params = reference(quick)
+    # the commit too: a fit found by other code (another shader) is not this code's fit
     blob = json.dumps([scene.content_hash(), ref_method, sorted(ref_params.items()), grids, FIT_METHOD,
-                       SUPERSAMPLE, FIT_VERSION], default=str)
+                       SUPERSAMPLE, FIT_VERSION, provenance.commit()], default=str)
     path = cache_dir() / f"fit-{hashlib.sha256(blob.encode()).hexdigest()[:20]}.json"
     if path.exists():
         return json.loads(path.read_text())
@@ -130,6 +131,9 @@ def calibrate(phase: str, quick: bool) -> dict:
         renders += 1
         image = render_method(method, fine, params, warmup=0, frames=1).radiance
         return box_down(image, SUPERSAMPLE).astype(np.float64)
+
+    def refused(params) -> bool:  # a spread too wide for the spread buffer: that grid point is left out
+        return method(fine, **params).refuse() is not None
 
     out = {}
     with method.session():
@@ -148,8 +152,10 @@ def calibrate(phase: str, quick: bool) -> dict:
         near_b = sorted({x for x in grids["b"] if abs(x - b) <= 0.1 + 1e-9})
         best = (math.inf,)
         for b2, s in itertools.product(near_b, grids["spread"]):
-            imgs = _octave_images(render, {"scattering": "octaves", "octave_extinction": b2, "octave_phase": c,
-                                           "octave_spread": s})
+            p = {"scattering": "octaves", "octaves": 4, "octave_extinction": b2, "octave_phase": c, "octave_spread": s}
+            if refused(p):
+                continue
+            imgs = _octave_images(render, p)
             e2, n2, a2 = _best_octaves(imgs, ref, b2, grids["a_steps"])
             best = min(best, (e2, n2, a2, b2, s))
         e2, n2, a2, b2, s = best
@@ -162,6 +168,8 @@ def calibrate(phase: str, quick: bool) -> dict:
         for k, s in itertools.product(grids["k"], grids["kniss_spread"]):
             p = {"scattering": "kniss", "indirect_scattering": 1.0, "indirect_spread": s,
                  **{f"indirect_extinction_{ch}": k for ch in "rgb"}}
+            if refused(p):
+                continue
             indirect = render(p) - single
             for w in np.linspace(0.0, w_max, grids["w_steps"]):
                 best = min(best, (_rel(single + w * indirect, ref), float(w), k, s))
@@ -289,7 +297,9 @@ def report(table, out, quick):
               ""]
     if sweep["texture_fetches"].notna().any():
         lines += [error_vs_time_plot(sweep, out / "ms_error_vs_fetches.png", "A-iso: error against texture fetches",
-                                     time="fetches_per_pixel", xlabel="texture fetches per pixel (counted)"), ""]
+                                     time="fetches_per_pixel",
+                                     xlabel=f"texture fetches per rendered pixel (counted; {SUPERSAMPLE}x{SUPERSAMPLE} "
+                                            "per scored pixel)"), ""]
     grid = _image_grid(d, out, quick)
     if grid:
         lines += [grid, "", "`svs` at 200 slices per setting (rows), each approximation and the reference "

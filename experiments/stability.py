@@ -87,11 +87,12 @@ def cases(quick: bool, res: str) -> list[Case]:
     octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
     out.append(Case("octaves (4, a = b = 0.9), albedo 1", ("medium.albedo=1.0",), octaves, realtime))
     out.append(Case("octaves (4, a = b = 0.9), density x100", ("medium.extinction=3000",), octaves, realtime))
-    # the second light buffer's spread pass (svs, half_angle): the widest spread the parameters allow
+    # the spread pass (svs, half_angle) at wide spreads (octave 3 of spread 3 spreads 9 mean free paths per
+    # sqrt(optical depth), about as wide as cumulus's spread buffer resolves at 200 slices)
     spreading = ("svs", "half_angle")
-    spread = {**octaves, "octave_spread": 16.0}
-    kniss = {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 16.0}
-    for label, params in (("octaves + spread 16", spread), ("Kniss (w = 4, spread 16)", kniss)):
+    spread = {**octaves, "octave_spread": 3.0}
+    kniss = {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 8.0}
+    for label, params in (("octaves + spread 3", spread), ("Kniss (w = 4, spread 8)", kniss)):
         out.append(Case(f"{label}, albedo 1", ("medium.albedo=1.0",), params, spreading))
         out.append(Case(f"{label}, density x100", ("medium.extinction=3000",), params, spreading))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.

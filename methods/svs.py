@@ -12,15 +12,20 @@ from __future__ import annotations
 
 import math
 
-from cloudbench.method import Param
+from cloudbench.method import Param, Refusal
 
 from . import gl, slicing
 from .gl_method import OCTAVE_PARAMS, spreading_params
 from .slice_method import SLICE_PARAMS, GLSliceMethod
 
-# The spread light pass's kernel puts at most this weight on each of its four outer taps (light_spread.frag):
-# the centre keeps at least 1/5, so the kernel stays non-negative and the light buffer a convex combination.
+# The spread pass's kernel (light_spread.frag) has taps one texel away, each with weight at most this: the
+# centre keeps at least 1/5, so the kernel stays non-negative and every channel a convex combination. A
+# slice that asks more variance than one pass gives is blurred in several sub-steps; past MAX_SPREAD_SUBSTEPS
+# the render is refused (the spread is too wide for the spread buffer's texels).
 MAX_TAP_WEIGHT = 0.2
+MAX_SPREAD_SUBSTEPS = 16
+AUTO_SPREAD_MAX, AUTO_SPREAD_MIN, AUTO_SPREAD_SUBSTEPS = 128, 16, 4
+SPREAD_UNIT, SCRATCH_UNIT = 3, 5  # texture units of the spread buffer and its scratch copy
 
 
 class SVS(GLSliceMethod):
@@ -32,66 +37,106 @@ class SVS(GLSliceMethod):
         Param("eye_interval", str, "per_pixel", "eye path per slice: per_pixel d/|cos(w_p, n)| (paper 3.3) "
               "or constant d/cos(theta_e)", choices=("per_pixel", "constant")),
     ) + tuple(p for p in SLICE_PARAMS[1:] if p not in OCTAVE_PARAMS) + spreading_params()
+    refusals = {**GLSliceMethod.refusals, "spread_unresolved": f"a spread wider per slice than "
+                f"{MAX_SPREAD_SUBSTEPS} sub-steps of the spread buffer's blur can give"}
+
+    def spreading(self) -> bool:
+        return self.scene.sun is not None and self.spread() is not None
 
     def planned_textures(self):
         out = super().planned_textures()
         if self.scene.sun is not None:
-            res = self.shadow_resolution()
-            out["shadow_buffer"] = ((res, res), self.light_channels() * gl.PRECISION[self.p["precision"]][1])
-            if self.spread() is not None:
-                out["spread_buffer"] = out["shadow_buffer"]
+            res, bits = self.shadow_resolution(), gl.PRECISION[self.p["precision"]][1]
+            # spreading, the shadow buffer keeps channel 0 (single scattering's, sharp) and the spread
+            # buffer and its scratch copy carry the channels that spread
+            channels = 1 if self.spreading() else self.light_channels()
+            out["shadow_buffer"] = ((res, res), channels * bits)
+            if self.spreading():
+                n = self.spread_plan()[0]
+                out["spread_buffer"] = out["spread_scratch"] = ((n, n), 4 * bits)
         return out
+
+    def refuse(self):
+        refusal = super().refuse()
+        if refusal is None and self.spreading():
+            res, n = self.spread_plan()
+            if n > MAX_SPREAD_SUBSTEPS:
+                return Refusal("spread_unresolved", f"method {self.name}: the spread asks {n} sub-steps of the "
+                               f"{res}-texel spread buffer's blur per slice (at most {MAX_SPREAD_SUBSTEPS}): "
+                               f"lower the spread or spread_resolution, or add slices")
+        return refusal
+
+    def spread_plan(self) -> tuple[int, int]:
+        """(spread buffer texels per side, sub-steps per slice) for this scene and view: the parameter, or
+        from 128 down to 16 by halving until a slice needs at most AUTO_SPREAD_SUBSTEPS."""
+        s = self.scene
+        self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
+        axes = self.frame_axes(s.sun.direction, self.p["ratio"])
+        dl = slicing.light_interval(slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max), axes)
+        res = self.p["spread_resolution"] or AUTO_SPREAD_MAX
+        while True:
+            n = self.spread_substeps(dl, res)
+            if self.p["spread_resolution"] or n <= AUTO_SPREAD_SUBSTEPS or res <= AUTO_SPREAD_MIN:
+                return res, n
+            res //= 2
 
     def setup(self):
         self.setup_gl()
         s = self.scene
         self.stack = None  # the last frame's slices, for stats
-        self.taps = None  # the last frame's spread-kernel tap offsets
+        self.substeps = None  # the last frame's sub-steps of the spread pass per slice
         eye = self.make_program("eye", "slice.vert", "svs_eye.frag",
-                                self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant"))
+                                self.defines(EYE_INTERVAL=self.p["eye_interval"] == "constant",
+                                             SPREAD=int(self.spreading())))
         self.set_common_uniforms(eye)
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.shadow_resolution()
-            channels = self.light_channels()  # one sun transmittance per octave
+            channels = 1 if self.spreading() else self.light_channels()  # one sun transmittance per octave
             self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
             self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
-            if self.spread() is None:
-                light = self.make_program("light", "slice.vert", "light.frag", self.defines())
-                self.set_common_uniforms(light)
-                gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light))
-            else:
-                self.setup_spread(res, channels, dtype)
+            light = self.make_program("light", "slice.vert", "light.frag", self.defines())
+            self.set_common_uniforms(light)
+            gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light))
+            if self.spreading():
+                self.setup_spread(dtype)
+                gl.set_uniforms(eye, u_spread_light=SPREAD_UNIT)
             gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                             u_light_lo=self.light.lo, u_light_size=self.light.size)
         # u_shadow on its own unit even without a sun: two sampler types on one unit invalidate the draw
         gl.set_uniforms(eye, u_has_sun=s.sun is not None, u_shadow=1)
 
-    def setup_spread(self, res: int, channels: int, dtype: str):
-        """The second light buffer and the two programs of the spread light pass (light_spread.frag)."""
-        self.spread_target = self.allocate("spread_buffer",
-                                           lambda: self.ctx.texture((res, res), channels, dtype=dtype))
-        self.spread_fbo = self.own(self.ctx.framebuffer([self.spread_target]))
+    def spread_rates(self, res: int):
+        """Per channel, the blur's variance per unit optical depth in squared spread-buffer texels along u,
+        and (texel_u / texel_v)^2, which turns it into texels along v."""
         texel = self.light.size / res  # world units per texel along u and v
         mfp = 1.0 / self.scene.medium.extinction  # mean free path at density 1
-        self.spread_rate = (self.spread() * mfp / texel[0]) ** 2  # u-texels^2 per unit optical depth
-        self.aspect2 = float((texel[0] / texel[1]) ** 2)
+        return (self.spread() * mfp / texel[0]) ** 2, float((texel[0] / texel[1]) ** 2)
+
+    def spread_substeps(self, light_interval: float, res: int) -> int:
+        """Sub-steps per slice that keep every outer weight at or below MAX_TAP_WEIGHT where the slice
+        crosses the densest voxel (a pass adds variance 2 w per axis, in texels^2)."""
+        rate, aspect2 = self.spread_rates(res)
+        depth = self.scene.medium.extinction * float(self.scene.density.max()) * light_interval
+        variance = float(rate.max()) * depth * max(1.0, aspect2)
+        return max(1, math.ceil(variance / (2.0 * MAX_TAP_WEIGHT)))
+
+    def setup_spread(self, dtype: str):
+        """The spread buffer, its scratch copy and the two programs of the spread pass (light_spread.frag)."""
+        n = self.spread_res = self.spread_plan()[0]
+        self.spread_target = self.allocate("spread_buffer", lambda: self.ctx.texture((n, n), 4, dtype=dtype))
+        self.spread_scratch = self.allocate("spread_scratch", lambda: self.ctx.texture((n, n), 4, dtype=dtype))
+        self.spread_fbo = self.own(self.ctx.framebuffer([self.spread_target]))
+        self.scratch_fbo = self.own(self.ctx.framebuffer([self.spread_scratch]))
+        self.spread_rate, self.aspect2 = self.spread_rates(n)
         clip = slicing.light_projection(self.light)
         for key, shader in (("light_spread", "light_spread.frag"), ("light_copy", "light_copy.frag")):
             prog = self.make_program(key, "slice.vert", shader, self.defines())
             self.set_common_uniforms(prog)
-            gl.set_uniforms(prog, u_clip_from_world=clip, u_light_before=1, u_light_after=3,
+            gl.set_uniforms(prog, u_clip_from_world=clip, u_light_before=SPREAD_UNIT, u_light_after=SCRATCH_UNIT,
                             u_spread_rate=self.spread_rate, u_aspect2=self.aspect2)
-
-    def spread_taps(self, light_interval: float) -> tuple[int, int]:
-        """Tap offsets (texels along u, v) that keep every outer weight at or below MAX_TAP_WEIGHT where the
-        slice crosses the densest voxel."""
-        depth = self.scene.medium.extinction * float(self.scene.density.max()) * light_interval
-        variance_u = float(self.spread_rate.max()) * depth
-        return tuple(max(1, math.ceil(math.sqrt(v / (2.0 * MAX_TAP_WEIGHT))))
-                     for v in (variance_u, variance_u * self.aspect2))
 
     def draw_frame(self):
         import moderngl
@@ -101,9 +146,9 @@ class SVS(GLSliceMethod):
         axes = self.frame_axes(sun, self.p["ratio"])
         stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
         keys = ("eye", "light") if sun is not None else ("eye",)
-        spreading = sun is not None and self.spread() is not None
-        if spreading:  # the spread light pass and its copy instead of the blended light pass
-            keys = ("eye", "light_spread", "light_copy")
+        spreading = self.spreading()
+        if spreading:  # the spread pass and its copy besides the blended light pass
+            keys = (*keys, "light_spread", "light_copy")
         eye_vao, *light = self.upload_slices(stack, *keys)
         eye = self.prog("eye")
         gl.set_uniforms(eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
@@ -114,17 +159,20 @@ class SVS(GLSliceMethod):
         if sun is not None:
             dl = slicing.light_interval(stack, axes)
             gl.set_uniforms(eye, u_light_interval=dl)
-            if spreading:
-                self.taps = self.spread_taps(dl)
-                gl.set_uniforms(self.prog("light_spread"), u_light_interval=dl, u_tap=self.taps)
-                self.spread_target.use(3)  # the copy's source; the spread pass reads the light buffer, unit 1
-            else:
-                gl.set_uniforms(self.prog("light"), u_light_interval=dl)
+            gl.set_uniforms(self.prog("light"), u_light_interval=dl)
             light_vao = light[0]
             self.use_target(self.shadow_fbo)
             self.shadow_fbo.clear(1.0, 1.0, 1.0, 1.0)
             self.shadow.use(1)
             self.passes.append("shadow")
+            if spreading:
+                self.substeps = self.spread_substeps(dl, self.spread_res)
+                gl.set_uniforms(self.prog("light_spread"), u_light_interval=dl, u_substeps=float(self.substeps))
+                self.use_target(self.spread_fbo)
+                self.spread_fbo.clear(1.0, 1.0, 1.0, 1.0)
+                self.spread_target.use(SPREAD_UNIT)
+                self.spread_scratch.use(SCRATCH_UNIT)
+                self.passes.append("spread")
         self.clear_eye(axes.back_to_front)
         eye_blend, light_blend = self.eye_blend(axes.back_to_front), (moderngl.ZERO, moderngl.SRC_COLOR)
         for i in range(stack.n):
@@ -134,17 +182,20 @@ class SVS(GLSliceMethod):
             if sun is not None:
                 self.ctx.blend_func = eye_blend
             self.draw_slice(eye_vao, stack, i)
-            if spreading:  # the buffer after the slice, blurred, into the second buffer, and back
-                self.ctx.disable(moderngl.BLEND)
-                self.use_target(self.spread_fbo)
-                self.draw_slice(light_vao, stack, i)
-                self.use_target(self.shadow_fbo)
-                self.draw_slice(light[1], stack, i)
-                self.ctx.enable(moderngl.BLEND)
-            elif sun is not None:  # then the slice attenuates the sun for the slices after it
+            if sun is not None:  # then the slice attenuates the sun for the slices after it
                 self.use_target(self.shadow_fbo)
                 self.ctx.blend_func = light_blend  # shadow *= slice attenuation
                 self.draw_slice(light_vao, stack, i)
+            if spreading:  # the spread buffer after the slice, blurred into the scratch copy and back
+                self.ctx.disable(moderngl.BLEND)
+                spread = self.prog("light_spread")
+                for k in range(self.substeps):
+                    gl.set_uniforms(spread, u_attenuate=k == 0)  # attenuated once, blurred in every sub-step
+                    self.use_target(self.scratch_fbo)
+                    self.draw_slice(light[1], stack, i)
+                    self.use_target(self.spread_fbo)
+                    self.draw_slice(light[2], stack, i)
+                self.ctx.enable(moderngl.BLEND)
         self.ctx.disable(moderngl.BLEND)
         self.stack = stack
 
@@ -152,8 +203,8 @@ class SVS(GLSliceMethod):
         out = super().extra_stats()
         if self.stack is not None:
             out["spacing"] = self.stack.spacing
-        if self.taps is not None:
-            out["spread_taps"] = list(self.taps)
+        if self.substeps is not None:
+            out.update(spread_substeps=self.substeps, spread_resolution=self.spread_res)
         return out
 
 

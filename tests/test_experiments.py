@@ -269,7 +269,8 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
 
 
 def test_check_catches_lost_light_channels(monkeypatch):
-    """Octaves and Kniss with a light buffer of one channel: the shader reads 0 for the channels it lacks."""
+    """Octaves and Kniss with a light buffer of one channel: the shader reads (r, 0, 0, 1) from it, so octaves
+    1 and 2 (Kniss's red and green) are black and the last is unattenuated."""
     from cloudbench.methods.gl_method import GLMethod
 
     monkeypatch.setattr(GLMethod, "light_channels", lambda self: 1)

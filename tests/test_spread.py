@@ -27,48 +27,86 @@ def small_cumulus():
     return load_scene("cumulus", ["camera.resolution=[32,32]", 'medium.phase="hg"', "medium.hg_g=0.6"])
 
 
-def test_spread_variance_grows_as_stated():
-    """A dark line written into the light buffer, carried down through a homogeneous box by light-aligned
-    slices (sun and eye straight above): channel i's line comes out blurred with variance (i s mfp)^2 x the
-    optical depth crossed, in texels^2, as the parameter says. Tolerance 3%: the variance is exact per
-    slice, and the slices' spacing times their count covers the box height to within a slice."""
-    extinction, density, res, spread = 8.0, 0.5, 128, 0.25
-    scene = make_scene(np.full((4, 4, 4), density, np.float32), box_min=(-1, -1, -0.5), box_max=(1, 1, 0.5),
-                       extinction=extinction, sun=(0.0, 0.0, 1.0), position=(0.0, 0.01, 5.0), up=(0.0, 1.0, 0.0))
-    method = get_method("svs")(scene, slices=64, ratio=1.0, shadow_resolution=res, octave_spread=spread,
-                               **{**OCTAVES, "octave_scattering": 1.0, "octave_extinction": 1.0})
+def _carry(pattern: np.ndarray, box_max, spread: float, slices: int = 64, params=None):
+    """Write a pattern into the spread buffer, carry it down through a homogeneous box (extinction 8,
+    density 0.5, height 1) with light-aligned slices (sun and eye straight above); the buffer after the
+    last slice and the method (closed)."""
+    res = pattern.shape[0]
+    scene = make_scene(np.full((4, 4, 4), 0.5, np.float32), box_min=(-box_max[0], -box_max[1], -0.5),
+                       box_max=(box_max[0], box_max[1], 0.5), extinction=8.0, sun=(0.0, 0.0, 1.0),
+                       position=(0.0, 0.01, 5.0), up=(0.0, 1.0, 0.0))
+    params = params or {**OCTAVES, "octave_scattering": 1.0, "octave_extinction": 1.0, "octave_spread": spread}
+    method = get_method("svs")(scene, slices=slices, ratio=1.0, spread_resolution=res, **params)
+    assert method.refuse() is None
     try:
         method.setup()
-        line = np.ones((res, res, 4), np.float32)
-        line[:, res // 2, :] = 0.0  # one texel column (u = res / 2) dark, in every channel
-
-        def clear_to_line(*_):
-            method.shadow.write(line.tobytes())
-
-        method.shadow_fbo.clear = clear_to_line
+        method.spread_fbo.clear = lambda *_: method.spread_target.write(pattern.tobytes())
         method.draw_frame()
         method.ctx.finish()
-        light = np.frombuffer(method.shadow.read(), np.float32).reshape(res, res, 4)
-        assert method.light.size[0] == pytest.approx(2.0) and method.light.size[1] == pytest.approx(2.0)
+        light = np.frombuffer(method.spread_target.read(), np.float32).reshape(res, res, 4)
     finally:
         method.close()
-    u = np.arange(res, dtype=np.float64)
-    mfp_texels = (1.0 / extinction) / (2.0 / res)
-    depth = extinction * density * 1.0  # box height 1
+    return light, method
+
+
+def _moments(profile):
+    x = np.arange(profile.size, dtype=np.float64)
+    mean = (profile * x).sum() / profile.sum()
+    return mean, (profile * (x - mean) ** 2).sum() / profile.sum()
+
+
+def test_spread_variance_grows_as_stated_along_both_axes():
+    """One lit texel on a dark buffer (the background stays exactly 0) carried through a box 2 x 1 wide
+    (texels twice as long along one axis): channel i comes out blurred with variance (i s mfp)^2 x the
+    optical depth crossed along each axis, in that axis's texels^2, as the parameter says, and in the shape
+    of a Gaussian (no comb: every offset within 2 standard deviations gets light; taps 3 texels apart give
+    an L1 distance of 1.33). Tolerance 3%: the variance is exact per pass; the slices' spacing times their
+    count covers the box height to within a slice."""
+    res, spread, depth = 128, 0.15, 8.0 * 0.5 * 1.0
+    dot = np.zeros((res, res, 4), np.float32)
+    dot[res // 2, res // 2, :] = 1.0
+    light, method = _carry(dot, (1.0, 0.5), spread)
+    assert method.substeps > 1  # the widest channel needs several passes per slice: they are exercised
+    texel = method.light.size / res  # world units per texel along u (columns) and v (rows)
     for i in range(4):
-        profile = (light[:, :, i].max() - light[:, :, i]).mean(axis=0).astype(np.float64)
-        mean = (profile * u).sum() / profile.sum()
-        variance = (profile * (u - mean) ** 2).sum() / profile.sum()
-        assert mean == pytest.approx(res // 2, abs=1e-3)
-        assert variance == pytest.approx((i * spread * mfp_texels) ** 2 * depth, rel=0.03, abs=1e-4), i
+        dark = light[:, :, i].astype(np.float64)
+        for axis, size in ((0, texel[0]), (1, texel[1])):  # summed over rows (v): the profile along u, ...
+            mean, variance = _moments(dark.sum(axis=axis))
+            expected = (i * spread * (1.0 / 8.0) / size) ** 2 * depth
+            assert mean == pytest.approx(res // 2, abs=1e-2)
+            assert variance == pytest.approx(expected, rel=0.03, abs=1e-4), (i, axis)
+            if i == 3:
+                profile = dark.sum(axis=axis) / dark.sum()
+                x = np.arange(res) - mean
+                gauss = np.exp(-0.5 * x**2 / variance)
+                gauss /= gauss.sum()
+                assert np.abs(profile - gauss).sum() < 0.05, (axis, np.abs(profile - gauss).sum())
+                assert (profile[np.abs(x) <= 2 * np.sqrt(variance)] > 0.1 * profile.max()).all()
+
+
+def test_kniss_spreads_its_indirect_channels_only():
+    """Kniss's channels 1-3 (indirect, extinction 1 here) blur with variance spread^2 mfp^2 x depth; channel
+    0, the direct sun, does not blur."""
+    res = 128
+    dot = np.zeros((res, res, 4), np.float32)
+    dot[res // 2, res // 2, :] = 1.0
+    kniss = {"scattering": "kniss", "indirect_spread": 0.3,
+             **{f"indirect_extinction_{c}": 1.0 for c in "rgb"}}
+    light, method = _carry(dot, (1.0, 1.0), 0.0, params=kniss)
+    texel_u = method.light.size[0] / res
+    for i in range(4):
+        _, variance = _moments(light[:, :, i].astype(np.float64).sum(axis=0))
+        expected = 0.0 if i == 0 else (0.3 * (1.0 / 8.0) / texel_u) ** 2 * 4.0
+        assert variance == pytest.approx(expected, rel=0.03, abs=1e-4), i
 
 
 @pytest.mark.parametrize("method", SPREADING)
 def test_a_spread_pass_without_spread_is_the_blended_light_pass(small_cumulus, method):
-    """The spread pass and its copy (a second buffer, no blending) at a spread too small to move light:
-    the image of the blended light pass, to float rounding."""
-    blended = _render(method, small_cumulus, **OCTAVES)
-    spread = _render(method, small_cumulus, **OCTAVES, octave_spread=1e-9)
+    """The spread pass and its copy (the spread buffer at the shadow buffer's resolution, no blending) at a
+    spread too small to move light: the image of the blended light pass, to float rounding."""
+    same = {"shadow_resolution": 128, "spread_resolution": 128}
+    blended = _render(method, small_cumulus, **OCTAVES, **same)
+    spread = _render(method, small_cumulus, **OCTAVES, **same, octave_spread=1e-9)
     assert "spread_buffer" in spread.stats["memory"] and "spread_buffer" not in blended.stats["memory"]
     assert np.allclose(spread.radiance, blended.radiance, rtol=1e-5, atol=1e-7)
 
@@ -97,8 +135,9 @@ def test_second_buffer_only_where_used(method):
     assert "spread_buffer" not in _render(method, scene).stats["memory"]
     assert "spread_buffer" not in _render(method, scene, **OCTAVES).stats["memory"]
     assert "spread_buffer" not in _render(method, scene, scattering="kniss", indirect_spread=0.0).stats["memory"]
-    used = _render(method, scene, scattering="kniss").stats["memory"]
-    assert used["spread_buffer"] == used["shadow_buffer"]
+    r = _render(method, scene, scattering="kniss", shadow_resolution=64)
+    used, n = r.stats["memory"], r.stats["spread_resolution"]
+    assert used["spread_buffer"] == used["spread_scratch"] == n * n * 16 and used["shadow_buffer"] == 64 * 64 * 4
     no_sun = make_scene(sun=None, resolution=(16, 16))
     memory = _render(method, no_sun, **OCTAVES, octave_spread=2.0).stats["memory"]
     assert not {"spread_buffer", "shadow_buffer"} & set(memory)
@@ -111,8 +150,8 @@ def test_kniss_is_refused_where_no_light_buffer_propagates(method):
     assert "octave_spread" not in {p.name for p in get_method(method).params}
 
 
-@pytest.mark.parametrize("params", [{**OCTAVES, "octave_spread": 16.0},
-                                    {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 16.0}])
+@pytest.mark.parametrize("params", [{**OCTAVES, "octave_spread": 3.0},
+                                    {"scattering": "kniss", "indirect_scattering": 4.0, "indirect_spread": 8.0}])
 def test_spread_stays_under_its_bound_at_albedo_one(params):
     from cloudbench.experiments.stability import radiance_bound
 

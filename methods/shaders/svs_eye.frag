@@ -9,6 +9,9 @@ uniform float u_const_interval;   // d / cos(theta_e): the naive eye interval, e
 uniform bool u_back_to_front;
 uniform bool u_has_sun;
 uniform sampler2D u_shadow;
+#if SPREAD
+uniform sampler2D u_spread_light;  // the channels that spread (1-3), coarser; u_shadow keeps channel 0
+#endif
 uniform vec3 u_light_u;
 uniform vec3 u_light_v;
 uniform vec2 u_light_lo;
@@ -20,6 +23,9 @@ void main() {  // the same fetches and the same blending, none of the arithmetic
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
     float t = FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r;
     if (u_has_sun) t += FETCH2D(u_shadow, uv).r;
+#if SPREAD
+    t += FETCH2D(u_spread_light, uv).g;
+#endif
     out_color = vec4(vec3(1e-3 * t), 1.0 - 1e-3 * t);
 }
 #else
@@ -37,6 +43,9 @@ void main() {
     }
     vec2 uv = (vec2(dot(v_world, u_light_u), dot(v_world, u_light_v)) - u_light_lo) / u_light_size;
     vec4 t_sun = FETCH2D(u_shadow, uv);  // .x, or one channel per octave
+#if SPREAD
+    t_sun.yzw = FETCH2D(u_spread_light, uv).yzw;
+#endif
     out_color = slice_terms(sigma, dt, u_light_interval, t_sun, dot(w, u_sun), u_back_to_front);
 }
 #endif
