@@ -90,7 +90,20 @@ def cmd_render(args) -> int:
 def cmd_run(args) -> int:
     from cloudbench.experiment import main as run_main
 
-    return run_main(args.experiment, quick=args.quick, output=args.output)
+    return run_main(args.experiment, quick=args.quick, output=args.output, executor=_executor(args))
+
+
+def _executor(args):
+    from cloudbench.executor import Executor
+
+    return Executor(args.executor, args.workers, args.scheduler)
+
+
+def _executor_arguments(parser) -> None:
+    parser.add_argument("--executor", choices=("local", "dask"), default="local",
+                        help="local: one cell after another here (default); dask: on a Dask cluster")
+    parser.add_argument("--workers", type=int, help="dask: start a local cluster of N worker processes")
+    parser.add_argument("--scheduler", metavar="ADDRESS", help="dask: use the cluster at this scheduler address")
 
 
 def cmd_check(args) -> int:
@@ -127,7 +140,7 @@ def cmd_sweep(args) -> int:
     from cloudbench.report import ok_rows
     from cloudbench.sweep import run_sweep
 
-    out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference)
+    out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference, _executor(args))
     print(f"wrote {out / 'report.md'}")
     if not len(ok_rows(pd.read_parquet(out / "table.parquet"))):  # refusals are the user's to read; none ok fails
         print("cloudbench: sweep: no cell rendered (every one refused)", file=sys.stderr)
@@ -154,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("experiment")
     run.add_argument("--quick", action="store_true", help="CI-sized version")
     run.add_argument("-o", "--output", help="results folder (default results/EXPERIMENT)")
+    _executor_arguments(run)
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="sweep any declared parameters of one method on one scene")
     sw.add_argument("scene")
@@ -164,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("-o", "--output", help="results folder (default results/sweep/SCENE-METHOD)")
     sw.add_argument("--reference", default=plugins.DEFAULT_REFERENCE,
                     help="what errors are measured against")
+    _executor_arguments(sw)
     sw.set_defaults(func=cmd_sweep)
     ck = sub.add_parser("check", help="CI accuracy thresholds: exit non-zero on any breach")
     ck.add_argument("--thresholds", help="thresholds file (default experiments/thresholds.toml)")

@@ -24,3 +24,6 @@ class Refused(CloudbenchError):
     def __init__(self, method: str, reason: str, message: str):
         super().__init__(f"method {method} refuses: {message}")
         self.method, self.reason, self.message = method, reason, message
+
+    def __reduce__(self):  # it travels between processes (a Dask worker's result)
+        return Refused, (self.method, self.reason, self.message)

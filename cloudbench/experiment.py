@@ -14,6 +14,7 @@ from pathlib import Path
 import pandas as pd
 
 from cloudbench import atomic, plugins, report
+from cloudbench.executor import LOCAL, Executor, run_cells
 
 DEFAULT_TIMING = {"quick": (1, 2), "full": (2, 7)}  # (warm-up frames, timed frames) of real-time methods
 
@@ -36,14 +37,14 @@ def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
     return Path(output) if output else Path("results") / (f"{name}-quick" if quick else name)
 
 
-def run_experiment(name: str, quick: bool = False, output: str | None = None, progress: bool = True) -> Path:
-    from cloudbench.runner import run_cells
-
+def run_experiment(name: str, quick: bool = False, output: str | None = None, progress: bool = True,
+                   executor: Executor = LOCAL) -> Path:
     exp = plugins.get_experiment(name)
     out = output_dir(name, quick, output)
     warmup, frames = exp.timing["quick" if quick else "full"]
     table = run_cells(exp.cells(quick), out, warmup=warmup, frames=frames, progress=progress,
-                      image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames)
+                      image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames,
+                      executor=executor)
     write_report(name, table, out, quick)
     return out
 
@@ -65,8 +66,8 @@ def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path
     return out / "report.md"
 
 
-def main(name: str, quick: bool, output: str | None) -> int:
-    out = run_experiment(name, quick, output)
+def main(name: str, quick: bool, output: str | None, executor: Executor = LOCAL) -> int:
+    out = run_experiment(name, quick, output, executor=executor)
     print(f"wrote {out / 'report.md'}")
     exp = plugins.get_experiment(name)
     table = pd.read_parquet(out / "table.parquet")

@@ -37,20 +37,24 @@ def _key(scene, method: str, params: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
-def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict | None = None, use_cache: bool = True
-                  ) -> ReferenceImage:
-    """The reference image of a scene, from the cache or rendered (and then cached, atomically)."""
-    params = dict(params or {})
-    folder = cache_dir() / _key(scene, method, params)
-    if use_cache and (folder / "meta.json").exists():
-        try:
-            with np.load(folder / "images.npz") as data:
-                meta = json.loads((folder / "meta.json").read_text())
-                return ReferenceImage(data["radiance"], data["transmittance"], meta["noise"], meta["timings"],
-                                      meta["stats"])
-        except (OSError, ValueError, KeyError):
-            shutil.rmtree(folder, ignore_errors=True)  # a corrupt entry is re-rendered, not trusted
-    ref = plugins.get_method(method).reference(scene, params)
+def lookup(scene, method: str, params: dict) -> ReferenceImage | None:
+    """The cached reference, or None (a corrupt entry is removed, to be rendered again)."""
+    folder = cache_dir() / _key(scene, method, dict(params))
+    if not (folder / "meta.json").exists():
+        return None
+    try:
+        with np.load(folder / "images.npz") as data:
+            meta = json.loads((folder / "meta.json").read_text())
+            return ReferenceImage(data["radiance"], data["transmittance"], meta["noise"], meta["timings"],
+                                  meta["stats"])
+    except (OSError, ValueError, KeyError):
+        shutil.rmtree(folder, ignore_errors=True)  # a corrupt entry is re-rendered, not trusted
+        return None
+
+
+def store(scene, method: str, params: dict, ref: ReferenceImage) -> None:
+    """Publish a rendered reference whole (or not at all); a non-finite one is refused, never cached."""
+    params = dict(params)
     if not (np.isfinite(ref.radiance).all() and np.isfinite(ref.transmittance).all()):
         raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite; not cached")
     meta = {"noise": float(ref.noise), "method": method, "params": params, "scene": scene.name,
@@ -61,6 +65,20 @@ def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict |
         np.savez(tmp / "images.npz", radiance=ref.radiance, transmittance=ref.transmittance)
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
 
+    atomic.publish_dir(build, cache_dir() / _key(scene, method, params))  # False: cached first, equally good
+
+
+def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict | None = None, use_cache: bool = True
+                  ) -> ReferenceImage:
+    """The reference image of a scene, from the cache or rendered (and then cached, atomically)."""
+    params = dict(params or {})
     if use_cache:
-        atomic.publish_dir(build, folder)  # False: another run cached it first, equally good
+        cached = lookup(scene, method, params)
+        if cached is not None:
+            return cached
+    ref = plugins.get_method(method).reference(scene, params)
+    if use_cache:
+        store(scene, method, params, ref)
+    elif not (np.isfinite(ref.radiance).all() and np.isfinite(ref.transmittance).all()):
+        raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite")
     return ref

@@ -19,6 +19,8 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import socket
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,7 +108,8 @@ COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "textu
 COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
 
 
-def _row(cell: Cell, scene, key: str, result, ref) -> dict:
+def score(cell: Cell, scene, key: str, result, ref) -> dict:
+    """The row of a rendered cell: identity, errors against `ref`, timings, cost, stats, provenance."""
     from cloudbench.metrics import compare
 
     row = {**_identity(cell, scene, key, result.params), "status": "ok"}
@@ -126,7 +129,7 @@ def _row(cell: Cell, scene, key: str, result, ref) -> dict:
     return row
 
 
-def _refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:
+def refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:
     params = plugins.get_method(cell.method).resolve_params(dict(cell.params))
     return {**_identity(cell, scene, key, params), "status": "refused", "refused_by": refused.method,
             "refusal": refused.reason, "refusal_reason": refused.message, **_provenance()}
@@ -147,9 +150,9 @@ def sessions(cells: list[Cell]):
         yield
 
 
-def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
-              progress: bool = True, image_dir: Path | None = None, floor_frames: int = 0) -> pd.DataFrame:
-    """Run every cell not yet in out/table.parquet; returns the full table."""
+def pending_cells(cells: list[Cell], out: Path) -> tuple[ResultTable, list]:
+    """The table in `out` (rows of other commits dropped) and the cells it lacks, as (cell, scene, key),
+    grouped by scene then method so each group uploads its volume once."""
     from cloudbench.scene import load_scene
 
     table = ResultTable(out)
@@ -173,20 +176,38 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
     pending = [(c, scene_of(c)) for c in cells]
     pending = [(c, s, c.key(s.content_hash())) for c, s in pending]
     pending = [(c, s, k) for c, s, k in pending if k not in done]
-    # group cells by scene then method, so each group uploads its volume once
     pending.sort(key=lambda item: (item[1].content_hash(), item[0].method))
+    return table, pending
+
+
+def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
+              progress: bool = True, image_dir: Path | None = None, floor_frames: int = 0) -> pd.DataFrame:
+    """Run every cell not yet in out/table.parquet, one after another in this process; returns the full
+    table."""
+    table, pending = pending_cells(cells, out)
     if not pending:
         return table.frame
-    bar = _progress(len(pending), enabled=progress, desc=out.name)
+    bar = progress_bar(len(pending), enabled=progress, desc=out.name)
     with sessions([c for c, _, _ in pending]):
         for cell, scene, key in pending:
+            t0 = time.time()
             row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames, floor_frames=floor_frames)
+            row.update(where_rendered(LOCAL_TIMING, "local", t0, time.time()))
             table.append(row)
             if image_dir is not None and result is not None:
-                _save_images(Path(image_dir) / key, scene, result)
+                save_images(Path(image_dir) / key, scene, result)
             bar.update(1)
     bar.close()
     return table.frame
+
+
+LOCAL_TIMING = "local: one cell at a time, error and timing in one render"
+
+
+def where_rendered(timing: str, worker: str, start: float, end: float, host: str | None = None) -> dict:
+    """The row's columns saying where and how its frames were timed (start and end: UTC epoch seconds)."""
+    return {"host": host or socket.gethostname(), "worker": worker, "timing": timing, "timing_start": start,
+            "timing_end": end}
 
 
 def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None, floor_frames=0):
@@ -198,20 +219,26 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
 
     scene = scene if scene is not None else load_scene(cell.scene, list(cell.overrides))
     key = key or cell.key(scene.content_hash())
+    ref_method, ref_params = cell.reference
+    try:
+        result = render_cell(cell, scene, warmup=warmup, frames=frames, floor_frames=floor_frames, count=True)
+        ref = reference_for(scene, ref_method, dict(ref_params))
+    except Refused as refused:
+        return refused_row(cell, scene, key, refused), None, None
+    return score(cell, scene, key, result, ref), result, ref
+
+
+def render_cell(cell: Cell, scene, *, warmup=None, frames=None, floor_frames=0, count=True):
+    """The cell's render through the measuring protocol (supersampled where the cell asks); raises Refused."""
     cls = plugins.get_method(cell.method)
     if cls.offline:  # experiment timing settings are for the real-time methods
         warmup = frames = None
-    ref_method, ref_params = cell.reference
-    try:
-        result = render(cls, supersampled(scene, cell), dict(cell.params), warmup=warmup, frames=frames,
-                        floor_frames=floor_frames, count=True)
-        ref = reference_for(scene, ref_method, dict(ref_params))
-    except Refused as refused:
-        return _refused_row(cell, scene, key, refused), None, None
+    result = render(cls, supersampled(scene, cell), dict(cell.params), warmup=warmup, frames=frames,
+                    floor_frames=floor_frames, count=count)
     if cell.supersample > 1:
         result = dataclasses.replace(result, radiance=box_down(result.radiance, cell.supersample),
                                      transmittance=box_down(result.transmittance, cell.supersample))
-    return _row(cell, scene, key, result, ref), result, ref
+    return result
 
 
 def supersampled(scene, cell: Cell):
@@ -230,7 +257,7 @@ def box_down(image: np.ndarray, k: int) -> np.ndarray:
     return image.reshape(h, k, w, k, *image.shape[2:]).mean(axis=(1, 3), dtype=np.float64).astype(image.dtype)
 
 
-def _save_images(folder: Path, scene, result) -> None:
+def save_images(folder: Path, scene, result) -> None:
     from cloudbench import imageio
 
     with atomic.AtomicDir(folder) as target:
@@ -247,7 +274,7 @@ class _NoBar:
         pass
 
 
-def _progress(total: int, enabled: bool, desc: str):
+def progress_bar(total: int, enabled: bool, desc: str):
     if not enabled or total == 0:
         return _NoBar()
     from tqdm import tqdm

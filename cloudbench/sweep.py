@@ -20,12 +20,13 @@ def parse_grid(method_cls, items) -> dict:
     return grid
 
 
-def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = plugins.DEFAULT_REFERENCE
-              ) -> Path:
+def run_sweep(scene: str, method: str, params, overrides, output=None, reference: str = plugins.DEFAULT_REFERENCE,
+              executor=None) -> Path:
     import pandas as pd
 
     from cloudbench import atomic, report
-    from cloudbench.runner import Cell, run_cells
+    from cloudbench.executor import LOCAL, run_cells
+    from cloudbench.runner import Cell
     from cloudbench.scene import load_scene
 
     cls = plugins.get_method(method)
@@ -37,7 +38,7 @@ def run_sweep(scene: str, method: str, params, overrides, output=None, reference
     cells = [Cell.make(scene, method, dict(zip(names, combo)), tuple(overrides), reference=ref)
              for combo in itertools.product(*grid.values())] if grid else [
         Cell.make(scene, method, {}, tuple(overrides), reference=ref)]
-    table = run_cells(cells, out)
+    table = run_cells(cells, out, executor=executor or LOCAL)
     t = report.ok_rows(table)
     cols = [f"param_{n}" for n in names] + ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "frame_ms",
                                             "frame_ms_spread", "memory_bytes"]

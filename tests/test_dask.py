@@ -1,0 +1,138 @@
+"""The Dask executor (cloudbench/executor.py) on a LocalCluster of two worker processes, loopback only:
+the same rows as the local executor, timing parts that never overlap on a host, a killed worker that
+loses and duplicates nothing, resume from the table, and a real error that fails the run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pandas as pd
+import pytest
+
+from cloudbench import refcache
+from cloudbench.errors import CloudbenchError, ParameterError
+from cloudbench.executor import LEASES, Executor, run_cells
+from cloudbench.runner import Cell
+
+distributed = pytest.importorskip("distributed")
+
+SMALL = ("camera.resolution=[24,24]",)
+ERRORS = ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "transmittance_mae", "texture_fetches", "fragments"]
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setattr(refcache, "CACHE_DIR", tmp_path / "cache")
+    return tmp_path / "cache"
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    import logging
+
+    import dask
+
+    with dask.config.set(LEASES), distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+            silence_logs=logging.ERROR) as c:
+        yield c
+
+
+def _cells(n_slices=(8, 16, 32, 64), methods=("svs", "behrens_ratering")):
+    return [Cell.make("homogeneous_box", m, {"slices": n}, SMALL) for m in methods for n in n_slices]
+
+
+def _dask(cluster):
+    return Executor("dask", scheduler=cluster.scheduler_address)
+
+
+def _no_overlap(table):
+    for _, rows in table.groupby("host"):
+        spans = rows.sort_values("timing_start")[["timing_start", "timing_end"]].to_numpy()
+        assert (spans[1:, 0] >= spans[:-1, 1]).all(), spans
+
+
+def test_dask_rows_equal_local_rows_and_timings_do_not_overlap(tmp_path, cache, cluster):
+    cells = _cells() + [Cell.make("homogeneous_box", "reference", {}, SMALL)]  # an offline method too
+    local = run_cells(cells, tmp_path / "local", warmup=1, frames=2, progress=False)
+    dask = run_cells(cells, tmp_path / "dask", warmup=1, frames=2, progress=False, executor=_dask(cluster))
+    a, b = local.sort_values("cell_key").reset_index(drop=True), dask.sort_values("cell_key").reset_index(drop=True)
+    assert list(a["cell_key"]) == list(b["cell_key"]) and len(b) == len(cells)
+    for column in ERRORS:  # deterministic methods: bit for bit
+        assert (a[column].fillna(-1).to_numpy() == b[column].fillna(-1).to_numpy()).all(), column
+    assert set(b["worker"]) <= set(cluster.scheduler_info["workers"]) and len(set(b["error_worker"])) == 2
+    assert set(b["timing"]) == {"dask: timing part alone on its host (per-host semaphore, after every error part "
+                                "had finished)"} and set(a["worker"]) == {"local"}
+    assert b["frame_ms"].notna().all() and (b.loc[b["method"] != "reference", "frames"] == 2).all()
+    _no_overlap(b)
+
+
+def test_a_killed_worker_loses_and_duplicates_no_row(tmp_path, cache, cluster):
+    cells = _cells(n_slices=(8, 16, 24, 32, 48, 64, 96, 128))
+    client = distributed.Client(cluster)
+    pids = list(client.run(os.getpid).values())
+    killed = []
+
+    def kill_soon(phase):
+        if phase == "timing" and not killed:  # mid-sweep: the error parts are done, timing parts are running
+            def kill():
+                time.sleep(0.3)
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(time.time())
+            threading.Thread(target=kill, daemon=True).start()
+
+    table = run_cells(cells, tmp_path / "dask", warmup=2, frames=5, progress=False, executor=_dask(cluster),
+                      on_phase=kill_soon)
+    client.close()
+    assert killed and (table["timing_start"] > killed[0]).sum() >= 2  # mid-sweep: rows were timed after it
+    assert len(table) == len(cells) and table["cell_key"].is_unique
+    stored = pd.read_parquet(tmp_path / "dask" / "table.parquet")
+    assert sorted(stored["cell_key"]) == sorted(table["cell_key"]) and (stored["status"] == "ok").all()
+    _no_overlap(stored)
+    local = run_cells(cells, tmp_path / "local", warmup=0, frames=1, progress=False)
+    merged = local.merge(stored, on="cell_key", suffixes=("_local", "_dask"))
+    assert (merged["rel_l2_local"] == merged["rel_l2_dask"]).all()
+
+
+def test_dask_resumes_from_the_table(tmp_path, cache, cluster):
+    cells = _cells()
+    first = run_cells(cells[:3], tmp_path / "t", warmup=0, frames=1, progress=False)
+    table = run_cells(cells, tmp_path / "t", warmup=0, frames=1, progress=False, executor=_dask(cluster))
+    assert len(table) == len(cells) and table["cell_key"].is_unique
+    kept = table.set_index("cell_key").loc[first["cell_key"], "timing_start"]
+    assert (kept.to_numpy() == first["timing_start"].to_numpy()).all()  # not rendered again
+
+
+def test_a_real_error_on_a_worker_fails_the_run(tmp_path, cache, monkeypatch):
+    """No GL on the workers (an EGL device that does not exist): the run stops with that message."""
+    import logging
+
+    monkeypatch.setenv("CLOUDBENCH_EGL_DEVICE", "97")  # inherited by the worker processes
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=logging.ERROR) as c:
+        with pytest.raises(CloudbenchError, match="EGL"):
+            run_cells(_cells(n_slices=(8,), methods=("svs",)), tmp_path / "t", warmup=0, frames=1, progress=False,
+                      executor=Executor("dask", scheduler=c.scheduler_address))
+    assert not (tmp_path / "t" / "table.parquet").exists()
+
+
+def test_executor_arguments_are_checked():
+    for bad in (dict(kind="ray"), dict(kind="local", workers=2), dict(kind="dask"),
+                dict(kind="dask", workers=2, scheduler="tcp://x:1"), dict(kind="dask", workers=0)):
+        with pytest.raises(ParameterError):
+            Executor(**bad)
+
+
+def test_the_local_executor_starts_no_dask(tmp_path):
+    code = ("import sys; from cloudbench.executor import run_cells; from cloudbench.runner import Cell; "
+            f"run_cells([Cell.make('homogeneous_box', 'svs', {{'slices': 8}}, {list(SMALL)!r})], "
+            f"__import__('pathlib').Path({str(tmp_path / 't')!r}), warmup=0, frames=1, progress=False); "
+            "print('distributed' in sys.modules, 'dask' in sys.modules)")
+    env = {**os.environ, "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.split() == ["False", "False"], out.stdout + out.stderr
