@@ -105,12 +105,15 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
     if not pending:
         return table.frame
     with _client(executor) as client:
-        workers = max(1, len(client.scheduler_info()["workers"]))
+        info = client.scheduler_info()["workers"]
+        workers = max(1, len(info))
+        # where workers name a GPU resource (dask worker --resources GPU=1), real-time cells go only there
+        gl = {"resources": {"GPU": 1}} if any("GPU" in w.get("resources", {}) for w in info.values()) else {}
         refs = _references(client, pending)
         on_phase("error")
         parts = {}
         realtime = [item for item in pending if not plugins.get_method(item[0].method).offline]
-        futures = [client.submit(render_group, [c for c, _, _ in group], "error", pure=False)
+        futures = [client.submit(render_group, [c for c, _, _ in group], "error", pure=False, **gl)
                    for group in _groups(realtime, workers)]
         for future in as_completed(futures):
             for item in future.result():
@@ -129,7 +132,8 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
                 timed.append((cell, scene, key))
         on_phase("timing")
         timing = {"warmup": warmup, "frames": frames, "floor_frames": floor_frames}
-        futures = [client.submit(render_group, [c for c, _, _ in group], "timing", timing, pure=False)
+        futures = [client.submit(render_group, [c for c, _, _ in group], "timing", timing, pure=False,
+                                 **({} if plugins.get_method(group[0][0].method).offline else gl))
                    for group in _groups(timed, workers)]
         where = {key: (cell, scene) for cell, scene, key in timed}
         for future in as_completed(futures):
