@@ -303,8 +303,9 @@ def report(table, out, quick):
     grid = _image_grid(d, out, quick)
     if grid:
         lines += [grid, "", "`svs` at 200 slices per setting (rows), each approximation and the reference "
-                  "(columns); under each image its signed difference from the reference, (image - reference) / "
-                  "max(reference), red too bright, blue too dark, full scale +-0.5.", ""]
+                  "(columns), each row exposed so that its reference's 99th percentile shows at 0.9; under each "
+                  "image its signed difference from the reference, (image - reference) / max(reference), red too "
+                  "bright, blue too dark, full scale +-0.5.", ""]
     return lines
 
 
@@ -367,9 +368,12 @@ def _image_grid(d, out, quick):
             scene = load_scene(SCENE, overrides(setting, quick))
             ref = reference_for(scene, ref_method, ref_params).radiance
             scale = float(ref.max())
+            # multiple scattering is several stops brighter than the scene's (single-scattering) exposure
+            # allows: each row is exposed so that the reference's 99th percentile shows at 0.9
+            exposure = math.log2(0.9 / max(float(np.percentile(ref, 99)), 1e-12))
             for j, (label, img) in enumerate([*zip(labels, images), ("reference", ref)]):
                 top = fig.add_subplot(2 * len(entries), ncol, 2 * i * ncol + j + 1)
-                top.imshow(display_srgb(img, scene.exposure))
+                top.imshow(display_srgb(img, exposure))
                 top.set_title(f"{setting}: {label}" if j == 0 else label, fontsize=6)
                 top.axis("off")
                 bottom = fig.add_subplot(2 * len(entries), ncol, (2 * i + 1) * ncol + j + 1)
