@@ -87,8 +87,9 @@ def spreading_params() -> tuple:
     scattering = Param("scattering", str, "single", OCTAVE_PARAMS[0].help + "; kniss = Kniss et al. 2003's "
                        "blurred indirect term", choices=choices)
     resolution = Param("spread_resolution", int, 0, "texels per side of the spread buffer, which carries the "
-                       "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: 128, "
-                       "halved down to 16 while a slice's blur needs more than 4 sub-steps", lo=0, hi=4096)
+                       "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: a "
+                       "quarter of the widest channel's spread across the box per texel, 16 to 128 and at most the "
+                       "shadow buffer's", lo=0, hi=4096)
     return (scattering, *OCTAVE_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
 
 

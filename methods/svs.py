@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from cloudbench.method import Param, Refusal
 
 from . import gl, slicing
@@ -24,7 +26,7 @@ from .slice_method import SLICE_PARAMS, GLSliceMethod
 # the render is refused (the spread is too wide for the spread buffer's texels).
 MAX_TAP_WEIGHT = 0.2
 MAX_SPREAD_SUBSTEPS = 16
-AUTO_SPREAD_MAX, AUTO_SPREAD_MIN, AUTO_SPREAD_SUBSTEPS = 128, 16, 4
+AUTO_SPREAD_MAX, AUTO_SPREAD_MIN, AUTO_SPREAD_TEXELS_PER_SIGMA = 128, 16, 4.0
 SPREAD_UNIT, SCRATCH_UNIT = 3, 5  # texture units of the spread buffer and its scratch copy
 
 
@@ -67,18 +69,22 @@ class SVS(GLSliceMethod):
         return refusal
 
     def spread_plan(self) -> tuple[int, int]:
-        """(spread buffer texels per side, sub-steps per slice) for this scene and view: the parameter, or
-        from 128 down to 16 by halving until a slice needs at most AUTO_SPREAD_SUBSTEPS."""
+        """(spread buffer texels per side, sub-steps per slice) for this scene and view. Auto: texels a
+        quarter of the widest channel's standard deviation after crossing the box at its densest voxel, as a
+        power of two from 16 to 128 and at most the shadow buffer's: it does not depend on the slice count."""
         s = self.scene
         self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
         axes = self.frame_axes(s.sun.direction, self.p["ratio"])
         dl = slicing.light_interval(slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max), axes)
-        res = self.p["spread_resolution"] or AUTO_SPREAD_MAX
-        while True:
-            n = self.spread_substeps(dl, res)
-            if self.p["spread_resolution"] or n <= AUTO_SPREAD_SUBSTEPS or res <= AUTO_SPREAD_MIN:
-                return res, n
-            res //= 2
+        res = self.p["spread_resolution"]
+        if not res:
+            depth_along_sun = float(np.ptp(slicing.box_corners(s.box_min, s.box_max) @ self.light.d_l))
+            box_depth = s.medium.extinction * float(s.density.max()) * depth_along_sun
+            sigma = float(self.spread().max()) / s.medium.extinction * math.sqrt(max(box_depth, 0.0))
+            wanted = float(self.light.size.max()) / max(sigma / AUTO_SPREAD_TEXELS_PER_SIGMA, 1e-12)
+            res = 1 << max(0, math.ceil(math.log2(max(wanted, 1.0))))
+            res = int(min(max(res, AUTO_SPREAD_MIN), AUTO_SPREAD_MAX, self.shadow_resolution()))
+        return res, self.spread_substeps(dl, res)
 
     def setup(self):
         self.setup_gl()
@@ -128,6 +134,8 @@ class SVS(GLSliceMethod):
         n = self.spread_res = self.spread_plan()[0]
         self.spread_target = self.allocate("spread_buffer", lambda: self.ctx.texture((n, n), 4, dtype=dtype))
         self.spread_scratch = self.allocate("spread_scratch", lambda: self.ctx.texture((n, n), 4, dtype=dtype))
+        for tex in (self.spread_target, self.spread_scratch):  # sampled bilinearly: clamp, never wrap around
+            tex.repeat_x = tex.repeat_y = False
         self.spread_fbo = self.own(self.ctx.framebuffer([self.spread_target]))
         self.scratch_fbo = self.own(self.ctx.framebuffer([self.spread_scratch]))
         self.spread_rate, self.aspect2 = self.spread_rates(n)

@@ -70,6 +70,8 @@ def test_spread_variance_grows_as_stated_along_both_axes():
     texel = method.light.size / res  # world units per texel along u (columns) and v (rows)
     for i in range(4):
         dark = light[:, :, i].astype(np.float64)
+        # attenuated once per slice, not once per sub-step: the light left is exp(-depth) (b = 1)
+        assert dark.sum() == pytest.approx(np.exp(-depth), rel=1e-3), i
         for axis, size in ((0, texel[0]), (1, texel[1])):  # summed over rows (v): the profile along u, ...
             mean, variance = _moments(dark.sum(axis=axis))
             expected = (i * spread * (1.0 / 8.0) / size) ** 2 * depth
@@ -101,12 +103,16 @@ def test_kniss_spreads_its_indirect_channels_only():
 
 
 @pytest.mark.parametrize("method", SPREADING)
-def test_a_spread_pass_without_spread_is_the_blended_light_pass(small_cumulus, method):
+@pytest.mark.parametrize("where", ["cumulus", "medium at the box's faces"])
+def test_a_spread_pass_without_spread_is_the_blended_light_pass(small_cumulus, method, where):
     """The spread pass and its copy (the spread buffer at the shadow buffer's resolution, no blending) at a
-    spread too small to move light: the image of the blended light pass, to float rounding."""
+    spread too small to move light: the image of the blended light pass, to float rounding. With medium up
+    to the box's faces and the sun along an axis a spread buffer that wrapped around at its edges would
+    differ by up to 7% of the peak (found in review)."""
+    scene = small_cumulus if where == "cumulus" else make_scene(sun=(0.0, 0.0, 1.0), resolution=(48, 48))
     same = {"shadow_resolution": 128, "spread_resolution": 128}
-    blended = _render(method, small_cumulus, **OCTAVES, **same)
-    spread = _render(method, small_cumulus, **OCTAVES, **same, octave_spread=1e-9)
+    blended = _render(method, scene, **OCTAVES, **same)
+    spread = _render(method, scene, **OCTAVES, **same, octave_spread=1e-9)
     assert "spread_buffer" in spread.stats["memory"] and "spread_buffer" not in blended.stats["memory"]
     assert np.allclose(spread.radiance, blended.radiance, rtol=1e-5, atol=1e-7)
 
