@@ -2,21 +2,26 @@
 or on a Dask cluster (`dask`): a `LocalCluster` of N worker processes this command starts and stops, or
 an existing cluster at a scheduler address.
 
-On Dask a sweep runs in three phases, so that no frame is timed while another task runs on its host:
+On Dask a sweep runs in phases, so that no frame is timed while another task runs on its host:
 
-0. every reference the cells need and the cache lacks, each once, as its own task; the client caches it
-   (references travel through the scheduler: nodes share no folder);
 1. the error part of every real-time cell, in parallel on any worker: one frame (the image) and the
-   counted cost; the client scores it against its cached reference;
-2. the timing part of every cell, after phase 1 has finished everywhere: warm-up and timed frames (and
-   the fill-rate floor), one task at a time per host (a Dask semaphore named after the host). A path
-   tracer's or quadrature's render is its own timing, so such cells run wholly in this phase.
+   counted cost. A method that refuses a cell refuses it here (an offline method's refusal is asked on
+   the client), so no reference is made for a refused cell, as locally;
+2. every reference the remaining cells need and the cache lacks, each once, as its own task; the client
+   caches it (references travel through the scheduler: nodes share no folder), then scores every
+   real-time cell against it and saves its images;
+3. the timing part of every cell, after all of the above: warm-up and timed frames (and the fill-rate
+   floor), one task at a time per host, under an OS file lock in the host's temporary folder that a
+   dying process releases (a Dask lease would lapse during a long GL call, which holds the GIL). A path
+   tracer's or quadrature's render is its own timing, so such cells run wholly in this phase. The client
+   appends each row under the same lock, so its own work never overlaps a timing part on its host.
 
 The client alone writes the table, a row when its cell's timing part arrives, atomically, as the local
 runner does, so an interrupted run resumes from the table. Each row says which host and worker rendered
-it and how its timing was taken (`host`, `worker`, `timing`, `timing_start`, `timing_end`). A task
-whose worker dies is run again by the scheduler; a row is appended only if its key is not in the table,
-so none is lost or written twice. A real error in a task fails the run with its message.
+it and how its timing was taken (`host`, `worker`, `error_worker`, `timing`, `timing_start`,
+`timing_end`). A task whose worker dies is run again by the scheduler; a row is appended only if its key
+is not in the table, so none is lost or written twice. A real error in a task fails the run with its
+message; so does a worker whose code (commit) or scene content differs from the client's.
 
 Workers keep one GL context, their uploaded volumes and loaded scenes for their lifetime (one thread
 each: a GL context belongs to one thread) and get cells in groups of one scene and method.
@@ -37,7 +42,7 @@ from cloudbench import plugins, refcache, runner
 from cloudbench.errors import CloudbenchError, ParameterError, Refused
 
 EXECUTORS = ("local", "dask")
-DASK_TIMING = "dask: timing part alone on its host (per-host semaphore, after every error part had finished)"
+DASK_TIMING = "dask: timing part alone on its host (host file lock, after every error part and reference)"
 CHUNKS_PER_WORKER = 4  # a group of one scene and method is split so that every worker gets work
 
 
@@ -83,78 +88,111 @@ def _client(executor: Executor):
         return
     import logging
 
-    import dask
-
-    # Worker processes on loopback only, no dashboard, one thread each (a GL context belongs to one thread).
-    # A killed worker's timing semaphore is released after the lease timeout: seconds, not the default 30.
-    with dask.config.set(LEASES), LocalCluster(
-            n_workers=executor.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    # worker processes on loopback only, no dashboard, one thread each (a GL context belongs to one thread)
+    with LocalCluster(n_workers=executor.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
-
-
-LEASES = {"distributed.scheduler.locks.lease-timeout": "5s",
-          "distributed.scheduler.locks.lease-validation-interval": "1s"}
 
 
 def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, image_dir=None, floor_frames=0,
               on_phase):
     from distributed import as_completed
 
+    from cloudbench import provenance
+
     table, pending = runner.pending_cells(cells, out)
     if not pending:
         return table.frame
+    commit = provenance.commit()
+    bar = runner.progress_bar(len(pending), enabled=progress, desc=out.name)
+
+    def append(row):
+        if row["cell_key"] not in table.keys():
+            table.append(row)
+        bar.update(1)
+
     with _client(executor) as client:
         info = client.scheduler_info()["workers"]
         workers = max(1, len(info))
         # where workers name a GPU resource (dask worker --resources GPU=1), real-time cells go only there
         gl = {"resources": {"GPU": 1}} if any("GPU" in w.get("resources", {}) for w in info.values()) else {}
-        refs = _references(client, pending)
+
+        def submit(items, part, **kw):
+            return [client.submit(render_group, [(c, s.content_hash()) for c, s, _ in group], part, commit,
+                                  {"warmup": warmup, "frames": frames, "floor_frames": floor_frames}, pure=False,
+                                  **({} if plugins.get_method(group[0][0].method).offline else gl), **kw)
+                    for group in _groups(items, workers)]
+
         on_phase("error")
-        parts = {}
-        realtime = [item for item in pending if not plugins.get_method(item[0].method).offline]
-        futures = [client.submit(render_group, [c for c, _, _ in group], "error", pure=False, **gl)
-                   for group in _groups(realtime, workers)]
+        parts, later = {}, []
+        futures = submit([item for item in pending if not plugins.get_method(item[0].method).offline], "error")
         for future in as_completed(futures):
-            for item in future.result():
-                parts[item["key"]] = item
-        bar = runner.progress_bar(len(pending), enabled=progress, desc=out.name)
-        timed = []
+            for part in future.result():
+                parts[part["key"]] = part
+        del future, futures  # nothing of phase 1 is left for the scheduler to re-run during the timing phase
         for cell, scene, key in pending:
-            ref = refs.get(runner_ref_key(cell, scene))
-            error = parts.get(key)
-            problem = ref if isinstance(ref, Refused) else error.get("refused") if error else None
-            if problem is not None:  # refused before any timing: the row is final now
-                if key not in table.keys():
-                    table.append(runner.refused_row(cell, scene, key, problem))
-                bar.update(1)
+            part = parts.get(key)
+            refused = part.get("refused") if part else _offline_refusal(cell, scene)
+            if refused is not None:
+                append(runner.refused_row(cell, scene, key, refused))
             else:
-                timed.append((cell, scene, key))
+                later.append((cell, scene, key))
+        on_phase("reference")
+        refs = _references(client, later)
+        rows, timed = {}, []
+        for cell, scene, key in later:
+            ref = refs[runner_ref_key(cell, scene)]
+            if isinstance(ref, Refused):
+                append(runner.refused_row(cell, scene, key, ref))
+                continue
+            timed.append((cell, scene, key))
+            if key in parts:  # scored now, before any timing part runs
+                rows[key] = runner.score(cell, scene, key, parts[key]["result"], ref)
+                rows[key]["error_worker"] = parts[key]["worker"]
+                if image_dir is not None:
+                    runner.save_images(Path(image_dir) / key, scene, parts[key]["result"])
         on_phase("timing")
-        timing = {"warmup": warmup, "frames": frames, "floor_frames": floor_frames}
-        futures = [client.submit(render_group, [c for c, _, _ in group], "timing", timing, pure=False,
-                                 **({} if plugins.get_method(group[0][0].method).offline else gl))
-                   for group in _groups(timed, workers)]
         where = {key: (cell, scene) for cell, scene, key in timed}
-        for future in as_completed(futures):
-            for item in future.result():
-                cell, scene = where[item["key"]]
-                if item["key"] in table.keys():
-                    continue
-                if "refused" in item:
-                    table.append(runner.refused_row(cell, scene, item["key"], item["refused"]))
-                else:
-                    result = _merged(parts.get(item["key"]), item)
-                    row = runner.score(cell, scene, item["key"], result, refs[runner_ref_key(cell, scene)])
+        for future in as_completed(submit(timed, "timing")):
+            with host_lock():  # the client's own work waits for, and holds off, timing parts on its host
+                for item in future.result():
+                    cell, scene = where[item["key"]]
+                    if "refused" in item:
+                        append(runner.refused_row(cell, scene, item["key"], item["refused"]))
+                        continue
+                    if item["key"] in rows:
+                        row = {**rows[item["key"]], **runner.timing_columns(item["result"].timings)}
+                    else:  # an offline method: its timing part is its render
+                        row = runner.score(cell, scene, item["key"], item["result"], refs[runner_ref_key(cell, scene)])
+                        row["error_worker"] = item["worker"]
+                        if image_dir is not None:
+                            runner.save_images(Path(image_dir) / item["key"], scene, item["result"])
                     row.update(runner.where_rendered(DASK_TIMING, item["worker"], item["start"], item["end"],
                                                      item["host"]))
-                    row["error_worker"] = parts[item["key"]]["worker"] if item["key"] in parts else item["worker"]
-                    table.append(row)
-                    if image_dir is not None:
-                        runner.save_images(Path(image_dir) / item["key"], scene, result)
-                bar.update(1)
-        bar.close()
+                    append(row)
+    bar.close()
     return table.frame
+
+
+def _offline_refusal(cell, scene) -> Refused | None:
+    """An offline method's refusal, asked here before its reference is made (it needs no GL or back end)."""
+    refusal = plugins.get_method(cell.method)(scene, **dict(cell.params)).refuse()
+    return None if refusal is None else Refused(cell.method, refusal.reason, refusal.message)
+
+
+@contextlib.contextmanager
+def host_lock():
+    """One timing part at a time on this host: an exclusive lock on a file in the host's temporary folder,
+    which the OS releases when its holder exits, however it dies."""
+    import fcntl
+    import tempfile
+
+    with open(Path(tempfile.gettempdir()) / "cloudbench-timing.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def runner_ref_key(cell, scene) -> tuple:
@@ -162,10 +200,8 @@ def runner_ref_key(cell, scene) -> tuple:
 
 
 def _references(client, pending) -> dict:
-    """Phase 0: every reference the cells need, from the cache or rendered once on a worker and cached here;
-    a refused one is kept as its Refused."""
-    from cloudbench.scene import load_scene
-
+    """Every reference the cells need, from the cache or rendered once on a worker and cached here; a
+    refused one is kept as its Refused."""
     refs, tasks = {}, {}
     for cell, scene, _ in pending:
         k = runner_ref_key(cell, scene)
@@ -176,14 +212,12 @@ def _references(client, pending) -> dict:
         if cached is not None:
             refs[k] = cached
         else:
-            tasks[k] = (cell, client.submit(render_reference, cell.scene, cell.overrides, method, params, pure=False))
-    for k, (cell, future) in tasks.items():
+            tasks[k] = (cell, scene, client.submit(render_reference, cell.scene, cell.overrides, scene.content_hash(),
+                                                   method, params, pure=False))
+    for k, (cell, scene, future) in tasks.items():
         outcome = future.result()
-        if isinstance(outcome, Refused):
-            refs[k] = outcome
-            continue
-        scene = load_scene(cell.scene, list(cell.overrides))
-        refcache.store(scene, cell.reference[0], dict(cell.reference[1]), outcome)
+        if not isinstance(outcome, Refused):
+            refcache.store(scene, cell.reference[0], dict(cell.reference[1]), outcome)
         refs[k] = outcome
     return refs
 
@@ -201,16 +235,6 @@ def _groups(items, workers: int) -> list[list]:
         current.append(item)
         last = group_key
     return groups + ([current] if current else [])
-
-
-def _merged(error: dict | None, timing: dict):
-    """The image and counted cost of the error part with the timings of the timing part (an offline method's
-    timing part is its render: it has both)."""
-    import dataclasses
-
-    if error is None:
-        return timing["result"]
-    return dataclasses.replace(error["result"], timings=timing["result"].timings)
 
 
 # ---------------------------------------------------------------------------- on a worker
@@ -233,15 +257,22 @@ def _enter(method: str) -> None:
         state["sessions"].add(method)
 
 
-def _scene(name: str, overrides: tuple):
+def _scene(name: str, overrides: tuple, content_hash: str):
+    """The scene, loaded once per worker; loaded again if its files changed, and an error if it still
+    differs from the client's (the nodes do not share the same scene files)."""
     from cloudbench.scene import load_scene
 
     scenes = _worker_state()["scenes"]
-    if (name, overrides) not in scenes:
+    scene = scenes.get((name, overrides))
+    if scene is None or scene.content_hash() != content_hash:
         if len(scenes) >= 16:
             scenes.pop(next(iter(scenes)))
-        scenes[name, overrides] = load_scene(name, list(overrides))
-    return scenes[name, overrides]
+        scene = scenes[name, overrides] = load_scene(name, list(overrides))
+        if scene.content_hash() != content_hash:
+            raise CloudbenchError(f"scene {name!r} {list(overrides)} on worker {_whoami()[1]} has content hash "
+                                  f"{scene.content_hash()}, the client's {content_hash}: the nodes must have the "
+                                  f"same scene and volume files")
+    return scene
 
 
 def _whoami() -> tuple[str, str]:
@@ -257,40 +288,38 @@ def _whoami() -> tuple[str, str]:
         return socket.gethostname(), "local"
 
 
-def render_reference(scene_name: str, overrides: tuple, method: str, params: dict):
-    """Phase 0 task: one reference image (or the Refused of its method)."""
+def render_reference(scene_name: str, overrides: tuple, content_hash: str, method: str, params: dict):
+    """A reference task: one reference image (or the Refused of its method)."""
     _enter(method)
     try:
-        return plugins.get_method(method).reference(_scene(scene_name, overrides), params)
+        return plugins.get_method(method).reference(_scene(scene_name, overrides, content_hash), params)
     except Refused as refused:
         return refused
 
 
-def render_group(cells: list, part: str, timing: dict | None = None) -> list[dict]:
-    """Phase 1 (`error`: one frame and the counted cost) or phase 2 (`timing`: the protocol's frames, alone
-    on this host) for cells of one scene and method."""
-    host, worker = _whoami()
-    for method in {c.method for c in cells}:
-        _enter(method)
-    if part == "timing":
-        from distributed import Semaphore
+def render_group(cells: list, part: str, commit: str, timing: dict) -> list[dict]:
+    """For (cell, scene content hash) pairs of one scene and method: the error part (`error`: one frame,
+    the counted cost) or the timing part (`timing`: the protocol's frames, under the host lock)."""
+    from cloudbench import provenance
 
-        lock = Semaphore(max_leases=1, name=f"cloudbench-timing-{host}")
-    else:
-        lock = contextlib.nullcontext()
+    host, worker = _whoami()
+    if provenance.commit() != commit:
+        raise CloudbenchError(f"worker {worker} on {host} runs cloudbench at commit {provenance.commit()}, the "
+                              f"client at {commit}: every node needs the same code")
+    for method in {c.method for c, _ in cells}:
+        _enter(method)
     out = []
-    with lock:
-        for cell in cells:
-            scene = _scene(cell.scene, cell.overrides)
-            item = {"key": cell.key(scene.content_hash()), "host": host, "worker": worker, "start": time.time()}
+    with host_lock() if part == "timing" else contextlib.nullcontext():
+        for cell, content_hash in cells:
+            scene = _scene(cell.scene, cell.overrides, content_hash)
+            item = {"key": cell.key(content_hash), "host": host, "worker": worker, "start": time.time()}
             offline = plugins.get_method(cell.method).offline
             try:
                 if part == "error":
-                    result = runner.render_cell(cell, scene, warmup=0, frames=1, count=True)
+                    item["result"] = runner.render_cell(cell, scene, warmup=0, frames=1, count=True)
                 else:
-                    result = runner.render_cell(cell, scene, warmup=timing["warmup"], frames=timing["frames"],
-                                                floor_frames=timing["floor_frames"], count=offline)
-                item["result"] = result
+                    item["result"] = runner.render_cell(cell, scene, warmup=timing["warmup"], frames=timing["frames"],
+                                                        floor_frames=timing["floor_frames"], count=offline)
             except Refused as refused:
                 item["refused"] = refused
             item["end"] = time.time()

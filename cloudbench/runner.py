@@ -114,19 +114,24 @@ def score(cell: Cell, scene, key: str, result, ref) -> dict:
 
     row = {**_identity(cell, scene, key, result.params), "status": "ok"}
     row.update(compare(scene, result.radiance, result.transmittance, ref.radiance, ref.transmittance))
-    t, s = result.timings, result.stats
+    s = result.stats
     row.update({"reference_noise": ref.noise, "reference_warning": ref.stats.get("noise_warning", ""),
-                "frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
-                "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),
                 "slice_case": s.get("case"), "renderer": s.get("renderer", "")})
+    row.update(timing_columns(result.timings))
     row.update({k: s.get(k) for k in COST_STATS})
-    row.update({k: t.get(k) for k in COST_TIMINGS})
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
     row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS)
                 and isinstance(v, (bool, int, float, str))})
     row.update(_provenance())
     return row
+
+
+def timing_columns(t: dict) -> dict:
+    """The row's columns that come from the timed frames (the Dask executor takes them from a second render)."""
+    return {"frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
+            "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
+            **{k: t.get(k) for k in COST_TIMINGS}}
 
 
 def refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:

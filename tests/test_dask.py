@@ -16,7 +16,7 @@ import pytest
 
 from cloudbench import refcache
 from cloudbench.errors import CloudbenchError, ParameterError
-from cloudbench.executor import LEASES, Executor, run_cells
+from cloudbench.executor import DASK_TIMING, Executor, run_cells
 from cloudbench.runner import Cell
 
 distributed = pytest.importorskip("distributed")
@@ -35,11 +35,8 @@ def cache(tmp_path, monkeypatch):
 def cluster():
     import logging
 
-    import dask
-
-    with dask.config.set(LEASES), distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
-            silence_logs=logging.ERROR) as c:
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=logging.ERROR) as c:
         yield c
 
 
@@ -66,30 +63,48 @@ def test_dask_rows_equal_local_rows_and_timings_do_not_overlap(tmp_path, cache, 
     for column in ERRORS:  # deterministic methods: bit for bit
         assert (a[column].fillna(-1).to_numpy() == b[column].fillna(-1).to_numpy()).all(), column
     assert set(b["worker"]) <= set(cluster.scheduler_info["workers"]) and len(set(b["error_worker"])) == 2
-    assert set(b["timing"]) == {"dask: timing part alone on its host (per-host semaphore, after every error part "
-                                "had finished)"} and set(a["worker"]) == {"local"}
+    assert set(b["timing"]) == {DASK_TIMING} and set(a["worker"]) == {"local"}
     assert b["frame_ms"].notna().all() and (b.loc[b["method"] != "reference", "frames"] == 2).all()
     _no_overlap(b)
 
 
+def _processing_counts(dask_scheduler):
+    """Per task key, how often the scheduler sent it to a worker (a task re-run after its worker died: 2)."""
+    counts = {}
+    for entry in dask_scheduler.transition_log:
+        if entry[2] == "processing":
+            counts[entry[0]] = counts.get(entry[0], 0) + 1
+    return counts
+
+
 def test_a_killed_worker_loses_and_duplicates_no_row(tmp_path, cache, cluster):
+    """SIGKILL the worker that is running a timing part: the scheduler runs that task again elsewhere, and
+    every cell still has exactly one row."""
     cells = _cells(n_slices=(8, 16, 24, 32, 48, 64, 96, 128))
     client = distributed.Client(cluster)
-    pids = list(client.run(os.getpid).values())
+    pids = client.run(os.getpid)  # worker address -> pid
     killed = []
 
-    def kill_soon(phase):
-        if phase == "timing" and not killed:  # mid-sweep: the error parts are done, timing parts are running
-            def kill():
-                time.sleep(0.3)
-                os.kill(pids[0], signal.SIGKILL)
-                killed.append(time.time())
-            threading.Thread(target=kill, daemon=True).start()
+    def kill_when_timing(phase):
+        if phase != "timing":
+            return
+
+        def kill():
+            deadline = time.time() + 30
+            while time.time() < deadline and not killed:
+                busy = [w for w, keys in client.processing().items() if any("render_group" in str(k) for k in keys)]
+                if busy:
+                    time.sleep(0.05)  # into the task
+                    os.kill(pids[busy[0]], signal.SIGKILL)
+                    killed.append(busy[0])
+                time.sleep(0.01)
+        threading.Thread(target=kill, daemon=True).start()
 
     table = run_cells(cells, tmp_path / "dask", warmup=2, frames=5, progress=False, executor=_dask(cluster),
-                      on_phase=kill_soon)
+                      on_phase=kill_when_timing)
+    rerun = [k for k, n in client.run_on_scheduler(_processing_counts).items() if "render_group" in str(k) and n > 1]
     client.close()
-    assert killed and (table["timing_start"] > killed[0]).sum() >= 2  # mid-sweep: rows were timed after it
+    assert killed and rerun  # a worker died holding a task, and that task ran again
     assert len(table) == len(cells) and table["cell_key"].is_unique
     stored = pd.read_parquet(tmp_path / "dask" / "table.parquet")
     assert sorted(stored["cell_key"]) == sorted(table["cell_key"]) and (stored["status"] == "ok").all()
@@ -119,6 +134,29 @@ def test_a_real_error_on_a_worker_fails_the_run(tmp_path, cache, monkeypatch):
             run_cells(_cells(n_slices=(8,), methods=("svs",)), tmp_path / "t", warmup=0, frames=1, progress=False,
                       executor=Executor("dask", scheduler=c.scheduler_address))
     assert not (tmp_path / "t" / "table.parquet").exists()
+
+
+def test_a_refused_cell_is_refused_by_its_method_and_gets_no_reference(tmp_path, cache, cluster):
+    """As locally: the method's refusal, and no reference rendered for a cell that nothing else needs."""
+    lonely = ("camera.resolution=[20,20]",)  # a scene no other cell uses
+    cells = [Cell.make("homogeneous_box", "behrens_ratering", {"memory_budget_mb": 0.01}, lonely),
+             Cell.make("homogeneous_box", "mitsuba", {}, ("camera.resolution=[20,20]", "camera.position=[0.1,0.1,0.1]"),
+                       ),
+             *_cells(n_slices=(8,), methods=("svs",))]
+    table = run_cells(cells, tmp_path / "t", warmup=0, frames=1, progress=False, executor=_dask(cluster))
+    refused = table[table["status"] == "refused"].set_index("method")
+    assert refused.loc["behrens_ratering", "refusal"] == "memory_budget"
+    assert refused.loc["mitsuba", "refusal"] == "camera_in_medium"
+    assert len(list(cache.iterdir())) == 1  # only the svs cell's reference
+
+
+def test_a_worker_on_other_code_fails_the_run(tmp_path, cache, cluster, monkeypatch):
+    from cloudbench import provenance
+
+    monkeypatch.setattr(provenance, "commit", lambda: "0123456789ab")  # the client's, not the workers'
+    with pytest.raises(CloudbenchError, match="same code"):
+        run_cells(_cells(n_slices=(8,), methods=("svs",)), tmp_path / "t", warmup=0, frames=1, progress=False,
+                  executor=_dask(cluster))
 
 
 def test_executor_arguments_are_checked():

@@ -269,12 +269,22 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
 
 
 def test_check_catches_lost_light_channels(monkeypatch):
-    """Octaves and Kniss with a light buffer of one channel: the shader reads (r, 0, 0, 1) from it, so octaves
-    1 and 2 (Kniss's red and green) are black and the last is unattenuated."""
+    """Octaves with a light buffer of one channel: the shader reads (r, 0, 0, 1) from it, so octaves 1 and 2
+    are black and the last is unattenuated."""
     from cloudbench.methods.gl_method import GLMethod
 
     monkeypatch.setattr(GLMethod, "light_channels", lambda self: 1)
-    assert {"svs-octaves-multiple", "svs-kniss-multiple"} <= _breaches()
+    assert "svs-octaves-multiple" in _breaches()
+
+
+def test_check_catches_an_unread_spread_buffer(monkeypatch):
+    """Kniss's indirect light blurs in the spread buffer: an eye pass that does not read it takes (0, 0, 1)
+    from the one-channel shadow buffer instead."""
+    from cloudbench.methods.svs import SVS
+
+    original = SVS.defines
+    monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "SPREAD": 0})
+    assert "svs-kniss-multiple" in _breaches()
 
 
 def test_commit_ignores_results_but_not_code(tmp_path):
