@@ -115,9 +115,13 @@ def error_vs_time_plot(t: pd.DataFrame, path: Path, title: str, error="rel_l2", 
         ax.set_ylabel("relative L2 error" if error == "rel_l2" else error)
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if crowded:  # beside the axes, where it hides no point
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        else:
+            ax.legend(fontsize=8)
 
-    return figure(path, draw)
+    crowded = t["variant"].nunique() > 10
+    return figure(path, draw, size=(10.0, 5.2) if crowded else (6.4, 4.4))
 
 
 def time_to_reach(t: pd.DataFrame, targets=(0.05, 0.02, 0.01), error="rel_l2", cost="frame_ms",
