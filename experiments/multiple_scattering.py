@@ -205,9 +205,12 @@ def cells(quick: bool) -> list[Cell]:
             counts = samples(quick) if setting == "A-iso" else (None,)
             for (label, params), n in itertools.product(approximations(method, fits[phase]), counts):
                 sampled = {**params, **(sampler.sampling(n) if n else {})}
+                # a spread fitted on A may be too wide for another setting's spread buffer: a declared refusal
+                spreads = params.get("scattering") == "kniss" or params.get("octave_spread", 0.0) > 0
                 out.append(Cell.make(SCENE, method, sampled, overrides(setting, quick), reference=ref,
                                      labels={"setting": setting, "approximation": label,
-                                             "fitted_on": FIT_ON[phase] if "fitted" in label else ""},
+                                             "fitted_on": FIT_ON[phase] if "fitted" in label else "",
+                                             "expected_refusal": "spread_unresolved" if spreads else ""},
                                      supersample=SUPERSAMPLE))
     return out
 
