@@ -141,7 +141,7 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
         refs = _references(client, later)
         rows, timed = {}, []
         for cell, scene, key in later:
-            ref = refs[runner_ref_key(cell, scene)]
+            ref = refs[_reference_key(cell, scene)]
             if isinstance(ref, Refused):
                 append(runner.refused_row(cell, scene, key, ref))
                 continue
@@ -163,7 +163,7 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
                     if item["key"] in rows:
                         row = {**rows[item["key"]], **runner.timing_columns(item["result"].timings)}
                     else:  # an offline method: its timing part is its render
-                        row = runner.score(cell, scene, item["key"], item["result"], refs[runner_ref_key(cell, scene)])
+                        row = runner.score(cell, scene, item["key"], item["result"], refs[_reference_key(cell, scene)])
                         row["error_worker"] = item["worker"]
                         if image_dir is not None:
                             runner.save_images(Path(image_dir) / item["key"], scene, item["result"])
@@ -195,7 +195,7 @@ def host_lock():
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def runner_ref_key(cell, scene) -> tuple:
+def _reference_key(cell, scene) -> tuple:
     return (scene.content_hash(), cell.reference)
 
 
@@ -204,7 +204,7 @@ def _references(client, pending) -> dict:
     refused one is kept as its Refused."""
     refs, tasks = {}, {}
     for cell, scene, _ in pending:
-        k = runner_ref_key(cell, scene)
+        k = _reference_key(cell, scene)
         if k in refs or k in tasks:
             continue
         method, params = cell.reference[0], dict(cell.reference[1])
