@@ -7,6 +7,8 @@ progress, the report, and the verdict when the experiment has one.
 
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +30,9 @@ class Experiment:
     timing: dict = field(default_factory=lambda: dict(DEFAULT_TIMING))
     save_images: bool = False  # keep every render under renders/ (for image grids)
     floor_frames: int = 0  # > 0: slice methods also time this many frames of their fill-rate floor
+    # whether the report reads the cost columns (texture fetches, fragments counted): only then does every GL
+    # row run its counting frame, an untimed frame of instrumented shaders that costs about three frames
+    cost: bool = False
     # verdict(table) -> problems: a non-empty list fails `cloudbench run` (a suite with an assertion)
     verdict: Callable[[pd.DataFrame], list[str]] | None = None
     # headline(table) -> the one-line finding on the results site's index (default: the most accurate row
@@ -45,11 +50,46 @@ def run_experiment(name: str, quick: bool = False, output: str | None = None, pr
     exp = plugins.get_experiment(name)
     out = output_dir(name, quick, output)
     warmup, frames = exp.timing["quick" if quick else "full"]
+    start = time.time()
     table = run_cells(exp.cells(quick), out, warmup=warmup, frames=frames, progress=progress,
                       image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames,
-                      executor=executor)
+                      count=exp.cost, executor=executor)
+    write_harness(out, table, start, time.time())
     write_report(name, table, out, quick)
     return out
+
+
+def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> None:
+    """harness.json: this run's wall time and how much of it went into timed frames (the rows it rendered:
+    frames x median frame time). The rest is the harness's own work (set-up, references, scoring, counting
+    frames, images): the share says whether a run measures methods or mostly itself."""
+    rows = table
+    if "timing_start" in table:
+        rows = table[pd.to_numeric(table["timing_start"], errors="coerce") >= start - 1.0]
+    else:
+        rows = table.iloc[0:0]
+    timed_s = 0.0
+    if len(rows) and "frame_ms" in rows:
+        timed_s = float((pd.to_numeric(rows["frame_ms"], errors="coerce")
+                         * pd.to_numeric(rows["frames"], errors="coerce")).sum()) / 1e3
+    info = {"wall_s": round(end - start, 2), "timed_frames_s": round(timed_s, 2), "rows_rendered": int(len(rows)),
+            "timed_share": round(timed_s / (end - start), 4) if end > start else None}
+    if not len(rows):  # a resumed run that rendered nothing keeps the figures of the run that did
+        return
+    with atomic.open_text(out / "harness.json") as f:
+        f.write(json.dumps(info, indent=1))
+
+
+def harness_line(out: Path) -> list[str]:
+    """The report footer's line on the harness's share of the run that made the table."""
+    path = out / "harness.json"
+    if not path.exists():
+        return []
+    h = json.loads(path.read_text())
+    share = h.get("timed_share")
+    return [f"harness: {h['wall_s']:.0f} s wall for {h['rows_rendered']} rows rendered, {h['timed_frames_s']:.0f} s "
+            f"of it in timed frames ({'n/a' if share is None else f'{100 * share:.0f}%'}); the rest is set-up, "
+            f"references, scoring and writing.", ""]
 
 
 def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path:
@@ -63,7 +103,7 @@ def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path
         lines += exp.report(table, out, quick)
     else:
         lines += [f"No row was rendered ({len(table)} rows, none ok), so there is nothing to plot.", ""]
-    lines += report.refusal_summary(table) + report.footer(table)
+    lines += report.refusal_summary(table) + report.footer(table) + harness_line(out)
     with atomic.open_text(out / "report.md") as f:
         f.write("\n".join(lines))
     return out / "report.md"

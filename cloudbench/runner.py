@@ -2,9 +2,10 @@
 
 An experiment is a list of cells (scene, overrides, method, parameters, repetition, extra label
 columns). The runner renders each cell with the shared measuring protocol, compares it with its cached
-reference (`refcache`), and appends one row to a tidy table that is rewritten atomically (Parquet and
-CSV) after every cell, so an interrupted run resumes where it stopped: a cell whose key is in the table
-(from the same commit) is not run again. Each method's `session` is held around the whole run, so
+reference (`refcache`), and appends one row to a tidy table: to its journal (one JSON line, synced)
+after every cell, and the table itself (Parquet and CSV, each written atomically) once at the end, so an
+interrupted run resumes where it stopped: a cell whose key is in the table or its journal (from the same
+commit) is not run again. Each method's `session` is held around the whole run, so
 renders of one method can share resources (a GL context, uploaded volumes) and a missing back end fails
 before any work.
 
@@ -19,6 +20,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import socket
 import time
 from dataclasses import dataclass
@@ -53,8 +55,10 @@ class Cell:
                     (ref_method, tuple(sorted(ref_params.items()))), int(supersample))
 
     def key(self, scene_hash: str) -> str:
-        parts = [scene_hash, self.method, self.params, self.repetition, self.reference]
-        if self.supersample != 1:  # the keys of cells without it stay what they were
+        # the labels too: two cells that render alike but are labelled apart (a case of the stability suite
+        # that happens to equal another) are two rows, and a resumed run must not take one for the other
+        parts = [scene_hash, self.method, self.params, self.repetition, self.reference, self.labels]
+        if self.supersample != 1:
             parts.append(self.supersample)
         return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:16]
 
@@ -63,33 +67,63 @@ class Cell:
 
 
 class ResultTable:
-    """Rows appended one at a time; the whole table rewritten atomically after each (Parquet is the
-    record, CSV a copy for people and diffs)."""
+    """Rows appended one at a time to a journal, `rows.jsonl` (one JSON line each, flushed and synced: a
+    row scored is a row kept, whatever stops the run after it), and the table written whole, atomically, by
+    `write` (Parquet is the record, CSV a copy for people and diffs), which then empties the journal.
+    Rewriting the table after every row made a run's cost grow with the square of its rows."""
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
         self.parquet, self.csv = self.folder / "table.parquet", self.folder / "table.csv"
+        self.journal = self.folder / "rows.jsonl"
         self.frame = self._load()
 
     def _load(self) -> pd.DataFrame:
         if self.parquet.exists():
-            return pd.read_parquet(self.parquet)
-        if self.csv.exists():
-            return pd.read_csv(self.csv)
-        return pd.DataFrame()
+            frame = pd.read_parquet(self.parquet)
+        elif self.csv.exists():
+            frame = pd.read_csv(self.csv)
+        else:
+            frame = pd.DataFrame()
+        rows = self._journal_rows()
+        if rows:
+            frame = pd.concat([frame, pd.DataFrame(rows)], ignore_index=True)
+        return frame
+
+    def _journal_rows(self) -> list[dict]:
+        if not self.journal.exists():
+            return []
+        rows = []
+        for line in self.journal.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # the line a killed run was writing: that row is rendered again
+                break
+        return rows
 
     def keys(self) -> set:
         return set(self.frame["cell_key"]) if "cell_key" in self.frame else set()
 
     def append(self, row: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with open(self.journal, "a") as f:
+            f.write(json.dumps(row, default=_json_value) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
         self.frame = pd.concat([self.frame, pd.DataFrame([row])], ignore_index=True)
-        self.write()
 
     def write(self) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
         with atomic.atomic_path(self.parquet) as tmp:
             self.frame.to_parquet(tmp, index=False)
         with atomic.atomic_path(self.csv) as tmp:
             self.frame.to_csv(tmp, index=False)
+        self.journal.unlink(missing_ok=True)  # every journal row is in the table now
+
+
+def _json_value(value):
+    """numpy scalars as Python numbers; anything else JSON lacks as its text."""
+    return value.item() if isinstance(value, np.generic) else str(value)
 
 
 # ---------------------------------------------------------------------------- running
@@ -187,23 +221,30 @@ def pending_cells(cells: list[Cell], out: Path) -> tuple[ResultTable, list]:
 
 
 def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
-              progress: bool = True, image_dir: Path | None = None, floor_frames: int = 0) -> pd.DataFrame:
+              progress: bool = True, image_dir: Path | None = None, floor_frames: int = 0,
+              count: bool = True) -> pd.DataFrame:
     """Run every cell not yet in out/table.parquet, one after another in this process; returns the full
-    table."""
+    table. `count`: run the counting frame, for the cost columns (experiments that report none skip it)."""
     table, pending = pending_cells(cells, out)
     if not pending:
+        if table.journal.exists():
+            table.write()
         return table.frame
     bar = progress_bar(len(pending), enabled=progress, desc=out.name)
-    with sessions([c for c, _, _ in pending]):
-        for cell, scene, key in pending:
-            t0 = time.time()
-            row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames, floor_frames=floor_frames)
-            row.update(where_rendered(LOCAL_TIMING, "local", t0, time.time()))
-            table.append(row)
-            if image_dir is not None and result is not None:
-                save_images(Path(image_dir) / key, scene, result)
-            bar.update(1)
-    bar.close()
+    try:
+        with sessions([c for c, _, _ in pending]):
+            for cell, scene, key in pending:
+                t0 = time.time()
+                row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames,
+                                          floor_frames=floor_frames, count=count)
+                row.update(where_rendered(LOCAL_TIMING, "local", t0, time.time()))
+                table.append(row)
+                if image_dir is not None and result is not None:
+                    save_images(Path(image_dir) / key, scene, result)
+                bar.update(1)
+    finally:  # the rows scored so far become the table, also when a cell failed
+        table.write()
+        bar.close()
     return table.frame
 
 
@@ -216,7 +257,8 @@ def where_rendered(timing: str, worker: str, start: float, end: float, host: str
             "timing_end": end}
 
 
-def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None, floor_frames=0):
+def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, frames=None, floor_frames=0,
+             count: bool = True):
     """Render one cell and score it against its (cached) reference: (row, result, reference). A declared
     refusal, of the method or of its reference, gives a "refused" row (result and reference None); any
     other error propagates."""
@@ -227,7 +269,7 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
     key = key or cell.key(scene.content_hash())
     ref_method, ref_params = cell.reference
     try:
-        result = render_cell(cell, scene, warmup=warmup, frames=frames, floor_frames=floor_frames, count=True)
+        result = render_cell(cell, scene, warmup=warmup, frames=frames, floor_frames=floor_frames, count=count)
         ref = reference_for(scene, ref_method, dict(ref_params))
     except Refused as refused:
         return refused_row(cell, scene, key, refused), None, None

@@ -115,4 +115,5 @@ EXPERIMENT = Experiment(
     cells=cells,
     report=report,
     floor_frames=3,
+    cost=True,
 )

@@ -111,4 +111,5 @@ EXPERIMENT = Experiment(
     report=report,
     save_images=True,
     floor_frames=3,
+    cost=True,
 )

@@ -85,8 +85,9 @@ class BehrensRatering(GLSliceMethod):
                                                          * gl.PRECISION[self.p["precision"]][1]))
         light = self.make_program("light", "slice.vert", "light.frag", self.defines())
         self.set_common_uniforms(light)
-        self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
-        self.light_stack = slicing.slice_stack(self.light.d_l, n_light, s.box_min, s.box_max)
+        # light slices over the occupied box only (an empty grid: over the whole box, never drawn from)
+        self.light = self.light_frame()
+        self.light_stack = slicing.slice_stack(self.light.d_l, n_light, *(self.slice_box() or (s.box_min, s.box_max)))
         gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light),
                         u_light_interval=self.light_stack.spacing)
         gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
@@ -133,12 +134,18 @@ class BehrensRatering(GLSliceMethod):
         import moderngl
 
         s, cam = self.scene, self.scene.camera
-        if s.sun is not None and not (self.p["cache_shadow_volume"] and self.volume_built):
+        box = self.slice_box()
+        if s.sun is not None and box is not None and not (self.p["cache_shadow_volume"] and self.volume_built):
             self.build_shadow_volume()
         axes = self.frame_axes(None, 0.0)  # view-aligned, back to front: in order for every pixel
-        stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
+        if box is None:  # nothing to slice: the frame is the cleared eye buffer
+            self.clear_eye(back_to_front=True)
+            self.ctx.disable(moderngl.BLEND)
+            self.passes.append("eye")
+            return
+        stack = slicing.slice_stack(axes.normal, self.p["slices"], *box)
         (vao,) = self.upload_slices(stack, "eye")
-        gl.set_uniforms(self.prog("eye"), u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+        gl.set_uniforms(self.prog("eye"), u_clip_from_world=slicing.view_projection(cam, *box),
                         u_normal=axes.normal, u_spacing=stack.spacing)
         self.volume.use(0)
         if s.sun is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 from importlib import resources
 from pathlib import Path
 
@@ -130,17 +131,70 @@ def _header(defines: dict | None) -> str:
                                            for k, v in (defines or {}).items())
 
 
+_UNIFORM = re.compile(r"\buniform\s+([^;{]*?)\s*;")
+
+
+def declared_uniforms(*sources: str) -> frozenset:
+    """The names of the uniforms the sources declare (`uniform [qualifiers] type name[N];`)."""
+    names = set()
+    for src in sources:
+        for decl in _UNIFORM.findall(re.sub(r"//[^\n]*", "", src)):
+            names.add(re.findall(r"\w+", re.sub(r"\[[^\]]*\]", "", decl))[-1])
+    return frozenset(names)
+
+
+@functools.lru_cache(maxsize=1)
+def all_declared_uniforms() -> frozenset:
+    """Every uniform some shader of methods/shaders/ declares: what a broadcast may name."""
+    return declared_uniforms(*(path.read_text() for path in sorted(SHADER_DIR.iterdir()) if path.is_file()))
+
+
 def program(ctx, vertex: str, fragment: str, defines: dict | None = None):
-    """Compile shaders from methods/shaders/, with `common.glsl` and #defines spliced in after #version."""
+    """Compile shaders from methods/shaders/, with `common.glsl` and #defines spliced in after #version; the
+    session's compiled copy where there is one (`sharing`)."""
     header, counting = _header(defines), bool((defines or {}).get("COUNT_FETCHES"))
-    return ctx.program(vertex_shader=_source(vertex, header, False, False),
-                       fragment_shader=_source(fragment, header, True, counting))
+    sources = {"vertex_shader": _source(vertex, header, False, False),
+               "fragment_shader": _source(fragment, header, True, counting)}
+    return _compiled(ctx, sources, lambda: ctx.program(**sources))
 
 
 def compute_program(ctx, shader: str, defines: dict | None = None):
     """A compute shader from methods/shaders/, with `common.glsl` and #defines, like `program`."""
-    return ctx.compute_shader(_source(shader, _header(defines), True, bool((defines or {}).get("COUNT_FETCHES")),
-                                      compute=True))
+    sources = {"compute_shader": _source(shader, _header(defines), True,
+                                         bool((defines or {}).get("COUNT_FETCHES")), compute=True)}
+    return _compiled(ctx, sources, lambda: ctx.compute_shader(sources["compute_shader"]))
+
+
+def _compiled(ctx, sources: dict, compile_):
+    """One compiled program per source text per session: llvmpipe takes tens of milliseconds a compile, and a
+    stability run renders hundreds of cells with a handful of variants. A program taken from the session has
+    every uniform reset to 0, as a fresh one has (GL zeroes a linked program's uniforms), so a render never
+    sees its predecessor's values. Outside a session the caller owns (and releases) the program.
+    Returns the program; `is_shared(prog)` says whether the session owns it."""
+    key = (id(ctx), tuple(sorted(sources.items())))
+    if _shared is not None and _shared["ctx"] is ctx and key in _shared["programs"]:
+        prog = _shared["programs"][key]
+        _zero_uniforms(prog)
+        return prog
+    prog = compile_()
+    prog.extra = {"uniforms": declared_uniforms(*sources.values()), "shared": False}
+    if _shared is not None and _shared["ctx"] is ctx:
+        prog.extra["shared"] = True
+        _shared["programs"][key] = prog
+    return prog
+
+
+def is_shared(prog) -> bool:
+    return bool((prog.extra or {}).get("shared"))
+
+
+def _zero_uniforms(prog) -> None:
+    import moderngl
+
+    for name in prog:
+        member = prog[name]
+        if isinstance(member, moderngl.Uniform):
+            member.write(bytes(len(member.read())))
 
 
 def copy_uniforms(source, target) -> None:
@@ -167,10 +221,24 @@ def read_rgba(fbo, width: int, height: int) -> np.ndarray:
 
 
 def set_uniforms(prog, **values) -> None:
-    """Set uniforms by name; ones the compiler removed for this variant (#defines) are skipped. 4x4
-    numpy matrices are row-major here and uploaded transposed (GLSL is column-major)."""
+    """Set uniforms by name. A name the program's sources do not declare is an error (a misspelt uniform would
+    otherwise stay 0, silently); one they declare but the compiler removed for this variant (#defines) is
+    skipped. 4x4 numpy matrices are row-major here and uploaded transposed (GLSL is column-major)."""
+    _set(prog, (prog.extra or {}).get("uniforms"), values)
+
+
+def broadcast_uniforms(prog, **values) -> None:
+    """`set_uniforms` for values every program of a method gets (the scene's): a name need only be declared by
+    some shader of methods/shaders/, since not every program reads every scene value."""
+    _set(prog, all_declared_uniforms(), values)
+
+
+def _set(prog, known, values: dict) -> None:
     for name, value in values.items():
         if name not in prog:
+            if known is not None and name not in known:
+                raise ValueError(f"uniform {name!r} is declared by no shader of this program: misspelt? "
+                                 f"(declared: {', '.join(sorted(known))})")
             continue
         if isinstance(value, np.ndarray) and value.shape == (4, 4):
             prog[name].write(value.T.astype("f4").tobytes())
@@ -193,14 +261,20 @@ def sharing():
     if _shared is not None:  # nested: the outer block owns the resources
         yield
         return
-    _shared = {"ctx": create_context(), "volumes": {}}  # now: a missing GL fails before any work
+    # the context, each scene's density texture, each compiled program, each draw sequence's counted cost
+    _shared = {"ctx": create_context(), "volumes": {}, "programs": {}, "counted": {}}  # a missing GL fails now
     try:
         yield
     finally:
-        for tex in _shared["volumes"].values():
-            tex.release()
+        for obj in [*_shared["volumes"].values(), *_shared["programs"].values()]:
+            obj.release()
         _shared["ctx"].release()
         _shared = None
+
+
+def session_cache(name: str) -> dict | None:
+    """A dict that lives as long as the session (`sharing`), or None outside one."""
+    return None if _shared is None else _shared[name]
 
 
 def acquire_context():

@@ -27,7 +27,16 @@ from cloudbench.errors import ParameterError
 from cloudbench.method import Method, Param, Refusal
 
 from . import gl
-from .gl import PRECISION, acquire_context, acquire_volume, read_rgba, renderer, set_uniforms, texture_bytes
+from .gl import (
+    PRECISION,
+    acquire_context,
+    acquire_volume,
+    broadcast_uniforms,
+    read_rgba,
+    renderer,
+    set_uniforms,
+    texture_bytes,
+)
 
 # The per-sample rules of docs/design.md §3 and §9, in the order of the shader's INTEGRATION define, and the
 # order in 1 / samples each promises (half-space table of §3: riemann and exact_step are off by O(x),
@@ -256,18 +265,19 @@ class GLMethod(Method):
         self._bound_target = None
 
     def set_common_uniforms(self, prog):
+        # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene
-        set_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
+        broadcast_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
                      u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
                      u_eye=s.camera.position, u_volume=0)
         if s.sun is not None:
-            set_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
+            broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
         if self.octaves():
-            set_uniforms(prog, u_octave=np.array([self.p["octave_scattering"], self.p["octave_extinction"],
+            broadcast_uniforms(prog, u_octave=np.array([self.p["octave_scattering"], self.p["octave_extinction"],
                                                   self.p["octave_phase"]]))
         if self.kniss():
-            set_uniforms(prog, u_indirect=float(self.p["indirect_scattering"]))
-        set_uniforms(prog, u_light_extinction=self.light_extinction())
+            broadcast_uniforms(prog, u_indirect=float(self.p["indirect_scattering"]))
+        broadcast_uniforms(prog, u_light_extinction=self.light_extinction())
 
     # ------------------------------------------------------------------------ programs and their variants
 
@@ -275,14 +285,17 @@ class GLMethod(Method):
         """Compile and keep a program under `key` (vertex None: `shader` is a compute shader). Frame code
         asks for it with `prog(key)`, which gives the counting or floor variant in those frames."""
         self._program_specs[key] = (vertex, shader, dict(defines or {}))
-        prog = self.own(self._compile(vertex, shader, defines or {}))
+        prog = self._compile(vertex, shader, defines or {})
         self.programs[key] = prog
         return prog
 
     def _compile(self, vertex, shader, defines):
+        """The program, from the session's compiled ones where it has it (then the session releases it)."""
         if vertex is None:
-            return gl.compute_program(self.ctx, shader, defines)
-        return gl.program(self.ctx, vertex, shader, defines)
+            prog = gl.compute_program(self.ctx, shader, defines)
+        else:
+            prog = gl.program(self.ctx, vertex, shader, defines)
+        return prog if gl.is_shared(prog) else self.own(prog)
 
     def prog(self, key: str):
         if self.variant == "plain":
@@ -291,7 +304,7 @@ class GLMethod(Method):
             vertex, shader, defines = self._program_specs[key]
             extra = {"count": {"COUNT_FETCHES": 1}, "floor": {"FLOOR": 1},
                      "floor_count": {"FLOOR": 1, "COUNT_FETCHES": 1}}[self.variant]
-            self._variants[key, self.variant] = self.own(self._compile(vertex, shader, {**defines, **extra}))
+            self._variants[key, self.variant] = self._compile(vertex, shader, {**defines, **extra})
         variant = self._variants[key, self.variant]
         if key not in self._synced:  # once per counting or floor frame: the set-up uniforms; the frame sets the
             gl.copy_uniforms(self.programs[key], variant)  # rest on this program, and a second call keeps them
@@ -368,6 +381,13 @@ class GLMethod(Method):
     def count_frame(self, floor: bool = False):
         """One untimed frame with the COUNT_FETCHES programs (of the FLOOR ones with `floor`: the tests check
         that they fetch what the method does); fills `self.cost`."""
+        # The counts are a function of the draw sequence, which the scene and the parameters fix: counted once
+        # per session (a sweep's repetitions and a resumed cell's twin share them).
+        counted = gl.session_cache("counted")
+        key = (self.name, self.scene.content_hash(), tuple(sorted(self.p.items())), floor)
+        if counted is not None and key in counted:
+            self.cost.update(counted[key])
+            return
         slots = len(self.programs)
         buf = self.ctx.buffer(np.zeros(slots * gl.COST_SPREAD * gl.COST_WORDS, np.uint32).tobytes())
         try:
@@ -387,7 +407,7 @@ class GLMethod(Method):
         fragment = [i for i in range(slots) if i not in compute]
         cam = self.scene.camera
         fetches = int(counts[:, 1:].sum())
-        self.cost.update({
+        update = {
             # the samples-passed query is read as 32 bits; the counter is 64
             "fragments_query": self.cost.get("fragments"), "fragments": int(counts[fragment, 0].sum()),
             "fragments_counted": int(counts[fragment, 0].sum()),
@@ -395,10 +415,13 @@ class GLMethod(Method):
             "texture_fetches_3d": int(counts[:, 1].sum()), "texture_fetches_2d": int(counts[:, 2].sum()),
             "texture_fetches": fetches, "fetches_per_pixel": fetches / (cam.width * cam.height),
             "fetch_count": "counted",  # by the counting frame's shader counters, not derived from the geometry
-            **{f"program_fetches_{key}": int(counts[i, 1:].sum()) for i, key in enumerate(self.programs)},
-            **{f"program_invocations_{key}": int(counts[i, 0]) for i, key in enumerate(self.programs)},
-        })
+            **{f"program_fetches_{name}": int(counts[i, 1:].sum()) for i, name in enumerate(self.programs)},
+            **{f"program_invocations_{name}": int(counts[i, 0]) for i, name in enumerate(self.programs)},
+        }
+        self.cost.update(update)
         self.counts = self._zero_counts()
+        if counted is not None:
+            counted[key] = update
 
     def floor_frame_ms(self, frames: int) -> float:
         """Median wall time of `frames` frames (after one warm-up) with the FLOOR programs."""

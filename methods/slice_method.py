@@ -24,8 +24,9 @@ SLICE_PARAMS = (
     GL_PARAMS[0],  # attenuation
     GL_PARAMS[1],  # precision
     Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
-          "2.5 x slices (at most 4096 and GL_MAX_TEXTURE_SIZE), where the buffer's own error stays under about 2% "
-          "of the slicing error (docs/design.md §3.7)", lo=0, hi=8192),
+          "2.5 x slices, where the buffer's own error stays under about 2% of the slicing error, and at most "
+          "what the density grid resolves in light space (8 texels per projected voxel), 4096 and "
+          "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192),
     GL_PARAMS[2],  # memory_budget_mb
 ) + OCTAVE_PARAMS
 
@@ -39,8 +40,32 @@ AUTO_SHADOW_TEXELS_PER_SLICE = 2.5
 AUTO_SHADOW_MAX = 4096
 
 
-def auto_shadow_resolution(slices: int, max_texture_size: int) -> int:
+# A finer buffer than the grid can fill stores little new: the sun's transmittance is a projection of the
+# trilinearly filtered density, whose finest detail along a light axis a is one period of the projected grid,
+# 1 / sum_i |a_i| / h_i. Trilinear filtering has kinks at every cell face, so bilinear reconstruction keeps
+# gaining past two texels a period. Measured on cumulus (128x128x64; svs and half_angle, 64x64, against the
+# quadrature; about 220 periods across the occupied box in light space at the default sun): at 800 slices the
+# error is 2.7x the 4096-texel buffer's at 2 texels a period (512), 1.2x at 4 (1024), 1.03x at 8 (2048); at 4
+# an oblique sun's 400 -> 800 slice error ratio fell to 1.9 (second order lost: tests/test_slice_methods.py).
+# At 8 the cumulus grid never binds before the slice rule does; coarser grids (the shipped 64x64x32 OpenVDB
+# cumulus, a single voxel, an empty grid) stop at what they can show. Only where the medium fades to zero
+# inside the box: density that reaches a box face ends there in a jump, a detail of every size (a 4^3
+# homogeneous cube at 800 slices lost its convergence under a 64-texel bound).
+AUTO_SHADOW_TEXELS_PER_VOXEL = 8.0
+
+
+def grid_texels(scene, light: slicing.LightFrame) -> float:
+    """Texels per side that resolve the density grid's light-space footprint over the frame `light`."""
+    h = scene.voxel_size
+    return AUTO_SHADOW_TEXELS_PER_VOXEL * max(float(light.size[0] * np.sum(np.abs(light.u_axis) / h)),
+                                              float(light.size[1] * np.sum(np.abs(light.v_axis) / h)))
+
+
+def auto_shadow_resolution(slices: int, max_texture_size: int, grid_limit: float | None = None) -> int:
+    """The slice rule's power of two, bounded by `grid_limit` texels (rounded up to a power of two too)."""
     wanted = 1 << math.ceil(math.log2(AUTO_SHADOW_TEXELS_PER_SLICE * slices))
+    if grid_limit is not None:
+        wanted = min(wanted, 1 << math.ceil(math.log2(max(grid_limit, 1.0))))
     return min(wanted, AUTO_SHADOW_MAX, max_texture_size)
 
 
@@ -64,10 +89,28 @@ class GLSliceMethod(GLMethod):
         res = params.get("shadow_resolution", default)
         return (cls.name if res == default else f"{cls.name} (shadow {int(res)})") + octave_label(params)
 
+    def slice_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box the slices and the light passes cover: the occupied part of the scene's (None: the grid is
+        empty, and a frame is a clear). Texture coordinates stay those of the whole box."""
+        return self.scene.occupied_box
+
+    def light_frame(self) -> slicing.LightFrame:
+        """The sun's orthographic frame fitted to the slice box (a scene with a sun)."""
+        box = self.slice_box() or (self.scene.box_min, self.scene.box_max)
+        return slicing.light_frame(self.scene.sun.direction, *box)
+
     def shadow_resolution(self) -> int:
         """The shadow buffer's texels per side: the parameter, or the rule above where it is 0."""
         res = self.p["shadow_resolution"]
-        return res or auto_shadow_resolution(self.p["slices"], gl.device_limits()["max_texture_size"])
+        if res:
+            return res
+        s, limit = self.scene, None
+        box = s.occupied_box
+        if s.sun is not None and box is None:
+            limit = 1.0  # an empty grid: nothing is ever drawn into the buffer
+        elif s.sun is not None and np.all(box[0] > s.box_min) and np.all(box[1] < s.box_max):
+            limit = grid_texels(s, self.light_frame())
+        return auto_shadow_resolution(self.p["slices"], gl.device_limits()["max_texture_size"], limit)
 
     def frame_axes(self, sun, ratio: float) -> slicing.SliceAxes:
         """The frame's slice orientation, bent toward the eye axis where `ratio` would composite some pixel

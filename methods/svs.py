@@ -73,12 +73,13 @@ class SVS(GLSliceMethod):
         quarter of the widest channel's standard deviation after crossing the box at its densest voxel, as a
         power of two from 16 to 128 and at most the shadow buffer's: it does not depend on the slice count."""
         s = self.scene
-        self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
+        box = self.slice_box() or (s.box_min, s.box_max)
+        self.light = self.light_frame()
         axes = self.frame_axes(s.sun.direction, self.p["ratio"])
-        dl = slicing.light_interval(slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max), axes)
+        dl = slicing.light_interval(slicing.slice_stack(axes.normal, self.p["slices"], *box), axes)
         res = self.p["spread_resolution"]
         if not res:
-            depth_along_sun = float(np.ptp(slicing.box_corners(s.box_min, s.box_max) @ self.light.d_l))
+            depth_along_sun = float(np.ptp(slicing.box_corners(*box) @ self.light.d_l))
             box_depth = s.medium.extinction * float(s.density.max()) * depth_along_sun
             sigma = float(self.spread().max()) / s.medium.extinction * math.sqrt(max(box_depth, 0.0))
             wanted = float(self.light.size.max()) / max(sigma / AUTO_SPREAD_TEXELS_PER_SIGMA, 1e-12)
@@ -102,7 +103,7 @@ class SVS(GLSliceMethod):
             self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
-            self.light = slicing.light_frame(s.sun.direction, s.box_min, s.box_max)
+            self.light = self.light_frame()
             light = self.make_program("light", "slice.vert", "light.frag", self.defines())
             self.set_common_uniforms(light)
             gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light))
@@ -152,14 +153,21 @@ class SVS(GLSliceMethod):
         s, cam = self.scene, self.scene.camera
         sun = s.sun.direction if s.sun is not None else None
         axes = self.frame_axes(sun, self.p["ratio"])
-        stack = slicing.slice_stack(axes.normal, self.p["slices"], s.box_min, s.box_max)
+        box = self.slice_box()
+        if box is None:  # nothing to slice: the frame is the cleared eye buffer (radiance 0, transmittance 1)
+            self.clear_eye(axes.back_to_front)
+            self.ctx.disable(moderngl.BLEND)
+            self.passes.append("eye")
+            self.stack = None
+            return
+        stack = slicing.slice_stack(axes.normal, self.p["slices"], *box)
         keys = ("eye", "light") if sun is not None else ("eye",)
         spreading = self.spreading()
         if spreading:  # the spread pass and its copy besides the blended light pass
             keys = (*keys, "light_spread", "light_copy")
         eye_vao, *light = self.upload_slices(stack, *keys)
         eye = self.prog("eye")
-        gl.set_uniforms(eye, u_clip_from_world=slicing.view_projection(cam, s.box_min, s.box_max),
+        gl.set_uniforms(eye, u_clip_from_world=slicing.view_projection(cam, *box),
                         u_normal=axes.normal, u_spacing=stack.spacing, u_back_to_front=axes.back_to_front,
                         u_const_interval=stack.spacing / max(math.cos(axes.theta_e), 1e-6))
         self.volume.use(0)

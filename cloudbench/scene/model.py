@@ -3,6 +3,7 @@ the same way (docs/design.md §2)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -116,13 +117,38 @@ class Scene:
             out.append(f"hg g={self.medium.hg_g:g}")
         return out
 
-    def content_hash(self) -> str:
-        """Key for caches: changes whenever anything that affects an image changes."""
+    @functools.cached_property  # a frozen scene's content never changes; hashing 128^3 voxels takes ~10 ms
+    def _content_hash(self) -> str:
         h = hashlib.sha256()
         physical = {k: v for k, v in self.source.items() if k != "description"}
         h.update(json.dumps(physical, sort_keys=True, default=str).encode())
         h.update(np.ascontiguousarray(self.density).tobytes())
         return h.hexdigest()[:16]
+
+    def content_hash(self) -> str:
+        """Key for caches: changes whenever anything that affects an image changes."""
+        return self._content_hash
+
+    @functools.cached_property
+    def occupied_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi): the part of the box where the filtered density can be non-zero, or None where the grid is
+        all zero. Trilinear filtering reaches half a cell past the centre of the last non-zero voxel's
+        neighbour, so the box is the non-zero voxels' index range widened by one cell and a half on each side
+        (cell centres at (i + 1/2) h), clamped to the box: methods that slice or march only here leave out
+        what the scene does not need (an empty volume costs a clear)."""
+        occupied = self.density > 0
+        lo_idx, hi_idx = [], []
+        for axis in range(3):
+            along = np.flatnonzero(occupied.any(axis=tuple(a for a in range(3) if a != axis)))
+            if along.size == 0:
+                return None
+            lo_idx.append(along[0])
+            hi_idx.append(along[-1])
+        n = np.asarray(self.resolution, np.float64)
+        lo_t = np.clip((np.asarray(lo_idx) - 0.5) / n, 0.0, 1.0)
+        hi_t = np.clip((np.asarray(hi_idx) + 1.5) / n, 0.0, 1.0)
+        size = self.box_max - self.box_min
+        return self.box_min + lo_t * size, self.box_min + hi_t * size
 
 
 
