@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudbench import atomic, imageio, plugins, provenance
+from cloudbench import atomic, imageio, metrics, plugins, provenance
 from cloudbench.errors import CloudbenchError
 
 
@@ -50,8 +50,7 @@ def render_to_dir(scene, method_name: str, params: dict, out: Path, *, warmup=No
             "scene": {"name": scene.name, "content_hash": scene.content_hash(), **scene.source},
             "timings": result.timings,
             "stats": result.stats,
-            "nan_count": int(np.count_nonzero(~np.isfinite(result.radiance))),
-            "negative_count": int(np.count_nonzero(result.radiance < 0)),
+            **metrics.output_counts(result.radiance, result.transmittance),  # NaN, Inf, negative values
             "versions": provenance.versions(),
             "commit": provenance.commit(),
             "cpu": provenance.cpu(),
@@ -84,6 +83,10 @@ def cmd_render(args) -> int:
     print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height}): "
           f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}), "
           f"memory {record['stats']['memory_bytes']} B -> {out}")
+    if record["invalid_output"]:  # the files stay: they are what there is to look at
+        print(f"cloudbench: error: {args.method} on {scene.name}: invalid output, {metrics.describe_counts(record)} "
+              f"(files kept in {out})", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -153,15 +156,19 @@ def cmd_report(args) -> int:
 def cmd_sweep(args) -> int:
     import pandas as pd
 
-    from cloudbench.report import ok_rows
+    from cloudbench.report import invalid_problems, ok_rows
     from cloudbench.sweep import run_sweep
 
     out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference, _executor(args))
     print(f"wrote {out / 'report.md'}")
-    if not len(ok_rows(pd.read_parquet(out / "table.parquet"))):  # refusals are the user's to read; none ok fails
+    table = pd.read_parquet(out / "table.parquet")
+    if not len(ok_rows(table)):  # refusals are the user's to read; none ok fails
         print("cloudbench: sweep: no cell rendered (every one refused)", file=sys.stderr)
         return 1
-    return 0
+    problems = invalid_problems(table)  # a sweep's cells expect none: every such row is kept, and fails the sweep
+    for line in problems:
+        print(f"cloudbench: sweep: FAIL {line}", file=sys.stderr)
+    return 1 if problems else 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -69,7 +69,10 @@ CLOUD_TRANSMITTANCE = 0.99
 # sum(image - reference) / sum(reference), so a model that is too bright at the rims and too dark in the
 # core shows opposite signs even where their rel-L2 would be the same.
 VIEW_TRANSMITTANCE_BANDS = (("core", 0.0, 0.01), ("inner", 0.01, 0.1), ("outer", 0.1, 0.5), ("rim", 0.5, 0.99))
-# The columns that depend on the image's values, NaN for a row whose image has a NaN, Inf or negative pixel.
+# A view transmittance is in [0, 1]; beyond it by more than float rounding it is wrong (a Monte-Carlo estimate,
+# 1 - alpha of a film, can round a few ulps past either end).
+TRANSMITTANCE_ROUNDING = 1e-5
+# The columns that depend on the image's values, NaN for a row whose output is invalid (`output_counts`).
 ERROR_COLUMNS = ("rel_l2", "rmse", "psnr", "delta_e_mean", "delta_e_p95", "flip")
 BIAS_COLUMNS = ("mean_ratio", *(f"bias_{name}" for name, _, _ in VIEW_TRANSMITTANCE_BANDS))
 
@@ -88,25 +91,55 @@ def signed_errors(radiance: np.ndarray, ref_radiance: np.ndarray, ref_transmitta
     return out
 
 
+def output_counts(radiance, transmittance) -> dict:
+    """What is wrong with a render's output, value by value (an RGB pixel is three values): `nan_count`
+    non-finite radiance (NaN or Inf, the column's meaning since it was added), `inf_count` the Inf among them,
+    `negative_count` radiance below 0 (-Inf included); the same for the view transmittance with the prefix
+    `transmittance_`, where negative and `transmittance_above_one_count` allow TRANSMITTANCE_ROUNDING; and
+    `invalid_output`, whether any of them is not zero."""
+    radiance = np.asarray(radiance, np.float64)
+    transmittance = np.asarray(transmittance, np.float64)
+    with np.errstate(invalid="ignore"):
+        out = {"nan_count": int(np.count_nonzero(~np.isfinite(radiance))),
+               "inf_count": int(np.count_nonzero(np.isinf(radiance))),
+               "negative_count": int(np.count_nonzero(radiance < 0)),
+               "transmittance_nan_count": int(np.count_nonzero(~np.isfinite(transmittance))),
+               "transmittance_inf_count": int(np.count_nonzero(np.isinf(transmittance))),
+               "transmittance_negative_count": int(np.count_nonzero(transmittance < -TRANSMITTANCE_ROUNDING)),
+               "transmittance_above_one_count": int(np.count_nonzero(transmittance > 1 + TRANSMITTANCE_ROUNDING))}
+    return {**out, "invalid_output": any(out.values())}
+
+
+def describe_counts(counts: dict) -> str:
+    """`output_counts` in words: 'radiance 642 NaN, 0 Inf, 66 negative values; transmittance 0 NaN, 141 Inf, ...'."""
+    def count(key):  # a row from before a column has it as NaN or not at all
+        value = counts.get(key)
+        return 0 if value is None or value != value else int(value)
+
+    def part(prefix):
+        c = {k: count(f"{prefix}{k}_count") for k in ("nan", "inf", "negative", "above_one")}
+        words = [f"{c['nan'] - c['inf']} NaN", f"{c['inf']} Inf", f"{c['negative']} negative"]
+        return ", ".join(words + ([f"{c['above_one']} above 1"] if prefix else []))
+
+    return f"radiance {part('')} values; transmittance {part('transmittance_')}"
+
+
 def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> dict:
     """Every error column of a result row, for one image against its reference: over the frame and, with
-    the suffix `_cloud`, over the cloud's pixels. An image with any non-finite or negative pixel gets NaN
-    in every error column (nothing is cleaned before measuring, so no metric can hide it); `nan_count` and
-    `negative_count` say what it had."""
+    the suffix `_cloud`, over the cloud's pixels. Invalid output (any non-finite or negative radiance, any
+    non-finite transmittance or one outside [0, 1]: `output_counts`, which says what it had) gets NaN in every
+    error column: nothing is cleaned before measuring, so no metric can hide it."""
     from cloudbench.imageio import preview
 
     radiance = np.asarray(radiance, np.float64)
     transmittance = np.asarray(transmittance, np.float64)
     ref_radiance = np.asarray(ref_radiance, np.float64)
-    with np.errstate(invalid="ignore"):
-        finite = np.isfinite(radiance)
-        negative = radiance < 0
-    valid = bool(finite.all() and not negative.any() and np.isfinite(transmittance).all())
+    counts = output_counts(radiance, transmittance)
+    valid = not counts["invalid_output"]
     cloud = np.asarray(ref_transmittance) < CLOUD_TRANSMITTANCE
     ref_display = ref_radiance * 2.0**scene.exposure
     out = {
-        "nan_count": int(np.count_nonzero(~finite)),
-        "negative_count": int(np.count_nonzero(negative)),
+        **counts,
         "max_radiance": float(np.nanmax(radiance)) if not np.isnan(radiance).all() else math.nan,  # +Inf shows
         "reference_max_radiance": float(np.max(ref_radiance)),
         "cloud_fraction": float(cloud.mean()),

@@ -4,9 +4,12 @@ network. Every script a page needs is written into the site (`assets/`).
 
 Per experiment, one page: its finding, provenance (commits, dates, CPUs, renderers, versions, refusals and
 their reasons), error against frame time and against texture fetches as interactive plots (Bokeh: log axes,
-the Pareto front, hover with every parameter, methods toggled from the legend), the rows as a sortable
-table with each row's image, its reference and their difference where the run kept its renders, and the
-experiment's own report. An index lists the experiments.
+the Pareto front, hover with every parameter, methods toggled from the legend; rows with invalid output as
+failures), the rows as a sortable table with each row's image, its reference and their difference where the
+run kept its renders, and the experiment's own report. An index lists the experiments.
+
+A rebuild never loses what this machine cannot make again: renders and the reference cache are not committed,
+so on a fresh clone a row's images, and a page's report without report.md, stay as the page had them.
 
 Bokeh rather than plotly: its one script (BokehJS, 1.3 MB) is a quarter of plotly.js (4.8 MB), and the
 site is committed with the results; its hover tooltips, log axes and legend click-to-hide cover the plots.
@@ -16,11 +19,13 @@ from __future__ import annotations
 
 import hashlib
 import html
+import html.parser
 import json
 import math
 import re
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +36,7 @@ from cloudbench import atomic, plugins, report
 ASSETS = "assets"
 MAX_FRONTS = 8  # a plot over more cases than this draws no Pareto front (one per case would hide the points)
 MARKERS = ("circle", "square", "triangle", "diamond", "inverted_triangle", "star")
+FAILED_ABOVE = 2.0  # rows with invalid output are drawn at this times the largest error of the scored rows
 THUMBNAIL = 128  # largest side of a row's images in the site, pixels
 DIFF_SCALE = 0.1  # a difference map's colours span +-10% of its reference's peak luminance
 ERROR = "rel_l2"
@@ -125,17 +131,23 @@ def headline(name: str, table: pd.DataFrame) -> str:
                  f"{real_time['variant'].nunique()} series ({', '.join(dict.fromkeys(front['variant']))}).")
     elif len(real_time):
         text += f" Over {len(_cases(real_time))} cases (no single Pareto front)."
+    invalid = int(report.invalid_rows(ok).sum())
+    text += f" {report.n_rows(invalid)} with invalid output (no error, on no front)." if invalid else ""
     return text + f" {len(ok)} rows rendered, {refused} refused."
 
 
 def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: bool) -> Path:
+    """The experiment's page. What this machine cannot rebuild stays as the page had it: a row's images whose
+    render or reference is absent here (renders and the reference cache are never committed, so a fresh clone
+    has neither), and the report when report.md is absent. Only images of rows no longer in the table go."""
     page_dir = root / name
     page_dir.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(page_dir / "img", ignore_errors=True)  # images of rows no longer in the table go too
+    previous = (page_dir / "index.html").read_text() if (page_dir / "index.html").is_file() else ""
     exp = plugins.get_experiment(name)
     ok = report.ok_rows(table)
     scripts, divs = _plots(ok)
-    images = _row_images(ok, folder, page_dir)
+    images = _row_images(ok, folder, page_dir, _shown_images(previous, page_dir))
+    _remove_unshown_images(page_dir, images)
     for png in sorted(folder.glob("*.png")):  # the report's own figures, beside the page that shows them
         atomic.write_bytes(page_dir / png.name, png.read_bytes())
     body = [
@@ -150,7 +162,7 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
         "to hide or show that series.</p>" if divs else "",
         *divs,
         "<h2>Rows</h2>", _rows_table(table, images),
-        "<h2>Report</h2>", f'<div class="report">{_report_html(folder)}</div>',
+        "<h2>Report</h2>", f'<div class="report">{_report_html(folder, previous)}</div>',
     ]
     text = _page(f"cloudbench: {name}", "\n".join(b for b in body if b), "\n".join(scripts), "../")
     with atomic.open_text(page_dir / "index.html") as f:
@@ -211,19 +223,28 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
     from bokeh.models import ColumnDataSource, HoverTool
     from bokeh.palettes import Category10_10, Category20_20
     from bokeh.plotting import figure
+    from bokeh.util import serialization
 
+    # Bokeh numbers its models p1000, p1001, ... from a counter that runs on over the process, so a page's ids
+    # depended on which pages were built before it in the same process. Restarting the counter (at the value
+    # Bokeh starts it from) gives every page the ids of a fresh process: a rebuild is byte-identical however
+    # it is run (`report --html`, `run NAME`, a test that builds twice).
+    serialization._simple_id = 999
     params = _param_columns(ok)
+    bad = report.invalid_rows(ok)
     figures, keys = [], []
     for cost, label in COSTS.items():
-        t = ok[ok[ERROR].notna() & (ok[ERROR] > 0)] if cost in ok else ok.iloc[:0]
+        t = ok[~bad & ok[ERROR].notna() & (ok[ERROR] > 0)] if cost in ok else ok.iloc[:0]
         t = t[t[cost].notna() & (t[cost] > 0)] if len(t) else t
-        if not len(t):
+        # rows with invalid output have no error: shown as failures, at their cost, above every scored row
+        failed = ok[bad & ok[cost].notna() & (ok[cost] > 0)] if cost in ok else ok.iloc[:0]
+        if not len(t) and not len(failed):
             continue
         series = sorted(t["variant"].unique())
         cases = _cases(t)
         fronts = cases if len(cases) <= MAX_FRONTS else []
         # tall enough that every legend entry (and so every series' toggle) fits beside the axes
-        height = max(520, 22 * (len(series) + len(fronts)) + 80)
+        height = max(520, 22 * (len(series) + len(fronts) + bool(len(failed))) + 80)
         p = figure(x_axis_type="log", y_axis_type="log", width=1000, height=height, x_axis_label=label,
                    y_axis_label="relative L2 error", title=f"{ERROR} against {cost}",
                    tools="pan,wheel_zoom,box_zoom,reset,save")  # no help tool: it links to bokeh.org
@@ -232,43 +253,45 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
         points = []
         for i, variant in enumerate(series):
             g = t[t["variant"] == variant].sort_values(cost)
-            data = {"x": g[cost].to_numpy(float), "y": g[ERROR].to_numpy(float), "variant": g["variant"].astype(str),
-                    "method": g["method"].astype(str), "case": [_case_text(r) for _, r in g.iterrows()],
-                    "params": [_params_text(r, params) for _, r in g.iterrows()],
-                    "commit": g.get("commit", pd.Series("", index=g.index)).astype(str),
-                    "renderer": g.get("renderer", pd.Series("", index=g.index)).astype(str)}
-            for m in HOVER_METRICS:
-                if m in g:
-                    data[m] = g[m].to_numpy(float)
-            src = ColumnDataSource(data)
+            src = ColumnDataSource(_hover_data(g, cost, g[ERROR].to_numpy(float), params, bool(len(failed))))
             colour = palette[i % len(palette)]
             if len(_cases(g)) <= 1:
                 # a sweep on one case: its points joined in cost order (rows of different cases are not)
                 p.line("x", "y", source=src, color=colour, alpha=0.5, legend_label=variant)
             points.append(p.scatter("x", "y", source=src, color=colour, size=8, legend_label=variant, name="points",
                                     marker=MARKERS[i % len(MARKERS)]))
+        if len(failed):
+            y = FAILED_ABOVE * float(t[ERROR].max()) if len(t) else 1.0
+            src = ColumnDataSource(_hover_data(failed, cost, np.full(len(failed), y), params, True))
+            points.append(p.scatter("x", "y", source=src, color="red", size=11, marker="x", line_width=2,
+                                    legend_label=f"invalid output ({report.n_rows(len(failed))})", name="failed"))
         # The Pareto front is a statement about one case: rows of different scenes are not alternatives.
         names = []
         for k, case in enumerate(fronts):
             rows = t[_case_key(t) == case]
             front = report.pareto_rows(rows, cost=cost)
+            left_out = int((_case_key(failed) == case).sum()) if len(failed) else 0
             p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color="black", line_dash="dashed",
-                   legend_label="Pareto front" if len(fronts) == 1 else f"Pareto front {k + 1}", name="pareto",
+                   legend_label=("Pareto front" if len(fronts) == 1 else f"Pareto front {k + 1}")
+                   + (f" ({left_out} invalid left out)" if left_out else ""), name="pareto",
                    alpha=1.0 if len(fronts) == 1 else 0.6)
             names.append(f"{k + 1} = {_case_text(rows.iloc[0])}")
-        shown = [m for m in HOVER_METRICS if m in t]
+        shown = [m for m in HOVER_METRICS if m in ok]
         tips = [("series", "@variant"), ("method", "@method"), ("case", "@case"), ("parameters", "@params")]
         tips += [(m, f"@{{{m}}}{{%.4g}}") for m in shown]
-        tips += [("commit", "@commit"), ("renderer", "@renderer")]
+        tips += [("commit", "@commit"), ("renderer", "@renderer")] + [("invalid", "@invalid")] * bool(len(failed))
         p.add_tools(HoverTool(tooltips=tips, formatters={f"@{{{m}}}": "printf" for m in shown}, renderers=points))
         p.legend.click_policy = "hide"
         p.legend.label_text_font_size = "8pt"
         p.add_layout(p.legend[0], "right")
-        if not fronts:
+        if not fronts and len(t):
             p.title.text += f" ({len(cases)} cases: no Pareto front, which compares rows of one case)"
         figures.append(p)
-        keys.append(f"<p>Pareto fronts of {_e(cost)}, one per case: {_e('; '.join(names))}.</p>"
-                    if len(names) > 1 else "")
+        keys.append((f"<p>Pareto fronts of {_e(cost)}, one per case: {_e('; '.join(names))}.</p>"
+                     if len(names) > 1 else "")
+                    + (f"<p>{report.n_rows(len(failed))} with invalid output ({_e(report.INVALID)}) have no error: "
+                       f"the red crosses, drawn at {FAILED_ABOVE:g} times the largest error of the rest"
+                       f"{', and no Pareto front includes them' if fronts else ''}.</p>" if len(failed) else ""))
     if not figures:
         return [], []
     script, divs = components(figures)
@@ -279,6 +302,24 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
     for k, uuid in enumerate(uuids):
         script, divs = script.replace(uuid, f"cloudbench-{k}"), [d.replace(uuid, f"cloudbench-{k}") for d in divs]
     return [script], [div + key for div, key in zip(divs, keys)]
+
+
+def _hover_data(g: pd.DataFrame, cost: str, y: np.ndarray, params: list[str], invalid: bool) -> dict:
+    """A scatter's points at (cost, y) with what the hover shows of each row (`invalid`: what its output had)."""
+    from cloudbench.metrics import describe_counts
+
+    data = {"x": g[cost].to_numpy(float), "y": y, "variant": g["variant"].astype(str),
+            "method": g["method"].astype(str), "case": [_case_text(r) for _, r in g.iterrows()],
+            "params": [_params_text(r, params) for _, r in g.iterrows()],
+            "commit": g.get("commit", pd.Series("", index=g.index)).astype(str),
+            "renderer": g.get("renderer", pd.Series("", index=g.index)).astype(str)}
+    for m in HOVER_METRICS:
+        if m in g:
+            data[m] = g[m].to_numpy(float)
+    if invalid:
+        bad = report.invalid_rows(g)
+        data["invalid"] = [describe_counts(r) if b else "no" for b, (_, r) in zip(bad, g.iterrows())]
+    return data
 
 
 def _case_key(t: pd.DataFrame) -> pd.Series:
@@ -345,6 +386,10 @@ def _rows_table(table: pd.DataFrame, images: dict[str, tuple[str, str, str]]) ->
     if len(t):
         t["case"] = [_case_text(r) for _, r in t.iterrows()]
     columns = ["case"] * bool(len(t)) + [c for c in ROW_COLUMNS if c in t] + _param_columns(t)
+    bad = report.invalid_rows(t)
+    if bad.any():  # beside the status, which is "ok" for them (they rendered); a table with none keeps its columns
+        t["invalid_output"] = bad
+        columns.insert(columns.index("status") + 1 if "status" in columns else len(columns), "invalid_output")
     head = "".join(f"<th>{_e('p.' + c[len('param_'):] if c.startswith('param_') else c)}</th>" for c in columns)
     if images:
         head = "<th>image</th><th>reference</th><th>difference</th>" + head
@@ -375,30 +420,77 @@ def _rows_table(table: pd.DataFrame, images: dict[str, tuple[str, str, str]]) ->
             + "\n".join(lines) + "</tbody></table></div>")
 
 
-def _report_html(folder: Path) -> str:
+REPORT_START, REPORT_END = '<h2>Report</h2>\n<div class="report">', "</div>\n</body></html>"
+
+
+def _report_html(folder: Path, previous: str = "") -> str:
+    """The stored report as HTML; without report.md, the report the page already shows (if any)."""
     import markdown
 
     path = folder / "report.md"
-    if not path.exists():
-        return "<p>No report.md stored.</p>"
-    return markdown.markdown(path.read_text(), extensions=["tables"])
+    if path.exists():
+        return markdown.markdown(path.read_text(), extensions=["tables"])
+    if REPORT_START in previous and REPORT_END in previous:  # the page is not rewritten with less
+        return previous[previous.index(REPORT_START) + len(REPORT_START):previous.rindex(REPORT_END)]
+    return "<p>No report.md stored.</p>"
 
 
-def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path) -> dict[str, tuple[str, str, str]]:
+class _ShownImages(html.parser.HTMLParser):
+    """The image cells of a page's rows table: cell_key -> [src or "" for image, reference, difference]."""
+
+    def __init__(self):
+        super().__init__()
+        self.key, self.column, self.images = None, -1, {}
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "tr":
+            self.key, self.column = a.get("data-key") or None, -1
+        elif tag == "td" and self.key:
+            self.column += 1
+        elif tag == "img" and a.get("class") == "thumb" and self.key and 0 <= self.column < 3:
+            self.images.setdefault(self.key, ["", "", ""])[self.column] = a.get("src") or ""
+
+
+def _shown_images(previous: str, page_dir: Path) -> dict[str, tuple[str, str, str]]:
+    """The images the page shows now for each row, those whose file is there: what a rebuild keeps for a row
+    whose render or reference is absent on this machine."""
+    parser = _ShownImages()
+    parser.feed(previous)
+    return {key: tuple(src if src and (page_dir / src).is_file() else "" for src in srcs)
+            for key, srcs in parser.images.items()}
+
+
+def _remove_unshown_images(page_dir: Path, images: dict[str, tuple[str, str, str]]) -> None:
+    """Remove the files under img/ that no row shows any longer (rows gone from the table)."""
+    shown = {page_dir / src for shots in images.values() for src in shots if src}
+    for path in sorted((page_dir / "img").glob("*")) if (page_dir / "img").is_dir() else []:
+        if path.is_file() and path not in shown:
+            path.unlink()
+
+
+def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path,
+                kept: dict[str, tuple[str, str, str]] | None = None) -> dict[str, tuple[str, str, str]]:
     """cell_key -> (image, reference, difference) file names under the page's img/, for the rows whose render
-    the run kept (renders/KEY/radiance.npy) and whose reference is in the cache (never rendered here)."""
+    the run kept (renders/KEY/radiance.npy) and whose reference is in the cache (never rendered here). A row
+    whose render is absent keeps the images in `kept` (what the page showed); so does a row whose reference
+    is absent, for its reference and difference, when its image is unchanged (the same render)."""
     from cloudbench import imageio
     from cloudbench.refcache import lookup
     from cloudbench.scene import load_scene
 
-    renders = folder / "renders"
-    if not renders.is_dir() or not len(ok):
+    kept = kept or {}
+    if not len(ok):
         return {}
+    renders = folder / "renders"
     out, scenes = {}, {}
     img = page_dir / "img"
     for _, row in ok.iterrows():
-        saved = renders / str(row["cell_key"]) / "radiance.npy"
+        key = str(row["cell_key"])
+        saved = renders / key / "radiance.npy"
         if not saved.exists():
+            if any(kept.get(key, ())):
+                out[key] = kept[key]
             continue
         overrides = tuple(json.loads(row["scene_overrides"])) if isinstance(row.get("scene_overrides"), str) else ()
         if (row["scene"], overrides) not in scenes:
@@ -406,10 +498,9 @@ def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path) -> dict[str, tup
         scene = scenes[(row["scene"], overrides)]
         radiance = np.load(saved)
         transmittance = np.load(saved.with_name("transmittance.npy"))
-        key = str(row["cell_key"])
         img.mkdir(parents=True, exist_ok=True)
         shots = [f"img/{key}.png", "", ""]
-        _png(img / f"{key}.png", imageio.preview(scene, radiance, transmittance))
+        changed = _png(img / f"{key}.png", imageio.preview(scene, radiance, transmittance))
         ref_method = row.get("reference_method") or plugins.DEFAULT_REFERENCE
         if isinstance(row.get("reference_params"), str):
             ref_params = json.loads(row["reference_params"])
@@ -426,6 +517,8 @@ def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path) -> dict[str, tup
                 _png(page_dir / ref_name, imageio.preview(scene, ref.radiance, ref.transmittance))
             _png(img / f"{key}-difference.png", _difference(radiance, ref.radiance))
             shots[1:] = [ref_name, f"img/{key}-difference.png"]
+        elif not changed:  # the reference is not cached here, but the render is the one the page showed
+            shots[1:] = kept.get(key, ("", "", ""))[1:]
         out[key] = tuple(shots)
     return out
 
@@ -457,9 +550,15 @@ def _shrink(image: np.ndarray) -> np.ndarray:
     return image[:h, :w].reshape(h // k, k, w // k, k, -1).mean(axis=(1, 3))
 
 
-def _png(path: Path, srgb: np.ndarray) -> None:
-    """A thumbnail at most THUMBNAIL pixels a side (box-averaged), written atomically."""
+def _png(path: Path, srgb: np.ndarray) -> bool:
+    """A thumbnail at most THUMBNAIL pixels a side (box-averaged), written atomically; returns whether the file
+    changed (the same image leaves it as it is)."""
     from cloudbench import imageio
 
-    with atomic.atomic_path(path) as tmp:  # the temporary name keeps the .png suffix matplotlib reads
-        imageio.write_png(tmp, _shrink(srgb))
+    with tempfile.TemporaryDirectory() as folder:  # a file, not a buffer: imageio writes to a path
+        imageio.write_png(Path(folder) / path.name, _shrink(srgb))
+        data = (Path(folder) / path.name).read_bytes()
+    if path.is_file() and path.read_bytes() == data:
+        return False
+    atomic.write_bytes(path, data)
+    return True

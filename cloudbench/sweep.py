@@ -41,7 +41,7 @@ def run_sweep(scene: str, method: str, params, overrides, output=None, reference
     table = run_cells(cells, out, executor=executor or LOCAL)
     t = report.ok_rows(table)
     cols = [f"param_{n}" for n in names] + ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "frame_ms",
-                                            "frame_ms_spread", "memory_bytes"]
+                                            "frame_ms_spread", "memory_bytes", "invalid_output"]
     t = t.assign(variant=t.apply(lambda r: ", ".join(f"{n}={r[f'param_{n}']}" for n in names[1:]) or method,
                                  axis=1)) if len(t) else t
     lines = [f"# sweep: {method} on {loaded.name}", "",

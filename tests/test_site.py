@@ -358,13 +358,145 @@ def test_site_index_lists_the_experiment(site):
     assert "Provenance" in text and "camera_in_medium" in text  # every page says where its rows came from
 
 
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def rebuildable(site, tmp_path):
+    """A copy of the site and of the results it was built from, to rebuild with inputs taken away."""
+    import pandas as pd
+
+    results = tmp_path / "fig4-quick"
+    shutil.copytree(Path((site / ".results").read_text()), results)
+    root = tmp_path / "site"
+    shutil.copytree(site, root)
+    (root / ".results").unlink()
+    return root, results, pd.read_parquet(results / "table.parquet")
+
+
+@pytest.mark.parametrize("absent", ["renders", "reference cache", "report"])
+def test_a_rebuild_keeps_what_it_cannot_rebuild(rebuildable, tmp_path, monkeypatch, absent):
+    """Renders, references and a report absent on this machine (a fresh clone has no renders and no cache):
+    the rebuilt site is the site as it was, byte for byte, with every row's images."""
+    from cloudbench import refcache
+
+    root, results, table = rebuildable
+    before = _files(root)
+    assert sum(name.startswith("fig4/img/") for name in before) == 4 * 2 + 2  # 4 rows' two, the 2 cases' references
+    if absent == "renders":
+        shutil.rmtree(results / "renders")
+    elif absent == "reference cache":
+        monkeypatch.setattr(refcache, "CACHE_DIR", tmp_path / "empty-cache")
+    else:
+        (results / "report.md").unlink()
+    build_site({"fig4": results}, root, quick=True)
+    after = _files(root)
+    assert sorted(after) == sorted(before)
+    assert [name for name in before if after[name] != before[name]] == []
+
+
+def test_a_rebuild_drops_the_images_of_rows_gone_from_the_table(rebuildable):
+    """Images go with their row (the table changed), not because a render is absent."""
+    root, results, table = rebuildable
+    shutil.rmtree(results / "renders")
+    ok = table[table["status"] == "ok"]
+    gone = ok[ok["scene_overrides"] == ok["scene_overrides"].mode()[0]]["cell_key"].iloc[0]  # its reference stays
+    table[table["cell_key"] != gone].to_parquet(results / "table.parquet", index=False)
+    before = _files(root)
+    build_site({"fig4": results}, root, quick=True)
+    after = _files(root)
+    assert sorted(set(before) - set(after)) == [f"fig4/img/{gone}-difference.png", f"fig4/img/{gone}.png"]
+    assert gone not in (root / "fig4" / "index.html").read_text()
+    assert sum(name.startswith("fig4/img/") for name in after) == 3 * 2 + 2
+
+
 COMMITTED = Path(__file__).resolve().parent.parent / "results" / "site"
 
 
+class _TableRows(html.parser.HTMLParser):
+    """The rows of a page's rows table (tr with a data-key) and the index's rows: experiment -> rows column."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows, self.index, self._cells, self._in_td = 0, {}, None, False
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "tr":
+            self.rows += "data-key" in dict(attrs)
+            self._cells = []
+        elif tag == "td" and self._cells is not None:
+            self._cells.append("")
+            self._in_td = True
+
+    def handle_data(self, data):
+        if self._in_td:
+            self._cells[-1] += data
+
+    def handle_endtag(self, tag):
+        if tag == "td":
+            self._in_td = False
+        elif tag == "tr" and self._cells and len(self._cells) >= 4:
+            self.index[self._cells[0]] = self._cells[3]  # experiment, what, finding, rows, ...
+
+
+def _check_one_page_per_table(site: Path, results: Path) -> None:
+    """One page per stored table (results/NAME/table.parquet, the quick runs' aside: they have a site of their
+    own), and no other; each page and the index's line for it show every row of its table."""
+    import pandas as pd
+
+    stored = {p.parent.name: p for p in sorted(results.glob("*/table.parquet"))
+              if not p.parent.name.endswith(("-quick", "-quick-dask"))}
+    pages = {p.parent.name for p in site.glob("*/index.html")}
+    assert stored, f"no stored table under {results}"
+    assert pages == set(stored), f"pages without a table: {sorted(pages - set(stored))}, tables without a page: " \
+                                 f"{sorted(set(stored) - pages)}"
+    index = _TableRows()
+    index.feed((site / "index.html").read_text())
+    for name, path in stored.items():
+        n = len(pd.read_parquet(path))
+        page = _TableRows()
+        page.feed((site / name / "index.html").read_text())
+        assert page.rows == n, f"{name}: the page shows {page.rows} rows, its table has {n}"
+        assert index.index.get(name) == str(n), f"{name}: the index says {index.index.get(name)} rows, not {n}"
+
+
 def test_the_committed_site_passes_the_same_checks():
-    """The site committed with the full runs (README links to it): every link resolves, every page loads
-    clean in chromium."""
+    """The site committed with the full runs (README links to it): one page per stored table with all its
+    rows, every link resolves, every page loads clean in chromium."""
     assert (COMMITTED / "index.html").is_file(), "results/site/ is committed with the full runs"
-    assert len(_pages(COMMITTED)) >= 2
+    _check_one_page_per_table(COMMITTED, COMMITTED.parent)
     _check_links(COMMITTED)
     _check_in_browser(COMMITTED)
+
+
+@pytest.mark.parametrize("fault", ["page gone", "row gone", "index row count"])
+def test_the_committed_site_check_fails_on_its_fault(tmp_path, fault):
+    """The committed-site check is real: a copy of the committed site with one fault fails it."""
+    import pandas as pd
+
+    n = len(pd.read_parquet(COMMITTED.parent / "fig4" / "table.parquet"))
+    match = {"page gone": "tables without a page: .'fig4'", "row gone": f"fig4: the page shows {n - 1} rows, its "
+             f"table has {n}", "index row count": f"fig4: the index says {n - 1} rows, not {n}"}[fault]
+    site = tmp_path / "site"
+    shutil.copytree(COMMITTED, site)
+    results = tmp_path / "results"
+    for table in COMMITTED.parent.glob("*/table.parquet"):
+        (results / table.parent.name).mkdir(parents=True)
+        shutil.copy(table, results / table.parent.name / "table.parquet")
+    _check_one_page_per_table(site, results)  # the copy passes as it is
+    page = site / "fig4" / "index.html"
+    if fault == "page gone":
+        shutil.rmtree(site / "fig4")
+    elif fault == "row gone":
+        text = page.read_text()
+        start = text.index("<tr data-key=")
+        page.write_text(text[:start] + text[text.index("</tr>", start) + len("</tr>"):])
+    else:
+        index = site / "index.html"
+        text = index.read_text()
+        line = text.index('<a href="fig4/index.html">')
+        cell = text.index(f'<td class="num">{n}</td>', line)
+        index.write_text(text[:cell] + f'<td class="num">{n - 1}</td>' + text[cell + len(f'<td class="num">{n}</td>'):])
+    with pytest.raises(AssertionError, match=match):
+        _check_one_page_per_table(site, results)
