@@ -5,11 +5,14 @@ Six settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cl
 with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering and Wrenninge's octaves at
 their literature values (N = 3, a = b = c = 0.5); `svs` and `half_angle` also Kniss's indirect term and
 octaves whose light spreads sideways. Each approximation's parameters are fitted on setting A of its
-phase function (`calibrate`, a grid search) and reported on B and C, where they were not fitted.
+phase function (`calibrate`, a grid search) and reported on B and C, where they were not fitted. The fit is
+cached under a key of its inputs and code (`fit_key`) and found only when a fitted cell's parameters are first
+asked for (`FittedCell`), so listing the cells costs nothing.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -39,7 +42,6 @@ FIT_METHOD = "svs"  # the fits render with this method (the approximations' para
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
               "octave_phase": 0.5}  # Wrenninge 2013 / Hillaire 2016
-FIT_VERSION = 3  # bumped when the fit's grids or objective change, so a cached fit is not reused
 # The reference's pixels are box-filtered areas, the GL methods' points at their centres: at 64x64 that
 # alone is 0.061 rel-L2 on cumulus (the quadrature at pixel centres against its 4x4 box average, measured)
 # and lifts the fitted octaves from 0.232 to 0.253. Every render here takes 4 x 4 samples per pixel.
@@ -102,10 +104,30 @@ def _best_octaves(images, ref, b, a_steps):
     return best
 
 
+def fit_key(phase: str, quick: bool) -> str:
+    """The fit's cache key: its inputs and the code that turns them into a fit, by content (no hand-bumped
+    version, no commit: a new commit or an edit elsewhere does not refit, an edit to what the fit runs does).
+    - inputs: the setting's scene, the grids, FIT_METHOD, SUPERSAMPLE;
+    - what it is scored against: the reference's cache key (its scene, parameters and code, refcache.key);
+    - what renders it: FIT_METHOD's code (its modules and the framework's it runs, its shaders, the libraries'
+      versions: refcache.method_code_hash);
+    - the fit itself: this module (the grids, the search, the objective) and cloudbench.runner (box_down), each
+      as a file (what they import that the fit runs is in the method's code above)."""
+    from cloudbench import provenance, refcache
+    from cloudbench.scene import load_scene
+
+    scene = load_scene(SCENE, overrides(FIT_ON[phase], quick))
+    ref_method, ref_params = reference(quick)
+    blob = json.dumps([scene.content_hash(), refcache.key(scene, ref_method, ref_params), _grids(quick, phase),
+                       FIT_METHOD, SUPERSAMPLE, refcache.method_code_hash(FIT_METHOD),
+                       provenance.code_hash([__name__, "cloudbench.runner"], transitive=False)], default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
 def calibrate(phase: str, quick: bool) -> dict:
     """Grid-search each approximation's parameters on setting FIT_ON[phase] with FIT_METHOD: approximation ->
-    {"params": ..., "rel_l2": ...}. Cached by content (scene, reference, grids, method, version)."""
-    from cloudbench import atomic, plugins, provenance
+    {"params": ..., "rel_l2": ...}. Cached by content (`fit_key`)."""
+    from cloudbench import atomic, plugins
     from cloudbench.method import render as render_method
     from cloudbench.refcache import cache_dir, reference_for
     from cloudbench.scene import load_scene
@@ -113,10 +135,7 @@ def calibrate(phase: str, quick: bool) -> dict:
     setting, grids = FIT_ON[phase], _grids(quick, phase)
     scene = load_scene(SCENE, overrides(setting, quick))
     ref_method, ref_params = reference(quick)
-    # the commit too: a fit found by other code (another shader) is not this code's fit
-    blob = json.dumps([scene.content_hash(), ref_method, sorted(ref_params.items()), grids, FIT_METHOD,
-                       SUPERSAMPLE, FIT_VERSION, provenance.commit()], default=str)
-    path = cache_dir() / f"fit-{hashlib.sha256(blob.encode()).hexdigest()[:20]}.json"
+    path = cache_dir() / f"fit-{fit_key(phase, quick)}.json"
     if path.exists():
         return json.loads(path.read_text())
     method = plugins.get_method(FIT_METHOD)
@@ -177,8 +196,9 @@ def calibrate(phase: str, quick: bool) -> dict:
         out["kniss"] = {"params": {"scattering": "kniss", "indirect_scattering": round(w, 4), "indirect_spread": s,
                                    **{f"indirect_extinction_{ch}": k for ch in "rgb"}}, "rel_l2": err}
     out["_fit"] = {"setting": setting, "method": FIT_METHOD, "renders": renders, "grids": grids}
-    atomic.write_bytes(path, json.dumps(out, indent=1).encode())
-    return out
+    payload = json.dumps(out, indent=1)
+    atomic.write_bytes(path, payload.encode())
+    return json.loads(payload)  # as a cached fit reads (lists, not tuples): the same fit either way
 
 
 # ---------------------------------------------------------------------------- cells and report
@@ -192,26 +212,80 @@ def approximations(method: str, fits: dict) -> list[tuple[str, dict]]:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class FitSpec:
+    """The parameters of a fitted cell before the fit: its approximation's fit and the sampling on top."""
+
+    phase: str
+    method: str
+    label: str
+    quick: bool
+    sampling: tuple = ()  # sorted (name, value) pairs of the samples along a ray, over the fitted ones
+
+    def resolve(self) -> tuple:
+        params = dict(approximations(self.method, fit_for(self.phase, self.quick)))[self.label]
+        return tuple(sorted({**params, **dict(self.sampling)}.items()))
+
+
+class FittedCell(Cell):
+    """A cell whose parameters include fitted ones, found the first time they are asked for: the runner asks
+    when it keys the cells of a run (`pending_cells`, before any render), so listing cells (`cells`) needs no
+    fit, while a run gets the very cells, keys and rows it had when `cells` fitted first. Its `params` are a
+    `FitSpec` until then; resolved, its fields and key are those of a plain Cell with those parameters."""
+
+    @property
+    def params(self) -> tuple:
+        value = self.__dict__["_params"]
+        if isinstance(value, FitSpec):
+            value = self.__dict__["_params"] = value.resolve()  # frozen: the instance dict, as the dataclass does
+        return value
+
+    @params.setter
+    def params(self, value) -> None:  # the dataclass __init__ (object.__setattr__) sets params through here
+        self.__dict__["_params"] = value
+
+
+_FITS: dict = {}  # (phase, quick) -> fit, once per process (calibrate itself reads the cached fit from disk)
+
+
+def fit_for(phase: str, quick: bool) -> dict:
+    """The fit of `phase` (`calibrate`), found once per process."""
+    if (phase, quick) not in _FITS:
+        _FITS[phase, quick] = calibrate(phase, quick)
+    return _FITS[phase, quick]
+
+
 def cells(quick: bool) -> list[Cell]:
+    """Every cell; those of fitted approximations are `FittedCell`s, so listing them runs no calibration. The
+    approximations' labels and which parameters each has do not depend on the fit's values, only on the method,
+    so the list itself is the same with or without the fit."""
     from cloudbench import plugins
 
     ref = reference(quick)
-    fits = {phase: calibrate(phase, quick) for phase in FIT_ON}
+    unfitted = {name: {"params": {}} for name in ("octaves", "kniss", "octaves_spread")}  # labels only
     out = []
     for setting in SETTINGS:
         phase = setting.split("-")[1]
         for method in realtime_methods():
             sampler = plugins.get_method(method)
             counts = samples(quick) if setting == "A-iso" else (None,)
-            for (label, params), n in itertools.product(approximations(method, fits[phase]), counts):
-                sampled = {**params, **(sampler.sampling(n) if n else {})}
-                # a spread fitted on A may be too wide for another setting's spread buffer: a declared refusal
-                spreads = params.get("scattering") == "kniss" or params.get("octave_spread", 0.0) > 0
-                out.append(Cell.make(SCENE, method, sampled, overrides(setting, quick), reference=ref,
-                                     labels={"setting": setting, "approximation": label,
-                                             "fitted_on": FIT_ON[phase] if "fitted" in label else "",
-                                             "expected_refusal": "spread_unresolved" if spreads else ""},
-                                     supersample=SUPERSAMPLE))
+            for (label, params), n in itertools.product(approximations(method, unfitted), counts):
+                sampling = sampler.sampling(n) if n else {}
+                fitted = "fitted" in label
+                # a spread fitted on A may be too wide for another setting's spread buffer: a declared refusal.
+                # Kniss's indirect term and the spread octaves spread light sideways, fitted or not (the label
+                # says which, as a fitted cell's parameters are not known yet)
+                spreads = "kniss" in label or "spread" in label
+                cell = Cell.make(SCENE, method, {**params, **sampling}, overrides(setting, quick), reference=ref,
+                                 labels={"setting": setting, "approximation": label,
+                                         "fitted_on": FIT_ON[phase] if fitted else "",
+                                         "expected_refusal": "spread_unresolved" if spreads else ""},
+                                 supersample=SUPERSAMPLE)
+                if fitted:
+                    spec = FitSpec(phase, method, label, quick, tuple(sorted(sampling.items())))
+                    cell = FittedCell(**{**{f.name: getattr(cell, f.name) for f in dataclasses.fields(Cell)},
+                                         "params": spec})
+                out.append(cell)
     return out
 
 
@@ -249,7 +323,9 @@ def report(table, out, quick):
     with plugins.get_method(ref_method).session():
         for setting in SETTINGS:
             scene = load_scene(SCENE, overrides(setting, quick))
-            multiple, quad = reference_for(scene, ref_method, ref_params), reference_for(scene)
+            # the quadrature only for its mean: its error estimate (three renders for one) is not used
+            multiple = reference_for(scene, ref_method, ref_params)
+            quad = reference_for(scene, "reference", {"error_estimate": False})
             stats = multiple.stats
             refs.append({"setting": setting, "reference_noise": multiple.noise,
                          "spp_scaling": stats.get("spp_scaling"), "tail_share": stats.get("tail_share"),

@@ -17,13 +17,15 @@ for a homogeneous medium, second order otherwise.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cloudbench.env import import_drjit
 from cloudbench.errors import EnvironmentError_
 from cloudbench.method import Method, Param, ReferenceImage, render
 
-from .geometry import occupied_box, ray_box
+from .geometry import ray_box
 
 # Marching stops once the remaining view transmittance or the sun's transmittance is negligible:
 # T below exp(-25) ~ 1.4e-11 changes radiance by less than 1e-10 of the sun's own contribution.
@@ -41,6 +43,9 @@ class Reference(Method):
         Param("pixel_samples", int, 1, "n: stratified n x n rays per pixel, averaged (box filter, as Mitsuba); "
               "1 = the pixel centre, as rasterisation samples", lo=1, hi=16),
         Param("backend", str, "auto", "Dr.Jit backend", choices=("auto", "llvm", "cuda")),
+        Param("error_estimate", bool, True, "as a reference: also render at 4x and 2x its step to estimate its own "
+              "error (Richardson); false = the same image alone, in about 3/4 of the time, its error not estimated "
+              "(reference_noise NaN). No effect on a plain render"),
     )
 
     @classmethod
@@ -53,24 +58,37 @@ class Reference(Method):
 
     @classmethod
     def reference(cls, scene, params: dict) -> ReferenceImage:
-        """Rendered at the step h, h/2 and h/4; the finest image is the reference, its error estimated by
-        Richardson with the convergence ratio the three measure, q = |I_h - I_h/2| / |I_h/2 - I_h/4|:
+        """The image at a quarter of the step (`step`, or the auto step) and the shadow step. With
+        `error_estimate` (the default) also rendered at the step h and h/2, the finest image's error estimated
+        by Richardson with the convergence ratio the three measure, q = |I_h - I_h/2| / |I_h/2 - I_h/4|:
         error(I_h/4) ~ |I_h/2 - I_h/4| / (q - 1), or |I_h/2 - I_h/4| itself where q <= 1 (no convergence to
         extrapolate). The auto step is not yet asymptotic: q is about 3 on cumulus, not the 4 of second order,
         and grows as the step shrinks, so the estimate errs high (32x32 cumulus, three variants, against
-        h/32: estimated 3.2e-5 / 3.4e-5 / 3.6e-5, true 1.8e-5 / 1.7e-5 / 1.3e-5)."""
-        first = render(cls, scene, params)
-        step, shadow_step = first.stats["step"], first.stats["shadow_step"]
-        images = [first] + [render(cls, scene, {**params, "step": step / k, "shadow_step": shadow_step / k})
-                            for k in (2, 4)]
+        h/32: estimated 3.2e-5 / 3.4e-5 / 3.6e-5, true 1.8e-5 / 1.7e-5 / 1.3e-5). Without it only the finest
+        image is rendered, and its noise is NaN: an estimate not made is never reported as one. The coarser two
+        cost about 5/16 of the finest (the sun's march halves with the view's; 40x40 cumulus: 17 s with them,
+        12.7 s without)."""
+        params = dict(params)
+        step, shadow_step = cls(scene, **params).steps()
+        # the finest image first and alone: the same render, bit for bit, whether or not an estimate follows
+        finest = render(cls, scene, {**params, "step": step / 4, "shadow_step": shadow_step / 4})
+        if not cls.resolve_params(params)["error_estimate"]:
+            return ReferenceImage(finest.radiance, finest.transmittance, math.nan, finest.timings,
+                                  {"step": step / 4, "error_estimate": False})
+        images = [render(cls, scene, {**params, "step": step / k, "shadow_step": shadow_step / k})
+                  for k in (1, 2)] + [finest]
         radiance = [np.asarray(r.radiance, np.float64) for r in images]
         d_coarse, d_fine = (float(np.linalg.norm(a - b)) for a, b in zip(radiance, radiance[1:]))
         norm = float(np.linalg.norm(radiance[2]))
         ratio = d_coarse / d_fine if d_fine > 0 else float("inf")
         error = d_fine / (ratio - 1.0) if ratio > 1.0 else d_fine  # q <= 1: not converging, no extrapolation
-        finest = images[2]
         return ReferenceImage(finest.radiance, finest.transmittance, error / norm if norm > 0 else 0.0,
                               finest.timings, {"convergence_ratio": ratio, "step": step / 4})
+
+    def steps(self) -> tuple[float, float]:
+        """(step, shadow_step) this render takes, known before set-up: the reference renders at fractions."""
+        step = self.p["step"] or self.auto_step()
+        return step, self.p["shadow_step"] or step
 
     def auto_step(self) -> float:
         """Fine enough that the quadrature's own error is well below the slice methods' at thousands of
@@ -80,7 +98,7 @@ class Reference(Method):
         h = float(s.voxel_size.min()) / 2.0
         if sigma_max > 0:
             h = min(h, 0.1 / sigma_max)  # at most 0.1 optical thickness per step
-        occupied = occupied_box(s.density, s.box_min, s.box_max)
+        occupied = s.occupied_box
         if occupied is not None:
             extent = occupied[1] - occupied[0]
             h = min(h, float(extent.min()) / 128.0)  # coarse grids (a homogeneous box is 4^3) still get many steps
@@ -98,9 +116,8 @@ class Reference(Method):
         self.backend = backend
         self.m = __import__(f"drjit.{backend}", fromlist=["Float"])
         s = self.scene
-        self.step = self.p["step"] or self.auto_step()
-        self.shadow_step = self.p["shadow_step"] or self.step
-        self.occupied = occupied_box(s.density, s.box_min, s.box_max)
+        self.step, self.shadow_step = self.steps()
+        self.occupied = s.occupied_box
         zyx = np.ascontiguousarray(s.density.transpose(2, 1, 0)).ravel()
         self.grid = self.m.Float(zyx)
         self.memory["density_grid"] = zyx.nbytes

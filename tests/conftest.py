@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,10 +16,18 @@ from cloudbench.scene import scene_from_dict
 
 @pytest.fixture(autouse=True, scope="session")
 def _reference_cache(tmp_path_factory):
-    """References the tests render are cached for the session in a folder of their own, never in the
-    checkout's results/cache (tests that check the cache itself point it elsewhere)."""
+    """Where the references the tests render are cached: the cache CLOUDBENCH_CACHE names, when it names one
+    (CI: one cache for every stage and the tests, so the references the quick runs made are not rendered
+    again here), else a folder of the session's own, never the checkout's results/cache.
+
+    Sharing is safe because an entry's key is its content (refcache: the scene, the reference method's code and
+    shaders by content, its parameters): an entry another stage made is the image this code would render.
+    What a key cannot see is code changed at run time, so a test that plants a fault in a reference's code or
+    counts the cache's entries points the cache at a folder of its own (monkeypatch refcache.CACHE_DIR, as the
+    `cache` fixtures do); those are the tests that check the cache itself."""
     saved = refcache.CACHE_DIR
-    refcache.CACHE_DIR = tmp_path_factory.mktemp("reference-cache")
+    shared = os.environ.get("CLOUDBENCH_CACHE")
+    refcache.CACHE_DIR = Path(shared) if shared else tmp_path_factory.mktemp("reference-cache")
     yield
     refcache.CACHE_DIR = saved
 

@@ -199,6 +199,28 @@ def test_quadrature_reference_error_estimate_bounds_its_true_error():
     assert 2.5 < ref.stats["convergence_ratio"] < 4.0, ref.stats
 
 
+def test_quadrature_reference_without_its_error_estimate_is_the_same_image_and_says_so(tmp_path, monkeypatch):
+    """The h, h/2, h/4 ladder only where its estimate is used: with `error_estimate = false` the reference is the
+    finest image alone, the same bit for bit, and its noise is NaN (an estimate not made), never a 0 that would
+    read as an exact reference: so through the cache and into a row's `reference_noise`."""
+    from cloudbench import refcache, runner
+
+    R = get_method("reference")
+    overrides = ["camera.resolution=[12,12]"]
+    scene = load_scene("cumulus", overrides)
+    full, cheap = R.reference(scene, {}), R.reference(scene, {"error_estimate": False})
+    assert np.array_equal(full.radiance, cheap.radiance) and np.array_equal(full.transmittance, cheap.transmittance)
+    assert full.noise > 0 and np.isnan(cheap.noise) and cheap.stats["step"] == full.stats["step"]
+    monkeypatch.setattr(refcache, "CACHE_DIR", tmp_path / "cache")  # an entry per estimate, stored here
+    refcache.store(scene, "reference", {}, full)
+    refcache.store(scene, "reference", {"error_estimate": False}, cheap)
+    assert np.isnan(refcache.lookup(scene, "reference", {"error_estimate": False}).noise)
+    for params, estimated in (({}, True), ({"error_estimate": False}, False)):
+        cell = runner.Cell.make("cumulus", "reference", {"step": 0.05}, overrides, reference=("reference", params))
+        row, _, _ = runner.evaluate(cell)
+        assert (row["reference_noise"] == full.noise) if estimated else np.isnan(row["reference_noise"]), row
+
+
 # ---------------------------------------------------------------------------- the path tracer's noise check
 
 
