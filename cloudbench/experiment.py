@@ -131,6 +131,8 @@ def main(name: str, quick: bool, output: str | None, executor: Executor = LOCAL)
     table = pd.read_parquet(out / "table.parquet")
     # an experiment's verdict covers refusals itself; every other run fails on one its cells did not expect
     problems = exp.verdict(table) if exp.verdict is not None else report.refusal_problems(table)
+    # invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect fails too
+    problems = [*problems, *report.invalid_problems(table)]
     for line in problems:
         print(f"{name}: FAIL {line}")
     return 1 if problems else 0

@@ -9,7 +9,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import resolution, sun_at_angle
+from .common import QUADRATURE, resolution, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -29,7 +29,8 @@ def cells(quick: bool) -> list[Cell]:
         over = [res, sun_at_angle(SCENE, angle, [res])]
         for n in counts:
             for r in ratios:
-                out.append(Cell.make(SCENE, "svs", {"slices": n, "ratio": float(r)}, over, {"sun_angle": angle}))
+                out.append(Cell.make(SCENE, "svs", {"slices": n, "ratio": float(r)}, over, {"sun_angle": angle},
+                                     reference=QUADRATURE))
     return out
 
 

@@ -16,6 +16,11 @@ def slice_methods() -> list[str]:
 
 REALTIME_KINDS = ("slice", "march")
 
+# The quadrature at its finest step without its h, h/2, h/4 error estimate (a quarter of the time saved;
+# `reference_noise` is then NaN, not a number nobody computed): the reference of every experiment whose report
+# does not read the estimate. fig4 and error_vs_time show it and keep the default.
+QUADRATURE = ("reference", {"error_estimate": False})
+
 
 def realtime_methods() -> list[str]:
     """The real-time GL methods, slice methods and ray marchers, in registry order."""

@@ -7,7 +7,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import resolution
+from .common import QUADRATURE, resolution
 
 SCENE = "cumulus"
 
@@ -18,10 +18,11 @@ def cells(quick: bool) -> list[Cell]:
     out = []
     for n in sizes + (() if quick else (2048, 4096)):
         for slices in ((200,) if quick else (200, 800)):  # at 800 slices the buffer's floor shows
-            out.append(Cell.make(SCENE, "svs", {"shadow_resolution": n, "slices": slices}, res))
+            out.append(Cell.make(SCENE, "svs", {"shadow_resolution": n, "slices": slices}, res, reference=QUADRATURE))
     for n in sizes:
         for layers in ((200,) if quick else (50, 200)):
-            out.append(Cell.make(SCENE, "behrens_ratering", {"shadow_resolution": n, "light_slices": layers}, res))
+            out.append(Cell.make(SCENE, "behrens_ratering", {"shadow_resolution": n, "light_slices": layers}, res,
+                                 reference=QUADRATURE))
     return out
 
 

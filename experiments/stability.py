@@ -25,7 +25,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import expected, figure, markdown
 from cloudbench.runner import Cell
 
-from .common import realtime_methods, sun_at_angle
+from .common import QUADRATURE, realtime_methods, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -133,12 +133,13 @@ def cells(quick: bool) -> list[Cell]:
                 params = {"spp": spp}
             labels = {"case": case.name, "default_config": case.default_config, "samples_factor": 1,
                       "expected_refusal": case.refusals.get(method, "")}
-            out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels))
+            out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels, reference=QUADRATURE))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
             if (method in realtime and case.samples is None
                     and not case.refusals and not (quick and method == "behrens_ratering")):
                 finer = plugins.get_method(method).refined(params, 4)
-                out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4}))
+                out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4},
+                                     reference=QUADRATURE))
     return out
 
 
@@ -278,7 +279,7 @@ def _worst_grid(base, out, count=6):
         if path.exists():
             scene = load_scene(SCENE, json.loads(row["scene_overrides"]))
             items.append((f"{row['case']}\n{row['method']} ({row['rel_l2']:.2g})", np.load(path),
-                          reference_for(scene).radiance, scene.exposure))
+                          reference_for(scene, *QUADRATURE).radiance, scene.exposure))
     if not items:
         return ""
 

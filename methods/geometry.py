@@ -16,19 +16,3 @@ def ray_box(origin: np.ndarray, directions: np.ndarray, box_min: np.ndarray, box
     t_exit = np.maximum(t_a, t_b).min(axis=-1)
     return t_enter, t_exit
 
-
-def occupied_box(density: np.ndarray, box_min: np.ndarray, box_max: np.ndarray):
-    """The smallest world box outside which the trilinearly filtered density is exactly zero.
-
-    A voxel's value reaches one cell-centre spacing around its centre; at a face of the grid the
-    clamped filter holds the face voxels' value out to the box face. Returns None for an empty grid."""
-    nonzero = np.argwhere(density > 0)
-    if nonzero.size == 0:
-        return None
-    res = np.asarray(density.shape, dtype=np.float64)
-    lo_idx, hi_idx = nonzero.min(axis=0), nonzero.max(axis=0)
-    # reach of voxel i in cell units: centres at i + 0.5, support (i - 0.5, i + 1.5)
-    lo = np.where(lo_idx == 0, 0.0, lo_idx - 0.5)
-    hi = np.where(hi_idx == res - 1, res, hi_idx + 1.5)
-    cell = (box_max - box_min) / res
-    return box_min + lo * cell, box_min + hi * cell

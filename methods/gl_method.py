@@ -97,7 +97,7 @@ def spreading_params() -> tuple:
                        "blurred indirect term", choices=choices)
     resolution = Param("spread_resolution", int, 0, "texels per side of the spread buffer, which carries the "
                        "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: a "
-                       "quarter of the widest channel's spread across the box per texel, 16 to 128 and at most the "
+                       "quarter of the widest channel's spread across the box per texel, 8 to 128 and at most the "
                        "shadow buffer's", lo=0, hi=4096)
     return (scattering, *OCTAVE_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
 

@@ -26,7 +26,9 @@ from .slice_method import SLICE_PARAMS, GLSliceMethod
 # the render is refused (the spread is too wide for the spread buffer's texels).
 MAX_TAP_WEIGHT = 0.2
 MAX_SPREAD_SUBSTEPS = 16
-AUTO_SPREAD_MAX, AUTO_SPREAD_MIN, AUTO_SPREAD_TEXELS_PER_SIGMA = 128, 16, 4.0
+# 8 at the least: over the occupied box (slices cover no more) the widest stability spreads want fewer than
+# 16 texels, and a floor of 16 asked 17 sub-steps of the blur where 8 texels resolve the spread as asked
+AUTO_SPREAD_MAX, AUTO_SPREAD_MIN, AUTO_SPREAD_TEXELS_PER_SIGMA = 128, 8, 4.0
 SPREAD_UNIT, SCRATCH_UNIT = 3, 5  # texture units of the spread buffer and its scratch copy
 
 
@@ -71,7 +73,7 @@ class SVS(GLSliceMethod):
     def spread_plan(self) -> tuple[int, int]:
         """(spread buffer texels per side, sub-steps per slice) for this scene and view. Auto: texels a
         quarter of the widest channel's standard deviation after crossing the box at its densest voxel, as a
-        power of two from 16 to 128 and at most the shadow buffer's: it does not depend on the slice count."""
+        power of two from 8 to 128 and at most the shadow buffer's: it does not depend on the slice count."""
         s = self.scene
         box = self.slice_box() or (s.box_min, s.box_max)
         self.light = self.light_frame()
@@ -144,8 +146,9 @@ class SVS(GLSliceMethod):
         for key, shader in (("light_spread", "light_spread.frag"), ("light_copy", "light_copy.frag")):
             prog = self.make_program(key, "slice.vert", shader, self.defines())
             self.set_common_uniforms(prog)
-            gl.set_uniforms(prog, u_clip_from_world=clip, u_light_before=SPREAD_UNIT, u_light_after=SCRATCH_UNIT,
-                            u_spread_rate=self.spread_rate, u_aspect2=self.aspect2)
+            # one set for both programs of the pass (the copy reads one buffer, the spread both)
+            gl.broadcast_uniforms(prog, u_clip_from_world=clip, u_light_before=SPREAD_UNIT,
+                                  u_light_after=SCRATCH_UNIT, u_spread_rate=self.spread_rate, u_aspect2=self.aspect2)
 
     def draw_frame(self):
         import moderngl
