@@ -48,12 +48,18 @@ def _reference(case: dict):
     return None if ref is None else (ref["method"], dict(ref.get("params", {})))
 
 
-def run_check(path: Path | None = None, verbose: bool = True) -> pd.DataFrame:
-    """Every case rendered and scored; `result` is pass, BREACH, or REFUSED (a gate case is meant to render,
-    so a refusal fails it too). A missing back end is an error, not a row."""
+def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | None = None) -> pd.DataFrame:
+    """Every case (or those named in `only`) rendered and scored; `result` is pass, BREACH, or REFUSED (a gate
+    case is meant to render, so a refusal fails it too). A missing back end is an error, not a row. Each row
+    has its reference's own noise estimate, against which a Mitsuba-referenced case's margin is set."""
     from cloudbench.runner import Cell, evaluate, sessions
 
     cases = load_thresholds(path)
+    if only is not None:  # a planted fault needs only the cases it is meant to breach
+        unknown = set(only) - {c["name"] for c in cases}
+        if unknown:
+            raise CloudbenchError(f"check: no case named {', '.join(sorted(unknown))}")
+        cases = [c for c in cases if c["name"] in only]
     cells = [Cell.make(c["scene"], c["method"], c.get("params", {}), c.get("overrides", ()),
                        reference=_reference(c)) for c in cases]
     rows = []
@@ -64,7 +70,8 @@ def run_check(path: Path | None = None, verbose: bool = True) -> pd.DataFrame:
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
             result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"
             rows.append({"check": case["name"], "method": case["method"], "metric": case["metric"], "value": value,
-                         "max": case["max"], "margin": case["max"] / value if value else math.inf, "result": result})
+                         "max": case["max"], "margin": case["max"] / value if value else math.inf,
+                         "reference_noise": row.get("reference_noise"), "result": result})
     table = pd.DataFrame(rows)
     if verbose:
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))

@@ -4,9 +4,10 @@ an existing cluster at a scheduler address.
 
 On Dask a sweep runs in phases, so that no frame is timed while another task runs on its host:
 
-1. the error part of every real-time cell, in parallel on any worker: one frame (the image) and the
-   counted cost. A method that refuses a cell refuses it here (an offline method's refusal is asked on
-   the client), so no reference is made for a refused cell, as locally;
+1. the error part of every real-time cell, in parallel on any worker: one frame (the image) and, where the
+   run asks for the cost columns (`count`), the counted cost. A method that refuses a cell refuses it here
+   (an offline method's refusal is asked on the client), so no reference is made for a refused cell, as
+   locally;
 2. every reference the remaining cells need and the cache lacks, each once, as its own task; the client
    caches it (references travel through the scheduler: nodes share no folder), then scores every
    real-time cell against it and saves its images;
@@ -16,12 +17,15 @@ On Dask a sweep runs in phases, so that no frame is timed while another task run
    tracer's or quadrature's render is its own timing, so such cells run wholly in this phase. The client
    appends each row under the same lock, so its own work never overlaps a timing part on its host.
 
-The client alone writes the table, a row when its cell's timing part arrives, atomically, as the local
-runner does, so an interrupted run resumes from the table. Each row says which host and worker rendered
-it and how its timing was taken (`host`, `worker`, `error_worker`, `timing`, `timing_start`,
-`timing_end`). A task whose worker dies is run again by the scheduler; a row is appended only if its key
-is not in the table, so none is lost or written twice. A real error in a task fails the run with its
-message; so does a worker whose code (commit) or scene content differs from the client's.
+The client alone writes the table, as the local runner does: a row to its journal when its cell's timing
+part arrives, the table at the end (also when a task failed), so an interrupted run resumes from both. Each
+row says which host and worker rendered it and how its timing was taken (`host`, `worker`, `timing`,
+`timing_start`, `timing_end`). Its frame times and every column that describes the machine (`renderer`,
+`cpu`, `versions`, `host`, `worker`) come from the one render that was timed; the error part, whose image
+the errors are of, may have run elsewhere, and says where in `error_worker`, `error_renderer` and
+`error_cpu`. A task whose worker dies is run again by the scheduler; a row is appended only if its key is
+not in the table, so none is lost or written twice. A real error in a task fails the run with its message;
+so does a worker whose code (commit) or scene content differs from the client's.
 
 Workers keep one GL context, their uploaded volumes and loaded scenes for their lifetime (one thread
 each: a GL context belongs to one thread) and get cells in groups of one scene and method.
@@ -44,6 +48,7 @@ from cloudbench.errors import CloudbenchError, ParameterError, Refused
 EXECUTORS = ("local", "dask")
 DASK_TIMING = "dask: timing part alone on its host (host file lock, after every error part and reference)"
 CHUNKS_PER_WORKER = 4  # a group of one scene and method is split so that every worker gets work
+MACHINE_COLUMNS = ("cpu", "versions")  # provenance columns taken from the worker that timed a row
 
 
 @dataclass(frozen=True)
@@ -94,15 +99,23 @@ def _client(executor: Executor):
         yield client
 
 
-def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, image_dir=None, floor_frames=0,
-              on_phase):
+def _run_dask(cells, out, executor, *, progress=True, **kw):
+    table, pending = runner.pending_cells(cells, out)
+    try:
+        if pending:
+            _run_pending(table, pending, out, executor, progress=progress, **kw)
+    finally:  # as the local runner: the rows appended to the journal (this run's, or an interrupted one's)
+        if table.journal.exists():  # become the table, also when a task failed
+            table.write()
+    return table.frame
+
+
+def _run_pending(table, pending, out, executor, *, warmup=None, frames=None, progress=True, image_dir=None,
+                 floor_frames=0, count=True, on_phase):
     from distributed import as_completed
 
     from cloudbench import provenance
 
-    table, pending = runner.pending_cells(cells, out)
-    if not pending:
-        return table.frame
     commit = provenance.commit()
     bar = runner.progress_bar(len(pending), enabled=progress, desc=out.name)
 
@@ -119,7 +132,8 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
 
         def submit(items, part, **kw):
             return [client.submit(render_group, [(c, s.content_hash()) for c, s, _ in group], part, commit,
-                                  {"warmup": warmup, "frames": frames, "floor_frames": floor_frames}, pure=False,
+                                  {"warmup": warmup, "frames": frames, "floor_frames": floor_frames,
+                                   "count": count}, pure=False,
                                   **({} if plugins.get_method(group[0][0].method).offline else gl), **kw)
                     for group in _groups(items, workers)]
 
@@ -147,10 +161,7 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
                 continue
             timed.append((cell, scene, key))
             if key in parts:  # scored now, before any timing part runs
-                rows[key] = runner.score(cell, scene, key, parts[key]["result"], ref)
-                rows[key]["error_worker"] = parts[key]["worker"]
-                if image_dir is not None:
-                    runner.save_images(Path(image_dir) / key, scene, parts[key]["result"])
+                rows[key] = _scored(cell, scene, key, parts[key], ref, image_dir)
         on_phase("timing")
         where = {key: (cell, scene) for cell, scene, key in timed}
         for future in as_completed(submit(timed, "timing")):
@@ -160,18 +171,30 @@ def _run_dask(cells, out, executor, *, warmup=None, frames=None, progress=True, 
                     if "refused" in item:
                         append(runner.refused_row(cell, scene, item["key"], item["refused"]))
                         continue
-                    if item["key"] in rows:
-                        row = {**rows[item["key"]], **runner.timing_columns(item["result"].timings)}
-                    else:  # an offline method: its timing part is its render
-                        row = runner.score(cell, scene, item["key"], item["result"], refs[_reference_key(cell, scene)])
-                        row["error_worker"] = item["worker"]
-                        if image_dir is not None:
-                            runner.save_images(Path(image_dir) / item["key"], scene, item["result"])
-                    row.update(runner.where_rendered(DASK_TIMING, item["worker"], item["start"], item["end"],
-                                                     item["host"]))
-                    append(row)
+                    # an offline method's timing part is its render, scored here
+                    row = rows.get(item["key"]) or _scored(cell, scene, item["key"], item,
+                                                           refs[_reference_key(cell, scene)], image_dir)
+                    append(_timed(row, item))
     bar.close()
-    return table.frame
+
+
+def _scored(cell, scene, key, part: dict, ref, image_dir) -> dict:
+    """The runner's row of a cell's error part against its reference (its images saved where asked), with
+    where that part rendered: the errors are of its image, which `_timed` does not replace."""
+    row = runner.score(cell, scene, key, part["result"], ref)
+    row.update(error_worker=part["worker"], error_renderer=row["renderer"], error_cpu=part["machine"]["cpu"])
+    if image_dir is not None:
+        runner.save_images(Path(image_dir) / key, scene, part["result"])
+    return row
+
+
+def _timed(row: dict, item: dict) -> dict:
+    """A scored row completed by its cell's timing part: the frame times and, from the same render, every
+    column that describes the machine (renderer, cpu, versions, host, worker), so that a time is never
+    reported against the hardware of another render."""
+    return {**row, **runner.timing_columns(item["result"].timings),
+            "renderer": item["result"].stats.get("renderer", ""), **item["machine"],
+            **runner.where_rendered(DASK_TIMING, item["worker"], item["start"], item["end"], item["host"])}
 
 
 def _offline_refusal(cell, scene) -> Refused | None:
@@ -299,10 +322,14 @@ def render_reference(scene_name: str, overrides: tuple, content_hash: str, metho
 
 def render_group(cells: list, part: str, commit: str, timing: dict) -> list[dict]:
     """For (cell, scene content hash) pairs of one scene and method: the error part (`error`: one frame,
-    the counted cost) or the timing part (`timing`: the protocol's frames, under the host lock)."""
+    the counted cost where `timing["count"]`) or the timing part (`timing`: the protocol's frames, under
+    the host lock)."""
     from cloudbench import provenance
 
     host, worker = _whoami()
+    # the runner's provenance columns that describe this machine rather than the code (the client's own
+    # would name the client's CPU on a row timed here)
+    machine = {k: v for k, v in runner._provenance().items() if k in MACHINE_COLUMNS}
     if provenance.commit() != commit:
         raise CloudbenchError(f"worker {worker} on {host} runs cloudbench at commit {provenance.commit()}, the "
                               f"client at {commit}: every node needs the same code")
@@ -312,14 +339,16 @@ def render_group(cells: list, part: str, commit: str, timing: dict) -> list[dict
     with host_lock() if part == "timing" else contextlib.nullcontext():
         for cell, content_hash in cells:
             scene = _scene(cell.scene, cell.overrides, content_hash)
-            item = {"key": cell.key(content_hash), "host": host, "worker": worker, "start": time.time()}
+            item = {"key": cell.key(content_hash), "host": host, "worker": worker, "machine": machine,
+                    "start": time.time()}
             offline = plugins.get_method(cell.method).offline
             try:
                 if part == "error":
-                    item["result"] = runner.render_cell(cell, scene, warmup=0, frames=1, count=True)
+                    item["result"] = runner.render_cell(cell, scene, warmup=0, frames=1, count=timing["count"])
                 else:
                     item["result"] = runner.render_cell(cell, scene, warmup=timing["warmup"], frames=timing["frames"],
-                                                        floor_frames=timing["floor_frames"], count=offline)
+                                                        floor_frames=timing["floor_frames"],
+                                                        count=offline and timing["count"])
             except Refused as refused:
                 item["refused"] = refused
             item["end"] = time.time()

@@ -468,4 +468,5 @@ EXPERIMENT = Experiment(
     cells=cells,
     report=report,
     save_images=True,
+    cost=True,  # the error-against-fetches plot
 )

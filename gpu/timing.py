@@ -2,10 +2,10 @@
 
     python gpu/timing.py pack [--quick]   here, with the full install: the cells of fig4 and error_vs_time
                                           that GL methods render, and their references, into results/gpu/pack/
-    python gpu/timing.py run [--quick]    on the GPU machine: render every packed cell with the full timing
-                                          protocol, score it against its packed reference, and write
-                                          results/gpu/table.csv and results/gpu/report.md
-                                          (--quick: CI-sized cells, under results/gpu-quick/)
+    python gpu/timing.py run [--quick]    on the GPU machine: render every packed cell with its experiment's
+                                          timing protocol (carried in the pack), score it against its packed
+                                          reference, and write results/gpu/table.csv and results/gpu/report.md
+                                          (--quick: CI-sized cells and protocol, under results/gpu-quick/)
 
 `run` needs neither Mitsuba nor Dr.Jit, pandas nor colour-science: it imports cloudbench from this checkout
 (no install needed) and computes the relative L2 error with numpy. The EGL device is the first one EGL
@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parent.parent
 def _folder(quick: bool) -> Path:
     """results/gpu (committed where a GPU ran it), results/gpu-quick for the CI-sized check (not committed)."""
     return ROOT / "results" / ("gpu-quick" if quick else "gpu")
+
+
 EXPERIMENTS = ("fig4", "error_vs_time")
 GL_KINDS = ("slice", "march")
-# the full protocol of the experiments (warm-up, timed frames), and the fill-rate floor's frames
-WARMUP, FRAMES, FLOOR_FRAMES = 2, 7, 3
 
 
 def _import_checkout():
@@ -63,9 +63,17 @@ def pack(quick: bool, out: Path) -> None:
 
     cells, refs = [], {}
     for experiment in EXPERIMENTS:
-        for cell in plugins.get_experiment(experiment).cells(quick):
+        exp = plugins.get_experiment(experiment)
+        # the experiment's own protocol, as `cloudbench run` applies it (cloudbench/experiment.py): the GPU
+        # machine renders with it, and cannot import the experiments (they need pandas)
+        warmup, frames = exp.timing["quick" if quick else "full"]
+        protocol = {"warmup": warmup, "frames": frames, "floor_frames": exp.floor_frames, "count": exp.cost}
+        for cell in exp.cells(quick):
             if plugins.get_method(cell.method).kind not in GL_KINDS:
                 continue
+            if cell.supersample != 1:  # `run` renders with method.render alone: it would score a point sample
+                raise SystemExit(f"{experiment}: cell {cell.method} {dict(cell.params)} is supersampled "
+                                 f"({cell.supersample}), which gpu/timing.py does not do")
             scene = load_scene(cell.scene, list(cell.overrides))
             key = scene.content_hash()
             if key not in refs:
@@ -76,15 +84,17 @@ def pack(quick: bool, out: Path) -> None:
                         np.savez_compressed(f, radiance=ref.radiance, transmittance=ref.transmittance)
             cells.append({"experiment": experiment, "scene": cell.scene, "method": cell.method,
                           "params": dict(cell.params), "overrides": list(cell.overrides),
-                          "labels": dict(cell.labels), "scene_hash": key, "reference_noise": refs[key].noise})
+                          "labels": dict(cell.labels), "scene_hash": key, "reference_noise": refs[key].noise,
+                          "protocol": protocol})
     manifest = {"cells": cells, "quick": quick, "commit": provenance.commit(), "date": provenance.now()}
     with atomic.open_text(out / "pack" / "manifest.json") as f:
         json.dump(manifest, f, indent=1)
     print(f"packed {len(cells)} cells and {len(refs)} references into {out / 'pack'}")
 
 
-COLUMNS = ("experiment", "label", "method", "params", "overrides", "rel_l2", "reference_noise", "frame_ms",
-           "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "floor_frame_ms", "fill_rate_floor_ratio",
+TIMINGS = ("warmup_frames", "frames", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms",
+           "floor_frame_ms", "fill_rate_floor_ratio")
+COLUMNS = ("experiment", "label", "method", "params", "overrides", "rel_l2", "reference_noise", *TIMINGS,
            "fetches_per_pixel", "texture_fetches", "fragments", "draw_calls", "target_switches", "memory_bytes",
            "renderer", "commit", "pack_commit", "date")
 
@@ -114,14 +124,14 @@ def run(quick: bool, out: Path) -> None:
             raise SystemExit(f"scene {cell['scene']} {cell['overrides']}: not the scene of the packed reference "
                              f"(pack from {manifest['commit']}); pack again")
         ref = np.load(out / "pack" / f"{cell['scene_hash']}.npz")
-        r = render(cls, scene, cell["params"], warmup=WARMUP, frames=FRAMES,
-                   floor_frames=FLOOR_FRAMES if cls.kind == "slice" else 0, count=True)
+        p = cell["protocol"]  # the floor only where the method has one (after_frames), as in the runner
+        r = render(cls, scene, cell["params"], warmup=p["warmup"], frames=p["frames"], floor_frames=p["floor_frames"],
+                   count=p["count"])
         t, s = r.timings, r.stats
         rows.append({"experiment": cell["experiment"], "label": cls.label(cell["params"]), "method": cls.name,
                      "params": json.dumps(cell["params"], sort_keys=True), "overrides": json.dumps(cell["overrides"]),
                      "rel_l2": rel_l2(r.radiance, ref["radiance"]), "reference_noise": cell["reference_noise"],
-                     **{k: t.get(k) for k in ("frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms",
-                                              "floor_frame_ms", "fill_rate_floor_ratio")},
+                     **{k: t.get(k) for k in TIMINGS},
                      **{k: s.get(k) for k in ("fetches_per_pixel", "texture_fetches", "fragments", "draw_calls",
                                               "target_switches", "memory_bytes", "renderer")},
                      "commit": provenance.commit(), "pack_commit": manifest["commit"], "date": provenance.now()})
@@ -154,10 +164,13 @@ def _report(rows, elapsed, quick, out):
     def cell(v):
         return f"{v:.4g}" if isinstance(v, float) else "" if v is None else str(v)
 
+    protocols = "; ".join(f"{w} warm-up, median of {n}" for w, n in sorted({(r["warmup_frames"], r["frames"])
+                                                                           for r in rows}))
+
     lines = [f"# GPU timings of the GL methods{' (quick)' if quick else ''}", "",
              f"Renderer(s): {'; '.join(sorted({r['renderer'] for r in rows}))}. {len(rows)} cells in "
              f"{elapsed:.0f} s; errors against references packed at commit {rows[0]['pack_commit'] if rows else '?'}, "
-             f"frame times wall time after glFinish ({WARMUP} warm-up, median of {FRAMES}).", "",
+             f"frame times wall time after glFinish ({protocols}).", "",
              "| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
     lines += ["| " + " | ".join(cell(r[k]) for k in shown) + " |" for r in rows]
     with atomic.open_text(out / "report.md") as f:

@@ -15,7 +15,8 @@ as 1 / sqrt(spp) at 1.2x the time per sample. Depth is capped at MULTIPLE_DEPTH,
 albedos reaches.
 
 View transmittance comes from the film's alpha channel: with no environment
-emitter, alpha = 1 - T per sample (a Bernoulli estimate, so it carries noise).
+emitter, alpha = 1 - T per sample (a Bernoulli estimate, so it carries noise),
+and T = 1 - alpha is returned unclipped.
 
 The noise estimate (`estimate_noise`) renders a second estimate as four quarter-spp seeds: the noise of
 one image is |first - second| / sqrt(2), and the four quarters say whether it falls as 1 / sqrt(spp) and
@@ -197,7 +198,10 @@ class MitsubaVolpath(Method):
         img = np.array(self.mi.render(self.mi_scene, spp=self.p["spp"], seed=seed), dtype=np.float32)
         if img.ndim != 3 or img.shape[2] != 4:
             raise RuntimeError(f"mitsuba returned an image of shape {img.shape}, expected (h, w, 4)")
-        return img[..., :3], np.clip(1.0 - img[..., 3], 0.0, 1.0)
+        # T = 1 - alpha as computed, not clipped to [0, 1]: the image is scored as it is (as radiance is), so
+        # an alpha outside [0, 1] (a film, filter or integrator change) shows in the row's metrics instead of
+        # being hidden
+        return img[..., :3], 1.0 - img[..., 3]
 
     def frame(self):
         self.images = self._render(self.p["seed"])

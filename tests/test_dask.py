@@ -1,6 +1,7 @@
 """The Dask executor (cloudbench/executor.py) on a LocalCluster of two worker processes, loopback only:
-the same rows as the local executor, timing parts that never overlap on a host, a killed worker that
-loses and duplicates nothing, resume from the table, and a real error that fails the run."""
+the same rows as the local executor, timing parts that never overlap on a host, a row's renderer and CPU
+from the render that timed it, a killed worker that loses and duplicates nothing, resume from the table,
+and a real error that fails the run."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import sys
 import threading
 import time
 
+import distributed  # a dependency (pyproject): a missing one fails this module, never skips it
 import pandas as pd
 import pytest
 
@@ -18,8 +20,6 @@ from cloudbench import refcache
 from cloudbench.errors import CloudbenchError, ParameterError
 from cloudbench.executor import DASK_TIMING, Executor, run_cells
 from cloudbench.runner import Cell
-
-distributed = pytest.importorskip("distributed")
 
 SMALL = ("camera.resolution=[24,24]",)
 ERRORS = ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "transmittance_mae", "texture_fetches", "fragments"]
@@ -66,6 +66,52 @@ def test_dask_rows_equal_local_rows_and_timings_do_not_overlap(tmp_path, cache, 
     assert set(b["timing"]) == {DASK_TIMING} and set(a["worker"]) == {"local"}
     assert b["frame_ms"].notna().all() and (b.loc[b["method"] != "reference", "frames"] == 2).all()
     _no_overlap(b)
+
+
+# Run on each worker (client.run(exec, ...)): every render names itself in its `renderer` (the worker's pid
+# and when it ran) and the worker's CPU is named by its pid, so a row shows which render each column is from.
+STAMP_RENDERS = """
+import dataclasses, os, time
+from cloudbench import provenance, runner
+if not hasattr(runner, "_test_saved"):
+    runner._test_saved = render_cell, cpu = runner.render_cell, provenance.cpu
+    def stamped(*args, **kw):
+        result = render_cell(*args, **kw)
+        return dataclasses.replace(result, stats={**result.stats, "renderer": f"{os.getpid()} {time.time()!r}"})
+    runner.render_cell = stamped
+    provenance.cpu = lambda: f"cpu of {os.getpid()}"
+"""
+UNSTAMP_RENDERS = """
+from cloudbench import provenance, runner
+if hasattr(runner, "_test_saved"):
+    runner.render_cell, provenance.cpu = runner._test_saved
+    del runner._test_saved
+"""
+
+
+def test_a_row_names_the_machine_of_the_render_that_timed_it(tmp_path, cache, cluster):
+    """A row's frame time is the timing part's, so its renderer and cpu must be too (they came from the error
+    part's render and the client); the error part's are kept as error_renderer and error_cpu."""
+    client = distributed.Client(cluster)
+    pids = client.run(os.getpid)  # worker address -> pid
+    client.run(exec, STAMP_RENDERS, {})
+    try:
+        cells = _cells(n_slices=(8, 16)) + [Cell.make("homogeneous_box", "reference", {}, SMALL)]
+        table = run_cells(cells, tmp_path / "t", warmup=0, frames=1, progress=False, executor=_dask(cluster))
+    finally:
+        client.run(exec, UNSTAMP_RENDERS, {})
+        client.close()
+    assert len(table) == len(cells) and (table["status"] == "ok").all()
+    for row in table.itertuples():
+        pid, when = row.renderer.split()
+        assert int(pid) == pids[row.worker] and row.timing_start <= float(when) <= row.timing_end, row
+        assert row.cpu == f"cpu of {pids[row.worker]}", row
+        error_pid, error_when = row.error_renderer.split()
+        assert int(error_pid) == pids[row.error_worker] and row.error_cpu == f"cpu of {error_pid}", row
+        if row.method == "reference":  # an offline method: one render, scored and timed
+            assert row.error_renderer == row.renderer
+        else:  # the error part ran before every timing part
+            assert float(error_when) < row.timing_start, row
 
 
 def _processing_counts(dask_scheduler):
@@ -148,6 +194,18 @@ def test_a_refused_cell_is_refused_by_its_method_and_gets_no_reference(tmp_path,
     assert refused.loc["behrens_ratering", "refusal"] == "memory_budget"
     assert refused.loc["mitsuba", "refusal"] == "camera_in_medium"
     assert len(list(cache.iterdir())) == 1  # only the svs cell's reference
+
+
+def test_dask_runs_the_counting_frame_only_where_the_run_asks(tmp_path, cache, cluster):
+    """`count` (an experiment's `cost`) reaches the error parts: without it no GL row has counted fetches, as
+    locally; the table is written at the end, as locally (its rows first go to the journal)."""
+    cells = _cells(n_slices=(8,))
+    for count in (False, True):
+        out = tmp_path / f"count-{count}"
+        run_cells(cells, out, warmup=0, frames=1, progress=False, count=count, executor=_dask(cluster))
+        stored = pd.read_parquet(out / "table.parquet")
+        counted = stored["texture_fetches"].notna()
+        assert len(stored) == len(cells) and (counted.all() if count else not counted.any()), stored
 
 
 def test_a_worker_on_other_code_fails_the_run(tmp_path, cache, cluster, monkeypatch):

@@ -217,8 +217,9 @@ def test_thresholds_file_is_valid_and_commented():
             assert "# measured" in line, f"every maximum says how it was set: {line}"
 
 
-def _breaches() -> set:
-    table = run_check(verbose=False)
+def _breaches(*only: str) -> set:
+    """The cases that do not pass: of `only` where named (a plant runs just the cases it should breach)."""
+    table = run_check(verbose=False, only=list(only) or None)
     return set(table.loc[table["result"] != "pass", "check"])
 
 
@@ -231,7 +232,7 @@ def test_check_catches_constant_eye_interval(monkeypatch):
 
     original = SVS.defines
     monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "EYE_INTERVAL": 1})
-    assert "svs-wide-fov" in _breaches()
+    assert "svs-wide-fov" in _breaches("svs-wide-fov")
 
 
 def test_check_catches_wrong_blend_order(monkeypatch):
@@ -239,7 +240,7 @@ def test_check_catches_wrong_blend_order(monkeypatch):
 
     original = GLSliceMethod.eye_blend
     monkeypatch.setattr(GLSliceMethod, "eye_blend", staticmethod(lambda back_to_front: original(not back_to_front)))
-    assert {"svs-default", "svs-back-to-front"} <= _breaches()
+    assert {"svs-default", "svs-back-to-front"} <= _breaches("svs-default", "svs-back-to-front")
 
 
 def test_check_catches_half_voxel_offset(monkeypatch):
@@ -253,8 +254,9 @@ def test_check_catches_half_voxel_offset(monkeypatch):
         gl.set_uniforms(prog, u_box_min=self.scene.box_min + self.scene.voxel_size / 2)
 
     monkeypatch.setattr(GLMethod, "set_common_uniforms", shifted)
-    assert {"svs-convention-grid", "br-convention-grid-transmittance", "raymarch-convention-grid",
-            "raymarch-default", "raymarch-light-volume"} <= _breaches()
+    cases = {"svs-convention-grid", "br-convention-grid-transmittance", "raymarch-convention-grid", "raymarch-default",
+             "raymarch-light-volume"}
+    assert cases <= _breaches(*cases)
 
 
 def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
@@ -265,7 +267,7 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     original = Raymarch.defines
     monkeypatch.setattr(Raymarch, "defines", lambda self, **kw: {**original(self, **kw), "INTEGRATION": 1}
                         if "SHADOW" in kw else original(self, **kw))
-    assert "raymarch-convention-grid" in _breaches()
+    assert "raymarch-convention-grid" in _breaches("raymarch-convention-grid")
 
 
 def test_check_catches_lost_light_channels(monkeypatch):
@@ -274,7 +276,7 @@ def test_check_catches_lost_light_channels(monkeypatch):
     from cloudbench.methods.gl_method import GLMethod
 
     monkeypatch.setattr(GLMethod, "light_channels", lambda self: 1)
-    assert "svs-octaves-multiple" in _breaches()
+    assert "svs-octaves-multiple" in _breaches("svs-octaves-multiple")
 
 
 def test_check_catches_an_unread_spread_buffer(monkeypatch):
@@ -284,7 +286,25 @@ def test_check_catches_an_unread_spread_buffer(monkeypatch):
 
     original = SVS.defines
     monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "SPREAD": 0})
-    assert "svs-kniss-multiple" in _breaches()
+    assert "svs-kniss-multiple" in _breaches("svs-kniss-multiple")
+
+
+def test_check_catches_the_papers_per_slice_rule_against_mitsuba(monkeypatch):
+    """The Riemann rule (integration = riemann, the paper's) in place of the exact one moves both
+    multiple-scattering images by 16-18% but their error against Mitsuba only from 0.2835 to 0.3143 and from
+    0.2493 to 0.2793 (measured): the maxima derived from the reference's noise (thresholds.toml) catch it, the
+    1.13x ones before them (0.32, 0.28) did not."""
+    from cloudbench.methods.svs import SVS
+
+    original = SVS.defines
+    monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "INTEGRATION": 0})
+    cases = {"svs-octaves-multiple", "svs-kniss-multiple"}
+    assert _breaches(*cases) == cases
+
+
+def test_check_runs_only_the_cases_named():
+    with pytest.raises(CloudbenchError, match="no case named nonesuch"):
+        run_check(verbose=False, only=["svs-default", "nonesuch"])
 
 
 def test_commit_ignores_results_but_not_code(tmp_path):
@@ -315,4 +335,4 @@ def test_commit_ignores_results_but_not_code(tmp_path):
     (repo / "results" / "table.csv").write_text("b\n")
     assert commit() == clean
     (repo / "cloudbench" / "errors.py").write_text((repo / "cloudbench" / "errors.py").read_text() + "\n# edit\n")
-    assert commit() == clean + "-dirty"
+    assert commit().startswith(clean + "-dirty-")  # and a hash of the changes: two edits, two identities
