@@ -329,7 +329,7 @@ def render_group(cells: list, part: str, commit: str, timing: dict) -> list[dict
     host, worker = _whoami()
     # the runner's provenance columns that describe this machine rather than the code (the client's own
     # would name the client's CPU on a row timed here)
-    machine = {k: v for k, v in runner._provenance().items() if k in MACHINE_COLUMNS}
+    machine = {k: v for k, v in runner.provenance_columns().items() if k in MACHINE_COLUMNS}
     if provenance.commit() != commit:
         raise CloudbenchError(f"worker {worker} on {host} runs cloudbench at commit {provenance.commit()}, the "
                               f"client at {commit}: every node needs the same code")

@@ -25,13 +25,16 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from cloudbench import atomic, plugins, provenance
 from cloudbench.errors import Refused
 from cloudbench.method import render
+
+if TYPE_CHECKING:  # pandas is imported where tables are made: a GPU machine renders cells without it
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,8 @@ class ResultTable:
         self.frame = self._load()
 
     def _load(self) -> pd.DataFrame:
+        import pandas as pd
+
         if self.parquet.exists():
             frame = pd.read_parquet(self.parquet)
         elif self.csv.exists():
@@ -110,6 +115,8 @@ class ResultTable:
             f.write(json.dumps(row, default=_json_value) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        import pandas as pd
+
         self.frame = pd.concat([self.frame, pd.DataFrame([row])], ignore_index=True)
 
     def write(self) -> None:
@@ -158,7 +165,7 @@ def score(cell: Cell, scene, key: str, result, ref) -> dict:
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
     row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS)
                 and isinstance(v, (bool, int, float, str))})
-    row.update(_provenance())
+    row.update(provenance_columns())
     return row
 
 
@@ -172,10 +179,11 @@ def timing_columns(t: dict) -> dict:
 def refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:
     params = plugins.get_method(cell.method).resolve_params(dict(cell.params))
     return {**_identity(cell, scene, key, params), "status": "refused", "refused_by": refused.method,
-            "refusal": refused.reason, "refusal_reason": refused.message, **_provenance()}
+            "refusal": refused.reason, "refusal_reason": refused.message, **provenance_columns()}
 
 
-def _provenance() -> dict:
+def provenance_columns() -> dict:
+    """Where a row came from: commit, package versions, CPU, date (of the process that calls it)."""
     return {"commit": provenance.commit(), "versions": json.dumps(provenance.versions()), "cpu": provenance.cpu(),
             "date": provenance.now()}
 
