@@ -196,9 +196,11 @@ class Reference(Method):
         cutoff_T = float(np.exp(-_TAU_CUTOFF))
         sun_dir = Array3f(*(const(c) for c in l))
 
-        def shadow_depth(x):
+        def shadow_depth(x, needed):
             s_len = exit_distance(x, l)
-            ns = UInt32(dr.ceil(s_len / shadow_step))
+            # a step without medium scatters nothing ((1 - a) = 0 exactly): its shadow ray is left out (the same
+            # bits; a ray through the occupied box's empty corners marched thousands of shadow steps for it)
+            ns = dr.select(needed, UInt32(dr.ceil(s_len / shadow_step)), UInt32(0))
             ds = s_len / dr.maximum(Float(ns), 1.0)
 
             def body(k, tau):
@@ -214,9 +216,10 @@ class Reference(Method):
 
             def body(i, T, J):
                 x = o + d * (t_start + (Float(i) + 0.5) * dt)
-                a = dr.exp(-sigma_scale * density(x) * dt)
+                sigma = sigma_scale * density(x)
+                a = dr.exp(-sigma * dt)
                 if has_sun:
-                    J = J + T * (1.0 - a) * dr.exp(-shadow_depth(x))
+                    J = J + T * (1.0 - a) * dr.exp(-shadow_depth(x, sigma > 0.0))
                 return i + 1, T * a, J
 
             _, T, J = dr.while_loop((UInt32(0), Float(1.0), Float(0.0)),
