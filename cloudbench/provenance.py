@@ -42,6 +42,7 @@ def commit() -> str:
 # results/ is output, not code: the committed full runs rewrite their own tables, and a run after another must
 # not call the code it measures modified
 _NOT_CODE = ":(exclude)results"
+_CODE_FOLDERS = ("cloudbench", "methods", "scenes", "experiments", "gpu", "pyproject.toml")
 
 
 def _git(*args: str, text: bool = True):
@@ -51,11 +52,14 @@ def _git(*args: str, text: bool = True):
 
 def _tree_changes() -> bytes:
     """Every uncommitted change outside results/, as bytes (empty: none): the diff of tracked files against
-    HEAD (staged or not, binary files included) and each untracked file git does not ignore, by path and
-    content. Untracked files count because a new module in methods/ or experiments/ (a plug-in the registry
-    names) or a new scene changes what runs; ignored ones (.venv, caches, renders) do not."""
+    HEAD (staged or not, binary files included) and each untracked file git does not ignore in the code and
+    scene folders (`_CODE_FOLDERS`), by path and content. Untracked files count because a new module in
+    methods/ or experiments/ (a plug-in the registry names) or a new scene changes what runs; ignored ones
+    (.venv, caches, renders) do not."""
     diff = _git("diff", "HEAD", "--binary", "--no-color", "--no-ext-diff", "--", ".", _NOT_CODE, text=False)
-    listed = _git("ls-files", "--others", "--exclude-standard", "-z", "--", ".", _NOT_CODE, text=False)
+    # untracked files only where code and scenes live: a render written with -o out/ inside the checkout is output,
+    # and counting it made every run change the identity that a resumed table is matched against
+    listed = _git("ls-files", "--others", "--exclude-standard", "-z", "--", *_CODE_FOLDERS, text=False)
     out = [diff]
     for name in sorted(n for n in listed.split(b"\0") if n):
         path = ROOT / name.decode(errors="surrogateescape")

@@ -91,6 +91,9 @@ class ResultTable:
         else:
             frame = pd.DataFrame()
         rows = self._journal_rows()
+        if rows and "cell_key" in frame:  # a run killed inside `write` left rows both in the table and here
+            written = set(frame["cell_key"])
+            rows = [r for r in rows if r.get("cell_key") not in written]
         if rows:
             frame = pd.concat([frame, pd.DataFrame(rows)], ignore_index=True)
         return frame
@@ -98,13 +101,14 @@ class ResultTable:
     def _journal_rows(self) -> list[dict]:
         if not self.journal.exists():
             return []
-        rows = []
-        for line in self.journal.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:  # the line a killed run was writing: that row is rendered again
-                break
-        return rows
+        data = self.journal.read_bytes()
+        if data and not data.endswith(b"\n"):
+            # the line a killed run was writing: cut it off, so that the next append starts a line of its own
+            # (that row is rendered again); every complete line before it is a synced row
+            data = data[: data.rfind(b"\n") + 1]
+            with open(self.journal, "r+b") as f:
+                f.truncate(len(data))
+        return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
 
     def keys(self) -> set:
         return set(self.frame["cell_key"]) if "cell_key" in self.frame else set()
@@ -123,9 +127,9 @@ class ResultTable:
         self.folder.mkdir(parents=True, exist_ok=True)
         with atomic.atomic_path(self.parquet) as tmp:
             self.frame.to_parquet(tmp, index=False)
+        self.journal.unlink(missing_ok=True)  # every journal row is in the record now (`_load` drops repeats)
         with atomic.atomic_path(self.csv) as tmp:
             self.frame.to_csv(tmp, index=False)
-        self.journal.unlink(missing_ok=True)  # every journal row is in the table now
 
 
 def _json_value(value):

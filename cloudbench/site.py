@@ -513,8 +513,9 @@ def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path,
             tag = hashlib.sha256(json.dumps([scene.content_hash(), ref_method, sorted(ref_params.items())],
                                             default=str).encode()).hexdigest()[:16]
             ref_name = f"img/reference-{tag}.png"
-            if not (page_dir / ref_name).exists():
-                _png(page_dir / ref_name, imageio.preview(scene, ref.radiance, ref.transmittance))
+            # written whenever the cache has it (the same bytes leave the file alone): a reference whose code
+            # changed keeps its tag, and an image kept because it existed would sit beside a new difference
+            _png(page_dir / ref_name, imageio.preview(scene, ref.radiance, ref.transmittance))
             _png(img / f"{key}-difference.png", _difference(radiance, ref.radiance))
             shots[1:] = [ref_name, f"img/{key}-difference.png"]
         elif not changed:  # the reference is not cached here, but the render is the one the page showed

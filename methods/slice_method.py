@@ -25,7 +25,7 @@ SLICE_PARAMS = (
     GL_PARAMS[1],  # precision
     Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
           "2.5 x slices, where the buffer's own error stays under about 2% of the slicing error, and at most "
-          "what the density grid resolves in light space (8 texels per projected voxel), 4096 and "
+          "what the density grid resolves in light space (8 texels per period of the projected grid), 4096 and "
           "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192),
     GL_PARAMS[2],  # memory_budget_mb
 ) + OCTAVE_PARAMS

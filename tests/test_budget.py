@@ -99,6 +99,16 @@ def test_auto_shadow_buffer_is_bounded_by_the_grid_where_the_medium_fades_inside
     assert _shadow_res(load_scene("cumulus", list(SMALL)), 200) == 512
 
 
+def test_a_medium_on_one_face_keeps_the_slice_rule_whatever_the_rounding():
+    """box_min + 1.0 * (box_max - box_min) rounds below box_max for about a quarter of decimal boxes: a medium
+    touching only the +x face (found in review: 128 texels at 800 slices) must still count as reaching it."""
+    density = np.zeros((8, 8, 8), np.float32)
+    density[2:, 2:6, 2:6] = 1.0
+    scene = make_scene(density, box_min=(-2.0, -0.5, -0.5), box_max=(0.05, 0.5, 0.5))
+    assert scene.occupied_box[1][0] == scene.box_max[0]
+    assert _shadow_res(scene, 800) == 2048
+
+
 # ---------------------------------------------------------------------------- programs and uniforms
 
 
@@ -180,6 +190,31 @@ def test_rows_go_to_the_journal_and_survive_a_killed_run(tmp_path):
     again.write()
     assert not again.journal.exists() and ResultTable(tmp_path).keys() == {"a", "b"}
     assert json.loads(json.dumps(runner._json_value(np.float32(0.5)))) == 0.5
+
+
+def test_a_torn_line_is_cut_so_later_rows_are_kept(tmp_path):
+    """A run killed mid-line, resumed and killed again: the second run's synced rows survive (before, they were
+    appended onto the torn line and lost with it)."""
+    table = ResultTable(tmp_path)
+    table.append({"cell_key": "a", "status": "ok"})
+    with open(table.journal, "a") as f:
+        f.write('{"cell_key": "b", "st')
+    resumed = ResultTable(tmp_path)
+    resumed.append({"cell_key": "b", "status": "ok"})
+    resumed.append({"cell_key": "c", "status": "ok"})
+    assert ResultTable(tmp_path).keys() == {"a", "b", "c"}
+
+
+def test_a_run_killed_inside_write_duplicates_no_row(tmp_path):
+    """Killed after the Parquet was published but before the journal went: the rows are not counted twice."""
+    table = ResultTable(tmp_path)
+    for key in ("x", "y"):
+        table.append({"cell_key": key, "status": "ok"})
+    journal = table.journal.read_bytes()
+    table.write()
+    table.journal.write_bytes(journal)  # as if the kill came before the journal was removed
+    again = ResultTable(tmp_path)
+    assert list(again.frame["cell_key"]) == ["x", "y"]
 
 
 def test_an_interrupted_run_keeps_its_rows_in_the_table(tmp_path, monkeypatch):

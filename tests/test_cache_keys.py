@@ -260,6 +260,12 @@ def test_two_different_uncommitted_edits_are_two_identities(repo):
     one = identity()
     new.write_text("y = 2\n")
     assert one.startswith(clean + "-dirty") and identity() not in (one, clean)
+    new.unlink()
+    # a render written into the checkout (-o out/...) is output: it must not change the identity a resumed
+    # table is matched against (found in review: every run inside the checkout re-rendered its rows)
+    (repo / "out").mkdir()
+    (repo / "out" / "render.json").write_text("{}\n")
+    assert identity() == clean
 
 
 # ---------------------------------------------------------------------------- the tests' cache

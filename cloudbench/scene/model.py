@@ -145,10 +145,13 @@ class Scene:
             lo_idx.append(along[0])
             hi_idx.append(along[-1])
         n = np.asarray(self.resolution, np.float64)
-        lo_t = np.clip((np.asarray(lo_idx) - 0.5) / n, 0.0, 1.0)
-        hi_t = np.clip((np.asarray(hi_idx) + 1.5) / n, 0.0, 1.0)
+        lo_i, hi_i = np.asarray(lo_idx), np.asarray(hi_idx)
         size = self.box_max - self.box_min
-        return self.box_min + lo_t * size, self.box_min + hi_t * size
+        # a face voxel's reach ends at the box face exactly (not at box_min + 1.0 * size, which can round below
+        # box_max): whether the medium reaches a face is then a comparison with the box (methods/slice_method.py)
+        lo = np.where(lo_i == 0, self.box_min, self.box_min + (lo_i - 0.5) / n * size)
+        hi = np.where(hi_i == n - 1, self.box_max, self.box_min + (hi_i + 1.5) / n * size)
+        return lo, hi
 
 
 
