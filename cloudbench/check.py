@@ -65,7 +65,8 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
     rows = []
     with sessions(cells):
         for case, cell in zip(cases, cells):
-            row, _, _ = evaluate(cell, warmup=0, frames=1)
+            # no counting frame: the gate reports no cost columns, and it cost about three frames per case
+            row, _, _ = evaluate(cell, warmup=0, frames=1, count=False)
             value = row.get(case["metric"], math.nan)
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
             result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"

@@ -44,6 +44,7 @@ import pandas as pd
 
 from cloudbench import plugins, refcache, runner
 from cloudbench.errors import CloudbenchError, ParameterError, Refused
+from cloudbench.method import check_refusal
 
 EXECUTORS = ("local", "dask")
 DASK_TIMING = "dask: timing part alone on its host (host file lock, after every error part and reference)"
@@ -198,9 +199,13 @@ def _timed(row: dict, item: dict) -> dict:
 
 
 def _offline_refusal(cell, scene) -> Refused | None:
-    """An offline method's refusal, asked here before its reference is made (it needs no GL or back end)."""
-    refusal = plugins.get_method(cell.method)(scene, **dict(cell.params)).refuse()
-    return None if refusal is None else Refused(cell.method, refusal.reason, refusal.message)
+    """An offline method's refusal, asked here before its reference is made (it needs no GL or back end), by the
+    protocol's own check (an undeclared reason fails the run, as it does locally)."""
+    try:
+        check_refusal(plugins.get_method(cell.method)(scene, **dict(cell.params)))
+    except Refused as refused:
+        return refused
+    return None
 
 
 @contextlib.contextmanager

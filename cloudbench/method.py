@@ -255,6 +255,21 @@ class Method:
                 "memory": dict(self.memory), **self.extra_stats()}
 
 
+def check_refusal(method: Method) -> None:
+    """Ask `method` whether it renders its scene (docs/design.md §8.3), before any set-up: raises `Refused` where
+    it declines. The one place a refusal is judged, so that every caller (the protocol, the Dask client asking an
+    offline method before its reference is made) turns the same answers into rows: a reason the method does not
+    declare in `refusals` is a bug in the method, a RuntimeError, never a "refused" row."""
+    cls = type(method)
+    refusal = method.refuse()
+    if refusal is None:
+        return
+    if refusal.reason not in cls.refusals:
+        raise RuntimeError(f"method {cls.name} refused with undeclared reason {refusal.reason!r} "
+                           f"(declared: {', '.join(cls.refusals) or 'none'})")
+    raise Refused(cls.name, refusal.reason, refusal.message)
+
+
 def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
            frames: int | None = None, floor_frames: int = 0, count: bool = False) -> RenderResult:
     """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread);
@@ -267,12 +282,7 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
         raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
     if warmup < 0:
         raise ParameterError(f"warmup = {warmup}: must be >= 0")
-    refusal = method.refuse()
-    if refusal is not None:
-        if refusal.reason not in method_cls.refusals:
-            raise RuntimeError(f"method {method_cls.name} refused with undeclared reason {refusal.reason!r} "
-                               f"(declared: {', '.join(method_cls.refusals) or 'none'})")
-        raise Refused(method_cls.name, refusal.reason, refusal.message)
+    check_refusal(method)
     try:
         return _measure(method, warmup, frames, floor_frames, count)
     except Refused as exc:  # refusing is decided before set-up, in refuse(), or it is not a refusal

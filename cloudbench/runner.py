@@ -79,6 +79,7 @@ class ResultTable:
         self.folder = Path(folder)
         self.parquet, self.csv = self.folder / "table.parquet", self.folder / "table.csv"
         self.journal = self.folder / "rows.jsonl"
+        self._appended = False
         self.frame = self._load()
 
     def _load(self) -> pd.DataFrame:
@@ -102,19 +103,32 @@ class ResultTable:
         if not self.journal.exists():
             return []
         data = self.journal.read_bytes()
-        if data and not data.endswith(b"\n"):
-            # the line a killed run was writing: cut it off, so that the next append starts a line of its own
-            # (that row is rendered again); every complete line before it is a synced row
-            data = data[: data.rfind(b"\n") + 1]
-            with open(self.journal, "r+b") as f:
-                f.truncate(len(data))
+        data = data[: data.rfind(b"\n") + 1]  # a last line without its newline is one a killed run was writing
         return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
+
+    def _cut_torn_line(self) -> None:
+        """Before this run's first append (only the writer does it; a reader must not cut a live writer's line):
+        a torn last line is cut off, so the next row starts a line of its own instead of being lost with it."""
+        if not self.journal.exists():
+            return
+        with open(self.journal, "r+b") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() == 0:
+                return
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.seek(0)
+                data = f.read()
+                f.truncate(data.rfind(b"\n") + 1)
 
     def keys(self) -> set:
         return set(self.frame["cell_key"]) if "cell_key" in self.frame else set()
 
     def append(self, row: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
+        if not self._appended:
+            self._cut_torn_line()
+            self._appended = True
         with open(self.journal, "a") as f:
             f.write(json.dumps(row, default=_json_value) + "\n")
             f.flush()

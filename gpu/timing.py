@@ -8,14 +8,17 @@
                                           (--quick: CI-sized cells and protocol, under results/gpu-quick/)
 
 `run` needs neither Mitsuba nor Dr.Jit, pandas nor colour-science: it imports cloudbench from this checkout
-(no install needed) and computes the relative L2 error with numpy. The EGL device is the first one EGL
-offers, or CLOUDBENCH_EGL_DEVICE=N; the renderer string in every row says what ran. gpu/run.sh sets up a
-virtual environment from wheels carried in gpu/wheels/ and runs it.
+(no install needed), renders each cell as the runner does (`runner.render_cell`: the measuring protocol,
+supersampling and its box filter), writes the runner's timing, cost and provenance columns, and computes the
+relative L2 error with numpy. The EGL device is the first one EGL offers, or CLOUDBENCH_EGL_DEVICE=N; the renderer
+string in every row says what ran. gpu/run.sh sets up a virtual environment from wheels carried in gpu/wheels/ and
+runs it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import importlib.util
 import json
@@ -71,9 +74,6 @@ def pack(quick: bool, out: Path) -> None:
         for cell in exp.cells(quick):
             if plugins.get_method(cell.method).kind not in GL_KINDS:
                 continue
-            if cell.supersample != 1:  # `run` renders with method.render alone: it would score a point sample
-                raise SystemExit(f"{experiment}: cell {cell.method} {dict(cell.params)} is supersampled "
-                                 f"({cell.supersample}), which gpu/timing.py does not do")
             scene = load_scene(cell.scene, list(cell.overrides))
             key = scene.content_hash()
             if key not in refs:
@@ -84,26 +84,26 @@ def pack(quick: bool, out: Path) -> None:
                         np.savez_compressed(f, radiance=ref.radiance, transmittance=ref.transmittance)
             cells.append({"experiment": experiment, "scene": cell.scene, "method": cell.method,
                           "params": dict(cell.params), "overrides": list(cell.overrides),
-                          "labels": dict(cell.labels), "scene_hash": key, "reference_noise": refs[key].noise,
-                          "protocol": protocol})
+                          "labels": dict(cell.labels), "repetition": cell.repetition, "supersample": cell.supersample,
+                          "scene_hash": key, "reference_noise": refs[key].noise, "protocol": protocol})
     manifest = {"cells": cells, "quick": quick, "commit": provenance.commit(), "date": provenance.now()}
     with atomic.open_text(out / "pack" / "manifest.json") as f:
         json.dump(manifest, f, indent=1)
     print(f"packed {len(cells)} cells and {len(refs)} references into {out / 'pack'}")
 
 
-TIMINGS = ("warmup_frames", "frames", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms",
-           "floor_frame_ms", "fill_rate_floor_ratio")
-COLUMNS = ("experiment", "label", "method", "params", "overrides", "rel_l2", "reference_noise", *TIMINGS,
-           "fetches_per_pixel", "texture_fetches", "fragments", "draw_calls", "target_switches", "memory_bytes",
-           "renderer", "commit", "pack_commit", "date")
+def _cell(packed: dict):
+    """The runner's cell of a packed one (its reference is the packed image, so it keeps the default)."""
+    from cloudbench.runner import Cell
+
+    return Cell.make(packed["scene"], packed["method"], packed["params"], packed["overrides"], packed["labels"],
+                     packed.get("repetition", 0), supersample=packed.get("supersample", 1))
 
 
 def run(quick: bool, out: Path) -> None:
     import numpy as np
 
-    from cloudbench import plugins, provenance
-    from cloudbench.method import render
+    from cloudbench import plugins, runner
     from cloudbench.metrics import rel_l2
     from cloudbench.scene import load_scene
 
@@ -112,34 +112,32 @@ def run(quick: bool, out: Path) -> None:
     except FileNotFoundError:
         raise SystemExit(f"no pack in {out / 'pack'}: run `python gpu/timing.py pack{' --quick' if quick else ''}` "
                          f"where the references are (the full install), and carry the folder") from None
-    started, rows = time.perf_counter(), []
-    sessions = {}
-    for i, cell in enumerate(manifest["cells"]):
-        cls = plugins.get_method(cell["method"])
-        if cls.name not in sessions:
-            sessions[cls.name] = cls.session()
-            sessions[cls.name].__enter__()
-        scene = load_scene(cell["scene"], cell["overrides"])
-        if scene.content_hash() != cell["scene_hash"]:  # the scene changed since the pack: its reference is not
-            raise SystemExit(f"scene {cell['scene']} {cell['overrides']}: not the scene of the packed reference "
-                             f"(pack from {manifest['commit']}); pack again")
-        ref = np.load(out / "pack" / f"{cell['scene_hash']}.npz")
-        p = cell["protocol"]  # the floor only where the method has one (after_frames), as in the runner
-        r = render(cls, scene, cell["params"], warmup=p["warmup"], frames=p["frames"], floor_frames=p["floor_frames"],
-                   count=p["count"])
-        t, s = r.timings, r.stats
-        rows.append({"experiment": cell["experiment"], "label": cls.label(cell["params"]), "method": cls.name,
-                     "params": json.dumps(cell["params"], sort_keys=True), "overrides": json.dumps(cell["overrides"]),
-                     "rel_l2": rel_l2(r.radiance, ref["radiance"]), "reference_noise": cell["reference_noise"],
-                     **{k: t.get(k) for k in TIMINGS},
-                     **{k: s.get(k) for k in ("fetches_per_pixel", "texture_fetches", "fragments", "draw_calls",
-                                              "target_switches", "memory_bytes", "renderer")},
-                     "commit": provenance.commit(), "pack_commit": manifest["commit"], "date": provenance.now()})
-        print(f"[{i + 1}/{len(manifest['cells'])}] {rows[-1]['label']} {cell['params']}: "
-              f"{t['frame_ms']:.2f} ms, rel_l2 {rows[-1]['rel_l2']:.4g}", flush=True)
-        _write_table(rows, out)  # after every cell: a run cut short keeps what it measured
-    for session in sessions.values():
-        session.__exit__(None, None, None)
+    started, rows, entered = time.perf_counter(), [], set()
+    # the GL methods' sessions only: runner.sessions would enter the references' too (Dr.Jit), which are packed
+    with contextlib.ExitStack() as sessions:
+        for i, packed in enumerate(manifest["cells"]):
+            cell = _cell(packed)
+            if cell.method not in entered:
+                sessions.enter_context(plugins.get_method(cell.method).session())
+                entered.add(cell.method)
+            scene = load_scene(cell.scene, list(cell.overrides))
+            if scene.content_hash() != packed["scene_hash"]:  # the scene changed since the pack: so did its reference
+                raise SystemExit(f"scene {cell.scene} {list(cell.overrides)}: not the scene of the packed reference "
+                                 f"(pack from {manifest['commit']}); pack again")
+            ref = np.load(out / "pack" / f"{packed['scene_hash']}.npz")
+            p = packed["protocol"]  # the experiment's, as `cloudbench run` renders the cell
+            r = runner.render_cell(cell, scene, warmup=p["warmup"], frames=p["frames"],
+                                   floor_frames=p["floor_frames"], count=p["count"])
+            rows.append({"experiment": packed["experiment"], "label": plugins.get_method(cell.method).label(r.params),
+                         "method": cell.method, "params": json.dumps(packed["params"], sort_keys=True),
+                         "overrides": json.dumps(list(cell.overrides)), "supersample": cell.supersample,
+                         "rel_l2": rel_l2(r.radiance, ref["radiance"]), "reference_noise": packed["reference_noise"],
+                         "warmup_frames": r.timings["warmup_frames"], **runner.timing_columns(r.timings),
+                         **{k: r.stats.get(k) for k in (*runner.COST_STATS, "memory_bytes", "renderer")},
+                         **runner.provenance_columns(), "pack_commit": manifest["commit"]})
+            print(f"[{i + 1}/{len(manifest['cells'])}] {rows[-1]['label']} {packed['params']}: "
+                  f"{r.timings['frame_ms']:.2f} ms, rel_l2 {rows[-1]['rel_l2']:.4g}", flush=True)
+            _write_table(rows, out)  # after every cell: a run cut short keeps what it measured
     elapsed = time.perf_counter() - started
     _report(rows, elapsed, quick, out)
     print(f"wrote {out / 'table.csv'} and {out / 'report.md'} ({len(rows)} rows in {elapsed:.0f} s)")
@@ -150,7 +148,7 @@ def _write_table(rows, out):
 
     with atomic.atomic_path(out / "table.csv") as tmp:
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, COLUMNS)
+            writer = csv.DictWriter(f, list(rows[0]))  # every row has the same columns, in this order
             writer.writeheader()
             writer.writerows(rows)
 

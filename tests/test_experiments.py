@@ -179,10 +179,10 @@ def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
             "slices=4,6,8,10,12,14,16,18,20,22,24,26", "-s", "camera.resolution=[16,16]", "-o", str(out)]
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             cwd=Path(__file__).resolve().parent.parent)
-    def rows_so_far() -> int:
-        try:  # the writer replaces the file under a reader that opens it twice: retry such a read
-            return len(pd.read_parquet(out / "table.parquet"))
-        except (OSError, ValueError):
+    def rows_so_far() -> int:  # rows are appended to the journal as they are scored; the table comes at the end
+        try:
+            return (out / "rows.jsonl").read_bytes().count(b"\n")
+        except OSError:
             return 0
 
     deadline = time.time() + 120
@@ -190,7 +190,8 @@ def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    partial = pd.read_parquet(out / "table.parquet")
+    assert not (out / "table.parquet").exists()  # killed before the end: the rows are in the journal alone
+    partial = runner.ResultTable(out).frame
     assert 3 <= len(partial) < 12, "the kill should land mid-sweep"
     done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300,
                           cwd=Path(__file__).resolve().parent.parent)
@@ -227,12 +228,69 @@ def test_check_passes_unmodified():
     assert _breaches() == set()
 
 
+def test_check_runs_no_counting_frame(monkeypatch):
+    """The gate reports no cost columns, so it renders no counting frame (about three frames' time a case)."""
+    from cloudbench.methods.gl_method import GLMethod
+
+    monkeypatch.setattr(GLMethod, "count_frame", lambda self, floor=False: pytest.fail("a counting frame ran"))
+    assert _breaches("svs-convention-grid") == set()
+
+
 def test_check_catches_constant_eye_interval(monkeypatch):
+    """Most on the wide field of view (0.0284), but also on the default view (0.0144 and 0.0187 against the
+    maxima 0.0098 and 0.0085, measured), which the maxima of before the occupied-box slices (0.025, 0.022) let
+    through; the homogeneous box's FLIP gate sees it too (0.0057)."""
     from cloudbench.methods.svs import SVS
 
     original = SVS.defines
     monkeypatch.setattr(SVS, "defines", lambda self, **kw: {**original(self, **kw), "EYE_INTERVAL": 1})
-    assert "svs-wide-fov" in _breaches("svs-wide-fov")
+    cases = {"svs-wide-fov", "svs-default", "half-angle-default", "svs-back-to-front", "svs-homogeneous-box-flip"}
+    assert _breaches(*cases) == cases
+
+
+def test_check_catches_a_coarse_shadow_buffer(monkeypatch):
+    """A shadow buffer fixed at 128 texels a side (the auto size is 512 here) blurs the sun's attenuation: every
+    cumulus slice case breaches (svs-default 0.0158, half-angle-default 0.0135, svs-wide-fov 0.0155, measured),
+    where the maxima of before (0.025, 0.022, 0.025) let the front-to-back SVS cases through."""
+    from cloudbench.methods.slice_method import GLSliceMethod
+
+    monkeypatch.setattr(GLSliceMethod, "shadow_resolution", lambda self: 128)
+    cases = {"svs-default", "half-angle-default", "br-default", "svs-wide-fov", "svs-back-to-front",
+             "br-back-to-front"}
+    assert _breaches(*cases) == cases
+
+
+@pytest.mark.parametrize("weights", ["floor", "round"])
+def test_check_allows_another_gpus_filter_weights(monkeypatch, weights):
+    """The maxima allow for hardware that interpolates with 8-bit sub-texel weights (thresholds.toml), emulated:
+    each filtered fetch samples where its fractional texel coordinate is quantised to 1/256 (truncated or
+    rounded), which LINEAR filtering then weights exactly. Truncated, raymarch-convention-grid moves from 0.000118
+    to 0.000609 (measured), past the 0.0006 of before; these are the cases it moves the most."""
+    from cloudbench.methods import gl
+
+    quantised = "".join(f"""
+vec{n} cb_q8(vec{n} p, ivec{n} size) {{
+    vec{n} u = p * vec{n}(size) - 0.5;
+    return (floor(u) + 0.5 + {weights}(fract(u) * 256.0) / 256.0) / vec{n}(size);
+}}""" for n in (2, 3)) + """
+#define FETCH3D(s, p) texture(s, cb_q8(p, textureSize(s, 0)))
+#define FETCH2D(s, p) texture(s, cb_q8(p, textureSize(s, 0)))
+"""
+    exact = "#define FETCH3D(s, p) texture(s, p)\n#define FETCH2D(s, p) texture(s, p)\n"
+    original, planted = gl._source, []
+
+    def source(name, header, with_common, counting, compute=False):
+        text = original(name, header, with_common, counting, compute)
+        if with_common and not counting:
+            assert exact in text, "common.glsl's fetch macros changed: the emulation no longer applies"
+            planted.append(name)
+            text = text.replace(exact, quantised)
+        return text
+
+    monkeypatch.setattr(gl, "_source", source)
+    assert _breaches("raymarch-convention-grid", "br-convention-grid-transmittance", "br-default",
+                     "br-back-to-front", "svs-wide-fov") == set()
+    assert {"raymarch.frag", "br_eye.frag", "svs_eye.frag"} <= set(planted)
 
 
 def test_check_catches_wrong_blend_order(monkeypatch):
@@ -261,7 +319,7 @@ def test_check_catches_half_voxel_offset(monkeypatch):
 
 def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     """The exact rule reads extinction and sun at each interval's midpoint; at its start (exact_step's
-    place) the coarse convention grid is 0.012 off (measured), 20x its threshold."""
+    place) the coarse convention grid is 0.0115 off (measured), 12x its threshold."""
     from cloudbench.methods.raymarch import Raymarch
 
     original = Raymarch.defines

@@ -44,8 +44,9 @@ def test_linear_attenuation_goes_negative_when_stiff(stiff):
 
 def test_riemann_sum_is_unbounded_when_stiff(stiff):
     bound = stability.single_scattering_bound(stiff)
-    # C = sigma dt p E T_s exceeds the bound once sigma dt > 1 (measured 3.7x the bound here)
-    assert _svs(stiff, integration="riemann").radiance.max() > 2 * bound
+    # C = sigma dt p E T_s exceeds the bound once sigma dt > 1 (measured 1.95x the bound here with the slices over
+    # the occupied box, 3.7x when they spanned the whole box: the same 200 slices are thinner now)
+    assert _svs(stiff, integration="riemann").radiance.max() > 1.5 * bound
     assert _svs(stiff, integration="exact").radiance.max() <= bound
 
 
