@@ -123,7 +123,7 @@ def _executor_arguments(parser) -> None:
 def cmd_check(args) -> int:
     from cloudbench.check import run_check
 
-    table = run_check(Path(args.thresholds) if args.thresholds else None)
+    table = run_check(Path(args.thresholds) if args.thresholds else None, only=args.only or None)
     return 0 if (table["result"] == "pass").all() else 1
 
 
@@ -215,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.set_defaults(func=cmd_sweep)
     ck = sub.add_parser("check", help="CI accuracy thresholds: exit non-zero on any breach")
     ck.add_argument("--thresholds", help="thresholds file (default experiments/thresholds.toml)")
+    ck.add_argument("--only", nargs="+", metavar="CASE", help="run only these cases (names in the thresholds file)")
     ck.set_defaults(func=cmd_check)
     rp = sub.add_parser("report", help="rebuild experiment reports from their stored tables")
     rp.add_argument("experiment", nargs="*")
