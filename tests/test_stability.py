@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from cloudbench.experiments import stability
+from cloudbench.experiments.common import QUADRATURE
 from cloudbench.method import render
 from cloudbench.metrics import rel_l2
 from cloudbench.plugins import get_method, method_names
@@ -69,8 +70,9 @@ def test_mitsuba_refuses_what_it_cannot_do():
 
 
 def test_suite_verdict_catches_a_planted_nan(tmp_path, monkeypatch):
-    cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "samples_factor": 1})
-             for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
+    # the verdict reads no error: the quadrature without its error ladder (the stiff ladder was most of this test)
+    cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "samples_factor": 1},
+                       reference=QUADRATURE) for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
     assert stability.verdict(table) == []
 
@@ -159,7 +161,7 @@ def test_octave_rows_are_held_to_the_octave_bound(tmp_path):
     octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
     over = ("camera.resolution=[24,24]", "medium.albedo=1.0", "medium.extinction=300")
     cells = [Cell.make("cumulus", "raymarch", octaves, over, {"case": "octaves", "default_config": True,
-                                                             "samples_factor": 1})]
+                                                             "samples_factor": 1}, reference=QUADRATURE)]
     judged = stability.judge(run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)).iloc[0]
     single = stability.single_scattering_bound(load_scene("cumulus", list(over)))
     assert judged["bound"] == pytest.approx(single * (1 + 0.9 + 0.81 + 0.729))
