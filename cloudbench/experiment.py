@@ -63,19 +63,16 @@ def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> N
     """harness.json: this run's wall time and how much of it went into timed frames (the rows it rendered:
     frames x median frame time). The rest is the harness's own work (set-up, references, scoring, counting
     frames, images): the share says whether a run measures methods or mostly itself."""
-    rows = table
-    if "timing_start" in table:
-        rows = table[pd.to_numeric(table["timing_start"], errors="coerce") >= start - 1.0]
-    else:
-        rows = table.iloc[0:0]
-    timed_s = 0.0
-    if len(rows) and "frame_ms" in rows:
-        timed_s = float((pd.to_numeric(rows["frame_ms"], errors="coerce")
-                         * pd.to_numeric(rows["frames"], errors="coerce")).sum()) / 1e3
-    info = {"wall_s": round(end - start, 2), "timed_frames_s": round(timed_s, 2), "rows_rendered": int(len(rows)),
-            "timed_share": round(timed_s / (end - start), 4) if end > start else None}
+    if "timing_start" not in table:
+        return
+    rows = table[pd.to_numeric(table["timing_start"], errors="coerce") >= start - 1.0]
     if not len(rows):  # a resumed run that rendered nothing keeps the figures of the run that did
         return
+    frames = pd.to_numeric(rows["frames"], errors="coerce") if "frames" in rows else 0.0
+    timed_s = float((pd.to_numeric(rows["frame_ms"], errors="coerce") * frames).sum()) / 1e3 \
+        if "frame_ms" in rows else 0.0
+    info = {"wall_s": round(end - start, 2), "timed_frames_s": round(timed_s, 2), "rows_rendered": int(len(rows)),
+            "timed_share": round(timed_s / (end - start), 4) if end > start else None}
     with atomic.open_text(out / "harness.json") as f:
         f.write(json.dumps(info, indent=1))
 
