@@ -3,4 +3,6 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 bash setup.sh --browser  # the site test needs a real browser; run.sh does not
-exec .venv/bin/python -m pytest -q "$@"
+# One pytest worker per core (pytest-xdist): most tests are renders that use one core's worth at a time. The Dask
+# tests share one LocalCluster, so they stay on one worker (their xdist_group).
+exec .venv/bin/python -m pytest -q -n auto --dist loadgroup "$@"

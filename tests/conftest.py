@@ -27,9 +27,17 @@ def _reference_cache(tmp_path_factory):
     `cache` fixtures do); those are the tests that check the cache itself."""
     saved = refcache.CACHE_DIR
     shared = os.environ.get("CLOUDBENCH_CACHE")
-    refcache.CACHE_DIR = Path(shared) if shared else tmp_path_factory.mktemp("reference-cache")
+    refcache.CACHE_DIR = Path(shared) if shared else _run_folder(tmp_path_factory) / "reference-cache"
     yield
     refcache.CACHE_DIR = saved
+
+
+def _run_folder(tmp_path_factory) -> Path:
+    """A folder of this test run's own: under pytest-xdist (test.sh runs the suite on every core) the workers'
+    common parent, so that a reference one worker rendered is not rendered again by the other; entries are
+    published atomically (refcache.store), so two workers rendering one reference at once is only wasted time."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -21,6 +21,8 @@ from cloudbench.errors import CloudbenchError, ParameterError
 from cloudbench.executor import DASK_TIMING, Executor, run_cells
 from cloudbench.runner import Cell
 
+pytestmark = pytest.mark.xdist_group("dask")  # one worker runs them all, with the module's one cluster
+
 SMALL = ("camera.resolution=[24,24]",)
 ERRORS = ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "transmittance_mae", "texture_fetches", "fragments"]
 
