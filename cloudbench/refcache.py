@@ -12,6 +12,7 @@ error is estimated is the reference method's `reference` hook (the quadrature's 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -104,13 +105,32 @@ def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict |
                   ) -> ReferenceImage:
     """The reference image of a scene, from the cache or rendered (and then cached, atomically)."""
     params = dict(params or {})
-    if use_cache:
+    if not use_cache:
+        ref = plugins.get_method(method).reference(scene, params)
+        if not (np.isfinite(ref.radiance).all() and np.isfinite(ref.transmittance).all()):
+            raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite")
+        return ref
+    cached = lookup(scene, method, params)
+    if cached is not None:
+        return cached
+    with _rendering(key(scene, method, params)):  # another process may be rendering this one: wait for it
         cached = lookup(scene, method, params)
         if cached is not None:
             return cached
-    ref = plugins.get_method(method).reference(scene, params)
-    if use_cache:
+        ref = plugins.get_method(method).reference(scene, params)
         store(scene, method, params, ref)
-    elif not (np.isfinite(ref.radiance).all() and np.isfinite(ref.transmittance).all()):
-        raise CloudbenchError(f"reference {method} on scene {scene.name!r} is not finite")
-    return ref
+        return ref
+
+
+@contextlib.contextmanager
+def _rendering(entry: str):
+    """Hold the entry's lock while it is rendered, so that processes sharing the cache (the test suite's
+    workers, Dask workers on one host, CI stages) render each reference once; whoever waited then finds it
+    cached. An advisory flock: released by the kernel if the holder dies, so a killed renderer never blocks."""
+    import fcntl
+
+    locks = cache_dir() / ".locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / f"{entry}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield

@@ -51,6 +51,11 @@ def _vdb_cache(tmp_path_factory):
     vdb.CACHE_DIR = saved
 
 
+def cache_entries(folder: Path) -> list[Path]:
+    """The published entries of a reference cache folder (not its lock files or an entry being written)."""
+    return [p for p in folder.iterdir() if not p.name.startswith(".")]
+
+
 def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,
                phase="isotropic", hg_g=None, sun=(0.3, -0.5, 0.81), irradiance=1.0, position=(0.9, -2.6, 1.1),
                look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=40.0, resolution=(32, 32), name="test"):

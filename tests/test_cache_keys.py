@@ -20,6 +20,8 @@ from cloudbench import plugins, provenance, refcache
 from cloudbench.refcache import reference_for
 from cloudbench.scene import load_scene
 
+from .conftest import cache_entries
+
 TINY = ["camera.resolution=[6,6]"]
 CHEAP = {"error_estimate": False}  # the finest image alone: these tests are about keys, not the estimate
 
@@ -73,7 +75,7 @@ def test_an_edit_to_the_reference_renders_its_references_again(cache, tmp_path, 
     edited_copy(cloudbench.methods.reference, tmp_path / "a", monkeypatch)
     again = reference_for(scene, "reference", CHEAP)
     assert len(calls) == 2, "an edit to methods/reference.py (a comment) must render the reference again"
-    assert len(list(cache.iterdir())) == 2 and np.array_equal(again.radiance, first.radiance)
+    assert len(cache_entries(cache)) == 2 and np.array_equal(again.radiance, first.radiance)
     # a module the quadrature does not run is not its code: no render
     edited_copy(cloudbench.methods.svs, tmp_path / "b", monkeypatch)
     reference_for(scene, "reference", CHEAP)
@@ -93,7 +95,7 @@ def test_reference_parameters_are_keyed_resolved(cache, monkeypatch):
     reference_for(scene, "reference", {**CHEAP, "step": 0.0, "pixel_samples": 1})
     assert len(calls) == 1
     reference_for(scene, "reference", {**CHEAP, "pixel_samples": 2})
-    assert len(calls) == 2 and len(list(cache.iterdir())) == 2
+    assert len(calls) == 2 and len(cache_entries(cache)) == 2
 
 
 def fake_fit_renders(monkeypatch) -> list:
@@ -294,3 +296,31 @@ def test_the_tests_cache_is_the_named_one_in_a_session_of_its_own(tmp_path):
                           env={**os.environ, "CLOUDBENCH_CACHE": str(shared)})
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert f"CACHE {shared}" in done.stdout, done.stdout[-2000:]
+
+
+def test_processes_sharing_the_cache_render_a_reference_once(cache, monkeypatch):
+    """Two renders of one missing reference at once (the test suite's workers, Dask workers on one host, CI
+    stages): before, both rendered it; now the second waits for the first's entry. Threads stand in for the
+    processes: an flock taken through two open() calls excludes within one process too."""
+    import threading
+    import time
+
+    calls = counting_reference_hook(monkeypatch)
+    hook = plugins.get_method("reference").reference.__func__
+
+    def slow(c, scene, params):  # long enough that the second caller arrives while the first renders
+        time.sleep(0.5)
+        return hook(c, scene, params)
+
+    monkeypatch.setattr(plugins.get_method("reference"), "reference", classmethod(slow))
+    scene = load_scene("homogeneous_box", TINY)
+    images = []
+    threads = [threading.Thread(target=lambda: images.append(reference_for(scene, "reference", CHEAP)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(images) == 2 and np.array_equal(images[0].radiance, images[1].radiance)
+    assert len(calls) == 1, f"rendered {len(calls)} times"
+    assert len(cache_entries(cache)) == 1

@@ -21,6 +21,8 @@ from cloudbench.errors import CloudbenchError, ParameterError
 from cloudbench.executor import DASK_TIMING, Executor, run_cells
 from cloudbench.runner import Cell
 
+from .conftest import cache_entries
+
 pytestmark = pytest.mark.xdist_group("dask")  # one worker runs them all, with the module's one cluster
 
 SMALL = ("camera.resolution=[24,24]",)
@@ -195,7 +197,7 @@ def test_a_refused_cell_is_refused_by_its_method_and_gets_no_reference(tmp_path,
     refused = table[table["status"] == "refused"].set_index("method")
     assert refused.loc["behrens_ratering", "refusal"] == "memory_budget"
     assert refused.loc["mitsuba", "refusal"] == "camera_in_medium"
-    assert len(list(cache.iterdir())) == 1  # only the svs cell's reference
+    assert len(cache_entries(cache)) == 1  # only the svs cell's reference
 
 
 def test_dask_runs_the_counting_frame_only_where_the_run_asks(tmp_path, cache, cluster):

@@ -20,6 +20,8 @@ from cloudbench.refcache import reference_for
 from cloudbench.runner import Cell, run_cells
 from cloudbench.scene import load_scene
 
+from .conftest import cache_entries
+
 SMALL = ("camera.resolution=[24,24]",)
 
 
@@ -78,7 +80,7 @@ def test_rows_resume_and_reference_is_cached(tmp_path, cache, monkeypatch):
                    "setup_ms", "memory_bytes", "nan_count", "negative_count", "renderer", "commit", "versions",
                    "cpu", "date"):
         assert column in table, column
-    assert len(list(cache.iterdir())) == 1  # one scene, one reference
+    assert len(cache_entries(cache)) == 1  # one scene, one reference
     # a rerun renders nothing and no reference: make rendering impossible and run again with one new cell
     import cloudbench.methods.reference
 
@@ -126,7 +128,7 @@ def test_rows_from_another_commit_are_rendered_again(tmp_path, cache):
 def test_reference_cache_key_follows_scene_content(cache):
     a = reference_for(load_scene("homogeneous_box", SMALL))
     b = reference_for(load_scene("homogeneous_box", SMALL + ("medium.extinction=3.0",)))
-    assert len(list(cache.iterdir())) == 2 and not np.array_equal(a.radiance, b.radiance)
+    assert len(cache_entries(cache)) == 2 and not np.array_equal(a.radiance, b.radiance)
     again = reference_for(load_scene("homogeneous_box", SMALL))
     assert np.array_equal(again.radiance, a.radiance) and again.noise == a.noise
     assert 0 < a.noise < 1e-3  # Richardson estimate of the quadrature's own error

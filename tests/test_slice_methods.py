@@ -101,13 +101,14 @@ def test_second_order_in_the_slice_spacing(method, sun):
 
 
 def test_default_shadow_buffer_does_not_limit_accuracy():
-    """At 800 slices the auto shadow resolution (2048) is as good as 4096 (measured 0.00095 / 0.00094);
-    the committed default, 512, gave 0.00242."""
+    """At 400 slices the auto shadow resolution (1024) is as good as twice it (measured 0.001580 / 0.001557);
+    half of it, 512, gives 0.001871 (1.20x). Out to 800 slices test_second_order_in_the_slice_spacing holds the
+    auto buffer to the slices' order; 400 here because the 2048 / 4096 pair at 800 costs 8x (slices x texels)."""
     scene = load_scene("cumulus", [RES])
     ref = _ref_cached(scene)
-    auto = _gl("svs", scene, slices=800)
-    assert auto.stats["shadow_resolution"] == 2048
-    fine = _gl("svs", scene, slices=800, shadow_resolution=4096)
+    auto = _gl("svs", scene, slices=400)
+    assert auto.stats["shadow_resolution"] == 1024
+    fine = _gl("svs", scene, slices=400, shadow_resolution=2048)
     assert rel_l2(auto.radiance, ref.radiance) < 1.05 * rel_l2(fine.radiance, ref.radiance)
 
 
