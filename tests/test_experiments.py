@@ -149,7 +149,7 @@ def test_failed_reference_is_not_cached(cache, monkeypatch):
 def test_corrupt_cache_entry_is_rerendered(cache):
     scene = load_scene("homogeneous_box", SMALL)
     good = reference_for(scene)
-    (entry,) = cache.iterdir()
+    (entry,) = cache_entries(cache)
     (entry / "images.npz").write_bytes(b"garbage")
     again = reference_for(scene)
     assert np.array_equal(again.radiance, good.radiance)
