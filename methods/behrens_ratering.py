@@ -72,6 +72,7 @@ class BehrensRatering(GLSliceMethod):
         self.shadow_volume_ms = None
         self.shadow_volume_builds = 0
         if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
+            self.slice_arrays(self.p["slices"])  # the slice index buffer, once
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
         res, n_light, channels = self.shadow_resolution(), self.p["light_slices"], self.light_channels()
@@ -87,15 +88,16 @@ class BehrensRatering(GLSliceMethod):
         self.set_common_uniforms(light)
         # light slices over the occupied box only (an empty grid: over the whole box, never drawn from)
         self.light = self.light_frame()
-        self.light_stack = slicing.slice_stack(self.light.d_l, n_light, *(self.slice_box() or (s.box_min, s.box_max)))
+        self.light_stack = slicing.slice_plan(self.light.d_l, n_light, *(self.slice_box() or (s.box_min, s.box_max)))
         gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light),
                         u_light_interval=self.light_stack.spacing)
         gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                         u_light_lo=self.light.lo, u_light_size=self.light.size, u_light_dir=self.light.d_l,
                         u_light_s0=self.light_stack.s_min, u_light_spacing=self.light_stack.spacing,
                         u_light_layers=float(n_light + 1), u_shadow_volume=1)
-        self.light_vbo = self.own(self.ctx.buffer(self.light_stack.vertices.tobytes()))
-        self.memory["light_slice_vertices"] = self.light_vbo.size
+        # one slice index buffer for both passes; the light slices never move, so their plan is set once here
+        self.slice_arrays(max(self.p["slices"], n_light))
+        self.use_plan(self.light_stack, "light")
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
             self.shadow_volume_ms = self.timed_build(self.build_shadow_volume)
@@ -119,10 +121,9 @@ class BehrensRatering(GLSliceMethod):
 
         copy_layer(0)
         stack = self.light_stack
-        light_vao = self.vertex_array(self.prog("light"), self.light_vbo)
+        (light_vao,) = self.slice_arrays(stack.n, "light")
         for i in range(stack.n):
-            if stack.count[i]:
-                self.draw_slice(light_vao, stack, i)
+            self.draw_slice(light_vao, i)
             copy_layer(i + 1)
         self.ctx.disable(moderngl.BLEND)
         self.passes.append("shadow_volume")
@@ -143,8 +144,9 @@ class BehrensRatering(GLSliceMethod):
             self.ctx.disable(moderngl.BLEND)
             self.passes.append("eye")
             return
-        stack = slicing.slice_stack(axes.normal, self.p["slices"], *box)
-        (vao,) = self.upload_slices(stack, "eye")
+        stack = slicing.slice_plan(axes.normal, self.p["slices"], *box)
+        (vao,) = self.slice_arrays(stack.n, "eye")
+        self.use_plan(stack, "eye")
         gl.set_uniforms(self.prog("eye"), u_clip_from_world=slicing.view_projection(cam, *box),
                         u_normal=axes.normal, u_spacing=stack.spacing)
         self.volume.use(0)
@@ -152,8 +154,7 @@ class BehrensRatering(GLSliceMethod):
             self.shadow_volume.use(1)
         self.clear_eye(back_to_front=True)
         for i in range(stack.n):
-            if stack.count[i]:
-                self.draw_slice(vao, stack, i)
+            self.draw_slice(vao, i)
         self.ctx.disable(moderngl.BLEND)
         self.passes.append("eye")
 

@@ -314,10 +314,11 @@ class GLMethod(Method):
         return variant
 
     def vertex_array(self, prog, buffer=None):
-        """The program's vertex array over `buffer` (slice polygons, "3f" positions), or with no attributes
-        (a full-screen triangle made from gl_VertexID); made once per program."""
+        """The program's vertex array over `buffer` (the slice index buffer, "2f" (slice, vertex) pairs:
+        shaders/slice.vert), or with no attributes (a full-screen triangle made from gl_VertexID); made once per
+        program."""
         if id(prog) not in self.vaos:
-            content = [(buffer, "3f", "in_position")] if buffer is not None else []
+            content = [(buffer, "2f", "in_slice")] if buffer is not None else []
             self.vaos[id(prog)] = self.own(self.ctx.vertex_array(prog, content))
         return self.vaos[id(prog)]
 
@@ -329,11 +330,11 @@ class GLMethod(Method):
             self._bound_target = fbo
         fbo.use()
 
-    def draw(self, vao, vertices: int, first: int = 0):
+    def draw(self, vao, vertices: int, first: int = 0, fan: bool = False):
         import moderngl
 
         self.counts["draw_calls"] += 1
-        vao.render(moderngl.TRIANGLES, vertices=vertices, first=first)
+        vao.render(moderngl.TRIANGLE_FAN if fan else moderngl.TRIANGLES, vertices=vertices, first=first)
 
     def dispatch(self, prog, x: int, y: int = 1, z: int = 1):
         self.counts["dispatches"] += 1

@@ -138,22 +138,30 @@ class GLSliceMethod(GLMethod):
         out["order"] = ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1
         return out
 
-    def upload_slices(self, stack: slicing.SliceStack, *keys):
-        """One vertex buffer for every slice polygon of the frame (slice i is a range of it), made again only
-        when it has to grow; returns the vertex array of each program `key` over it."""
-        data = stack.vertices.tobytes()
-        if self.vbo is None or self.vbo.size < len(data):
+    def slice_arrays(self, count: int, *keys):
+        """The vertex array of each program `key` over the slice index buffer: (i, k) for slice i = 0 .. count-1
+        and polygon vertex k = 0 .. 5, made once at set-up (again only if a frame needs more slices), so a frame
+        uploads nothing: the vertex shader makes the polygon from the plan's uniforms (`use_plan`)."""
+        k = slicing.SLICE_POLYGON_VERTICES
+        if self.vbo is None or self.vbo.size < count * k * 8:
             for obj in [self.vbo, *self.vaos.values()] if self.vbo is not None else []:
                 self.owned.remove(obj)
                 obj.release()
             self.vaos = {}
-            self.vbo = self.own(self.ctx.buffer(reserve=max(len(data), 12)))
+            index = np.stack(np.meshgrid(np.arange(count), np.arange(k), indexing="ij"), axis=-1)
+            self.vbo = self.own(self.ctx.buffer(index.astype(np.float32).tobytes()))
             self.memory["slice_vertices"] = self.vbo.size
-        self.vbo.write(data)
-        return [self.vertex_array(self.prog(k), self.vbo) for k in keys]
+        return [self.vertex_array(self.prog(key), self.vbo) for key in keys]
 
-    def draw_slice(self, vao, stack: slicing.SliceStack, i: int):
-        self.draw(vao, int(stack.count[i]), int(stack.first[i]))
+    def use_plan(self, plan: slicing.SlicePlan, *keys):
+        """The frame's slices, for each program `key` that draws them: the planes, and the box they cut."""
+        for key in keys:
+            gl.set_uniforms(self.prog(key), u_slice_normal=plan.normal, u_slice_s_min=plan.s_min,
+                            u_slice_spacing=plan.spacing, u_slice_lo=plan.lo, u_slice_hi=plan.hi)
+
+    def draw_slice(self, vao, i: int):
+        k = slicing.SLICE_POLYGON_VERTICES
+        self.draw(vao, k, k * i, fan=True)
 
     def clear_eye(self, back_to_front: bool):
         import moderngl

@@ -65,6 +65,34 @@ def slice_axes(view: np.ndarray, sun: np.ndarray | None, ratio: float) -> SliceA
     return SliceAxes(n, case, e, angle(e, d_l), angle(n, e), angle(n, d_l))
 
 
+# A plane meets a box in at most a hexagon: the vertices a slice is drawn with (shaders/slice.vert).
+SLICE_POLYGON_VERTICES = 6
+
+
+@dataclass(frozen=True)
+class SlicePlan:
+    """N planes perpendicular to `normal` across the box [lo, hi], at s_i = s_min + (i + 1/2) d, i = 0 (first
+    processed) .. N-1; slice i stands for the interval [s_min + i d, s_min + (i + 1) d]. What a frame needs: the
+    polygons themselves are made on the GPU (shaders/slice.vert), `slice_stack` makes them on the CPU."""
+
+    normal: np.ndarray
+    s_min: float
+    spacing: float  # d, world units along the normal
+    n: int
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def plane(self, i: int) -> float:
+        return self.s_min + (i + 0.5) * self.spacing
+
+
+def slice_plan(normal: np.ndarray, count: int, box_min: np.ndarray, box_max: np.ndarray) -> SlicePlan:
+    proj = box_corners(box_min, box_max) @ normal
+    s_min, s_max = float(proj.min()), float(proj.max())
+    return SlicePlan(np.asarray(normal, np.float64), s_min, (s_max - s_min) / count, count,
+                     np.asarray(box_min, np.float64), np.asarray(box_max, np.float64))
+
+
 @dataclass(frozen=True)
 class SliceStack:
     """N planes perpendicular to `normal`, at s_i = s_min + (i + 1/2) d, i = 0 (first processed) .. N-1;
@@ -108,10 +136,11 @@ def clip_plane_to_box(normal: np.ndarray, s: float, corners: np.ndarray) -> np.n
 
 
 def slice_stack(normal: np.ndarray, count: int, box_min: np.ndarray, box_max: np.ndarray) -> SliceStack:
+    """The plan's polygons made on the CPU, triangulated: the reference the GPU's (shaders/slice.vert) are
+    tested against; no frame uses it."""
     corners = box_corners(box_min, box_max)
-    proj = corners @ normal
-    s_min, s_max = float(proj.min()), float(proj.max())
-    spacing = (s_max - s_min) / count
+    plan = slice_plan(normal, count, box_min, box_max)
+    s_min, spacing = plan.s_min, plan.spacing
     tris, first, counts = [], [], []
     total = 0
     for i in range(count):
@@ -125,7 +154,7 @@ def slice_stack(normal: np.ndarray, count: int, box_min: np.ndarray, box_max: np
     return SliceStack(normal, s_min, spacing, vertices, np.array(first), np.array(counts))
 
 
-def light_interval(stack: SliceStack, axes: SliceAxes) -> float:
+def light_interval(stack: SlicePlan | SliceStack, axes: SliceAxes) -> float:
     """Distance light travels between consecutive slices: d / cos(theta_s)."""
     return stack.spacing / max(math.cos(axes.theta_s), 1e-6)
 

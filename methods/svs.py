@@ -78,7 +78,7 @@ class SVS(GLSliceMethod):
         box = self.slice_box() or (s.box_min, s.box_max)
         self.light = self.light_frame()
         axes = self.frame_axes(s.sun.direction, self.p["ratio"])
-        dl = slicing.light_interval(slicing.slice_stack(axes.normal, self.p["slices"], *box), axes)
+        dl = slicing.light_interval(slicing.slice_plan(axes.normal, self.p["slices"], *box), axes)
         res = self.p["spread_resolution"]
         if not res:
             depth_along_sun = float(np.ptp(slicing.box_corners(*box) @ self.light.d_l))
@@ -116,6 +116,7 @@ class SVS(GLSliceMethod):
                             u_light_lo=self.light.lo, u_light_size=self.light.size)
         # u_shadow on its own unit even without a sun: two sampler types on one unit invalidate the draw
         gl.set_uniforms(eye, u_has_sun=s.sun is not None, u_shadow=1)
+        self.slice_arrays(self.p["slices"])  # the slice index buffer, once
 
     def spread_rates(self, res: int):
         """Per channel, the blur's variance per unit optical depth in squared spread-buffer texels along u,
@@ -163,12 +164,13 @@ class SVS(GLSliceMethod):
             self.passes.append("eye")
             self.stack = None
             return
-        stack = slicing.slice_stack(axes.normal, self.p["slices"], *box)
+        stack = slicing.slice_plan(axes.normal, self.p["slices"], *box)
         keys = ("eye", "light") if sun is not None else ("eye",)
         spreading = self.spreading()
         if spreading:  # the spread pass and its copy besides the blended light pass
             keys = (*keys, "light_spread", "light_copy")
-        eye_vao, *light = self.upload_slices(stack, *keys)
+        eye_vao, *light = self.slice_arrays(stack.n, *keys)
+        self.use_plan(stack, *keys)
         eye = self.prog("eye")
         gl.set_uniforms(eye, u_clip_from_world=slicing.view_projection(cam, *box),
                         u_normal=axes.normal, u_spacing=stack.spacing, u_back_to_front=axes.back_to_front,
@@ -195,25 +197,23 @@ class SVS(GLSliceMethod):
         self.clear_eye(axes.back_to_front)
         eye_blend, light_blend = self.eye_blend(axes.back_to_front), (moderngl.ZERO, moderngl.SRC_COLOR)
         for i in range(stack.n):
-            if stack.count[i] == 0:
-                continue
             self.use_target(self.eye_fbo)
             if sun is not None:
                 self.ctx.blend_func = eye_blend
-            self.draw_slice(eye_vao, stack, i)
+            self.draw_slice(eye_vao, i)
             if sun is not None:  # then the slice attenuates the sun for the slices after it
                 self.use_target(self.shadow_fbo)
                 self.ctx.blend_func = light_blend  # shadow *= slice attenuation
-                self.draw_slice(light_vao, stack, i)
+                self.draw_slice(light_vao, i)
             if spreading:  # the spread buffer after the slice, blurred into the scratch copy and back
                 self.ctx.disable(moderngl.BLEND)
                 spread = self.prog("light_spread")
                 for k in range(self.substeps):
                     gl.set_uniforms(spread, u_attenuate=k == 0)  # attenuated once, blurred in every sub-step
                     self.use_target(self.scratch_fbo)
-                    self.draw_slice(light[1], stack, i)
+                    self.draw_slice(light[1], i)
                     self.use_target(self.spread_fbo)
-                    self.draw_slice(light[2], stack, i)
+                    self.draw_slice(light[2], i)
                 self.ctx.enable(moderngl.BLEND)
         self.ctx.disable(moderngl.BLEND)
         self.stack = stack
