@@ -81,7 +81,9 @@ def cmd_render(args) -> int:
     record = render_to_dir(scene, args.method, params, out, warmup=args.warmup, frames=args.frames)
     t = record["timings"]
     print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height}): "
-          f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}), "
+          f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}"
+          + (f"; {t['cpu_ms']:.1f} ms of it issuing commands" if t.get("cpu_ms") is not None else "")
+          + (f"; device {t['gpu_ms']:.1f} ms" if t.get("gpu_ms") is not None else "") + "), "
           f"memory {record['stats']['memory_bytes']} B -> {out}")
     if record["invalid_output"]:  # the files stay: they are what there is to look at
         print(f"cloudbench: error: {args.method} on {scene.name}: invalid output, {metrics.describe_counts(record)} "

@@ -190,7 +190,8 @@ def score(cell: Cell, scene, key: str, result, ref) -> dict:
 def timing_columns(t: dict) -> dict:
     """The row's columns that come from the timed frames (the Dask executor takes them from a second render)."""
     return {"frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
-            "frames": t["frames"], "gpu_ms": t.get("gpu_ms"), "shadow_volume_ms": t.get("shadow_volume_ms"),
+            "frames": t["frames"], "cpu_ms": t.get("cpu_ms"), "gpu_ms": t.get("gpu_ms"),
+            "gpu_timer": t.get("gpu_timer"), "shadow_volume_ms": t.get("shadow_volume_ms"),
             **{k: t.get(k) for k in COST_TIMINGS}}
 
 

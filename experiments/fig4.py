@@ -40,6 +40,17 @@ def _label(row) -> str:
     return row["variant"]
 
 
+def _gpu_timer_note(t) -> str:
+    """Why `gpu_ms` has values or none: the GL methods' timer calibration (methods/gl.py), as the rows say."""
+    verdicts = sorted(set(t.loc[t["method"] != "mitsuba", "gpu_timer"].dropna())) if "gpu_timer" in t else []
+    if t["gpu_ms"].notna().any():
+        return f"`gpu_ms` is the GL timer query, which this driver's calibration trusts ({'; '.join(verdicts)})."
+    if verdicts:
+        return ("`gpu_ms` is empty: the GL timer queries do not measure device time on this driver, so no row "
+                f"reports one ({verdicts[0]}).")
+    return "`gpu_ms` is empty: these rows predate the timer calibration."
+
+
 def report(table, out, quick):
     t = ok_rows(table)
     t["label"] = t.apply(_label, axis=1)
@@ -47,7 +58,7 @@ def report(table, out, quick):
              "raymarch (volume, cached)", "mitsuba single", "mitsuba multiple"]
     t = t.assign(_o=t["label"].map({k: i for i, k in enumerate(order)})).sort_values("_o").drop(columns="_o")
     t["fps"] = 1000.0 / t["frame_ms"]
-    cols = ["label", "fps", "frame_ms", "frame_ms_spread", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
+    cols = ["label", "fps", "frame_ms", "frame_ms_spread", "cpu_ms", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
             "rel_l2_cloud", "delta_e_mean", "delta_e_mean_cloud", "delta_e_p95_cloud", "flip", "flip_cloud",
             "transmittance_mae", "reference_noise", "memory_bytes"]
     cost = ["label", "draw_calls", "target_switches", "fragments", "texture_fetches", "fetches_per_pixel",
@@ -59,9 +70,9 @@ def report(table, out, quick):
              f"{clipped:.1%} of the reference's pixels clip at the scene's display exposure.", "",
              "Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
              "scattering row shows model error, not discretisation error); `reference_noise` is the "
-             "quadrature's estimated own error. Frame times are wall time after glFinish on this machine, the "
-             "meaningful time on a software rasteriser; `gpu_ms` is the GL timer query, which llvmpipe does not "
-             "honour (it returns before deferred rasterisation has run).", "", markdown(t[cols]), "",
+             "quadrature's estimated own error. Frame times are wall time after glFinish on this machine; "
+             "`cpu_ms` is the part of it spent issuing the frame's commands (Python and driver, before the "
+             "finish). " + _gpu_timer_note(t), "", markdown(t[cols]), "",
              "What each GL frame costs whatever the rasteriser (docs/design.md §11): draw calls, render-target "
              "switches, fragments shaded (samples-passed query), texture fetches (3-D and 2-D, counted exactly in "
              "a separate counting frame) and fetches per image pixel; `fill_rate_floor_ratio` is the frame time "

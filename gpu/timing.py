@@ -156,8 +156,8 @@ def _write_table(rows, out):
 def _report(rows, elapsed, quick, out):
     from cloudbench import atomic
 
-    shown = ("experiment", "label", "params", "rel_l2", "frame_ms", "gpu_ms", "fetches_per_pixel", "draw_calls",
-             "fill_rate_floor_ratio")
+    shown = ("experiment", "label", "params", "rel_l2", "frame_ms", "cpu_ms", "gpu_ms", "fetches_per_pixel",
+             "draw_calls", "fill_rate_floor_ratio")
 
     def cell(v):
         return f"{v:.4g}" if isinstance(v, float) else "" if v is None else str(v)
@@ -168,7 +168,8 @@ def _report(rows, elapsed, quick, out):
     lines = [f"# GPU timings of the GL methods{' (quick)' if quick else ''}", "",
              f"Renderer(s): {'; '.join(sorted({r['renderer'] for r in rows}))}. {len(rows)} cells in "
              f"{elapsed:.0f} s; errors against references packed at commit {rows[0]['pack_commit'] if rows else '?'}, "
-             f"frame times wall time after glFinish ({protocols}).", "",
+             f"frame times wall time after glFinish ({protocols}); cpu_ms the part spent issuing commands. "
+             f"GL timer queries (gpu_ms): {'; '.join(sorted({str(r.get('gpu_timer')) for r in rows}))}.", "",
              "| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
     lines += ["| " + " | ".join(cell(r[k]) for k in shown) + " |" for r in rows]
     with atomic.open_text(out / "report.md") as f:

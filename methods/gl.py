@@ -7,6 +7,7 @@ import contextlib
 import functools
 import os
 import re
+import time
 from importlib import resources
 from pathlib import Path
 
@@ -69,6 +70,84 @@ def device_limits() -> dict:
     finally:
         if not shared:
             ctx.release()
+
+
+# The timer calibration: a fill whose cost the driver cannot hide, grown until its wall time is at least this
+# (long enough that submission and the finish's latency are a small part of it), and the share of that wall
+# time a timer query that measures the device must report. llvmpipe answers before its deferred rasterisation
+# runs (fig4 had BR at 24.7 ms "gpu" against 473 ms wall), or 2^32 - 1 ns, no time.
+TIMER_CALIBRATION_MS = 20.0
+TIMER_MIN_SHARE = 0.8
+_CALIBRATION_FRAG = """#version 430 core
+uniform int u_iterations;
+out vec4 colour;
+void main() {
+    float x = gl_FragCoord.x * 1e-3;
+    for (int i = 0; i < u_iterations; ++i) x = fract(x * 1.37 + 0.11);
+    colour = vec4(x);
+}
+"""
+
+
+def _timer_calibration(ctx) -> tuple[bool, str]:
+    import moderngl
+
+    prog = ctx.program(vertex_shader="#version 430 core\nvoid main() { vec2 p = vec2(gl_VertexID & 1, "
+                       "gl_VertexID >> 1) * 4.0 - 1.0; gl_Position = vec4(p, 0.0, 1.0); }",
+                       fragment_shader=_CALIBRATION_FRAG)
+    vao = ctx.vertex_array(prog, [])
+    # many tiles, as a frame has: llvmpipe's query covers one rasteriser thread's share of a multi-tile draw
+    # (measured: raymarch 33.8 ms against 65.7 ms wall at 128x128, two threads), all of a one-tile draw's
+    target = ctx.texture((512, 512), 4, dtype="f4")
+    fbo = ctx.framebuffer([target])
+    query = ctx.query(time=True)
+    try:
+        fbo.use()
+        iterations, wall_ms, elapsed_ms = 1, 0.0, 0.0
+        # llvmpipe caps one invocation's loop iterations at LLVMPIPE_LOOP_ITERATIONS: grow the draw count past it
+        draws = 1
+        while wall_ms < TIMER_CALIBRATION_MS and draws <= 1 << 16:
+            ctx.finish()
+            prog["u_iterations"].value = iterations
+            t0 = time.perf_counter()
+            with query:
+                for _ in range(draws):
+                    vao.render(moderngl.TRIANGLES, vertices=3)
+            ctx.finish()
+            wall_ms = (time.perf_counter() - t0) * 1e3
+            elapsed_ms = query.elapsed / 1e6
+            if iterations < 4096:
+                iterations *= 4
+            else:
+                draws *= 2
+        return timer_verdict(elapsed_ms, wall_ms)
+    finally:
+        for obj in (fbo, target, vao, prog):  # a moderngl Query has no release; it goes with the context
+            obj.release()
+
+
+def timer_verdict(elapsed_ms: float, wall_ms: float) -> tuple[bool, str]:
+    """Whether a timer query's `elapsed_ms` for the calibration fill measures the device, whose fill took
+    `wall_ms` from the first command to the end of glFinish; and why, in words for the report."""
+    said = f"the timer query answered {elapsed_ms:.3g} ms for a fill that took {wall_ms:.3g} ms wall"
+    if not 0.0 < elapsed_ms < (2**32 - 1) / 1e6 or not wall_ms >= TIMER_CALIBRATION_MS:
+        return False, f"{said}: no time; it does not measure device time on this driver"
+    if elapsed_ms < TIMER_MIN_SHARE * wall_ms or elapsed_ms > 1.05 * wall_ms:
+        return False, f"{said} (outside {TIMER_MIN_SHARE:g}x to 1.05x): it does not measure device time"
+    return True, f"{said}: it measures device time"
+
+
+def timer_measures_device(ctx) -> tuple[bool, str]:
+    """Whether this driver's GL_TIME_ELAPSED queries measure device time, and the calibration that says so:
+    a fill grown until it takes TIMER_CALIBRATION_MS of wall time must be timed at no less than
+    TIMER_MIN_SHARE of that (and not more than it). Once per process and renderer."""
+    name = renderer(ctx)
+    if name not in _timer_verdicts:
+        _timer_verdicts[name] = _timer_calibration(ctx)
+    return _timer_verdicts[name]
+
+
+_timer_verdicts: dict[str, tuple[bool, str]] = {}
 
 
 def check(ctx, what: str) -> None:

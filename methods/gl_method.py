@@ -139,6 +139,7 @@ class GLMethod(Method):
         self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
         self.gpu_ns: list[int] = []  # timer query results, one per frame
+        self.cpu_ns: list[int] = []  # per frame: the time to issue its commands, before the finish
         self.samples: list[int] = []  # samples-passed query results, one per frame
         self.programs: dict[str, object] = {}  # key -> the plain program
         self._program_specs: dict[str, tuple] = {}
@@ -348,8 +349,10 @@ class GLMethod(Method):
             self.query = self.ctx.query(time=True, samples=True)
         self.counts = self._zero_counts()
         self._bound_target = None
+        t0 = time.perf_counter_ns()
         with self.query:
             self.draw_frame()
+        self.cpu_ns.append(time.perf_counter_ns() - t0)
         self.query_pending = True
 
     def draw_frame(self):
@@ -452,10 +455,17 @@ class GLMethod(Method):
         return out
 
     def extra_timings(self):
-        timed = self.gpu_ns[-self.measured_frames:] if self.measured_frames else self.gpu_ns
-        # llvmpipe does not implement timer queries: it answers 2^32 - 1 (measured), which is no time
-        timed = [ns for ns in timed if 0 < ns < 2**32 - 1]
-        return {"gpu_ms": float(np.median(timed)) / 1e6 if timed else None}
+        """cpu_ms: the median time to issue a timed frame's commands (Python and driver, before the finish);
+        gpu_ms: the median timer query, only where the driver's queries measure device time (gl.timer_measures_
+        device: not llvmpipe, whose queries answer before its rasteriser has run); `gpu_timer` says which."""
+        last = (lambda xs: xs[-self.measured_frames:]) if self.measured_frames else (lambda xs: xs)
+        cpu = last(self.cpu_ns)
+        out = {"cpu_ms": float(np.median(cpu)) / 1e6 if cpu else None, "gpu_ms": None}
+        valid, out["gpu_timer"] = gl.timer_measures_device(self.ctx)
+        timed = [ns for ns in last(self.gpu_ns) if 0 < ns < 2**32 - 1]
+        if valid and timed:
+            out["gpu_ms"] = float(np.median(timed)) / 1e6
+        return out
 
     def close(self):
         ctx = self.ctx

@@ -123,3 +123,31 @@ def test_floor_frames_time_the_fetch_only_shaders(tiny):
     assert r.timings["fill_rate_floor_ratio"] == pytest.approx(r.timings["frame_ms"] / r.timings["floor_frame_ms"])
     march = render(get_method("raymarch"), tiny, {}, warmup=0, frames=1, floor_frames=2)
     assert "floor_frame_ms" not in march.timings and "texture_fetches" not in march.stats  # not counted
+
+
+def test_timer_verdict_trusts_only_a_query_that_tracks_the_wall_time():
+    from cloudbench.methods import gl
+
+    assert gl.timer_verdict(19.5, 20.5)[0]  # a device: the fill is nearly all of the wall time
+    assert not gl.timer_verdict(4.46, 36.5)[0]  # llvmpipe, measured: it answers before its rasteriser has run
+    assert not gl.timer_verdict((2**32 - 1) / 1e6, 24.4)[0]  # llvmpipe with one thread, measured: 2^32 - 1 ns
+    assert not gl.timer_verdict(0.0, 30.0)[0] and not gl.timer_verdict(40.0, 30.0)[0]
+    assert not gl.timer_verdict(5.0, 5.1)[0]  # a fill too short to tell the device from the submission
+
+
+@pytest.mark.parametrize("method", ["svs", "behrens_ratering", "raymarch"])
+def test_every_gl_frame_has_its_issue_time_and_llvmpipe_no_device_time(tiny, method):
+    """fig4 published gpu_ms from llvmpipe (BR cached 24.7 ms against a 473 ms frame): now gpu_ms is only where
+    the driver's timer queries pass the calibration, and every GL render has cpu_ms, the issue time."""
+    from cloudbench.methods import gl
+
+    r = render(get_method(method), tiny, {}, warmup=1, frames=3)
+    t = r.timings
+    assert 0 < t["cpu_ms"] <= t["frame_ms"] * (1 + 1e-9)  # each frame's issue time is inside its wall time
+    software = "llvmpipe" in r.stats["renderer"]
+    assert (t["gpu_ms"] is None) == software and t["gpu_timer"]
+    ctx = gl.create_context()
+    try:
+        assert gl.timer_measures_device(ctx)[0] is not software
+    finally:
+        ctx.release()
