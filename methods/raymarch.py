@@ -1,15 +1,17 @@
 """`raymarch`: GPU ray marching, the method real-time renderers use today (docs/design.md §9).
 
-One full-screen pass: per pixel the view ray is clipped to the box and marched front to back in intervals
-of h = box diagonal / steps (so `steps` compares with `slices`). Each interval is composited with the slice
-methods' own per-sample rule (shared shader code): with `exact` the extinction and the sun's transmittance
-are read at the interval's midpoint and the view step is integrated exactly (Hillaire 2016's
-energy-conserving step), second order in h; `exact_step` and `riemann` read them at the interval's start.
-The sun's transmittance comes from a secondary march toward the sun (`shadow=march`, `light_steps` midpoint
-samples to the box exit) or from a light-transmittance volume (`shadow=volume`) built on the GPU one layer
-at a time each frame (`cache_shadow_volume`: once, in set-up) and read trilinearly. Where the density is
-zero nothing is marched toward the sun (exact: such an interval neither attenuates nor scatters). Marches
-stop once their transmittance is below `min_transmittance`; the bias that adds is bounded and reported.
+One full-screen pass: per pixel the view ray is clipped to the occupied box and its chord marched front to
+back in `steps` equal intervals, so every ray samples the medium it crosses `steps` times (a slice method's
+ray crosses at most `slices` slices: at equal counts the march is at least as fine on every ray). Each
+interval is composited with the slice methods' own per-sample rule (shared shader code): with `exact` the
+extinction and the sun's transmittance are read at the interval's midpoint and the view step is integrated
+exactly (Hillaire 2016's energy-conserving step), second order in h; `exact_step` and `riemann` read them at
+the interval's start. The sun's transmittance comes from a secondary march toward the sun (`shadow=march`,
+`light_steps` midpoint samples to the box exit) or from a light-transmittance volume (`shadow=volume`) built
+on the GPU one layer at a time each frame (`cache_shadow_volume`: once, in set-up) and read trilinearly. Where
+the density is zero nothing is marched toward the sun (exact: such an interval neither attenuates nor
+scatters). Marches stop once their transmittance is below `min_transmittance`; the bias that adds is bounded
+and reported.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ class Raymarch(GLMethod):
     samples_param = "steps"
     summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
     params = (
-        Param("steps", int, 200, "view samples across the box diagonal: world step = diagonal / steps",
+        Param("steps", int, 200, "view samples per ray: its chord through the occupied box in this many intervals",
               lo=1, hi=16384),
         Param("shadow", str, "march", "sun transmittance: a secondary march per sample, or a light volume",
               choices=("march", "volume")),
@@ -92,8 +94,10 @@ class Raymarch(GLMethod):
                                    self.light_channels() * gl.PRECISION[self.p["precision"]][1])
         return out
 
-    def step(self) -> float:
-        return float(np.linalg.norm(self.scene.box_max - self.scene.box_min)) / self.p["steps"]
+    def max_step(self) -> float:
+        """The longest interval of any ray: the occupied box's diagonal over `steps` (world units)."""
+        box = self.scene.occupied_box or (self.scene.box_min, self.scene.box_max)
+        return float(np.linalg.norm(box[1] - box[0])) / self.p["steps"]
 
     def march_passes(self) -> list[tuple[int, int]]:
         """(first interval, count) per pass. A ray crosses at most steps + 1 intervals (a jittered start
@@ -121,9 +125,12 @@ class Raymarch(GLMethod):
         tan_half = math.tan(math.radians(cam.fov) / 2.0)
         gl.set_uniforms(march, u_cam_forward=cam.forward, u_cam_right=cam.right, u_cam_up=cam.true_up,
                         u_screen_scale=np.array([tan_half * cam.width / cam.height, tan_half]),
-                        u_resolution=np.array([float(cam.width), float(cam.height)]), u_step=self.step(),
+                        u_resolution=np.array([float(cam.width), float(cam.height)]), u_steps=self.p["steps"],
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"],
                         u_has_sun=s.sun is not None, u_light_volume=1, u_prev=2)
+        box = s.occupied_box  # None: an empty grid, whose frame is a clear
+        if box is not None:
+            gl.set_uniforms(march, u_march_lo=box[0], u_march_hi=box[1])
         self.passes.append("march")
         self.march_plan = self.march_passes()
         # Split passes carry (radiance, T) in float buffers whatever `precision` is (only the image is stored
@@ -166,6 +173,10 @@ class Raymarch(GLMethod):
             self.shadow_volume_builds += 1
 
     def draw_frame(self):
+        if self.scene.occupied_box is None:  # nothing to march: radiance 0, view transmittance 1
+            self.use_target(self.eye_fbo)
+            self.eye_fbo.clear(0.0, 0.0, 0.0, 1.0)
+            return
         if self.uses_volume() and not (self.p["cache_shadow_volume"] and self.volume_built):
             self.build_light_volume()
         march = self.prog("march")
@@ -200,13 +211,13 @@ class Raymarch(GLMethod):
         peak_phase = float(m.phase_value(1.0 if m.phase != "hg" or m.hg_g >= 0 else -1.0))
         bound = eps * float(np.max(m.albedo)) * peak_phase * float(np.max(s.sun.irradiance))
         if self.p["integration"] == "riemann":
-            x = m.extinction * float(s.density.max()) * self.step()
+            x = m.extinction * float(s.density.max()) * self.max_step()
             bound *= max(1.0, x / -math.expm1(-x)) if x > 0 else 1.0
         return bound
 
     def extra_stats(self):
         out = super().extra_stats()
-        out.update(step=self.step(), termination_bias_bound=self.termination_bias_bound(),
+        out.update(max_step=self.max_step(), termination_bias_bound=self.termination_bias_bound(),
                    march_passes=len(self.march_passes()),
                    order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1,
                    shadow_volume_builds=self.shadow_volume_builds)

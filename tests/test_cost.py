@@ -59,10 +59,10 @@ def test_raymarch_light_volume_fetches(tiny):
 
 
 def _intervals(scene, steps) -> int:
+    """Every ray that crosses the occupied box marches its chord in `steps` intervals (docs/design.md §9)."""
     cam = scene.camera
-    t0, t1 = ray_box(cam.position, cam.pixel_directions(), scene.box_min, scene.box_max)
-    h = np.linalg.norm(scene.box_max - scene.box_min) / steps
-    return int(np.where(t1 > t0, np.ceil((t1 - t0) / h), 0).sum())
+    t0, t1 = ray_box(cam.position, cam.pixel_directions(), *scene.occupied_box)
+    return int((t1 > t0).sum()) * steps
 
 
 def test_svs_fragments_and_fetches_match_the_geometry(tiny):

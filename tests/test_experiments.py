@@ -266,8 +266,8 @@ def test_check_catches_a_coarse_shadow_buffer(monkeypatch):
 def test_check_allows_another_gpus_filter_weights(monkeypatch, weights):
     """The maxima allow for hardware that interpolates with 8-bit sub-texel weights (thresholds.toml), emulated:
     each filtered fetch samples where its fractional texel coordinate is quantised to 1/256 (truncated or
-    rounded), which LINEAR filtering then weights exactly. Truncated, raymarch-convention-grid moves from 0.000118
-    to 0.000609 (measured), past the 0.0006 of before; these are the cases it moves the most."""
+    rounded), which LINEAR filtering then weights exactly. Truncated, raymarch-convention-grid moves from 0.0000435
+    to 0.000563 (measured, steps per chord); these are the cases it moves the most."""
     from cloudbench.methods import gl
 
     quantised = "".join(f"""
@@ -321,7 +321,7 @@ def test_check_catches_half_voxel_offset(monkeypatch):
 
 def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     """The exact rule reads extinction and sun at each interval's midpoint; at its start (exact_step's
-    place) the coarse convention grid is 0.0115 off (measured), 12x its threshold."""
+    place) the coarse convention grid is 0.0063 off (measured, steps per chord), 7.4x its threshold."""
     from cloudbench.methods.raymarch import Raymarch
 
     original = Raymarch.defines

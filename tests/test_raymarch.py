@@ -29,13 +29,20 @@ def cumulus():
 
 
 @pytest.mark.parametrize("shadow", ["march", "volume"])
-def test_converges_to_the_quadrature(cumulus, shadow):
-    """Done-when of issue 10: at least 4x from 50 to 200 steps, at most 2% at 200. Measured at 64x64
-    (llvmpipe): march 0.138 -> 0.0070, volume 0.130 -> 0.0178 (its floor: trilinear transmittance between
-    texels)."""
+def test_within_two_percent_at_its_defaults(cumulus, shadow):
+    """200 steps per chord: march 0.0041, volume 0.0170 (its floor: trilinear transmittance between texels),
+    measured at 96x96. Before the steps were per chord (diagonal / steps): 0.0070 and 0.0178 at 64x64."""
     scene, ref = cumulus
-    coarse, fine = (rel_l2(_march(scene, steps=n, shadow=shadow).radiance, ref.radiance) for n in (50, 200))
-    assert coarse >= 4 * fine and fine <= 0.02, (coarse, fine)
+    assert rel_l2(_march(scene, shadow=shadow).radiance, ref.radiance) <= 0.02
+
+
+def test_view_march_is_second_order_in_its_steps(cumulus):
+    """With the sun's march fine (256 steps) the view march's own order shows: 50 -> 200 steps per chord divides
+    the error by 14.4 (0.0118 -> 0.00082, measured); first order would give 4. At the default 32 light steps the
+    sun march's error (0.004) is the floor from 100 steps on."""
+    scene, ref = cumulus
+    coarse, fine = (rel_l2(_march(scene, steps=n, light_steps=256).radiance, ref.radiance) for n in (50, 200))
+    assert coarse >= 12 * fine, (coarse, fine)
 
 
 def test_refined_view_and_light_march_reach_the_quadrature(cumulus):
@@ -47,11 +54,12 @@ def test_refined_view_and_light_march_reach_the_quadrature(cumulus):
 
 @pytest.mark.parametrize("shadow", ["march", "volume"])
 def test_slab_matches_closed_form(shadow):
-    """The slab is 0.2 thick in a box 17 across its diagonal: 200 steps put about two samples across it
-    (1.8% off, measured); 1000 steps, 0.08% (march). The light volume has 64 texels across its thickness."""
+    """The slab is 0.2 thick in a box 17 across its diagonal: with the world step diagonal / steps, 200 steps
+    put about two samples across it (1.8% off, measured); per chord every ray gets its 200. The light volume has
+    64 texels across its thickness."""
     scene = load_scene("slab")
     exact = slab_single_scattering(scene)
-    r = _march(scene, steps=1000, shadow=shadow)
+    r = _march(scene, shadow=shadow)
     assert rel_l2(r.radiance, exact) < 0.005
 
 

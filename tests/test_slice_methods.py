@@ -21,7 +21,7 @@ from cloudbench.metrics import rel_l2
 from cloudbench.plugins import get_method, method_names
 from cloudbench.scene import load_scene
 
-from .conftest import make_scene
+from .conftest import make_scene, slab_single_scattering
 
 SLICE_METHODS = tuple(method_names("slice"))
 RES = "camera.resolution=[64,64]"
@@ -281,3 +281,39 @@ def test_wide_field_near_the_switch_composites_every_pixel_in_order(angle, measu
     assert err < 1.5 * measured, err  # tolerance: another GPU's filtering; the unbent code gives 1.2 to 1.8
     fine = _gl("half_angle", scene, slices=800)  # measured 0.064 and 0.063: those pixels converge now
     assert rel_l2(fine.radiance[reversed_], ref.radiance[reversed_]) < err / 2.5
+
+
+# A stratus deck: a wide, thin layer (box 400 x 400 x 1, vertical optical depth 0.7), sun 30 degrees from its
+# normal, seen 50 degrees from it. Its single scattering is closed form (conftest.slab_single_scattering).
+def _deck():
+    sun = (math.sin(math.radians(30.0)), 0.0, math.cos(math.radians(30.0)))
+    view = math.radians(50.0)
+    return make_scene(box_min=(-200.0, -200.0, -0.5), box_max=(200.0, 200.0, 0.5), extinction=0.7, albedo=0.9,
+                      sun=sun, position=(0.0, -3.0 * math.sin(view), 3.0 * math.cos(view)), look_at=(0.0, 0.0, 0.0),
+                      up=(0.0, 1.0, 0.0), fov=20.0, resolution=(16, 16))
+
+
+def test_the_ray_marcher_is_within_half_a_percent_of_a_thin_layer_at_its_defaults():
+    """Every ray takes its 200 steps over its own chord: 4e-6 from the closed form (measured). With the world
+    step diagonal / steps of before it was 9.2% off: about one sample per ray."""
+    scene = _deck()
+    r = render(get_method("raymarch"), scene, {}, warmup=0, frames=1)
+    assert rel_l2(r.radiance, slab_single_scattering(scene)) < 5e-3
+
+
+# Slices span the occupied box's extent along their normal, 260 of the deck's 400 units at its tilt of about 40
+# degrees: at 200 slices the spacing (1.5) is wider than the layer (1), and the error is 36% (svs), 38%
+# (half_angle), 28% (behrens_ratering), measured, against the march's 4e-6 at 200 steps. Slicing converges as
+# the slices grow (a fact of the method: docs/design.md §3); measured from 800 to 3200 slices 0.102 -> 0.021
+# (svs) and 0.104 -> 0.023 (half_angle) with a 512-texel buffer, and BR from 200 to 800 view and light slices
+# 0.224 -> 0.076 (256 texels: its shadow volume at 3200 layers would be beyond the budget).
+@pytest.mark.parametrize("method,coarse,fine,fall", [
+    ("svs", {"slices": 800, "shadow_resolution": 512}, {"slices": 3200, "shadow_resolution": 512}, 3.5),
+    ("half_angle", {"slices": 800, "shadow_resolution": 512}, {"slices": 3200, "shadow_resolution": 512}, 3.5),
+    ("behrens_ratering", {"slices": 200, "light_slices": 200, "shadow_resolution": 256},
+     {"slices": 800, "light_slices": 800, "shadow_resolution": 256}, 2.5)])
+def test_slicing_a_thin_layer_converges_as_the_slices_grow(method, coarse, fine, fall):
+    scene = _deck()
+    exact = slab_single_scattering(scene)
+    errors = [rel_l2(render(get_method(method), scene, p, warmup=0, frames=1).radiance, exact) for p in (coarse, fine)]
+    assert errors[0] > fall * errors[1], errors

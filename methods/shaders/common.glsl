@@ -82,12 +82,17 @@ vec4 sun_attenuation(float optical_depth) {
 #endif
 }
 
-// (entry clipped at 0, exit) of o + t d through the box; a miss has exit <= entry
-vec2 box_hits(vec3 o, vec3 d) {
+// (entry clipped at 0, exit) of o + t d through the box [box_lo, box_hi]; a miss has exit <= entry
+vec2 box_hits_between(vec3 o, vec3 d, vec3 box_lo, vec3 box_hi) {
     vec3 inv = 1.0 / mix(d, vec3(1e-12), lessThan(abs(d), vec3(1e-12)));
-    vec3 ta = (u_box_min - o) * inv, tb = (u_box_min + u_box_size - o) * inv;
+    vec3 ta = (box_lo - o) * inv, tb = (box_hi - o) * inv;
     vec3 lo = min(ta, tb), hi = max(ta, tb);
     return vec2(max(max(max(lo.x, lo.y), lo.z), 0.0), min(min(hi.x, hi.y), hi.z));
+}
+
+// the same through the scene's box
+vec2 box_hits(vec3 o, vec3 d) {
+    return box_hits_between(o, d, u_box_min, u_box_min + u_box_size);
 }
 
 // The sun's transmittance at x inside the box: `steps` midpoint samples from x to the box exit toward the

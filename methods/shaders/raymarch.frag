@@ -1,10 +1,12 @@
-// Ray marching (docs/design.md §9): per pixel, the view ray clipped to the box and marched front to back
-// in intervals of world length u_step; per interval the extinction and the sun's transmittance are read at
+// Ray marching (docs/design.md §9): per pixel, the view ray clipped to the occupied box and its chord cut into
+// u_steps equal intervals (every ray samples the medium it crosses u_steps times, however thin the layer);
+// per interval the extinction and the sun's transmittance are read at
 // the sample point (its start for riemann and exact_step, its midpoint for exact) and composited with the
 // slice methods' per-sample rule (slice_terms, with no light interval: the sample is where the sun is read).
 //   SHADOW  0 = a secondary march of u_light_steps midpoint samples from the sample to the box exit toward
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
-//   JITTER  0 = interval boundaries at t0 + k h; 1 = shifted back by a per-pixel hash in [0, 1) of h
+//   JITTER  0 = interval boundaries at t0 + k h, h = chord / u_steps; 1 = shifted back by a per-pixel hash
+//           in [0, 1) of h (one interval more)
 // A pass marches intervals u_first .. u_first + u_count - 1 and carries on from the state (radiance, T) of
 // the pass before it: llvmpipe stops every loop of a shader once they have run 65535 iterations in all,
 // so there the march is split into passes that each stay under it (methods/raymarch.py).
@@ -14,7 +16,9 @@ uniform vec3 u_cam_right;
 uniform vec3 u_cam_up;
 uniform vec2 u_screen_scale;      // (tan(fov/2) * aspect, tan(fov/2))
 uniform vec2 u_resolution;        // pixels
-uniform float u_step;             // h = box diagonal / steps, world units
+uniform int u_steps;              // intervals per chord
+uniform vec3 u_march_lo;          // the occupied box, world units: outside it the density is exactly 0
+uniform vec3 u_march_hi;
 uniform int u_light_steps;
 uniform float u_min_transmittance;  // stop a march once its transmittance is below this (0: never)
 uniform bool u_has_sun;
@@ -42,8 +46,9 @@ vec4 sun_transmittance(vec3 x) {  // .x, or one channel per octave
 void main() {
     vec2 ndc = gl_FragCoord.xy / u_resolution * 2.0 - 1.0;
     vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
-    vec2 hit = box_hits(u_eye, w);
+    vec2 hit = box_hits_between(u_eye, w, u_march_lo, u_march_hi);
     float t0 = hit.x, t1 = hit.y;
+    float h = (t1 - t0) / float(u_steps);  // world units, this ray's own
     vec4 state = u_has_prev ? TEXEL2D(u_prev, ivec2(gl_FragCoord.xy)) : vec4(0.0, 0.0, 0.0, 1.0);
     vec3 radiance = state.rgb;
     float T = state.a;
@@ -52,12 +57,12 @@ void main() {
 #else
     float jitter = 0.0;
 #endif
-    int n = t1 > t0 ? int(ceil((t1 - t0) / u_step + jitter)) : 0;
+    int n = t1 > t0 ? u_steps + int(jitter > 0.0) : 0;
     n = T < u_min_transmittance ? 0 : min(n, u_first + u_count);  // an earlier pass may have stopped the ray
     float cos_theta = dot(w, u_sun);
     for (int k = u_first; k < n; ++k) {
-        float a = max(t0, t0 + (float(k) - jitter) * u_step);
-        float b = min(t1, t0 + (float(k) + 1.0 - jitter) * u_step);
+        float a = max(t0, t0 + (float(k) - jitter) * h);
+        float b = min(t1, t0 + (float(k) + 1.0 - jitter) * h);
         float dt = b - a;
         if (dt <= 0.0) continue;
 #if INTEGRATION == 2
