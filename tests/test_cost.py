@@ -151,3 +151,20 @@ def test_every_gl_frame_has_its_issue_time_and_llvmpipe_no_device_time(tiny, met
         assert gl.timer_measures_device(ctx)[0] is not software
     finally:
         ctx.release()
+
+
+def test_frame_cost_unit_costs_recover_planted_costs():
+    """The least squares of experiments/frame_cost.py tells draws, switches and copies apart from how the
+    series mix them (BR cached: draws only; svs: two draws and two switches a slice; BR: copies too)."""
+    import pandas as pd
+
+    from cloudbench.experiments.frame_cost import unit_costs
+
+    rows = []
+    for n in (25, 100, 400):
+        for series, draws, switches, copies, base in (("svs", 2 * n, 2 * n + 1, 0, 0.3), ("cached", n, 1, 0, 0.1),
+                                                      ("br", 2 * n, 2, n + 1, 0.2)):
+            rows.append({"method": "x", "series": series, "draw_calls": draws, "target_switches": switches,
+                         "copies": copies, "frame_ms": base + 0.004 * draws + 0.017 * switches + 0.019 * copies})
+    costs, rms = unit_costs(pd.DataFrame(rows))
+    assert costs == pytest.approx({"draw": 0.004, "target switch": 0.017, "copy": 0.019}, rel=1e-6) and rms < 1e-9
