@@ -58,7 +58,7 @@ class BehrensRatering(GLSliceMethod):
     def planned_textures(self):
         out = super().planned_textures()
         if self.scene.sun is not None:
-            res, bits = self.shadow_resolution(), self.light_channels() * gl.PRECISION[self.p["precision"]][1]
+            res, bits = self.shadow_resolution(), self.light_model.channels() * gl.PRECISION[self.p["precision"]][1]
             out.update(shadow_map=((res, res), bits), shadow_volume=((res, res, self.p["light_slices"] + 1), bits),
                        copy_buffer=((res * res,), bits))
         return out
@@ -75,7 +75,7 @@ class BehrensRatering(GLSliceMethod):
             self.slice_arrays(self.p["slices"])  # the slice index buffer, once
             return
         dtype, _ = gl.PRECISION[self.p["precision"]]
-        res, n_light, channels = self.shadow_resolution(), self.p["light_slices"], self.light_channels()
+        res, n_light, channels = self.shadow_resolution(), self.p["light_slices"], self.light_model.channels()
         self.shadow = self.allocate("shadow_map", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
         self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
         self.shadow_volume = self.allocate("shadow_volume",
@@ -116,7 +116,7 @@ class BehrensRatering(GLSliceMethod):
 
         def copy_layer(k):
             self.counts["copies"] += 1
-            self.shadow_fbo.read_into(self.pbo, components=self.light_channels(), dtype=dtype, alignment=1)
+            self.shadow_fbo.read_into(self.pbo, components=self.light_model.channels(), dtype=dtype, alignment=1)
             self.shadow_volume.write(self.pbo, viewport=(0, 0, k, res, res, 1), alignment=1)
 
         copy_layer(0)

@@ -1,29 +1,16 @@
-"""What every GL method shares (slice methods and the ray marcher): context, density texture, eye target,
-the per-sample rules' parameters, programs and their variants, timer and samples-passed queries, resource
-accounting, and the cost that does not depend on the rasteriser (docs/design.md §11).
-
-Cost. Every frame counts its draw calls, compute dispatches and render-target switches as it issues them,
-and a samples-passed query around the timed frames gives the fragments shaded. Where the protocol asks
-(`render(count=True)`, as the runner does for every row), after the timed frames one untimed *counting
-frame* runs the same draws with every program compiled with COUNT_FETCHES: each
-invocation counts its 3-D and 2-D texture fetches (and image loads) and adds them, with itself, to a
-storage buffer (`cost_counts`, one slot of three per program). So fetches are counted exactly, not derived;
-the tests check the counts against a count computed from the geometry in numpy on a tiny scene.
-
-Fill-rate floor (slice methods). With `floor_frames` > 0 the protocol also times the same draws with each
-program compiled with FLOOR: a shader that does only the method's fetches and writes through the same
-blending. The frame time over that floor says how much of the cost is the method's arithmetic.
-"""
+"""What every GL method shares (slice methods and the ray marcher): the GL plumbing. Context, density
+texture, eye target, programs, vertex arrays, targets and draws, timer and samples-passed queries, resource
+accounting and refusals. The rest lives in one place each: the light model (single scattering, octaves,
+Kniss) in `light_model`, the cost accounting (counts, counting and floor frames) in `gl_cost`, the slice
+geometry in `slicing` and `shaders/slice.vert`."""
 
 from __future__ import annotations
 
 import math
-import statistics
 import time
 
 import numpy as np
 
-from cloudbench.errors import ParameterError
 from cloudbench.method import Method, Param, Refusal
 
 from . import gl
@@ -34,9 +21,10 @@ from .gl import (
     broadcast_uniforms,
     read_rgba,
     renderer,
-    set_uniforms,
     texture_bytes,
 )
+from .gl_cost import CostAccounting
+from .light_model import LightModel
 
 # The per-sample rules of docs/design.md §3 and §9, in the order of the shader's INTEGRATION define, and the
 # order in 1 / samples each promises (half-space table of §3: riemann and exact_step are off by O(x),
@@ -44,79 +32,16 @@ from .gl import (
 INTEGRATION = ("riemann", "exact_step", "exact", "analytic")
 ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
 
-# Parameters every GL method has, whatever its sampling.
-GL_PARAMS = (
+# Parameters every GL method has, whatever its sampling, by name (a method lists the ones it takes).
+GL_PARAMS = {p.name: p for p in (
     Param("attenuation", str, "exp", "per-sample transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
           choices=("exp", "linear")),
     Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
     Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
-)
+)}
 
-COST_BINDING = 7  # the storage-buffer binding of cost_counts (common.glsl)
-
-# Wrenninge's octave approximation of multiple scattering (docs/design.md §10), for every GL method:
-# L = sum_i L_1(sigma_s a^i, sun path extinction sigma_t b^i, anisotropy g c^i); the view keeps sigma_t.
-# Each octave's sun transmittance is one channel of the light buffer, volume or march (four at most).
-OCTAVE_PARAMS = (
-    Param("scattering", str, "single", "single = single scattering (the paper's); octaves = Wrenninge's octave "
-          "approximation of multiple scattering", choices=("single", "octaves")),
-    Param("octaves", int, 3, "octaves N (scattering = octaves): one light channel each", lo=1, hi=4),
-    Param("octave_scattering", float, 0.5, "a: octave i scatters with sigma_s a^i", lo=0.0, hi=1.0),
-    Param("octave_extinction", float, 0.5, "b: octave i's sun path has extinction sigma_t b^i (a <= b: no "
-          "energy created)", lo=0.0, hi=1.0),
-    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0),
-)
-
-
-# Kniss et al. 2003's indirect term and the sideways spread of light (docs/design.md §10), for the methods
-# whose light buffer propagates slice to slice (svs, half_angle): a second light buffer whose channels are
-# blurred as they propagate. The blur's variance per axis grows as spread^2 mean free paths^2 (at density 1)
-# per unit optical depth crossed: zero in empty space, independent of the slice count.
-SPREAD_MAX = 16.0
-KNISS_PARAMS = (
-    Param("indirect_scattering", float, 1.0, "Kniss: the indirect light scatters albedo x this of what it "
-          "extinguishes, isotropically (above 1 it adds light, as the octaves' sum of a^i does)", lo=0.0, hi=4.0),
-    Param("indirect_extinction_r", float, 0.25, "Kniss: scale of sigma_t on the indirect light's path, red",
-          lo=0.0, hi=1.0),
-    Param("indirect_extinction_g", float, 0.25, "Kniss: the same, green", lo=0.0, hi=1.0),
-    Param("indirect_extinction_b", float, 0.25, "Kniss: the same, blue", lo=0.0, hi=1.0),
-    Param("indirect_spread", float, 1.0, "Kniss: sideways spread of the indirect light (its blur's standard "
-          "deviation: spread mean free paths at density 1 x sqrt(optical depth crossed))", lo=0.0, hi=SPREAD_MAX),
-)
-OCTAVE_SPREAD_PARAM = Param(
-    "octave_spread", float, 0.0, "octaves: sideways spread of octave i's light, blurred as it propagates (standard "
-    "deviation i x spread mean free paths at density 1 x sqrt(optical depth crossed)); 0 = none, no second buffer",
-    lo=0.0, hi=SPREAD_MAX)
-
-
-def spreading_params() -> tuple:
-    """The scattering choices and parameters of a method with a propagating light buffer."""
-    choices = (*OCTAVE_PARAMS[0].choices, "kniss")
-    scattering = Param("scattering", str, "single", OCTAVE_PARAMS[0].help + "; kniss = Kniss et al. 2003's "
-                       "blurred indirect term", choices=choices)
-    resolution = Param("spread_resolution", int, 0, "texels per side of the spread buffer, which carries the "
-                       "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: a "
-                       "quarter of the widest channel's spread across the box per texel, 8 to 128 and at most the "
-                       "shadow buffer's", lo=0, hi=4096)
-    return (scattering, *OCTAVE_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
-
-
-def octave_label(params: dict) -> str:
-    """The series suffix of the multiple-scattering approximation ('' for single scattering)."""
-    mode = params.get("scattering", "single")
-    if mode == "kniss":
-        w, r, g, b, s = (params.get(p.name, p.default) for p in KNISS_PARAMS)
-        ext = f"{r:g}" if r == g == b else f"{r:g}/{g:g}/{b:g}"
-        return f" + Kniss ({w:g}, {ext}, spread {s:g})"
-    if mode != "octaves":
-        return ""
-    n, a, b, c = (params.get(p.name, p.default) for p in OCTAVE_PARAMS[1:])
-    spread = params.get("octave_spread", 0.0)
-    return f" + {n} octaves ({a:g}, {b:g}, {c:g})" + (f", spread {spread:g}" if spread else "")
-
-
-class GLMethod(Method):
+class GLMethod(CostAccounting, Method):
     """Context, volume texture, eye target, programs, queries, accounting and cost for one GL render."""
 
     warmup_frames = 2
@@ -131,10 +56,7 @@ class GLMethod(Method):
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
-        if self.octaves() and self.p["octave_scattering"] > self.p["octave_extinction"]:
-            raise ParameterError(f"method {self.name}: octave_scattering = {self.p['octave_scattering']:g} exceeds "
-                                 f"octave_extinction = {self.p['octave_extinction']:g}; a <= b or the octaves "
-                                 f"create energy (Wrenninge 2013)")
+        self.light_model = LightModel(self.name, self.p)
         self.ctx = None  # set up by setup_gl; None again after close
         self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
@@ -150,10 +72,6 @@ class GLMethod(Method):
         self.counts = self._zero_counts()
         self.cost: dict = {}  # what the counting frame measured (stats)
         self.floor_ms: float | None = None
-
-    @staticmethod
-    def _zero_counts():
-        return {"draw_calls": 0, "dispatches": 0, "target_switches": 0, "copies": 0}
 
     @classmethod
     def sampling(cls, n: int) -> dict:
@@ -216,40 +134,9 @@ class GLMethod(Method):
         self.ctx.finish()
         return (time.perf_counter() - t0) * 1e3
 
-    def octaves(self) -> int:
-        """Octaves rendered: 0 for single scattering (and for a method without the octave parameters)."""
-        return self.p["octaves"] if self.p.get("scattering") == "octaves" else 0
-
-    def kniss(self) -> bool:
-        return self.p.get("scattering") == "kniss"
-
-    def light_channels(self) -> int:
-        """Channels of the sun's transmittance in light buffers and volumes: one per octave (Kniss: the direct
-        sun and the indirect RGB), or one."""
-        return 4 if self.octaves() or self.kniss() else 1
-
-    def light_extinction(self) -> np.ndarray:
-        """Per light channel, the scale of sigma_t on its sun path: b^i for octave i; Kniss: 1, then the
-        indirect extinctions; single scattering: 1."""
-        if self.octaves():
-            return self.p["octave_extinction"] ** np.arange(4.0)
-        if self.kniss():
-            return np.array([1.0, *(self.p[f"indirect_extinction_{c}"] for c in "rgb")])
-        return np.ones(4)
-
-    def spread(self) -> np.ndarray | None:
-        """Per light channel, the sideways spread (in mean free paths at density 1 per sqrt(optical depth)),
-        or None where no channel spreads (then there is no second light buffer)."""
-        if self.octaves() and self.p.get("octave_spread", 0.0) > 0:
-            return self.p["octave_spread"] * np.arange(4.0)  # octave i spreads i times as wide; 0 is single's
-        if self.kniss() and self.p["indirect_spread"] > 0:
-            return self.p["indirect_spread"] * np.array([0.0, 1.0, 1.0, 1.0])
-        return None
-
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", "OCTAVES": self.octaves(),
-            "KNISS": int(self.kniss()), **extra}
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(), **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -273,12 +160,7 @@ class GLMethod(Method):
                      u_eye=s.camera.position, u_volume=0)
         if s.sun is not None:
             broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
-        if self.octaves():
-            broadcast_uniforms(prog, u_octave=np.array([self.p["octave_scattering"], self.p["octave_extinction"],
-                                                  self.p["octave_phase"]]))
-        if self.kniss():
-            broadcast_uniforms(prog, u_indirect=float(self.p["indirect_scattering"]))
-        broadcast_uniforms(prog, u_light_extinction=self.light_extinction())
+        broadcast_uniforms(prog, **self.light_model.uniforms())
 
     # ------------------------------------------------------------------------ programs and their variants
 
@@ -297,22 +179,6 @@ class GLMethod(Method):
         else:
             prog = gl.program(self.ctx, vertex, shader, defines)
         return prog if gl.is_shared(prog) else self.own(prog)
-
-    def prog(self, key: str):
-        if self.variant == "plain":
-            return self.programs[key]
-        if (key, self.variant) not in self._variants:
-            vertex, shader, defines = self._program_specs[key]
-            extra = {"count": {"COUNT_FETCHES": 1}, "floor": {"FLOOR": 1},
-                     "floor_count": {"FLOOR": 1, "COUNT_FETCHES": 1}}[self.variant]
-            self._variants[key, self.variant] = self._compile(vertex, shader, {**defines, **extra})
-        variant = self._variants[key, self.variant]
-        if key not in self._synced:  # once per counting or floor frame: the set-up uniforms; the frame sets the
-            gl.copy_uniforms(self.programs[key], variant)  # rest on this program, and a second call keeps them
-            self._synced.add(key)
-        if self.variant in ("count", "floor_count"):
-            set_uniforms(variant, u_count_slot=list(self.programs).index(key))
-        return variant
 
     def vertex_array(self, prog, buffer=None):
         """The program's vertex array over `buffer` (the slice index buffer, "2f" (slice, vertex) pairs:
@@ -371,80 +237,6 @@ class GLMethod(Method):
         cam = self.scene.camera
         rgba = read_rgba(self.eye_fbo, cam.width, cam.height)
         return rgba[..., :3], rgba[..., 3]
-
-    def after_frames(self, frame_ms: float, floor_frames: int = 0, count: bool = False) -> dict:
-        """After the timed frames and the read-back: the counting frame if asked, and the floor frames."""
-        self.cost.update(self.counts, fragments=self.samples[-1] if self.samples else None)  # the last timed frame
-        if count:
-            self.count_frame()
-        if floor_frames > 0 and self.has_floor:
-            self.floor_ms = self.floor_frame_ms(floor_frames)
-            return {"floor_frame_ms": self.floor_ms, "fill_rate_floor_ratio": frame_ms / self.floor_ms}
-        return {}
-
-    def count_frame(self, floor: bool = False):
-        """One untimed frame with the COUNT_FETCHES programs (of the FLOOR ones with `floor`: the tests check
-        that they fetch what the method does); fills `self.cost`."""
-        # The counts are a function of the draw sequence, which the scene and the parameters fix: counted once
-        # per session (a sweep's repetitions and a resumed cell's twin share them).
-        counted = gl.session_cache("counted")
-        key = (self.name, self.scene.content_hash(), tuple(sorted(self.p.items())), floor)
-        if counted is not None and key in counted:
-            self.cost.update(counted[key])
-            return
-        slots = len(self.programs)
-        buf = self.ctx.buffer(np.zeros(slots * gl.COST_SPREAD * gl.COST_WORDS, np.uint32).tobytes())
-        try:
-            buf.bind_to_storage_buffer(COST_BINDING)
-            self.variant, self._synced = ("floor_count" if floor else "count"), set()
-            self.counts = self._zero_counts()
-            self._bound_target = None
-            self.draw_frame()
-            self.ctx.finish()
-            gl.check(self.ctx, f"in the counting frame of method {self.name}")
-            words = np.frombuffer(buf.read(), np.uint32).reshape(slots, gl.COST_SPREAD, 3, 2).astype(np.int64)
-            counts = (words[..., 0] + (words[..., 1] << 32)).sum(axis=1)  # (slots, 3): 64-bit counts
-        finally:
-            self.variant = "plain"
-            buf.release()
-        compute = [i for i, key in enumerate(self.programs) if self._program_specs[key][0] is None]
-        fragment = [i for i in range(slots) if i not in compute]
-        cam = self.scene.camera
-        fetches = int(counts[:, 1:].sum())
-        update = {
-            # the samples-passed query is read as 32 bits; the counter is 64
-            "fragments_query": self.cost.get("fragments"), "fragments": int(counts[fragment, 0].sum()),
-            "fragments_counted": int(counts[fragment, 0].sum()),
-            "compute_invocations": int(counts[compute, 0].sum()),  # dispatched, idle lanes of a group included
-            "texture_fetches_3d": int(counts[:, 1].sum()), "texture_fetches_2d": int(counts[:, 2].sum()),
-            "texture_fetches": fetches, "fetches_per_pixel": fetches / (cam.width * cam.height),
-            "fetch_count": "counted",  # by the counting frame's shader counters, not derived from the geometry
-            **{f"program_fetches_{name}": int(counts[i, 1:].sum()) for i, name in enumerate(self.programs)},
-            **{f"program_invocations_{name}": int(counts[i, 0]) for i, name in enumerate(self.programs)},
-        }
-        self.cost.update(update)
-        self.counts = self._zero_counts()
-        if counted is not None:
-            counted[key] = update
-
-    def floor_frame_ms(self, frames: int) -> float:
-        """Median wall time of `frames` frames (after one warm-up) with the FLOOR programs."""
-        self.variant = "floor"
-        try:
-            times = []
-            for i in range(frames + 1):
-                self._synced = set()
-                t0 = time.perf_counter()
-                self.counts = self._zero_counts()
-                self._bound_target = None
-                self.draw_frame()
-                self.ctx.finish()
-                if i:
-                    times.append((time.perf_counter() - t0) * 1e3)
-            gl.check(self.ctx, f"in the floor frames of method {self.name}")
-        finally:
-            self.variant = "plain"
-        return float(statistics.median(times))
 
     # ------------------------------------------------------------------------ reporting and closing
 

@@ -23,7 +23,8 @@ import numpy as np
 from cloudbench.method import Param
 
 from . import gl
-from .gl_method import GL_PARAMS, OCTAVE_PARAMS, ORDER, GLMethod, octave_label
+from .gl_method import GL_PARAMS, ORDER, GLMethod
+from .light_model import OCTAVE_PARAMS, octave_label
 
 # the light volume's image format per `precision` and channels (one, or one per octave)
 _IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8", (16, 4): "rgba16f",
@@ -56,7 +57,7 @@ class Raymarch(GLMethod):
         Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
               "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
               lo=0.0, hi=1.0),
-    ) + GL_PARAMS + OCTAVE_PARAMS
+    ) + tuple(GL_PARAMS.values()) + OCTAVE_PARAMS
 
     @classmethod
     def refined(cls, params: dict, factor: int) -> dict:
@@ -91,7 +92,7 @@ class Raymarch(GLMethod):
             out[f"march_state_{k}"] = ((cam.width, cam.height), 16)
         if self.uses_volume():
             out["light_volume"] = (self.light_volume_dims(),
-                                   self.light_channels() * gl.PRECISION[self.p["precision"]][1])
+                                   self.light_model.channels() * gl.PRECISION[self.p["precision"]][1])
         return out
 
     def max_step(self) -> float:
@@ -145,7 +146,7 @@ class Raymarch(GLMethod):
             return
         dims = self.light_volume_dims()
         dtype, _ = gl.PRECISION[self.p["precision"]]
-        channels = self.light_channels()
+        channels = self.light_model.channels()
         self.light_volume = self.allocate("light_volume", lambda: self.ctx.texture3d(dims, channels, dtype=dtype))
         self.light_volume.repeat_x = self.light_volume.repeat_y = self.light_volume.repeat_z = False
         build = self.make_program("light", None, "light_volume.comp",

@@ -12,7 +12,8 @@ from cloudbench.method import Param
 
 from . import gl, slicing
 from .geometry import ray_box
-from .gl_method import GL_PARAMS, INTEGRATION, OCTAVE_PARAMS, ORDER, GLMethod, octave_label
+from .gl_method import GL_PARAMS, INTEGRATION, ORDER, GLMethod
+from .light_model import OCTAVE_PARAMS, octave_label
 
 __all__ = ["INTEGRATION", "ORDER", "SLICE_PARAMS", "GLSliceMethod", "auto_shadow_resolution"]
 
@@ -21,13 +22,13 @@ SLICE_PARAMS = (
     Param("integration", str, "exact", "per-slice rule (docs/design.md §3): riemann is the paper's; exact_step "
           "= exact view step, sun at the slice; exact = exact step with the sun half an interval in; analytic = "
           "both exponentials integrated", choices=INTEGRATION),
-    GL_PARAMS[0],  # attenuation
-    GL_PARAMS[1],  # precision
+    GL_PARAMS["attenuation"],
+    GL_PARAMS["precision"],
     Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
           "2.5 x slices, where the buffer's own error stays under about 2% of the slicing error, and at most "
           "what the density grid resolves in light space (8 texels per period of the projected grid), 4096 and "
           "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192),
-    GL_PARAMS[2],  # memory_budget_mb
+    GL_PARAMS["memory_budget_mb"],
 ) + OCTAVE_PARAMS
 
 

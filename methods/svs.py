@@ -17,7 +17,7 @@ import numpy as np
 from cloudbench.method import Param, Refusal
 
 from . import gl, slicing
-from .gl_method import OCTAVE_PARAMS, spreading_params
+from .light_model import OCTAVE_PARAMS, spreading_params
 from .slice_method import SLICE_PARAMS, GLSliceMethod
 
 # The spread pass's kernel (light_spread.frag) has taps one texel away, each with weight at most this: the
@@ -45,7 +45,7 @@ class SVS(GLSliceMethod):
                 f"{MAX_SPREAD_SUBSTEPS} sub-steps of the spread buffer's blur can give"}
 
     def spreading(self) -> bool:
-        return self.scene.sun is not None and self.spread() is not None
+        return self.scene.sun is not None and self.light_model.spread() is not None
 
     def planned_textures(self):
         out = super().planned_textures()
@@ -53,7 +53,7 @@ class SVS(GLSliceMethod):
             res, bits = self.shadow_resolution(), gl.PRECISION[self.p["precision"]][1]
             # spreading, the shadow buffer keeps channel 0 (single scattering's, sharp) and the spread
             # buffer and its scratch copy carry the channels that spread
-            channels = 1 if self.spreading() else self.light_channels()
+            channels = 1 if self.spreading() else self.light_model.channels()
             out["shadow_buffer"] = ((res, res), channels * bits)
             if self.spreading():
                 n = self.spread_plan()[0]
@@ -83,7 +83,7 @@ class SVS(GLSliceMethod):
         if not res:
             depth_along_sun = float(np.ptp(slicing.box_corners(*box) @ self.light.d_l))
             box_depth = s.medium.extinction * float(s.density.max()) * depth_along_sun
-            sigma = float(self.spread().max()) / s.medium.extinction * math.sqrt(max(box_depth, 0.0))
+            sigma = float(self.light_model.spread().max()) / s.medium.extinction * math.sqrt(max(box_depth, 0.0))
             wanted = float(self.light.size.max()) / max(sigma / AUTO_SPREAD_TEXELS_PER_SIGMA, 1e-12)
             res = 1 << max(0, math.ceil(math.log2(max(wanted, 1.0))))
             res = int(min(max(res, AUTO_SPREAD_MIN), AUTO_SPREAD_MAX, self.shadow_resolution()))
@@ -101,7 +101,7 @@ class SVS(GLSliceMethod):
         if s.sun is not None:  # a scene without a sun gets no shadow buffer and no light pass
             dtype, _ = gl.PRECISION[self.p["precision"]]
             res = self.shadow_resolution()
-            channels = 1 if self.spreading() else self.light_channels()  # one sun transmittance per octave
+            channels = 1 if self.spreading() else self.light_model.channels()  # one sun transmittance per octave
             self.shadow = self.allocate("shadow_buffer", lambda: self.ctx.texture((res, res), channels, dtype=dtype))
             self.shadow.repeat_x = self.shadow.repeat_y = False
             self.shadow_fbo = self.own(self.ctx.framebuffer([self.shadow]))
@@ -123,7 +123,7 @@ class SVS(GLSliceMethod):
         and (texel_u / texel_v)^2, which turns it into texels along v."""
         texel = self.light.size / res  # world units per texel along u and v
         mfp = 1.0 / self.scene.medium.extinction  # mean free path at density 1
-        return (self.spread() * mfp / texel[0]) ** 2, float((texel[0] / texel[1]) ** 2)
+        return (self.light_model.spread() * mfp / texel[0]) ** 2, float((texel[0] / texel[1]) ** 2)
 
     def spread_substeps(self, light_interval: float, res: int) -> int:
         """Sub-steps per slice that keep every outer weight at or below MAX_TAP_WEIGHT where the slice

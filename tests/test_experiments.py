@@ -333,9 +333,9 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
 def test_check_catches_lost_light_channels(monkeypatch):
     """Octaves with a light buffer of one channel: the shader reads (r, 0, 0, 1) from it, so octaves 1 and 2
     are black and the last is unattenuated."""
-    from cloudbench.methods.gl_method import GLMethod
+    from cloudbench.methods.light_model import LightModel
 
-    monkeypatch.setattr(GLMethod, "light_channels", lambda self: 1)
+    monkeypatch.setattr(LightModel, "channels", lambda self: 1)
     assert "svs-octaves-multiple" in _breaches("svs-octaves-multiple")
 
 
