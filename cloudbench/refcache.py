@@ -124,9 +124,10 @@ def reference_for(scene, method: str = plugins.DEFAULT_REFERENCE, params: dict |
 
 @contextlib.contextmanager
 def _rendering(entry: str):
-    """Hold the entry's lock while it is rendered, so that processes sharing the cache (the test suite's
-    workers, Dask workers on one host, CI stages) render each reference once; whoever waited then finds it
-    cached. An advisory flock: released by the kernel if the holder dies, so a killed renderer never blocks."""
+    """Hold the entry's lock while it is rendered, so that processes sharing the cache through `reference_for`
+    (the test suite's workers, runs side by side) render each reference once; whoever waited then finds it
+    cached. An advisory flock: released by the kernel if the holder dies, so a killed renderer never blocks (a
+    hung one blocks its waiters as long as it hangs). The Dask executor schedules each reference once itself."""
     import fcntl
 
     locks = cache_dir() / ".locks"

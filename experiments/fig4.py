@@ -71,8 +71,10 @@ def report(table, out, quick):
              "Errors against the `reference` quadrature of single scattering (so Mitsuba's multiple "
              "scattering row shows model error, not discretisation error); `reference_noise` is the "
              "quadrature's estimated own error. Frame times are wall time after glFinish on this machine; "
-             "`cpu_ms` is the part of it spent issuing the frame's commands (Python and driver, before the "
-             "finish). " + _gpu_timer_note(t), "", markdown(t[cols]), "",
+             "`cpu_ms` is the part of it spent issuing the frame's commands, before the finish (on llvmpipe a "
+             "render-target switch rasterises the queued draws before it returns, so for the slice methods it is "
+             "most of the frame, not Python). " + _gpu_timer_note(t), "",
+             markdown(t[[c for c in cols if c in t]]), "",
              "What each GL frame costs whatever the rasteriser (docs/design.md §11): draw calls, render-target "
              "switches, fragments shaded (samples-passed query), texture fetches (3-D and 2-D, counted exactly in "
              "a separate counting frame) and fetches per image pixel; `fill_rate_floor_ratio` is the frame time "

@@ -143,7 +143,12 @@ def timer_measures_device(ctx) -> tuple[bool, str]:
     TIMER_MIN_SHARE of that (and not more than it). Once per process and renderer."""
     name = renderer(ctx)
     if name not in _timer_verdicts:
-        _timer_verdicts[name] = _timer_calibration(ctx)
+        if any(soft in name.lower() for soft in ("llvmpipe", "softpipe", "swrast")):
+            # a software rasteriser has no device to time; the calibration agrees (measured), this makes it a rule
+            _timer_verdicts[name] = (False, f"{name.split(' |')[0]} is a software rasteriser: its timer queries "
+                                            f"do not measure a device, {_timer_calibration(ctx)[1]}")
+        else:
+            _timer_verdicts[name] = _timer_calibration(ctx)
     return _timer_verdicts[name]
 
 

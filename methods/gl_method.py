@@ -155,7 +155,9 @@ class GLMethod(CostAccounting, Method):
     def set_common_uniforms(self, prog):
         # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene
+        occupied = s.occupied_box or (s.box_min, s.box_max)  # an empty grid: never marched through
         broadcast_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
+                           u_occupied_lo=occupied[0], u_occupied_hi=occupied[1],
                      u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
                      u_eye=s.camera.position, u_volume=0)
         if s.sun is not None:

@@ -7,7 +7,7 @@ interval is composited with the slice methods' own per-sample rule (shared shade
 extinction and the sun's transmittance are read at the interval's midpoint and the view step is integrated
 exactly (Hillaire 2016's energy-conserving step), second order in h; `exact_step` and `riemann` read them at
 the interval's start. The sun's transmittance comes from a secondary march toward the sun (`shadow=march`,
-`light_steps` midpoint samples to the box exit) or from a light-transmittance volume (`shadow=volume`) built
+`light_steps` midpoint samples to the occupied box's exit) or from a light-transmittance volume (`shadow=volume`) built
 on the GPU one layer at a time each frame (`cache_shadow_volume`: once, in set-up) and read trilinearly. Where
 the density is zero nothing is marched toward the sun (exact: such an interval neither attenuates nor
 scatters). Marches stop once their transmittance is below `min_transmittance`; the bias that adds is bounded
@@ -45,7 +45,8 @@ class Raymarch(GLMethod):
               lo=1, hi=16384),
         Param("shadow", str, "march", "sun transmittance: a secondary march per sample, or a light volume",
               choices=("march", "volume")),
-        Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to box exit", lo=1, hi=4096),
+        Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to the occupied box's exit",
+              lo=1, hi=4096),
         Param("shadow_resolution", int, 0, "light volume texels on every axis; 0 = the density grid's own "
               f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048),
         Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up"),
@@ -129,9 +130,6 @@ class Raymarch(GLMethod):
                         u_resolution=np.array([float(cam.width), float(cam.height)]), u_steps=self.p["steps"],
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"],
                         u_has_sun=s.sun is not None, u_light_volume=1, u_prev=2)
-        box = s.occupied_box  # None: an empty grid, whose frame is a clear
-        if box is not None:
-            gl.set_uniforms(march, u_march_lo=box[0], u_march_hi=box[1])
         self.passes.append("march")
         self.march_plan = self.march_passes()
         # Split passes carry (radiance, T) in float buffers whatever `precision` is (only the image is stored

@@ -15,7 +15,7 @@ from cloudbench.scene import scene_from_dict
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _reference_cache(tmp_path_factory):
+def _reference_cache(request, tmp_path_factory):
     """Where the references the tests render are cached: the cache CLOUDBENCH_CACHE names, when it names one
     (CI: one cache for every stage and the tests, so the references the quick runs made are not rendered
     again here), else a folder of the session's own, never the checkout's results/cache.
@@ -27,17 +27,17 @@ def _reference_cache(tmp_path_factory):
     `cache` fixtures do); those are the tests that check the cache itself."""
     saved = refcache.CACHE_DIR
     shared = os.environ.get("CLOUDBENCH_CACHE")
-    refcache.CACHE_DIR = Path(shared) if shared else _run_folder(tmp_path_factory) / "reference-cache"
+    refcache.CACHE_DIR = Path(shared) if shared else _run_folder(request.config, tmp_path_factory) / "reference-cache"
     yield
     refcache.CACHE_DIR = saved
 
 
-def _run_folder(tmp_path_factory) -> Path:
+def _run_folder(config, tmp_path_factory) -> Path:
     """A folder of this test run's own: under pytest-xdist (test.sh runs the suite on every core) the workers'
-    common parent, so that a reference one worker rendered is not rendered again by the other; entries are
-    published atomically (refcache.store), so two workers rendering one reference at once is only wasted time."""
+    common parent, so that a reference one worker rendered the other finds (refcache locks an entry while it is
+    rendered, and publishes it atomically)."""
     base = tmp_path_factory.getbasetemp()
-    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    return base.parent if hasattr(config, "workerinput") else base  # workerinput: set on xdist workers only
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -147,8 +147,8 @@ def test_every_gl_frame_has_its_issue_time_and_llvmpipe_no_device_time(tiny, met
     software = "llvmpipe" in r.stats["renderer"]
     assert (t["gpu_ms"] is None) == software and t["gpu_timer"]
     ctx = gl.create_context()
-    try:
-        assert gl.timer_measures_device(ctx)[0] is not software
+    try:  # the calibration itself, not only the rule that a software rasteriser has no device to time
+        assert gl._timer_calibration(ctx)[0] is not software and gl.timer_measures_device(ctx)[0] is not software
     finally:
         ctx.release()
 

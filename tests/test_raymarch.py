@@ -30,8 +30,8 @@ def cumulus():
 
 @pytest.mark.parametrize("shadow", ["march", "volume"])
 def test_within_two_percent_at_its_defaults(cumulus, shadow):
-    """200 steps per chord: march 0.0041, volume 0.0170 (its floor: trilinear transmittance between texels),
-    measured at 96x96. Before the steps were per chord (diagonal / steps): 0.0070 and 0.0178 at 64x64."""
+    """200 steps per chord: march 0.0032, volume 0.0167 at 64x64 (its floor: trilinear transmittance between
+    texels), measured; with the world step diagonal / steps of before: 0.0070 and 0.0178."""
     scene, ref = cumulus
     assert rel_l2(_march(scene, shadow=shadow).radiance, ref.radiance) <= 0.02
 
@@ -39,7 +39,7 @@ def test_within_two_percent_at_its_defaults(cumulus, shadow):
 def test_view_march_is_second_order_in_its_steps(cumulus):
     """With the sun's march fine (256 steps) the view march's own order shows: 50 -> 200 steps per chord divides
     the error by 14.4 (0.0118 -> 0.00082, measured); first order would give 4. At the default 32 light steps the
-    sun march's error (0.004) is the floor from 100 steps on."""
+    sun march's error is the floor from about 100 steps on."""
     scene, ref = cumulus
     coarse, fine = (rel_l2(_march(scene, steps=n, light_steps=256).radiance, ref.radiance) for n in (50, 200))
     assert coarse >= 12 * fine, (coarse, fine)

@@ -31,6 +31,8 @@ uint cost_fetch2d = 0u;
 uniform sampler3D u_volume;      // density at cell centres, LINEAR + CLAMP_TO_EDGE = the scene model
 uniform vec3 u_box_min;
 uniform vec3 u_box_size;
+uniform vec3 u_occupied_lo;     // the occupied box (the scene model's): outside it the density is exactly 0
+uniform vec3 u_occupied_hi;
 uniform float u_extinction;      // sigma_t per world unit at density 1
 uniform vec3 u_albedo;
 uniform vec3 u_irradiance;       // sun E, on a plane perpendicular to the rays
@@ -100,7 +102,9 @@ vec2 box_hits(vec3 o, vec3 d) {
 // with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
 // Per octave channel (sun_attenuation); it stops once every channel in use is below min_t.
 vec4 sun_march(vec3 x, int steps, float min_t) {
-    float ds = max(box_hits(x, u_sun).y, 0.0) / float(steps);  // rounding may put x just outside a face
+    // to where the sun's ray leaves the occupied box (beyond it nothing attenuates); a ray that misses it has
+    // exit <= 0 and T = 1; rounding may put x just outside a face
+    float ds = max(box_hits_between(x, u_sun, u_occupied_lo, u_occupied_hi).y, 0.0) / float(steps);
     vec4 t = vec4(1.0);
     for (int j = 0; j < steps; ++j) {
         t *= sun_attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);

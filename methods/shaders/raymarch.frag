@@ -3,7 +3,7 @@
 // per interval the extinction and the sun's transmittance are read at
 // the sample point (its start for riemann and exact_step, its midpoint for exact) and composited with the
 // slice methods' per-sample rule (slice_terms, with no light interval: the sample is where the sun is read).
-//   SHADOW  0 = a secondary march of u_light_steps midpoint samples from the sample to the box exit toward
+//   SHADOW  0 = a secondary march of u_light_steps midpoint samples from the sample to the occupied box's exit toward
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
 //   JITTER  0 = interval boundaries at t0 + k h, h = chord / u_steps; 1 = shifted back by a per-pixel hash
 //           in [0, 1) of h (one interval more)
@@ -17,8 +17,6 @@ uniform vec3 u_cam_up;
 uniform vec2 u_screen_scale;      // (tan(fov/2) * aspect, tan(fov/2))
 uniform vec2 u_resolution;        // pixels
 uniform int u_steps;              // intervals per chord
-uniform vec3 u_march_lo;          // the occupied box, world units: outside it the density is exactly 0
-uniform vec3 u_march_hi;
 uniform int u_light_steps;
 uniform float u_min_transmittance;  // stop a march once its transmittance is below this (0: never)
 uniform bool u_has_sun;
@@ -46,7 +44,7 @@ vec4 sun_transmittance(vec3 x) {  // .x, or one channel per octave
 void main() {
     vec2 ndc = gl_FragCoord.xy / u_resolution * 2.0 - 1.0;
     vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
-    vec2 hit = box_hits_between(u_eye, w, u_march_lo, u_march_hi);
+    vec2 hit = box_hits_between(u_eye, w, u_occupied_lo, u_occupied_hi);
     float t0 = hit.x, t1 = hit.y;
     float h = (t1 - t0) / float(u_steps);  // world units, this ray's own
     vec4 state = u_has_prev ? TEXEL2D(u_prev, ivec2(gl_FragCoord.xy)) : vec4(0.0, 0.0, 0.0, 1.0);
