@@ -138,6 +138,10 @@ class ResultTable:
         self.frame = pd.concat([self.frame, pd.DataFrame([row])], ignore_index=True)
 
     def write(self) -> None:
+        """The record, from the rows so far; none where no row was ever scored (a run that failed before its
+        first row leaves no empty table that would read as a finished run of nothing)."""
+        if not len(self.frame) and not self.parquet.exists():
+            return
         self.folder.mkdir(parents=True, exist_ok=True)
         with atomic.atomic_path(self.parquet) as tmp:
             self.frame.to_parquet(tmp, index=False)

@@ -8,6 +8,7 @@ marching by itself (docs/design.md §11)."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
@@ -107,23 +108,17 @@ def report(table, out, quick):
             "it is most of the frame); the floor is the same draws and switches with shaders that only fetch and "
             "blend.", "", markdown(sweep[cols].sort_values(["series", "count"])), "",
             "Cost per slice (or step, for the ray marcher: its steps are shader work, one draw a frame), the median "
-            "share of issue time, and the frame over its floor at 200:", "", markdown(pd_frame(per_slice)), "",
+            "share of issue time, and the frame over its floor at 200:", "", markdown(pd.DataFrame(per_slice)), "",
             f"Unit costs, least squares over the slice methods' rows (residual {rms:.3g} ms rms): "
             + ", ".join(f"{k} {1e3 * v:.1f} us" for k, v in costs.items()) + ".", "",
             f"The default frame at 8x8 over the same at {big}: the share that does not shrink with pixels "
             "(the shadow buffer's fill stays; on a GPU the fill shrinks and this share grows).", "",
-            markdown(pd_frame(share)), ""]
+            markdown(pd.DataFrame(share)), ""]
 
 
 def _at(g, count, column):
     row = g[g["count"] == count]
     return float(row[column].iloc[0]) if len(row) and column in row and row[column].notna().any() else np.nan
-
-
-def pd_frame(rows):
-    import pandas as pd
-
-    return pd.DataFrame(rows)
 
 
 def headline(table) -> str:

@@ -88,16 +88,16 @@ class BehrensRatering(GLSliceMethod):
         self.set_common_uniforms(light)
         # light slices over the occupied box only (an empty grid: over the whole box, never drawn from)
         self.light = self.light_frame()
-        self.light_stack = slicing.slice_plan(self.light.d_l, n_light, *(self.slice_box() or (s.box_min, s.box_max)))
+        self.light_plan = slicing.slice_plan(self.light.d_l, n_light, *(self.slice_box() or (s.box_min, s.box_max)))
         gl.set_uniforms(light, u_clip_from_world=slicing.light_projection(self.light),
-                        u_light_interval=self.light_stack.spacing)
+                        u_light_interval=self.light_plan.spacing)
         gl.set_uniforms(eye, u_light_u=self.light.u_axis, u_light_v=self.light.v_axis,
                         u_light_lo=self.light.lo, u_light_size=self.light.size, u_light_dir=self.light.d_l,
-                        u_light_s0=self.light_stack.s_min, u_light_spacing=self.light_stack.spacing,
+                        u_light_s0=self.light_plan.s_min, u_light_spacing=self.light_plan.spacing,
                         u_light_layers=float(n_light + 1), u_shadow_volume=1)
         # one slice index buffer for both passes; the light slices never move, so their plan is set once here
         self.slice_arrays(max(self.p["slices"], n_light))
-        self.use_plan(self.light_stack, "light")
+        self.use_plan(self.light_plan, "light")
         self.volume_built = False
         if self.p["cache_shadow_volume"]:
             self.shadow_volume_ms = self.timed_build(self.build_shadow_volume)
@@ -120,9 +120,8 @@ class BehrensRatering(GLSliceMethod):
             self.shadow_volume.write(self.pbo, viewport=(0, 0, k, res, res, 1), alignment=1)
 
         copy_layer(0)
-        stack = self.light_stack
-        (light_vao,) = self.slice_arrays(stack.n, "light")
-        for i in range(stack.n):
+        (light_vao,) = self.slice_arrays(self.light_plan.n, "light")
+        for i in range(self.light_plan.n):
             self.draw_slice(light_vao, i)
             copy_layer(i + 1)
         self.ctx.disable(moderngl.BLEND)

@@ -92,8 +92,7 @@ void main() {
 def _timer_calibration(ctx) -> tuple[bool, str]:
     import moderngl
 
-    prog = ctx.program(vertex_shader="#version 430 core\nvoid main() { vec2 p = vec2(gl_VertexID & 1, "
-                       "gl_VertexID >> 1) * 4.0 - 1.0; gl_Position = vec4(p, 0.0, 1.0); }",
+    prog = ctx.program(vertex_shader=_header({}) + (SHADER_DIR / "fullscreen.vert").read_text(),
                        fragment_shader=_CALIBRATION_FRAG)
     vao = ctx.vertex_array(prog, [])
     # many tiles, as a frame has: llvmpipe's query covers one rasteriser thread's share of a multi-tile draw

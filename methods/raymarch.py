@@ -7,11 +7,11 @@ interval is composited with the slice methods' own per-sample rule (shared shade
 extinction and the sun's transmittance are read at the interval's midpoint and the view step is integrated
 exactly (Hillaire 2016's energy-conserving step), second order in h; `exact_step` and `riemann` read them at
 the interval's start. The sun's transmittance comes from a secondary march toward the sun (`shadow=march`,
-`light_steps` midpoint samples to the occupied box's exit) or from a light-transmittance volume (`shadow=volume`) built
-on the GPU one layer at a time each frame (`cache_shadow_volume`: once, in set-up) and read trilinearly. Where
-the density is zero nothing is marched toward the sun (exact: such an interval neither attenuates nor
-scatters). Marches stop once their transmittance is below `min_transmittance`; the bias that adds is bounded
-and reported.
+`light_steps` midpoint samples to the occupied box's exit) or from a light-transmittance volume
+(`shadow=volume`) built on the GPU one layer at a time each frame (`cache_shadow_volume`: once, in set-up) and
+read trilinearly. Where the density is zero nothing is marched toward the sun (exact: such an interval neither
+attenuates nor scatters). Marches stop once their transmittance is below `min_transmittance`; the bias that
+adds is bounded and reported.
 """
 
 from __future__ import annotations

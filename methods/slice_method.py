@@ -143,14 +143,13 @@ class GLSliceMethod(GLMethod):
         """The vertex array of each program `key` over the slice index buffer: (i, k) for slice i = 0 .. count-1
         and polygon vertex k = 0 .. 5, made once at set-up (again only if a frame needs more slices), so a frame
         uploads nothing: the vertex shader makes the polygon from the plan's uniforms (`use_plan`)."""
-        k = slicing.SLICE_POLYGON_VERTICES
-        if self.vbo is None or self.vbo.size < count * k * 8:
+        index = slicing.slice_vertex_index(count)
+        if self.vbo is None or self.vbo.size < index.nbytes:
             for obj in [self.vbo, *self.vaos.values()] if self.vbo is not None else []:
                 self.owned.remove(obj)
                 obj.release()
             self.vaos = {}
-            index = np.stack(np.meshgrid(np.arange(count), np.arange(k), indexing="ij"), axis=-1)
-            self.vbo = self.own(self.ctx.buffer(index.astype(np.float32).tobytes()))
+            self.vbo = self.own(self.ctx.buffer(index.tobytes()))
             self.memory["slice_vertices"] = self.vbo.size
         return [self.vertex_array(self.prog(key), self.vbo) for key in keys]
 

@@ -69,6 +69,13 @@ def slice_axes(view: np.ndarray, sun: np.ndarray | None, ratio: float) -> SliceA
 SLICE_POLYGON_VERTICES = 6
 
 
+def slice_vertex_index(count: int) -> np.ndarray:
+    """(count, 6, 2) float32: (slice i, polygon vertex k) for every vertex slice.vert makes, the static buffer
+    the slices are drawn from (slice i is vertices 6 i .. 6 i + 5)."""
+    i, k = np.meshgrid(np.arange(count), np.arange(SLICE_POLYGON_VERTICES), indexing="ij")
+    return np.stack([i, k], axis=-1).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class SlicePlan:
     """N planes perpendicular to `normal` across the box [lo, hi], at s_i = s_min + (i + 1/2) d, i = 0 (first

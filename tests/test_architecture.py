@@ -38,10 +38,12 @@ def cache(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------- nothing ran: the run fails
 
 
-@pytest.mark.parametrize("argv", [["run", "stability", "--quick"], ["run", "fig4", "--quick"], ["check"]])
+@pytest.mark.parametrize("argv", [["run", "stability", "--quick"], ["run", "fig4", "--quick"],
+                                  ["run", "frame_cost", "--quick"], ["check"]])
 def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
     """EGL made unavailable: every command that would render a slice method exits non-zero, says why, and
-    leaves no report behind (the runs before this design reported 99 of 99 passing)."""
+    leaves no report behind (the runs before this design reported 99 of 99 passing), and no table but one of
+    the rows it scored before the failure (before, a run that failed at its first cell left an empty table)."""
     out = tmp_path / "out"
     env = {**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": "/nonexistent", "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
     full = [*argv, "-o", str(out)] if argv[0] == "run" else argv
@@ -51,8 +53,8 @@ def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
     assert "no GL context" in done.stderr, done.stderr[-2000:]
     assert not (out / "report.md").exists()
     if out.exists() and (out / "table.parquet").exists():
-        assert len(pd.read_parquet(out / "table.parquet")) == 0 or "refused" not in set(
-            pd.read_parquet(out / "table.parquet")["status"])
+        table = pd.read_parquet(out / "table.parquet")
+        assert len(table) > 0 and "refused" not in set(table["status"]), table
 
 
 def test_only_an_old_llvm_is_refused_by_name_not_a_crash(monkeypatch):

@@ -31,8 +31,7 @@ def _gpu_polygons(plan: slicing.SlicePlan) -> np.ndarray:
         prog = ctx.program(vertex_shader=src, varyings=["v_world"])
         gl.set_uniforms(prog, u_slice_normal=plan.normal, u_slice_s_min=plan.s_min, u_slice_spacing=plan.spacing,
                         u_slice_lo=plan.lo, u_slice_hi=plan.hi, u_clip_from_world=np.eye(4))
-        index = np.stack(np.meshgrid(np.arange(plan.n), np.arange(K), indexing="ij"), axis=-1).astype(np.float32)
-        vbo = ctx.buffer(index.tobytes())
+        vbo = ctx.buffer(slicing.slice_vertex_index(plan.n).tobytes())
         out = ctx.buffer(reserve=plan.n * K * 12)
         vao = ctx.vertex_array(prog, [(vbo, "2f", "in_slice")])
         vao.transform(out, mode=moderngl.POINTS, vertices=plan.n * K)
