@@ -170,6 +170,8 @@ def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
 COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "texture_fetches", "texture_fetches_3d",
               "texture_fetches_2d", "fetches_per_pixel")
 COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
+# the grid diffusion solve (scattering = diffusion, docs/design.md §15): its cost, memory and whether it converged
+DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes")
 
 
 def score(cell: Cell, scene, key: str, result, ref) -> dict:
@@ -184,8 +186,9 @@ def score(cell: Cell, scene, key: str, result, ref) -> dict:
                 "slice_case": s.get("case"), "renderer": s.get("renderer", "")})
     row.update(timing_columns(result.timings))
     row.update({k: s.get(k) for k in COST_STATS})
+    row.update({k: s[k] for k in DIFFUSION_STATS if k in s})
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
-    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS)
+    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS, *DIFFUSION_STATS)
                 and isinstance(v, (bool, int, float, str))})
     row.update(provenance_columns())
     return row
@@ -196,6 +199,7 @@ def timing_columns(t: dict) -> dict:
     return {"frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
             "frames": t["frames"], "cpu_ms": t.get("cpu_ms"), "gpu_ms": t.get("gpu_ms"),
             "gpu_timer": t.get("gpu_timer"), "shadow_volume_ms": t.get("shadow_volume_ms"),
+            "diffusion_ms": t.get("diffusion_ms"),
             **{k: t.get(k) for k in COST_TIMINGS}}
 
 

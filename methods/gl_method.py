@@ -11,9 +11,10 @@ import time
 
 import numpy as np
 
+from cloudbench.errors import CloudbenchError
 from cloudbench.method import Method, Param, Refusal
 
-from . import gl
+from . import diffusion_gl, gl
 from .gl import (
     PRECISION,
     acquire_context,
@@ -72,6 +73,8 @@ class GLMethod(CostAccounting, Method):
         self.counts = self._zero_counts()
         self.cost: dict = {}  # what the counting frame measured (stats)
         self.floor_ms: float | None = None
+        self.diffusion: diffusion_gl.DiffusionSolve | None = None  # set up by setup_gl where scattering = diffusion
+        self.diffusion_ms: float | None = None
 
     @classmethod
     def sampling(cls, n: int) -> dict:
@@ -96,7 +99,10 @@ class GLMethod(CostAccounting, Method):
         """Every texture and buffer the render will make, before it makes any: name -> (dims, bytes per element);
         one dimension is a buffer, which the texture size limits do not bound."""
         cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
-        return {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
+        out = {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
+        if self.light_model.diffusion():
+            out.update(diffusion_gl.planned_textures(diffusion_gl.grid_for(self.scene, self.p)))
+        return out
 
     def refuse(self) -> Refusal | None:
         limits = gl.device_limits()
@@ -136,7 +142,8 @@ class GLMethod(CostAccounting, Method):
 
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(), **extra}
+            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(),
+            "DIFFUSION": self.diffusion is not None, **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -151,7 +158,23 @@ class GLMethod(CostAccounting, Method):
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
         self.query, self.query_pending = None, False
         self._bound_target = None
+        self.setup_diffusion()
 
+    def setup_diffusion(self):
+        """scattering = diffusion: solve for the fluence once (a static sun and volume), timed as diffusion_ms
+        (docs/design.md §15). Without a sun or medium there is nothing to solve: single scattering is exact."""
+        if not self.light_model.diffusion():
+            return
+        grid = diffusion_gl.grid_for(self.scene, self.p)
+        if grid is None:
+            return
+        self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
+        self.diffusion_ms = self.timed_build(self.diffusion.solve)
+        stats = self.diffusion.stats
+        if not stats["diffusion_finite"] or stats["diffusion_min_fluence"] < 0:
+            raise CloudbenchError(f"method {self.name}: the diffusion solve gave a fluence in [{stats['diffusion_min_fluence']:g}, "
+                                  f"{stats['diffusion_max_fluence']:g}] (finite: {stats['diffusion_finite']}); it must "
+                                  "be finite and non-negative")
     def set_common_uniforms(self, prog):
         # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene
@@ -163,6 +186,8 @@ class GLMethod(CostAccounting, Method):
         if s.sun is not None:
             broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
         broadcast_uniforms(prog, **self.light_model.uniforms())
+        if self.diffusion is not None:
+            broadcast_uniforms(prog, **self.diffusion.view_uniforms())
 
     # ------------------------------------------------------------------------ programs and their variants
 
@@ -219,6 +244,8 @@ class GLMethod(CostAccounting, Method):
         self._bound_target = None
         t0 = time.perf_counter_ns()
         with self.query:
+            if self.diffusion is not None:
+                self.diffusion.bind()
             self.draw_frame()
         self.cpu_ns.append(time.perf_counter_ns() - t0)
         self.query_pending = True
@@ -246,6 +273,8 @@ class GLMethod(CostAccounting, Method):
         out = {"renderer": renderer(self.ctx), "reused": [name for name, flag in (
             ("context", self.ctx_shared), ("density_texture", self.volume_shared)) if flag]}
         out.update(self.cost)
+        if self.diffusion is not None:
+            out.update(self.diffusion.stats, diffusion_bytes=sum(self.memory.get(n, 0) for n in diffusion_gl.TEXTURES))
         return out
 
     def extra_timings(self):
@@ -259,6 +288,7 @@ class GLMethod(CostAccounting, Method):
         timed = [ns for ns in last(self.gpu_ns) if 0 < ns < 2**32 - 1]
         if valid and timed:
             out["gpu_ms"] = float(np.median(timed)) / 1e6
+        out["diffusion_ms"] = self.diffusion_ms
         return out
 
     def close(self):

@@ -1,6 +1,7 @@
-"""The light model every GL method shares (docs/design.md §10): what the sun's light carries through the
+"""The light model every GL method shares (docs/design.md §10, §15): what the sun's light carries through the
 medium and how a method's shaders are told. Single scattering (the paper's), Wrenninge's octave approximation
-of multiple scattering, and Kniss et al. 2003's blurred indirect term. The slice methods propagate it slice to
+of multiple scattering, Kniss et al. 2003's blurred indirect term, and multiple scattering by grid diffusion
+(its solve in `diffusion` and `diffusion_gl`). The slice methods propagate it slice to
 slice through their light buffers, the ray marcher through its secondary march or light volume; both read the
 same parameters, channels, extinctions and defines from here."""
 
@@ -11,18 +12,25 @@ import numpy as np
 from cloudbench.errors import ParameterError
 from cloudbench.method import Param
 
+from . import diffusion
+
 # Wrenninge's octave approximation of multiple scattering (docs/design.md §10), for every GL method:
 # L = sum_i L_1(sigma_s a^i, sun path extinction sigma_t b^i, anisotropy g c^i); the view keeps sigma_t.
 # Each octave's sun transmittance is one channel of the light buffer, volume or march (four at most).
 OCTAVE_PARAMS = (
     Param("scattering", str, "single", "single = single scattering (the paper's); octaves = Wrenninge's octave "
-          "approximation of multiple scattering", choices=("single", "octaves")),
+          "approximation of multiple scattering; diffusion = exact single scattering plus orders >= 2 from a "
+          "flux-limited diffusion solve on a grid (no fitted constant)", choices=("single", "octaves", "diffusion")),
     Param("octaves", int, 3, "octaves N (scattering = octaves): one light channel each", lo=1, hi=4),
     Param("octave_scattering", float, 0.5, "a: octave i scatters with sigma_s a^i", lo=0.0, hi=1.0),
     Param("octave_extinction", float, 0.5, "b: octave i's sun path has extinction sigma_t b^i (a <= b: no "
           "energy created)", lo=0.0, hi=1.0),
     Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0),
 )
+
+
+# Every GL method's light parameters: the scattering choice, the octaves' and the diffusion solve's.
+LIGHT_PARAMS = OCTAVE_PARAMS + diffusion.DIFFUSION_PARAMS
 
 
 # Kniss et al. 2003's indirect term and the sideways spread of light (docs/design.md §10), for the methods
@@ -55,7 +63,7 @@ def spreading_params() -> tuple:
                        "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: a "
                        "quarter of the widest channel's spread across the box per texel, 8 to 128 and at most the "
                        "shadow buffer's", lo=0, hi=4096)
-    return (scattering, *OCTAVE_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
+    return (scattering, *LIGHT_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
 
 
 def octave_label(params: dict) -> str:
@@ -65,6 +73,11 @@ def octave_label(params: dict) -> str:
         w, r, g, b, s = (params.get(p.name, p.default) for p in KNISS_PARAMS)
         ext = f"{r:g}" if r == g == b else f"{r:g}/{g:g}/{b:g}"
         return f" + Kniss ({w:g}, {ext}, spread {s:g})"
+    if mode == "diffusion":
+        defaults = {p.name: p.default for p in diffusion.DIFFUSION_PARAMS}
+        changed = [f"{k.removeprefix('diffusion_')} {params[k]}" for k in ("diffusion_limiter", "diffusion_cell")
+                   if k in params and params[k] != defaults[k]]
+        return " + diffusion" + (f" ({', '.join(changed)})" if changed else "")
     if mode != "octaves":
         return ""
     n, a, b, c = (params.get(p.name, p.default) for p in OCTAVE_PARAMS[1:])
@@ -82,6 +95,8 @@ class LightModel:
             raise ParameterError(f"method {method}: octave_scattering = {params['octave_scattering']:g} exceeds "
                                  f"octave_extinction = {params['octave_extinction']:g}; a <= b or the octaves "
                                  f"create energy (Wrenninge 2013)")
+        if self.diffusion():
+            diffusion.check_params(method, params)
 
     def octaves(self) -> int:
         """Octaves rendered: 0 for single scattering (and for a method without the octave parameters)."""
@@ -89,6 +104,10 @@ class LightModel:
 
     def kniss(self) -> bool:
         return self.p.get("scattering") == "kniss"
+
+    def diffusion(self) -> bool:
+        """Whether orders >= 2 come from the grid diffusion solve (the method's shaders then add its term)."""
+        return self.p.get("scattering") == "diffusion"
 
     def channels(self) -> int:
         """Channels of the sun's transmittance in light buffers and volumes: one per octave (Kniss: the direct

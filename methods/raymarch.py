@@ -24,7 +24,7 @@ from cloudbench.method import Param
 
 from . import gl
 from .gl_method import GL_PARAMS, ORDER, GLMethod
-from .light_model import OCTAVE_PARAMS, octave_label
+from .light_model import LIGHT_PARAMS, octave_label
 
 # the light volume's image format per `precision` and channels (one, or one per octave)
 _IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8", (16, 4): "rgba16f",
@@ -58,7 +58,7 @@ class Raymarch(GLMethod):
         Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
               "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
               lo=0.0, hi=1.0),
-    ) + tuple(GL_PARAMS.values()) + OCTAVE_PARAMS
+    ) + tuple(GL_PARAMS.values()) + LIGHT_PARAMS
 
     @classmethod
     def refined(cls, params: dict, factor: int) -> dict:

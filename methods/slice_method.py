@@ -13,7 +13,7 @@ from cloudbench.method import Param
 from . import gl, slicing
 from .geometry import ray_box
 from .gl_method import GL_PARAMS, INTEGRATION, ORDER, GLMethod
-from .light_model import OCTAVE_PARAMS, octave_label
+from .light_model import LIGHT_PARAMS, octave_label
 
 __all__ = ["INTEGRATION", "ORDER", "SLICE_PARAMS", "GLSliceMethod", "auto_shadow_resolution"]
 
@@ -29,7 +29,7 @@ SLICE_PARAMS = (
           "what the density grid resolves in light space (8 texels per period of the projected grid), 4096 and "
           "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192),
     GL_PARAMS["memory_budget_mb"],
-) + OCTAVE_PARAMS
+) + LIGHT_PARAMS
 
 
 # Measured on cumulus (svs and half_angle, 64x64 and 256x256 alike): with R texels per side against 4096,

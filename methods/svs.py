@@ -17,7 +17,7 @@ import numpy as np
 from cloudbench.method import Param, Refusal
 
 from . import gl, slicing
-from .light_model import OCTAVE_PARAMS, spreading_params
+from .light_model import LIGHT_PARAMS, spreading_params
 from .slice_method import SLICE_PARAMS, GLSliceMethod
 
 # The spread pass's kernel (light_spread.frag) has taps one texel away, each with weight at most this: the
@@ -40,7 +40,7 @@ class SVS(GLSliceMethod):
               "1 light-aligned", lo=0.0, hi=1.0),
         Param("eye_interval", str, "per_pixel", "eye path per slice: per_pixel d/|cos(w_p, n)| (paper 3.3) "
               "or constant d/cos(theta_e)", choices=("per_pixel", "constant")),
-    ) + tuple(p for p in SLICE_PARAMS[1:] if p not in OCTAVE_PARAMS) + spreading_params()
+    ) + tuple(p for p in SLICE_PARAMS[1:] if p not in LIGHT_PARAMS) + spreading_params()
     refusals = {**GLSliceMethod.refusals, "spread_unresolved": f"a spread wider per slice than "
                 f"{MAX_SPREAD_SUBSTEPS} sub-steps of the spread buffer's blur can give"}
 

@@ -21,6 +21,7 @@ void main() {  // the same fetches and the same blending, none of the arithmetic
     float layer = (dot(v_world, u_light_dir) - u_light_s0) / u_light_spacing;
     float t = FETCH3D(u_volume, (v_world - u_box_min) / u_box_size).r;
     if (u_has_sun) t += FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers)).r;
+    t += diffusion_fetch(v_world);
     out_color = vec4(vec3(1e-3 * t), 1.0 - 1e-3 * t);
 }
 #else
@@ -37,5 +38,6 @@ void main() {
     vec4 t_sun = FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers));  // octave channels
     // t_sun is the sun's transmittance at the sample itself, so the exact rule needs no half-interval shift
     out_color = slice_terms(sigma, dt, 0.0, t_sun, dot(w, u_sun), true);
+    out_color.rgb += diffusion_term(v_world, sigma, dt, out_color.a);
 }
 #endif

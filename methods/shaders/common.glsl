@@ -8,6 +8,8 @@
 //                sun transmittances in the channels of the light buffer, volume or march
 //   KNISS        Kniss et al. 2003's indirect term (slice methods): channel 0 the direct sun, channels 1-3
 //                the blurred, chromatically attenuated indirect light (docs/design.md §10)
+//   DIFFUSION    multiple scattering by grid diffusion (docs/design.md §15): every sample adds albedo x
+//                phi_d / (4 pi), phi_d from one fetch of the solved fluence (diffusion_term)
 //   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
@@ -43,6 +45,37 @@ uniform vec4 u_light_extinction; // per light channel: the scale of sigma_t on i
 uniform float u_indirect;        // KNISS: the indirect term scatters albedo x this of what it extinguishes
 
 const float PI = 3.14159265358979;
+
+#if DIFFUSION
+uniform sampler3D u_diffusion;   // phi_d rgb [W m^-2]: the fluence of light scattered at least once, E in it
+uniform vec3 u_diffusion_lo;     // world box of the solve grid (texel centres at cell centres; LINEAR + CLAMP)
+uniform vec3 u_diffusion_size;
+#endif
+
+// The multiple-scattering term of an interval at x (docs/design.md §15): sigma_s phi_d / (4 pi), isotropic,
+// over the interval's view path by the exact step, (1 - a) / sigma_t (Riemann: dt); zero without DIFFUSION.
+vec3 diffusion_term(vec3 x, float sigma, float dt, float a) {
+#if DIFFUSION
+    vec3 phi = FETCH3D(u_diffusion, (x - u_diffusion_lo) / u_diffusion_size).rgb;
+#if INTEGRATION == 0
+    float weight = sigma * dt;
+#else
+    float weight = 1.0 - a;
+#endif
+    return u_albedo * phi * (weight / (4.0 * PI));
+#else
+    return vec3(0.0);
+#endif
+}
+
+// The fetch of diffusion_term alone, for the FLOOR variants (0 without DIFFUSION)
+float diffusion_fetch(vec3 x) {
+#if DIFFUSION
+    return FETCH3D(u_diffusion, (x - u_diffusion_lo) / u_diffusion_size).r;
+#else
+    return 0.0;
+#endif
+}
 
 float sigma_t(vec3 x) {
     return u_extinction * FETCH3D(u_volume, (x - u_box_min) / u_box_size).r;

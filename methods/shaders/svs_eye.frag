@@ -26,6 +26,7 @@ void main() {  // the same fetches and the same blending, none of the arithmetic
 #if SPREAD
     t += FETCH2D(u_spread_light, uv).g;
 #endif
+    t += diffusion_fetch(v_world);
     out_color = vec4(vec3(1e-3 * t), 1.0 - 1e-3 * t);
 }
 #else
@@ -47,5 +48,6 @@ void main() {
     t_sun.yzw = FETCH2D(u_spread_light, uv).yzw;
 #endif
     out_color = slice_terms(sigma, dt, u_light_interval, t_sun, dot(w, u_sun), u_back_to_front);
+    out_color.rgb += diffusion_term(v_world, sigma, dt, out_color.a);
 }
 #endif

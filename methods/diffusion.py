@@ -1,0 +1,458 @@
+"""Multiple scattering by grid diffusion (docs/design.md §15): the solve grid, the flux limiter and the CPU
+reference solver (numpy and scipy). The GPU solve (`methods/diffusion_gl.py`, `shaders/diffusion_*.comp`)
+discretises the same equation on the same grid; this module is what it is tested against.
+
+The in-scattered radiance is split into the first order, which every method already computes exactly with the
+true phase function, and the rest, which is isotropic re-emission of phi_d, the fluence [W m^-2] of light
+scattered at least once:
+
+    L_s(x, w) = sigma_s(x) [ p(w . l) E T_sun(x) + phi_d(x) / (4 pi) ]
+
+    -div(D grad phi_d) + sigma_a phi_d = sigma_s phi0,   phi0 = E T_sun (the uncollided sun)
+
+on a cell-centred grid (a few voxels per cell, cropped to the occupied voxels, padded with vacuum). Fluxes
+between cells use the harmonic mean of the two cells' D; the grid's outer faces have Marshak's vacuum
+condition, the outward flux phi_face / 2. D comes from a flux limiter, refreshed from the current phi (lagged):
+
+    D = lambda(R) / sigma_tr,   R = |grad phi| / (sigma_tr phi),   sigma_tr = sigma_a + sigma_s (1 - g)
+
+Levermore and Pomraning's lambda(R) = (coth R - 1/R) / R lets the flux reach |F| = phi as R -> infinity (free
+streaming); the half-range (Marshak) value at a cloud's surface is phi / 2, so the default limiter is the same
+curve at 2R, lambda(2R), whose flux tends to phi / 2. Classical diffusion (D = 1 / (3 sigma_tr)) is infinite in
+vacuum and needs an explicit floor on sigma_tr.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from cloudbench.errors import ParameterError
+from cloudbench.method import Param
+
+LIMITERS = ("marshak", "levermore_pomraning", "none")
+# free-streaming flux over fluence that each limiter allows: |F| -> phi / c as R -> infinity
+_FREE_STREAMING_DIVISOR = {"marshak": 2.0, "levermore_pomraning": 1.0}
+
+DIFFUSION_PARAMS = (
+    Param("diffusion_cell", int, 2, "diffusion: voxels per side of a solve cell (2 = half the voxel resolution)",
+          lo=1, hi=16),
+    Param("diffusion_padding", int, 4, "diffusion: cells of vacuum around the occupied voxels, where the light "
+          "that leaves the cloud streams out", lo=0, hi=32),
+    Param("diffusion_limiter", str, "marshak", "diffusion: flux limiter; marshak = Levermore-Pomraning's curve "
+          "with the free-streaming flux phi / 2 (Marshak's half-range value at a vacuum interface), "
+          "levermore_pomraning = as published (flux up to phi), none = classical D = 1 / (3 sigma_tr), which "
+          "needs diffusion_sigma_floor", choices=LIMITERS),
+    Param("diffusion_sigma_floor", float, 0.0, "diffusion, limiter = none: floor on sigma_tr [per world unit] "
+          "so that D stays finite in vacuum (a free parameter: a fit, not a default)", lo=0.0),
+    Param("diffusion_tolerance", float, 1e-3, "diffusion: stop once the residual of the solve is below this "
+          "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0),
+    Param("diffusion_max_sweeps", int, 4000, "diffusion: sweep budget; a solve that does not reach the "
+          "tolerance within it is reported (diffusion_converged = false), not hidden", lo=1, hi=1_000_000),
+    Param("diffusion_refresh", int, 20, "diffusion: sweeps between refreshes of the limiter's D from the "
+          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000),
+    Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each solve "
+          "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096),
+)
+
+
+def check_params(method: str, p: dict) -> None:
+    if p["diffusion_limiter"] == "none" and p["diffusion_sigma_floor"] <= 0:
+        raise ParameterError(f"method {method}: diffusion_limiter = none needs diffusion_sigma_floor > 0 "
+                             f"(got {p['diffusion_sigma_floor']:g}): classical diffusion is infinite in vacuum")
+
+
+# ---------------------------------------------------------------------------- the limiter
+
+def lambda_lp(x):
+    """Levermore and Pomraning's lambda at x, (coth x - 1/x) / x; its series below 0.5, where the closed form
+    cancels in float32 (the GPU's), to 1e-8 there."""
+    x = np.asarray(x, np.float64)
+    x2 = x * x
+    series = 1.0 / 3.0 + x2 * (-1.0 / 45.0 + x2 * (2.0 / 945.0 + x2 * (-1.0 / 4725.0 + x2 * 2.0 / 93555.0)))
+    safe = np.where(x < 0.5, 1.0, x)
+    closed = (1.0 / np.tanh(np.minimum(safe, 40.0)) - 1.0 / safe) / safe
+    return np.where(x < 0.5, series, closed)
+
+
+def limiter_lambda(R, limiter: str):
+    """lambda(R) of the flux limiter: Levermore-Pomraning's curve at c R, so lambda -> 1/3 as R -> 0 and
+    lambda R -> 1 / c (c = 2 for Marshak: the flux tends to phi / 2)."""
+    return lambda_lp(_FREE_STREAMING_DIVISOR[limiter] * np.asarray(R, np.float64))
+
+
+def cell_gradient(phi: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """|grad phi| at cell centres: central differences, one-sided at the grid's faces."""
+    squared = np.zeros_like(phi)
+    for axis in range(3):
+        g = np.gradient(phi, cell[axis], axis=axis) if phi.shape[axis] > 1 else np.zeros_like(phi)
+        squared += g * g
+    return np.sqrt(squared)
+
+
+def diffusion_coefficient(phi, sigma_tr, cell, limiter: str, sigma_floor: float, d_max: float) -> np.ndarray:
+    """D per cell [world units]: lambda(R) / sigma_tr of the limiter, with R = q / sigma_tr, q = |grad phi| /
+    phi; where sigma_tr = 0 (vacuum) its limit 1 / (c q), the free-streaming flux phi / c; capped at d_max,
+    which binds where both the medium and the gradient vanish (a flat fluence in vacuum carries no flux
+    whatever D is). diffusion.comp's COEFFICIENT pass, in float64."""
+    if limiter == "none":
+        return np.minimum(1.0 / (3.0 * np.maximum(sigma_tr, sigma_floor)), d_max)
+    c = _FREE_STREAMING_DIVISOR[limiter]
+    q = cell_gradient(phi, cell) / np.maximum(phi, 1e-30)
+    medium = sigma_tr > 0
+    s = np.where(medium, sigma_tr, 1.0)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        in_medium = lambda_lp(c * q / s) / s
+        in_vacuum = np.where(q > 0, 1.0 / (c * np.where(q > 0, q, 1.0)), d_max)
+    return np.minimum(np.where(medium, in_medium, in_vacuum), d_max)
+
+
+# ---------------------------------------------------------------------------- the grid and its medium
+
+@dataclasses.dataclass(frozen=True)
+class SolveGrid:
+    """The cells the solve runs on: blocks of k^3 voxels from voxel index `voxel_lo` (negative, or past the
+    volume, in the vacuum padding)."""
+
+    voxel_lo: tuple[int, int, int]
+    dims: tuple[int, int, int]
+    k: int
+    lo: np.ndarray  # world position of the grid's low corner
+    cell: np.ndarray  # world size of a cell per axis
+
+    @property
+    def size(self) -> np.ndarray:
+        return self.cell * np.asarray(self.dims)
+
+    @property
+    def cells(self) -> int:
+        return math.prod(self.dims)
+
+    def centres(self) -> np.ndarray:
+        """World positions of the cell centres, shape dims + (3,)."""
+        axes = [self.lo[a] + (np.arange(self.dims[a]) + 0.5) * self.cell[a] for a in range(3)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def solve_grid(scene, k: int, padding: int) -> SolveGrid | None:
+    """The grid over the scene's non-zero voxels (None for an empty volume): k voxels per cell, `padding`
+    cells of vacuum around them."""
+    occupied = scene.density > 0
+    if not occupied.any():
+        return None
+    lo_idx, hi_idx = [], []
+    for axis in range(3):
+        along = np.flatnonzero(occupied.any(axis=tuple(a for a in range(3) if a != axis)))
+        lo_idx.append(int(along[0]))
+        hi_idx.append(int(along[-1]))
+    # trilinear filtering reaches one voxel past the last non-zero one
+    lo = [i - 1 - padding * k for i in lo_idx]
+    dims = [-(-(hi - l0 + 2 + padding * k) // k) for hi, l0 in zip(hi_idx, lo)]
+    voxel = scene.voxel_size
+    return SolveGrid(tuple(lo), tuple(int(n) for n in dims), k, scene.box_min + np.asarray(lo) * voxel, voxel * k)
+
+
+def cell_density(scene, grid: SolveGrid) -> np.ndarray:
+    """Mean voxel density of each cell (voxels outside the volume are vacuum)."""
+    k, res = grid.k, np.asarray(scene.resolution)
+    padded = np.zeros(tuple(n * k for n in grid.dims), np.float64)
+    src = [slice(max(l0, 0), min(l0 + n * k, r)) for l0, n, r in zip(grid.voxel_lo, grid.dims, res)]
+    dst = [slice(s.start - l0, s.stop - l0) for s, l0 in zip(src, grid.voxel_lo)]
+    padded[tuple(dst)] = scene.density[tuple(src)]
+    nx, ny, nz = grid.dims
+    return padded.reshape(nx, k, ny, k, nz, k).mean(axis=(1, 3, 5))
+
+
+def density_at(scene, points: np.ndarray) -> np.ndarray:
+    """The scene model's density at world points: trilinear between voxel centres, clamped to the edge
+    voxels (the GL texture's LINEAR + CLAMP_TO_EDGE), zero outside the box."""
+    from scipy.ndimage import map_coordinates
+
+    rel = (points - scene.box_min) / (scene.box_max - scene.box_min)
+    idx = rel * np.asarray(scene.resolution) - 0.5
+    flat = idx.reshape(-1, 3).T
+    values = map_coordinates(scene.density.astype(np.float64), flat, order=1, mode="nearest")
+    inside = np.all((rel >= 0) & (rel <= 1), axis=-1).reshape(-1)
+    return np.where(inside, values, 0.0).reshape(points.shape[:-1])
+
+
+def sun_steps(grid: SolveGrid, requested: int) -> int:
+    return requested or 2 * max(grid.dims)
+
+
+def sun_transmittance(scene, points: np.ndarray, steps: int) -> np.ndarray:
+    """The uncollided sun's transmittance at world points: `steps` midpoint samples from the point to where the
+    sun's ray leaves the occupied box (common.glsl's sun_march without its early stop)."""
+    from .geometry import ray_box
+
+    occupied = scene.occupied_box
+    flat = points.reshape(-1, 3)
+    if occupied is None:
+        return np.ones(points.shape[:-1])
+    sun = scene.sun.direction
+    _, t_exit = ray_box(flat, np.broadcast_to(sun, flat.shape), *occupied)
+    ds = np.maximum(t_exit, 0.0) / steps
+    depth = np.zeros(len(flat))
+    for j in range(steps):
+        depth += density_at(scene, flat + ((j + 0.5) * ds)[:, None] * sun) * ds
+    return np.exp(-scene.medium.extinction * depth).reshape(points.shape[:-1])
+
+
+@dataclasses.dataclass
+class Problem:
+    """One channel's diffusion problem on a grid of cells (per-cell arrays, world units)."""
+
+    sigma_t: np.ndarray
+    albedo: float
+    g: float  # the phase function's mean cosine
+    source: np.ndarray  # sigma_s phi0 [W m^-3]
+    cell: np.ndarray  # world size of a cell per axis
+    open_axes: tuple[bool, bool, bool] = (True, True, True)  # False: that axis's outer faces reflect (1-D tests)
+
+    @property
+    def sigma_s(self):
+        return self.albedo * self.sigma_t
+
+    @property
+    def sigma_a(self):
+        return (1.0 - self.albedo) * self.sigma_t
+
+    @property
+    def sigma_tr(self):
+        return self.sigma_a + self.sigma_s * (1.0 - self.g)
+
+    @property
+    def d_max(self) -> float:
+        return float(np.max(self.cell * np.asarray(self.sigma_t.shape)))  # the grid's longest side
+
+
+def problems(scene, grid: SolveGrid, steps: int) -> tuple[list[Problem], np.ndarray]:
+    """Per distinct albedo channel, the problem with E = 1 (phi_d is linear in E), and which problem each RGB
+    channel uses; phi0 from a march toward the sun from every cell centre."""
+    sigma_t = scene.medium.extinction * cell_density(scene, grid)
+    t_sun = sun_transmittance(scene, grid.centres(), steps)
+    g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
+    albedos, channel = np.unique(np.asarray(scene.medium.albedo, np.float64), return_inverse=True)
+    out = [Problem(sigma_t, float(a), g, a * sigma_t * t_sun, grid.cell) for a in albedos]
+    return out, channel
+
+
+# ---------------------------------------------------------------------------- the discrete operator
+
+def _face_weights(problem: Problem, d: np.ndarray):
+    """Per axis, the interior faces' D_face / h^2 (harmonic means), and per cell the outer faces' Marshak
+    coefficient 2 D / (h (4 D + h)) (flux phi_face / 2 through a face half a cell from the centre)."""
+    interior, boundary = [], np.zeros_like(d)
+    for axis in range(3):
+        h = problem.cell[axis]
+        lo = np.take(d, range(0, d.shape[axis] - 1), axis=axis)
+        hi = np.take(d, range(1, d.shape[axis]), axis=axis)
+        interior.append(2.0 * lo * hi / np.maximum(lo + hi, 1e-300) / h**2)
+        if problem.open_axes[axis]:
+            coeff = 2.0 * d / (h * (4.0 * d + h))
+            first = [slice(None)] * 3
+            first[axis] = 0
+            boundary[tuple(first)] += coeff[tuple(first)]
+            first[axis] = -1
+            boundary[tuple(first)] += coeff[tuple(first)]
+    return interior, boundary
+
+
+def operator(problem: Problem, d: np.ndarray):
+    """The sparse matrix A of A phi = source (symmetric positive definite)."""
+    import scipy.sparse as sp
+
+    shape, n = d.shape, d.size
+    index = np.arange(n).reshape(shape)
+    interior, boundary = _face_weights(problem, d)
+    diag = problem.sigma_a + boundary
+    rows, cols, vals = [], [], []
+    for axis in range(3):
+        w = interior[axis]
+        a = np.take(index, range(0, shape[axis] - 1), axis=axis).ravel()
+        b = np.take(index, range(1, shape[axis]), axis=axis).ravel()
+        rows += [a, b]
+        cols += [b, a]
+        vals += [-w.ravel(), -w.ravel()]
+        pad = [(0, 0)] * 3
+        pad[axis] = (0, 1)
+        diag = diag + np.pad(w, pad)
+        pad[axis] = (1, 0)
+        diag = diag + np.pad(w, pad)
+    rows.append(index.ravel())
+    cols.append(index.ravel())
+    vals.append(diag.ravel())
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def outflow(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
+    """Power leaving through the grid's outer faces [W per unit E]: the Marshak coefficient x phi x volume."""
+    _, boundary = _face_weights(problem, d)
+    return float(np.sum(boundary * phi) * np.prod(problem.cell))
+
+
+def relative_residual(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
+    a = operator(problem, d)
+    r = problem.source.ravel() - a @ phi.ravel()
+    return float(np.linalg.norm(r) / max(np.linalg.norm(problem.source), 1e-300))
+
+
+@dataclasses.dataclass
+class Solution:
+    phi: np.ndarray  # fluence of light scattered at least once, per unit E
+    d: np.ndarray  # the D it was solved with (the last refresh)
+    refreshes: int
+    iterations: int  # CG iterations (reference) or sweeps (sweeps)
+    residual: float  # relative, at the final D
+    converged: bool
+
+
+def solve_reference(problem: Problem, limiter: str = "marshak", sigma_floor: float = 0.0, tol: float = 1e-10,
+                    change_tol: float = 1e-6, max_refreshes: int = 100) -> Solution:
+    """The lagged fixed point solved to convergence: D from phi, then A(D) phi = source by preconditioned CG,
+    until phi changes by less than `change_tol` (relative 2-norm) between refreshes. BLAS on one thread: CG's
+    vector operations are too small to share, and threaded OpenBLAS made this solve 35x slower on 2 cores."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refreshes)
+
+
+def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refreshes) -> Solution:
+    import scipy.sparse.linalg as sla
+    from scipy.sparse.linalg import cg
+
+    phi = np.zeros_like(problem.sigma_t)
+    iterations, converged = 0, False
+    if not np.any(problem.source > 0):
+        d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        return Solution(phi, d, 0, 0, 0.0, True)
+    change = 1.0
+    for refresh in range(1, max_refreshes + 1):
+        d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        a = operator(problem, d)
+        inverse_diag = 1.0 / a.diagonal()
+
+        def count(_):
+            nonlocal iterations
+            iterations += 1
+
+        pre = sla.LinearOperator(a.shape, matvec=lambda v: inverse_diag * v)
+        # inexact Picard: each linear solve only as tight as the fixed point is close (the last one to `tol`)
+        rtol = tol if limiter == "none" else max(tol, min(1e-3, 1e-2 * change))
+        x, info = cg(a, problem.source.ravel(), x0=phi.ravel(), rtol=rtol, atol=0.0, maxiter=20 * a.shape[0],
+                     M=pre, callback=count)
+        new = np.maximum(x.reshape(phi.shape), 0.0)
+        change = np.linalg.norm(new - phi) / max(np.linalg.norm(new), 1e-300)
+        phi = new
+        if info == 0 and (limiter == "none" or change < change_tol):
+            converged = True
+            break
+    return Solution(phi, d, refresh, iterations, relative_residual(problem, d, phi), converged)
+
+
+def sor_factor(dims) -> float:
+    """Over-relaxation of the red-black sweeps: the optimum for Poisson's equation on the grid's longest side,
+    2 / (1 + sin(pi / n)) (absorption only makes the true optimum smaller, and any factor below 2 converges)."""
+    return 2.0 / (1.0 + math.sin(math.pi / max(max(dims), 2)))
+
+
+def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float = 0.0, tol: float = 1e-4,
+                 max_sweeps: int = 4000, refresh: int = 20, omega: float | None = None,
+                 history: list | None = None) -> Solution:
+    """The GPU's algorithm on the CPU: red-black successive over-relaxation projected onto phi >= 0 (the
+    solution is non-negative, an overshoot is not), D refreshed from phi every
+    `refresh` sweeps, stopped at the first refresh whose residual (at the D it refreshed to) is below `tol`.
+    `history` gets (sweeps, relative residual) at each refresh."""
+    omega = sor_factor(problem.sigma_t.shape) if omega is None else omega
+    phi = np.zeros_like(problem.sigma_t)
+    ix, iy, iz = np.indices(phi.shape)
+    colours = [(ix + iy + iz) % 2 == c for c in (0, 1)]
+    sweeps, refreshes, residual = 0, 0, math.inf
+    while True:
+        d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        refreshes += 1
+        residual = relative_residual(problem, d, phi) if np.any(problem.source > 0) else 0.0
+        if history is not None:
+            history.append((sweeps, residual))
+        if residual < tol or sweeps >= max_sweeps:
+            break
+        interior, boundary = _face_weights(problem, d)
+        diag = problem.sigma_a + boundary
+        for axis in range(3):
+            pad = [(0, 0)] * 3
+            pad[axis] = (0, 1)
+            diag = diag + np.pad(interior[axis], pad)
+            pad[axis] = (1, 0)
+            diag = diag + np.pad(interior[axis], pad)
+        for _ in range(min(refresh, max_sweeps - sweeps)):
+            for colour in colours:
+                off = np.zeros_like(phi)
+                for axis in range(3):
+                    w = interior[axis]
+                    lo = [slice(None)] * 3
+                    hi = [slice(None)] * 3
+                    lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+                    off[tuple(lo)] += w * phi[tuple(hi)]
+                    off[tuple(hi)] += w * phi[tuple(lo)]
+                update = (problem.source + off) / diag
+                phi = np.where(colour, np.maximum((1.0 - omega) * phi + omega * update, 0.0), phi)  # projected
+            sweeps += 1
+    return Solution(phi, d, refreshes, sweeps, residual, residual < tol)
+
+
+def fluence_at(grid: SolveGrid, phi: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """phi (dims + channels) at world points, trilinear between cell centres, clamped to the edge cells (the
+    GPU's LINEAR + CLAMP_TO_EDGE); points outside the grid lie in vacuum, where no one reads it."""
+    from scipy.ndimage import map_coordinates
+
+    idx = ((points - grid.lo) / grid.cell - 0.5).reshape(-1, 3).T
+    out = [map_coordinates(phi[..., c], idx, order=1, mode="nearest") for c in range(phi.shape[-1])]
+    return np.stack(out, axis=-1).reshape(*points.shape[:-1], phi.shape[-1])
+
+
+def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, steps: int = 400) -> np.ndarray:
+    """The image of the multiple-scattering term alone: the view-ray integral of T_view sigma_s phi_d / (4 pi)
+    (phi_rgb with E in it), `steps` midpoint samples per chord through the occupied box, each sample's
+    contribution integrated exactly over its interval for a constant sigma (sigma_s / sigma_t (1 - e^-tau)),
+    box-averaged over `subsamples`^2 rays per pixel. For tests of the GPU term and the CPU probes."""
+    from .geometry import ray_box
+
+    cam = scene.camera
+    dirs = cam.pixel_directions(subsamples).reshape(-1, 3)
+    occupied = scene.occupied_box
+    radiance = np.zeros((len(dirs), 3))
+    if occupied is not None:
+        t0, t1 = ray_box(cam.position[None, :], dirs, *occupied)
+        dt = np.maximum(t1 - t0, 0.0) / steps
+        transmittance = np.ones(len(dirs))
+        albedo = np.asarray(scene.medium.albedo)
+        for j in range(steps):
+            x = cam.position + (t0 + (j + 0.5) * dt)[:, None] * dirs
+            tau = scene.medium.extinction * density_at(scene, x) * dt
+            a = np.exp(-tau)
+            radiance += (transmittance * (1.0 - a))[:, None] * albedo * fluence_at(grid, phi_rgb, x) / (4 * math.pi)
+            transmittance *= a
+    shape = (cam.height, cam.width) + ((subsamples**2,) if subsamples > 1 else ()) + (3,)
+    radiance = radiance.reshape(shape)
+    return radiance.mean(axis=2) if subsamples > 1 else radiance
+
+
+def solve_scene(scene, p: dict, reference: bool = True):
+    """phi_d with E in it (dims + 3 channels) for a scene and a method's diffusion parameters, by the CPU
+    reference solver (or its sweeps), and the solutions per distinct albedo. None for an empty volume."""
+    grid = solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
+    if grid is None or scene.sun is None:
+        return grid, None, []
+    probs, channel = problems(scene, grid, sun_steps(grid, p["diffusion_sun_steps"]))
+    solutions = []
+    for prob in probs:
+        if reference:
+            solutions.append(solve_reference(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"]))
+        else:
+            solutions.append(solve_sweeps(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],
+                                          p["diffusion_tolerance"], p["diffusion_max_sweeps"], p["diffusion_refresh"]))
+    phi = np.stack([solutions[channel[c]].phi * scene.sun.irradiance[c] for c in range(3)], axis=-1)
+    return grid, phi, solutions

@@ -1,0 +1,115 @@
+"""The GPU solve of multiple scattering by grid diffusion (docs/design.md §15) for every GL method: four compute
+passes of `shaders/diffusion.comp` on the grid of `methods/diffusion.py` (whose numpy solver is their
+reference), and the fluence texture that the view shaders' `diffusion_term` reads with one fetch per sample.
+
+The solve runs once per sun direction and volume, in set-up, timed apart from the frames (`diffusion_ms`), like
+a cached shadow volume: red-black over-relaxation, the limiter's D refreshed every `diffusion_refresh` sweeps,
+the residual read back at each refresh, stopped at the tolerance or the sweep budget. A solve that ends on the
+budget says so in the row (`diffusion_converged` false, with its residual)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import diffusion as dm
+from . import gl
+
+DIFFUSION_UNIT = 7  # texture unit of the fluence in the view passes (units 0-5 are the methods' own)
+TEXTURES = ("diffusion_medium", "diffusion_fluence", "diffusion_coefficient", "diffusion_residual")
+_PASSES = ("medium", "coefficient", "sweep", "residual")
+_GROUP = 4  # diffusion.comp's local size on every axis
+
+
+def grid_for(scene, p: dict) -> dm.SolveGrid | None:
+    """The solve grid, or None where there is nothing to solve (no sun or an empty volume): the method then
+    renders single scattering, which is then exact."""
+    if scene.sun is None:
+        return None
+    return dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
+
+
+def planned_textures(grid: dm.SolveGrid | None) -> dict:
+    return {} if grid is None else {name: (grid.dims, 16) for name in TEXTURES}
+
+
+class DiffusionSolve:
+    """The solve of one render: its textures, programs and statistics (`method` is a GLMethod after
+    `setup_gl`, which owns and accounts every object made here)."""
+
+    def __init__(self, method, grid: dm.SolveGrid):
+        self.m, self.grid, p = method, grid, method.p
+        self.stats: dict = {}
+        ctx, dims = method.ctx, grid.dims
+        zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
+        self.textures = {}
+        for name in TEXTURES:
+            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"))
+            tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+            self.textures[name] = tex
+        limiter = p["diffusion_limiter"]
+        self.programs = {}
+        for i, name in enumerate(_PASSES):
+            prog = method._compile(None, "diffusion.comp", method.defines(PASS=i))
+            method.set_common_uniforms(prog)
+            gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
+                            u_grid_lo=grid.lo, u_cell=grid.cell, u_volume=0,
+                            u_sun_steps=dm.sun_steps(grid, p["diffusion_sun_steps"]),
+                            u_free_streaming=dm._FREE_STREAMING_DIVISOR.get(limiter, 0.0),
+                            u_sigma_floor=p["diffusion_sigma_floor"], u_d_max=float(np.max(grid.size)),
+                            u_mean_cosine=method.scene.medium.hg_g if method.scene.medium.phase == "hg" else 0.0,
+                            u_omega=dm.sor_factor(dims))
+            self.programs[name] = prog
+
+    def view_uniforms(self) -> dict:
+        return {"u_diffusion": DIFFUSION_UNIT, "u_diffusion_lo": self.grid.lo, "u_diffusion_size": self.grid.size}
+
+    def bind(self):
+        self.textures["diffusion_fluence"].use(DIFFUSION_UNIT)
+
+    def _run(self, name: str):
+        g = [math.ceil(n / _GROUP) for n in self.grid.dims]
+        self.m.dispatch(self.programs[name], *g)
+        self.m.ctx.memory_barrier()
+
+    def _read(self, name: str) -> np.ndarray:
+        """A texture as an [x, y, z, 4] float array (GL stores x fastest)."""
+        nx, ny, nz = self.grid.dims
+        raw = np.frombuffer(self.textures[name].read(), np.float32).reshape(nz, ny, nx, 4)
+        return raw.transpose(2, 1, 0, 3)
+
+    def solve(self):
+        p = self.m.p
+        self.m.volume.use(0)
+        for i, name in enumerate(TEXTURES):
+            self.textures[name].bind_to_image(i, read=True, write=True)
+        self._run("medium")
+        source = self._read("diffusion_medium")[..., 1:]
+        source_norm = np.linalg.norm(source.reshape(-1, 3), axis=0)
+        lit = source_norm > 0
+        sweeps = refreshes = 0
+        residual = 0.0
+        while True:
+            self._run("coefficient")
+            refreshes += 1
+            if not lit.any():
+                break
+            self._run("residual")
+            r = self._read("diffusion_residual")[..., :3].reshape(-1, 3)
+            residual = float(np.max(np.linalg.norm(r, axis=0)[lit] / source_norm[lit]))
+            if not math.isfinite(residual) or residual < p["diffusion_tolerance"] or sweeps >= p["diffusion_max_sweeps"]:
+                break
+            sweep = self.programs["sweep"]
+            for _ in range(min(p["diffusion_refresh"], p["diffusion_max_sweeps"] - sweeps)):
+                for colour in (0, 1):
+                    sweep["u_colour"].value = colour
+                    self._run("sweep")
+                sweeps += 1
+        fluence = self._read("diffusion_fluence")[..., :3]
+        self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
+                      "diffusion_refreshes": refreshes, "diffusion_residual": residual,
+                      "diffusion_converged": bool(residual < p["diffusion_tolerance"]),
+                      "diffusion_min_fluence": float(fluence.min()), "diffusion_max_fluence": float(fluence.max()),
+                      "diffusion_finite": bool(np.isfinite(fluence).all())}
+        return fluence

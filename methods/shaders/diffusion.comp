@@ -1,0 +1,134 @@
+// The grid diffusion solve of multiple scattering (docs/design.md §15; methods/diffusion.py is the CPU
+// reference of every pass). Cell-centred cells of k^3 voxels; per RGB channel, phi is the fluence of light
+// scattered at least once, with E in it. PASS selects the dispatch:
+//   0 MEDIUM       per cell: sigma_t (the mean of its voxels) and the source sigma_s E T_sun (a march toward
+//                  the sun from the cell centre)
+//   1 COEFFICIENT  per cell: the flux limiter's D from the current phi (lagged)
+//   2 SWEEP        red-black over-relaxation, the cells of colour u_colour, in place
+//   3 RESIDUAL     per cell: source - A phi at the current D
+layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
+layout(rgba32f, binding = 0) uniform image3D u_medium;       // (sigma_t, source rgb)
+layout(rgba32f, binding = 1) uniform image3D u_fluence;      // phi rgb
+layout(rgba32f, binding = 2) uniform image3D u_coefficient;  // D rgb
+layout(rgba32f, binding = 3) uniform writeonly image3D u_residual;
+uniform ivec3 u_grid_dims;
+uniform ivec3 u_voxel_lo;       // voxel index of cell 0's first voxel (negative in the padding)
+uniform int u_cell_voxels;      // k
+uniform vec3 u_grid_lo;         // world position of the grid's low corner
+uniform vec3 u_cell;            // world size of a cell per axis
+uniform int u_sun_steps;
+uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (2 Marshak, 1 Levermore-Pomraning);
+                                 // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
+uniform float u_sigma_floor;
+uniform float u_d_max;          // cap on D where neither medium nor gradient bounds it
+uniform float u_mean_cosine;    // g of the phase function (0 isotropic): sigma_tr = sigma_a + sigma_s (1 - g)
+uniform int u_colour;
+uniform float u_omega;
+
+#define MEDIUM 0
+#define COEFFICIENT 1
+#define SWEEP 2
+#define RESIDUAL 3
+
+bool inside(ivec3 c) {
+    return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, u_grid_dims));
+}
+
+vec3 phi_at(ivec3 c) { return imageLoad(u_fluence, c).rgb; }
+vec3 d_at(ivec3 c) { return imageLoad(u_coefficient, c).rgb; }
+
+// (coth x - 1/x) / x: lambda of Levermore-Pomraning at x; a series below 0.5, where the closed form cancels
+float lambda_lp(float x) {
+    if (x < 0.5) {
+        float x2 = x * x;
+        return 1.0 / 3.0 + x2 * (-1.0 / 45.0 + x2 * (2.0 / 945.0 + x2 * (-1.0 / 4725.0 + x2 * 2.0 / 93555.0)));
+    }
+    return (1.0 / tanh(min(x, 40.0)) - 1.0 / x) / x;
+}
+
+// The diagonal and the off-diagonal sum of the cell's row of A, per channel: harmonic-mean face D / h^2 to
+// each neighbour, Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, and sigma_a.
+void row(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 off) {
+    vec3 dc = d_at(c);
+    diag = sigma_a;
+    off = vec3(0.0);
+    for (int axis = 0; axis < 3; ++axis) {
+        float h = u_cell[axis];
+        for (int side = -1; side <= 1; side += 2) {
+            ivec3 n = c;
+            n[axis] += side;
+            if (inside(n)) {
+                vec3 dn = d_at(n);
+                vec3 w = 2.0 * dc * dn / max(dc + dn, vec3(1e-30)) / (h * h);
+                diag += w;
+                off += w * phi_at(n);
+            } else {
+                diag += 2.0 * dc / (h * (4.0 * dc + h));
+            }
+        }
+    }
+}
+
+void main() {
+    ivec3 c = ivec3(gl_GlobalInvocationID);
+    if (!inside(c)) return;
+#if PASS == MEDIUM
+    ivec3 res = textureSize(u_volume, 0);
+    int k = u_cell_voxels;
+    float sum = 0.0;
+    for (int i = 0; i < k; ++i)
+        for (int j = 0; j < k; ++j)
+            for (int l = 0; l < k; ++l) {
+                ivec3 v = u_voxel_lo + c * k + ivec3(i, j, l);
+                if (all(greaterThanEqual(v, ivec3(0))) && all(lessThan(v, res)))
+                    sum += texelFetch(u_volume, v, 0).r;
+            }
+    float sigma = u_extinction * sum / float(k * k * k);
+    vec3 x = u_grid_lo + (vec3(c) + 0.5) * u_cell;
+    float t_sun = sigma > 0.0 ? sun_march(x, u_sun_steps, 0.0).x : 0.0;
+    imageStore(u_medium, c, vec4(sigma, u_albedo * sigma * u_irradiance * t_sun));
+#else
+    vec4 m = imageLoad(u_medium, c);
+    vec3 sigma_s = u_albedo * m.x;
+    vec3 sigma_a = m.x - sigma_s;
+#if PASS == COEFFICIENT
+    vec3 sigma_tr = sigma_a + sigma_s * (1.0 - u_mean_cosine);
+    vec3 d;
+    if (u_free_streaming == 0.0) {
+        d = 1.0 / (3.0 * max(sigma_tr, vec3(u_sigma_floor)));
+    } else {
+        vec3 phi = phi_at(c);
+        vec3 grad2 = vec3(0.0);
+        for (int axis = 0; axis < 3; ++axis) {  // central differences, one-sided at the grid's faces
+            if (u_grid_dims[axis] == 1) continue;
+            ivec3 lo = c, hi = c;
+            lo[axis] = max(c[axis] - 1, 0);
+            hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
+            vec3 g = (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
+            grad2 += g * g;
+        }
+        vec3 q = sqrt(grad2) / max(phi, vec3(1e-30));  // |grad phi| / phi; R = q / sigma_tr
+        for (int ch = 0; ch < 3; ++ch) {
+            if (sigma_tr[ch] > 0.0)
+                d[ch] = lambda_lp(u_free_streaming * q[ch] / sigma_tr[ch]) / sigma_tr[ch];
+            else
+                d[ch] = q[ch] > 0.0 ? 1.0 / (u_free_streaming * q[ch]) : u_d_max;
+        }
+    }
+    imageStore(u_coefficient, c, vec4(min(d, vec3(u_d_max)), 0.0));
+#else
+#if PASS == SWEEP
+    if (((c.x + c.y + c.z) & 1) != u_colour) return;
+#endif
+    vec3 diag, off;
+    row(c, sigma_a, diag, off);
+#if PASS == SWEEP
+    vec3 phi = phi_at(c);
+    // projected onto phi >= 0: the solution is non-negative (A is an M-matrix, the source is), an overshoot is not
+    imageStore(u_fluence, c, vec4(max((1.0 - u_omega) * phi + u_omega * (m.yzw + off) / diag, 0.0), 0.0));
+#else
+    imageStore(u_residual, c, vec4(m.yzw - (diag * phi_at(c) - off), 0.0));
+#endif
+#endif
+#endif
+}
