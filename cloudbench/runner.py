@@ -188,8 +188,8 @@ def score(cell: Cell, scene, key: str, result, ref) -> dict:
     row.update({k: s.get(k) for k in COST_STATS})
     row.update({k: s[k] for k in DIFFUSION_STATS if k in s})
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
-    row.update({f"stat_{k}": v for k, v in s.items() if k not in ("renderer", "case", "memory_bytes", *COST_STATS, *DIFFUSION_STATS)
-                and isinstance(v, (bool, int, float, str))})
+    named = ("renderer", "case", "memory_bytes", *COST_STATS, *DIFFUSION_STATS)
+    row.update({f"stat_{k}": v for k, v in s.items() if k not in named and isinstance(v, (bool, int, float, str))})
     row.update(provenance_columns())
     return row
 

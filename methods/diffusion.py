@@ -329,17 +329,17 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
     if not np.any(problem.source > 0):
         d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         return Solution(phi, d, 0, 0, 0.0, True)
-    change = 1.0
-    for refresh in range(1, max_refreshes + 1):
+    change, refreshes = 1.0, 0
+
+    def count(_):
+        nonlocal iterations
+        iterations += 1
+
+    while refreshes < max_refreshes:
+        refreshes += 1
         d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         a = operator(problem, d)
-        inverse_diag = 1.0 / a.diagonal()
-
-        def count(_):
-            nonlocal iterations
-            iterations += 1
-
-        pre = sla.LinearOperator(a.shape, matvec=lambda v: inverse_diag * v)
+        pre = sla.LinearOperator(a.shape, matvec=(1.0 / a.diagonal()).__mul__)  # Jacobi
         # inexact Picard: each linear solve only as tight as the fixed point is close (the last one to `tol`)
         rtol = tol if limiter == "none" else max(tol, min(1e-3, 1e-2 * change))
         x, info = cg(a, problem.source.ravel(), x0=phi.ravel(), rtol=rtol, atol=0.0, maxiter=20 * a.shape[0],
@@ -350,7 +350,7 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
         if info == 0 and (limiter == "none" or change < change_tol):
             converged = True
             break
-    return Solution(phi, d, refresh, iterations, relative_residual(problem, d, phi), converged)
+    return Solution(phi, d, refreshes, iterations, relative_residual(problem, d, phi), converged)
 
 
 def sor_factor(dims) -> float:

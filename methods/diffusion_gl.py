@@ -98,7 +98,8 @@ class DiffusionSolve:
             self._run("residual")
             r = self._read("diffusion_residual")[..., :3].reshape(-1, 3)
             residual = float(np.max(np.linalg.norm(r, axis=0)[lit] / source_norm[lit]))
-            if not math.isfinite(residual) or residual < p["diffusion_tolerance"] or sweeps >= p["diffusion_max_sweeps"]:
+            done = residual < p["diffusion_tolerance"] or sweeps >= p["diffusion_max_sweeps"]
+            if done or not math.isfinite(residual):
                 break
             sweep = self.programs["sweep"]
             for _ in range(min(p["diffusion_refresh"], p["diffusion_max_sweeps"] - sweeps)):

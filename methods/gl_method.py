@@ -170,11 +170,11 @@ class GLMethod(CostAccounting, Method):
             return
         self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
         self.diffusion_ms = self.timed_build(self.diffusion.solve)
-        stats = self.diffusion.stats
-        if not stats["diffusion_finite"] or stats["diffusion_min_fluence"] < 0:
-            raise CloudbenchError(f"method {self.name}: the diffusion solve gave a fluence in [{stats['diffusion_min_fluence']:g}, "
-                                  f"{stats['diffusion_max_fluence']:g}] (finite: {stats['diffusion_finite']}); it must "
-                                  "be finite and non-negative")
+        st = self.diffusion.stats
+        if not st["diffusion_finite"] or st["diffusion_min_fluence"] < 0:
+            raise CloudbenchError(f"method {self.name}: the diffusion solve gave a fluence in "
+                                  f"[{st['diffusion_min_fluence']:g}, {st['diffusion_max_fluence']:g}] (finite: "
+                                  f"{st['diffusion_finite']}); it must be finite and non-negative")
     def set_common_uniforms(self, prog):
         # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene
