@@ -41,6 +41,7 @@ class DiffusionSolve:
     def __init__(self, method, grid: dm.SolveGrid):
         self.m, self.grid, p = method, grid, method.p
         self.stats: dict = {}
+        self.fluence: np.ndarray | None = None
         ctx, dims = method.ctx, grid.dims
         zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
         self.textures = {}
@@ -107,7 +108,7 @@ class DiffusionSolve:
                     sweep["u_colour"].value = colour
                     self._run("sweep")
                 sweeps += 1
-        fluence = self._read("diffusion_fluence")[..., :3]
+        self.fluence = fluence = self._read("diffusion_fluence")[..., :3]  # [x, y, z, rgb], for tests and reports
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual,
                       "diffusion_converged": bool(residual < p["diffusion_tolerance"]),

@@ -1,0 +1,97 @@
+"""The GPU diffusion solve and its term in every GL method (docs/design.md §15): the solve agrees with the CPU
+sweeps and the reference solver, each method's image adds exactly the view integral of albedo phi_d / (4 pi),
+a solve that runs out of sweeps says so, and what needs no solve gets none."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.errors import ParameterError
+from cloudbench.method import render
+from cloudbench.methods import diffusion as dm
+from cloudbench.plugins import get_method
+
+from .conftest import make_scene
+
+GL_METHODS = ["svs", "half_angle", "behrens_ratering", "raymarch"]
+
+
+def _sphere(n=16, **kw):
+    x = (np.arange(n) + 0.5) / n - 0.5
+    r = np.sqrt(x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2)
+    density = np.clip((0.4 - r) / 0.1, 0.0, 1.0).astype(np.float32)
+    args = {"extinction": 20.0, "albedo": 0.95, "sun": (0.3, -0.2, 0.93), "irradiance": 2.0, "resolution": (32, 32)}
+    return make_scene(density, **{**args, **kw})
+
+
+def _gpu_fluence(scene, **params):
+    """The method's solved fluence ([x, y, z, rgb]) and stats, from a set-up alone."""
+    m = get_method("svs")(scene, scattering="diffusion", **params)
+    try:
+        m.setup()
+        return m.diffusion.fluence, dict(m.diffusion.stats)
+    finally:
+        m.close()
+
+
+def _defaults(**kw):
+    return {**{p.name: p.default for p in dm.DIFFUSION_PARAMS}, **kw}
+
+
+def test_gpu_solve_agrees_with_the_cpu_solvers():
+    scene = _sphere()
+    phi, stats = _gpu_fluence(scene, diffusion_tolerance=1e-4)
+    assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
+    grid, cpu_sweeps, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    _, exact, _ = dm.solve_scene(scene, _defaults())
+    assert phi.shape == exact.shape
+    # the same sweeps in float32 against float64, stopped at the same tolerance (their refreshes may differ by one)
+    assert np.linalg.norm(phi - cpu_sweeps) / np.linalg.norm(cpu_sweeps) < 2e-3
+    # and against the converged fixed point: a residual of 1e-4 leaves about that much
+    assert np.linalg.norm(phi - exact) / np.linalg.norm(exact) < 2e-3
+    assert abs(stats["diffusion_sweeps"] - sols[0].iterations) <= 2 * _defaults()["diffusion_refresh"]
+
+
+@pytest.mark.parametrize("method", GL_METHODS)
+def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method):
+    # the image with diffusion minus the image without it is the view-ray integral of albedo phi_d / (4 pi)
+    # (dm.view_term, numpy, from the GPU's own fluence); at 400 samples per ray the methods' sampling leaves
+    # under 2% (a missing 4 pi would be off by 12x, a missing albedo by 5%)
+    scene = _sphere(albedo=0.8)
+    phi, _ = _gpu_fluence(scene)
+    grid = dm.solve_grid(scene, 2, 4)
+    cls = get_method(method)
+    params = cls.sampling(400)
+    with_term = render(cls, scene, {**params, "scattering": "diffusion"}, warmup=0, frames=1)
+    without = render(cls, scene, params, warmup=0, frames=1)
+    term = with_term.radiance - without.radiance
+    expected = dm.view_term(scene, grid, phi, subsamples=1, steps=400)
+    assert expected.max() > 0.01
+    assert np.linalg.norm(term - expected) / np.linalg.norm(expected) < 0.02
+    assert np.array_equal(with_term.transmittance, without.transmittance)
+    assert with_term.timings["diffusion_ms"] > 0 and with_term.stats["diffusion_converged"]
+    assert without.timings["diffusion_ms"] is None
+
+
+def test_a_solve_out_of_sweeps_is_reported():
+    r = render(get_method("svs"), _sphere(), {"scattering": "diffusion", "diffusion_max_sweeps": 10,
+                                               "diffusion_refresh": 5}, warmup=0, frames=1)
+    assert r.stats["diffusion_sweeps"] == 10
+    assert not r.stats["diffusion_converged"] and r.stats["diffusion_residual"] > 1e-3
+
+
+@pytest.mark.parametrize("case", ["empty", "no_sun"])
+def test_nothing_to_solve_renders_single_scattering(case):
+    kw = {"sun": None} if case == "no_sun" else {}
+    density = np.zeros((8, 8, 8), np.float32) if case == "empty" else None
+    scene = _sphere(**kw) if density is None else make_scene(density)
+    a = render(get_method("svs"), scene, {"scattering": "diffusion"}, warmup=0, frames=1)
+    b = render(get_method("svs"), scene, {}, warmup=0, frames=1)
+    assert np.array_equal(a.radiance, b.radiance)
+    assert "diffusion_fluence" not in a.stats["memory"] and a.timings["diffusion_ms"] is None
+
+
+def test_classical_diffusion_needs_a_floor():
+    with pytest.raises(ParameterError, match="diffusion_sigma_floor"):
+        get_method("svs")(_sphere(), scattering="diffusion", diffusion_limiter="none")
