@@ -1,11 +1,13 @@
 """Multiple scattering: how far each real-time method's approximation of a cloud's brightness is from
 Mitsuba's path-traced multiple scattering (docs/design.md §10).
 
-Six settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), each isotropic and
-with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering and Wrenninge's octaves at
-their literature values (N = 3, a = b = c = 0.5); `svs` and `half_angle` also Kniss's indirect term and
-octaves whose light spreads sideways. Each approximation's parameters are fitted on setting A of its
-phase function (`calibrate`, a grid search) and reported on B and C, where they were not fitted. The fit is
+Eight settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), and a cloud of
+another shape under another sun and view (D, seed 23: in no fit and in no development choice), each isotropic
+and with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering, Wrenninge's octaves at
+their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §15: no parameter fitted,
+its defaults from theory); `svs` and `half_angle` also Kniss's indirect term and octaves whose light spreads
+sideways. Each fitted approximation's parameters are fitted on setting A of its phase function (`calibrate`,
+a grid search) and reported on B, C and D, where they were not fitted. The fit is
 cached under a key of its inputs and code (`fit_key`) and found only when a fitted cell's parameters are first
 asked for (`FittedCell`), so listing the cells costs nothing.
 """
@@ -34,6 +36,8 @@ _GEOMETRY = {
     "A": [],
     "B": ["sun.direction=[-0.6,0.2,0.77]", "camera.position=[3.5,-2.0,0.6]"],
     "C": ["medium.extinction=8.0"],
+    "D": ["volume.seed=23", "medium.extinction=20.0", "sun.direction=[0.75,0.45,0.48]",
+          "camera.position=[-3.2,-2.6,0.9]"],
 }
 _PHASE = {"iso": [], "hg": ["medium.phase=\"hg\"", "medium.hg_g=0.8"]}
 SETTINGS = {f"{g}-{p}": go + po for g, go in _GEOMETRY.items() for p, po in _PHASE.items()}
@@ -42,6 +46,8 @@ FIT_METHOD = "svs"  # the fits render with this method (the approximations' para
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
               "octave_phase": 0.5}  # Wrenninge 2013 / Hillaire 2016
+# Mitsuba's volpath at max_depth n + 1 renders orders 1..n: where each setting's light sits (report only)
+ORDER_DEPTHS = (2, 3, 4)
 # The reference's pixels are box-filtered areas, the GL methods' points at their centres: at 64x64 that
 # alone is 0.061 rel-L2 on cumulus (the quadrature at pixel centres against its 4x4 box average, measured)
 # and lifts the fitted octaves from 0.232 to 0.253. Every render here takes 4 x 4 samples per pixel.
@@ -61,6 +67,17 @@ def reference(quick: bool) -> tuple[str, dict]:
 def overrides(setting: str, quick: bool) -> list[str]:
     n = size(quick)
     return [f"camera.resolution=[{n},{n}]", *SETTINGS[setting]]
+
+
+def order_spp(quick: bool) -> int:
+    """Samples per pixel of the order split's renders: only their means are read."""
+    return 64 if quick else 1024
+
+
+def diffusion_params(quick: bool) -> dict:
+    """Grid diffusion at its defaults; the quick run solves on cells of 4 voxels (an eighth of the cells: CI's
+    budget), the full run at the default 2."""
+    return {"scattering": "diffusion", **({"diffusion_cell": 4} if quick else {})}
 
 
 def samples(quick: bool) -> tuple[int, ...]:
@@ -203,9 +220,10 @@ def calibrate(phase: str, quick: bool) -> dict:
 
 # ---------------------------------------------------------------------------- cells and report
 
-def approximations(method: str, fits: dict) -> list[tuple[str, dict]]:
+def approximations(method: str, fits: dict, quick: bool = False) -> list[tuple[str, dict]]:
     """(label, params) of every approximation `method` renders, fitted ones from `fits`."""
-    out = [("single", {}), ("octaves (literature)", dict(LITERATURE)), ("octaves (fitted)", fits["octaves"]["params"])]
+    out = [("single", {}), ("octaves (literature)", dict(LITERATURE)), ("octaves (fitted)", fits["octaves"]["params"]),
+           ("diffusion", diffusion_params(quick))]
     if method in SPREADING:
         out += [("kniss (defaults)", {"scattering": "kniss"}), ("kniss (fitted)", fits["kniss"]["params"]),
                 ("octaves + spread (fitted)", fits["octaves_spread"]["params"])]
@@ -223,7 +241,7 @@ class FitSpec:
     sampling: tuple = ()  # sorted (name, value) pairs of the samples along a ray, over the fitted ones
 
     def resolve(self) -> tuple:
-        params = dict(approximations(self.method, fit_for(self.phase, self.quick)))[self.label]
+        params = dict(approximations(self.method, fit_for(self.phase, self.quick), self.quick))[self.label]
         return tuple(sorted({**params, **dict(self.sampling)}.items()))
 
 
@@ -269,7 +287,7 @@ def cells(quick: bool) -> list[Cell]:
         for method in realtime_methods():
             sampler = plugins.get_method(method)
             counts = samples(quick) if setting == "A-iso" else (None,)
-            for (label, params), n in itertools.product(approximations(method, unfitted), counts):
+            for (label, params), n in itertools.product(approximations(method, unfitted, quick), counts):
                 sampling = sampler.sampling(n) if n else {}
                 fitted = "fitted" in label
                 # a spread fitted on A may be too wide for another setting's spread buffer: a declared refusal.
@@ -319,7 +337,7 @@ def report(table, out, quick):
 
     # the references: noise and the brightness multiple scattering adds
     ref_method, ref_params = reference(quick)
-    refs = []
+    refs, orders = [], []
     with plugins.get_method(ref_method).session():
         for setting in SETTINGS:
             scene = load_scene(SCENE, overrides(setting, quick))
@@ -331,6 +349,13 @@ def report(table, out, quick):
                          "spp_scaling": stats.get("spp_scaling"), "tail_share": stats.get("tail_share"),
                          "mean_multiple_over_single": float(multiple.radiance.mean() / quad.radiance.mean()),
                          "reference_ms": multiple.timings.get("frame_ms")})
+            # where the light sits: volpath at max_depth n + 1 holds orders 1..n
+            means = [reference_for(scene, ref_method, {**ref_params, "max_depth": depth, "spp": order_spp(quick)})
+                     .radiance.mean() for depth in ORDER_DEPTHS]
+            total = float(multiple.radiance.mean())
+            shares = np.diff([0.0, *means, total]) / total
+            orders.append({"setting": setting, **{f"order {n}": shares[n - 1] for n in range(1, len(ORDER_DEPTHS) + 1)},
+                           f"orders >= {len(ORDER_DEPTHS) + 1}": shares[-1]})
     lines = [f"Reference: Mitsuba `volpath`, multiple scattering with Russian roulette off, {ref_params['spp']} spp "
              f"at {size(quick)}x{size(quick)}; its noise from four quarter-spp seeds (`spp_scaling` 2 means it "
              "falls as 1 / sqrt(spp); `tail_share` is the share of the squared difference in the largest 0.1% of "
@@ -339,7 +364,11 @@ def report(table, out, quick):
              f"Every real-time image is rendered with {SUPERSAMPLE}x{SUPERSAMPLE} samples per pixel (at "
              f"{SUPERSAMPLE} times the resolution, box-averaged down), as the reference's pixels are box-filtered "
              "areas: at pixel centres the cloud's edges alone would add 0.06 rel-L2 at 64x64. Frame times and "
-             "fetches per pixel are those of the supersampled render.", ""]
+             "fetches per pixel are those of the supersampled render.", "",
+             f"Where the light sits: each order's share of the reference's image mean (volpath at max_depth 2, 3, 4 "
+             f"at {order_spp(quick)} spp, against all orders). Diffusion re-emits orders >= 2 isotropically; with "
+             "g = 0.8 they stay forward-peaked.", "", markdown(pd_frame(orders)), ""]
+    lines += _diffusion_lines(d, out, quick)
 
     fit_rows = []
     for label in ("octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)"):
@@ -386,6 +415,100 @@ def report(table, out, quick):
                   "image its signed difference from the reference, (image - reference) / max(reference), red too "
                   "bright, blue too dark, full scale +-0.5.", ""]
     return lines
+
+
+# The issue's goal for the zero-parameter diffusion term: single scattering's rel-L2 over its own, per setting
+DIFFUSION_GOAL = {"iso": 5.0, "A-hg": 3.0, "hg": 2.0}
+
+
+def _diffusion_goal(setting: str) -> float:
+    phase = setting.split("-")[1]
+    return DIFFUSION_GOAL.get(setting, DIFFUSION_GOAL[phase])
+
+
+def _diffusion_lines(d, out, quick) -> list[str]:
+    """The grid diffusion rows: error, cut and the goal per setting and method, the solve's cost, and the
+    CPU mirror's convergence."""
+    rows = d[d["approximation"] == "diffusion"].copy()
+    if not len(rows):
+        return []
+    rows["goal"] = rows["setting"].map(_diffusion_goal)
+    rows["met"] = rows["cut"] >= rows["goal"]
+    cols = ["method", "setting", "rel_l2", "cut", "goal", "met", "mean_ratio", "frame_ms", "diffusion_ms",
+            "diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes"]
+    params = diffusion_params(quick)
+    lines = [f"Grid diffusion (docs/design.md §15), one configuration for every setting: {_params_text(params)}, "
+             "every other diffusion parameter at its default (none fitted). `cut` is single scattering's rel-L2 "
+             "over diffusion's, same method and setting; the goal is 5x isotropic, 3x on A-hg and 2x on the other "
+             "g = 0.8 settings. `diffusion_ms`: the solve, once per sun and volume, in set-up (its medium and "
+             "source pass, sweeps and residual read-backs); `frame_ms` includes the one extra fetch per sample. "
+             "D is a cloud of another shape that no choice was made on.", "",
+             markdown(rows.sort_values(["setting", "method"])[[c for c in cols if c in rows]]), ""]
+    unmet = rows[~rows["met"]]
+    lines += [f"- goal met in {int(rows['met'].sum())} of {len(rows)} rows" + (
+        "; not on " + ", ".join(f"{m} {st} ({c:.2f}x)" for m, st, c in zip(unmet["method"], unmet["setting"],
+                                                                            unmet["cut"])) if len(unmet) else "")
+              + ".", ""]
+    if rows["diffusion_ms"].notna().any():
+        lines += [_diffusion_cost_plot(rows, out / "ms_diffusion_cost.png"), "",
+                  "Diffusion's error against the solve's time (left) and the frame's (right), per setting and method.",
+                  ""]
+    lines += _convergence_lines(out, quick)
+    return lines
+
+
+def _diffusion_cost_plot(rows, path):
+    def draw(fig, ax):
+        ax.remove()
+        for i, (time, label) in enumerate((("diffusion_ms", "solve [ms] (diffusion_ms)"),
+                                           ("frame_ms", "median frame [ms]"))):
+            a = fig.add_subplot(1, 2, i + 1)
+            for method, g in rows.groupby("method"):
+                a.scatter(g[time], g["rel_l2"], label=method, alpha=0.8)
+                if i == 0:
+                    for _, r in g.iterrows():
+                        a.annotate(r["setting"], (r[time], r["rel_l2"]), fontsize=6, alpha=0.7)
+            a.set_xscale("log")
+            a.set_yscale("log")
+            a.set_xlabel(label)
+            a.set_ylabel("relative L2 error against Mitsuba")
+            a.grid(True, which="both", alpha=0.3)
+            a.legend(fontsize=7)
+
+    return figure(path, draw, size=(10.0, 4.2))
+
+
+def _convergence_lines(out, quick) -> list[str]:
+    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps (methods/
+    diffusion.py, the same algorithm in float64), at the experiment's parameters with a tenth of the tolerance."""
+    from cloudbench.methods import diffusion as dm
+    from cloudbench.scene import load_scene
+
+    p = {**{q.name: q.default for q in dm.DIFFUSION_PARAMS}, **diffusion_params(quick)}
+    tol = p["diffusion_tolerance"] / 10
+    curves = {}
+    for setting in SETTINGS:
+        scene = load_scene(SCENE, overrides(setting, quick))
+        grid = dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
+        problem = dm.problems(scene, grid, dm.sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
+        history: list = []
+        dm.solve_sweeps(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], tol, p["diffusion_max_sweeps"],
+                        p["diffusion_refresh"], history=history)
+        curves[setting] = np.array(history)
+
+    def draw(fig, ax):
+        for setting, h in curves.items():
+            ax.semilogy(h[:, 0], h[:, 1], label=setting, ls="-" if setting.endswith("iso") else "--")
+        ax.axhline(p["diffusion_tolerance"], color="k", lw=0.8, ls=":", label="default tolerance")
+        ax.set_xlabel("red-black sweeps")
+        ax.set_ylabel("residual / source (2-norms, at the refreshed D)")
+        ax.set_title("diffusion solve: convergence (CPU mirror of the GPU sweeps)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+
+    return [figure(out / "ms_diffusion_convergence.png", draw), "",
+            f"The residual falls to a tenth of the default tolerance ({tol:g}); the GPU stops at the default, at "
+            "the sweeps in the table above. Residual jumps are the limiter's refreshes of D.", ""]
 
 
 _OCTAVE_KEYS = ("octaves", "octave_scattering", "octave_extinction", "octave_phase")

@@ -154,15 +154,31 @@ def solve_grid(scene, k: int, padding: int) -> SolveGrid | None:
     return SolveGrid(tuple(lo), tuple(int(n) for n in dims), k, scene.box_min + np.asarray(lo) * voxel, voxel * k)
 
 
-def cell_density(scene, grid: SolveGrid) -> np.ndarray:
-    """Mean voxel density of each cell (voxels outside the volume are vacuum)."""
+def cell_mean(scene, grid: SolveGrid, voxels: np.ndarray) -> np.ndarray:
+    """Mean of a per-voxel field over each cell's voxels (voxels outside the volume are vacuum: 0)."""
     k, res = grid.k, np.asarray(scene.resolution)
     padded = np.zeros(tuple(n * k for n in grid.dims), np.float64)
     src = [slice(max(l0, 0), min(l0 + n * k, r)) for l0, n, r in zip(grid.voxel_lo, grid.dims, res)]
     dst = [slice(s.start - l0, s.stop - l0) for s, l0 in zip(src, grid.voxel_lo)]
-    padded[tuple(dst)] = scene.density[tuple(src)]
+    padded[tuple(dst)] = voxels[tuple(src)]
     nx, ny, nz = grid.dims
     return padded.reshape(nx, k, ny, k, nz, k).mean(axis=(1, 3, 5))
+
+
+def cell_density(scene, grid: SolveGrid) -> np.ndarray:
+    """Mean voxel density of each cell."""
+    return cell_mean(scene, grid, scene.density)
+
+
+def deposited(scene, grid: SolveGrid, steps: int) -> np.ndarray:
+    """Per cell, the mean over its voxels of density x the sun's transmittance at the voxel's centre: where the
+    uncollided sun scatters, voxel by voxel (a cell of about one optical depth does not see one transmittance:
+    at the cell centre alone the lit face's source is off, and B-iso's cut 4.7x rather than 5.2x, measured)."""
+    occupied = np.argwhere(scene.density > 0)
+    centres = scene.box_min + (occupied + 0.5) * scene.voxel_size
+    field = np.zeros(scene.resolution, np.float64)
+    field[tuple(occupied.T)] = scene.density[tuple(occupied.T)] * sun_transmittance(scene, centres, steps)
+    return cell_mean(scene, grid, field)
 
 
 def density_at(scene, points: np.ndarray) -> np.ndarray:
@@ -179,6 +195,7 @@ def density_at(scene, points: np.ndarray) -> np.ndarray:
 
 
 def sun_steps(grid: SolveGrid, requested: int) -> int:
+    """Midpoint steps of each march toward the sun: as asked, or two per cell across the grid's longest side."""
     return requested or 2 * max(grid.dims)
 
 
@@ -230,12 +247,12 @@ class Problem:
 
 def problems(scene, grid: SolveGrid, steps: int) -> tuple[list[Problem], np.ndarray]:
     """Per distinct albedo channel, the problem with E = 1 (phi_d is linear in E), and which problem each RGB
-    channel uses; phi0 from a march toward the sun from every cell centre."""
+    channel uses; the source sigma_s phi0 from a march toward the sun from every non-empty voxel (`deposited`)."""
     sigma_t = scene.medium.extinction * cell_density(scene, grid)
-    t_sun = sun_transmittance(scene, grid.centres(), steps)
+    source = scene.medium.extinction * deposited(scene, grid, steps)  # sigma_t T_sun, per unit E
     g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
     albedos, channel = np.unique(np.asarray(scene.medium.albedo, np.float64), return_inverse=True)
-    out = [Problem(sigma_t, float(a), g, a * sigma_t * t_sun, grid.cell) for a in albedos]
+    out = [Problem(sigma_t, float(a), g, a * source, grid.cell) for a in albedos]
     return out, channel
 
 
@@ -339,11 +356,16 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
         refreshes += 1
         d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         a = operator(problem, d)
-        pre = sla.LinearOperator(a.shape, matvec=(1.0 / a.diagonal()).__mul__)  # Jacobi
+        inverse_diagonal = 1.0 / a.diagonal()
+        pre = sla.LinearOperator(a.shape, matvec=lambda v, m=inverse_diagonal: m * v)  # Jacobi
         # inexact Picard: each linear solve only as tight as the fixed point is close (the last one to `tol`)
         rtol = tol if limiter == "none" else max(tol, min(1e-3, 1e-2 * change))
-        x, info = cg(a, problem.source.ravel(), x0=phi.ravel(), rtol=rtol, atol=0.0, maxiter=20 * a.shape[0],
-                     M=pre, callback=count)
+        # atol: an exactly solved system (r = 0) stops instead of dividing 0 by 0
+        b = problem.source.ravel()
+        x, info = cg(a, b, x0=phi.ravel(), rtol=rtol, atol=1e-14 * float(np.linalg.norm(b)), maxiter=10_000, M=pre,
+                     callback=count)
+        if not np.isfinite(x).all():
+            raise FloatingPointError(f"diffusion reference solve: CG gave a non-finite fluence at refresh {refreshes}")
         new = np.maximum(x.reshape(phi.shape), 0.0)
         change = np.linalg.norm(new - phi) / max(np.linalg.norm(new), 1e-300)
         phi = new
@@ -361,13 +383,13 @@ def sor_factor(dims) -> float:
 
 def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float = 0.0, tol: float = 1e-4,
                  max_sweeps: int = 4000, refresh: int = 20, omega: float | None = None,
-                 history: list | None = None) -> Solution:
+                 history: list | None = None, initial: np.ndarray | None = None) -> Solution:
     """The GPU's algorithm on the CPU: red-black successive over-relaxation projected onto phi >= 0 (the
     solution is non-negative, an overshoot is not), D refreshed from phi every
     `refresh` sweeps, stopped at the first refresh whose residual (at the D it refreshed to) is below `tol`.
     `history` gets (sweeps, relative residual) at each refresh."""
     omega = sor_factor(problem.sigma_t.shape) if omega is None else omega
-    phi = np.zeros_like(problem.sigma_t)
+    phi = np.zeros_like(problem.sigma_t) if initial is None else np.maximum(np.asarray(initial, np.float64), 0.0)
     ix, iy, iz = np.indices(phi.shape)
     colours = [(ix + iy + iz) % 2 == c for c in (0, 1)]
     sweeps, refreshes, residual = 0, 0, math.inf

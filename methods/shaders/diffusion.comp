@@ -1,8 +1,8 @@
 // The grid diffusion solve of multiple scattering (docs/design.md §15; methods/diffusion.py is the CPU
 // reference of every pass). Cell-centred cells of k^3 voxels; per RGB channel, phi is the fluence of light
 // scattered at least once, with E in it. PASS selects the dispatch:
-//   0 MEDIUM       per cell: sigma_t (the mean of its voxels) and the source sigma_s E T_sun (a march toward
-//                  the sun from the cell centre)
+//   0 MEDIUM       per cell: sigma_t (the mean of its voxels) and the source sigma_s E T_sun (the mean over its
+//                  voxels, a march toward the sun from each)
 //   1 COEFFICIENT  per cell: the flux limiter's D from the current phi (lagged)
 //   2 SWEEP        red-black over-relaxation, the cells of colour u_colour, in place
 //   3 RESIDUAL     per cell: source - A phi at the current D
@@ -73,20 +73,23 @@ void main() {
     ivec3 c = ivec3(gl_GlobalInvocationID);
     if (!inside(c)) return;
 #if PASS == MEDIUM
+    // sigma_t: the mean of the cell's voxels; the source: the mean of density x T_sun over them, a march from
+    // each non-empty voxel's centre (a cell about one optical depth thick does not see one transmittance)
     ivec3 res = textureSize(u_volume, 0);
     int k = u_cell_voxels;
-    float sum = 0.0;
+    float density = 0.0, lit = 0.0;
     for (int i = 0; i < k; ++i)
         for (int j = 0; j < k; ++j)
             for (int l = 0; l < k; ++l) {
                 ivec3 v = u_voxel_lo + c * k + ivec3(i, j, l);
-                if (all(greaterThanEqual(v, ivec3(0))) && all(lessThan(v, res)))
-                    sum += texelFetch(u_volume, v, 0).r;
+                if (any(lessThan(v, ivec3(0))) || any(greaterThanEqual(v, res))) continue;
+                float rho = texelFetch(u_volume, v, 0).r;
+                if (rho <= 0.0) continue;
+                density += rho;
+                lit += rho * sun_march(u_box_min + (vec3(v) + 0.5) / vec3(res) * u_box_size, u_sun_steps, 0.0).x;
             }
-    float sigma = u_extinction * sum / float(k * k * k);
-    vec3 x = u_grid_lo + (vec3(c) + 0.5) * u_cell;
-    float t_sun = sigma > 0.0 ? sun_march(x, u_sun_steps, 0.0).x : 0.0;
-    imageStore(u_medium, c, vec4(sigma, u_albedo * sigma * u_irradiance * t_sun));
+    float n = float(k * k * k);
+    imageStore(u_medium, c, vec4(u_extinction * density / n, u_albedo * u_extinction * lit / n * u_irradiance));
 #else
     vec4 m = imageLoad(u_medium, c);
     vec3 sigma_s = u_albedo * m.x;
