@@ -170,7 +170,7 @@ def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
 COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "texture_fetches", "texture_fetches_3d",
               "texture_fetches_2d", "fetches_per_pixel")
 COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
-# the grid diffusion solve (scattering = diffusion, docs/design.md §15): its cost, memory and whether it converged
+# the grid diffusion solve (scattering = diffusion, docs/design.md §14): its cost, memory and whether it converged
 DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes")
 
 

@@ -4,7 +4,7 @@ Mitsuba's path-traced multiple scattering (docs/design.md §10).
 Eight settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), and a cloud of
 another shape under another sun and view (D, seed 23: in no fit and in no development choice), each isotropic
 and with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering, Wrenninge's octaves at
-their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §15: no parameter fitted,
+their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §14: no parameter fitted,
 its defaults from theory); `svs` and `half_angle` also Kniss's indirect term and octaves whose light spreads
 sideways. Each fitted approximation's parameters are fitted on setting A of its phase function (`calibrate`,
 a grid search) and reported on B, C and D, where they were not fitted. The fit is
@@ -437,7 +437,7 @@ def _diffusion_lines(d, out, quick) -> list[str]:
     cols = ["method", "setting", "rel_l2", "cut", "goal", "met", "mean_ratio", "frame_ms", "diffusion_ms",
             "diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes"]
     params = diffusion_params(quick)
-    lines = [f"Grid diffusion (docs/design.md §15), one configuration for every setting: {_params_text(params)}, "
+    lines = [f"Grid diffusion (docs/design.md §14), one configuration for every setting: {_params_text(params)}, "
              "every other diffusion parameter at its default (none fitted). `cut` is single scattering's rel-L2 "
              "over diffusion's, same method and setting; the goal is 5x isotropic, 3x on A-hg and 2x on the other "
              "g = 0.8 settings. `diffusion_ms`: the solve, once per sun and volume, in set-up (its medium and "

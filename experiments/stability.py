@@ -99,6 +99,15 @@ def cases(quick: bool, res: str) -> list[Case]:
     for label, params in (("octaves + spread 3", spread), ("Kniss (w = 4, spread 8)", kniss)):
         out.append(Case(f"{label}, albedo 1", ("medium.albedo=1.0",), params, spreading))
         out.append(Case(f"{label}, density x100", ("medium.extinction=3000",), params, spreading))
+    # grid diffusion (docs/design.md §14) where its solve is stiff or degenerate; the quick suite solves on cells
+    # of 4 voxels (an eighth of the cells, CI's budget)
+    diffusion = {"scattering": "diffusion", **({"diffusion_cell": 4} if quick else {})}
+    for label, overrides in (("empty volume", ("volume.generator=\"homogeneous\"", "volume.density=0.0",
+                                               "volume.resolution=[4,4,4]", "volume.seed=0")),
+                             ("albedo 1", ("medium.albedo=1.0",)), ("density x100", ("medium.extinction=3000",)),
+                             ("single voxel", (_volume_file("single_voxel.npy"),)),
+                             ("sun at the horizon", ("sun.direction=[0.8,-0.6,0.0]",))):
+        out.append(Case(f"diffusion, {label}", overrides, diffusion, realtime))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
     out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
@@ -157,8 +166,15 @@ def radiance_bound(scene, params: dict) -> float:
     """The bound of the row's model: single scattering's; with octaves (docs/design.md §10)
     sum_i a^i albedo max p(g c^i) E, each octave being single scattering with less light (spread or not: the
     blur is a convex combination, so every channel stays at or below 1); with Kniss's term single
-    scattering's plus w albedo E / (4 pi), its isotropic indirect light being at most the sun."""
+    scattering's plus w albedo E / (4 pi), its isotropic indirect light being at most the sun; with grid
+    diffusion single scattering's plus albedo max(phi_d) / (4 pi) (its term is albedo phi_d / (4 pi) x
+    integral T sigma dt <= 1), max(phi_d) the row's solved fluence (the solve itself is checked finite and
+    non-negative by the method, which fails otherwise)."""
     mode = params.get("scattering")
+    if mode == "diffusion":
+        fluence = params.get("diffusion_max_fluence")
+        fluence = 0.0 if fluence is None or (isinstance(fluence, float) and math.isnan(fluence)) else float(fluence)
+        return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * fluence / (4 * math.pi)
     if mode == "kniss":
         indirect = 0.0 if scene.sun is None else (float(params["indirect_scattering"]) * scene.medium.albedo.max()
                                                   * scene.sun.irradiance.max() / (4 * math.pi))
@@ -188,8 +204,8 @@ def judge(table):
             t[column] = np.nan
     scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
     model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase",
-                         "param_indirect_scattering") if c in t]
-    t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c[len("param_"):]: r[c] for c in model})
+                         "param_indirect_scattering", "stat_diffusion_max_fluence") if c in t]
+    t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c.split("_", 1)[1]: r[c] for c in model})
                   for _, r in t.iterrows()]
     ok = t["status"] == "ok"
     # 1e-6 absolute: float32 rounding on images whose bound is about 0.1

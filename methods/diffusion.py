@@ -1,4 +1,4 @@
-"""Multiple scattering by grid diffusion (docs/design.md §15): the solve grid, the flux limiter and the CPU
+"""Multiple scattering by grid diffusion (docs/design.md §14): the solve grid, the flux limiter and the CPU
 reference solver (numpy and scipy). The GPU solve (`methods/diffusion_gl.py`, `shaders/diffusion_*.comp`)
 discretises the same equation on the same grid; this module is what it is tested against.
 
@@ -227,6 +227,11 @@ class Problem:
     source: np.ndarray  # sigma_s phi0 [W m^-3]
     cell: np.ndarray  # world size of a cell per axis
     open_axes: tuple[bool, bool, bool] = (True, True, True)  # False: that axis's outer faces reflect (1-D tests)
+    beam: np.ndarray | None = None  # l, the direction the sun's light travels (-sun.direction), for S1
+
+    def first_moment_factor(self) -> float:
+        """g where the first-collision source has a first moment S1 = g S0 l (anisotropic phase and a beam)."""
+        return self.g if self.beam is not None else 0.0
 
     @property
     def sigma_s(self):
@@ -252,7 +257,8 @@ def problems(scene, grid: SolveGrid, steps: int) -> tuple[list[Problem], np.ndar
     source = scene.medium.extinction * deposited(scene, grid, steps)  # sigma_t T_sun, per unit E
     g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
     albedos, channel = np.unique(np.asarray(scene.medium.albedo, np.float64), return_inverse=True)
-    out = [Problem(sigma_t, float(a), g, a * source, grid.cell) for a in albedos]
+    beam = -np.asarray(scene.sun.direction, np.float64)
+    out = [Problem(sigma_t, float(a), g, a * source, grid.cell, beam=beam) for a in albedos]
     return out, channel
 
 
@@ -304,15 +310,59 @@ def operator(problem: Problem, d: np.ndarray):
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
+def _beam_face_fluxes(problem: Problem, d: np.ndarray):
+    """Per axis, 3 D_face S1_face . n through every face normal to it, the faces outside the grid included
+    (shape dims + 1 along the axis; S1 = g S0 l, its face value the mean of the two cells', vacuum beyond the
+    grid; D_face the harmonic mean, the cell's own at the grid's faces)."""
+    g = problem.first_moment_factor()
+    out = []
+    for axis in range(3):
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        dp, sp = np.pad(d, pad, mode="edge"), np.pad(problem.source, pad)
+        lo = tuple(slice(0, -1) if i == axis else slice(None) for i in range(3))
+        hi = tuple(slice(1, None) if i == axis else slice(None) for i in range(3))
+        d_face = 2.0 * dp[lo] * dp[hi] / np.maximum(dp[lo] + dp[hi], 1e-300)
+        out.append(3.0 * d_face * g * 0.5 * (sp[lo] + sp[hi]) * (problem.beam[axis] if g else 0.0))
+    return out
+
+
+def right_hand_side(problem: Problem, d: np.ndarray) -> np.ndarray:
+    """S0 - div(3 D S1): the first-collision source and, where the phase function is anisotropic, the
+    divergence of its first moment (the collided light that the beam pushes forward, docs/design.md §14.3)."""
+    if not problem.first_moment_factor():
+        return problem.source
+    div = np.zeros_like(problem.source)
+    for axis, flux in enumerate(_beam_face_fluxes(problem, d)):
+        n = flux.shape[axis]
+        div += (np.take(flux, range(1, n), axis=axis) - np.take(flux, range(0, n - 1), axis=axis)) / problem.cell[axis]
+    return problem.source - div
+
+
+def flux(problem: Problem, d: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """F = -D grad phi + 3 D S1 at cell centres (dims + (3,)), central differences (one-sided at the faces)."""
+    grads = [np.gradient(phi, problem.cell[a], axis=a) if phi.shape[a] > 1 else np.zeros_like(phi) for a in range(3)]
+    g = problem.first_moment_factor()
+    beam = problem.beam if g else np.zeros(3)
+    return np.stack([-d * grads[a] + 3.0 * d * g * problem.source * beam[a] for a in range(3)], axis=-1)
+
+
 def outflow(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
-    """Power leaving through the grid's outer faces [W per unit E]: the Marshak coefficient x phi x volume."""
+    """Power leaving through the grid's outer faces [W per unit E]: the Marshak coefficient x phi, plus the
+    first moment's flux where it has one, x the face area."""
     _, boundary = _face_weights(problem, d)
-    return float(np.sum(boundary * phi) * np.prod(problem.cell))
+    out = float(np.sum(boundary * phi) * np.prod(problem.cell))
+    if problem.first_moment_factor():
+        area = np.prod(problem.cell) / problem.cell
+        for axis, f in enumerate(_beam_face_fluxes(problem, d)):
+            n = f.shape[axis]
+            out += float((np.take(f, n - 1, axis=axis).sum() - np.take(f, 0, axis=axis).sum()) * area[axis])
+    return out
 
 
 def relative_residual(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
-    a = operator(problem, d)
-    r = problem.source.ravel() - a @ phi.ravel()
+    """|b - A phi| / |S0| (2-norms, b the right-hand side at D): the GPU's stopping measure."""
+    r = right_hand_side(problem, d).ravel() - operator(problem, d) @ phi.ravel()
     return float(np.linalg.norm(r) / max(np.linalg.norm(problem.source), 1e-300))
 
 
@@ -361,7 +411,7 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
         # inexact Picard: each linear solve only as tight as the fixed point is close (the last one to `tol`)
         rtol = tol if limiter == "none" else max(tol, min(1e-3, 1e-2 * change))
         # atol: an exactly solved system (r = 0) stops instead of dividing 0 by 0
-        b = problem.source.ravel()
+        b = right_hand_side(problem, d).ravel()
         x, info = cg(a, b, x0=phi.ravel(), rtol=rtol, atol=1e-14 * float(np.linalg.norm(b)), maxiter=10_000, M=pre,
                      callback=count)
         if not np.isfinite(x).all():
@@ -402,6 +452,7 @@ def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float 
         if residual < tol or sweeps >= max_sweeps:
             break
         interior, boundary = _face_weights(problem, d)
+        rhs = right_hand_side(problem, d)
         diag = problem.sigma_a + boundary
         for axis in range(3):
             pad = [(0, 0)] * 3
@@ -419,7 +470,7 @@ def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float 
                     lo[axis], hi[axis] = slice(0, -1), slice(1, None)
                     off[tuple(lo)] += w * phi[tuple(hi)]
                     off[tuple(hi)] += w * phi[tuple(lo)]
-                update = (problem.source + off) / diag
+                update = (rhs + off) / diag
                 phi = np.where(colour, np.maximum((1.0 - omega) * phi + omega * update, 0.0), phi)  # projected
             sweeps += 1
     return Solution(phi, d, refreshes, sweeps, residual, residual < tol)
@@ -435,27 +486,35 @@ def fluence_at(grid: SolveGrid, phi: np.ndarray, points: np.ndarray) -> np.ndarr
     return np.stack(out, axis=-1).reshape(*points.shape[:-1], phi.shape[-1])
 
 
-def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, steps: int = 400) -> np.ndarray:
-    """The image of the multiple-scattering term alone: the view-ray integral of T_view sigma_s phi_d / (4 pi)
-    (phi_rgb with E in it), `steps` midpoint samples per chord through the occupied box, each sample's
-    contribution integrated exactly over its interval for a constant sigma (sigma_s / sigma_t (1 - e^-tau)),
-    box-averaged over `subsamples`^2 rays per pixel. For tests of the GPU term and the CPU probes."""
+def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, steps: int = 400,
+              flux_rgb: np.ndarray | None = None) -> np.ndarray:
+    """The image of the multiple-scattering term alone: the view-ray integral of T_view sigma_s (phi_d + 3 g
+    F . w) / (4 pi) (phi_rgb, flux_rgb with E in them; w the direction toward the eye; the P1 part only where
+    flux_rgb, [x, y, z, channel, axis], is given), `steps` midpoint samples per chord through the occupied box,
+    each sample's contribution integrated exactly over its interval for a constant sigma (sigma_s / sigma_t
+    (1 - e^-tau)), box-averaged over `subsamples`^2 rays per pixel. For tests of the GPU term and the probes."""
     from .geometry import ray_box
 
     cam = scene.camera
     dirs = cam.pixel_directions(subsamples).reshape(-1, 3)
     occupied = scene.occupied_box
     radiance = np.zeros((len(dirs), 3))
+    g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
     if occupied is not None:
         t0, t1 = ray_box(cam.position[None, :], dirs, *occupied)
         dt = np.maximum(t1 - t0, 0.0) / steps
         transmittance = np.ones(len(dirs))
         albedo = np.asarray(scene.medium.albedo)
+        field = phi_rgb if flux_rgb is None else np.concatenate([phi_rgb, flux_rgb.reshape(*phi_rgb.shape[:3], 9)], -1)
         for j in range(steps):
             x = cam.position + (t0 + (j + 0.5) * dt)[:, None] * dirs
             tau = scene.medium.extinction * density_at(scene, x) * dt
             a = np.exp(-tau)
-            radiance += (transmittance * (1.0 - a))[:, None] * albedo * fluence_at(grid, phi_rgb, x) / (4 * math.pi)
+            values = fluence_at(grid, field, x)
+            emitted = values[:, :3]
+            if flux_rgb is not None:
+                emitted = emitted + 3.0 * g * np.einsum("ncx,nx->nc", values[:, 3:].reshape(-1, 3, 3), -dirs)
+            radiance += (transmittance * (1.0 - a))[:, None] * albedo * emitted / (4 * math.pi)
             transmittance *= a
     shape = (cam.height, cam.width) + ((subsamples**2,) if subsamples > 1 else ()) + (3,)
     radiance = radiance.reshape(shape)
@@ -463,11 +522,12 @@ def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, 
 
 
 def solve_scene(scene, p: dict, reference: bool = True):
-    """phi_d with E in it (dims + 3 channels) for a scene and a method's diffusion parameters, by the CPU
-    reference solver (or its sweeps), and the solutions per distinct albedo. None for an empty volume."""
+    """(grid, phi, flux, solutions) for a scene and a method's diffusion parameters, by the CPU reference solver
+    (or its sweeps): phi_d with E in it (dims + 3 channels), the flux F (dims + (3 channels, 3 axes)) where the
+    phase function is anisotropic (else None), the solutions per distinct albedo. phi None: nothing to solve."""
     grid = solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
     if grid is None or scene.sun is None:
-        return grid, None, []
+        return grid, None, None, []
     probs, channel = problems(scene, grid, sun_steps(grid, p["diffusion_sun_steps"]))
     solutions = []
     for prob in probs:
@@ -476,5 +536,10 @@ def solve_scene(scene, p: dict, reference: bool = True):
         else:
             solutions.append(solve_sweeps(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],
                                           p["diffusion_tolerance"], p["diffusion_max_sweeps"], p["diffusion_refresh"]))
-    phi = np.stack([solutions[channel[c]].phi * scene.sun.irradiance[c] for c in range(3)], axis=-1)
-    return grid, phi, solutions
+    e = scene.sun.irradiance
+    phi = np.stack([solutions[channel[c]].phi * e[c] for c in range(3)], axis=-1)
+    fluxes = None
+    if probs[0].first_moment_factor():
+        per = [flux(probs[i], solutions[i].d, solutions[i].phi) for i in range(len(probs))]
+        fluxes = np.stack([per[channel[c]] * e[c] for c in range(3)], axis=-2)
+    return grid, phi, fluxes, solutions

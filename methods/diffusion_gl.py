@@ -1,4 +1,4 @@
-"""The GPU solve of multiple scattering by grid diffusion (docs/design.md §15) for every GL method: four compute
+"""The GPU solve of multiple scattering by grid diffusion (docs/design.md §14) for every GL method: four compute
 passes of `shaders/diffusion.comp` on the grid of `methods/diffusion.py` (whose numpy solver is their
 reference), and the fluence texture that the view shaders' `diffusion_term` reads with one fetch per sample.
 
@@ -17,8 +17,10 @@ from . import diffusion as dm
 from . import gl
 
 DIFFUSION_UNIT = 7  # texture unit of the fluence in the view passes (units 0-5 are the methods' own)
+FLUX_UNITS = (8, 9, 10)  # the flux's x, y, z components (anisotropic phase: the view's P1 term)
 TEXTURES = ("diffusion_medium", "diffusion_fluence", "diffusion_coefficient", "diffusion_residual")
-_PASSES = ("medium", "coefficient", "sweep", "residual")
+FLUX_TEXTURES = ("diffusion_flux_x", "diffusion_flux_y", "diffusion_flux_z")
+_PASSES = ("medium", "coefficient", "sweep", "residual", "flux")
 _GROUP = 4  # diffusion.comp's local size on every axis
 
 
@@ -30,8 +32,17 @@ def grid_for(scene, p: dict) -> dm.SolveGrid | None:
     return dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
 
 
-def planned_textures(grid: dm.SolveGrid | None) -> dict:
-    return {} if grid is None else {name: (grid.dims, 16) for name in TEXTURES}
+def anisotropic(scene) -> bool:
+    """Whether the solve carries the first moment S1 and the view its P1 term 3 g F . w (docs/design.md §14.3)."""
+    return scene.medium.phase == "hg" and scene.medium.hg_g != 0.0
+
+
+def texture_names(scene) -> tuple:
+    return TEXTURES + (FLUX_TEXTURES if anisotropic(scene) else ())
+
+
+def planned_textures(scene, grid: dm.SolveGrid | None) -> dict:
+    return {} if grid is None else {name: (grid.dims, 16) for name in texture_names(scene)}
 
 
 class DiffusionSolve:
@@ -42,16 +53,18 @@ class DiffusionSolve:
         self.m, self.grid, p = method, grid, method.p
         self.stats: dict = {}
         self.fluence: np.ndarray | None = None
+        self.flux: np.ndarray | None = None
         ctx, dims = method.ctx, grid.dims
         zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
         self.textures = {}
-        for name in TEXTURES:
+        self.p1 = anisotropic(method.scene)
+        for name in texture_names(method.scene):
             tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"))
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]
         self.programs = {}
-        for i, name in enumerate(_PASSES):
+        for i, name in enumerate(_PASSES if self.p1 else _PASSES[:-1]):
             prog = method._compile(None, "diffusion.comp", method.defines(PASS=i))
             method.set_common_uniforms(prog)
             gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
@@ -64,10 +77,16 @@ class DiffusionSolve:
             self.programs[name] = prog
 
     def view_uniforms(self) -> dict:
-        return {"u_diffusion": DIFFUSION_UNIT, "u_diffusion_lo": self.grid.lo, "u_diffusion_size": self.grid.size}
+        out = {"u_diffusion": DIFFUSION_UNIT, "u_diffusion_lo": self.grid.lo, "u_diffusion_size": self.grid.size}
+        if self.p1:
+            out.update(zip(("u_diffusion_flux_x", "u_diffusion_flux_y", "u_diffusion_flux_z"), FLUX_UNITS))
+        return out
 
     def bind(self):
         self.textures["diffusion_fluence"].use(DIFFUSION_UNIT)
+        if self.p1:
+            for name, unit in zip(FLUX_TEXTURES, FLUX_UNITS):
+                self.textures[name].use(unit)
 
     def _run(self, name: str):
         g = [math.ceil(n / _GROUP) for n in self.grid.dims]
@@ -83,7 +102,7 @@ class DiffusionSolve:
     def solve(self):
         p = self.m.p
         self.m.volume.use(0)
-        for i, name in enumerate(TEXTURES):
+        for i, name in enumerate(texture_names(self.m.scene)):
             self.textures[name].bind_to_image(i, read=True, write=True)
         self._run("medium")
         source = self._read("diffusion_medium")[..., 1:]
@@ -108,6 +127,11 @@ class DiffusionSolve:
                     sweep["u_colour"].value = colour
                     self._run("sweep")
                 sweeps += 1
+        self.flux = None
+        if self.p1:
+            self._run("flux")
+            # [x, y, z, channel, axis], for tests and reports
+            self.flux = np.stack([self._read(name)[..., :3] for name in FLUX_TEXTURES], axis=-1)
         self.fluence = fluence = self._read("diffusion_fluence")[..., :3]  # [x, y, z, rgb], for tests and reports
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual,

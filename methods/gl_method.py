@@ -101,7 +101,7 @@ class GLMethod(CostAccounting, Method):
         cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
         out = {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
         if self.light_model.diffusion():
-            out.update(diffusion_gl.planned_textures(diffusion_gl.grid_for(self.scene, self.p)))
+            out.update(diffusion_gl.planned_textures(self.scene, diffusion_gl.grid_for(self.scene, self.p)))
         return out
 
     def refuse(self) -> Refusal | None:
@@ -143,7 +143,8 @@ class GLMethod(CostAccounting, Method):
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
             self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(),
-            "DIFFUSION": self.diffusion is not None, **extra}
+            "DIFFUSION": self.diffusion is not None,
+            "DIFFUSION_P1": self.diffusion is not None and self.diffusion.p1, **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -162,7 +163,7 @@ class GLMethod(CostAccounting, Method):
 
     def setup_diffusion(self):
         """scattering = diffusion: solve for the fluence once (a static sun and volume), timed as diffusion_ms
-        (docs/design.md §15). Without a sun or medium there is nothing to solve: single scattering is exact."""
+        (docs/design.md §14). Without a sun or medium there is nothing to solve: single scattering is exact."""
         if not self.light_model.diffusion():
             return
         grid = diffusion_gl.grid_for(self.scene, self.p)
@@ -274,7 +275,8 @@ class GLMethod(CostAccounting, Method):
             ("context", self.ctx_shared), ("density_texture", self.volume_shared)) if flag]}
         out.update(self.cost)
         if self.diffusion is not None:
-            out.update(self.diffusion.stats, diffusion_bytes=sum(self.memory.get(n, 0) for n in diffusion_gl.TEXTURES))
+            out.update(self.diffusion.stats, diffusion_bytes=sum(self.memory.get(n, 0) for n in
+                                                                  diffusion_gl.texture_names(self.scene)))
         return out
 
     def extra_timings(self):

@@ -1,4 +1,4 @@
-"""The light model every GL method shares (docs/design.md §10, §15): what the sun's light carries through the
+"""The light model every GL method shares (docs/design.md §10, §14): what the sun's light carries through the
 medium and how a method's shaders are told. Single scattering (the paper's), Wrenninge's octave approximation
 of multiple scattering, Kniss et al. 2003's blurred indirect term, and multiple scattering by grid diffusion
 (its solve in `diffusion` and `diffusion_gl`). The slice methods propagate it slice to

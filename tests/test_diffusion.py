@@ -1,4 +1,4 @@
-"""The grid diffusion solve of multiple scattering (docs/design.md §15), CPU reference solver: the limiter's
+"""The grid diffusion solve of multiple scattering (docs/design.md §14), CPU reference solver: the limiter's
 two limits, an infinite medium, a slab against the closed form with Marshak boundaries, energy balance, the
 free-streaming flux in vacuum, symmetry, and convergence of the sweeps and of the grid."""
 
@@ -102,10 +102,12 @@ def _cloud_problem(albedo, g=0.0):
     return scene, grid, probs[0]
 
 
-@pytest.mark.parametrize("albedo", [1.0, 0.8])
-def test_energy_balance(albedo):
-    # what the uncollided sun scatters either escapes through the grid's faces or is absorbed
-    _, grid, p = _cloud_problem(albedo)
+@pytest.mark.parametrize("albedo, g", [(1.0, 0.0), (0.8, 0.0), (0.9, 0.8)])
+def test_energy_balance(albedo, g):
+    # what the uncollided sun scatters either escapes through the grid's faces or is absorbed; with g the
+    # first moment S1 moves light forward, conservatively (its divergence integrates to its flux through the faces)
+    _, grid, p = _cloud_problem(albedo, g)
+    assert bool(p.first_moment_factor()) == bool(g)
     s = dm.solve_reference(p)
     volume = float(np.prod(p.cell))
     incident = float(p.source.sum()) * volume

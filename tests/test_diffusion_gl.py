@@ -1,4 +1,4 @@
-"""The GPU diffusion solve and its term in every GL method (docs/design.md §15): the solve agrees with the CPU
+"""The GPU diffusion solve and its term in every GL method (docs/design.md §14): the solve agrees with the CPU
 sweeps and the reference solver, each method's image adds exactly the view integral of albedo phi_d / (4 pi),
 a solve that runs out of sweeps says so, and what needs no solve gets none."""
 
@@ -43,8 +43,8 @@ def test_gpu_solve_agrees_with_the_cpu_solvers():
     scene = _sphere()
     phi, stats = _gpu_fluence(scene, diffusion_tolerance=1e-4)
     assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
-    grid, cpu_sweeps, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
-    _, exact, _ = dm.solve_scene(scene, _defaults())
+    grid, cpu_sweeps, _, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    _, exact, _, _ = dm.solve_scene(scene, _defaults())
     assert phi.shape == exact.shape
     # the same sweeps in float32 against float64, stopped at the same tolerance (their refreshes may differ by one)
     assert np.linalg.norm(phi - cpu_sweeps) / np.linalg.norm(cpu_sweeps) < 2e-3

@@ -295,6 +295,32 @@ vec{n} cb_q8(vec{n} p, ivec{n} size) {{
     assert {"raymarch.frag", "br_eye.frag", "svs_eye.frag"} <= set(planted)
 
 
+def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
+    """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not Marshak's phi / 2) where
+    marshak is meant: 0.1896 and 0.1881 against the maxima 0.146 and 0.148 (measured, seed 0)."""
+    from cloudbench.methods import diffusion
+
+    monkeypatch.setitem(diffusion._FREE_STREAMING_DIVISOR, "marshak", 1.0)
+    cases = {"svs-diffusion-multiple", "raymarch-diffusion-multiple"}
+    assert _breaches(*cases) == cases
+
+
+def test_check_catches_a_missing_four_pi(monkeypatch):
+    """The diffusion term's fluence re-emitted without its 1 / (4 pi): 12.6x too bright."""
+    from cloudbench.methods import gl
+
+    original = gl._source
+
+    def source(name, header, with_common, counting, compute=False):
+        text = original(name, header, with_common, counting, compute)
+        assert not with_common or "(weight / (4.0 * PI))" in text, "common.glsl's diffusion_term changed"
+        return text.replace("(weight / (4.0 * PI))", "weight")
+
+    monkeypatch.setattr(gl, "_source", source)
+    cases = {"svs-diffusion-multiple", "raymarch-diffusion-multiple"}
+    assert _breaches(*cases) == cases
+
+
 def test_check_catches_wrong_blend_order(monkeypatch):
     from cloudbench.methods.slice_method import GLSliceMethod
 

@@ -38,6 +38,6 @@ void main() {
     vec4 t_sun = FETCH3D(u_shadow_volume, vec3(uv, (layer + 0.5) / u_light_layers));  // octave channels
     // t_sun is the sun's transmittance at the sample itself, so the exact rule needs no half-interval shift
     out_color = slice_terms(sigma, dt, 0.0, t_sun, dot(w, u_sun), true);
-    out_color.rgb += diffusion_term(v_world, sigma, dt, out_color.a);
+    out_color.rgb += diffusion_term(v_world, -w, sigma, dt, out_color.a);
 }
 #endif

@@ -8,8 +8,9 @@
 //                sun transmittances in the channels of the light buffer, volume or march
 //   KNISS        Kniss et al. 2003's indirect term (slice methods): channel 0 the direct sun, channels 1-3
 //                the blurred, chromatically attenuated indirect light (docs/design.md §10)
-//   DIFFUSION    multiple scattering by grid diffusion (docs/design.md §15): every sample adds albedo x
+//   DIFFUSION    multiple scattering by grid diffusion (docs/design.md §14): every sample adds albedo x
 //                phi_d / (4 pi), phi_d from one fetch of the solved fluence (diffusion_term)
+//   DIFFUSION_P1 anisotropic phase: also 3 g F . w / (4 pi), F from three more fetches (the flux's components)
 //   COUNT_FETCHES  the counting frame's variant (methods/gl_method.py): every fetch through FETCH3D,
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
@@ -51,12 +52,25 @@ uniform sampler3D u_diffusion;   // phi_d rgb [W m^-2]: the fluence of light sca
 uniform vec3 u_diffusion_lo;     // world box of the solve grid (texel centres at cell centres; LINEAR + CLAMP)
 uniform vec3 u_diffusion_size;
 #endif
+#if DIFFUSION_P1
+uniform sampler3D u_diffusion_flux_x;  // F = -D grad phi + 3 D S1, per channel: its x, y and z components
+uniform sampler3D u_diffusion_flux_y;
+uniform sampler3D u_diffusion_flux_z;
+#endif
 
-// The multiple-scattering term of an interval at x (docs/design.md §15): sigma_s phi_d / (4 pi), isotropic,
-// over the interval's view path by the exact step, (1 - a) / sigma_t (Riemann: dt); zero without DIFFUSION.
-vec3 diffusion_term(vec3 x, float sigma, float dt, float a) {
+// The multiple-scattering term of an interval at x (docs/design.md §14): sigma_s phi_d / (4 pi), isotropic;
+// with an anisotropic phase the P1 field's in-scattering sigma_s (phi_d + 3 g F . w) / (4 pi), w the direction
+// toward the eye (§14.3); over the interval's view path by the exact step, (1 - a) / sigma_t (Riemann: dt);
+// zero without DIFFUSION.
+vec3 diffusion_term(vec3 x, vec3 toward_eye, float sigma, float dt, float a) {
 #if DIFFUSION
-    vec3 phi = FETCH3D(u_diffusion, (x - u_diffusion_lo) / u_diffusion_size).rgb;
+    vec3 at = (x - u_diffusion_lo) / u_diffusion_size;
+    vec3 phi = FETCH3D(u_diffusion, at).rgb;
+#if DIFFUSION_P1
+    phi += 3.0 * u_hg_g * (FETCH3D(u_diffusion_flux_x, at).rgb * toward_eye.x +
+                           FETCH3D(u_diffusion_flux_y, at).rgb * toward_eye.y +
+                           FETCH3D(u_diffusion_flux_z, at).rgb * toward_eye.z);
+#endif
 #if INTEGRATION == 0
     float weight = sigma * dt;
 #else
@@ -71,7 +85,12 @@ vec3 diffusion_term(vec3 x, float sigma, float dt, float a) {
 // The fetch of diffusion_term alone, for the FLOOR variants (0 without DIFFUSION)
 float diffusion_fetch(vec3 x) {
 #if DIFFUSION
-    return FETCH3D(u_diffusion, (x - u_diffusion_lo) / u_diffusion_size).r;
+    vec3 at = (x - u_diffusion_lo) / u_diffusion_size;
+    float t = FETCH3D(u_diffusion, at).r;
+#if DIFFUSION_P1
+    t += FETCH3D(u_diffusion_flux_x, at).r + FETCH3D(u_diffusion_flux_y, at).r + FETCH3D(u_diffusion_flux_z, at).r;
+#endif
+    return t;
 #else
     return 0.0;
 #endif

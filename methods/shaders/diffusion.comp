@@ -1,4 +1,4 @@
-// The grid diffusion solve of multiple scattering (docs/design.md §15; methods/diffusion.py is the CPU
+// The grid diffusion solve of multiple scattering (docs/design.md §14; methods/diffusion.py is the CPU
 // reference of every pass). Cell-centred cells of k^3 voxels; per RGB channel, phi is the fluence of light
 // scattered at least once, with E in it. PASS selects the dispatch:
 //   0 MEDIUM       per cell: sigma_t (the mean of its voxels) and the source sigma_s E T_sun (the mean over its
@@ -6,11 +6,17 @@
 //   1 COEFFICIENT  per cell: the flux limiter's D from the current phi (lagged)
 //   2 SWEEP        red-black over-relaxation, the cells of colour u_colour, in place
 //   3 RESIDUAL     per cell: source - A phi at the current D
+//   4 FLUX         per cell: F = -D grad phi + 3 D S1, per channel, for the view's P1 term (anisotropic phase)
+// With an anisotropic phase function the first-collision source has a first moment S1 = g S0 l (l the direction
+// the sun's light travels): the right-hand side is S0 - div(3 D S1), face values of S1 the mean of two cells'.
 layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
 layout(rgba32f, binding = 0) uniform image3D u_medium;       // (sigma_t, source rgb)
 layout(rgba32f, binding = 1) uniform image3D u_fluence;      // phi rgb
 layout(rgba32f, binding = 2) uniform image3D u_coefficient;  // D rgb
 layout(rgba32f, binding = 3) uniform writeonly image3D u_residual;
+layout(rgba32f, binding = 4) uniform writeonly image3D u_flux_x;  // F . e_x per channel (FLUX)
+layout(rgba32f, binding = 5) uniform writeonly image3D u_flux_y;
+layout(rgba32f, binding = 6) uniform writeonly image3D u_flux_z;
 uniform ivec3 u_grid_dims;
 uniform ivec3 u_voxel_lo;       // voxel index of cell 0's first voxel (negative in the padding)
 uniform int u_cell_voxels;      // k
@@ -29,6 +35,7 @@ uniform float u_omega;
 #define COEFFICIENT 1
 #define SWEEP 2
 #define RESIDUAL 3
+#define FLUX 4
 
 bool inside(ivec3 c) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, u_grid_dims));
@@ -46,25 +53,33 @@ float lambda_lp(float x) {
     return (1.0 / tanh(min(x, 40.0)) - 1.0 / x) / x;
 }
 
-// The diagonal and the off-diagonal sum of the cell's row of A, per channel: harmonic-mean face D / h^2 to
-// each neighbour, Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, and sigma_a.
-void row(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 off) {
+// The cell's row of A phi = b, per channel: the diagonal (harmonic-mean face D / h^2 to each neighbour,
+// Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, sigma_a), the off-diagonal sum over the neighbours'
+// phi, and b = S0 - div(3 D S1) (the divergence only with an anisotropic phase; vacuum beyond the grid).
+void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 rhs) {
     vec3 dc = d_at(c);
+    vec3 beam = -u_sun * u_mean_cosine;  // S1 / S0 = g l
     diag = sigma_a;
     off = vec3(0.0);
+    rhs = s0;
     for (int axis = 0; axis < 3; ++axis) {
         float h = u_cell[axis];
         for (int side = -1; side <= 1; side += 2) {
             ivec3 n = c;
             n[axis] += side;
+            vec3 d_face = dc, s0_n = vec3(0.0);
             if (inside(n)) {
                 vec3 dn = d_at(n);
-                vec3 w = 2.0 * dc * dn / max(dc + dn, vec3(1e-30)) / (h * h);
+                d_face = 2.0 * dc * dn / max(dc + dn, vec3(1e-30));
+                vec3 w = d_face / (h * h);
                 diag += w;
                 off += w * phi_at(n);
+                s0_n = imageLoad(u_medium, n).yzw;
             } else {
                 diag += 2.0 * dc / (h * (4.0 * dc + h));
             }
+            if (u_mean_cosine != 0.0)
+                rhs -= float(side) * 3.0 * d_face * 0.5 * (s0 + s0_n) * beam[axis] / h;
         }
     }
 }
@@ -119,18 +134,35 @@ void main() {
         }
     }
     imageStore(u_coefficient, c, vec4(min(d, vec3(u_d_max)), 0.0));
+#elif PASS == FLUX
+    vec3 d = d_at(c), s0 = m.yzw;
+    vec3 f[3];
+    for (int axis = 0; axis < 3; ++axis) {  // central differences, one-sided at the grid's faces
+        vec3 g = vec3(0.0);
+        if (u_grid_dims[axis] > 1) {
+            ivec3 lo = c, hi = c;
+            lo[axis] = max(c[axis] - 1, 0);
+            hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
+            g = (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
+        }
+        f[axis] = -d * g + 3.0 * d * u_mean_cosine * s0 * -u_sun[axis];
+    }
+    imageStore(u_flux_x, c, vec4(f[0], 0.0));
+    imageStore(u_flux_y, c, vec4(f[1], 0.0));
+    imageStore(u_flux_z, c, vec4(f[2], 0.0));
 #else
 #if PASS == SWEEP
     if (((c.x + c.y + c.z) & 1) != u_colour) return;
 #endif
-    vec3 diag, off;
-    row(c, sigma_a, diag, off);
+    vec3 diag, off, rhs;
+    row(c, sigma_a, m.yzw, diag, off, rhs);
 #if PASS == SWEEP
     vec3 phi = phi_at(c);
-    // projected onto phi >= 0: the solution is non-negative (A is an M-matrix, the source is), an overshoot is not
-    imageStore(u_fluence, c, vec4(max((1.0 - u_omega) * phi + u_omega * (m.yzw + off) / diag, 0.0), 0.0));
+    // projected onto phi >= 0: without S1 the solution is non-negative (A is an M-matrix, the source is), an
+    // overshoot is not; with S1 a negative fluence has no meaning, where the P1 closure would give one
+    imageStore(u_fluence, c, vec4(max((1.0 - u_omega) * phi + u_omega * (rhs + off) / diag, 0.0), 0.0));
 #else
-    imageStore(u_residual, c, vec4(m.yzw - (diag * phi_at(c) - off), 0.0));
+    imageStore(u_residual, c, vec4(rhs - (diag * phi_at(c) - off), 0.0));
 #endif
 #endif
 #endif

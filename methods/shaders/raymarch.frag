@@ -72,7 +72,7 @@ void main() {
         if (sigma <= 0.0) continue;  // vacuum: nothing attenuates, nothing scatters, no sun march (exact)
         if (u_has_sun) {
             vec4 ca = slice_terms(sigma, dt, 0.0, sun_transmittance(x), cos_theta, true);
-            ca.rgb += diffusion_term(x, sigma, dt, ca.a);
+            ca.rgb += diffusion_term(x, -w, sigma, dt, ca.a);
             radiance += T * ca.rgb;
             T *= ca.a;
         } else {

@@ -48,6 +48,6 @@ void main() {
     t_sun.yzw = FETCH2D(u_spread_light, uv).yzw;
 #endif
     out_color = slice_terms(sigma, dt, u_light_interval, t_sun, dot(w, u_sun), u_back_to_front);
-    out_color.rgb += diffusion_term(v_world, sigma, dt, out_color.a);
+    out_color.rgb += diffusion_term(v_world, -w, sigma, dt, out_color.a);
 }
 #endif
