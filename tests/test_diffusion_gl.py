@@ -25,48 +25,62 @@ def _sphere(n=16, **kw):
     return make_scene(density, **{**args, **kw})
 
 
-def _gpu_fluence(scene, **params):
-    """The method's solved fluence ([x, y, z, rgb]) and stats, from a set-up alone."""
-    m = get_method("svs")(scene, scattering="diffusion", **params)
-    try:
-        m.setup()
-        return m.diffusion.fluence, dict(m.diffusion.stats)
-    finally:
-        m.close()
-
-
 def _defaults(**kw):
     return {**{p.name: p.default for p in dm.DIFFUSION_PARAMS}, **kw}
 
 
-def test_gpu_solve_agrees_with_the_cpu_solvers():
-    scene = _sphere()
-    phi, stats = _gpu_fluence(scene, diffusion_tolerance=1e-4)
+def _gpu_solve(scene, **params):
+    """The method's solved fluence, flux (None when isotropic) and stats, from a set-up alone."""
+    m = get_method("svs")(scene, scattering="diffusion", **params)
+    try:
+        m.setup()
+        return m.diffusion.fluence, m.diffusion.flux, dict(m.diffusion.stats)
+    finally:
+        m.close()
+
+
+@pytest.mark.parametrize("g", [0.0, 0.8])
+def test_gpu_solve_agrees_with_the_cpu_solvers(g):
+    # with g the solve carries the first moment S1 and the flux F the view's P1 term reads
+    scene = _sphere(**({"phase": "hg", "hg_g": g} if g else {}))
+    phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4)
     assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
-    grid, cpu_sweeps, _, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
-    _, exact, _, _ = dm.solve_scene(scene, _defaults())
+    grid, cpu_sweeps, cpu_flux, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    _, exact, exact_flux, _ = dm.solve_scene(scene, _defaults())
     assert phi.shape == exact.shape
     # the same sweeps in float32 against float64, stopped at the same tolerance (their refreshes may differ by one)
     assert np.linalg.norm(phi - cpu_sweeps) / np.linalg.norm(cpu_sweeps) < 2e-3
     # and against the converged fixed point: a residual of 1e-4 leaves about that much
     assert np.linalg.norm(phi - exact) / np.linalg.norm(exact) < 2e-3
     assert abs(stats["diffusion_sweeps"] - sols[0].iterations) <= 2 * _defaults()["diffusion_refresh"]
+    if not g:
+        assert flux is None and cpu_flux is None
+        return
+    assert flux.shape == exact_flux.shape == phi.shape + (3,)
+    # the flux is a difference of the fluence: it keeps less of the solve's relative accuracy
+    assert np.linalg.norm(flux - exact_flux) / np.linalg.norm(exact_flux) < 1e-2
+    # the beam pushes the collided light along l = -sun: the flux's mean has a positive component along it
+    assert float((flux[..., 0, :] @ -np.asarray(scene.sun.direction)).sum()) > 0
 
 
+@pytest.mark.parametrize("g", [0.0, 0.8])
 @pytest.mark.parametrize("method", GL_METHODS)
-def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method):
-    # the image with diffusion minus the image without it is the view-ray integral of albedo phi_d / (4 pi)
-    # (dm.view_term, numpy, from the GPU's own fluence); at 400 samples per ray the methods' sampling leaves
-    # under 2% (a missing 4 pi would be off by 12x, a missing albedo by 5%)
-    scene = _sphere(albedo=0.8)
-    phi, _ = _gpu_fluence(scene)
+def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method, g):
+    # the image with diffusion minus the image without it is the view-ray integral of albedo (phi_d + 3 g F . w)
+    # / (4 pi) (dm.view_term, numpy, from the GPU's own fluence and flux); at 400 samples per ray the methods'
+    # sampling leaves under 2% (a missing 4 pi would be off by 12x, a missing albedo by 5%)
+    scene = _sphere(albedo=0.8, **({"phase": "hg", "hg_g": g} if g else {}))
+    phi, flux, _ = _gpu_solve(scene)
     grid = dm.solve_grid(scene, 2, 4)
     cls = get_method(method)
     params = cls.sampling(400)
     with_term = render(cls, scene, {**params, "scattering": "diffusion"}, warmup=0, frames=1)
     without = render(cls, scene, params, warmup=0, frames=1)
     term = with_term.radiance - without.radiance
-    expected = dm.view_term(scene, grid, phi, subsamples=1, steps=400)
+    expected = dm.view_term(scene, grid, phi, subsamples=1, steps=400, flux_rgb=flux)
+    if g:  # the P1 term matters here: leaving it out would be off by more than the tolerance
+        isotropic = dm.view_term(scene, grid, phi, subsamples=1, steps=400)
+        assert np.linalg.norm(isotropic - expected) / np.linalg.norm(expected) > 0.1
     assert expected.max() > 0.01
     assert np.linalg.norm(term - expected) / np.linalg.norm(expected) < 0.02
     assert np.array_equal(with_term.transmittance, without.transmittance)
