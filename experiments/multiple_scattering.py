@@ -42,6 +42,11 @@ _GEOMETRY = {
 _PHASE = {"iso": [], "hg": ["medium.phase=\"hg\"", "medium.hg_g=0.8"]}
 SETTINGS = {f"{g}-{p}": go + po for g, go in _GEOMETRY.items() for p, po in _PHASE.items()}
 FIT_ON = {"iso": "A-iso", "hg": "A-hg"}  # where each phase function's parameters are fitted
+
+
+def settings(quick: bool) -> list[str]:
+    """The settings a run renders: the quick run (CI) leaves out D, which exercises no code A to C do not."""
+    return [s for s in SETTINGS if not (quick and s.startswith("D"))]
 FIT_METHOD = "svs"  # the fits render with this method (the approximations' parameters are the method's own)
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
@@ -282,7 +287,7 @@ def cells(quick: bool) -> list[Cell]:
     ref = reference(quick)
     unfitted = {name: {"params": {}} for name in ("octaves", "kniss", "octaves_spread")}  # labels only
     out = []
-    for setting in SETTINGS:
+    for setting in settings(quick):
         phase = setting.split("-")[1]
         for method in realtime_methods():
             sampler = plugins.get_method(method)
@@ -339,7 +344,7 @@ def report(table, out, quick):
     ref_method, ref_params = reference(quick)
     refs, orders = [], []
     with plugins.get_method(ref_method).session():
-        for setting in SETTINGS:
+        for setting in settings(quick):
             scene = load_scene(SCENE, overrides(setting, quick))
             # the quadrature only for its mean: its error estimate (three renders for one) is not used
             multiple = reference_for(scene, ref_method, ref_params)
@@ -349,7 +354,9 @@ def report(table, out, quick):
                          "spp_scaling": stats.get("spp_scaling"), "tail_share": stats.get("tail_share"),
                          "mean_multiple_over_single": float(multiple.radiance.mean() / quad.radiance.mean()),
                          "reference_ms": multiple.timings.get("frame_ms")})
-            # where the light sits: volpath at max_depth n + 1 holds orders 1..n
+            # where the light sits: volpath at max_depth n + 1 holds orders 1..n (quick: on the fitted settings)
+            if quick and setting not in FIT_ON.values():
+                continue
             means = [reference_for(scene, ref_method, {**ref_params, "max_depth": depth, "spp": order_spp(quick)})
                      .radiance.mean() for depth in ORDER_DEPTHS]
             total = float(multiple.radiance.mean())
@@ -487,7 +494,7 @@ def _convergence_lines(out, quick) -> list[str]:
     p = {**{q.name: q.default for q in dm.DIFFUSION_PARAMS}, **diffusion_params(quick)}
     tol = p["diffusion_tolerance"] / 10
     curves = {}
-    for setting in SETTINGS:
+    for setting in settings(quick):
         scene = load_scene(SCENE, overrides(setting, quick))
         grid = dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
         problem = dm.problems(scene, grid, dm.sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
@@ -553,9 +560,10 @@ def _image_grid(d, out, quick):
 
     renders = out / "renders"
     rows = d[d["method"] == FIT_METHOD]
-    labels = ["single", "octaves (literature)", "octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)"]
+    labels = ["single", "octaves (literature)", "octaves (fitted)", "kniss (fitted)", "octaves + spread (fitted)",
+              "diffusion"]
     entries = []
-    for setting in SETTINGS:
+    for setting in settings(quick):
         r = rows[rows["setting"] == setting].set_index("approximation")
         paths = [renders / r.loc[label, "cell_key"] / "radiance.npy" if label in r.index else None for label in labels]
         if not all(p is not None and p.exists() for p in paths):

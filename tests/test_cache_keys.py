@@ -187,14 +187,16 @@ def test_listing_the_multiple_scattering_cells_runs_no_calibration(monkeypatch):
     monkeypatch.setattr(ms, "calibrate", no_calibration)
     cells = ms.cells(True)
     fitted = [c for c in cells if dict(c.labels)["fitted_on"]]
-    assert len(cells) == 108 and len(fitted) == 48 and all(isinstance(c, ms.FittedCell) for c in fitted)
+    # 6 settings (quick: no D) x (svs, half_angle: 7 approximations; behrens_ratering, raymarch: 4), of which 3
+    # and 1 fitted
+    assert len(cells) == 132 and len(fitted) == 48 and all(isinstance(c, ms.FittedCell) for c in fitted)
     assert {dict(c.labels)["approximation"] for c in cells} >= {"octaves (fitted)", "kniss (fitted)"}
 
     monkeypatch.setattr(ms, "calibrate", lambda phase, quick: calls.append(phase) or CANNED)
     svs = plugins.get_method("svs")
     for cell in cells:
         labels = dict(cell.labels)
-        expected = dict(ms.approximations(cell.method, CANNED))[labels["approximation"]]
+        expected = dict(ms.approximations(cell.method, CANNED, True))[labels["approximation"]]
         got = dict(cell.params)
         assert {k: got[k] for k in expected} == expected, (labels, got)
         plain = Cell.make(cell.scene, cell.method, got, cell.overrides, labels, reference=ms.reference(True),
