@@ -486,22 +486,20 @@ def _diffusion_cost_plot(rows, path):
 
 
 def _convergence_lines(out, quick) -> list[str]:
-    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps (methods/
-    diffusion.py, the same algorithm in float64), at the experiment's parameters with a tenth of the tolerance."""
-    from cloudbench.methods import diffusion as dm
+    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps (the method's
+    `diffusion_history`: the same algorithm in float64), at the experiment's parameters with a tenth of the
+    tolerance."""
+    from cloudbench import plugins
     from cloudbench.scene import load_scene
 
-    p = {**{q.name: q.default for q in dm.DIFFUSION_PARAMS}, **diffusion_params(quick)}
+    method = plugins.get_method(FIT_METHOD)
+    p = method.resolve_params(diffusion_params(quick))
     tol = p["diffusion_tolerance"] / 10
     curves = {}
     for setting in settings(quick):
         scene = load_scene(SCENE, overrides(setting, quick))
-        grid = dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
-        problem = dm.problems(scene, grid, dm.sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
-        history: list = []
-        dm.solve_sweeps(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], tol, p["diffusion_max_sweeps"],
-                        p["diffusion_refresh"], history=history)
-        curves[setting] = np.array(history)
+        curves[setting] = np.array(method.diffusion_history(scene, {**diffusion_params(quick),
+                                                                    "diffusion_tolerance": tol}))
 
     def draw(fig, ax):
         for setting, h in curves.items():

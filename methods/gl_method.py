@@ -89,6 +89,23 @@ class GLMethod(CostAccounting, Method):
         return {**params, **cls.sampling(factor * base[cls.samples_param])}
 
     @classmethod
+    def diffusion_history(cls, scene, params: dict) -> list[tuple[int, float]]:
+        """(sweeps, relative residual) at each refresh of this method's diffusion solve (scattering = diffusion),
+        from its CPU mirror (methods/diffusion.py: the same sweeps in float64), for reports' convergence plots;
+        [] where there is nothing to solve."""
+        from . import diffusion
+
+        p = cls.resolve_params(params)
+        grid = diffusion_gl.grid_for(scene, p)
+        if grid is None:
+            return []
+        problem = diffusion.problems(scene, grid, diffusion.sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
+        history: list = []
+        diffusion.solve_sweeps(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], p["diffusion_tolerance"],
+                               p["diffusion_max_sweeps"], p["diffusion_refresh"], history=history)
+        return history
+
+    @classmethod
     def session(cls):
         """Renders inside one session share a context and each scene's uploaded density texture."""
         return gl.sharing()
