@@ -373,8 +373,9 @@ def report(table, out, quick):
              "areas: at pixel centres the cloud's edges alone would add 0.06 rel-L2 at 64x64. Frame times and "
              "fetches per pixel are those of the supersampled render.", "",
              f"Where the light sits: each order's share of the reference's image mean (volpath at max_depth 2, 3, 4 "
-             f"at {order_spp(quick)} spp, against all orders). Diffusion re-emits orders >= 2 isotropically; with "
-             "g = 0.8 they stay forward-peaked.", "", markdown(pd_frame(orders)), ""]
+             f"at {order_spp(quick)} spp, against all orders; each a difference of noisy means, so a small share can "
+             "come out negative). With g = 0.8 the high orders stay forward-peaked: diffusion re-emits them through "
+             "the P1 field, phi + 3 g F . w (docs/design.md §14.3).", "", markdown(pd_frame(orders)), ""]
     lines += _diffusion_lines(d, out, quick)
 
     fit_rows = []
@@ -511,9 +512,11 @@ def _convergence_lines(out, quick) -> list[str]:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
 
+    reached = [s for s, h in curves.items() if len(h) and h[-1, 1] < tol]
     return [figure(out / "ms_diffusion_convergence.png", draw), "",
-            f"The residual falls to a tenth of the default tolerance ({tol:g}); the GPU stops at the default, at "
-            "the sweeps in the table above. Residual jumps are the limiter's refreshes of D.", ""]
+            f"Each curve runs to a tenth of the default tolerance ({tol:g}) or the sweep budget: {len(reached)} of "
+            f"{len(curves)} settings reached it (the first channel; the GPU stops at the default tolerance, at the "
+            "sweeps in the table above). Residual jumps are the limiter's refreshes of D.", ""]
 
 
 _OCTAVE_KEYS = ("octaves", "octave_scattering", "octave_extinction", "octave_phase")

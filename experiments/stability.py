@@ -106,7 +106,8 @@ def cases(quick: bool, res: str) -> list[Case]:
                                                "volume.resolution=[4,4,4]", "volume.seed=0")),
                              ("albedo 1", ("medium.albedo=1.0",)), ("density x100", ("medium.extinction=3000",)),
                              ("single voxel", (_volume_file("single_voxel.npy"),)),
-                             ("sun at the horizon", ("sun.direction=[0.8,-0.6,0.0]",))):
+                             ("sun at the horizon", ("sun.direction=[0.8,-0.6,0.0]",)),
+                             ("hg g=0.8 (P1 term)", ("medium.phase=\"hg\"", "medium.hg_g=0.8"))):
         out.append(Case(f"diffusion, {label}", overrides, diffusion, realtime))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
@@ -168,13 +169,18 @@ def radiance_bound(scene, params: dict) -> float:
     blur is a convex combination, so every channel stays at or below 1); with Kniss's term single
     scattering's plus w albedo E / (4 pi), its isotropic indirect light being at most the sun; with grid
     diffusion single scattering's plus albedo max(phi_d) / (4 pi) (its term is albedo phi_d / (4 pi) x
-    integral T sigma dt <= 1), max(phi_d) the row's solved fluence (the solve itself is checked finite and
-    non-negative by the method, which fails otherwise)."""
+    integral T sigma dt <= 1; with an anisotropic phase the P1 term, clamped at 0, adds at most 3 |g| max|F|),
+    max(phi_d) and max|F| the row's solved fluence and flux. This bounds the
+    view side only (a missing 4 pi, a wrong weight): a fluence too large from the solve raises its own bound;
+    the solve is held to the CPU reference by tests/test_diffusion_gl.py and is finite or fails the render."""
     mode = params.get("scattering")
     if mode == "diffusion":
         fluence = params.get("diffusion_max_fluence")
         fluence = 0.0 if fluence is None or (isinstance(fluence, float) and math.isnan(fluence)) else float(fluence)
-        return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * fluence / (4 * math.pi)
+        flux = params.get("diffusion_max_flux")
+        flux = 0.0 if flux is None or (isinstance(flux, float) and math.isnan(flux)) else float(flux)
+        emitted = fluence + 3.0 * abs(scene.medium.hg_g if scene.medium.phase == "hg" else 0.0) * flux
+        return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * emitted / (4 * math.pi)
     if mode == "kniss":
         indirect = 0.0 if scene.sun is None else (float(params["indirect_scattering"]) * scene.medium.albedo.max()
                                                   * scene.sun.irradiance.max() / (4 * math.pi))
@@ -204,7 +210,8 @@ def judge(table):
             t[column] = np.nan
     scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
     model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase",
-                         "param_indirect_scattering", "stat_diffusion_max_fluence") if c in t]
+                         "param_indirect_scattering", "stat_diffusion_max_fluence", "stat_diffusion_max_flux")
+             if c in t]
     t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c.split("_", 1)[1]: r[c] for c in model})
                   for _, r in t.iterrows()]
     ok = t["status"] == "ok"

@@ -1,10 +1,10 @@
 """Multiple scattering by grid diffusion (docs/design.md §14): the solve grid, the flux limiter and the CPU
-reference solver (numpy and scipy). The GPU solve (`methods/diffusion_gl.py`, `shaders/diffusion_*.comp`)
+reference solver (numpy and scipy). The GPU solve (`methods/diffusion_gl.py`, `shaders/diffusion.comp`)
 discretises the same equation on the same grid; this module is what it is tested against.
 
 The in-scattered radiance is split into the first order, which every method already computes exactly with the
-true phase function, and the rest, which is isotropic re-emission of phi_d, the fluence [W m^-2] of light
-scattered at least once:
+true phase function, and the rest, re-emitted from phi_d, the fluence [W m^-2] of light scattered at least
+once (isotropically; with an anisotropic phase its P1 field, phi_d + 3 g F . w, docs/design.md §14.3):
 
     L_s(x, w) = sigma_s(x) [ p(w . l) E T_sun(x) + phi_d(x) / (4 pi) ]
 
@@ -323,7 +323,12 @@ def _beam_face_fluxes(problem: Problem, d: np.ndarray):
         lo = tuple(slice(0, -1) if i == axis else slice(None) for i in range(3))
         hi = tuple(slice(1, None) if i == axis else slice(None) for i in range(3))
         d_face = 2.0 * dp[lo] * dp[hi] / np.maximum(dp[lo] + dp[hi], 1e-300)
-        out.append(3.0 * d_face * g * 0.5 * (sp[lo] + sp[hi]) * (problem.beam[axis] if g else 0.0))
+        face = 3.0 * d_face * g * 0.5 * (sp[lo] + sp[hi]) * (problem.beam[axis] if g else 0.0)
+        if not problem.open_axes[axis]:  # a reflecting face passes no flux
+            ends = [slice(None)] * 3
+            ends[axis] = [0, -1]
+            face[tuple(ends)] = 0.0
+        out.append(face)
     return out
 
 
@@ -408,7 +413,8 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
         a = operator(problem, d)
         inverse_diagonal = 1.0 / a.diagonal()
         pre = sla.LinearOperator(a.shape, matvec=lambda v, m=inverse_diagonal: m * v)  # Jacobi
-        # inexact Picard: each linear solve only as tight as the fixed point is close (the last one to `tol`)
+        # inexact Picard: each linear solve only as tight as the fixed point is close (1e-2 of the last change,
+        # at least `tol`)
         rtol = tol if limiter == "none" else max(tol, min(1e-3, 1e-2 * change))
         # atol: an exactly solved system (r = 0) stops instead of dividing 0 by 0
         b = right_hand_side(problem, d).ravel()
@@ -449,7 +455,7 @@ def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float 
         residual = relative_residual(problem, d, phi) if np.any(problem.source > 0) else 0.0
         if history is not None:
             history.append((sweeps, residual))
-        if residual < tol or sweeps >= max_sweeps:
+        if residual < tol or sweeps >= max_sweeps or not math.isfinite(residual):
             break
         interior, boundary = _face_weights(problem, d)
         rhs = right_hand_side(problem, d)
@@ -512,8 +518,9 @@ def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, 
             a = np.exp(-tau)
             values = fluence_at(grid, field, x)
             emitted = values[:, :3]
-            if flux_rgb is not None:
-                emitted = emitted + 3.0 * g * np.einsum("ncx,nx->nc", values[:, 3:].reshape(-1, 3, 3), -dirs)
+            if flux_rgb is not None:  # clamped at 0 where the P1 closure would emit negative light (3 g |F| > phi)
+                emitted = np.maximum(emitted + 3.0 * g * np.einsum("ncx,nx->nc", values[:, 3:].reshape(-1, 3, 3),
+                                                                   -dirs), 0.0)
             radiance += (transmittance * (1.0 - a))[:, None] * albedo * emitted / (4 * math.pi)
             transmittance *= a
     shape = (cam.height, cam.width) + ((subsamples**2,) if subsamples > 1 else ()) + (3,)

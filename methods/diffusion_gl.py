@@ -1,6 +1,7 @@
-"""The GPU solve of multiple scattering by grid diffusion (docs/design.md §14) for every GL method: four compute
-passes of `shaders/diffusion.comp` on the grid of `methods/diffusion.py` (whose numpy solver is their
-reference), and the fluence texture that the view shaders' `diffusion_term` reads with one fetch per sample.
+"""The GPU solve of multiple scattering by grid diffusion (docs/design.md §14) for every GL method: the compute
+passes of `shaders/diffusion.comp` (four, and a fifth for the flux where the phase is anisotropic) on the grid
+of `methods/diffusion.py` (whose numpy solver is their reference), and the fluence (and flux) textures that
+the view shaders' `diffusion_term` reads at each sample.
 
 The solve runs once per sun direction and volume, in set-up, timed apart from the frames (`diffusion_ms`), like
 a cached shadow volume: red-black over-relaxation, the limiter's D refreshed every `diffusion_refresh` sweeps,
@@ -65,7 +66,9 @@ class DiffusionSolve:
         limiter = p["diffusion_limiter"]
         self.programs = {}
         for i, name in enumerate(_PASSES if self.p1 else _PASSES[:-1]):
-            prog = method._compile(None, "diffusion.comp", method.defines(PASS=i))
+            # the source's march toward the sun attenuates by exp whatever the method's `attenuation` (the
+            # numpy reference's; linear 1 - tau is a per-slice rule of the view, not the medium)
+            prog = method._compile(None, "diffusion.comp", method.defines(PASS=i, ATTENUATION=0))
             method.set_common_uniforms(prog)
             gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
                             u_grid_lo=grid.lo, u_cell=grid.cell, u_volume=0,
@@ -133,9 +136,14 @@ class DiffusionSolve:
             # [x, y, z, channel, axis], for tests and reports
             self.flux = np.stack([self._read(name)[..., :3] for name in FLUX_TEXTURES], axis=-1)
         self.fluence = fluence = self._read("diffusion_fluence")[..., :3]  # [x, y, z, rgb], for tests and reports
+        # GLSL's max(NaN, 0) may give 0: a NaN in a sweep shows in the residual, not in the fluence
+        finite = bool(math.isfinite(residual) and np.isfinite(fluence).all()
+                      and (self.flux is None or np.isfinite(self.flux).all()))
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual,
                       "diffusion_converged": bool(residual < p["diffusion_tolerance"]),
                       "diffusion_min_fluence": float(fluence.min()), "diffusion_max_fluence": float(fluence.max()),
-                      "diffusion_finite": bool(np.isfinite(fluence).all())}
+                      "diffusion_finite": finite}
+        if self.flux is not None:  # the largest |F| of any cell and channel (the P1 term's bound)
+            self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
         return fluence

@@ -189,10 +189,10 @@ class GLMethod(CostAccounting, Method):
         self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
         self.diffusion_ms = self.timed_build(self.diffusion.solve)
         st = self.diffusion.stats
-        if not st["diffusion_finite"] or st["diffusion_min_fluence"] < 0:
-            raise CloudbenchError(f"method {self.name}: the diffusion solve gave a fluence in "
-                                  f"[{st['diffusion_min_fluence']:g}, {st['diffusion_max_fluence']:g}] (finite: "
-                                  f"{st['diffusion_finite']}); it must be finite and non-negative")
+        if not st["diffusion_finite"]:  # the sweeps project onto phi >= 0: a negative fluence cannot come out
+            raise CloudbenchError(f"method {self.name}: the diffusion solve is not finite (residual "
+                                  f"{st['diffusion_residual']:g}, fluence in [{st['diffusion_min_fluence']:g}, "
+                                  f"{st['diffusion_max_fluence']:g}], or its flux)")
     def set_common_uniforms(self, prog):
         # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene

@@ -205,3 +205,35 @@ def test_sun_transmittance_of_a_homogeneous_box():
     points = np.array([[0.0, 0.0, z] for z in (-0.4, 0.0, 0.3)])
     t = dm.sun_transmittance(scene, points, 16)
     assert np.allclose(t, np.exp(-3.0 * (0.5 - points[:, 2])), rtol=1e-6)
+
+
+def _slab_exits(beam):
+    """(reflected, transmitted) power per unit area of a slab lit from above (+z) at normal incidence, g = 0.8,
+    vacuum padding above and below: Marshak outflow plus the first moment's flux through the grid's top and bottom
+    faces."""
+    n, pad, h, sigma = 40, 10, 1.0 / 40, 6.0
+    sigma_t = np.zeros(n + 2 * pad)
+    sigma_t[pad:pad + n] = sigma
+    depth = np.clip((n + pad - np.arange(n + 2 * pad) - 0.5) * h, 0.0, None)  # below the slab's top face
+    source = np.where(sigma_t > 0, 0.99 * sigma * np.exp(-sigma * depth), 0.0)
+    p = dm.Problem(sigma_t[None, None, :], 0.99, 0.8, source[None, None, :], np.full(3, h), (False, False, True),
+                   beam=beam)
+    s = dm.solve_reference(p)
+    assert s.converged
+    d, phi = s.d[0, 0], s.phi[0, 0]
+    marshak = lambda i: 2.0 * d[i] / (h * (4.0 * d[i] + h)) * phi[i] * h  # noqa: E731
+    beam_flux = dm._beam_face_fluxes(p, s.d)[2][0, 0] if beam is not None else np.zeros(len(phi) + 1)
+    reflected, transmitted = marshak(-1) + beam_flux[-1], marshak(0) - beam_flux[0]
+    # the two exits are all that leaves: with what is absorbed, what the beam deposited
+    absorbed = float((p.sigma_a * s.phi).sum() * h)
+    assert reflected + transmitted + absorbed == pytest.approx(float(source.sum() * h), rel=1e-6)
+    return reflected, transmitted
+
+
+def test_the_first_moment_pushes_the_collided_light_forward():
+    # with g = 0.8 the first-collision source keeps the beam's direction (S1 = g S0 l): against the same solve
+    # without S1 less light comes back out of the lit face and more leaves the far one, the total conserved
+    # (a flipped beam direction or sign would swap them)
+    r1, t1 = _slab_exits(np.array([0.0, 0.0, -1.0]))
+    r0, t0 = _slab_exits(None)
+    assert t1 > 1.2 * t0 and r1 < 0.9 * r0

@@ -46,7 +46,8 @@ def test_gpu_solve_agrees_with_the_cpu_solvers(g):
     phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4)
     assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
     grid, cpu_sweeps, cpu_flux, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
-    _, exact, exact_flux, _ = dm.solve_scene(scene, _defaults())
+    _, exact, exact_flux, exact_solutions = dm.solve_scene(scene, _defaults())
+    assert all(s.converged for s in exact_solutions)
     assert phi.shape == exact.shape
     # the same sweeps in float32 against float64, stopped at the same tolerance (their refreshes may differ by one)
     assert np.linalg.norm(phi - cpu_sweeps) / np.linalg.norm(cpu_sweeps) < 2e-3

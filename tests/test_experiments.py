@@ -321,6 +321,22 @@ def test_check_catches_a_missing_four_pi(monkeypatch):
     assert _breaches(*cases) == cases
 
 
+def test_check_catches_a_dropped_p1_term(monkeypatch):
+    """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4004 on B-hg against the maximum 0.348
+    (measured, seed 0)."""
+    from cloudbench.methods import gl
+
+    original = gl._source
+
+    def source(name, header, with_common, counting, compute=False):
+        text = original(name, header, with_common, counting, compute)
+        assert not with_common or "phi += 3.0 * u_hg_g * (" in text, "common.glsl's P1 term changed"
+        return text.replace("phi += 3.0 * u_hg_g * (", "phi += 0.0 * u_hg_g * (")
+
+    monkeypatch.setattr(gl, "_source", source)
+    assert _breaches("svs-diffusion-hg-multiple") == {"svs-diffusion-hg-multiple"}
+
+
 def test_check_catches_wrong_blend_order(monkeypatch):
     from cloudbench.methods.slice_method import GLSliceMethod
 

@@ -60,8 +60,9 @@ uniform sampler3D u_diffusion_flux_z;
 
 // The multiple-scattering term of an interval at x (docs/design.md §14): sigma_s phi_d / (4 pi), isotropic;
 // with an anisotropic phase the P1 field's in-scattering sigma_s (phi_d + 3 g F . w) / (4 pi), w the direction
-// toward the eye (§14.3); over the interval's view path by the exact step, (1 - a) / sigma_t (Riemann: dt);
-// zero without DIFFUSION.
+// toward the eye (§14.3), clamped at 0 where the P1 closure would emit negative light (3 g |F| > phi: the
+// limiter allows |F| up to phi / 2); over the interval's view path by the exact step, (1 - a) / sigma_t
+// (Riemann: dt); zero without DIFFUSION.
 vec3 diffusion_term(vec3 x, vec3 toward_eye, float sigma, float dt, float a) {
 #if DIFFUSION
     vec3 at = (x - u_diffusion_lo) / u_diffusion_size;
@@ -70,6 +71,7 @@ vec3 diffusion_term(vec3 x, vec3 toward_eye, float sigma, float dt, float a) {
     phi += 3.0 * u_hg_g * (FETCH3D(u_diffusion_flux_x, at).rgb * toward_eye.x +
                            FETCH3D(u_diffusion_flux_y, at).rgb * toward_eye.y +
                            FETCH3D(u_diffusion_flux_z, at).rgb * toward_eye.z);
+    phi = max(phi, vec3(0.0));
 #endif
 #if INTEGRATION == 0
     float weight = sigma * dt;
