@@ -297,12 +297,12 @@ vec{n} cb_q8(vec{n} p, ivec{n} size) {{
 
 def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
     """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not Marshak's phi / 2) where
-    marshak is meant: 0.1896 and 0.1881 against the maxima 0.146 and 0.148 (measured, seed 0)."""
+    marshak is meant: 0.1896 and 0.1881 against the maxima 0.146 and 0.148 (measured, seed 0). Each diffusion gate
+    is planted once (a solve costs 7-10 s here): this one on svs, the missing 4 pi on raymarch."""
     from cloudbench.methods import diffusion
 
     monkeypatch.setitem(diffusion._FREE_STREAMING_DIVISOR, "marshak", 1.0)
-    cases = {"svs-diffusion-multiple", "raymarch-diffusion-multiple"}
-    assert _breaches(*cases) == cases
+    assert _breaches("svs-diffusion-multiple") == {"svs-diffusion-multiple"}
 
 
 def test_check_catches_a_missing_four_pi(monkeypatch):
@@ -317,8 +317,7 @@ def test_check_catches_a_missing_four_pi(monkeypatch):
         return text.replace("(weight / (4.0 * PI))", "weight")
 
     monkeypatch.setattr(gl, "_source", source)
-    cases = {"svs-diffusion-multiple", "raymarch-diffusion-multiple"}
-    assert _breaches(*cases) == cases
+    assert _breaches("raymarch-diffusion-multiple") == {"raymarch-diffusion-multiple"}
 
 
 def test_check_catches_a_dropped_p1_term(monkeypatch):
