@@ -92,7 +92,10 @@ class DiffusionSolve:
                 self.textures[name].use(unit)
 
     def _run(self, name: str):
-        g = [math.ceil(n / _GROUP) for n in self.grid.dims]
+        dims = list(self.grid.dims)
+        if name == "sweep":  # one colour: every other cell along x (diffusion.comp)
+            dims[0] = math.ceil(dims[0] / 2)
+        g = [math.ceil(n / _GROUP) for n in dims]
         self.m.dispatch(self.programs[name], *g)
         self.m.ctx.memory_barrier()
 

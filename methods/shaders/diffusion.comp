@@ -85,7 +85,14 @@ void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 r
 }
 
 void main() {
+#if PASS == SWEEP
+    // one invocation per cell of this colour: x runs over every other cell, starting where (x + y + z) has
+    // the colour's parity (half the invocations of a dispatch over the whole grid)
     ivec3 c = ivec3(gl_GlobalInvocationID);
+    c.x = 2 * c.x + ((c.y + c.z + u_colour) & 1);
+#else
+    ivec3 c = ivec3(gl_GlobalInvocationID);
+#endif
     if (!inside(c)) return;
 #if PASS == MEDIUM
     // sigma_t: the mean of the cell's voxels; the source: the mean of density x T_sun over them, a march from
@@ -151,9 +158,6 @@ void main() {
     imageStore(u_flux_y, c, vec4(f[1], 0.0));
     imageStore(u_flux_z, c, vec4(f[2], 0.0));
 #else
-#if PASS == SWEEP
-    if (((c.x + c.y + c.z) & 1) != u_colour) return;
-#endif
     vec3 diag, off, rhs;
     row(c, sigma_a, m.yzw, diag, off, rhs);
 #if PASS == SWEEP
