@@ -175,10 +175,9 @@ def radiance_bound(scene, params: dict) -> float:
     the solve is held to the CPU reference by tests/test_diffusion_gl.py and is finite or fails the render."""
     mode = params.get("scattering")
     if mode == "diffusion":
-        fluence = params.get("diffusion_max_fluence")
-        fluence = 0.0 if fluence is None or (isinstance(fluence, float) and math.isnan(fluence)) else float(fluence)
-        flux = params.get("diffusion_max_flux")
-        flux = 0.0 if flux is None or (isinstance(flux, float) and math.isnan(flux)) else float(flux)
+        # a row without them solved nothing (no sun, an empty volume): its term is 0
+        fluence, flux = (float(np.nan_to_num(params.get(k) or 0.0)) for k in ("diffusion_max_fluence",
+                                                                               "diffusion_max_flux"))
         emitted = fluence + 3.0 * abs(scene.medium.hg_g if scene.medium.phase == "hg" else 0.0) * flux
         return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * emitted / (4 * math.pi)
     if mode == "kniss":

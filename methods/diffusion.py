@@ -83,13 +83,15 @@ def limiter_lambda(R, limiter: str):
     return lambda_lp(_FREE_STREAMING_DIVISOR[limiter] * np.asarray(R, np.float64))
 
 
+def gradient(phi: np.ndarray, cell: np.ndarray) -> list[np.ndarray]:
+    """grad phi at cell centres, per axis: central differences, one-sided at the grid's faces (diffusion.comp's
+    phi_gradient)."""
+    return [np.gradient(phi, cell[a], axis=a) if phi.shape[a] > 1 else np.zeros_like(phi) for a in range(3)]
+
+
 def cell_gradient(phi: np.ndarray, cell: np.ndarray) -> np.ndarray:
-    """|grad phi| at cell centres: central differences, one-sided at the grid's faces."""
-    squared = np.zeros_like(phi)
-    for axis in range(3):
-        g = np.gradient(phi, cell[axis], axis=axis) if phi.shape[axis] > 1 else np.zeros_like(phi)
-        squared += g * g
-    return np.sqrt(squared)
+    """|grad phi| at cell centres."""
+    return np.sqrt(sum(g * g for g in gradient(phi, cell)))
 
 
 def diffusion_coefficient(phi, sigma_tr, cell, limiter: str, sigma_floor: float, d_max: float) -> np.ndarray:
@@ -346,7 +348,7 @@ def right_hand_side(problem: Problem, d: np.ndarray) -> np.ndarray:
 
 def flux(problem: Problem, d: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """F = -D grad phi + 3 D S1 at cell centres (dims + (3,)), central differences (one-sided at the faces)."""
-    grads = [np.gradient(phi, problem.cell[a], axis=a) if phi.shape[a] > 1 else np.zeros_like(phi) for a in range(3)]
+    grads = gradient(phi, problem.cell)
     g = problem.first_moment_factor()
     beam = problem.beam if g else np.zeros(3)
     return np.stack([-d * grads[a] + 3.0 * d * g * problem.source * beam[a] for a in range(3)], axis=-1)

@@ -44,6 +44,15 @@ bool inside(ivec3 c) {
 vec3 phi_at(ivec3 c) { return imageLoad(u_fluence, c).rgb; }
 vec3 d_at(ivec3 c) { return imageLoad(u_coefficient, c).rgb; }
 
+// d phi / d x_axis at the cell centre: central differences, one-sided at the grid's faces
+vec3 phi_gradient(ivec3 c, int axis) {
+    if (u_grid_dims[axis] == 1) return vec3(0.0);
+    ivec3 lo = c, hi = c;
+    lo[axis] = max(c[axis] - 1, 0);
+    hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
+    return (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
+}
+
 // (coth x - 1/x) / x: lambda of Levermore-Pomraning at x; a series below 0.5, where the closed form cancels
 float lambda_lp(float x) {
     if (x < 0.5) {
@@ -124,12 +133,8 @@ void main() {
     } else {
         vec3 phi = phi_at(c);
         vec3 grad2 = vec3(0.0);
-        for (int axis = 0; axis < 3; ++axis) {  // central differences, one-sided at the grid's faces
-            if (u_grid_dims[axis] == 1) continue;
-            ivec3 lo = c, hi = c;
-            lo[axis] = max(c[axis] - 1, 0);
-            hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
-            vec3 g = (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
+        for (int axis = 0; axis < 3; ++axis) {
+            vec3 g = phi_gradient(c, axis);
             grad2 += g * g;
         }
         vec3 q = sqrt(grad2) / max(phi, vec3(1e-30));  // |grad phi| / phi; R = q / sigma_tr
@@ -144,16 +149,8 @@ void main() {
 #elif PASS == FLUX
     vec3 d = d_at(c), s0 = m.yzw;
     vec3 f[3];
-    for (int axis = 0; axis < 3; ++axis) {  // central differences, one-sided at the grid's faces
-        vec3 g = vec3(0.0);
-        if (u_grid_dims[axis] > 1) {
-            ivec3 lo = c, hi = c;
-            lo[axis] = max(c[axis] - 1, 0);
-            hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
-            g = (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
-        }
-        f[axis] = -d * g + 3.0 * d * u_mean_cosine * s0 * -u_sun[axis];
-    }
+    for (int axis = 0; axis < 3; ++axis)
+        f[axis] = -d * phi_gradient(c, axis) + 3.0 * d * u_mean_cosine * s0 * -u_sun[axis];
     imageStore(u_flux_x, c, vec4(f[0], 0.0));
     imageStore(u_flux_y, c, vec4(f[1], 0.0));
     imageStore(u_flux_z, c, vec4(f[2], 0.0));
