@@ -171,7 +171,8 @@ COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "textu
               "texture_fetches_2d", "fetches_per_pixel")
 COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
 # the grid diffusion solve (scattering = diffusion, docs/design.md §14): its cost, memory and whether it converged
-DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes")
+DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped",
+                   "diffusion_bytes")
 
 
 def score(cell: Cell, scene, key: str, result, ref) -> dict:

@@ -1,8 +1,9 @@
 """Multiple scattering: how far each real-time method's approximation of a cloud's brightness is from
 Mitsuba's path-traced multiple scattering (docs/design.md §10).
 
-Eight settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), and a cloud of
-another shape under another sun and view (D, seed 23: in no fit and in no development choice), each isotropic
+Ten settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cloud (C), and two clouds of other
+shapes under other suns and views (D, seed 23, in no fit, but its results were read when the diffusion limiter
+was chosen; E, seed 101, held out: its parameters were set before anything was rendered of it), each isotropic
 and with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering, Wrenninge's octaves at
 their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §14: no parameter fitted,
 its defaults from theory); `svs` and `half_angle` also Kniss's indirect term and octaves whose light spreads
@@ -38,6 +39,8 @@ _GEOMETRY = {
     "C": ["medium.extinction=8.0"],
     "D": ["volume.seed=23", "medium.extinction=20.0", "sun.direction=[0.75,0.45,0.48]",
           "camera.position=[-3.2,-2.6,0.9]"],
+    "E": ["volume.seed=101", "medium.extinction=40.0", "sun.direction=[-0.3,0.5,0.81]",
+          "camera.position=[3.6,1.2,1.6]"],
 }
 _PHASE = {"iso": [], "hg": ["medium.phase=\"hg\"", "medium.hg_g=0.8"]}
 SETTINGS = {f"{g}-{p}": go + po for g, go in _GEOMETRY.items() for p, po in _PHASE.items()}
@@ -45,8 +48,8 @@ FIT_ON = {"iso": "A-iso", "hg": "A-hg"}  # where each phase function's parameter
 
 
 def settings(quick: bool) -> list[str]:
-    """The settings a run renders: the quick run (CI) leaves out D, which exercises no code A to C do not."""
-    return [s for s in SETTINGS if not (quick and s.startswith("D"))]
+    """The settings a run renders: the quick run (CI) leaves out D and E, which exercise no code A to C do not."""
+    return [s for s in SETTINGS if not (quick and s[0] in "DE")]
 FIT_METHOD = "svs"  # the fits render with this method (the approximations' parameters are the method's own)
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,
@@ -443,14 +446,15 @@ def _diffusion_lines(d, out, quick) -> list[str]:
     rows["goal"] = rows["setting"].map(_diffusion_goal)
     rows["met"] = rows["cut"] >= rows["goal"]
     cols = ["method", "setting", "rel_l2", "cut", "goal", "met", "mean_ratio", "frame_ms", "diffusion_ms",
-            "diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_bytes"]
+            "diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes"]
     params = diffusion_params(quick)
     lines = [f"Grid diffusion (docs/design.md §14), one configuration for every setting: {_params_text(params)}, "
              "every other diffusion parameter at its default (none fitted). `cut` is single scattering's rel-L2 "
              "over diffusion's, same method and setting; the goal is 5x isotropic, 3x on A-hg and 2x on the other "
              "g = 0.8 settings. `diffusion_ms`: the solve, once per sun and volume, in set-up (its medium and "
              "source pass, sweeps and residual read-backs); `frame_ms` includes the one extra fetch per sample. "
-             "D is a cloud of another shape that no choice was made on.", "",
+             "D and E are clouds of other shapes; D's results were read when the limiter was chosen "
+             "(docs/design.md §14.1), E is held out.", "",
              markdown(rows.sort_values(["setting", "method"])[[c for c in cols if c in rows]]), ""]
     unmet = rows[~rows["met"]]
     lines += [f"- goal met in {int(rows['met'].sum())} of {len(rows)} rows" + (

@@ -17,9 +17,11 @@ condition, the outward flux phi_face / 2. D comes from a flux limiter, refreshed
     D = lambda(R) / sigma_tr,   R = |grad phi| / (sigma_tr phi),   sigma_tr = sigma_a + sigma_s (1 - g)
 
 Levermore and Pomraning's lambda(R) = (coth R - 1/R) / R lets the flux reach |F| = phi as R -> infinity (free
-streaming); the half-range (Marshak) value at a cloud's surface is phi / 2, so the default limiter is the same
-curve at 2R, lambda(2R), whose flux tends to phi / 2. Classical diffusion (D = 1 / (3 sigma_tr)) is infinite in
-vacuum and needs an explicit floor on sigma_tr.
+streaming). Where light leaves a scattering half-space the exact transport solution (Hopf's, of Milne's
+problem) has |F| = phi / sqrt(3) at the surface, and Marshak's half-range (P1) value is phi / 2; the default
+limiter, `milne`, is the same curve at sqrt(3) R, lambda(sqrt(3) R), whose flux tends to phi / sqrt(3)
+(`marshak`: lambda(2R), flux phi / 2). Classical diffusion (D = 1 / (3 sigma_tr)) is infinite in vacuum and
+needs an explicit floor on sigma_tr.
 """
 
 from __future__ import annotations
@@ -32,17 +34,20 @@ import numpy as np
 from cloudbench.errors import ParameterError
 from cloudbench.method import Param
 
-LIMITERS = ("marshak", "levermore_pomraning", "none")
-# free-streaming flux over fluence that each limiter allows: |F| -> phi / c as R -> infinity
-_FREE_STREAMING_DIVISOR = {"marshak": 2.0, "levermore_pomraning": 1.0}
+LIMITERS = ("milne", "marshak", "levermore_pomraning", "none")
+# free-streaming flux over fluence that each limiter allows, |F| -> phi / c as R -> infinity: the exact surface
+# value of a conservative half-space (Milne's problem: J(0) = sqrt(3) H, Hopf), Marshak's half-range P1 value,
+# and Levermore and Pomraning's free streaming
+_FREE_STREAMING_DIVISOR = {"milne": math.sqrt(3.0), "marshak": 2.0, "levermore_pomraning": 1.0}
 
 DIFFUSION_PARAMS = (
     Param("diffusion_cell", int, 2, "diffusion: voxels per side of a solve cell (2 = half the voxel resolution)",
           lo=1, hi=16),
     Param("diffusion_padding", int, 4, "diffusion: cells of vacuum around the occupied voxels, where the light "
           "that leaves the cloud streams out", lo=0, hi=32),
-    Param("diffusion_limiter", str, "marshak", "diffusion: flux limiter; marshak = Levermore-Pomraning's curve "
-          "with the free-streaming flux phi / 2 (Marshak's half-range value at a vacuum interface), "
+    Param("diffusion_limiter", str, "milne", "diffusion: flux limiter; milne = Levermore-Pomraning's curve "
+          "with the free-streaming flux phi / sqrt(3) (the exact value where light leaves a scattering "
+          "half-space, Milne's problem), marshak = the same with phi / 2 (Marshak's half-range P1 value), "
           "levermore_pomraning = as published (flux up to phi), none = classical D = 1 / (3 sigma_tr), which "
           "needs diffusion_sigma_floor", choices=LIMITERS),
     Param("diffusion_sigma_floor", float, 0.0, "diffusion, limiter = none: floor on sigma_tr [per world unit] "
@@ -79,7 +84,7 @@ def lambda_lp(x):
 
 def limiter_lambda(R, limiter: str):
     """lambda(R) of the flux limiter: Levermore-Pomraning's curve at c R, so lambda -> 1/3 as R -> 0 and
-    lambda R -> 1 / c (c = 2 for Marshak: the flux tends to phi / 2)."""
+    lambda R -> 1 / c (c = sqrt(3) for milne, 2 for marshak: the flux tends to phi / c)."""
     return lambda_lp(_FREE_STREAMING_DIVISOR[limiter] * np.asarray(R, np.float64))
 
 
@@ -381,9 +386,10 @@ class Solution:
     iterations: int  # CG iterations (reference) or sweeps (sweeps)
     residual: float  # relative, at the final D
     converged: bool
+    damped: bool = False  # whether the sweeps' D was damped (`stalled`)
 
 
-def solve_reference(problem: Problem, limiter: str = "marshak", sigma_floor: float = 0.0, tol: float = 1e-10,
+def solve_reference(problem: Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-10,
                     change_tol: float = 1e-6, max_refreshes: int = 100) -> Solution:
     """The lagged fixed point solved to convergence: D from phi, then A(D) phi = source by preconditioned CG,
     until phi changes by less than `change_tol` (relative 2-norm) between refreshes. BLAS on one thread: CG's
@@ -403,7 +409,7 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
     if not np.any(problem.source > 0):
         d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         return Solution(phi, d, 0, 0, 0.0, True)
-    change, refreshes = 1.0, 0
+    change, refreshes, changes, d, damped = 1.0, 0, [], None, False
 
     def count(_):
         nonlocal iterations
@@ -411,7 +417,9 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
 
     while refreshes < max_refreshes:
         refreshes += 1
-        d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        own = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        damped = damped or stalled(changes)  # as the sweeps damp (`stalled`), on the change between refreshes
+        d = np.sqrt(d * own) if damped else own
         a = operator(problem, d)
         inverse_diagonal = 1.0 / a.diagonal()
         pre = sla.LinearOperator(a.shape, matvec=lambda v, m=inverse_diagonal: m * v)  # Jacobi
@@ -426,11 +434,26 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
             raise FloatingPointError(f"diffusion reference solve: CG gave a non-finite fluence at refresh {refreshes}")
         new = np.maximum(x.reshape(phi.shape), 0.0)
         change = np.linalg.norm(new - phi) / max(np.linalg.norm(new), 1e-300)
+        changes.append(change)
         phi = new
         if info == 0 and (limiter == "none" or change < change_tol):
             converged = True
             break
-    return Solution(phi, d, refreshes, iterations, relative_residual(problem, d, phi), converged)
+    return Solution(phi, d, refreshes, iterations, relative_residual(problem, d, phi), converged, damped)
+
+
+# The stall test: the residual fell by less than STALL_FACTOR over the last STALL_REFRESHES refreshes. Cumulus's
+# solves fall by about 0.5 over 5 refreshes to the end (measured, settings A-D); the sphere that flips, by 0.96.
+STALL_REFRESHES, STALL_FACTOR = 5, 0.9
+
+
+def stalled(residuals: list) -> bool:
+    """Whether the lagged fixed point has stopped converging, from the residuals at each refresh so far. From
+    then on the sweeps use the geometric mean of the D they used and the limiter's new one, which has the same
+    fixed point: where a thin lit cell's D flips between two values at every refresh (measured: a 16^3 sphere
+    with g = 0.8, whose residual stayed at 0.11 for 4000 sweeps), the mean settles it (600 sweeps there). It is
+    not the rule from the start: on cumulus it costs 60% more sweeps (1240 against 780), where nothing flips."""
+    return len(residuals) > STALL_REFRESHES and residuals[-1] > STALL_FACTOR * residuals[-1 - STALL_REFRESHES]
 
 
 def sor_factor(dims) -> float:
@@ -439,7 +462,7 @@ def sor_factor(dims) -> float:
     return 2.0 / (1.0 + math.sin(math.pi / max(max(dims), 2)))
 
 
-def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float = 0.0, tol: float = 1e-4,
+def solve_sweeps(problem: Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-4,
                  max_sweeps: int = 4000, refresh: int = 20, omega: float | None = None,
                  history: list | None = None, initial: np.ndarray | None = None) -> Solution:
     """The GPU's algorithm on the CPU: red-black successive over-relaxation projected onto phi >= 0 (the
@@ -451,14 +474,19 @@ def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float 
     ix, iy, iz = np.indices(phi.shape)
     colours = [(ix + iy + iz) % 2 == c for c in (0, 1)]
     sweeps, refreshes, residual = 0, 0, math.inf
+    d, damped, residuals = None, False, []
     while True:
-        d = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        own = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         refreshes += 1
-        residual = relative_residual(problem, d, phi) if np.any(problem.source > 0) else 0.0
+        residual = relative_residual(problem, own, phi) if np.any(problem.source > 0) else 0.0
+        residuals.append(residual)
         if history is not None:
             history.append((sweeps, residual))
         if residual < tol or sweeps >= max_sweeps or not math.isfinite(residual):
+            d = own
             break
+        damped = damped or stalled(residuals)
+        d = np.sqrt(d * own) if damped else own
         interior, boundary = _face_weights(problem, d)
         rhs = right_hand_side(problem, d)
         diag = problem.sigma_a + boundary
@@ -481,7 +509,7 @@ def solve_sweeps(problem: Problem, limiter: str = "marshak", sigma_floor: float 
                 update = (rhs + off) / diag
                 phi = np.where(colour, np.maximum((1.0 - omega) * phi + omega * update, 0.0), phi)  # projected
             sweeps += 1
-    return Solution(phi, d, refreshes, sweeps, residual, residual < tol)
+    return Solution(phi, d, refreshes, sweeps, residual, residual < tol, damped)
 
 
 def fluence_at(grid: SolveGrid, phi: np.ndarray, points: np.ndarray) -> np.ndarray:

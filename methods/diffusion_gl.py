@@ -1,5 +1,6 @@
 """The GPU solve of multiple scattering by grid diffusion (docs/design.md §14) for every GL method: the compute
-passes of `shaders/diffusion.comp` (four, and a fifth for the flux where the phase is anisotropic) on the grid
+passes of `shaders/diffusion.comp` (medium, coefficient, sweep, residual, the flux where the phase is
+anisotropic, and the damping of a stalled fixed point: `diffusion.stalled`) on the grid
 of `methods/diffusion.py` (whose numpy solver is their reference), and the fluence (and flux) textures that
 the view shaders' `diffusion_term` reads at each sample.
 
@@ -19,9 +20,13 @@ from . import gl
 
 DIFFUSION_UNIT = 7  # texture unit of the fluence in the view passes (units 0-5 are the methods' own)
 FLUX_UNITS = (8, 9, 10)  # the flux's x, y, z components (anisotropic phase: the view's P1 term)
-TEXTURES = ("diffusion_medium", "diffusion_fluence", "diffusion_coefficient", "diffusion_residual")
+TEXTURES = ("diffusion_medium", "diffusion_fluence", "diffusion_coefficient", "diffusion_residual",
+            "diffusion_coefficient_lagged")
 FLUX_TEXTURES = ("diffusion_flux_x", "diffusion_flux_y", "diffusion_flux_z")
-_PASSES = ("medium", "coefficient", "sweep", "residual", "flux")
+# each texture's image unit in diffusion.comp
+_BINDINGS = {"diffusion_medium": 0, "diffusion_fluence": 1, "diffusion_coefficient": 2, "diffusion_residual": 3,
+             "diffusion_flux_x": 4, "diffusion_flux_y": 5, "diffusion_flux_z": 6, "diffusion_coefficient_lagged": 7}
+_PASSES = ("medium", "coefficient", "sweep", "residual", "flux", "damp")  # diffusion.comp's PASS, by index
 _GROUP = 4  # diffusion.comp's local size on every axis
 
 
@@ -65,7 +70,9 @@ class DiffusionSolve:
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]
         self.programs = {}
-        for i, name in enumerate(_PASSES if self.p1 else _PASSES[:-1]):
+        for i, name in enumerate(_PASSES):
+            if name == "flux" and not self.p1:
+                continue
             # the source's march toward the sun attenuates by exp whatever the method's `attenuation` (the
             # numpy reference's; linear 1 - tau is a per-slice rule of the view, not the medium)
             prog = method._compile(None, "diffusion.comp", method.defines(PASS=i, ATTENUATION=0))
@@ -108,25 +115,29 @@ class DiffusionSolve:
     def solve(self):
         p = self.m.p
         self.m.volume.use(0)
-        for i, name in enumerate(texture_names(self.m.scene)):
-            self.textures[name].bind_to_image(i, read=True, write=True)
+        for name in texture_names(self.m.scene):
+            self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
         self._run("medium")
         source = self._read("diffusion_medium")[..., 1:]
         source_norm = np.linalg.norm(source.reshape(-1, 3), axis=0)
         lit = source_norm > 0
         sweeps = refreshes = 0
-        residual = 0.0
+        residual, damped, residuals = 0.0, False, []
         while True:
             self._run("coefficient")
             refreshes += 1
             if not lit.any():
                 break
-            self._run("residual")
+            self._run("residual")  # at the limiter's own D of this phi: the measure of the fixed point
             r = self._read("diffusion_residual")[..., :3].reshape(-1, 3)
             residual = float(np.max(np.linalg.norm(r, axis=0)[lit] / source_norm[lit]))
+            residuals.append(residual)
             done = residual < p["diffusion_tolerance"] or sweeps >= p["diffusion_max_sweeps"]
             if done or not math.isfinite(residual):
                 break
+            damped = damped or dm.stalled(residuals)
+            if damped:
+                self._run("damp")
             sweep = self.programs["sweep"]
             for _ in range(min(p["diffusion_refresh"], p["diffusion_max_sweeps"] - sweeps)):
                 for colour in (0, 1):
@@ -143,7 +154,7 @@ class DiffusionSolve:
         finite = bool(math.isfinite(residual) and np.isfinite(fluence).all()
                       and (self.flux is None or np.isfinite(self.flux).all()))
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
-                      "diffusion_refreshes": refreshes, "diffusion_residual": residual,
+                      "diffusion_refreshes": refreshes, "diffusion_residual": residual, "diffusion_damped": damped,
                       "diffusion_converged": bool(residual < p["diffusion_tolerance"]),
                       "diffusion_min_fluence": float(fluence.min()), "diffusion_max_fluence": float(fluence.max()),
                       "diffusion_finite": finite}

@@ -19,7 +19,10 @@ def _uniform(n, h, sigma_t, albedo, source, open_axes=(True, True, True), g=0.0)
     return dm.Problem(np.full(shape, sigma_t), albedo, g, np.full(shape, source), np.full(3, h), open_axes)
 
 
-@pytest.mark.parametrize("limiter, divisor", [("marshak", 2.0), ("levermore_pomraning", 1.0)])
+DIVISORS = [("milne", math.sqrt(3.0)), ("marshak", 2.0), ("levermore_pomraning", 1.0)]  # flux -> phi / divisor
+
+
+@pytest.mark.parametrize("limiter, divisor", DIVISORS)
 def test_limiter_is_classical_when_thick_and_bounds_the_flux_when_free(limiter, divisor):
     # R -> 0: lambda -> 1/3 (classical diffusion); R -> infinity: |F| / phi = lambda R -> 1 / divisor
     assert dm.limiter_lambda(1e-6, limiter) == pytest.approx(1.0 / 3.0, rel=1e-9)
@@ -35,7 +38,7 @@ def test_infinite_homogeneous_medium_absorbs_what_it_scatters():
     # far from the boundaries nothing leaks: sigma_a phi = S. The centre is 12 diffusion lengths (L = 1 /
     # sqrt(3 sigma_a sigma_tr) = 0.082) from six faces: their leak reaches it as about 6 e^-12 = 4e-5
     p = _uniform(40, 0.05, sigma_t=10.0, albedo=0.5, source=3.0)
-    for limiter in ("marshak", "levermore_pomraning"):
+    for limiter in ("milne", "marshak", "levermore_pomraning"):
         phi = dm.solve_reference(p, limiter).phi
         assert phi[20, 20, 20] == pytest.approx(3.0 / 5.0, rel=1e-4)
 
@@ -117,7 +120,7 @@ def test_energy_balance(albedo, g):
         assert absorbed == 0.0
 
 
-@pytest.mark.parametrize("limiter, divisor", [("marshak", 2.0), ("levermore_pomraning", 1.0)])
+@pytest.mark.parametrize("limiter, divisor", DIVISORS)
 def test_free_streaming_flux_in_vacuum(limiter, divisor):
     # Beside a sphere lit from above, in the vacuum padding, light streams away: the outward flux through a
     # face over the mean fluence of its two cells approaches the limiter's free-streaming value 1 / divisor
@@ -163,6 +166,31 @@ def test_a_sweep_budget_that_is_too_small_is_reported():
     assert not s.converged and s.residual > 1e-6 and s.iterations == 10
 
 
+def _flipping_sphere():
+    # a 16^3 sphere lit from above with g = 0.8 and albedo 0.8: one thin lit cell's D flips between two values at
+    # every refresh of the lagged limiter (measured: the undamped sweeps' residual stays at 0.11 for 4000 sweeps)
+    density = np.zeros((16, 16, 16), np.float32)
+    x = (np.arange(16) + 0.5) / 16 - 0.5
+    r = np.sqrt(x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2)
+    density[:] = np.clip((0.4 - r) / 0.1, 0.0, 1.0)
+    scene = make_scene(density, extinction=20.0, albedo=0.8, sun=(0.3, -0.2, 0.93), phase="hg", hg_g=0.8)
+    grid = dm.solve_grid(scene, 2, 4)
+    return dm.problems(scene, grid, dm.sun_steps(grid, 0))[0][0]
+
+
+def test_a_stalled_fixed_point_is_damped_to_the_same_solution(monkeypatch):
+    p = _flipping_sphere()
+    damped = dm.solve_sweeps(p, tol=1e-4)
+    assert damped.converged and damped.damped and damped.iterations < 2000
+    exact = dm.solve_reference(p)  # the reference damps the same way, on its change between refreshes
+    assert exact.converged and exact.damped
+    assert np.linalg.norm(damped.phi - exact.phi) / np.linalg.norm(exact.phi) < 2e-3
+    # the damping is what converges it: with the stall test off the same sweeps run out of budget
+    monkeypatch.setattr(dm, "STALL_FACTOR", math.inf)
+    undamped = dm.solve_sweeps(p, tol=1e-4, max_sweeps=2000)
+    assert not undamped.damped and not undamped.converged and undamped.residual > 1e-2
+
+
 def test_finer_grids_converge():
     # the light a sphere scatters a second time and more, at cells of 4, 2 and 1 voxels: the differences shrink
     totals = []
@@ -178,9 +206,9 @@ def test_finer_grids_converge():
         totals.append(float((probs[0].sigma_s * s.phi).sum() * np.prod(grid.cell)))
     # the source is the same voxel deposition at every cell size; what converges is the operator's medium, whose
     # soft edge (2.4 voxels wide) is unresolved at 4 voxels a cell: the differences shrink, not yet at second
-    # order (measured 0.106 then 0.080, of a total of 3.4)
+    # order (measured 0.132 then 0.094, of a total of 2.97; with the marshak limiter 0.106 then 0.080 of 3.19)
     assert abs(totals[2] - totals[1]) < 0.85 * abs(totals[1] - totals[0])
-    assert abs(totals[2] - totals[1]) < 0.03 * totals[2]
+    assert abs(totals[2] - totals[1]) < 0.04 * totals[2]
 
 
 def test_solve_grid_covers_the_occupied_voxels_with_padding():

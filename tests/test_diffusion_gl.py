@@ -86,6 +86,8 @@ def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method, g):
     assert np.linalg.norm(term - expected) / np.linalg.norm(expected) < 0.02
     assert np.array_equal(with_term.transmittance, without.transmittance)
     assert with_term.timings["diffusion_ms"] > 0 and with_term.stats["diffusion_converged"]
+    # with g = 0.8 a thin lit cell's D flips at every refresh (tests/test_diffusion.py's sphere): the GPU damps too
+    assert with_term.stats["diffusion_damped"] == bool(g)
     assert without.timings["diffusion_ms"] is None
 
 

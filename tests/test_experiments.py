@@ -296,12 +296,12 @@ vec{n} cb_q8(vec{n} p, ivec{n} size) {{
 
 
 def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
-    """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not Marshak's phi / 2) where
-    marshak is meant: 0.1896 and 0.1881 against the maxima 0.146 and 0.148 (measured, seed 0). Each diffusion gate
-    is planted once (a solve costs 7-10 s here): this one on svs, the missing 4 pi on raymarch."""
+    """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not phi / sqrt(3)) where milne is
+    meant: 0.1896 against the maximum 0.119 (measured, seed 0). Each diffusion gate is planted once (a solve costs
+    7-10 s here): this one on svs, the missing 4 pi on raymarch."""
     from cloudbench.methods import diffusion
 
-    monkeypatch.setitem(diffusion._FREE_STREAMING_DIVISOR, "marshak", 1.0)
+    monkeypatch.setitem(diffusion._FREE_STREAMING_DIVISOR, "milne", 1.0)
     assert _breaches("svs-diffusion-multiple") == {"svs-diffusion-multiple"}
 
 
@@ -321,7 +321,7 @@ def test_check_catches_a_missing_four_pi(monkeypatch):
 
 
 def test_check_catches_a_dropped_p1_term(monkeypatch):
-    """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4004 on B-hg against the maximum 0.348
+    """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4347 on B-hg against the maximum 0.333
     (measured, seed 0)."""
     from cloudbench.methods import gl
 

@@ -7,6 +7,8 @@
 //   2 SWEEP        red-black over-relaxation, the cells of colour u_colour, in place
 //   3 RESIDUAL     per cell: source - A phi at the current D
 //   4 FLUX         per cell: F = -D grad phi + 3 D S1, per channel, for the view's P1 term (anisotropic phase)
+//   5 DAMP         per cell: D = sqrt(D_lagged D), the geometric mean of the D the last sweeps used and the
+//                  limiter's new one (once the lagged fixed point has stopped converging: diffusion.py)
 // With an anisotropic phase function the first-collision source has a first moment S1 = g S0 l (l the direction
 // the sun's light travels): the right-hand side is S0 - div(3 D S1), face values of S1 the mean of two cells'.
 layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
@@ -17,13 +19,14 @@ layout(rgba32f, binding = 3) uniform writeonly image3D u_residual;
 layout(rgba32f, binding = 4) uniform writeonly image3D u_flux_x;  // F . e_x per channel (FLUX)
 layout(rgba32f, binding = 5) uniform writeonly image3D u_flux_y;
 layout(rgba32f, binding = 6) uniform writeonly image3D u_flux_z;
+layout(rgba32f, binding = 7) uniform image3D u_coefficient_lagged;  // the D of the last sweeps (DAMP)
 uniform ivec3 u_grid_dims;
 uniform ivec3 u_voxel_lo;       // voxel index of cell 0's first voxel (negative in the padding)
 uniform int u_cell_voxels;      // k
 uniform vec3 u_grid_lo;         // world position of the grid's low corner
 uniform vec3 u_cell;            // world size of a cell per axis
 uniform int u_sun_steps;
-uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (2 Marshak, 1 Levermore-Pomraning);
+uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (sqrt 3 Milne, 2 Marshak, 1 Levermore-Pomraning);
                                  // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
 uniform float u_sigma_floor;
 uniform float u_d_max;          // cap on D where neither medium nor gradient bounds it
@@ -36,6 +39,7 @@ uniform float u_omega;
 #define SWEEP 2
 #define RESIDUAL 3
 #define FLUX 4
+#define DAMP 5
 
 bool inside(ivec3 c) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, u_grid_dims));
@@ -145,7 +149,10 @@ void main() {
                 d[ch] = q[ch] > 0.0 ? 1.0 / (u_free_streaming * q[ch]) : u_d_max;
         }
     }
+    imageStore(u_coefficient_lagged, c, imageLoad(u_coefficient, c));
     imageStore(u_coefficient, c, vec4(min(d, vec3(u_d_max)), 0.0));
+#elif PASS == DAMP
+    imageStore(u_coefficient, c, vec4(sqrt(imageLoad(u_coefficient_lagged, c).rgb * d_at(c)), 0.0));
 #elif PASS == FLUX
     vec3 d = d_at(c), s0 = m.yzw;
     vec3 f[3];
