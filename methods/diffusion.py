@@ -46,8 +46,8 @@ DIFFUSION_PARAMS = (
     Param("diffusion_padding", int, 4, "diffusion: cells of vacuum around the occupied voxels, where the light "
           "that leaves the cloud streams out", lo=0, hi=32),
     Param("diffusion_limiter", str, "milne", "diffusion: flux limiter; milne = Levermore-Pomraning's curve "
-          "with the free-streaming flux phi / sqrt(3) (the exact value where light leaves a scattering "
-          "half-space, Milne's problem), marshak = the same with phi / 2 (Marshak's half-range P1 value), "
+          "with the free-streaming flux phi / sqrt(3) (the exact value where light leaves a conservative "
+          "scattering half-space, Milne's problem), marshak = the same with phi / 2 (Marshak's half-range P1 value), "
           "levermore_pomraning = as published (flux up to phi), none = classical D = 1 / (3 sigma_tr), which "
           "needs diffusion_sigma_floor", choices=LIMITERS),
     Param("diffusion_sigma_floor", float, 0.0, "diffusion, limiter = none: floor on sigma_tr [per world unit] "
@@ -419,7 +419,7 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
         refreshes += 1
         own = diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         damped = damped or stalled(changes)  # as the sweeps damp (`stalled`), on the change between refreshes
-        d = np.sqrt(d * own) if damped else own
+        d = np.sqrt(d) * np.sqrt(own) if damped else own  # as diffusion.comp's DAMP (no underflow of D D)
         a = operator(problem, d)
         inverse_diagonal = 1.0 / a.diagonal()
         pre = sla.LinearOperator(a.shape, matvec=lambda v, m=inverse_diagonal: m * v)  # Jacobi
@@ -442,8 +442,10 @@ def _solve_reference(problem, limiter, sigma_floor, tol, change_tol, max_refresh
     return Solution(phi, d, refreshes, iterations, relative_residual(problem, d, phi), converged, damped)
 
 
-# The stall test: the residual fell by less than STALL_FACTOR over the last STALL_REFRESHES refreshes. Cumulus's
-# solves fall by about 0.5 over 5 refreshes to the end (measured, settings A-D); the sphere that flips, by 0.96.
+# The stall test: the largest residual of the last STALL_REFRESHES refreshes is above STALL_FACTOR x the largest
+# of the STALL_REFRESHES before (window maxima: a fixed point that flips has residuals alternating high and low).
+# Cumulus's solves fall by about 0.5 over 5 refreshes to the end (measured, settings A-E); the sphere that flips,
+# by 0.96.
 STALL_REFRESHES, STALL_FACTOR = 5, 0.9
 
 
@@ -451,9 +453,12 @@ def stalled(residuals: list) -> bool:
     """Whether the lagged fixed point has stopped converging, from the residuals at each refresh so far. From
     then on the sweeps use the geometric mean of the D they used and the limiter's new one, which has the same
     fixed point: where a thin lit cell's D flips between two values at every refresh (measured: a 16^3 sphere
-    with g = 0.8, whose residual stayed at 0.11 for 4000 sweeps), the mean settles it (600 sweeps there). It is
-    not the rule from the start: on cumulus it costs 60% more sweeps (1240 against 780), where nothing flips."""
-    return len(residuals) > STALL_REFRESHES and residuals[-1] > STALL_FACTOR * residuals[-1 - STALL_REFRESHES]
+    with g = 0.8, whose residual stayed at 0.11 for 4000 sweeps), the mean settles it (580 sweeps there, at a
+    tolerance of 1e-3). It is not the rule from the start: on cumulus it costs 60% more sweeps (1240 against
+    780), where nothing flips. The GPU decides once for its three channels (on the worst one's residual), the
+    numpy solvers per distinct albedo: the same wherever the albedo is grey."""
+    w = STALL_REFRESHES
+    return len(residuals) >= 2 * w and max(residuals[-w:]) > STALL_FACTOR * max(residuals[-2 * w:-w])
 
 
 def sor_factor(dims) -> float:
@@ -486,7 +491,7 @@ def solve_sweeps(problem: Problem, limiter: str = "milne", sigma_floor: float = 
             d = own
             break
         damped = damped or stalled(residuals)
-        d = np.sqrt(d * own) if damped else own
+        d = np.sqrt(d) * np.sqrt(own) if damped else own  # as diffusion.comp's DAMP (no underflow of D D)
         interior, boundary = _face_weights(problem, d)
         rhs = right_hand_side(problem, d)
         diag = problem.sigma_a + boundary

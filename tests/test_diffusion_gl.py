@@ -39,13 +39,15 @@ def _gpu_solve(scene, **params):
         m.close()
 
 
-@pytest.mark.parametrize("g", [0.0, 0.8])
-def test_gpu_solve_agrees_with_the_cpu_solvers(g):
-    # with g the solve carries the first moment S1 and the flux F the view's P1 term reads
-    scene = _sphere(**({"phase": "hg", "hg_g": g} if g else {}))
+@pytest.mark.parametrize("g, albedo", [(0.0, 0.95), (0.8, 0.95), (0.8, 0.8)])
+def test_gpu_solve_agrees_with_the_cpu_solvers(g, albedo):
+    # with g the solve carries the first moment S1 and the flux F the view's P1 term reads; at albedo 0.8 a thin
+    # lit cell's D flips at every refresh and both solves damp it (diffusion.stalled)
+    scene = _sphere(albedo=albedo, **({"phase": "hg", "hg_g": g} if g else {}))
     phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4)
     assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
     grid, cpu_sweeps, cpu_flux, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    assert stats["diffusion_damped"] == sols[0].damped == (albedo == 0.8)
     _, exact, exact_flux, exact_solutions = dm.solve_scene(scene, _defaults())
     assert all(s.converged for s in exact_solutions)
     assert phi.shape == exact.shape

@@ -61,7 +61,7 @@ uniform sampler3D u_diffusion_flux_z;
 // The multiple-scattering term of an interval at x (docs/design.md §14): sigma_s phi_d / (4 pi), isotropic;
 // with an anisotropic phase the P1 field's in-scattering sigma_s (phi_d + 3 g F . w) / (4 pi), w the direction
 // toward the eye (§14.3), clamped at 0 where the P1 closure would emit negative light (3 g |F| > phi: the
-// limiter allows |F| up to phi / 2); over the interval's view path by the exact step, (1 - a) / sigma_t
+// milne limiter bounds |F| by phi / sqrt(3), so 3 g |F| can exceed phi where g > 0.58); over the interval's view path by the exact step, (1 - a) / sigma_t
 // (Riemann: dt); zero without DIFFUSION.
 vec3 diffusion_term(vec3 x, vec3 toward_eye, float sigma, float dt, float a) {
 #if DIFFUSION

@@ -152,7 +152,8 @@ void main() {
     imageStore(u_coefficient_lagged, c, imageLoad(u_coefficient, c));
     imageStore(u_coefficient, c, vec4(min(d, vec3(u_d_max)), 0.0));
 #elif PASS == DAMP
-    imageStore(u_coefficient, c, vec4(sqrt(imageLoad(u_coefficient_lagged, c).rgb * d_at(c)), 0.0));
+    // the product of two D's can underflow where the fluence is held at 0 (D about 1e-30 there): each root first
+    imageStore(u_coefficient, c, vec4(sqrt(imageLoad(u_coefficient_lagged, c).rgb) * sqrt(d_at(c)), 0.0));
 #elif PASS == FLUX
     vec3 d = d_at(c), s0 = m.yzw;
     vec3 f[3];
