@@ -226,8 +226,10 @@ def _breaches(*only: str) -> set:
     return set(table.loc[table["result"] != "pass", "check"])
 
 
-def test_check_passes_unmodified():
-    assert _breaches() == set()
+# one test per case: together the gate's longest test (67 s here), apart they spread over the xdist workers
+@pytest.mark.parametrize("case", [c["name"] for c in load_thresholds()])
+def test_check_passes_unmodified(case):
+    assert _breaches(case) == set()
 
 
 def test_check_runs_no_counting_frame(monkeypatch):
@@ -297,7 +299,7 @@ vec{n} cb_q8(vec{n} p, ivec{n} size) {{
 
 def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
     """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not phi / sqrt(3)) where milne is
-    meant: 0.1896 against the maximum 0.119 (measured, seed 0). Each diffusion gate is planted once (a solve costs
+    meant: 0.1894 against the maximum 0.119 (measured, seed 0). Each diffusion gate is planted once (a solve costs
     7-10 s here): this one on svs, the missing 4 pi on raymarch."""
     from cloudbench.methods import diffusion
 
@@ -321,7 +323,7 @@ def test_check_catches_a_missing_four_pi(monkeypatch):
 
 
 def test_check_catches_a_dropped_p1_term(monkeypatch):
-    """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4347 on B-hg against the maximum 0.333
+    """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4342 on B-hg against the maximum 0.333
     (measured, seed 0)."""
     from cloudbench.methods import gl
 
