@@ -456,7 +456,9 @@ def stalled(residuals: list) -> bool:
     with g = 0.8, whose residual stayed at 0.11 for 4000 sweeps), the mean settles it (580 sweeps there, at a
     tolerance of 1e-3). It is not the rule from the start: on cumulus it costs 60% more sweeps (1240 against
     780), where nothing flips. The GPU decides once for its three channels (on the worst one's residual), the
-    numpy solvers per distinct albedo: the same wherever the albedo is grey."""
+    numpy solvers per distinct albedo: the same wherever the albedo is grey. The window counts refreshes, so with
+    a `diffusion_refresh` far below its default it spans fewer sweeps and may fire early: damping then costs
+    sweeps, never accuracy (the fixed point and the stopping test are the same)."""
     w = STALL_REFRESHES
     return len(residuals) >= 2 * w and max(residuals[-w:]) > STALL_FACTOR * max(residuals[-2 * w:-w])
 
