@@ -17,13 +17,13 @@ reference's. Variants:
   uncollided fluence is phi0* = E exp(-int sigma_t (1 - f albedo)), the source of the solve is
   sigma_s (1 - f) phi0*, its first moment g* = (g - f) / (1 - f), and the view sees the solve's light through
   the scaled extinction sigma_t (1 - f albedo) (the transport coefficient sigma_a + sigma_s (1 - g) is the same,
-  so the operator is unchanged). The single-scattering term stays exact (true phase, true transmittance): the
-  TMS correction of Nakajima and Tanaka;
+  so the operator is unchanged). The single-scattering term stays exact (true phase, true transmittance);
 - de+peak: de, plus the peak's own light, phi0* - phi0, scattered once toward the eye by the truncated phase
-  (sigma_s (1 - f) p*(w . l) (phi0* - phi0), p* HG with g*, seen through sigma_t*): the light TMS's exact single
+  (sigma_s (1 - f) p*(w . l) (phi0* - phi0), p* HG with g*, seen through sigma_t*): the light that the exact single
   scattering leaves out;
 - de+peak(p): the same with the true phase and sigma_s for the peak's light (the forward lobe is a cone, not
-  the delta the scaling takes it for); `/T` seen through the true sigma_t.
+  the delta the scaling takes it for; close to Nakajima and Tanaka's TMS); `/T` that peak term seen through
+  the true sigma_t.
 
 VARIANTS=p1,de (a comma-separated list in the environment) picks variants; the default is all of them. One A-hg
 line takes about 3 minutes of one core here.
