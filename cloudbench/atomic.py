@@ -39,6 +39,21 @@ def open_text(path: str | os.PathLike):
         yield f
 
 
+def ensure_writable(folder: str | os.PathLike) -> None:
+    """Make `folder` (and its parents) and check that a file can be written there: one clear error before any
+    work whose results would go there."""
+    from cloudbench.errors import CloudbenchError
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-probe.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise CloudbenchError(f"output folder {str(folder)!r}: not writable ({exc.strerror})") from None
+
+
 class AtomicDir:
     """Write files into a folder so that either all of them appear or none changes: each file is written
     under a hidden temporary name and renamed into place only when every file succeeded."""
@@ -53,15 +68,7 @@ class AtomicDir:
         return self.pending[-1][0]
 
     def __enter__(self):
-        from cloudbench.errors import CloudbenchError
-
-        try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            probe = self.folder / f".write-probe.{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as exc:
-            raise CloudbenchError(f"output folder {str(self.folder)!r}: not writable ({exc.strerror})") from None
+        ensure_writable(self.folder)
         return self
 
     def __exit__(self, exc_type, exc, tb):

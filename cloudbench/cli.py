@@ -1,92 +1,59 @@
-"""`cloudbench` command line: scenes, methods, render, export, run."""
+"""`cloudbench` command line: scenes, methods, render, export, run, sweep, check, report. A thin layer over the
+Python API (`cloudbench.api`): parse, call, print."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from cloudbench import atomic, imageio, metrics, plugins, provenance
+from cloudbench import api, atomic, metrics, plugins
 from cloudbench.errors import CloudbenchError
 
 
 def cmd_scenes(args) -> int:
-    from cloudbench.scene import available_scenes, load_scene
-
-    for name in available_scenes():
-        scene = load_scene(name)
-        nx, ny, nz = scene.resolution
-        print(f"{name:18s} {nx}x{ny}x{nz}  needs: {', '.join(scene.needs):24s} {scene.description}")
+    for info in api.scenes().values():
+        nx, ny, nz = info.resolution
+        print(f"{info.name:18s} {nx}x{ny}x{nz}  needs: {', '.join(info.needs):24s} {info.description}")
     return 0
 
 
 def cmd_methods(args) -> int:
-    for name in plugins.method_names():
-        cls = plugins.get_method(name)
-        print(f"{name}: [{cls.kind}] {cls.summary}")
+    """Every method; a plug-in that fails to load is reported after the others are listed (exit 2)."""
+    failed = []
+    for name, entry in plugins.method_entries().items():
+        try:
+            cls = plugins.get_method(name)
+        except CloudbenchError as exc:
+            failed.append(exc)
+            continue
+        origin = "" if entry.builtin else f" (from {entry.distribution})"
+        print(f"{name}: [{cls.kind}] {cls.summary}{origin}")
         for p in cls.params:
             print(f"    {p.describe()}")
         for reason, when in cls.refusals.items():
             print(f"    refuses ({reason}): {when}")
-    return 0
-
-
-def render_to_dir(scene, method_name: str, params: dict, out: Path, *, warmup=None, frames=None) -> dict:
-    """Render with the shared measuring protocol and write radiance.exr, transmittance.exr, preview.png and
-    render.json into `out`, all or nothing. Returns the render.json record."""
-    from cloudbench.method import render
-
-    cls = plugins.get_method(method_name)
-    cls.resolve_params(params)  # fail on a bad parameter before any work
-    with atomic.AtomicDir(out) as target:  # checks the folder is writable before rendering
-        with cls.session():
-            result = render(cls, scene, params, warmup=warmup, frames=frames, count=True)  # the cost in stats
-        record = {
-            "method": method_name,
-            "params": result.params,
-            "scene": {"name": scene.name, "content_hash": scene.content_hash(), **scene.source},
-            "timings": result.timings,
-            "stats": result.stats,
-            **metrics.output_counts(result.radiance, result.transmittance),  # NaN, Inf, negative values
-            "versions": provenance.versions(),
-            "commit": provenance.commit(),
-            "cpu": provenance.cpu(),
-            "date": provenance.now(),
-        }
-        imageio.write_exr(target.path("radiance.exr"), result.radiance)
-        imageio.write_exr(target.path("transmittance.exr"), result.transmittance)
-        imageio.write_png(target.path("preview.png"), imageio.preview(scene, result.radiance, result.transmittance))
-        target.path("render.json").write_text(json.dumps(record, indent=2, default=_json_default) + "\n")
-    record["_result"] = result
-    return record
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
+    for exc in failed:
+        print(f"cloudbench: error: {exc}", file=sys.stderr)
+    return 2 if failed else 0
 
 
 def cmd_render(args) -> int:
-    from cloudbench.scene import load_scene
-
-    scene = load_scene(args.scene, args.set)
+    scene = api.load_scene(args.scene, args.set)
     params = plugins.get_method(args.method).parse_params(args.param)
     out = Path(args.output or f"results/render/{scene.name}-{args.method}")
-    record = render_to_dir(scene, args.method, params, out, warmup=args.warmup, frames=args.frames)
-    t = record["timings"]
+    atomic.ensure_writable(out)  # before the render, whose results would have nowhere to go
+    result = api.render(scene, args.method, warmup=args.warmup, frames=args.frames, **params)
+    result.save(out)
+    t = result.timings
     print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height}): "
           f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}"
           + (f"; {t['cpu_ms']:.1f} ms of it issuing commands" if t.get("cpu_ms") is not None else "")
           + (f"; device {t['gpu_ms']:.1f} ms" if t.get("gpu_ms") is not None else "") + "), "
-          f"memory {record['stats']['memory_bytes']} B -> {out}")
-    if record["invalid_output"]:  # the files stay: they are what there is to look at
-        print(f"cloudbench: error: {args.method} on {scene.name}: invalid output, {metrics.describe_counts(record)} "
+          f"memory {result.stats['memory_bytes']} B -> {out}")
+    if result.invalid_output:  # the files stay: they are what there is to look at
+        counts = metrics.output_counts(result.radiance, result.transmittance)
+        print(f"cloudbench: error: {args.method} on {scene.name}: invalid output, {metrics.describe_counts(counts)} "
               f"(files kept in {out})", file=sys.stderr)
         return 1
     return 0
@@ -104,9 +71,15 @@ def cmd_export(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from cloudbench.experiment import main as run_main
+    from cloudbench.experiment import write_site
 
-    return run_main(args.experiment, quick=args.quick, output=args.output, executor=_executor(args))
+    table = api.run(args.experiment, quick=args.quick, out=args.output, executor=_executor(args))
+    print(f"wrote {Path(table.attrs['out']) / 'report.md'}")
+    if args.output is None:  # a run into a folder of its own is not the experiment's stored result: no site page
+        print(f"wrote {write_site(args.quick, [args.experiment])}")
+    for line in table.attrs["problems"]:
+        print(f"{args.experiment}: FAIL {line}")
+    return 1 if table.attrs["problems"] else 0
 
 
 def _executor(args):
@@ -156,14 +129,10 @@ def cmd_report(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    import pandas as pd
-
     from cloudbench.report import invalid_problems, ok_rows
-    from cloudbench.sweep import run_sweep
 
-    out = run_sweep(args.scene, args.method, args.param, args.set, args.output, args.reference, _executor(args))
-    print(f"wrote {out / 'report.md'}")
-    table = pd.read_parquet(out / "table.parquet")
+    table = api.sweep(args.scene, args.method, args.param, args.set, args.output, args.reference, _executor(args))
+    print(f"wrote {Path(table.attrs['out']) / 'report.md'}")
     if not len(ok_rows(table)):  # refusals are the user's to read; none ok fails
         print("cloudbench: sweep: no cell rendered (every one refused)", file=sys.stderr)
         return 1

@@ -119,17 +119,9 @@ def write_site(quick: bool, only: list[str] | None = None) -> Path:
     return build_site(folders, site_dir(quick), quick, only)
 
 
-def main(name: str, quick: bool, output: str | None, executor: Executor = LOCAL) -> int:
-    out = run_experiment(name, quick, output, executor=executor)
-    print(f"wrote {out / 'report.md'}")
-    if output is None:  # a run into a folder of its own is not the experiment's stored result: no site page
-        print(f"wrote {write_site(quick, [name])}")
+def problems(name: str, table: pd.DataFrame) -> list[str]:
+    """What fails a run: its verdict (an experiment's own covers refusals), else any refusal its cells did not
+    expect; and invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect."""
     exp = plugins.get_experiment(name)
-    table = pd.read_parquet(out / "table.parquet")
-    # an experiment's verdict covers refusals itself; every other run fails on one its cells did not expect
-    problems = exp.verdict(table) if exp.verdict is not None else report.refusal_problems(table)
-    # invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect fails too
-    problems = [*problems, *report.invalid_problems(table)]
-    for line in problems:
-        print(f"{name}: FAIL {line}")
-    return 1 if problems else 0
+    found = exp.verdict(table) if exp.verdict is not None else report.refusal_problems(table)
+    return [*found, *report.invalid_problems(table)]

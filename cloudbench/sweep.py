@@ -10,9 +10,17 @@ from cloudbench.errors import ParameterError
 
 
 def parse_grid(method_cls, items) -> dict:
-    """['slices=16,64', 'ratio=1/4,1/2'] -> {'slices': [16, 64], 'ratio': [0.25, 0.5]}, each value validated."""
+    """['slices=16,64', 'ratio=1/4,1/2'] -> {'slices': [16, 64], 'ratio': [0.25, 0.5]}, each value validated;
+    an item may also be a (name, [values]) pair of Python values (the API's)."""
     grid = {}
     for item in items:
+        if not isinstance(item, str):
+            name, values = item
+            p = method_cls.param(name)
+            grid[p.name] = [p.validate(v) for v in values]
+            if not grid[p.name]:
+                raise ParameterError(f"sweep parameter {p.name}: no values given")
+            continue
         p, values = method_cls.split_assignment(item, "NAME=V1,V2,...")
         grid[p.name] = [p.parse(v) for v in values.split(",") if v.strip()]
         if not grid[p.name]:

@@ -11,7 +11,7 @@ from cloudbench import plugins
 
 def slice_methods() -> list[str]:
     """Every registered slice method, in registry order."""
-    return plugins.method_names(kind="slice")
+    return plugins.method_names(kind="slice", builtin=True)
 
 
 REALTIME_KINDS = ("slice", "march")
@@ -24,7 +24,7 @@ QUADRATURE = ("reference", {"error_estimate": False})
 
 def realtime_methods() -> list[str]:
     """The real-time GL methods, slice methods and ray marchers, in registry order."""
-    return [m for m in plugins.method_names() if plugins.get_method(m).kind in REALTIME_KINDS]
+    return [m for m in plugins.method_names(builtin=True) if plugins.get_method(m).kind in REALTIME_KINDS]
 
 
 def sampling(method: str, n: int) -> dict:

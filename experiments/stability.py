@@ -133,7 +133,7 @@ def cells(quick: bool) -> list[Cell]:
     realtime = set(realtime_methods())
     out = []
     for case in cases(quick, res):
-        for method in case.methods or plugins.method_names():
+        for method in case.methods or plugins.method_names(builtin=True):
             params = dict(case.params) if method in realtime else {}
             if method in realtime and case.samples is not None:
                 # the samples along a view ray only (BR's light slices stay: 4096 of them would make a shadow

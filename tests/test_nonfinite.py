@@ -164,7 +164,9 @@ def _experiment_main(monkeypatch, tmp_path, cells) -> int:
                                 report=lambda table, out, quick: [], timing={"quick": (0, 1), "full": (0, 1)})
     real = plugins.get_experiment
     monkeypatch.setattr(plugins, "get_experiment", lambda name: exp if name == "invalid_test" else real(name))
-    return experiment.main("invalid_test", quick=True, output=str(tmp_path / "run"))
+    from cloudbench import cli
+
+    return cli.main(["run", "invalid_test", "--quick", "-o", str(tmp_path / "run")])
 
 
 def test_run_fails_on_invalid_output_the_cell_does_not_expect(monkeypatch, tmp_path, capsys):

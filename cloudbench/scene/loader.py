@@ -33,7 +33,8 @@ class Generator:
 
 
 def available_scenes() -> list[str]:
-    return sorted(p.stem for p in plugins.scene_dir().glob("*.toml"))
+    """Every scene name: the shipped folder's and the plug-in distributions' (cloudbench.plugins)."""
+    return sorted(plugins.scene_files())
 
 
 def resolve_scene_path(name_or_path: str | Path) -> Path:
@@ -42,8 +43,8 @@ def resolve_scene_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise SceneError(f"scene file {str(p)!r}: no such file")
         return p
-    candidate = plugins.scene_dir() / f"{name_or_path}.toml"
-    if not candidate.is_file():
+    candidate = plugins.scene_files().get(str(name_or_path), (None,))[0]
+    if candidate is None:
         raise SceneError(f"scene {str(name_or_path)!r}: not a scene name ({', '.join(available_scenes())}) "
                          f"nor a file")
     return candidate

@@ -1,0 +1,272 @@
+"""The Python API: what the command line does, as functions that return arrays and tables.
+
+    import cloudbench as cb
+    scene = cb.load_scene("cumulus", ["camera.resolution=[64,64]"])
+    r = cb.render(scene, "svs", slices=128)          # a Render: radiance, transmittance, timings, stats
+    cb.compare(r, "reference")                        # the project's metrics against the quadrature
+    table = cb.sweep("cumulus", "svs", {"slices": [32, 64, 128]}, ["camera.resolution=[32,32]"])
+
+Every function validates its input as the CLI does and raises `cloudbench.CloudbenchError` (or a subclass) with
+the CLI's one-line message; the CLI (`cloudbench.cli`) is a thin layer over these functions. Nothing here
+imports a back end (moderngl, Mitsuba, Dr.Jit) until a method that needs it renders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cloudbench import atomic, imageio, metrics, plugins, provenance
+from cloudbench.errors import ParameterError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from cloudbench.scene import Scene
+
+__all__ = ["ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "experiments", "load_scene",
+           "methods", "render", "run", "scenes", "sweep"]
+
+
+def load_scene(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Scene:
+    """A scene by name (the shipped scenes and plug-ins') or by path to a `.toml` file, with dotted overrides
+    (`"camera.resolution=[64,64]"`, TOML values), every key validated."""
+    from cloudbench.scene import load_scene as _load_scene
+
+    if isinstance(overrides, str):  # one override, not its characters
+        overrides = [overrides]
+    return _load_scene(name_or_path, list(overrides))
+
+
+def _scene(scene: Scene | str | Path) -> Scene:
+    return load_scene(scene) if isinstance(scene, (str, Path)) else scene
+
+
+@dataclasses.dataclass(frozen=True)
+class Render:
+    """One render by the shared measuring protocol (docs/design.md §5)."""
+
+    method: str
+    scene: Scene
+    radiance: np.ndarray  # float32 (height, width, 3), linear RGB over black [W sr^-1 m^-2]
+    transmittance: np.ndarray  # float32 (height, width): the view transmittance through the volume
+    timings: dict  # setup_ms, frame_ms (median of the timed frames), frame_ms_spread, frames, ...
+    stats: dict  # passes, renderer, memory (bytes per buffer), memory_bytes, and what the method reports
+    params: dict  # every parameter of the method, resolved (defaults filled in)
+
+    @property
+    def memory(self) -> dict[str, int]:
+        """Bytes per buffer the method allocated (the sum is `stats["memory_bytes"]`)."""
+        return dict(self.stats.get("memory", {}))
+
+    @property
+    def invalid_output(self) -> bool:
+        """Whether any radiance is NaN, infinite or negative, or any transmittance outside [0, 1]."""
+        return bool(metrics.output_counts(self.radiance, self.transmittance)["invalid_output"])
+
+    def record(self) -> dict:
+        """What `render.json` holds: the method, its parameters, the scene, timings, stats, counts of invalid
+        values, and where and when it ran."""
+        return {
+            "method": self.method,
+            "params": self.params,
+            "scene": {"name": self.scene.name, "content_hash": self.scene.content_hash(), **self.scene.source},
+            "timings": self.timings,
+            "stats": self.stats,
+            **metrics.output_counts(self.radiance, self.transmittance),  # NaN, Inf, negative values
+            "versions": provenance.versions(),
+            "commit": provenance.commit(),
+            "cpu": provenance.cpu(),
+            "date": provenance.now(),
+        }
+
+    def save(self, folder: str | Path) -> Path:
+        """Write what `cloudbench render` writes into `folder`: radiance.exr, transmittance.exr, preview.png and
+        render.json, all of them or none."""
+        folder = Path(folder)
+        with atomic.AtomicDir(folder) as target:
+            imageio.write_exr(target.path("radiance.exr"), self.radiance)
+            imageio.write_exr(target.path("transmittance.exr"), self.transmittance)
+            imageio.write_png(target.path("preview.png"),
+                              imageio.preview(self.scene, self.radiance, self.transmittance))
+            target.path("render.json").write_text(json.dumps(self.record(), indent=2, default=_json_default) + "\n")
+        return folder
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def render(scene: Scene | str | Path, method: str, *, warmup: int | None = None, frames: int | None = None,
+           **params: Any) -> Render:
+    """Render `scene` (a Scene, or a name or path to load) with `method` and its parameters (`slices=128`), by
+    the shared measuring protocol: set-up timed apart, warm-up frames, then timed frames (median and spread),
+    then the untimed counting frame whose cost is in `stats`. A refusal raises `cloudbench.errors.Refused`."""
+    from cloudbench.method import render as _render
+
+    scene = _scene(scene)
+    cls = plugins.get_method(method)
+    cls.resolve_params(params)  # unknown names and values out of range fail before any work
+    with cls.session():
+        result = _render(cls, scene, params, warmup=warmup, frames=frames, count=True)
+    return Render(method, scene, result.radiance, result.transmittance, result.timings, result.stats,
+                  result.params)
+
+
+def compare(image: Render | np.ndarray, reference: Render | np.ndarray | str, *,
+            reference_params: Mapping | None = None) -> dict:
+    """The project's metrics of `image` against `reference`.
+
+    With two Renders (or a Render and a reference method's name, rendered on the Render's scene through the
+    reference cache with that method's `reference_params` unless given), every error column a result row has:
+    rel_l2, rmse, psnr, delta_e_mean, delta_e_p95, flip, transmittance_mae, the same over the cloud's pixels
+    (`_cloud`), signed errors and counts of invalid values. With arrays of radiance only, the metrics that need
+    no scene: rel_l2, rmse and psnr. Invalid output (NaN, Inf, negative) gives NaN errors, never a cleaned score."""
+    if isinstance(reference, str):
+        if not isinstance(image, Render):
+            raise ParameterError(f"compare: reference = {reference!r} (a method) needs a Render, not an array")
+        from cloudbench.refcache import reference_for
+
+        cls = plugins.get_method(reference)
+        params = dict(cls.reference_params if reference_params is None else reference_params)
+        ref = reference_for(image.scene, reference, params)
+        return metrics.compare(image.scene, image.radiance, image.transmittance, ref.radiance, ref.transmittance)
+    if isinstance(image, Render) and isinstance(reference, Render):
+        if image.radiance.shape != reference.radiance.shape:
+            raise ParameterError(f"compare: image {image.radiance.shape} and reference {reference.radiance.shape} "
+                                 f"differ in shape")
+        return metrics.compare(image.scene, image.radiance, image.transmittance, reference.radiance,
+                               reference.transmittance)
+    img = np.asarray(image.radiance if isinstance(image, Render) else image, np.float64)
+    ref = np.asarray(reference.radiance if isinstance(reference, Render) else reference, np.float64)
+    if img.shape != ref.shape:
+        raise ParameterError(f"compare: image {img.shape} and reference {ref.shape} differ in shape")
+    counts = metrics.output_counts(img, np.zeros(img.shape[:2]))
+    if counts["invalid_output"]:
+        return {**counts, "rel_l2": float("nan"), "rmse": float("nan"), "psnr": float("nan")}
+    return {**counts, "rel_l2": metrics.rel_l2(img, ref), "rmse": metrics.rmse(img, ref),
+            "psnr": metrics.psnr(img, ref)}
+
+
+# ---------------------------------------------------------------------------- what is registered
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodInfo:
+    name: str
+    kind: str  # slice, march, reference, path_tracer, other
+    summary: str
+    params: tuple  # cloudbench.method.Param: name, type, default, help, choices, bounds
+    refusals: dict  # reason -> when it applies
+    distribution: str  # "cloudbench", or the plug-in distribution that provides it
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneInfo:
+    name: str
+    path: Path
+    description: str
+    resolution: tuple  # voxels per axis
+    needs: tuple  # what rendering it involves (sun, medium, ...): what a method may leave out
+    distribution: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentInfo:
+    name: str
+    title: str  # one line
+    description: str  # the first paragraph of its module's docstring
+    distribution: str
+
+
+def methods() -> dict[str, MethodInfo]:
+    """Every registered method (built-in, then plug-ins) with its declarations. A plug-in that fails to load
+    raises its one error here; `cloudbench methods` lists the others and then reports it."""
+    out = {}
+    for name, entry in plugins.method_entries().items():
+        cls = plugins.get_method(name)
+        out[name] = MethodInfo(name, cls.kind, cls.summary, tuple(cls.params), dict(cls.refusals), entry.distribution)
+    return out
+
+
+def scenes() -> dict[str, SceneInfo]:
+    """Every scene by name, each loaded (so an invalid scene file is an error here, naming it)."""
+    out = {}
+    for name, (path, dist) in plugins.scene_files().items():
+        scene = load_scene(path)
+        out[name] = SceneInfo(name, path, scene.description, tuple(int(n) for n in scene.resolution),
+                              tuple(scene.needs), dist)
+    return out
+
+
+def experiments() -> dict[str, ExperimentInfo]:
+    """Every registered experiment: its title and the first paragraph of its module's docstring."""
+    import sys
+
+    out = {}
+    for name, entry in plugins.experiment_entries().items():
+        exp = plugins.get_experiment(name)
+        module = sys.modules.get(entry.path.partition(":")[0])
+        doc = ((module.__doc__ if module else "") or "").strip().split("\n\n")[0]
+        out[name] = ExperimentInfo(name, exp.title, " ".join(doc.split()), entry.distribution)
+    return out
+
+
+# ---------------------------------------------------------------------------- experiments and sweeps
+
+
+def _executor(executor, workers: int | None, scheduler: str | None):
+    from cloudbench.executor import Executor
+
+    return executor if isinstance(executor, Executor) else Executor(executor, workers, scheduler)
+
+
+def run(name: str, quick: bool = False, out: str | Path | None = None, executor: str = "local", *,
+        workers: int | None = None, scheduler: str | None = None, progress: bool = True) -> pd.DataFrame:
+    """Run an experiment (its quick, CI-sized version with `quick`) into `out` (default results/NAME[-quick]):
+    its table, report and figures; an interrupted run resumes from the rows already written. Returns the
+    table; `table.attrs["problems"]` lists what its verdict failed (empty: it passed), `table.attrs["out"]` the
+    folder."""
+    import pandas as pd
+
+    from cloudbench.experiment import problems, run_experiment
+
+    plugins.get_experiment(name)  # an unknown name fails before any work
+    folder = run_experiment(name, quick, None if out is None else str(out), progress=progress,
+                            executor=_executor(executor, workers, scheduler))
+    table = pd.read_parquet(folder / "table.parquet")
+    table.attrs["problems"] = problems(name, table)
+    table.attrs["out"] = str(folder)
+    return table
+
+
+def sweep(scene: str, method: str, grid: Mapping[str, Sequence] | Sequence[str] = (),
+          overrides: Sequence[str] = (), out: str | Path | None = None, reference: str = plugins.DEFAULT_REFERENCE,
+          executor: str = "local", *, workers: int | None = None, scheduler: str | None = None) -> pd.DataFrame:
+    """Render `method` on `scene` over the product of `grid`'s values (`{"slices": [32, 64]}`, or the CLI's
+    `["slices=32,64"]`), each cell scored against `reference`; writes table, report and plot into `out`
+    (default results/sweep/SCENE-METHOD) and returns the table (refused cells are rows too)."""
+    import pandas as pd
+
+    from cloudbench.sweep import run_sweep
+
+    if isinstance(grid, Mapping):  # values validated by the sweep, as the CLI's
+        grid_items = [(name, list(v) if isinstance(v, (list, tuple, range, np.ndarray)) else [v])
+                      for name, v in grid.items()]
+    else:
+        grid_items = [grid] if isinstance(grid, str) else list(grid)
+    folder = run_sweep(scene, method, grid_items, list(overrides), None if out is None else str(out), reference,
+                       _executor(executor, workers, scheduler))
+    table = pd.read_parquet(folder / "table.parquet")
+    table.attrs["out"] = str(folder)
+    return table
+
