@@ -45,10 +45,10 @@ if TYPE_CHECKING:
 
 
 class _Package(types.ModuleType):
-    """`cloudbench.methods`, `.scenes` and `.experiments` name both the built-in plug-in packages and the API's
-    listings. Importing a subpackage sets the parent's attribute to it; these properties keep the attribute the
-    function (`cb.methods()`), while `import cloudbench.methods` and `from cloudbench.methods.svs import SVS`
-    still find the package through sys.modules."""
+    """`cloudbench.methods`, `.scenes`, `.experiments` and `.sweep` name both a module (the built-in plug-in
+    packages, the sweep runner) and an API function. Importing a submodule sets the parent's attribute to it;
+    these properties keep the attribute the function (`cb.methods()`), while `import cloudbench.methods` and
+    `from cloudbench.methods.svs import SVS` still find the module through sys.modules."""
 
     def _listing(name):
         def get(self):
@@ -64,6 +64,7 @@ class _Package(types.ModuleType):
     methods = _listing("methods")
     scenes = _listing("scenes")
     experiments = _listing("experiments")
+    sweep = _listing("sweep")
 
 
 sys.modules[__name__].__class__ = _Package

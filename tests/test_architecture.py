@@ -174,8 +174,14 @@ def _conformance_params(name: str) -> dict:
 
 @pytest.mark.parametrize("name", method_names())
 def test_every_method_meets_the_interface(name):
-    cls = get_method(name)
-    assert cls.name == name and cls.summary and cls.kind in KINDS and cls.kind != "other"
+    """Every registered method, plug-ins from other installed distributions too (tests/test_plugins.py runs
+    the same checks on examples/plugin-method where it is not installed)."""
+    check_interface(get_method(name))
+
+
+def check_interface(cls):
+    name = cls.name
+    assert cls.summary and cls.kind in KINDS and cls.kind != "other"
     assert all(isinstance(k, str) and v for k, v in cls.refusals.items())
     scene = load_scene("homogeneous_box", ["camera.resolution=[12,8]"])
     r = render(cls, scene, _conformance_params(name), warmup=0, frames=1)
@@ -193,8 +199,13 @@ def test_every_method_meets_the_interface(name):
 
 @pytest.mark.parametrize("name", method_names())
 def test_every_method_leaves_out_the_shadow_without_a_sun(name):
+    check_no_sun(get_method(name))
+
+
+def check_no_sun(cls):
+    name = cls.name
     scene = make_scene(sun=None, resolution=(12, 8))
-    r = render(get_method(name), scene, _conformance_params(name), warmup=0, frames=1)
+    r = render(cls, scene, _conformance_params(name), warmup=0, frames=1)
     assert np.count_nonzero(r.radiance) == 0
     assert not any("shadow" in k for k in r.stats["memory"]) and not any("shadow" in p for p in r.stats["passes"])
     assert r.transmittance.min() < 0.5  # the volume is there and still attenuates
