@@ -170,6 +170,11 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     return page_dir / "index.html"
 
 
+# Pages other CI stages write into the site folder, linked from the index where they are there: the tutorial,
+# executed with its outputs (examples/execute_notebook.py), and the API reference (pdoc, .ci/docs)
+DOCS = (("tutorial.html", "the tutorial, executed"), ("api/index.html", "the API reference"))
+
+
 def _write_index(stored: dict[str, Path], root: Path, quick: bool) -> None:
     rows, tables = [], []
     for name, folder in stored.items():
@@ -195,6 +200,9 @@ def _write_index(stored: dict[str, Path], root: Path, quick: bool) -> None:
             "<p>No experiment has a stored table yet.</p>",
             '<table class="sortable"><thead><tr><th>experiment</th><th>what</th><th>finding</th><th>rows</th>'
             "<th>commit</th><th>last row</th></tr></thead><tbody>", *rows, "</tbody></table>"]
+    docs = [f'<a href="{href}">{label}</a>' for href, label in DOCS if (root / href).is_file()]
+    if docs:
+        body += [f"<p>Using cloudbench from Python: {' · '.join(docs)}.</p>"]
     if tables:
         body += ["<h2>Provenance (all experiments)</h2>", _provenance(pd.concat(tables, ignore_index=True))]
     with atomic.open_text(root / "index.html") as f:
