@@ -23,9 +23,8 @@ from cloudbench.errors import CloudbenchError
 
 __version__ = "0.1.0"
 
-_API = ("ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "experiments", "load_scene", "methods",
-        "render", "run", "scenes", "sweep")
-__all__ = ["CloudbenchError", "__version__", *_API]
+_API = ("ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "load_scene", "render", "run")
+__all__ = ["CloudbenchError", "__version__", *_API, "methods", "scenes", "experiments", "sweep"]
 
 if TYPE_CHECKING:
     from cloudbench.api import (  # noqa: F401
@@ -34,37 +33,49 @@ if TYPE_CHECKING:
         Render,
         SceneInfo,
         compare,
-        experiments,
         load_scene,
-        methods,
         render,
         run,
-        scenes,
-        sweep,
     )
+
+
+class _CallableModule(types.ModuleType):
+    """A submodule that is also the API function of its name: `cloudbench.methods` is the built-in methods
+    package (`import cloudbench.methods.svs`, `cloudbench.methods.svs.SVS`) and `cloudbench.methods()` is
+    `cloudbench.api.methods()`; the same for `scenes`, `experiments` and `sweep`."""
+
+    def __call__(self, *args, **kwargs):
+        from cloudbench import api
+
+        return getattr(api, self.__name__.rpartition(".")[2])(*args, **kwargs)
 
 
 class _Package(types.ModuleType):
     """`cloudbench.methods`, `.scenes`, `.experiments` and `.sweep` name both a module (the built-in plug-in
-    packages, the sweep runner) and an API function. Importing a submodule sets the parent's attribute to it;
-    these properties keep the attribute the function (`cb.methods()`), while `import cloudbench.methods` and
-    `from cloudbench.methods.svs import SVS` still find the module through sys.modules."""
+    packages, the sweep runner) and an API function. The attribute is the module, imported on first use and made
+    callable (`_CallableModule`), so that every import form finds the module and a call reaches the function.
+    Importing one of these modules sets the parent's attribute to it, which these properties keep."""
 
-    def _listing(name):
+    def _callable_submodule(name):
         def get(self):
-            from cloudbench import api
+            module = self.__dict__.get(f"_{name}_module")
+            if module is None:
+                import importlib
 
-            return getattr(api, name)
+                module = importlib.import_module(f"cloudbench.{name}")
+            if not isinstance(module, _CallableModule):
+                module.__class__ = _CallableModule
+            return module
 
         def keep(self, module):  # the import system's setattr(parent, name, submodule)
-            self.__dict__[f"_{name}_package"] = module
+            self.__dict__[f"_{name}_module"] = module
 
         return property(get, keep)
 
-    methods = _listing("methods")
-    scenes = _listing("scenes")
-    experiments = _listing("experiments")
-    sweep = _listing("sweep")
+    methods = _callable_submodule("methods")
+    scenes = _callable_submodule("scenes")
+    experiments = _callable_submodule("experiments")
+    sweep = _callable_submodule("sweep")
 
 
 sys.modules[__name__].__class__ = _Package
@@ -79,4 +90,4 @@ def __getattr__(name: str):
 
 
 def __dir__():
-    return sorted([*globals(), *_API])
+    return sorted([*globals(), *_API, "methods", "scenes", "experiments", "sweep"])

@@ -137,18 +137,16 @@ def pareto_front(times: np.ndarray, errors: np.ndarray) -> np.ndarray:
 
 
 def figure(path: Path, draw, size=(6.4, 4.4)) -> str:
-    """Draw into a new figure, save it as PNG, return the markdown that shows it."""
-    import matplotlib
+    """Draw into a new figure, save it as PNG, return the markdown that shows it. A bare Figure, not pyplot: a
+    library must not switch the caller's backend (a notebook's inline plots) or keep figures open in it."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=size)
+    fig = Figure(figsize=size)
+    ax = fig.subplots()
     draw(fig, ax)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return f"![{path.stem}]({path.name})"
 
 
