@@ -8,9 +8,11 @@ its traceback printed) and writes nothing.
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
+TEMPLATE = Path(__file__).with_name("offline.html.j2")  # nbconvert's lab template without its CDN scripts
 TIMEOUT_S = 1800  # per cell: the quick experiment is the slowest, minutes on 2 cores
 
 
@@ -29,7 +31,12 @@ def execute(source: Path, folder: Path) -> list[Path]:
     except CellExecutionError as exc:
         print(f"{source}: a cell raised, nothing written:\n{exc}", file=sys.stderr)
         raise SystemExit(1) from None
-    html, _ = HTMLExporter(template_name="lab").from_notebook_node(notebook)
+    exporter = HTMLExporter(template_name="lab", extra_template_paths=[str(TEMPLATE.parent)],
+                            template_file=TEMPLATE.name)
+    html, _ = exporter.from_notebook_node(notebook)
+    remote = re.findall(r'<(?:script|link)[^>]+(?:src|href)="(https?://[^"]+)"', html)
+    if remote:  # the site is read offline: a page that loads from the network shows nothing there
+        raise SystemExit(f"{source}: the executed page would load {', '.join(remote)}: nothing written")
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for suffix, text in ((".ipynb", nbformat.writes(notebook)), (".html", html)):

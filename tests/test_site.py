@@ -59,7 +59,12 @@ class _Refs(html.parser.HTMLParser):
 
 
 def _pages(root: Path) -> list[Path]:
-    return [root / "index.html", *sorted(root.glob("*/index.html"))]
+    """The index, each experiment's page, and the documentation pages (cloudbench.site.DOCS) where present."""
+    from cloudbench.site import DOCS
+
+    docs = [root / href for href, _ in DOCS]
+    return [root / "index.html", *sorted(p for p in root.glob("*/index.html") if p not in docs),
+            *(p for p in docs if p.is_file())]
 
 
 def _check_links(root: Path) -> None:
@@ -70,7 +75,11 @@ def _check_links(root: Path) -> None:
         assert parser.refs, page
         for ref in parser.refs:
             url = urlparse(ref)
+            if url.scheme == "data":  # an image embedded in the page (the executed tutorial's plots)
+                continue
             assert not url.scheme and not url.netloc, f"{page}: {ref} points outside the site"
+            if not url.path:  # "#section": a place on this page
+                continue
             target = (page.parent / unquote(url.path)).resolve()
             assert target.is_file(), f"{page}: {ref} does not resolve"
             assert root.resolve() in target.parents, f"{page}: {ref} leaves the site"
@@ -447,7 +456,10 @@ def _check_one_page_per_table(site: Path, results: Path) -> None:
 
     stored = {p.parent.name: p for p in sorted(results.glob("*/table.parquet"))
               if not p.parent.name.endswith(("-quick", "-quick-dask"))}
-    pages = {p.parent.name for p in site.glob("*/index.html")}
+    from cloudbench.site import DOCS
+
+    docs = {href.split("/")[0] for href, _ in DOCS if "/" in href}  # the API reference's folder: no table
+    pages = {p.parent.name for p in site.glob("*/index.html")} - docs
     assert stored, f"no stored table under {results}"
     assert pages == set(stored), f"pages without a table: {sorted(pages - set(stored))}, tables without a page: " \
                                  f"{sorted(set(stored) - pages)}"
