@@ -49,6 +49,15 @@ class _CallableModule(types.ModuleType):
 
         return getattr(api, self.__name__.rpartition(".")[2])(*args, **kwargs)
 
+    def __reduce__(self):  # by name, as a plain module pickles (cloudpickle sends notebook closures to Dask)
+        return _import_module, (self.__name__,)
+
+
+def _import_module(name: str):
+    import importlib
+
+    return importlib.import_module(name)
+
 
 class _Package(types.ModuleType):
     """`cloudbench.methods`, `.scenes`, `.experiments` and `.sweep` name both a module (the built-in plug-in
@@ -60,17 +69,21 @@ class _Package(types.ModuleType):
         def get(self):
             module = self.__dict__.get(f"_{name}_module")
             if module is None:
-                import importlib
-
-                module = importlib.import_module(f"cloudbench.{name}")
-            if not isinstance(module, _CallableModule):
+                module = _import_module(f"cloudbench.{name}")
+            if isinstance(module, types.ModuleType) and not isinstance(module, _CallableModule):
                 module.__class__ = _CallableModule
-            return module
+            return module  # or whatever was set in its place (a test's stand-in)
 
-        def keep(self, module):  # the import system's setattr(parent, name, submodule)
-            self.__dict__[f"_{name}_module"] = module
+        def keep(self, value):  # the import system's setattr(parent, name, submodule), or a patch
+            self.__dict__[f"_{name}_module"] = value
 
-        return property(get, keep)
+        def forget(self):  # a patch undone: the module again on the next access
+            self.__dict__.pop(f"_{name}_module", None)
+
+        return property(get, keep, forget)
+
+    def __reduce__(self):
+        return _import_module, (self.__name__,)
 
     methods = _callable_submodule("methods")
     scenes = _callable_submodule("scenes")

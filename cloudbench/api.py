@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cloudbench import atomic, imageio, metrics, plugins, provenance
-from cloudbench.errors import ParameterError
+from cloudbench.errors import CloudbenchError, ParameterError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -58,6 +58,8 @@ class Render:
     timings: dict  # setup_ms, frame_ms (median of the timed frames), frame_ms_spread, frames, ...
     stats: dict  # passes, renderer, memory (bytes per buffer), memory_bytes, and what the method reports
     params: dict  # every parameter of the method, resolved (defaults filled in)
+    # where and when it rendered: versions, commit, cpu, date (taken when it rendered, not when it is saved)
+    provenance: dict = dataclasses.field(default_factory=dict)
 
     @property
     def memory(self) -> dict[str, int]:
@@ -79,10 +81,7 @@ class Render:
             "timings": self.timings,
             "stats": self.stats,
             **metrics.output_counts(self.radiance, self.transmittance),  # NaN, Inf, negative values
-            "versions": provenance.versions(),
-            "commit": provenance.commit(),
-            "cpu": provenance.cpu(),
-            "date": provenance.now(),
+            **(self.provenance or _provenance()),
         }
 
     def save(self, folder: str | Path) -> Path:
@@ -96,6 +95,11 @@ class Render:
                               imageio.preview(self.scene, self.radiance, self.transmittance))
             target.path("render.json").write_text(json.dumps(self.record(), indent=2, default=_json_default) + "\n")
         return folder
+
+
+def _provenance() -> dict:
+    return {"versions": provenance.versions(), "commit": provenance.commit(), "cpu": provenance.cpu(),
+            "date": provenance.now()}
 
 
 def _json_default(obj):
@@ -119,37 +123,47 @@ def render(scene: Scene | str | Path, method: str, *, warmup: int | None = None,
     with cls.session():
         result = _render(cls, scene, params, warmup=warmup, frames=frames, count=True)
     return Render(method, scene, result.radiance, result.transmittance, result.timings, result.stats,
-                  result.params)
+                  result.params, _provenance())
+
+
+def _radiance(what: str, value) -> np.ndarray:
+    array = np.asarray(getattr(value, "radiance", value), np.float64)  # a Render, a cached reference, an array
+    if array.ndim != 3 or array.shape[-1] != 3:
+        raise ParameterError(f"compare: {what} has shape {array.shape}: expected radiance (height, width, 3)")
+    return array
 
 
 def compare(image: Render | np.ndarray, reference: Render | np.ndarray | str, *,
             reference_params: Mapping | None = None) -> dict:
     """The project's metrics of `image` against `reference`.
 
-    With two Renders (or a Render and a reference method's name, rendered on the Render's scene through the
-    reference cache with that method's `reference_params` unless given), every error column a result row has:
-    rel_l2, rmse, psnr, delta_e_mean, delta_e_p95, flip, transmittance_mae, the same over the cloud's pixels
-    (`_cloud`), signed errors and counts of invalid values. With arrays of radiance only, the metrics that need
-    no scene: rel_l2, rmse and psnr. Invalid output (NaN, Inf, negative) gives NaN errors, never a cleaned score."""
+    With two Renders of the same scene (or a Render and a reference method's name, rendered on the Render's scene
+    through the reference cache with that method's `reference_params` unless given), every error column a
+    result row has: rel_l2, rmse, psnr, delta_e_mean, delta_e_p95, flip, transmittance_mae, the same over the
+    cloud's pixels (`_cloud`), signed errors and counts of invalid values. With radiance arrays (height, width, 3),
+    the metrics that need no scene: rel_l2, rmse and psnr. An invalid image (NaN, Inf, negative) gives NaN errors,
+    never a cleaned score; an invalid reference is an error."""
+    img = _radiance("image", image)
     if isinstance(reference, str):
         if not isinstance(image, Render):
             raise ParameterError(f"compare: reference = {reference!r} (a method) needs a Render, not an array")
         from cloudbench.refcache import reference_for
 
         cls = plugins.get_method(reference)
-        params = dict(cls.reference_params if reference_params is None else reference_params)
-        ref = reference_for(image.scene, reference, params)
-        return metrics.compare(image.scene, image.radiance, image.transmittance, ref.radiance, ref.transmittance)
-    if isinstance(image, Render) and isinstance(reference, Render):
-        if image.radiance.shape != reference.radiance.shape:
-            raise ParameterError(f"compare: image {image.radiance.shape} and reference {reference.radiance.shape} "
-                                 f"differ in shape")
-        return metrics.compare(image.scene, image.radiance, image.transmittance, reference.radiance,
-                               reference.transmittance)
-    img = np.asarray(image.radiance if isinstance(image, Render) else image, np.float64)
-    ref = np.asarray(reference.radiance if isinstance(reference, Render) else reference, np.float64)
+        params = cls.resolve_params(dict(cls.reference_params if reference_params is None else reference_params))
+        reference = reference_for(image.scene, reference, params)
+    ref = _radiance("reference", reference)
     if img.shape != ref.shape:
         raise ParameterError(f"compare: image {img.shape} and reference {ref.shape} differ in shape")
+    ref_t = getattr(reference, "transmittance", None)
+    bad = metrics.output_counts(ref, np.zeros(ref.shape[:2]) if ref_t is None else ref_t)
+    if bad["invalid_output"]:
+        raise ParameterError(f"compare: the reference is invalid ({metrics.describe_counts(bad)})")
+    if isinstance(image, Render) and ref_t is not None:
+        if isinstance(reference, Render) and reference.scene.content_hash() != image.scene.content_hash():
+            raise ParameterError(f"compare: image and reference render different scenes ({image.scene.name!r}, "
+                                 f"{reference.scene.name!r} after overrides)")
+        return metrics.compare(image.scene, image.radiance, image.transmittance, ref, ref_t)
     counts = metrics.output_counts(img, np.zeros(img.shape[:2]))
     if counts["invalid_output"]:
         return {**counts, "rel_l2": float("nan"), "rmse": float("nan"), "psnr": float("nan")}
@@ -231,11 +245,13 @@ def _executor(executor, workers: int | None, scheduler: str | None):
 
 
 def run(name: str, quick: bool = False, out: str | Path | None = None, executor: str = "local", *,
-        workers: int | None = None, scheduler: str | None = None, progress: bool = True) -> pd.DataFrame:
+        workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+        check: bool = False) -> pd.DataFrame:
     """Run an experiment (its quick, CI-sized version with `quick`) into `out` (default results/NAME[-quick]):
     its table, report and figures; an interrupted run resumes from the rows already written. Returns the
     table; `table.attrs["problems"]` lists what its verdict failed (empty: it passed), `table.attrs["out"]` the
-    folder."""
+    folder. With `check`, a failed verdict raises CloudbenchError naming every problem (after the table is
+    written, as `cloudbench run` exits 1 after writing it)."""
     import pandas as pd
 
     from cloudbench.experiment import problems, run_experiment
@@ -246,6 +262,8 @@ def run(name: str, quick: bool = False, out: str | Path | None = None, executor:
     table = pd.read_parquet(folder / "table.parquet")
     table.attrs["problems"] = problems(name, table)
     table.attrs["out"] = str(folder)
+    if check and table.attrs["problems"]:
+        raise CloudbenchError(f"experiment {name!r}: " + "; ".join(table.attrs["problems"]))
     return table
 
 
@@ -260,8 +278,8 @@ def sweep(scene: str, method: str, grid: Mapping[str, Sequence] | Sequence[str] 
     from cloudbench.sweep import run_sweep
 
     if isinstance(grid, Mapping):  # values validated by the sweep, as the CLI's
-        grid_items = [(name, list(v) if isinstance(v, (list, tuple, range, np.ndarray)) else [v])
-                      for name, v in grid.items()]
+        grid_items = [(name, np.asarray(v).tolist() if isinstance(v, np.ndarray) else
+                       list(v) if isinstance(v, (list, tuple, range)) else [v]) for name, v in grid.items()]
     else:
         grid_items = [grid] if isinstance(grid, str) else list(grid)
     folder = run_sweep(scene, method, grid_items, list(overrides), None if out is None else str(out), reference,

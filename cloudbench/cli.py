@@ -12,10 +12,20 @@ from cloudbench.errors import CloudbenchError
 
 
 def cmd_scenes(args) -> int:
-    for info in api.scenes().values():
-        nx, ny, nz = info.resolution
-        print(f"{info.name:18s} {nx}x{ny}x{nz}  needs: {', '.join(info.needs):24s} {info.description}")
-    return 0
+    """Every scene; one that fails to load (or a plug-in scene folder that does) is reported after the others are
+    listed (exit 2)."""
+    failed = list(plugins.scene_folder_errors())
+    for name, (path, _) in plugins.scene_files().items():
+        try:
+            scene = api.load_scene(path)
+        except CloudbenchError as exc:
+            failed.append(exc)
+            continue
+        nx, ny, nz = scene.resolution
+        print(f"{name:18s} {nx}x{ny}x{nz}  needs: {', '.join(scene.needs):24s} {scene.description}")
+    for exc in failed:
+        print(f"cloudbench: error: {exc}", file=sys.stderr)
+    return 2 if failed else 0
 
 
 def cmd_methods(args) -> int:
@@ -198,8 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
+    try:  # the parser lists the experiments: a clash between plug-ins is an error there too
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except CloudbenchError as exc:
         print(f"cloudbench: error: {exc}", file=sys.stderr)

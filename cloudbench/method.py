@@ -63,6 +63,8 @@ class Param:
         return self.validate(value)
 
     def validate(self, value):
+        if isinstance(value, np.generic):  # a numpy scalar (np.int64 from an array of values): its Python value
+            value = value.item()
         if self.type is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if self.type is int and isinstance(value, float) and value.is_integer():

@@ -102,7 +102,7 @@ def _is_a(obj, module: str, name: str, subclass: bool = False) -> bool:
 
 def clear_caches() -> None:
     """Forget the merged registries (after installing or removing a distribution in this process)."""
-    for f in (_method_entries, _experiment_entries, _scene_entries, generators, get_method):
+    for f in (_method_entries, _experiment_entries, _scene_entries, _scene_folders, _generators, get_method):
         f.cache_clear()
 
 
@@ -145,11 +145,17 @@ def get_method(name: str):
 
 @functools.lru_cache(maxsize=1)
 def _scene_entries() -> tuple[dict[str, Entry], dict[str, Entry]]:
-    """(scene folders by name of the providing entry, generators by name) from other distributions."""
-    folders, gens = {}, {}
-    for ep in importlib.metadata.entry_points(group=SCENES):
+    """(scene folders, generators) from other distributions, by entry name; a name two of them both use is an
+    error naming both."""
+    folders: dict[str, Entry] = {}
+    gens: dict[str, Entry] = {}
+    for ep in sorted(importlib.metadata.entry_points(group=SCENES), key=lambda e: (e.name, _distribution(e))):
         entry = Entry(ep.name, ep.value, _distribution(ep))
-        (gens if ":" in ep.value else folders)[ep.name] = entry
+        kind, found = ("volume generator", gens) if ":" in ep.value else ("scene folder", folders)
+        if ep.name in found:
+            raise PluginError(f"{kind} {ep.name!r}: provided by both distribution {found[ep.name].distribution!r} "
+                              f"({found[ep.name].path}) and distribution {entry.distribution!r} ({entry.path})")
+        found[ep.name] = entry
     return folders, gens
 
 
@@ -158,36 +164,67 @@ def scene_dir() -> Path:
     return package_path(SCENES)
 
 
-def scene_files() -> dict[str, tuple[Path, str]]:
-    """Every scene file by name: the built-in folder's, then each plug-in folder's (name -> (path,
-    distribution)); a name two folders both have is an error naming both."""
+@functools.lru_cache(maxsize=1)
+def _scene_folders() -> tuple[dict[str, tuple[Path, str]], list[PluginError]]:
     out = {p.stem: (p, BUILTIN) for p in sorted(scene_dir().glob("*.toml"))}
+    errors = []
     for entry in _scene_entries()[0].values():
-        module = entry.load("scene folder")
+        try:  # a folder that fails to load takes only its own scenes with it
+            module = entry.load("scene folder")
+        except PluginError as exc:
+            errors.append(exc)
+            continue
         folder = Path(str(resources.files(module.__name__)))
         for p in sorted(folder.glob("*.toml")):
             if p.stem in out:
                 raise PluginError(f"scene {p.stem!r}: provided by both distribution {out[p.stem][1]!r} "
                                   f"({out[p.stem][0]}) and distribution {entry.distribution!r} ({p})")
             out[p.stem] = (p, entry.distribution)
-    return out
+    return out, errors
+
+
+def scene_files() -> dict[str, tuple[Path, str]]:
+    """Every scene file by name: the built-in folder's, then each plug-in folder's that loads (name -> (path,
+    distribution)); a name two folders both have is an error naming both."""
+    return dict(_scene_folders()[0])
+
+
+def scene_folder_errors() -> list[PluginError]:
+    """The plug-in scene folders that failed to load, one error each."""
+    return list(_scene_folders()[1])
 
 
 @functools.lru_cache(maxsize=1)
-def generators() -> dict:
-    """Every volume generator by name: the built-in ones, then the plug-ins' (`cloudbench.scenes` entries that
-    name a `Generator`)."""
+def _generators() -> tuple[dict, dict[str, PluginError]]:
     out = dict(_load(f"{SCENES}.generators:GENERATORS"))
+    errors = {}
     for entry in _scene_entries()[1].values():
         if entry.name in out:
             raise PluginError(f"volume generator {entry.name!r}: provided by both distribution {BUILTIN!r} and "
                               f"distribution {entry.distribution!r} ({entry.path})")
-        gen = entry.load("volume generator")
+        try:
+            gen = entry.load("volume generator")
+        except PluginError as exc:  # only the scenes that use it fail (scene.loader asks generator_error)
+            errors[entry.name] = exc
+            continue
         if not _is_a(gen, "cloudbench.scene.loader", "Generator"):
-            raise PluginError(f"volume generator {entry.name!r} from distribution {entry.distribution!r}: "
-                              f"{entry.path} must be a cloudbench.scene.Generator (got {gen!r})")
+            errors[entry.name] = PluginError(f"volume generator {entry.name!r} from distribution "
+                                             f"{entry.distribution!r}: {entry.path} must be a "
+                                             f"cloudbench.scene.Generator (got {gen!r})")
+            continue
         out[entry.name] = gen
-    return out
+    return out, errors
+
+
+def generators() -> dict:
+    """Every volume generator that loads, by name: the built-in ones, then the plug-ins' (`cloudbench.scenes`
+    entries that name a `Generator`)."""
+    return _generators()[0]
+
+
+def generator_error(name: str) -> PluginError | None:
+    """Why the plug-in generator `name` is not among `generators()`, if it is a plug-in's that failed to load."""
+    return _generators()[1].get(name)
 
 
 # ---------------------------------------------------------------------------- experiments

@@ -91,8 +91,9 @@ def build_site(folders: dict[str, Path], root: Path, quick: bool, only: list[str
     root = Path(root)
     stored = {n: Path(f) for n, f in folders.items() if (Path(f) / "table.parquet").exists()}
     _write_assets(root)
+    docs = {href.split("/")[0] for href, _ in DOCS}
     for name in plugins.experiment_names():  # a page whose table is gone would show results that are not stored
-        if name not in stored and (root / name).is_dir():
+        if name not in stored and name not in docs and (root / name).is_dir():
             shutil.rmtree(root / name)
     for name in only or list(stored):
         if name in stored:

@@ -16,7 +16,7 @@
 # notebook uses the library the command line is built on: load a scene, render two methods and compare them,
 # sweep a method's slice count, and run one experiment and plot from its table.
 #
-# CI executes this file on every change (`bash .ci/tutorial`); the results site shows the executed copy.
+# CI executes this file on every change (`bash .ci/docs`); the results site shows the executed copy.
 
 # %%
 import tempfile

@@ -3,6 +3,7 @@ as the CLI does with the CLI's messages, and importing it loads no back end."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -89,10 +90,19 @@ def test_compare_is_the_result_rows_metrics(tmp_path):
     assert out["invalid_output"] and np.isnan(out["rel_l2"])  # never a cleaned score
     with pytest.raises(ParameterError, match="differ in shape"):
         cb.compare(a, np.ones((2, 2, 3)))
+    with pytest.raises(ParameterError, match="the reference is invalid"):  # never a score against a broken one
+        cb.compare(a, -a)
+    with pytest.raises(ParameterError, match="expected radiance"):
+        cb.compare(a[..., 0], a[..., 0])
+    other = cb.render(cb.load_scene("homogeneous_box", [*SMALL, "medium.extinction=3.0"]), "svs", slices=16)
+    with pytest.raises(ParameterError, match="different scenes"):
+        cb.compare(r, other)
+    with pytest.raises(ParameterError, match="bogus"):
+        cb.compare(r, "reference", reference_params={"bogus": 1})
 
 
 def test_sweep_returns_its_table_and_validates_first(tmp_path):
-    table = cb.sweep("homogeneous_box", "svs", {"slices": [8, 16]}, SMALL, out=tmp_path / "sweep")
+    table = cb.sweep("homogeneous_box", "svs", {"slices": np.array([8, 16])}, SMALL, out=tmp_path / "sweep")
     assert sorted(table["param_slices"]) == [8, 16] and (table["status"] == "ok").all()
     assert table.attrs["out"] == str(tmp_path / "sweep") and (tmp_path / "sweep" / "report.md").exists()
     with pytest.raises(ParameterError, match="slices"):
@@ -112,6 +122,12 @@ def test_run_returns_the_table_and_what_failed(monkeypatch, tmp_path):
     monkeypatch.setattr(plugins, "get_experiment", lambda name: exp if name == "api_test" else real(name))
     table = cb.run("api_test", quick=True, out=tmp_path / "run", progress=False)
     assert len(table) == 1 and table["status"].iloc[0] == "ok" and table.attrs["problems"] == []
+    failing = dataclasses.replace(exp, verdict=lambda table: ["planted: the verdict fails"])
+    monkeypatch.setattr(plugins, "get_experiment", lambda name: failing if name == "api_test" else real(name))
+    table = cb.run("api_test", quick=True, out=tmp_path / "run", progress=False)
+    assert table.attrs["problems"] == ["planted: the verdict fails"]
+    with pytest.raises(CloudbenchError, match="planted: the verdict fails"):
+        cb.run("api_test", quick=True, out=tmp_path / "run", progress=False, check=True)
     with pytest.raises(ParameterError, match="experiment 'nope'"):
         cb.run("nope", out=tmp_path / "nope")
 

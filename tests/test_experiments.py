@@ -213,7 +213,7 @@ def test_sigkill_mid_sweep_loses_and_duplicates_nothing(tmp_path):
 
 def test_thresholds_file_is_valid_and_commented():
     cases = load_thresholds()
-    assert len(cases) >= 6 and {c["method"] for c in cases} >= set(plugins.method_names("slice"))
+    assert len(cases) >= 6 and {c["method"] for c in cases} >= set(plugins.method_names("slice", builtin=True))
     text = plugins.thresholds_file().read_text()
     for line in text.splitlines():
         if line.startswith("max ="):

@@ -177,3 +177,72 @@ def test_the_built_in_experiments_leave_plugin_methods_out(tmp_path):
     done = cloudbench(site, code=code)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split("]")[0].count("emission") == 0 and done.stdout.strip().endswith("True")
+
+
+def test_an_experiment_name_clash_is_one_error_even_before_the_command_runs(tmp_path):
+    """The parser lists the experiments, so a clash there must still be the one-line error, exit 2."""
+    site = fake_distribution(tmp_path / "site", "copy-fig4", "cloudbench.experiments/fig4 = copy_fig4:EXPERIMENT",
+                             files={"copy_fig4.py": "EXPERIMENT = None\n"})
+    done = cloudbench(site, "methods")
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "experiment 'fig4'" in line and "'copy-fig4'" in line and "'cloudbench'" in line, line
+
+
+def test_a_broken_scene_folder_or_generator_takes_only_its_own_scenes(tmp_path):
+    box = (Path(plugins.scene_dir()) / "homogeneous_box.toml").read_text()
+    uses = box.replace('generator = "homogeneous"', 'generator = "broken_gen"').replace("density = 1.0\n", "")
+    site = fake_distribution(tmp_path / "site", "half-broken",
+                             "cloudbench.scenes/gone_folder = no_such_package",
+                             "cloudbench.scenes/broken_gen = no_such_package.gen:GEN",
+                             "cloudbench.scenes/good_folder = good_folder",
+                             files={"good_folder/__init__.py": "", "good_folder/uses_broken.toml": uses})
+    listed = cloudbench(site, "scenes")
+    assert listed.returncode == 2  # the others listed, then the folder's one error
+    assert "cumulus" in listed.stdout and "homogeneous_box" in listed.stdout
+    folder, scene = listed.stderr.strip().splitlines()
+    assert "scene folder 'gone_folder'" in folder and "'half-broken'" in folder, folder
+    assert "volume generator 'broken_gen'" in scene, scene
+    code = textwrap.dedent("""
+        import cloudbench as cb
+        from cloudbench.errors import CloudbenchError
+        assert cb.load_scene("cumulus").name == "cumulus"          # built-in scenes, generated ones too
+        try:
+            cb.load_scene("uses_broken")
+        except CloudbenchError as exc:
+            print("refused:", exc)
+        try:
+            cb.load_scene("in_the_gone_folder")
+        except CloudbenchError as exc:
+            print("unknown:", exc)
+        """)
+    done = cloudbench(site, code=code)
+    assert done.returncode == 0, done.stderr
+    assert "refused: volume generator 'broken_gen'" in done.stdout
+    assert "unknown: scene folder 'gone_folder'" in done.stdout  # the name may be in the folder that failed
+
+
+def test_two_plugins_with_one_generator_name_is_an_error_naming_both(tmp_path):
+    gen = "from cloudbench.scene import Generator\nGEN = Generator('twin', lambda r, s: None, 'x')\n"
+    site = fake_distribution(tmp_path / "site", "first-pack", "cloudbench.scenes/twin = first_pack:GEN",
+                             files={"first_pack.py": gen, "second_pack.py": gen})
+    fake_distribution(site, "second-pack", "cloudbench.scenes/twin = second_pack:GEN")
+    done = cloudbench(site, "scenes")
+    assert done.returncode == 2
+    assert "volume generator 'twin'" in done.stderr and "'first-pack'" in done.stderr and "'second-pack'" in done.stderr
+
+
+def test_the_callable_modules_pickle_and_patch_as_modules():
+    import pickle
+    from unittest import mock
+
+    import cloudpickle
+
+    import cloudbench as cb
+
+    assert pickle.loads(pickle.dumps(cb.sweep)) is cb.sweep and pickle.loads(pickle.dumps(cb)) is cb
+    restored = cloudpickle.loads(cloudpickle.dumps(lambda: sorted(cb.methods())[:1]))
+    assert restored() == ["behrens_ratering"]
+    with mock.patch("cloudbench.sweep") as patched:
+        assert cb.sweep is patched
+    assert callable(cb.sweep) and cb.sweep.run_sweep.__module__ == "cloudbench.sweep"

@@ -33,7 +33,7 @@ class Generator:
 
 
 def available_scenes() -> list[str]:
-    """Every scene name: the shipped folder's and the plug-in distributions' (cloudbench.plugins)."""
+    """Every scene name: the shipped folder's and the plug-in distributions' that load (cloudbench.plugins)."""
     return sorted(plugins.scene_files())
 
 
@@ -44,6 +44,9 @@ def resolve_scene_path(name_or_path: str | Path) -> Path:
             raise SceneError(f"scene file {str(p)!r}: no such file")
         return p
     candidate = plugins.scene_files().get(str(name_or_path), (None,))[0]
+    broken = plugins.scene_folder_errors()
+    if candidate is None and broken:  # it may be in the folder that failed to load: say so
+        raise broken[0]
     if candidate is None:
         raise SceneError(f"scene {str(name_or_path)!r}: not a scene name ({', '.join(available_scenes())}) "
                          f"nor a file")
@@ -123,6 +126,9 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
         else:
             vol.fail("file", rel, "must end in .vdb (OpenVDB), .vol (Mitsuba grid) or .npy (NumPy array [x, y, z])")
     elif vol.has("generator"):
+        broken = plugins.generator_error(str(vol.data["generator"]))
+        if broken is not None:
+            raise broken
         gen_name = vol.take("generator", "str", choices=tuple(plugins.generators()))
         gen = plugins.generators()[gen_name]
         res = vol.take("resolution", "int3", lo=1)
