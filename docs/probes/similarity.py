@@ -3,8 +3,11 @@ against the committed P1 configuration, on the multiple_scattering experiment's 
 
 Not part of the harness: a measurement that decided a design question, kept so that it can be repeated.
 
-    CLOUDBENCH_CACHE=<cache seeded from results/multiple_scattering/reference-pack> \
+    CLOUDBENCH_CACHE=<a cache holding the experiment's references> \
         .venv/bin/python docs/probes/similarity.py [A-hg B-hg ...]
+
+It was run at 086313c with a cache seeded from results/multiple_scattering/reference-pack; at later commits the
+pack's keys no longer match (its README), and a missing reference is rendered (minutes to a quarter hour each).
 
 Every image is single scattering from `svs` (GL, 4x4 samples per pixel, the experiment's sampling) plus a CPU
 multiple-scattering term from methods/diffusion.py's reference solver and view integral; each line prints the
