@@ -52,9 +52,18 @@ def _fbm(x, y, z, base_frequency: float, octaves: int, rng: np.random.Generator)
     return total / norm
 
 
-def cumulus(resolution, seed: int = 7) -> np.ndarray:
+# How the cumulus evolves with its `time` option (frame units per unit time, the frame's longest axis spanning
+# [-1, 1]): the erosion and interior noise drift with a slow wind, and the billows rise as they grow.
+WIND = (0.12, 0.04, 0.02)
+BILLOW_RISE = 0.03
+BILLOW_GROWTH = 0.04  # relative growth of each billow's radius per unit time
+
+
+def cumulus(resolution, seed: int = 7, time: float = 0.0) -> np.ndarray:
     """A fair-weather cumulus: a union of billows stacked into a dome, with smaller billows on the
-    upper surface of larger ones (cauliflower tops), a flat base, and soft, noise-eroded edges."""
+    upper surface of larger ones (cauliflower tops), a flat base, and soft, noise-eroded edges. At `time` t the
+    noise has drifted by WIND t and each billow risen by BILLOW_RISE t and grown by BILLOW_GROWTH t: the same
+    cloud at t = 0 (bit for bit), continuous in t, and deterministic for every t."""
     rng = np.random.default_rng(seed)
     x, y, z = _cell_centres(resolution)
     z_half = float(z.max() + (z.max() - z.min()) / (2 * max(resolution[2] - 1, 1)))
@@ -79,6 +88,10 @@ def cumulus(resolution, seed: int = 7) -> np.ndarray:
                 rr = r * scale * rng.uniform(0.75, 1.15)
                 d = r * 0.9
                 spheres.append((cx + d * sin_t * np.cos(phi), cy + d * sin_t * np.sin(phi), cz + d * cos_t, rr))
+    if time:
+        spheres = [(cx, cy, cz + BILLOW_RISE * time, r * (1.0 + BILLOW_GROWTH * time)) for cx, cy, cz, r in spheres]
+    # the noise is sampled where the wind has carried it from
+    nx, ny, nz = (x - WIND[0] * time, y - WIND[1] * time, z - WIND[2] * time) if time else (x, y, z)
 
     # Smooth union of sphere distances (log-sum-exp), evaluated only near each sphere.
     k_smooth = 0.02
@@ -92,14 +105,14 @@ def cumulus(resolution, seed: int = 7) -> np.ndarray:
 
     # Billowy erosion: fractal displacement, weak at the base, strong on top.
     height = np.clip((z - base) / 0.6, 0.0, 1.0)
-    sdf = sdf + (0.03 + 0.05 * height) * _fbm(x, y, z, 4.0, 4, rng)
+    sdf = sdf + (0.03 + 0.05 * height) * _fbm(nx, ny, nz, 4.0, 4, rng)
     # Flat base: a soft cut at the condensation level.
     sdf = np.maximum(sdf, (base - z) * 1.0)
 
     edge = 0.04  # width of the soft edge, frame units
     t = np.clip(-sdf / edge, 0.0, 1.0)
     density = t * t * (3.0 - 2.0 * t)
-    density *= 0.8 + 0.4 * (_fbm(x, y, z, 6.0, 3, rng) + 0.5)  # interior variation, mean about 1
+    density *= 0.8 + 0.4 * (_fbm(nx, ny, nz, 6.0, 3, rng) + 0.5)  # interior variation, mean about 1
     return np.clip(density, 0.0, None).astype(np.float32)
 
 
@@ -117,7 +130,9 @@ def homogeneous(resolution, seed: int = 0, density: float = 1.0) -> np.ndarray:
 GENERATORS: dict[str, Generator] = {
     g.name: g
     for g in (
-        Generator("cumulus", cumulus, "procedural cumulus (billowy, cauliflower top, flat base), seeded"),
+        Generator("cumulus", cumulus, "procedural cumulus (billowy, cauliflower top, flat base), seeded",
+                  {"time": (float, 0.0, "time, >= 0: the cloud evolves continuously (drifting noise, rising and "
+                                        "growing billows); 0 = the shipped cloud")}),
         Generator("homogeneous", homogeneous, "constant density filling the box (Beer-Lambert box, slab)",
                   {"density": (float, 1.0, "density value, >= 0")}),
     )

@@ -3,9 +3,11 @@ the loader."""
 
 from .loader import (
                      Generator,
+                     Sequence,
                      apply_overrides,
                      available_scenes,
                      load_scene,
+                     load_sequence,
                      resolve_scene_path,
                      scene_from_dict,
                      scene_to_doc,
@@ -13,5 +15,5 @@ from .loader import (
 from .model import Camera, Medium, Scene, Sun
 from .schema import parse_override
 
-__all__ = ["Camera", "Generator", "Medium", "Scene", "Sun", "apply_overrides", "available_scenes", "load_scene",
-           "parse_override", "resolve_scene_path", "scene_from_dict", "scene_to_doc"]
+__all__ = ["Camera", "Generator", "Medium", "Scene", "Sequence", "Sun", "apply_overrides", "available_scenes",
+           "load_scene", "load_sequence", "parse_override", "resolve_scene_path", "scene_from_dict", "scene_to_doc"]

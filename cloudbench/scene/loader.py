@@ -14,6 +14,7 @@ import numpy as np
 from cloudbench import plugins
 from cloudbench.errors import SceneError
 
+from . import animation as animation_
 from . import schema
 from .model import Camera, Medium, Scene, Sun, sun_rgb_from_temperature
 from .schema import Table
@@ -83,6 +84,64 @@ def _pop_table(top: Table, name: str) -> dict:
 
 
 def load_scene(name_or_path: str | Path, overrides=()) -> Scene:
+    """The scene of a file (by name or path) with overrides; of an animated one, its first frame."""
+    return load_sequence(name_or_path, overrides).scene(0)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A scene file's frames (docs/design.md §16): one for a static scene, `[animation] frames` for an animated
+    one. `scene(i)` is frame i's scene, validated as any scene is."""
+
+    name: str
+    doc: dict  # the scene document without [animation], overrides applied
+    animation: animation_.Animation | None
+    base_dir: Path
+    path: Path
+
+    @property
+    def frames(self) -> int:
+        return 1 if self.animation is None else self.animation.frames
+
+    def document(self, frame: int) -> dict:
+        if not (isinstance(frame, int) and 0 <= frame < self.frames):
+            raise SceneError(f"scene file {str(self.path)!r}: frame {frame!r} outside [0, {self.frames - 1}]")
+        return animation_.frame_document(self.doc, self.animation, frame)
+
+    def scene(self, frame: int = 0) -> Scene:
+        doc = self.document(frame)
+        if self.animation is None:
+            return scene_from_dict(doc, name=self.name, base_dir=self.base_dir, path=self.path)
+        try:
+            return scene_from_dict(doc, name=self.name, base_dir=self.base_dir, path=self.path)
+        except SceneError as exc:
+            raise SceneError(f"{exc} (at animation frame {frame})") from None
+
+
+def _check_cameras(seq: Sequence) -> None:
+    """What interpolation can break between valid keyframes, checked for every frame before any is built: the
+    eye reaching the point it looks at, and the view direction turning parallel to camera.up."""
+    where = f"scene file {str(seq.path)!r}"
+    animated = seq.animation.keys if seq.animation is not None else {}
+    if not ({"camera.position", "camera.look_at"} & set(animated)):
+        return
+    cam = seq.doc.get("camera", {})
+    for frame in range(seq.frames):
+        values = seq.animation.values_at(frame)
+        position = np.asarray(values.get("camera.position", cam.get("position", [0.0, 0.0, 0.0])), np.float64)
+        look_at = np.asarray(values.get("camera.look_at", cam.get("look_at", [0.0, 0.0, 0.0])), np.float64)
+        up = np.asarray(cam.get("up", [0.0, 0.0, 1.0]), np.float64)
+        forward = look_at - position
+        if np.linalg.norm(forward) < 1e-12:
+            raise SceneError(f"{where}: at animation frame {frame} camera.position = {position.tolist()} reaches "
+                             f"camera.look_at: the view direction is undefined")
+        if np.linalg.norm(up) > 0 and np.linalg.norm(np.cross(forward / np.linalg.norm(forward),
+                                                              up / np.linalg.norm(up))) < 1e-6:
+            raise SceneError(f"{where}: at animation frame {frame} the view direction is parallel to camera.up")
+
+
+def load_sequence(name_or_path: str | Path, overrides=()) -> Sequence:
+    """A scene file's frames, with overrides applied to the whole document (`animation.frames=8` too)."""
     path = resolve_scene_path(name_or_path)
     try:
         doc = tomllib.loads(path.read_text())
@@ -91,7 +150,11 @@ def load_scene(name_or_path: str | Path, overrides=()) -> Scene:
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"scene file {str(path)!r}: cannot read ({exc})") from None
     doc = apply_overrides(doc, overrides)
-    return scene_from_dict(doc, name=path.stem, base_dir=path.parent, path=path)
+    animated = doc.pop("animation", None)
+    parsed = None if animated is None else animation_.parse(animated, f"scene file {str(path)!r}")
+    seq = Sequence(path.stem, doc, parsed, path.parent, path)
+    _check_cameras(seq)
+    return seq
 
 
 def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None, path: Path | None = None,
