@@ -164,3 +164,38 @@ def compare(scene, radiance, transmittance, ref_radiance, ref_transmittance) -> 
                     f"delta_e_p95{suffix}": float(np.percentile(de[mask], 95)),
                     f"flip{suffix}": float(fl[mask].mean())})
     return out
+
+
+def temporal_errors(images, references) -> dict:
+    """The temporal metrics of a sequence (docs/design.md §16), images and references (N, height, width, 3) or
+    lists of frames. With D_f = (I_f - I_{f-1}) - (R_f - R_{f-1}), the part of the frame-to-frame change that the
+    reference does not have (flicker, popping):
+
+        temporal_error = sqrt(sum_f ||D_f||^2) / sqrt(sum_f ||R_f||^2)       f = 1 .. N-1
+        largest_jump   = max_f ||D_f|| / ||R_f||, at frame largest_jump_frame
+
+    normalised by the image, not by the reference's change, so flicker in a still scene counts too; and per frame
+    rel-L2 against the reference's frame (`frame_rel_l2`). A bias the same in every frame is not temporal error.
+    One frame has no change to measure: NaN. An invalid frame (NaN, Inf, negative) makes every number NaN."""
+    img = np.asarray(images, np.float64)
+    ref = np.asarray(references, np.float64)
+    if img.shape != ref.shape or img.ndim != 4:
+        raise ValueError(f"temporal_errors: images {img.shape} and references {ref.shape}: expected the same "
+                         f"(frames, height, width, 3)")
+    frames = img.shape[0]
+    per_frame = [rel_l2(i, r) for i, r in zip(img, ref)]
+    out = {"frame_rel_l2": per_frame, "temporal_error": math.nan, "largest_jump": math.nan,
+           "largest_jump_frame": None}
+    if not np.isfinite(img).all() or (img < 0).any():
+        out["frame_rel_l2"] = [math.nan] * frames
+        return out
+    if frames < 2:
+        return out
+    change = np.diff(img, axis=0) - np.diff(ref, axis=0)  # D_f for f = 1 .. N-1
+    d_norm = np.sqrt((change**2).reshape(frames - 1, -1).sum(axis=1))
+    r_norm = np.sqrt((ref[1:] ** 2).reshape(frames - 1, -1).sum(axis=1))
+    out["temporal_error"] = float(np.sqrt((d_norm**2).sum()) / np.sqrt((r_norm**2).sum()))
+    jumps = d_norm / r_norm
+    worst = int(np.argmax(jumps))
+    out["largest_jump"], out["largest_jump_frame"] = float(jumps[worst]), worst + 1
+    return out
