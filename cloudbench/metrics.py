@@ -182,6 +182,8 @@ def temporal_errors(images, references) -> dict:
     if img.shape != ref.shape or img.ndim != 4:
         raise ValueError(f"temporal_errors: images {img.shape} and references {ref.shape}: expected the same "
                          f"(frames, height, width, 3)")
+    if not np.isfinite(ref).all():
+        raise ValueError("temporal_errors: the references are not finite")
     frames = img.shape[0]
     per_frame = [rel_l2(i, r) for i, r in zip(img, ref)]
     out = {"frame_rel_l2": per_frame, "temporal_error": math.nan, "largest_jump": math.nan,
@@ -195,7 +197,9 @@ def temporal_errors(images, references) -> dict:
     d_norm = np.sqrt((change**2).reshape(frames - 1, -1).sum(axis=1))
     r_norm = np.sqrt((ref[1:] ** 2).reshape(frames - 1, -1).sum(axis=1))
     out["temporal_error"] = float(np.sqrt((d_norm**2).sum()) / np.sqrt((r_norm**2).sum()))
-    jumps = d_norm / r_norm
+    # a black reference frame: any change the reference does not have there is an infinite jump, none is 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        jumps = np.where(r_norm > 0, d_norm / np.where(r_norm > 0, r_norm, 1.0), np.where(d_norm > 0, np.inf, 0.0))
     worst = int(np.argmax(jumps))
     out["largest_jump"], out["largest_jump_frame"] = float(jumps[worst]), worst + 1
     return out

@@ -71,7 +71,7 @@ camera.fov = 60.0
 def test_a_static_scene_is_a_sequence_of_one_frame():
     seq = load_sequence("homogeneous_box")
     assert seq.frames == 1 and seq.scene(0).content_hash() == load_scene("homogeneous_box").content_hash()
-    with pytest.raises(SceneError, match="frame 1 outside"):
+    with pytest.raises(SceneError, match=r"frame 1 is not an integer in \[0, 0\]"):
         seq.scene(1)
 
 
@@ -98,6 +98,14 @@ def test_bad_animation_is_one_error_naming_the_key_and_value(tmp_path, animation
         load_sequence(animated(tmp_path, animation))
 
 
+def test_volume_time_on_a_file_is_refused_at_load(tmp_path):
+    np.save(tmp_path / "cloud.npy", np.ones((4, 4, 4), np.float32))
+    base = BOX.replace('generator = "homogeneous"\nresolution = [4, 4, 4]\ndensity = 1.0\n', 'file = "cloud.npy"\n')
+    with pytest.raises(SceneError, match=r"animation.key\[0\].volume.time = 1.0: .* reads a file"):
+        load_sequence(animated(tmp_path, "[animation]\nframes = 2\n[[animation.key]]\nframe = 0\nvolume.time = 1.0\n",
+                               base=base))
+
+
 def test_a_frame_is_validated_like_any_scene(tmp_path):
     """volume.time on a generator without a time option: the frame's [volume] has an unknown key."""
     timed = "[animation]\nframes = 2\n[[animation.key]]\nframe = 1\nvolume.time = 1.0\n"
@@ -106,18 +114,57 @@ def test_a_frame_is_validated_like_any_scene(tmp_path):
         seq.scene(1)
 
 
+# sha256 of the cumulus generator's grid at (32, 32, 16), seed 7, before it had a time option (commit 1bd74ed)
+CUMULUS_BEFORE_TIME = "6705b68a7729856d8812b46233645593448d80d7954b276152962ccaa9e5295e"
+
+
 def test_the_cumulus_evolves_continuously_and_deterministically():
-    res = "volume.resolution=[32,32,16]"
-    still = load_scene("cumulus", [res]).density
-    assert np.array_equal(load_scene("cumulus", [res, "volume.time=0.0"]).density, still)  # the shipped cloud
-    near = load_scene("cumulus", [res, "volume.time=0.01"]).density
-    far = load_scene("cumulus", [res, "volume.time=1.0"]).density
+    """Called directly: the loader caches generated grids, so two loads could compare one grid with itself."""
+    import hashlib
+
+    from cloudbench.scenes.generators import cumulus
+
+    res = (32, 32, 16)
+    still = cumulus(res, 7)
+    assert hashlib.sha256(still.tobytes()).hexdigest() == CUMULUS_BEFORE_TIME  # the shipped cloud, bit for bit
+    assert np.array_equal(cumulus(res, 7, time=0.0), still)
+    near, far = cumulus(res, 7, time=0.01), cumulus(res, 7, time=1.0)
     # continuous: 0.018 measured at dt = 0.01 (the densities are of order 1), against a change of order 1 at
     # dt = 1; deterministic: the same time twice is the same grid
     assert 0 < np.abs(near - still).max() < 0.05 and np.abs(far - still).max() > 0.5
-    assert np.array_equal(load_scene("cumulus", [res, "volume.time=1.0"]).density, far)
+    assert np.array_equal(cumulus(res, 7, time=1.0), far)
     with pytest.raises(SceneError, match="volume.time = -1.0: must be >= 0"):
-        load_scene("cumulus", [res, "volume.time=-1.0"])
+        load_scene("cumulus", ["volume.resolution=[32,32,16]", "volume.time=-1.0"])
+
+
+def test_a_static_cumulus_scene_keeps_its_identity():
+    """time = 0 is left out of the record, so a static scene's content hash (every cache key) is unchanged."""
+    plain = load_scene("cumulus", ["volume.resolution=[32,32,16]"])
+    assert "time" not in plain.source["volume"]
+    assert load_scene("cumulus", ["volume.resolution=[32,32,16]", "volume.time=0.0"]).content_hash() == \
+        plain.content_hash()
+    assert load_scene("cumulus", ["volume.resolution=[32,32,16]", "volume.time=0.5"]).content_hash() != \
+        plain.content_hash()
+
+
+def test_three_keyframes_pick_their_segment(tmp_path):
+    seq = load_sequence(animated(tmp_path, """
+[animation]
+frames = 7
+[[animation.key]]
+frame = 0
+camera.fov = 10.0
+[[animation.key]]
+frame = 2
+camera.fov = 30.0
+[[animation.key]]
+frame = 6
+camera.fov = 70.0
+"""))
+    assert [seq.scene(i).camera.fov for i in range(7)] == pytest.approx([10, 20, 30, 40, 50, 60, 70])
+    assert seq.scene(np.int64(3)).camera.fov == pytest.approx(40.0)
+    with pytest.raises(SceneError, match="frame True"):
+        seq.scene(True)
 
 
 def test_a_volume_sequence_from_files(tmp_path):

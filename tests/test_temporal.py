@@ -55,3 +55,15 @@ def test_one_frame_or_an_invalid_frame_has_no_number():
     assert math.isnan(out["temporal_error"]) and all(math.isnan(e) for e in out["frame_rel_l2"])
     with pytest.raises(ValueError, match="expected the same"):
         temporal_errors(MOVING[:4], MOVING)
+
+
+def test_a_black_reference_frame_does_not_hide_the_jump():
+    """A reference frame of zeros (an empty volume's frame): the jump elsewhere is still found."""
+    ref = STILL.copy()
+    ref[2] = 0.0
+    img = ref.copy()
+    img[6:] *= 1.5  # a pop of 0.5 at frame 6; frame 2 followed exactly
+    out = temporal_errors(img, ref)
+    assert out["largest_jump_frame"] == 6 and out["largest_jump"] == pytest.approx(0.5)
+    img[2] = 0.1  # light where the reference has none: an infinite relative jump, at frame 2
+    assert temporal_errors(img, ref)["largest_jump_frame"] == 2

@@ -82,8 +82,9 @@ def _flatten(data: dict, prefix: str = "") -> dict:
     return out
 
 
-def parse(data, where: str) -> Animation:
-    """The `[animation]` table, every key checked (errors name it as `animation.key[i].NAME` and the value)."""
+def parse(data, where: str, file_volume: bool = False) -> Animation:
+    """The `[animation]` table, every key checked (errors name it as `animation.key[i].NAME` and the value).
+    `file_volume`: the scene reads its volume from a file, which has no time to animate."""
     table = Table(data, "animation", where)
     frames = table.take("frames", "int", lo=1, hi=MAX_FRAMES)
     raw_keys = table.data.pop("key", [])
@@ -102,6 +103,9 @@ def parse(data, where: str) -> Animation:
         for name, kind in ANIMATED.items():
             if key.has(name):
                 value = key.take(name, kind, lo=0.0 if name == "volume.time" else None)
+                if name == "volume.time" and file_volume:
+                    key.reject(name, "animates a generator's cloud, but [volume] reads a file (use {frame} in "
+                                     "volume.file for a sequence of files)")
                 if name == "camera.fov" and not 0.0 < value < 180.0:
                     key.reject(name, "must be in (0, 180) degrees")
                 if name == "sun.direction":
@@ -121,19 +125,19 @@ def parse(data, where: str) -> Animation:
 
 def frame_document(doc: dict, animation: Animation | None, frame: int) -> dict:
     """The scene document of `frame`: the animated values set, `{frame}` in volume.file filled in."""
+    if animation is None:
+        return copy.deepcopy(doc)  # a static scene's file name is taken as written, braces and all
     out = copy.deepcopy(doc)
-    if animation is not None:
-        for key, value in animation.values_at(frame).items():
-            table, name = key.split(".")
-            if key == "volume.time" and "file" in out.get("volume", {}):
-                raise SceneError("animation: volume.time animates a generator's cloud, but [volume] reads a "
-                                 "file (use {frame} in volume.file for a sequence of files)")
+    for key, value in animation.values_at(frame).items():
+        table, name = key.split(".")
+        if isinstance(out.get(table, {}), dict):  # else scene_from_dict names what is wrong with the table
             out.setdefault(table, {})[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
-    file = out.get("volume", {}).get("file")
+    volume = out.get("volume")
+    file = volume.get("file") if isinstance(volume, dict) else None
     if isinstance(file, str) and "{" in file:
         try:
-            out["volume"]["file"] = file.format(frame=frame)
-        except (KeyError, IndexError, ValueError) as exc:
+            volume["file"] = file.format(frame=frame)
+        except (KeyError, IndexError, ValueError, AttributeError, TypeError) as exc:
             raise SceneError(f"volume.file = {file!r}: a sequence's name may use only {{frame}} "
                              f"(e.g. \"cloud_{{frame:04d}}.vdb\"): {exc}") from None
     return out

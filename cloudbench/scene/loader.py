@@ -104,9 +104,11 @@ class Sequence:
         return 1 if self.animation is None else self.animation.frames
 
     def document(self, frame: int) -> dict:
-        if not (isinstance(frame, int) and 0 <= frame < self.frames):
-            raise SceneError(f"scene file {str(self.path)!r}: frame {frame!r} outside [0, {self.frames - 1}]")
-        return animation_.frame_document(self.doc, self.animation, frame)
+        index = None if isinstance(frame, bool) else getattr(frame, "__index__", lambda: None)()
+        if index is None or not 0 <= index < self.frames:
+            raise SceneError(f"scene file {str(self.path)!r}: frame {frame!r} is not an integer in "
+                             f"[0, {self.frames - 1}]")
+        return animation_.frame_document(self.doc, self.animation, index)
 
     def scene(self, frame: int = 0) -> Scene:
         doc = self.document(frame)
@@ -126,11 +128,20 @@ def _check_cameras(seq: Sequence) -> None:
     if not ({"camera.position", "camera.look_at"} & set(animated)):
         return
     cam = seq.doc.get("camera", {})
+    if not isinstance(cam, dict):
+        return  # scene_from_dict names what is wrong with [camera]
+    try:
+        static = [np.asarray(cam.get(k, d), np.float64) for k, d in
+                  (("position", [0.0, 0.0, 0.0]), ("look_at", [0.0, 0.0, 0.0]), ("up", [0.0, 0.0, 1.0]))]
+    except (TypeError, ValueError):
+        return  # a malformed static value: scene_from_dict names it, with its key
+    if any(v.shape != (3,) for v in static):
+        return
     for frame in range(seq.frames):
         values = seq.animation.values_at(frame)
-        position = np.asarray(values.get("camera.position", cam.get("position", [0.0, 0.0, 0.0])), np.float64)
-        look_at = np.asarray(values.get("camera.look_at", cam.get("look_at", [0.0, 0.0, 0.0])), np.float64)
-        up = np.asarray(cam.get("up", [0.0, 0.0, 1.0]), np.float64)
+        position = np.asarray(values.get("camera.position", static[0]), np.float64)
+        look_at = np.asarray(values.get("camera.look_at", static[1]), np.float64)
+        up = static[2]
         forward = look_at - position
         if np.linalg.norm(forward) < 1e-12:
             raise SceneError(f"{where}: at animation frame {frame} camera.position = {position.tolist()} reaches "
@@ -151,7 +162,8 @@ def load_sequence(name_or_path: str | Path, overrides=()) -> Sequence:
         raise SceneError(f"scene file {str(path)!r}: cannot read ({exc})") from None
     doc = apply_overrides(doc, overrides)
     animated = doc.pop("animation", None)
-    parsed = None if animated is None else animation_.parse(animated, f"scene file {str(path)!r}")
+    parsed = None if animated is None else animation_.parse(animated, f"scene file {str(path)!r}",
+                                                             file_volume="file" in (doc.get("volume") or {}))
     seq = Sequence(path.stem, doc, parsed, path.parent, path)
     _check_cameras(seq)
     return seq
@@ -199,6 +211,8 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
             vol.fail("resolution", res.tolist(), f"more than {MAX_VOXELS} (1024^3) voxels")
         seed = vol.take("seed", "int", 0, lo=0)
         options = {k: vol.take(k, {float: "float", int: "int"}[t], d, lo=0.0) for k, (t, d, _) in gen.options.items()}
+        if options.get("time") == 0.0:  # the static cloud: not recorded, so a static scene's identity (its
+            vol.resolved.pop("time", None)  # content hash, every cache key) is what it was before clouds moved
         grid = _generate(gen_name, tuple(int(n) for n in res), seed, tuple(sorted(options.items())), where)
     else:
         raise SceneError(f"{where}: [volume] needs a generator ({', '.join(plugins.generators())}) or a file")
