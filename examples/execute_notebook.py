@@ -37,13 +37,12 @@ def execute(source: Path, folder: Path) -> list[Path]:
     remote = re.findall(r'<(?:script|link)[^>]+(?:src|href)="(https?://[^"]+)"', html)
     if remote:  # the site is read offline: a page that loads from the network shows nothing there
         raise SystemExit(f"{source}: the executed page would load {', '.join(remote)}: nothing written")
-    folder.mkdir(parents=True, exist_ok=True)
+    from cloudbench import atomic
+
     written = []
     for suffix, text in ((".ipynb", nbformat.writes(notebook)), (".html", html)):
         path = folder / (source.stem + suffix)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(text)
-        tmp.replace(path)  # atomic: the site never links half a page
+        atomic.write_bytes(path, text.encode())  # the site never links half a page
         written.append(path)
     return written
 
