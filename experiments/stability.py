@@ -3,9 +3,9 @@
 Each case is a scene variant (and, for the paper-formulation variants, method parameters). Every method
 renders it at its defaults unless the case is about a parameter; the real-time methods (slices, ray
 marching) also render it with every discretisation along a ray 4x finer (`Method.refined`: slices and
-light slices, view and light steps), to see whether the error falls. A row passes when the image is
-finite, non-negative and bounded by the single-scattering bound albedo * max p * E (no single-scattered
-radiance can exceed it).
+light slices, view and light steps), to see whether the error falls (the quick run: on QUICK_CONVERGENCE
+only). A row passes when the image is finite, non-negative and bounded by the single-scattering bound
+albedo * max p * E (no single-scattered radiance can exceed it).
 A case states which methods it expects to refuse it and for which declared reason: such a row is not
 applicable (counted apart, never a pass); any other refusal fails the suite, and so does a suite where
 nothing rendered.
@@ -86,7 +86,11 @@ def cases(quick: bool, res: str) -> list[Case]:
         Case("hg g=-0.99", ("medium.phase=\"hg\"", "medium.hg_g=-0.99")),
     ]
     for n in (1, 2, 4096):
-        out.append(Case(f"{n} samples (slices or steps)", (), samples=n, methods=realtime))
+        # 4096 slices' stiffness is in the eye and light buffers' per-slice opacity (about 1e-3), whatever the
+        # light buffer's size; the auto rule's 4096^2 texels a slice cost 40 s a frame in the quick suite, so the
+        # slice methods take 512 there (BR's default)
+        light = {"shadow_resolution": 512} if quick and n > 1000 else {}
+        out.append(Case(f"{n} samples (slices or steps)", (), light, samples=n, methods=realtime))
     out.append(Case("light volume (raymarch shadow=volume)", (), {"shadow": "volume"}, ("raymarch",)))
     octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
     out.append(Case("octaves (4, a = b = 0.9), albedo 1", ("medium.albedo=1.0",), octaves, realtime))
@@ -126,6 +130,12 @@ def cases(quick: bool, res: str) -> list[Case]:
     return out
 
 
+# The quick suite (CI) checks convergence at 4x on these cases only, where the full run checks every case: the 4x
+# slice frames were two thirds of its time (800 slices, 5 to 27 s a frame on CI's 2 cores), and no verdict reads
+# them (convergence is a report column; tests/test_slice_methods.py gates each method's order).
+QUICK_CONVERGENCE = ("density x1", "hg g=+0.99", "OpenVDB volume (cumulus 64x64x32)")
+
+
 def cells(quick: bool) -> list[Cell]:
     n = 40 if quick else 96
     res = f"camera.resolution=[{n},{n}]"
@@ -135,6 +145,8 @@ def cells(quick: bool) -> list[Cell]:
     for case in cases(quick, res):
         for method in case.methods or plugins.method_names(builtin=True):
             params = dict(case.params) if method in realtime else {}
+            if "shadow_resolution" in params and plugins.get_method(method).kind != "slice":
+                del params["shadow_resolution"]  # the slice methods' light buffer (raymarch's means its light volume)
             if method in realtime and case.samples is not None:
                 # the samples along a view ray only (BR's light slices stay: 4096 of them would make a shadow
                 # volume beyond GL_MAX_3D_TEXTURE_SIZE, a refusal, not the case)
@@ -145,8 +157,8 @@ def cells(quick: bool) -> list[Cell]:
                       "expected_refusal": case.refusals.get(method, "")}
             out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels, reference=QUADRATURE))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
-            if (method in realtime and case.samples is None
-                    and not case.refusals and not (quick and method == "behrens_ratering")):
+            if (method in realtime and case.samples is None and not case.refusals
+                    and not (quick and (method == "behrens_ratering" or case.name not in QUICK_CONVERGENCE))):
                 finer = plugins.get_method(method).refined(params, 4)
                 out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4},
                                      reference=QUADRATURE))
@@ -278,7 +290,8 @@ def report(table, out, quick):
              f"Every row at the base sample count (`observed_order`: log4 of the error ratio at 4x the slices or "
              f"steps; "
              f"`converges`: at least {CONVERGENCE_SHARE:g} of the order the rule promises, or an error at 4x below "
-             f"{CONVERGED:g}):", "",
+             f"{CONVERGED:g}"
+             f"{'; this quick run renders 4x only on ' + ', '.join(QUICK_CONVERGENCE) if quick else ''}):", "",
              markdown(base[cols].sort_values(["case", "method"])), ""]
     if len(failures):
         lines += ["Failures:", "", markdown(failures[cols]), ""]

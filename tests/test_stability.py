@@ -166,3 +166,16 @@ def test_octave_rows_are_held_to_the_octave_bound(tmp_path):
     single = stability.single_scattering_bound(load_scene("cumulus", list(over)))
     assert judged["bound"] == pytest.approx(single * (1 + 0.9 + 0.81 + 0.729))
     assert judged["max_radiance"] > single and judged["passes"]
+
+
+def test_quick_suite_checks_convergence_on_named_cases_that_exist():
+    """The quick suite renders 4x only on QUICK_CONVERGENCE: a renamed case must not leave it checking nothing,
+    and the full suite keeps the 4x render of every case at each real-time method's defaults."""
+    def finer(quick):
+        return {(dict(c.labels)["case"], c.method) for c in stability.cells(quick)
+                if dict(c.labels)["samples_factor"] == 4}
+
+    quick, full = finer(True), finer(False)
+    assert {case for case, _ in quick} == set(stability.QUICK_CONVERGENCE)
+    assert {m for _, m in quick} == {"svs", "half_angle", "raymarch"}
+    assert quick < full and len({case for case, _ in full}) > 30
