@@ -150,9 +150,14 @@ class Method:
     # A renderer with a scene format of its own names it here and implements `export`: `cloudbench export
     # --format NAME` then writes the scene as that renderer's files, to be checked without cloudbench.
     export_format: ClassVar[str | None] = None
+    # What invalidates each cache the method keeps from one frame of a sequence to the next (docs/design.md §16):
+    # cache name -> the parts of the scene it depends on (cloudbench.scene.model.CHANGES: camera, sun, volume,
+    # medium, background). A frame whose scene changed one of them rebuilds that cache, in its own cost.
+    caches: ClassVar[dict[str, tuple[str, ...]]] = {}
 
     def __init__(self, scene, **params):
         self.scene = scene
+        self.given = dict(params)  # as asked, for `update`'s default, which makes the method anew
         self.p = self.resolve_params(params)
         self.passes: list[str] = []  # names of the passes that ran (stats.passes)
         self.memory: dict[str, int] = {}  # resource name -> bytes it occupies (stats.memory_bytes)
@@ -222,6 +227,15 @@ class Method:
     def frame(self) -> None:
         """Render one image. Timed; reading it back is not (see `read`)."""
         raise NotImplementedError
+
+    def update(self, scene) -> None:
+        """The next frame of a sequence: `scene` replaces the method's scene before that frame renders, and is
+        timed in that frame's cost (`update_ms`: what a renderer pays when its scene moves). The default pays a
+        whole set-up again, the cost of a method that keeps nothing between frames; a method with caches keeps
+        what the change leaves valid (`caches`) and rebuilds the rest."""
+        self.close()
+        type(self).__init__(self, scene, **self.given)
+        self.setup()
 
     def finish(self) -> None:
         """Wait until the frame is really done (glFinish); frame timing stops after it."""
@@ -293,12 +307,57 @@ def render(method_cls: type[Method], scene, params: dict | None = None, *, warmu
         method.close()
 
 
-def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0, count: bool = False) -> RenderResult:
+def render_sequence(method_cls: type[Method], scenes, params: dict | None = None, *, warmup: int | None = None,
+                    frames: int | None = None, count: bool = False) -> list[RenderResult]:
+    """The measuring protocol over the frames of a sequence (docs/design.md §16): every frame's scene is asked
+    whether the method renders it before any set-up (a refusal of one frame refuses the sequence); set-up on the
+    first frame, timed apart, and its warm-up frames; then per frame the update to its scene (none for the
+    first: `update_ms` 0), timed once, and `frames` timed frames. A frame's cost is update_ms + frame_ms: a
+    cache the change invalidates is rebuilt in one of them. One result per frame; a one-frame sequence is
+    `render`'s static case, with update_ms 0."""
+    scenes = list(scenes)
+    if not scenes:
+        raise ParameterError("render_sequence: no frames")
+    for i, scene in enumerate(scenes):
+        try:
+            check_refusal(method_cls(scene, **(params or {})))
+        except Refused as exc:
+            raise Refused(exc.method, exc.reason, f"{exc.message} (at frame {i})") from None
+    method = method_cls(scenes[0], **(params or {}))
+    warmup = method_cls.warmup_frames if warmup is None else warmup
+    frames = method_cls.timed_frames if frames is None else frames
+    if frames < 1:
+        raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
+    if warmup < 0:
+        raise ParameterError(f"warmup = {warmup}: must be >= 0")
+    out = []
+    try:
+        for i, scene in enumerate(scenes):
+            update_ms = 0.0
+            if i:
+                t0 = time.perf_counter()
+                method.update(scene)
+                method.finish()
+                update_ms = (time.perf_counter() - t0) * 1e3
+            result = _measure(method, warmup if i == 0 else 0, frames, 0, count, setup=i == 0)
+            result.timings.update(update_ms=update_ms, frame_cost_ms=update_ms + result.timings["frame_ms"])
+            out.append(result)
+    except Refused as exc:
+        raise RuntimeError(f"method {method_cls.name} raised Refused after set-up began: {exc}") from exc
+    finally:
+        method.close()
+    return out
+
+
+def _measure(method: Method, warmup: int, frames: int, floor_frames: int = 0, count: bool = False,
+             setup: bool = True) -> RenderResult:
     """Set-up timed apart, warm-up frames, then timed frames: median and interquartile range."""
-    t0 = time.perf_counter()
-    method.setup()
-    method.finish()
-    setup_ms = (time.perf_counter() - t0) * 1e3
+    setup_ms = 0.0
+    if setup:
+        t0 = time.perf_counter()
+        method.setup()
+        method.finish()
+        setup_ms = (time.perf_counter() - t0) * 1e3
     for _ in range(warmup):
         method.frame()
         method.finish()

@@ -14,6 +14,7 @@ from __future__ import annotations
 from cloudbench.method import Param
 
 from . import gl, slicing
+from .gl_method import SHADOW_VOLUME_CACHE
 from .slice_method import INTEGRATION, SLICE_PARAMS, GLSliceMethod
 
 _BR_PARAMS = {
@@ -33,6 +34,7 @@ _BR_PARAMS = {
 class BehrensRatering(GLSliceMethod):
     name = "behrens_ratering"
     summary = "Behrens-Ratering two-pass slicing: light slices -> shadow volume, then view slices"
+    caches = {**GLSliceMethod.caches, **SHADOW_VOLUME_CACHE}
     params = SLICE_PARAMS[:1] + (
         Param("light_slices", int, 200, "slices perpendicular to the light in pass 1 (shadow volume layers - 1)",
               lo=1, hi=4096),
@@ -98,8 +100,8 @@ class BehrensRatering(GLSliceMethod):
         # one slice index buffer for both passes; the light slices never move, so their plan is set once here
         self.slice_arrays(max(self.p["slices"], n_light))
         self.use_plan(self.light_plan, "light")
-        self.volume_built = False
-        if self.p["cache_shadow_volume"]:
+        self.volume_built = self.cache_valid("shadow_volume")  # an update that left sun, density and medium
+        if self.p["cache_shadow_volume"] and not self.volume_built:
             self.shadow_volume_ms = self.timed_build(self.build_shadow_volume)
 
     def build_shadow_volume(self):

@@ -65,7 +65,7 @@ class DiffusionSolve:
         self.textures = {}
         self.p1 = anisotropic(method.scene)
         for name in texture_names(method.scene):
-            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"))
+            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"), initial=zeros)
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]

@@ -367,6 +367,21 @@ def acquire_context():
     return _shared["ctx"], True
 
 
+def upload_volume(ctx, scene, texture=None):
+    """The scene's density for one render alone (a sequence's frame, which the next replaces): written into
+    `texture` where its resolution is the scene's, else into a new texture (and `texture` is released).
+    (tex, shared?) with shared False: the render releases it."""
+    zyx = np.ascontiguousarray(scene.density.transpose(2, 1, 0), dtype=np.float32)
+    if texture is not None and tuple(texture.size) == tuple(scene.resolution):
+        texture.write(zyx.tobytes())
+        return texture, False
+    if texture is not None:
+        texture.release()
+    tex = ctx.texture3d(scene.resolution, 1, zyx.tobytes(), dtype="f4")
+    tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+    return tex, False
+
+
 def acquire_volume(ctx, scene):
     """The scene's density as a 3-D float texture, LINEAR + CLAMP_TO_EDGE (the scene model). (tex, shared?)"""
     key = scene.content_hash()

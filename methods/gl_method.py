@@ -42,6 +42,9 @@ GL_PARAMS = {p.name: p for p in (
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )}
 
+SHADOW_VOLUME_CACHE = {"shadow_volume": ("sun", "volume", "medium")}  # the sun's transmittance on a grid
+
+
 class GLMethod(CostAccounting, Method):
     """Context, volume texture, eye target, programs, queries, accounting and cost for one GL render."""
 
@@ -52,6 +55,9 @@ class GLMethod(CostAccounting, Method):
         "device_limit": "a texture larger than the device allows (GL_MAX_TEXTURE_SIZE, GL_MAX_3D_TEXTURE_SIZE)",
         "memory_budget": "buffers that together exceed memory_budget_mb",
     }
+    # the diffusion solve's fluence (scattering = diffusion) is a function of the sun, the density and the medium;
+    # so is a cached shadow or light volume (`SHADOW_VOLUME_CACHE`, the methods with cache_shadow_volume)
+    caches = {"diffusion": ("sun", "volume", "medium")}
     has_floor = False  # whether the programs have a FLOOR variant (the slice methods)
     samples_param = ""  # the parameter that sets the samples along a ray (slices, steps)
 
@@ -75,6 +81,13 @@ class GLMethod(CostAccounting, Method):
         self.floor_ms: float | None = None
         self.diffusion: diffusion_gl.DiffusionSolve | None = None  # set up by setup_gl where scattering = diffusion
         self.diffusion_ms: float | None = None
+        self.resources: dict[str, object] = {}  # name -> the texture or buffer `allocate` made under it
+        # `update`'s hand-over to the next set-up: what it keeps (context, density texture, resources whose size
+        # the new frame's plan keeps, valid caches); empty for a first set-up
+        self.carried: dict = {}
+        self.changed: frozenset = frozenset()  # what the last update changed (stats: the frame's row)
+        self.upload_ms: float | None = None  # the last update's density upload
+        self.updated = False  # a frame of a sequence after its first: its stats say what changed
 
     @classmethod
     def sampling(cls, n: int) -> dict:
@@ -139,12 +152,81 @@ class GLMethod(CostAccounting, Method):
 
     # ------------------------------------------------------------------------ resources
 
-    def allocate(self, name: str, make):
-        """Make one GL object, fail naming it and its size if the driver did not, and account its bytes."""
-        obj = make()
-        gl.check(self.ctx, f"allocating {name} ({gl.describe(obj)}) for method {self.name}")
+    def allocate(self, name: str, make, initial: bytes | None = None):
+        """Make one GL object, fail naming it and its size if the driver did not, and account its bytes. After
+        an update, the object of the frame before where the new plan gives it the same size (its contents are
+        then those of that frame: `initial`, where given, is written over them, as `make` writes it)."""
+        obj = self.carried.get("resources", {}).pop(name, None)
+        if obj is not None and initial is not None:
+            obj.write(initial)
+        if obj is None:
+            obj = make()
+            gl.check(self.ctx, f"allocating {name} ({gl.describe(obj)}) for method {self.name}")
         self.memory[name] = texture_bytes(obj) if hasattr(obj, "components") else int(obj.size)
+        self.resources[name] = obj
         return self.own(obj)
+
+    def cache_valid(self, name: str) -> bool:
+        """Whether an update kept cache `name` of the frame before (what it depends on did not change)."""
+        return name in self.carried.get("valid", ())
+
+    # ------------------------------------------------------------------------ sequences
+
+    def cache_built(self, name: str) -> bool:
+        """Whether cache `name` holds a result to keep (a method with caches of its own extends this)."""
+        if name == "shadow_volume":  # BR's shadow volume, the ray marcher's light volume (`volume_built`)
+            return bool(getattr(self, "volume_built", False))
+        return name == "diffusion" and self.diffusion is not None
+
+    def update(self, scene):
+        """The next frame's scene (docs/design.md §16), as a renderer whose scene moved: the context, the programs
+        and every buffer whose size the new frame keeps stay; a changed density is uploaded (into the same
+        texture where its resolution stays, timed as upload_ms); a cache stays only where nothing it depends on
+        (`caches`) changed; everything the scene determines (the light frame, slice plans, uniforms) is derived
+        again by the same set-up code as the first frame's."""
+        from cloudbench.scene.model import changes
+
+        changed = changes(self.scene, scene)
+        if not changed:
+            self.scene, self.changed, self.upload_ms, self.updated = scene, changed, None, True
+            return
+        valid = {name for name, deps in self.caches.items() if not set(deps) & changed and self.cache_built(name)}
+        before = self.planned_textures()
+        kept_diffusion = self.diffusion if "diffusion" in valid else None
+        ctx, ctx_shared = self.ctx, self.ctx_shared
+        self.scene = scene
+        after = self.planned_textures()
+        keep = {name: obj for name, obj in self.resources.items()
+                if name in after and before.get(name) == after[name] and name != "density_texture"}
+        volume, volume_shared = self.volume, self.volume_shared
+        upload_ms = None
+        if "volume" in changed:
+            t0 = time.perf_counter()
+            volume, volume_shared = gl.upload_volume(ctx, scene, None if volume_shared else volume)
+            ctx.finish()
+            upload_ms = (time.perf_counter() - t0) * 1e3
+        # release what the next set-up makes again (framebuffers, vertex arrays, resized buffers); never the
+        # context or a density texture, which are handed over (or, a replaced owned volume, released above)
+        ctx.detect_framebuffer(0).use()
+        kept = {id(obj) for obj in keep.values()}
+        for obj in reversed(self.owned):
+            if id(obj) not in kept:
+                obj.release()
+        if self.query is not None and hasattr(self.query, "release"):
+            self.query.release()
+        measured = (self.gpu_ns, self.cpu_ns, self.samples)
+        self.owned, self.ctx = [], None  # __init__ would make them anew; close() must not release them twice
+        type(self).__init__(self, scene, **self.given)
+        self.gpu_ns, self.cpu_ns, self.samples = measured
+        self.carried = {"ctx": (ctx, ctx_shared), "volume": (volume, volume_shared), "resources": keep,
+                        "valid": valid, "diffusion": kept_diffusion}
+        try:
+            self.setup()
+        finally:
+            for obj in self.carried.get("resources", {}).values():  # kept for a resource this set-up did not make
+                obj.release()
+            self.carried = {"valid": valid}
+        self.changed, self.upload_ms, self.updated = changed, upload_ms, True
 
     def own(self, obj):
         self.owned.append(obj)
@@ -165,9 +247,13 @@ class GLMethod(CostAccounting, Method):
 
     def setup_gl(self):
         s = self.scene
-        self.ctx, self.ctx_shared = acquire_context()
-        gl.check(self.ctx, "left over by an earlier render in this context")
-        self.volume, self.volume_shared = acquire_volume(self.ctx, s)
+        if "ctx" in self.carried:  # an update: this render's context and its (uploaded) density texture
+            self.ctx, self.ctx_shared = self.carried["ctx"]
+            self.volume, self.volume_shared = self.carried["volume"]
+        else:
+            self.ctx, self.ctx_shared = acquire_context()
+            gl.check(self.ctx, "left over by an earlier render in this context")
+            self.volume, self.volume_shared = acquire_volume(self.ctx, s)
         gl.check(self.ctx, f"uploading density_texture ({gl.describe(self.volume)})")
         self.memory["density_texture"] = texture_bytes(self.volume)
         dtype, _ = PRECISION[self.p["precision"]]
@@ -185,6 +271,16 @@ class GLMethod(CostAccounting, Method):
             return
         grid = diffusion_gl.grid_for(self.scene, self.p)
         if grid is None:
+            return
+        kept = self.carried.get("diffusion")
+        if kept is not None:  # an update that left the sun, density and medium as they were: the same fluence
+            self.diffusion = kept
+            kept.m = self
+            for name, tex in kept.textures.items():
+                self.resources[name] = tex
+                self.memory[name] = texture_bytes(tex)
+                self.carried["resources"].pop(name, None)
+                self.own(tex)
             return
         self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
         self.diffusion_ms = self.timed_build(self.diffusion.solve)
@@ -291,6 +387,8 @@ class GLMethod(CostAccounting, Method):
         out = {"renderer": renderer(self.ctx), "reused": [name for name, flag in (
             ("context", self.ctx_shared), ("density_texture", self.volume_shared)) if flag]}
         out.update(self.cost)
+        if self.updated:
+            out["changed"] = ",".join(sorted(self.changed))
         if self.diffusion is not None:
             out.update(self.diffusion.stats, diffusion_bytes=sum(self.memory.get(n, 0) for n in
                                                                   diffusion_gl.texture_names(self.scene)))
@@ -308,6 +406,8 @@ class GLMethod(CostAccounting, Method):
         if valid and timed:
             out["gpu_ms"] = float(np.median(timed)) / 1e6
         out["diffusion_ms"] = self.diffusion_ms
+        if self.updated:
+            out["upload_ms"] = self.upload_ms
         return out
 
     def close(self):

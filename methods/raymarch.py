@@ -23,7 +23,7 @@ import numpy as np
 from cloudbench.method import Param
 
 from . import gl
-from .gl_method import GL_PARAMS, ORDER, GLMethod
+from .gl_method import GL_PARAMS, ORDER, SHADOW_VOLUME_CACHE, GLMethod
 from .light_model import LIGHT_PARAMS, octave_label
 
 # the light volume's image format per `precision` and channels (one, or one per octave)
@@ -38,6 +38,7 @@ LIGHT_VOLUME_MIN = 64
 class Raymarch(GLMethod):
     name = "raymarch"
     kind = "march"
+    caches = {**GLMethod.caches, **SHADOW_VOLUME_CACHE}
     samples_param = "steps"
     summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
     params = (
@@ -152,8 +153,8 @@ class Raymarch(GLMethod):
         self.set_common_uniforms(build)
         gl.set_uniforms(build, u_light_dims=dims, u_cell=(s.box_max - s.box_min) / np.asarray(dims, np.float64),
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"])
-        self.volume_built = False
-        if self.p["cache_shadow_volume"]:
+        self.volume_built = self.cache_valid("shadow_volume")  # an update that left sun, density and medium
+        if self.p["cache_shadow_volume"] and not self.volume_built:
             self.shadow_volume_ms = self.timed_build(self.build_light_volume)
 
     def build_light_volume(self):

@@ -154,6 +154,39 @@ class Scene:
         return lo, hi
 
 
+# What can differ between two frames of a sequence (docs/design.md §16), in the words a method's caches declare
+# their dependencies in: "volume" is the density grid and its box, "medium" the optical properties, "background"
+# what lies behind the box. The exposure is display only: no image a method renders depends on it.
+CHANGES = ("camera", "sun", "volume", "medium", "background")
+
+
+def changes(before: Scene, after: Scene) -> frozenset[str]:
+    """Which parts of CHANGES differ from `before` to `after` (a subset: empty where the frames render alike)."""
+    def same(a, b) -> bool:
+        if a is None or b is None:
+            return a is b
+        return np.array_equal(np.asarray(a), np.asarray(b))
+
+    out = set()
+    ca, cb = before.camera, after.camera
+    if not all(same(getattr(ca, f), getattr(cb, f)) for f in ("position", "look_at", "up", "fov", "width",
+                                                               "height")):
+        out.add("camera")
+    if (before.sun is None) != (after.sun is None) or (before.sun is not None and not (
+            same(before.sun.direction, after.sun.direction) and same(before.sun.irradiance, after.sun.irradiance))):
+        out.add("sun")
+    if not (before.density is after.density or (before.density.shape == after.density.shape
+                                                and np.array_equal(before.density, after.density))) \
+            or not same(before.box_min, after.box_min) or not same(before.box_max, after.box_max):
+        out.add("volume")
+    ma, mb = before.medium, after.medium
+    if not (ma.extinction == mb.extinction and same(ma.albedo, mb.albedo) and ma.phase == mb.phase
+            and ma.hg_g == mb.hg_g):
+        out.add("medium")
+    if not same(before.background, after.background):
+        out.add("background")
+    return frozenset(out)
+
 
 def sun_rgb_from_temperature(temperature: float, magnitude: float) -> np.ndarray:
     """Linear sRGB of a Planckian source at `temperature` K, scaled so its luminance Y equals `magnitude`."""

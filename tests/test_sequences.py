@@ -1,0 +1,137 @@
+"""Sequences through the measuring protocol (cloudbench.method.render_sequence, docs/design.md §16): each frame's
+scene reaches the method through `update`, which keeps what the change leaves valid and rebuilds the rest. The
+expectation is the static render: every frame of a sequence must be the image a fresh render of that frame's
+scene gives, bit for bit (the same GL work on the same inputs), whatever stayed from the frame before."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cloudbench.errors import Refused
+from cloudbench.method import render, render_sequence
+from cloudbench.methods import gl, gl_method
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_sequence
+from cloudbench.scene.model import changes
+
+CUMULUS = (Path(__file__).resolve().parents[1] / "scenes" / "cumulus.toml").read_text()
+SMALL = CUMULUS.replace("resolution = [128, 128, 64]", "resolution = [32, 32, 16]").replace(
+    "resolution = [512, 512]", "resolution = [24, 24]")
+
+
+def _sequence(tmp_path: Path, keys0: str, keys1: str, frames: int = 3, name: str = "moving"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f"{SMALL}\n[animation]\nframes = {frames}\n[[animation.key]]\nframe = 0\n{keys0}\n"
+                    f"[[animation.key]]\nframe = {frames - 1}\n{keys1}\n")
+    seq = load_sequence(path)
+    return [seq.scene(i) for i in range(seq.frames)]
+
+
+MOVING = ("camera.position = [0.3, -4.0, 0.45]\nsun.direction = [0.4, -0.3, 0.87]\nvolume.time = 0.0",
+          "camera.position = [2.5, -3.0, 0.6]\nsun.direction = [-0.4, 0.3, 0.87]\nvolume.time = 0.3")
+ORBIT = ("camera.position = [0.3, -4.0, 0.45]", "camera.position = [2.5, -3.0, 0.6]")
+
+# every GL method, and each cache a frame can keep or rebuild: BR's shadow volume, the ray marcher's light volume,
+# the diffusion solve, the spread buffer's plan (svs with spreading octaves)
+CONFIGS = [
+    ("svs", {"slices": 32}),
+    ("half_angle", {"slices": 32}),
+    ("behrens_ratering", {"slices": 32, "light_slices": 32, "shadow_resolution": 64}),
+    ("behrens_ratering", {"slices": 32, "light_slices": 32, "shadow_resolution": 64, "cache_shadow_volume": True}),
+    ("raymarch", {"steps": 32}),
+    ("raymarch", {"steps": 32, "shadow": "volume", "cache_shadow_volume": True}),
+    ("svs", {"slices": 32, "scattering": "diffusion", "diffusion_cell": 4}),
+    ("svs", {"slices": 32, "scattering": "octaves", "octave_spread": 2.0}),
+]
+
+
+def _fresh(name, scenes, params):
+    return [render(get_method(name), s, params, warmup=0, frames=1) for s in scenes]
+
+
+def _assert_frames_equal(sequence, fresh):
+    for i, (a, b) in enumerate(zip(sequence, fresh)):
+        assert np.array_equal(a.radiance, b.radiance), f"frame {i}: radiance differs from a fresh render by " \
+            f"{np.abs(a.radiance - b.radiance).max():.3g}"
+        assert np.array_equal(a.transmittance, b.transmittance), f"frame {i}: transmittance differs"
+
+
+@pytest.mark.parametrize("name,params", CONFIGS, ids=[f"{n}-{'-'.join(map(str, p.values()))}" for n, p in CONFIGS])
+def test_every_frame_of_a_moving_sequence_is_its_fresh_render(tmp_path, name, params):
+    """Camera, sun and the cumulus's time all move: every cache is rebuilt, and nothing the first frame's set-up
+    derived from its scene (light frame, slice plans, uniforms, visible directions) survives stale."""
+    scenes = _sequence(tmp_path, *MOVING)
+    assert all(changes(a, b) == {"camera", "sun", "volume"} for a, b in zip(scenes, scenes[1:]))
+    with gl.sharing():
+        sequence = render_sequence(get_method(name), scenes, params, warmup=0, frames=1)
+        _assert_frames_equal(sequence, _fresh(name, scenes, params))
+    assert [r.timings["update_ms"] for r in sequence][0] == 0.0
+    for r in sequence[1:]:
+        assert r.timings["update_ms"] > 0 and r.timings["frame_cost_ms"] == r.timings["update_ms"] + r.timings[
+            "frame_ms"]
+        assert r.stats["changed"] == "camera,sun,volume" and r.timings["upload_ms"] > 0
+    if params.get("cache_shadow_volume"):  # the sun moved in every frame: a cached volume is rebuilt in each
+        assert all(r.stats["shadow_volume_builds"] == 1 and r.timings["shadow_volume_ms"] > 0 for r in sequence)
+    if params.get("scattering") == "diffusion":
+        assert all(r.timings["diffusion_ms"] > 0 for r in sequence)
+
+
+@pytest.mark.parametrize("name,params", [c for c in CONFIGS if "cache_shadow_volume" in c[1] or "scattering" in c[1]])
+def test_a_camera_move_keeps_the_caches_and_still_renders_each_frame_fresh(tmp_path, name, params):
+    scenes = _sequence(tmp_path, *ORBIT)
+    with gl.sharing():
+        sequence = render_sequence(get_method(name), scenes, params, warmup=0, frames=1)
+        _assert_frames_equal(sequence, _fresh(name, scenes, params))
+    for r in sequence[1:]:
+        assert r.stats["changed"] == "camera" and r.timings["upload_ms"] is None
+        assert r.timings.get("shadow_volume_ms") is None and r.timings["diffusion_ms"] is None  # nothing rebuilt
+        assert r.stats.get("shadow_volume_builds", 0) == 0
+
+
+def test_a_cache_that_declares_no_dependency_is_caught_stale(tmp_path, monkeypatch):
+    """The plant: BR's shadow volume declared as depending on nothing is kept when the sun moves, and the frame
+    after differs from its fresh render; the equality above is what catches a wrong declaration."""
+    name, params = CONFIGS[3]
+    monkeypatch.setattr(get_method(name), "caches", {**gl_method.GLMethod.caches, "shadow_volume": ()})
+    scenes = _sequence(tmp_path, *MOVING)
+    with gl.sharing():
+        sequence = render_sequence(get_method(name), scenes, params, warmup=0, frames=1)
+        fresh = _fresh(name, scenes, params)
+    assert np.array_equal(sequence[0].radiance, fresh[0].radiance)
+    assert np.abs(sequence[1].radiance - fresh[1].radiance).max() > 1e-3
+    assert sequence[1].stats["shadow_volume_builds"] == 0
+
+
+def test_an_unchanged_frame_costs_no_update_and_a_density_upload_reuses_its_texture(tmp_path):
+    scenes = _sequence(tmp_path, "volume.time = 0.0", "volume.time = 0.2")
+    with gl.sharing():
+        method = get_method("svs")(scenes[0], slices=16)
+        method.setup()
+        method.update(scenes[0])
+        assert method.changed == frozenset() and method.upload_ms is None
+        method.update(scenes[1])
+        texture = method.volume
+        assert method.changed == {"volume"} and not method.volume_shared
+        method.update(scenes[2])  # same resolution: written into the same texture, not a new one each frame
+        assert method.volume is texture
+        method.close()
+
+
+def test_a_frame_the_method_refuses_refuses_the_sequence_naming_the_frame(tmp_path):
+    scenes = _sequence(tmp_path, *ORBIT)
+    budget = {"slices": 32, "light_slices": 32, "memory_budget_mb": 1.0}
+    with pytest.raises(Refused, match=r"exceed memory_budget_mb = 1 \(at frame 0\)"):
+        render_sequence(get_method("behrens_ratering"), scenes, budget, warmup=0, frames=1)
+
+
+def test_the_default_update_sets_up_anew(tmp_path):
+    """A method with no update of its own (the quadrature reference, Mitsuba) pays a whole set-up per frame, and
+    renders each frame as a fresh render does."""
+    scenes = _sequence(tmp_path, *MOVING)
+    params = {"step": 0.02, "error_estimate": False}
+    sequence = render_sequence(get_method("reference"), scenes, params, warmup=0, frames=1)
+    _assert_frames_equal(sequence, _fresh("reference", scenes, params))
+    assert all(r.timings["setup_ms"] == 0.0 and r.timings["update_ms"] > 0 for r in sequence[1:])
