@@ -102,6 +102,10 @@ def _client(executor: Executor):
 
 def _run_dask(cells, out, executor, *, progress=True, **kw):
     table, pending = runner.pending_cells(cells, out)
+    animated = [c for c, scene, _ in pending if isinstance(scene, runner.Frames)]
+    if animated:  # a sequence's frames share one method instance (its caches): one task, not yet written
+        raise ParameterError(f"executor dask: cell {animated[0].scene!r} ({animated[0].method}) is an animated "
+                             f"scene; sequences run on the local executor (--executor local)")
     try:
         if pending:
             _run_pending(table, pending, out, executor, progress=progress, **kw)

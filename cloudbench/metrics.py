@@ -174,8 +174,9 @@ def temporal_errors(images, references) -> dict:
         temporal_error = sqrt(sum_f ||D_f||^2) / sqrt(sum_f ||R_f||^2)       f = 1 .. N-1
         largest_jump   = max_f ||D_f|| / ||R_f||, at frame largest_jump_frame
 
-    normalised by the image, not by the reference's change, so flicker in a still scene counts too; and per frame
-    rel-L2 against the reference's frame (`frame_rel_l2`). A bias the same in every frame is not temporal error.
+    normalised by the image, not by the reference's change, so flicker in a still scene counts too; per frame
+    rel-L2 against the reference's frame (`frame_rel_l2`) and each frame's jump ||D_f|| / ||R_f|| (`frame_jump`,
+    NaN at frame 0). A bias the same in every frame is not temporal error.
     One frame has no change to measure: NaN. An invalid frame (NaN, Inf, negative) makes every number NaN."""
     img = np.asarray(images, np.float64)
     ref = np.asarray(references, np.float64)
@@ -187,7 +188,7 @@ def temporal_errors(images, references) -> dict:
     frames = img.shape[0]
     per_frame = [rel_l2(i, r) for i, r in zip(img, ref)]
     out = {"frame_rel_l2": per_frame, "temporal_error": math.nan, "largest_jump": math.nan,
-           "largest_jump_frame": None}
+           "largest_jump_frame": None, "frame_jump": [math.nan] * frames}
     if not np.isfinite(img).all() or (img < 0).any():
         out["frame_rel_l2"] = [math.nan] * frames
         return out
@@ -202,4 +203,5 @@ def temporal_errors(images, references) -> dict:
         jumps = np.where(r_norm > 0, d_norm / np.where(r_norm > 0, r_norm, 1.0), np.where(d_norm > 0, np.inf, 0.0))
     worst = int(np.argmax(jumps))
     out["largest_jump"], out["largest_jump_frame"] = float(jumps[worst]), worst + 1
+    out["frame_jump"] = [math.nan, *map(float, jumps)]  # ||D_f|| / ||R_f|| per frame (none at the first)
     return out

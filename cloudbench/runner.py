@@ -124,18 +124,40 @@ class ResultTable:
     def keys(self) -> set:
         return set(self.frame["cell_key"]) if "cell_key" in self.frame else set()
 
+    def done_keys(self) -> set:
+        """The cells the table holds whole: a static cell's one row; a sequence's row for every frame, or its
+        refused row. A sequence that a killed run left with only some of its frames' rows is not done (its rows
+        are dropped here, and the cell is rendered again)."""
+        f = self.frame
+        if "cell_key" not in f or not len(f):
+            return set()
+        if "sequence_frames" not in f:  # a table from before sequences: every row a static cell's
+            return set(f["cell_key"])
+        counted = f.assign(sequence_frames=f["sequence_frames"].fillna(1))
+        whole = counted.groupby("cell_key").agg(rows=("sequence_frames", "size"), frames=("sequence_frames", "max"),
+                                                refused=("status", lambda x: (x == "refused").any()))
+        done = set(whole.index[(whole["rows"] >= whole["frames"]) | whole["refused"]])
+        partial = ~f["cell_key"].isin(done)
+        if partial.any():
+            self.frame = f[~partial].reset_index(drop=True)
+        return done
+
     def append(self, row: dict) -> None:
+        self.append_rows([row])
+
+    def append_rows(self, rows: list[dict]) -> None:
+        """The rows of one cell (one, or a sequence's every frame), in one write and one sync."""
         self.folder.mkdir(parents=True, exist_ok=True)
         if not self._appended:
             self._cut_torn_line()
             self._appended = True
         with open(self.journal, "a") as f:
-            f.write(json.dumps(row, default=_json_value) + "\n")
+            f.write("".join(json.dumps(row, default=_json_value) + "\n" for row in rows))
             f.flush()
             os.fsync(f.fileno())
         import pandas as pd
 
-        self.frame = pd.concat([self.frame, pd.DataFrame([row])], ignore_index=True)
+        self.frame = pd.concat([self.frame, pd.DataFrame(rows)], ignore_index=True)
 
     def write(self) -> None:
         """The record, from the rows so far; none where no row was ever scored (a run that failed before its
@@ -158,9 +180,12 @@ def _json_value(value):
 # ---------------------------------------------------------------------------- running
 
 
-def _identity(cell: Cell, scene, key: str, params: dict) -> dict:
-    """The columns every row has, rendered or refused: what the cell is and where it came from."""
+def _identity(cell: Cell, scene, key: str, params: dict, frame: int = 0, frames: int = 1) -> dict:
+    """The columns every row has, rendered or refused: what the cell is and where it came from (`frame` of
+    `sequence_frames`: a static scene is a sequence of one frame; a refused sequence is one row, at frame 0;
+    `frames` is the timed frames' count)."""
     return {"scene": scene.name, "method": cell.method, "repetition": cell.repetition, "cell_key": key,
+            "frame": frame, "sequence_frames": frames,
             "scene_overrides": json.dumps(list(cell.overrides)), **{f"param_{k}": v for k, v in params.items()},
             **dict(cell.labels), "reference_method": cell.reference[0],
             "reference_params": json.dumps(dict(cell.reference[1]), sort_keys=True), "supersample": cell.supersample}
@@ -175,11 +200,12 @@ DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converge
                    "diffusion_bytes")
 
 
-def score(cell: Cell, scene, key: str, result, ref) -> dict:
-    """The row of a rendered cell: identity, errors against `ref`, timings, cost, stats, provenance."""
+def score(cell: Cell, scene, key: str, result, ref, frame: int = 0, frames: int = 1) -> dict:
+    """The row of a rendered cell (or of one frame of a sequence): identity, errors against `ref`, timings, cost,
+    stats, provenance."""
     from cloudbench.metrics import compare
 
-    row = {**_identity(cell, scene, key, result.params), "status": "ok"}
+    row = {**_identity(cell, scene, key, result.params, frame, frames), "status": "ok"}
     row.update(compare(scene, result.radiance, result.transmittance, ref.radiance, ref.transmittance))
     s = result.stats
     row.update({"reference_noise": ref.noise, "reference_warning": ref.stats.get("noise_warning", ""),
@@ -201,12 +227,14 @@ def timing_columns(t: dict) -> dict:
             "frames": t["frames"], "cpu_ms": t.get("cpu_ms"), "gpu_ms": t.get("gpu_ms"),
             "gpu_timer": t.get("gpu_timer"), "shadow_volume_ms": t.get("shadow_volume_ms"),
             "diffusion_ms": t.get("diffusion_ms"),
-            **{k: t.get(k) for k in COST_TIMINGS}}
+            **{k: t.get(k) for k in COST_TIMINGS},
+            # a frame of a sequence after its first: its update (a changed density's upload in it) and their sum
+            **{k: t[k] for k in ("update_ms", "upload_ms", "frame_cost_ms") if k in t}}
 
 
-def refused_row(cell: Cell, scene, key: str, refused: Refused) -> dict:
+def refused_row(cell: Cell, scene, key: str, refused: Refused, frames: int = 1) -> dict:
     params = plugins.get_method(cell.method).resolve_params(dict(cell.params))
-    return {**_identity(cell, scene, key, params), "status": "refused", "refused_by": refused.method,
+    return {**_identity(cell, scene, key, params, 0, frames), "status": "refused", "refused_by": refused.method,
             "refusal": refused.reason, "refusal_reason": refused.message, **provenance_columns()}
 
 
@@ -229,8 +257,6 @@ def sessions(cells: list[Cell]):
 def pending_cells(cells: list[Cell], out: Path) -> tuple[ResultTable, list]:
     """The table in `out` (rows of other commits dropped) and the cells it lacks, as (cell, scene, key),
     grouped by scene then method so each group uploads its volume once."""
-    from cloudbench.scene import load_scene
-
     table = ResultTable(out)
     if "commit" in table.frame and len(table.frame):
         # Resume only what this code rendered: rows from another commit (a committed full run, an older
@@ -240,13 +266,13 @@ def pending_cells(cells: list[Cell], out: Path) -> tuple[ResultTable, list]:
             print(f"{out.name}: {int(stale.sum())} rows from other commits "
                   f"({', '.join(sorted(set(table.frame.loc[stale, 'commit'])))}) are replaced by this run")
             table.frame = table.frame[~stale].reset_index(drop=True)
-    done = table.keys()
+    done = table.done_keys()
     scenes: dict = {}
 
     def scene_of(cell):
         k = (cell.scene, cell.overrides)
         if k not in scenes:
-            scenes[k] = load_scene(cell.scene, list(cell.overrides))
+            scenes[k] = load_frames(cell.scene, list(cell.overrides))
         return scenes[k]
 
     pending = [(c, scene_of(c)) for c in cells]
@@ -254,6 +280,28 @@ def pending_cells(cells: list[Cell], out: Path) -> tuple[ResultTable, list]:
     pending = [(c, s, k) for c, s, k in pending if k not in done]
     pending.sort(key=lambda item: (item[1].content_hash(), item[0].method))
     return table, pending
+
+
+class Frames(tuple):
+    """The scenes of an animated scene file's frames (a static file loads as its one Scene instead): what the
+    runner renders as one cell of per-frame rows. Its content hash covers every frame."""
+
+    @property
+    def name(self) -> str:
+        return self[0].name
+
+    def content_hash(self) -> str:
+        return hashlib.sha256(" ".join(s.content_hash() for s in self).encode()).hexdigest()[:16]
+
+
+def load_frames(name, overrides=()):
+    """A scene file's Scene, or its Frames where it is animated with more than one frame."""
+    from cloudbench.scene import load_sequence
+
+    seq = load_sequence(name, list(overrides))
+    if seq.frames == 1:
+        return seq.scene(0)
+    return Frames(seq.scene(i) for i in range(seq.frames))
 
 
 def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames: int | None = None,
@@ -271,12 +319,20 @@ def run_cells(cells: list[Cell], out: Path, *, warmup: int | None = None, frames
         with sessions([c for c, _, _ in pending]):
             for cell, scene, key in pending:
                 t0 = time.time()
-                row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames,
-                                          floor_frames=floor_frames, count=count)
-                row.update(where_rendered(LOCAL_TIMING, "local", t0, time.time()))
-                table.append(row)
-                if image_dir is not None and result is not None:
-                    save_images(Path(image_dir) / key, scene, result)
+                if isinstance(scene, Frames):
+                    rows, results = evaluate_sequence(cell, scene, key, warmup=warmup, frames=frames, count=count)
+                else:
+                    row, result, _ = evaluate(cell, scene, key, warmup=warmup, frames=frames,
+                                              floor_frames=floor_frames, count=count)
+                    rows, results = [row], [result]
+                where = where_rendered(LOCAL_TIMING, "local", t0, time.time())
+                table.append_rows([{**row, **where} for row in rows])
+                if image_dir is not None:
+                    for i, result in enumerate(results):
+                        if result is not None:
+                            folder = Path(image_dir) / key
+                            save_images(folder / f"frame_{i:04d}" if isinstance(scene, Frames) else folder,
+                                        scene[i] if isinstance(scene, Frames) else scene, result)
                 bar.update(1)
     finally:  # the rows scored so far become the table, also when a cell failed
         table.write()
@@ -310,6 +366,47 @@ def evaluate(cell: Cell, scene=None, key: str | None = None, *, warmup=None, fra
     except Refused as refused:
         return refused_row(cell, scene, key, refused), None, None
     return score(cell, scene, key, result, ref), result, ref
+
+
+def evaluate_sequence(cell: Cell, scenes: Frames, key: str, *, warmup=None, frames=None, count: bool = False):
+    """Render a sequence cell (docs/design.md §16) through `render_sequence`, score each frame against its own
+    (cached) reference, and add the sequence's temporal metrics to every row: (rows, results). Each frame's
+    row has its rel-L2 and its jump (the change from the frame before that the reference does not have, over
+    the reference frame: `frame_jump`, NaN at frame 0); every row the sequence's `temporal_error`,
+    `largest_jump` and `largest_jump_frame`. A refusal of any frame is one refused row."""
+    from cloudbench.method import render_sequence
+    from cloudbench.metrics import temporal_errors
+    from cloudbench.refcache import reference_for
+
+    cls = plugins.get_method(cell.method)
+    if cls.offline:
+        warmup = frames = None
+    n = len(scenes)
+    try:
+        results = render_sequence(cls, supersampled_frames(scenes, cell), dict(cell.params), warmup=warmup,
+                                  frames=frames, count=count)
+        refs = [reference_for(scene, cell.reference[0], dict(cell.reference[1])) for scene in scenes]
+    except Refused as refused:
+        return [refused_row(cell, scenes[0], key, refused, n)], [None] * n
+    if cell.supersample > 1:
+        results = [dataclasses.replace(r, radiance=box_down(r.radiance, cell.supersample),
+                                       transmittance=box_down(r.transmittance, cell.supersample)) for r in results]
+    temporal = temporal_errors([r.radiance for r in results], [ref.radiance for ref in refs])
+    summary = {k: temporal[k] for k in ("temporal_error", "largest_jump", "largest_jump_frame")}
+    rows = [{**score(cell, scene, key, result, ref, i, n), "frame_jump": temporal["frame_jump"][i], **summary}
+            for i, (scene, result, ref) in enumerate(zip(scenes, results, refs))]
+    return rows, results
+
+
+def supersampled_frames(scenes: Frames, cell: Cell) -> list:
+    """The scenes a sequence cell renders: its frames, or with supersampling the same at k times the resolution."""
+    if cell.supersample == 1:
+        return list(scenes)
+    from cloudbench.scene import load_sequence
+
+    k, cam = cell.supersample, scenes[0].camera
+    seq = load_sequence(cell.scene, [*cell.overrides, f"camera.resolution=[{k * cam.width},{k * cam.height}]"])
+    return [seq.scene(i) for i in range(seq.frames)]
 
 
 def render_cell(cell: Cell, scene, *, warmup=None, frames=None, floor_frames=0, count=True):

@@ -48,8 +48,9 @@ FIT_ON = {"iso": "A-iso", "hg": "A-hg"}  # where each phase function's parameter
 
 
 def settings(quick: bool) -> list[str]:
-    """The settings a run renders: the quick run (CI) leaves out D and E, which exercise no code A to C do not."""
-    return [s for s in SETTINGS if not (quick and s[0] in "DE")]
+    """The settings a run renders: the quick run (CI) leaves out C, D and E, which exercise no code A and B do
+    not (B is the one unfitted setting each phase's fits transfer to there; C cost CI 100 s)."""
+    return [s for s in SETTINGS if not (quick and s[0] in "CDE")]
 FIT_METHOD = "svs"  # the fits render with this method (the approximations' parameters are the method's own)
 SPREADING = ("svs", "half_angle")  # the methods with a propagating light buffer: Kniss and the spread
 LITERATURE = {"scattering": "octaves", "octaves": 3, "octave_scattering": 0.5, "octave_extinction": 0.5,

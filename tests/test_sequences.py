@@ -135,3 +135,67 @@ def test_the_default_update_sets_up_anew(tmp_path):
     sequence = render_sequence(get_method("reference"), scenes, params, warmup=0, frames=1)
     _assert_frames_equal(sequence, _fresh("reference", scenes, params))
     assert all(r.timings["setup_ms"] == 0.0 and r.timings["update_ms"] > 0 for r in sequence[1:])
+
+
+# ---------------------------------------------------------------------------- the runner: rows per frame
+
+
+def _cells(path: Path, methods=("svs",)):
+    from cloudbench.runner import Cell
+
+    return [Cell.make(str(path), m, {get_method(m).samples_param: 32}) for m in methods]
+
+
+def test_the_runner_writes_a_row_per_frame_with_the_temporal_metrics(tmp_path):
+    from cloudbench.metrics import rel_l2, temporal_errors
+    from cloudbench.refcache import reference_for
+    from cloudbench.runner import run_cells
+
+    scenes = _sequence(tmp_path, *MOVING, frames=4)
+    table = run_cells(_cells(tmp_path / "moving.toml"), tmp_path / "out", warmup=0, frames=1, progress=False,
+                      image_dir=tmp_path / "out" / "renders", count=False)
+    assert list(table["frame"]) == [0, 1, 2, 3] and set(table["sequence_frames"]) == {4}
+    assert table["cell_key"].nunique() == 1
+    key = table["cell_key"][0]
+    images = [np.load(tmp_path / "out" / "renders" / key / f"frame_{i:04d}" / "radiance.npy") for i in range(4)]
+    refs = [reference_for(s).radiance for s in scenes]
+    expected = temporal_errors(images, refs)
+    assert np.allclose(table["rel_l2"], [rel_l2(i, r) for i, r in zip(images, refs)], rtol=1e-6)
+    assert np.isnan(table["frame_jump"][0]) and np.allclose(table["frame_jump"][1:], expected["frame_jump"][1:])
+    assert np.allclose(table["temporal_error"], expected["temporal_error"]) and expected["temporal_error"] > 0
+    assert set(table["largest_jump_frame"]) == {expected["largest_jump_frame"]}
+    assert table["update_ms"][0] == 0.0 and (table["update_ms"][1:] > 0).all()
+    assert np.allclose(table["frame_cost_ms"], table["update_ms"] + table["frame_ms"])
+
+
+def test_a_sequence_cut_short_by_a_killed_run_is_rendered_again_whole(tmp_path):
+    import json
+
+    from cloudbench.runner import ResultTable, run_cells
+
+    _sequence(tmp_path, *ORBIT)
+    cells = _cells(tmp_path / "moving.toml")
+    out = tmp_path / "out"
+    run_cells(cells, out, warmup=0, frames=1, progress=False, count=False)
+    rows = [json.loads(line) for line in ResultTable(out).frame.to_json(orient="records", lines=True).splitlines()]
+    (out / "table.parquet").unlink()
+    (out / "table.csv").unlink()
+    (out / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:2]))  # frames 0 and 1 of 3
+    assert ResultTable(out).done_keys() == set()
+    table = run_cells(cells, out, warmup=0, frames=1, progress=False, count=False)
+    assert list(table["frame"]) == [0, 1, 2]
+
+
+def test_a_static_scene_is_one_row_at_frame_0_and_dask_declines_sequences(tmp_path):
+    from cloudbench.errors import ParameterError
+    from cloudbench.executor import Executor, run_cells
+    from cloudbench.runner import Cell
+
+    static = run_cells([Cell.make("cumulus", "svs", {"slices": 16}, ("camera.resolution=[16,16]",
+                                                                     "volume.resolution=[32,32,16]"))],
+                       tmp_path / "static", warmup=0, frames=1, progress=False, count=False)
+    assert list(static["frame"]) == [0] and list(static["sequence_frames"]) == [1]
+    _sequence(tmp_path, *ORBIT)
+    with pytest.raises(ParameterError, match="animated scene; sequences run on the local executor"):
+        run_cells(_cells(tmp_path / "moving.toml"), tmp_path / "dask", executor=Executor("dask", workers=1),
+                  progress=False)
