@@ -1,0 +1,211 @@
+"""Clouds that move (docs/design.md §16): three sequences of the cumulus, every real-time method and the cached
+variants, which pay their rebuilds in the frames whose sun or cloud changed, each frame scored against the
+quadrature of that frame.
+
+- `orbit`: the camera circles the cloud under a fixed sun, through the SVS case switch (v . l = 0, where svs and
+  half_angle turn their compositing order around): the popping that the reference does not have is the jump at
+  the switch;
+- `sun_sweep`: the sun climbs from 7 to 77 degrees above the horizon under a fixed view: every frame invalidates
+  a cached shadow or light volume;
+- `evolving`: the cumulus evolves in time (`volume.time`) under a fixed view and sun: every frame uploads a new
+  density and invalidates every cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cloudbench.experiment import Experiment
+from cloudbench.report import figure, markdown, ok_rows
+from cloudbench.runner import Cell
+
+from .common import QUADRATURE, realtime_methods
+
+SCENE = "cumulus"
+SUN = np.array([0.4, -0.3, 0.87])  # the scene's own sun, normalised below
+RADIUS, HEIGHT = 4.03, 0.45  # the scene's camera distance from the box's centre, and its height
+# the orbit's azimuths (degrees, about +z from +x): the shipped camera is at -85.7; the switch, where v . l = 0
+# for a camera looking at the centre, is at -138.2 (`switch_azimuth`)
+ORBIT_FROM, ORBIT_TO = -100.0, -175.0
+SUN_LOW, SUN_HIGH = [0.9, -0.35, 0.12], [0.2, -0.1, 0.97]
+EVOLVE_TO = 2.0  # volume.time at the last frame of `evolving`
+
+
+def frames(quick: bool) -> int:
+    return 6 if quick else 24
+
+
+def size(quick: bool) -> int:
+    return 32 if quick else 64
+
+
+def _keys(points: list[dict]) -> str:
+    """An [[animation.key]] array as one override's TOML value."""
+    def value(v):
+        return "[" + ",".join(f"{float(x):.9g}" for x in v) + "]" if isinstance(v, (list, tuple, np.ndarray)) \
+            else f"{float(v):.9g}"
+    return "[" + ", ".join("{" + ", ".join(f"{k}={value(v)}" for k, v in p.items()) + "}" for p in points) + "]"
+
+
+def orbit_position(azimuth_deg: float) -> list[float]:
+    a = math.radians(azimuth_deg)
+    return [RADIUS * math.cos(a), RADIUS * math.sin(a), HEIGHT]
+
+
+def switch_azimuth() -> float:
+    """The azimuth where the view vector of a camera at the orbit's radius and height, looking at the box's
+    centre, is perpendicular to the sun, between ORBIT_FROM and ORBIT_TO (bisection of v . l)."""
+    sun = SUN / np.linalg.norm(SUN)
+
+    def v_dot_l(az):
+        p = np.asarray(orbit_position(az))
+        return float(p @ sun) / np.linalg.norm(p)
+
+    lo, hi = ORBIT_FROM, ORBIT_TO
+    assert v_dot_l(lo) > 0 > v_dot_l(hi)
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if v_dot_l(mid) > 0 else (lo, mid)
+    return (lo + hi) / 2
+
+
+def sequences(quick: bool) -> dict[str, list[str]]:
+    """Each sequence's overrides of the cumulus: its frames and keyframes (the orbit a keyframe on the circle at
+    every frame, so the camera's path is the circle itself, not chords of it)."""
+    n = frames(quick)
+    azimuths = np.linspace(ORBIT_FROM, ORBIT_TO, n)
+    orbit = [{"frame": i, "camera.position": orbit_position(a)} for i, a in enumerate(azimuths)]
+    sweep = [{"frame": 0, "sun.direction": SUN_LOW}, {"frame": n - 1, "sun.direction": SUN_HIGH}]
+    evolve = [{"frame": 0, "volume.time": 0.0}, {"frame": n - 1, "volume.time": EVOLVE_TO}]
+    return {name: [f"animation.frames={n}", f"animation.key={_keys(keys)}"]
+            for name, keys in (("orbit", orbit), ("sun_sweep", sweep), ("evolving", evolve))}
+
+
+def variants() -> list[tuple[str, dict]]:
+    """Every real-time method at its defaults, and the cached variants (BR's shadow volume, the ray marcher's
+    light volume) beside their uncached selves."""
+    out = [(m, {}) for m in realtime_methods()]
+    out.append(("behrens_ratering", {"cache_shadow_volume": True}))
+    out += [("raymarch", {"shadow": "volume"}), ("raymarch", {"shadow": "volume", "cache_shadow_volume": True})]
+    return out
+
+
+def cells(quick: bool) -> list[Cell]:
+    n = size(quick)
+    base = [f"camera.resolution=[{n},{n}]", *(["volume.resolution=[64,64,32]"] if quick else [])]
+    return [Cell.make(SCENE, method, params, (*base, *over), {"sequence": name}, reference=QUADRATURE)
+            for name, over in sequences(quick).items() for method, params in variants()]
+
+
+def _summary(t):
+    g = t.groupby(["sequence", "variant"])
+    out = g.agg(mean_rel_l2=("rel_l2", "mean"), temporal_error=("temporal_error", "first"),
+                largest_jump=("largest_jump", "first"), at_frame=("largest_jump_frame", "first"),
+                mean_frame_cost_ms=("frame_cost_ms", "mean"), mean_update_ms=("update_ms", "mean"))
+    return out.reset_index()
+
+
+def cache_payment(t) -> list[dict]:
+    """On the sun sweep, each cached variant against its uncached twin, over the frames after the first (whose
+    sun changed): the medians of the cached variant's frame cost, the uncached one's, and the cached one's
+    frame_ms (its eye pass alone: the cache is rebuilt in its update). Paid means cached >= uncached - eye."""
+    s = t[(t["sequence"] == "sun_sweep") & (t["frame"] > 0)]
+    out = []
+    for cached, uncached in (("behrens_ratering (cached)", "behrens_ratering"),
+                             ("raymarch (volume, cached)", "raymarch (volume)")):
+        a, b = s[s["variant"] == cached], s[s["variant"] == uncached]
+        if not len(a) or not len(b):
+            continue
+        cost, twin, eye = (float(np.median(x)) for x in (a["frame_cost_ms"], b["frame_cost_ms"], a["frame_ms"]))
+        builds = int((a["stat_shadow_volume_builds"] == 1).sum()) if "stat_shadow_volume_builds" in a else 0
+        out.append({"cached": cached, "frames": len(a), "frames_rebuilt": builds, "median_cost_ms": cost,
+                    "uncached_median_cost_ms": twin, "eye_pass_ms": eye, "paid": cost >= twin - eye})
+    return out
+
+
+def verdict(table) -> list[str]:
+    """A cached variant must rebuild its cache in every frame of the sun sweep after the first (its sun moved
+    in each): a frame that kept it would render a stale shadow and cost less than it should."""
+    t = ok_rows(table)
+    if not len(t):
+        return [f"nothing rendered: all {len(table)} rows are refused"]
+    return [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} frames "
+            f"whose sun moved" for p in cache_payment(t) if p["frames_rebuilt"] != p["frames"]]
+
+
+def report(table, out, quick):
+    import pandas as pd
+
+    t = ok_rows(table)
+    lines = []
+    for name in sequences(quick):
+        s = t[t["sequence"] == name]
+
+        def draw(fig, ax, s=s, name=name):
+            for variant, g in s.groupby("variant"):
+                g = g.sort_values("frame")
+                ax.plot(g["frame"], g["rel_l2"], marker=".", label=variant)
+            if name == "orbit":  # between the frames either side of v . l = 0
+                az = np.linspace(ORBIT_FROM, ORBIT_TO, frames(quick))
+                ax.axvline(float(np.interp(switch_azimuth(), az[::-1], np.arange(len(az))[::-1])), color="k",
+                           ls=":", lw=1)
+            ax.set_xlabel("frame")
+            ax.set_ylabel("relative L2 error against the frame's quadrature")
+            ax.set_yscale("log")
+            ax.set_title(name)
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7)
+
+        lines += [figure(out / f"animation_{name}_error.png", draw), ""]
+    summary = _summary(t)
+
+    def draw_cost(fig, ax):
+        for name, g in summary.groupby("sequence"):
+            ax.scatter(g["mean_frame_cost_ms"], g["temporal_error"], label=name)
+            for _, r in g.iterrows():
+                ax.annotate(r["variant"], (r["mean_frame_cost_ms"], r["temporal_error"]), fontsize=5)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("mean frame cost, update included [ms]")
+        ax.set_ylabel("temporal error")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+
+    lines += [f"Error over the frames of each sequence (the orbit's dotted line: the SVS case switch, v . l = 0, "
+              f"at azimuth {switch_azimuth():.1f} degrees).", "",
+              figure(out / "animation_temporal_vs_cost.png", draw_cost), "",
+              "Temporal error (the frame-to-frame change the reference does not have, over the images: "
+              "docs/design.md §16) against the mean frame cost with its update.", "",
+              "Per sequence and variant: the mean rel-L2, the temporal error, the largest jump and its frame, and "
+              "the mean frame cost (update_ms + frame_ms) and update:", "",
+              markdown(summary), ""]
+    paid = cache_payment(t)
+    if paid:
+        lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "
+                  "update of every frame, so its cost is at least its uncached twin's minus its own eye pass:", "",
+                  markdown(pd.DataFrame(paid)), ""]
+    return lines
+
+
+def headline(table) -> str:
+    t = ok_rows(table)
+    s = _summary(t)
+    orbit = s[(s["sequence"] == "orbit")].sort_values("largest_jump", ascending=False)
+    if not len(orbit):
+        return "nothing rendered"
+    worst = orbit.iloc[0]
+    return (f"On the orbit through the SVS switch the largest frame-to-frame jump is {worst['variant']}'s, "
+            f"{worst['largest_jump']:.3g} of the image at frame {int(worst['at_frame'])}.")
+
+
+EXPERIMENT = Experiment(
+    title="clouds that move: per-frame error, temporal error and popping, and the cost of each frame",
+    cells=cells,
+    report=report,
+    timing={"quick": (0, 1), "full": (1, 3)},
+    save_images=True,
+    verdict=verdict,
+    headline=headline,
+)
