@@ -16,6 +16,8 @@ from cloudbench.errors import CloudbenchError
 _KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max", "reference"}
 METRICS = ("rel_l2", "rmse", "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "nan_count",
            "negative_count")
+# an animated scene's (docs/design.md §16): the sequence's, where a per-frame metric gates its worst frame
+SEQUENCE_METRICS = ("largest_jump", "temporal_error")
 
 
 def load_thresholds(path: Path | None = None) -> list[dict]:
@@ -33,8 +35,9 @@ def load_thresholds(path: Path | None = None) -> list[dict]:
         missing = {"name", "scene", "method", "metric", "max"} - set(case)
         if unknown or missing:
             raise CloudbenchError(f"{where}: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}")
-        if case["metric"] not in METRICS:
-            raise CloudbenchError(f"{where}: metric = {case['metric']!r}: must be one of {', '.join(METRICS)}")
+        if case["metric"] not in METRICS + SEQUENCE_METRICS:
+            raise CloudbenchError(f"{where}: metric = {case['metric']!r}: must be one of "
+                                  f"{', '.join(METRICS + SEQUENCE_METRICS)}")
         plugins.get_method(case["method"]).resolve_params(case.get("params", {}))  # names and ranges checked now
         ref = case.get("reference", {"method": plugins.DEFAULT_REFERENCE})
         if not isinstance(ref, dict) or set(ref) - {"method", "params"} or "method" not in ref:
@@ -52,7 +55,7 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
     """Every case (or those named in `only`) rendered and scored; `result` is pass, BREACH, or REFUSED (a gate
     case is meant to render, so a refusal fails it too). A missing back end is an error, not a row. Each row
     has its reference's own noise estimate, against which a Mitsuba-referenced case's margin is set."""
-    from cloudbench.runner import Cell, evaluate, sessions
+    from cloudbench.runner import Cell, Frames, evaluate, evaluate_sequence, load_frames, sessions
 
     cases = load_thresholds(path)
     if only is not None:  # a planted fault needs only the cases it is meant to breach
@@ -66,8 +69,18 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
     with sessions(cells):
         for case, cell in zip(cases, cells):
             # no counting frame: the gate reports no cost columns, and it cost about three frames per case
-            row, _, _ = evaluate(cell, warmup=0, frames=1, count=False)
-            value = row.get(case["metric"], math.nan)
+            scene = load_frames(cell.scene, cell.overrides)
+            if isinstance(scene, Frames):  # every frame's row; a per-frame metric gates the worst frame
+                frame_rows, _ = evaluate_sequence(cell, scene, cell.key(scene.content_hash()), warmup=0, frames=1)
+                row = frame_rows[0]
+                values = [r.get(case["metric"], math.nan) for r in frame_rows]
+                value = math.nan if any(v is None or not math.isfinite(v) for v in values) else max(values)
+            elif case["metric"] in SEQUENCE_METRICS:
+                raise CloudbenchError(f"check {case['name']}: metric {case['metric']} needs an animated scene "
+                                      f"([animation] with more than one frame); {cell.scene!r} is static")
+            else:
+                row, _, _ = evaluate(cell, scene, warmup=0, frames=1, count=False)
+                value = row.get(case["metric"], math.nan)
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
             result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"
             rows.append({"check": case["name"], "method": case["method"], "metric": case["metric"], "value": value,

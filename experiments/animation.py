@@ -110,7 +110,9 @@ def _summary(t):
 def cache_payment(t) -> list[dict]:
     """On the sun sweep, each cached variant against its uncached twin, over the frames after the first (whose
     sun changed): the medians of the cached variant's frame cost, the uncached one's, and the cached one's
-    frame_ms (its eye pass alone: the cache is rebuilt in its update). Paid means cached >= uncached - eye."""
+    frame_ms (its eye pass alone: the cache is rebuilt in its update). Paid means cached >= uncached - eye, to
+    within the timing's own spread: the median interquartile range of the uncached frames' timed repeats (0 with
+    one timed frame, the quick run), since the two costs hold the same build and differ by noise."""
     s = t[(t["sequence"] == "sun_sweep") & (t["frame"] > 0)]
     out = []
     for cached, uncached in (("behrens_ratering (cached)", "behrens_ratering"),
@@ -118,10 +120,12 @@ def cache_payment(t) -> list[dict]:
         a, b = s[s["variant"] == cached], s[s["variant"] == uncached]
         if not len(a) or not len(b):
             continue
-        cost, twin, eye = (float(np.median(x)) for x in (a["frame_cost_ms"], b["frame_cost_ms"], a["frame_ms"]))
+        cost, twin, eye, spread = (float(np.median(x)) for x in (a["frame_cost_ms"], b["frame_cost_ms"],
+                                                                  a["frame_ms"], b["frame_ms_spread"]))
         builds = int((a["stat_shadow_volume_builds"] == 1).sum()) if "stat_shadow_volume_builds" in a else 0
         out.append({"cached": cached, "frames": len(a), "frames_rebuilt": builds, "median_cost_ms": cost,
-                    "uncached_median_cost_ms": twin, "eye_pass_ms": eye, "paid": cost >= twin - eye})
+                    "uncached_median_cost_ms": twin, "eye_pass_ms": eye, "timing_spread_ms": spread,
+                    "paid": cost >= twin - eye - spread})
     return out
 
 
@@ -184,7 +188,8 @@ def report(table, out, quick):
     paid = cache_payment(t)
     if paid:
         lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "
-                  "update of every frame, so its cost is at least its uncached twin's minus its own eye pass:", "",
+                  "update of every frame, so its cost is at least its uncached twin's minus its own eye pass "
+                  "(`paid`, to within the uncached frames' timing spread):", "",
                   markdown(pd.DataFrame(paid)), ""]
     return lines
 

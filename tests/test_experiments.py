@@ -439,3 +439,37 @@ def test_commit_ignores_results_but_not_code(tmp_path):
     assert commit() == clean
     (repo / "cloudbench" / "errors.py").write_text((repo / "cloudbench" / "errors.py").read_text() + "\n# edit\n")
     assert commit().startswith(clean + "-dirty-")  # and a hash of the changes: two edits, two identities
+
+
+def test_check_catches_popping_a_frame_late(monkeypatch):
+    """The plant of issue "Clouds that move": the compositing order switched one frame late on the orbit through
+    the SVS switch. The first frame past v . l = 0 (frame 3) slices for its own view but blends in the order of the
+    frame before: a largest jump of 0.435 (svs) and 0.436 (half_angle) against maxima of 0.012 and 0.0068."""
+    import numpy as np
+
+    from cloudbench.methods.slice_method import GLSliceMethod
+
+    real, state = GLSliceMethod.frame_axes, {}
+
+    class Late:  # the frame's axes, with the order of the frame before
+        def __init__(self, axes, back_to_front):
+            self._axes, self.back_to_front = axes, back_to_front
+
+        def __getattr__(self, name):
+            return getattr(self._axes, name)
+
+    def late(self, sun, ratio):
+        axes = real(self, sun, ratio)
+        view = tuple(np.round(self.scene.camera.view_vector, 9))
+        before = state.get("before")
+        if before is not None and before[0] != view and before[1] != axes.back_to_front and "late" not in state:
+            state["late"] = (view, before[1])  # the first view past the switch, and the order before it
+        if state.get("late", (None,))[0] == view:
+            return Late(axes, state["late"][1])
+        state["before"] = (view, axes.back_to_front)
+        return axes
+
+    monkeypatch.setattr(GLSliceMethod, "frame_axes", late)
+    assert _breaches("svs-orbit-popping", "half-angle-orbit-popping") == {"svs-orbit-popping",
+                                                                          "half-angle-orbit-popping"}
+    assert state["late"][1] is False  # frame 2 composites front to back (case b): frame 3 kept it

@@ -199,3 +199,55 @@ def test_a_static_scene_is_one_row_at_frame_0_and_dask_declines_sequences(tmp_pa
     with pytest.raises(ParameterError, match="animated scene; sequences run on the local executor"):
         run_cells(_cells(tmp_path / "moving.toml"), tmp_path / "dask", executor=Executor("dask", workers=1),
                   progress=False)
+
+
+# ---------------------------------------------------------------------------- evolving clouds through every method
+
+EVOLVING = ("volume.time = 0.0", "volume.time = 0.7")
+
+
+def _through_every_gl_method(scenes):
+    """Every real-time GL method renders every frame: finite, non-negative, each frame's density uploaded, and the
+    frames differ (the cloud moved); returns the sequences."""
+    from cloudbench.plugins import method_names
+
+    out = {}
+    with gl.sharing():
+        for name in method_names(builtin=True):
+            cls = get_method(name)
+            if cls.kind not in ("slice", "march"):
+                continue
+            params = {cls.samples_param: 32, **({"shadow_resolution": 64} if name == "behrens_ratering" else {})}
+            frames = render_sequence(cls, scenes, params, warmup=0, frames=1)
+            assert all(np.isfinite(r.radiance).all() and (r.radiance >= 0).all() for r in frames), name
+            assert all(r.timings["upload_ms"] > 0 for r in frames[1:]), name
+            assert all(not np.array_equal(a.radiance, b.radiance) for a, b in zip(frames, frames[1:])), name
+            out[name] = frames
+    assert {"svs", "half_angle", "behrens_ratering", "raymarch"} <= set(out)
+    return out
+
+
+def test_an_evolving_cumulus_of_8_frames_renders_through_every_gl_method(tmp_path):
+    scenes = _sequence(tmp_path, *EVOLVING, frames=8)
+    assert all(changes(a, b) == {"volume"} for a, b in zip(scenes, scenes[1:]))
+    _through_every_gl_method(scenes)
+
+
+def test_an_openvdb_sequence_of_8_frames_renders_through_every_gl_method(tmp_path):
+    """The evolving cumulus written as cloud_0000.vdb .. cloud_0007.vdb (as Houdini and EmberGen export a
+    sequence), read back by OpenVDB frame by frame: the same grids, and every GL method renders them."""
+    from cloudbench.scene import vdb
+
+    evolving = _sequence(tmp_path, *EVOLVING, frames=8, name="evolving")
+    for i, scene in enumerate(evolving):
+        vdb.write_vdb(tmp_path / f"cloud_{i:04d}.vdb", scene.density, scene.box_min, scene.box_max)
+    volume = SMALL[SMALL.index("[volume]"):SMALL.index("[medium]")]
+    files = SMALL.replace(volume, '[volume]\nfile = "cloud_{frame:04d}.vdb"\nbox_min = [-1.0, -1.0, -0.5]\n'
+                                  'box_max = [1.0, 1.0, 0.5]\n\n')
+    path = tmp_path / "files.toml"
+    path.write_text(files + "\n[animation]\nframes = 8\n")
+    seq = load_sequence(path)
+    scenes = [seq.scene(i) for i in range(seq.frames)]
+    for a, b in zip(scenes, evolving):  # the grid as written (float32 through OpenVDB), on the same box
+        assert np.allclose(a.density, b.density, atol=1e-6) and np.allclose(a.box_min, b.box_min)
+    _through_every_gl_method(scenes)
