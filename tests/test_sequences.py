@@ -251,3 +251,45 @@ def test_an_openvdb_sequence_of_8_frames_renders_through_every_gl_method(tmp_pat
     for a, b in zip(scenes, evolving):  # the grid as written (float32 through OpenVDB), on the same box
         assert np.allclose(a.density, b.density, atol=1e-6) and np.allclose(a.box_min, b.box_min)
     _through_every_gl_method(scenes)
+
+
+# ---------------------------------------------------------------------------- the animation experiment
+
+
+def test_the_animation_sequences_cross_the_switch_sweep_the_sun_and_evolve_the_cloud():
+    from cloudbench.experiments import animation
+
+    seqs = {name: load_sequence("cumulus", ["volume.resolution=[16,16,8]", "camera.resolution=[8,8]", *over])
+            for name, over in animation.sequences(True).items()}
+    orbit = [seqs["orbit"].scene(i) for i in range(seqs["orbit"].frames)]
+    v_dot_l = [float(s.camera.view_vector @ s.sun.direction) for s in orbit]
+    assert v_dot_l[0] > 0 > v_dot_l[-1] and sum(a > 0 >= b for a, b in zip(v_dot_l, v_dot_l[1:])) == 1
+    assert all(changes(a, b) == {"camera"} for a, b in zip(orbit, orbit[1:]))
+    sweep = [seqs["sun_sweep"].scene(i) for i in range(seqs["sun_sweep"].frames)]
+    elevation = [float(np.degrees(np.arcsin(s.sun.direction[2]))) for s in sweep]
+    assert elevation[0] < 10 and elevation[-1] > 70 and np.all(np.diff(elevation) > 0)
+    evolving = seqs["evolving"]
+    assert all(changes(evolving.scene(i), evolving.scene(i + 1)) == {"volume"} for i in range(evolving.frames - 1))
+
+
+def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_the_sun_moved():
+    import pandas as pd
+
+    from cloudbench.experiments import animation
+    from cloudbench.report import ok_rows
+
+    def rows(builds):
+        common = {"sequence": "sun_sweep", "status": "ok", "method": "behrens_ratering", "frame_ms_spread": 0.0}
+        out = []
+        for f in range(4):
+            out.append({**common, "param_cache_shadow_volume": True, "frame": f, "frame_cost_ms": 300.0,
+                        "frame_ms": 15.0, "stat_shadow_volume_builds": builds})
+            out.append({**common, "param_cache_shadow_volume": False, "frame": f, "frame_cost_ms": 310.0,
+                        "frame_ms": 300.0, "stat_shadow_volume_builds": 1})
+        return pd.DataFrame(out)
+
+    assert animation.verdict(rows(1)) == []
+    assert animation.cache_payment(ok_rows(rows(1)))[0]["paid"]
+    problems = animation.verdict(rows(0))
+    assert problems == ["behrens_ratering (cached): rebuilt its cache in 0 of the sun sweep's 3 frames whose sun "
+                        "moved"]
