@@ -163,6 +163,7 @@ class Method:
         self.memory: dict[str, int] = {}  # resource name -> bytes it occupies (stats.memory_bytes)
         self.images: tuple[np.ndarray, np.ndarray] | None = None  # the last frame, for the default `read`
         self.measured_frames = 0  # how many of the last frames the protocol times (set by `render`)
+        self.in_sequence = False  # set by `render_sequence` before set-up: later frames will come through `update`
 
     @classmethod
     def param(cls, name: str) -> Param:
@@ -235,6 +236,7 @@ class Method:
         what the change leaves valid (`caches`) and rebuilds the rest."""
         self.close()
         type(self).__init__(self, scene, **self.given)
+        self.in_sequence = True
         self.setup()
 
     def finish(self) -> None:
@@ -312,9 +314,10 @@ def render_sequence(method_cls: type[Method], scenes, params: dict | None = None
     """The measuring protocol over the frames of a sequence (docs/design.md §16): every frame's scene is asked
     whether the method renders it before any set-up (a refusal of one frame refuses the sequence); set-up on the
     first frame, timed apart, and its warm-up frames; then per frame the update to its scene (none for the
-    first: `update_ms` 0), timed once, and `frames` timed frames. A frame's cost is update_ms + frame_ms: a
-    cache the change invalidates is rebuilt in one of them. One result per frame; a one-frame sequence is
-    `render`'s static case, with update_ms 0."""
+    first: `update_ms` 0), timed once, and `frames` timed frames (their median: frame_ms). A frame's cost,
+    `frame_cost_ms`, is update_ms plus the first timed frame after the update, what a renderer showing each frame
+    once pays: a cache the change invalidates is rebuilt in one of the two. One result per frame; a one-frame
+    sequence is `render`'s static case, with update_ms 0."""
     scenes = list(scenes)
     if not scenes:
         raise ParameterError("render_sequence: no frames")
@@ -324,6 +327,7 @@ def render_sequence(method_cls: type[Method], scenes, params: dict | None = None
         except Refused as exc:
             raise Refused(exc.method, exc.reason, f"{exc.message} (at frame {i})") from None
     method = method_cls(scenes[0], **(params or {}))
+    method.in_sequence = len(scenes) > 1
     warmup = method_cls.warmup_frames if warmup is None else warmup
     frames = method_cls.timed_frames if frames is None else frames
     if frames < 1:
@@ -340,7 +344,9 @@ def render_sequence(method_cls: type[Method], scenes, params: dict | None = None
                 method.finish()
                 update_ms = (time.perf_counter() - t0) * 1e3
             result = _measure(method, warmup if i == 0 else 0, frames, 0, count, setup=i == 0)
-            result.timings.update(update_ms=update_ms, frame_cost_ms=update_ms + result.timings["frame_ms"])
+            # what a renderer pays for the frame: its update and the first render after it (the repeats' median
+            # is the frame's steady state: a cache or page a first render warmed is warm in the repeats)
+            result.timings.update(update_ms=update_ms, frame_cost_ms=update_ms + result.timings["frame_ms_all"][0])
             out.append(result)
     except Refused as exc:
         raise RuntimeError(f"method {method_cls.name} raised Refused after set-up began: {exc}") from exc

@@ -133,13 +133,14 @@ class ResultTable:
             return set()
         if "sequence_frames" not in f:  # a table from before sequences: every row a static cell's
             return set(f["cell_key"])
+        # a frame rendered twice (a partial sequence's rows left in the journal, then the whole sequence again
+        # before a killed run could write the table): the later row, the whole sequence's
+        f = f.assign(frame=f["frame"].fillna(0)).drop_duplicates(["cell_key", "frame"], keep="last")
         counted = f.assign(sequence_frames=f["sequence_frames"].fillna(1))
-        whole = counted.groupby("cell_key").agg(rows=("sequence_frames", "size"), frames=("sequence_frames", "max"),
+        whole = counted.groupby("cell_key").agg(rows=("frame", "nunique"), frames=("sequence_frames", "max"),
                                                 refused=("status", lambda x: (x == "refused").any()))
         done = set(whole.index[(whole["rows"] >= whole["frames"]) | whole["refused"]])
-        partial = ~f["cell_key"].isin(done)
-        if partial.any():
-            self.frame = f[~partial].reset_index(drop=True)
+        self.frame = f[f["cell_key"].isin(done)].reset_index(drop=True)
         return done
 
     def append(self, row: dict) -> None:

@@ -149,8 +149,9 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     scripts, divs = _plots(ok)
     images = _row_images(ok, folder, page_dir, _shown_images(previous, page_dir))
     _remove_unshown_images(page_dir, images)
-    for png in sorted(folder.glob("*.png")):  # the report's own figures, beside the page that shows them
-        atomic.write_bytes(page_dir / png.name, png.read_bytes())
+    # the report's own figures and videos, beside the page that shows them
+    for asset in sorted([*folder.glob("*.png"), *folder.glob("*.mp4")]):
+        atomic.write_bytes(page_dir / asset.name, asset.read_bytes())
     body = [
         '<nav><a href="../index.html">all experiments</a></nav>',
         f"<h1>{_e(name)}: {_e(exp.title)}</h1>",

@@ -13,6 +13,7 @@ quadrature of that frame.
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -100,11 +101,18 @@ def cells(quick: bool) -> list[Cell]:
 
 
 def _summary(t):
+    """Per sequence and variant. The costs are the means over the frames after the first: frame 0's leaves out
+    its set-up (and a cached variant's first build with it), every later frame pays its update."""
     g = t.groupby(["sequence", "variant"])
     out = g.agg(mean_rel_l2=("rel_l2", "mean"), temporal_error=("temporal_error", "first"),
-                largest_jump=("largest_jump", "first"), at_frame=("largest_jump_frame", "first"),
-                mean_frame_cost_ms=("frame_cost_ms", "mean"), mean_update_ms=("update_ms", "mean"))
+                largest_jump=("largest_jump", "first"), at_frame=("largest_jump_frame", "first"))
+    later = t[t["frame"] > 0].groupby(["sequence", "variant"])
+    out = out.join(later.agg(mean_frame_cost_ms=("frame_cost_ms", "mean"), mean_update_ms=("update_ms", "mean")))
     return out.reset_index()
+
+
+# each cached variant and its uncached twin, by their series labels (Method.label)
+CACHED_PAIRS = (("behrens_ratering (cached)", "behrens_ratering"), ("raymarch (volume, cached)", "raymarch (volume)"))
 
 
 def cache_payment(t) -> list[dict]:
@@ -115,8 +123,7 @@ def cache_payment(t) -> list[dict]:
     one timed frame, the quick run), since the two costs hold the same build and differ by noise."""
     s = t[(t["sequence"] == "sun_sweep") & (t["frame"] > 0)]
     out = []
-    for cached, uncached in (("behrens_ratering (cached)", "behrens_ratering"),
-                             ("raymarch (volume, cached)", "raymarch (volume)")):
+    for cached, uncached in CACHED_PAIRS:
         a, b = s[s["variant"] == cached], s[s["variant"] == uncached]
         if not len(a) or not len(b):
             continue
@@ -135,8 +142,79 @@ def verdict(table) -> list[str]:
     t = ok_rows(table)
     if not len(t):
         return [f"nothing rendered: all {len(table)} rows are refused"]
-    return [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} frames "
-            f"whose sun moved" for p in cache_payment(t) if p["frames_rebuilt"] != p["frames"]]
+    paid = cache_payment(t)
+    missing = [f"{cached} or {uncached}: no rows on the sun sweep to compare" for cached, uncached in CACHED_PAIRS
+               if cached not in {p["cached"] for p in paid}]
+    return missing + [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} "
+                      f"frames whose sun moved" for p in paid if p["frames_rebuilt"] != p["frames"]]
+
+
+# each tile of a video upscaled this many times (nearest), so a 32- or 64-pixel frame is not a speck
+VIDEO_SCALE = {True: 4, False: 2}
+VIDEO_FPS = 4
+
+
+def _difference_tile(radiance, reference):
+    """Image minus reference in luminance, white at 0, red where brighter and blue where darker, full colour at
+    20% of the reference's peak (the site's difference maps' scale)."""
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    peak = float(np.max(reference @ lum)) or 1.0
+    d = np.clip(np.nan_to_num((radiance - reference) @ lum / (0.2 * peak)), -1.0, 1.0)
+    rgb = np.ones(d.shape + (3,))
+    rgb[..., 0] -= np.clip(-d, 0, 1)
+    rgb[..., 1] -= np.abs(d)
+    rgb[..., 2] -= np.clip(d, 0, 1)
+    return rgb
+
+
+def video(t, name: str, out, quick: bool) -> str:
+    """One MP4 (H.264, imageio's ffmpeg) of a sequence: a row per variant, its frame beside the quadrature's and
+    their difference; the markdown (raw HTML) that plays it, or "" where the frames were not kept."""
+    import imageio.v3 as iio
+
+    from cloudbench import atomic
+    from cloudbench.imageio import display_srgb
+    from cloudbench.refcache import lookup
+    from cloudbench.scene import load_sequence
+
+    s = t[t["sequence"] == name]
+    if not len(s):
+        return ""
+    path = out / f"animation_{name}.mp4"
+    variants = sorted(s["variant"].unique())
+    caption = (f"{name}: each row one variant ({', '.join(variants)}), beside the frame's quadrature and their "
+               f"difference (red brighter, blue darker, full at 20% of the reference's peak), {VIDEO_FPS} frames a "
+               f"second.")
+    # where the renders or references are not here (a fresh clone has neither), the video made with them stays
+    kept = f'<video src="{path.name}" controls loop muted playsinline></video>\n\n{caption}' if path.exists() else ""
+    first = s.iloc[0]
+    seq = load_sequence(SCENE, json.loads(first["scene_overrides"]))
+    rows = []
+    for i in range(seq.frames):
+        scene = seq.scene(i)
+        ref = lookup(scene, *QUADRATURE)
+        if ref is None:
+            return kept
+        tiles = []
+        for variant in variants:
+            row = s[(s["variant"] == variant) & (s["frame"] == i)]
+            if not len(row):
+                return kept
+            saved = out / "renders" / str(row["cell_key"].iloc[0]) / f"frame_{i:04d}" / "radiance.npy"
+            if not saved.exists():
+                return kept
+            image = np.load(saved)
+            tiles.append(np.concatenate([display_srgb(image, scene.exposure), display_srgb(ref.radiance,
+                                         scene.exposure), _difference_tile(image, ref.radiance)], axis=1))
+        rows.append(np.concatenate(tiles, axis=0))
+    k = VIDEO_SCALE[quick]
+    frames = [np.repeat(np.repeat(np.round(f * 255).astype(np.uint8), k, axis=0), k, axis=1) for f in rows]
+    frames = [f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2] for f in frames]  # yuv420p: even sides
+    with atomic.atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=VIDEO_FPS, codec="libx264",
+                    output_params=["-pix_fmt", "yuv420p", "-movflags", "+faststart"], macro_block_size=1)
+    width = frames[0].shape[1]
+    return f'<video src="{path.name}" controls loop muted playsinline width="{width}"></video>\n\n{caption}'
 
 
 def report(table, out, quick):
@@ -163,6 +241,9 @@ def report(table, out, quick):
             ax.legend(fontsize=7)
 
         lines += [figure(out / f"animation_{name}_error.png", draw), ""]
+        clip = video(t, name, out, quick)
+        if clip:
+            lines += [clip, ""]
     summary = _summary(t)
 
     def draw_cost(fig, ax):

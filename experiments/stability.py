@@ -39,13 +39,15 @@ class Case:
     default_config: bool = True  # False: a paper-formulation or precision variant, expected to misbehave
     refusals: dict = field(default_factory=dict)  # method -> the declared reason it is expected to refuse with
     samples: int | None = None  # samples along a ray (slices or steps), for the real-time methods only
+    sequence: bool = False  # an animated case: a row per frame, no 4x render
 
 
 def _volume_file(name: str) -> str:
     """A grid shipped in the scenes' data folder: single_voxel.npy is 16x16x8 zeros with [8, 8, 4] = 1;
     thin_sheet.npy is 32x32x16 zeros with [4:28, 4:28, 8] = 1, one voxel thick (the thinnest support the
     filter allows); cumulus_64x64x32.vdb is the OpenVDB file of scene cumulus_vdb (the cumulus box, which
-    the scene's own box_min / box_max give here)."""
+    the scene's own box_min / box_max give here); pulse_{frame:04d}.npy is a three-frame sequence, the single
+    voxel, then an all-zero grid, then the voxel again."""
     # relative to the scene file (scenes/, installed or not), so a stored table loads its scenes on any machine
     return f'volume.file="data/{name}"'
 
@@ -113,6 +115,18 @@ def cases(quick: bool, res: str) -> list[Case]:
                              ("sun at the horizon", ("sun.direction=[0.8,-0.6,0.0]",)),
                              ("hg g=0.8 (P1 term)", ("medium.phase=\"hg\"", "medium.hg_g=0.8"))):
         out.append(Case(f"diffusion, {label}", overrides, diffusion, realtime))
+    # Sequences (docs/design.md §16): each frame is a row, and the pair passes only where every frame does. What
+    # a frame hands the next (kept caches, an uploaded density, a slicing) must survive an empty frame, a sun
+    # that crosses the horizon and a camera that passes through the box.
+    out.append(Case("sequence: the volume empty for a frame", (_volume_file("pulse_{frame:04d}.npy"),
+                                                               "animation.frames=3"), sequence=True))
+    out.append(Case("sequence: the sun crossing the horizon", (
+        "animation.frames=3", "animation.key=[{frame=0, sun.direction=[0.8,-0.45,0.4]}, "
+        "{frame=2, sun.direction=[0.8,-0.45,-0.4]}]"), sequence=True))
+    out.append(Case("sequence: the camera through the box", (
+        "animation.frames=3", "animation.key=[{frame=0, camera.position=[0.2,-3.0,0.3], "
+        "camera.look_at=[0.2,0.0,0.3]}, {frame=2, camera.position=[0.2,3.0,0.3], camera.look_at=[0.2,6.0,0.3]}]"),
+        refusals=in_medium, sequence=True))
     # Allocation failures: before, a shadow volume the driver could not allocate rendered black, silently.
     # Where a device takes 4096^2 x 201 layers as a 3-D texture, the 13 GB still exceed the budget.
     out.append(Case("shadow volume beyond the device", (), {"shadow_resolution": 4096}, ("behrens_ratering",),
@@ -157,7 +171,7 @@ def cells(quick: bool) -> list[Cell]:
                       "expected_refusal": case.refusals.get(method, "")}
             out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels, reference=QUADRATURE))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
-            if (method in realtime and case.samples is None and not case.refusals
+            if (method in realtime and case.samples is None and not case.refusals and not case.sequence
                     and not (quick and (method == "behrens_ratering" or case.name not in QUICK_CONVERGENCE))):
                 finer = plugins.get_method(method).refined(params, 4)
                 out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4},
@@ -249,10 +263,32 @@ def judge(table):
     return t
 
 
+def pairs(t):
+    """The judged rows with a sequence's frames made one (case, method) row: it passes only where every frame
+    passes, and its worst frame stands for it (the largest max_radiance over its bound, NaN and negative counts
+    summed); `failing_frames` lists the frames that do not pass. A static case is its one row."""
+    if "sequence_frames" not in t or not (t["sequence_frames"].fillna(1) > 1).any():
+        return t.assign(failing_frames="")
+    out = []
+    for _, g in t.groupby(["case", "method", "samples_factor"], sort=False, dropna=False):
+        if len(g) == 1:
+            out.append(g.iloc[0].to_dict() | {"failing_frames": ""})
+            continue
+        worst = g.loc[(g["max_radiance"] / g["bound"]).fillna(np.inf).idxmax()].to_dict()
+        bad = g[~g["passes"] & ~g["not_applicable"]]
+        worst.update(passes=bool(g["passes"].all()), not_applicable=bool(g["not_applicable"].all()),
+                     unexpected_refusal=bool(g["unexpected_refusal"].any()), bounded=bool(g["bounded"].all()),
+                     nan_count=g["nan_count"].sum(), negative_count=g["negative_count"].sum(),
+                     failing_frames=",".join(str(int(f)) for f in bad["frame"]), rel_l2=g["rel_l2"].max())
+        out.append(worst)
+    return pd.DataFrame(out)
+
+
 def verdict(table) -> list[str]:
     """The suite's assertion: every method at its default configuration passes every case it is meant to
-    render; a refusal counts only where the case expects it, for the reason it names."""
-    t = judge(table)
+    render; a refusal counts only where the case expects it, for the reason it names. A sequence passes only
+    where every frame does."""
+    t = pairs(judge(table))
     if not (t["status"] == "ok").any():
         return [f"nothing rendered: all {len(t)} rows are refused"]
     base = t[(t["samples_factor"] == 1) & t["default_config"].astype(bool)]
@@ -261,13 +297,15 @@ def verdict(table) -> list[str]:
                 f"{'refusal ' + repr(r['expected_refusal']) if r['expected_refusal'] else 'a render'}"
                 for _, r in base[base["unexpected_refusal"]].iterrows()]
     bad = base[(base["status"] == "ok") & ~base["passes"]]
-    return problems + [f"{r['method']} on '{r['case']}': {r['nan_count']:.0f} NaN/Inf, {r['negative_count']:.0f} "
+    return problems + [f"{r['method']} on '{r['case']}'"
+                       f"{' (frames ' + r['failing_frames'] + ')' if r['failing_frames'] else ''}: "
+                       f"{r['nan_count']:.0f} NaN/Inf, {r['negative_count']:.0f} "
                        f"negative, max {r['max_radiance']:.4g} against bound {r['bound']:.4g}"
                        for _, r in bad.iterrows()]
 
 
 def report(table, out, quick):
-    t = judge(table)
+    t = pairs(judge(table))
     base = t[t["samples_factor"] == 1]
     verdicts = base.assign(result=np.select([base["passes"], base["not_applicable"]], ["pass", "n/a"], "FAIL"))
     summary = verdicts.pivot_table(index="case", columns="method", values="result", aggfunc="first")
@@ -331,7 +369,7 @@ def _worst_grid(base, out, count=6):
 
 
 def headline(table) -> str:
-    t = judge(table)
+    t = pairs(judge(table))
     base = t[t["samples_factor"] == 1]
     default = base[base["default_config"].astype(bool)]
 

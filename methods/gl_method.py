@@ -82,6 +82,7 @@ class GLMethod(CostAccounting, Method):
         self.diffusion: diffusion_gl.DiffusionSolve | None = None  # set up by setup_gl where scattering = diffusion
         self.diffusion_ms: float | None = None
         self.resources: dict[str, object] = {}  # name -> the texture or buffer `allocate` made under it
+        self.compiled: dict[tuple, object] = {}  # (vertex, shader, defines) -> a program this render owns
         # `update`'s hand-over to the next set-up: what it keeps (context, density texture, resources whose size
         # the new frame's plan keeps, valid caches); empty for a first set-up
         self.carried: dict = {}
@@ -187,8 +188,11 @@ class GLMethod(CostAccounting, Method):
         from cloudbench.scene.model import changes
 
         changed = changes(self.scene, scene)
-        if not changed:
+        if not changed:  # nothing to upload or rebuild; this frame reports only what it does itself
             self.scene, self.changed, self.upload_ms, self.updated = scene, changed, None, True
+            self.diffusion_ms = None
+            if hasattr(self, "shadow_volume_builds"):
+                self.shadow_volume_builds, self.shadow_volume_ms = 0, None
             return
         valid = {name for name, deps in self.caches.items() if not set(deps) & changed and self.cache_built(name)}
         before = self.planned_textures()
@@ -208,7 +212,8 @@ class GLMethod(CostAccounting, Method):
         # release what the next set-up makes again (framebuffers, vertex arrays, resized buffers); never the
         # context or a density texture, which are handed over (or, a replaced owned volume, released above)
         ctx.detect_framebuffer(0).use()
-        kept = {id(obj) for obj in keep.values()}
+        programs = dict(self.compiled)  # outside a session this render owns its programs: kept, not compiled again
+        kept = {id(obj) for obj in [*keep.values(), *programs.values()]}
         for obj in reversed(self.owned):
             if id(obj) not in kept:
                 obj.release()
@@ -218,12 +223,13 @@ class GLMethod(CostAccounting, Method):
         self.owned, self.ctx = [], None  # __init__ would make them anew; close() must not release them twice
         type(self).__init__(self, scene, **self.given)
         self.gpu_ns, self.cpu_ns, self.samples = measured
+        self.in_sequence = True
         self.carried = {"ctx": (ctx, ctx_shared), "volume": (volume, volume_shared), "resources": keep,
-                        "valid": valid, "diffusion": kept_diffusion}
+                        "valid": valid, "diffusion": kept_diffusion, "programs": programs}
         try:
             self.setup()
-        finally:
-            for obj in self.carried.get("resources", {}).values():  # kept for a resource this set-up did not make
+        finally:  # kept for a resource or a program this set-up did not make again
+            for obj in [*self.carried.get("resources", {}).values(), *self.carried.get("programs", {}).values()]:
                 obj.release()
             self.carried = {"valid": valid}
         self.changed, self.upload_ms, self.updated = changed, upload_ms, True
@@ -253,7 +259,10 @@ class GLMethod(CostAccounting, Method):
         else:
             self.ctx, self.ctx_shared = acquire_context()
             gl.check(self.ctx, "left over by an earlier render in this context")
-            self.volume, self.volume_shared = acquire_volume(self.ctx, s)
+            # a sequence's frames write their densities into one texture of the render's own (`in_sequence`, set
+            # by render_sequence), so every frame's upload is the same write; a static render shares the session's
+            self.volume, self.volume_shared = (gl.upload_volume(self.ctx, s) if self.in_sequence
+                                               else acquire_volume(self.ctx, s))
         gl.check(self.ctx, f"uploading density_texture ({gl.describe(self.volume)})")
         self.memory["density_texture"] = texture_bytes(self.volume)
         dtype, _ = PRECISION[self.p["precision"]]
@@ -281,6 +290,9 @@ class GLMethod(CostAccounting, Method):
                 self.memory[name] = texture_bytes(tex)
                 self.carried["resources"].pop(name, None)
                 self.own(tex)
+            for spec, prog in list(self.carried["programs"].items()):  # its passes' programs, if this render owns them
+                if any(prog is mine for mine in kept.programs.values()):
+                    self.compiled[spec] = self.own(self.carried["programs"].pop(spec))
             return
         self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
         self.diffusion_ms = self.timed_build(self.diffusion.solve)
@@ -314,12 +326,17 @@ class GLMethod(CostAccounting, Method):
         return prog
 
     def _compile(self, vertex, shader, defines):
-        """The program, from the session's compiled ones where it has it (then the session releases it)."""
-        if vertex is None:
-            prog = gl.compute_program(self.ctx, shader, defines)
-        else:
-            prog = gl.program(self.ctx, vertex, shader, defines)
-        return prog if gl.is_shared(prog) else self.own(prog)
+        """The program, from the session's compiled ones where it has it (then the session releases it), or, after
+        an update outside a session, the one this render compiled for the frame before."""
+        spec = (vertex, shader, repr(sorted(defines.items())))
+        prog = self.carried.get("programs", {}).pop(spec, None)
+        if prog is None:
+            prog = gl.compute_program(self.ctx, shader, defines) if vertex is None else \
+                gl.program(self.ctx, vertex, shader, defines)
+        if gl.is_shared(prog):
+            return prog
+        self.compiled[spec] = prog
+        return self.own(prog)
 
     def vertex_array(self, prog, buffer=None):
         """The program's vertex array over `buffer` (the slice index buffer, "2f" (slice, vertex) pairs:

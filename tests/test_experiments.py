@@ -470,6 +470,6 @@ def test_check_catches_popping_a_frame_late(monkeypatch):
         return axes
 
     monkeypatch.setattr(GLSliceMethod, "frame_axes", late)
-    assert _breaches("svs-orbit-popping", "half-angle-orbit-popping") == {"svs-orbit-popping",
-                                                                          "half-angle-orbit-popping"}
+    table = run_check(verbose=False, only=["svs-orbit-popping", "half-angle-orbit-popping"]).set_index("check")
+    assert list(table["result"]) == ["BREACH", "BREACH"] and (table["value"] > 0.3).all()
     assert state["late"][1] is False  # frame 2 composites front to back (case b): frame 3 kept it

@@ -70,11 +70,12 @@ def test_every_frame_of_a_moving_sequence_is_its_fresh_render(tmp_path, name, pa
         _assert_frames_equal(sequence, _fresh(name, scenes, params))
     assert [r.timings["update_ms"] for r in sequence][0] == 0.0
     for r in sequence[1:]:
-        assert r.timings["update_ms"] > 0 and r.timings["frame_cost_ms"] == r.timings["update_ms"] + r.timings[
-            "frame_ms"]
+        assert r.timings["update_ms"] > 0
         assert r.stats["changed"] == "camera,sun,volume" and r.timings["upload_ms"] > 0
-    if params.get("cache_shadow_volume"):  # the sun moved in every frame: a cached volume is rebuilt in each
+    if params.get("cache_shadow_volume"):  # the sun moved in every frame: a cached volume is rebuilt in each,
+        # in its update (its time inside update_ms)
         assert all(r.stats["shadow_volume_builds"] == 1 and r.timings["shadow_volume_ms"] > 0 for r in sequence)
+        assert all(r.timings["update_ms"] >= r.timings["shadow_volume_ms"] for r in sequence[1:])
     if params.get("scattering") == "diffusion":
         assert all(r.timings["diffusion_ms"] > 0 for r in sequence)
 
@@ -134,7 +135,7 @@ def test_the_default_update_sets_up_anew(tmp_path):
     params = {"step": 0.02, "error_estimate": False}
     sequence = render_sequence(get_method("reference"), scenes, params, warmup=0, frames=1)
     _assert_frames_equal(sequence, _fresh("reference", scenes, params))
-    assert all(r.timings["setup_ms"] == 0.0 and r.timings["update_ms"] > 0 for r in sequence[1:])
+    assert all(r.timings["setup_ms"] == 0.0 for r in sequence[1:])
 
 
 # ---------------------------------------------------------------------------- the runner: rows per frame
@@ -165,7 +166,7 @@ def test_the_runner_writes_a_row_per_frame_with_the_temporal_metrics(tmp_path):
     assert np.allclose(table["temporal_error"], expected["temporal_error"]) and expected["temporal_error"] > 0
     assert set(table["largest_jump_frame"]) == {expected["largest_jump_frame"]}
     assert table["update_ms"][0] == 0.0 and (table["update_ms"][1:] > 0).all()
-    assert np.allclose(table["frame_cost_ms"], table["update_ms"] + table["frame_ms"])
+    assert np.allclose(table["frame_cost_ms"], table["update_ms"] + table["frame_ms"])  # one timed frame each
 
 
 def test_a_sequence_cut_short_by_a_killed_run_is_rendered_again_whole(tmp_path):
@@ -184,6 +185,26 @@ def test_a_sequence_cut_short_by_a_killed_run_is_rendered_again_whole(tmp_path):
     assert ResultTable(out).done_keys() == set()
     table = run_cells(cells, out, warmup=0, frames=1, progress=False, count=False)
     assert list(table["frame"]) == [0, 1, 2]
+
+
+def test_a_frame_rendered_twice_by_a_resumed_run_is_one_row(tmp_path):
+    """A partial sequence's rows stay in the journal; the rerun appends the whole sequence and is killed before
+    it writes the table: the next load has frames 0 and 1 twice. The cell is done, once, with the later rows."""
+    import json
+
+    from cloudbench.runner import ResultTable, run_cells
+
+    _sequence(tmp_path, *ORBIT)
+    out = tmp_path / "out"
+    table = run_cells(_cells(tmp_path / "moving.toml"), out, warmup=0, frames=1, progress=False, count=False)
+    rows = [json.loads(line) for line in table.to_json(orient="records", lines=True).splitlines()]
+    for name in ("table.parquet", "table.csv"):
+        (out / name).unlink()
+    stale = [{**r, "frame_ms": -1.0} for r in rows[:2]]
+    (out / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in stale + rows))
+    reloaded = ResultTable(out)
+    assert reloaded.done_keys() == {rows[0]["cell_key"]}
+    assert list(reloaded.frame["frame"]) == [0, 1, 2] and (reloaded.frame["frame_ms"] > 0).all()
 
 
 def test_a_static_scene_is_one_row_at_frame_0_and_dask_declines_sequences(tmp_path):
@@ -278,18 +299,47 @@ def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_t
     from cloudbench.experiments import animation
     from cloudbench.report import ok_rows
 
-    def rows(builds):
-        common = {"sequence": "sun_sweep", "status": "ok", "method": "behrens_ratering", "frame_ms_spread": 0.0}
+    def rows(builds, methods=("behrens_ratering", "raymarch")):
         out = []
-        for f in range(4):
-            out.append({**common, "param_cache_shadow_volume": True, "frame": f, "frame_cost_ms": 300.0,
-                        "frame_ms": 15.0, "stat_shadow_volume_builds": builds})
-            out.append({**common, "param_cache_shadow_volume": False, "frame": f, "frame_cost_ms": 310.0,
-                        "frame_ms": 300.0, "stat_shadow_volume_builds": 1})
+        for method in methods:
+            common = {"sequence": "sun_sweep", "status": "ok", "method": method, "frame_ms_spread": 0.0,
+                      **({"param_shadow": "volume"} if method == "raymarch" else {})}
+            for f in range(4):
+                out.append({**common, "param_cache_shadow_volume": True, "frame": f, "frame_cost_ms": 300.0,
+                            "frame_ms": 15.0, "stat_shadow_volume_builds": builds})
+                out.append({**common, "param_cache_shadow_volume": False, "frame": f, "frame_cost_ms": 310.0,
+                            "frame_ms": 300.0, "stat_shadow_volume_builds": 1})
         return pd.DataFrame(out)
 
     assert animation.verdict(rows(1)) == []
-    assert animation.cache_payment(ok_rows(rows(1)))[0]["paid"]
-    problems = animation.verdict(rows(0))
-    assert problems == ["behrens_ratering (cached): rebuilt its cache in 0 of the sun sweep's 3 frames whose sun "
-                        "moved"]
+    assert [p["paid"] for p in animation.cache_payment(ok_rows(rows(1)))] == [True, True]
+    assert animation.verdict(rows(0)) == [
+        f"{v}: rebuilt its cache in 0 of the sun sweep's 3 frames whose sun moved"
+        for v in ("behrens_ratering (cached)", "raymarch (volume, cached)")]
+    # a pair with no rows (refused, or relabelled) is a failure, not a pass by omission
+    assert animation.verdict(rows(1, ("behrens_ratering",))) == [
+        "raymarch (volume, cached) or raymarch (volume): no rows on the sun sweep to compare"]
+
+
+def test_out_of_a_session_with_repeated_and_counting_frames_every_frame_is_still_its_fresh_render(tmp_path):
+    """No session: the render owns its context, programs and density texture; two timed frames after a warm-up,
+    and the counting frame after every frame's timed ones."""
+    scenes = _sequence(tmp_path, *MOVING)
+    for name, params in (CONFIGS[0], CONFIGS[3], CONFIGS[6]):
+        sequence = render_sequence(get_method(name), scenes, params, warmup=1, frames=2, count=True)
+        _assert_frames_equal(sequence, _fresh(name, scenes, params))
+        assert all(r.stats["texture_fetches"] > 0 for r in sequence)
+
+
+def test_a_frame_that_changes_nothing_reports_no_rebuild(tmp_path):
+    """The last keyframe at frame 1 of 3: frame 2 holds frame 1's scene, so a cached volume is neither rebuilt
+    nor reported as rebuilt, and no density is uploaded."""
+    scenes = _sequence(tmp_path, *MOVING, frames=2) + [None]
+    scenes[2] = scenes[1]
+    with gl.sharing():
+        sequence = render_sequence(get_method(CONFIGS[3][0]), scenes, CONFIGS[3][1], warmup=0, frames=1)
+    assert sequence[1].stats["shadow_volume_builds"] == 1 and sequence[1].timings["shadow_volume_ms"] > 0
+    last = sequence[2]
+    assert last.stats["changed"] == "" and last.timings["upload_ms"] is None
+    assert last.stats["shadow_volume_builds"] == 0 and last.timings["shadow_volume_ms"] is None
+    assert np.array_equal(last.radiance, sequence[1].radiance)

@@ -221,6 +221,7 @@ def _check_in_browser(root: Path, hover: list[str] | None = None) -> None:
                 broken = page.evaluate("Array.from(document.images).filter(i => !i.complete || i.naturalWidth == 0)"
                                        ".map(i => i.src)")
                 assert not broken, (page_path, broken)
+                _check_videos(page, page_path)
                 varied, std = _not_blank(page.screenshot())
                 assert varied > 0.02 and std > 0.02, (page_path, varied, std)
                 if plots:
@@ -240,6 +241,27 @@ def _check_in_browser(root: Path, hover: list[str] | None = None) -> None:
                 page.close()
         finally:
             browser.close()
+
+
+def _check_videos(page, page_path) -> None:
+    """Every <video> loads (readyState at least HAVE_CURRENT_DATA, a duration, no media error) and plays (its
+    currentTime moves once played; muted, so headless chromium lets it start)."""
+    count = page.evaluate("document.querySelectorAll('video').length")
+    if not count:
+        return
+    try:
+        page.wait_for_function("Array.from(document.querySelectorAll('video')).every(v => v.readyState >= 2 || "
+                               "v.error)", timeout=20000)
+    except Exception:
+        pass  # the states below say which video did not load
+    states = page.evaluate("Array.from(document.querySelectorAll('video')).map(v => ({src: v.currentSrc, ready: "
+                           "v.readyState, duration: v.duration, error: v.error ? v.error.code : null}))")
+    bad = [v for v in states if v["ready"] < 2 or not v["duration"] > 0 or v["error"] is not None]
+    assert not bad, (page_path, bad)
+    page.evaluate("Promise.all(Array.from(document.querySelectorAll('video')).map(v => v.play()))")
+    page.wait_for_timeout(800)
+    played = page.evaluate("Array.from(document.querySelectorAll('video')).map(v => v.currentTime)")
+    assert all(t > 0 for t in played), (page_path, played)
 
 
 HOVER = ["series", "method", "case", "parameters", "rel_l2", "rel_l2_cloud", "flip", "delta_e_mean", "frame_ms",
@@ -512,3 +534,30 @@ def test_the_committed_site_check_fails_on_its_fault(tmp_path, fault):
         index.write_text(text[:cell] + f'<td class="num">{n - 1}</td>' + text[cell + len(f'<td class="num">{n}</td>'):])
     with pytest.raises(AssertionError, match=match):
         _check_one_page_per_table(site, results)
+
+
+def test_a_video_that_does_not_load_or_play_fails_the_check(tmp_path):
+    """The video check is real: an MP4 written the way the animation report writes it loads and plays in
+    chromium; the same file cut short does not, and the check says which."""
+    import imageio.v3 as iio
+
+    frames = np.stack([np.full((16, 24, 3), 40 * i, np.uint8) for i in range(6)])
+    iio.imwrite(tmp_path / "good.mp4", frames, extension=".mp4", fps=4, codec="libx264",
+                output_params=["-pix_fmt", "yuv420p", "-movflags", "+faststart"], macro_block_size=1)
+    (tmp_path / "bad.mp4").write_bytes((tmp_path / "good.mp4").read_bytes()[:300])
+    with _browser() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            for name in ("good", "bad"):
+                html_path = tmp_path / f"{name}.html"
+                html_path.write_text(f'<!doctype html><video src="{name}.mp4" muted loop></video>')
+                page = browser.new_page()
+                page.goto(html_path.as_uri(), wait_until="load")
+                if name == "good":
+                    _check_videos(page, html_path)
+                else:
+                    with pytest.raises(AssertionError, match="bad.mp4"):
+                        _check_videos(page, html_path)
+                page.close()
+        finally:
+            browser.close()

@@ -179,3 +179,35 @@ def test_quick_suite_checks_convergence_on_named_cases_that_exist():
     assert {case for case, _ in quick} == set(stability.QUICK_CONVERGENCE)
     assert {m for _, m in quick} == {"svs", "half_angle", "raymarch"}
     assert quick < full and len({case for case, _ in full}) > 30
+
+
+def test_a_sequence_case_passes_only_where_every_frame_does(tmp_path, monkeypatch):
+    """The sequence cases (an empty frame, the sun across the horizon, the camera through the box) at their
+    defaults pass for svs and the ray marcher; a NaN planted in the empty frame alone fails its pair, naming
+    frame 1, and the other frames' rows do not hide it."""
+    from cloudbench.methods.gl_method import GLMethod
+
+    sequences = [c for c in stability.cases(True, RES) if c.sequence]
+    assert len(sequences) == 3
+    cells = [Cell.make("cumulus", m, {get_method(m).samples_param: 32}, (RES, *c.overrides),
+                       {"case": c.name, "default_config": True, "samples_factor": 1,
+                        "expected_refusal": c.refusals.get(m, "")}, reference=QUADRATURE)
+             for c in sequences for m in ("svs", "raymarch")]
+    table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False, count=False)
+    assert len(table) == 3 * 2 * 3 and stability.verdict(table) == []
+    pairs = stability.pairs(stability.judge(table))
+    assert len(pairs) == 6 and pairs["passes"].all()
+
+    read = GLMethod.read
+
+    def nan_when_empty(self):
+        radiance, transmittance = read(self)
+        if self.scene.occupied_box is None:
+            radiance = radiance.copy()
+            radiance[0, 0, 0] = np.nan
+        return radiance, transmittance
+
+    monkeypatch.setattr(GLMethod, "read", nan_when_empty)
+    bad = run_cells(cells[:1], tmp_path / "bad", warmup=0, frames=1, progress=False, count=False)
+    (problem,) = stability.verdict(bad)
+    assert problem.startswith("svs on 'sequence: the volume empty for a frame' (frames 1): 1 NaN/Inf, 0 negative")
