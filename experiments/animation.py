@@ -212,7 +212,7 @@ def video(t, name: str, out, quick: bool) -> str:
     frames = [f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2] for f in frames]  # yuv420p: even sides
     with atomic.atomic_path(path) as tmp:
         iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=VIDEO_FPS, codec="libx264",
-                    output_params=["-pix_fmt", "yuv420p", "-movflags", "+faststart"], macro_block_size=1)
+                    pixelformat="yuv420p", output_params=["-movflags", "+faststart"], macro_block_size=1)
     width = frames[0].shape[1]
     return f'<video src="{path.name}" controls loop muted playsinline width="{width}"></video>\n\n{caption}'
 

@@ -543,7 +543,7 @@ def test_a_video_that_does_not_load_or_play_fails_the_check(tmp_path):
 
     frames = np.stack([np.full((16, 24, 3), 40 * i, np.uint8) for i in range(6)])
     iio.imwrite(tmp_path / "good.mp4", frames, extension=".mp4", fps=4, codec="libx264",
-                output_params=["-pix_fmt", "yuv420p", "-movflags", "+faststart"], macro_block_size=1)
+                pixelformat="yuv420p", output_params=["-movflags", "+faststart"], macro_block_size=1)
     (tmp_path / "bad.mp4").write_bytes((tmp_path / "good.mp4").read_bytes()[:300])
     with _browser() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
