@@ -230,7 +230,11 @@ def calibrate(phase: str, quick: bool) -> dict:
 # ---------------------------------------------------------------------------- cells and report
 
 def approximations(method: str, fits: dict, quick: bool = False) -> list[tuple[str, dict]]:
-    """(label, params) of every approximation `method` renders, fitted ones from `fits`."""
+    """(label, params) of every approximation `method` renders, fitted ones from `fits`. The quick run (CI) gives
+    the methods without a spreading light buffer single scattering and diffusion only: their octaves are the
+    shared light model's, which svs and half_angle exercise there (it cost CI about 60 s)."""
+    if quick and method not in SPREADING:
+        return [("single", {}), ("diffusion", diffusion_params(quick))]
     out = [("single", {}), ("octaves (literature)", dict(LITERATURE)), ("octaves (fitted)", fits["octaves"]["params"]),
            ("diffusion", diffusion_params(quick))]
     if method in SPREADING:
