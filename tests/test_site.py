@@ -192,7 +192,10 @@ def _watched_page(browser):
     page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
             if m.type in ("error", "warning") else None)
     page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
-    page.on("requestfailed", lambda r: problems.append(f"failed: {r.url}"))
+    # a <video>'s first request is aborted by chromium itself once it has the metadata (it reads on by ranges):
+    # not a failure here; whether every video loads and plays is `_check_videos`'s to say
+    page.on("requestfailed", lambda r: None if (r.resource_type == "media" and r.failure == "net::ERR_ABORTED")
+            else problems.append(f"failed: {r.url} ({r.failure})"))
     page.on("request", lambda r: requests.append(r.url))
     return page, problems, requests
 
