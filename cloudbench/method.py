@@ -288,18 +288,24 @@ def check_refusal(method: Method) -> None:
     raise Refused(cls.name, refusal.reason, refusal.message)
 
 
-def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
-           frames: int | None = None, floor_frames: int = 0, count: bool = False) -> RenderResult:
-    """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread);
-    then, untimed, whatever the method measures after them (`after_frames`: with `count` the counted cost,
-    which every result row has; the fill-rate floor over `floor_frames` frames)."""
-    method = method_cls(scene, **(params or {}))
+def _frame_counts(method_cls: type[Method], warmup: int | None, frames: int | None) -> tuple[int, int]:
+    """(warm-up, timed) frames: as asked, else the method's protocol defaults; checked."""
     warmup = method_cls.warmup_frames if warmup is None else warmup
     frames = method_cls.timed_frames if frames is None else frames
     if frames < 1:
         raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
     if warmup < 0:
         raise ParameterError(f"warmup = {warmup}: must be >= 0")
+    return warmup, frames
+
+
+def render(method_cls: type[Method], scene, params: dict | None = None, *, warmup: int | None = None,
+           frames: int | None = None, floor_frames: int = 0, count: bool = False) -> RenderResult:
+    """The measuring protocol: setup timed apart, warm-up frames, then timed frames (median and spread);
+    then, untimed, whatever the method measures after them (`after_frames`: with `count` the counted cost,
+    which every result row has; the fill-rate floor over `floor_frames` frames)."""
+    method = method_cls(scene, **(params or {}))
+    warmup, frames = _frame_counts(method_cls, warmup, frames)
     check_refusal(method)
     try:
         return _measure(method, warmup, frames, floor_frames, count)
@@ -328,12 +334,7 @@ def render_sequence(method_cls: type[Method], scenes, params: dict | None = None
             raise Refused(exc.method, exc.reason, f"{exc.message} (at frame {i})") from None
     method = method_cls(scenes[0], **(params or {}))
     method.in_sequence = len(scenes) > 1
-    warmup = method_cls.warmup_frames if warmup is None else warmup
-    frames = method_cls.timed_frames if frames is None else frames
-    if frames < 1:
-        raise ParameterError(f"frames = {frames}: at least one timed frame is needed")
-    if warmup < 0:
-        raise ParameterError(f"warmup = {warmup}: must be >= 0")
+    warmup, frames = _frame_counts(method_cls, warmup, frames)
     out = []
     try:
         for i, scene in enumerate(scenes):
