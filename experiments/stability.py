@@ -249,7 +249,9 @@ def judge(table):
     t["expected_refusal"] = t["expected_refusal"].map(lambda v: v if isinstance(v, str) else "")
     t["unexpected_refusal"] = (t["status"] != "ok") & ~t["not_applicable"]
     t["passes"] = t["finite"] & t["non_negative"] & t["bounded"]
-    coarse = t[t["samples_factor"] == 1].set_index(["case", "method"])
+    # a sequence's rows (one a frame) have no 4x render: the convergence check is the static cases'
+    static = (t["sequence_frames"].fillna(1) == 1) if "sequence_frames" in t else True
+    coarse = t[(t["samples_factor"] == 1) & static].set_index(["case", "method"])
     fine = t[t["samples_factor"] == 4].set_index(["case", "method"])
     if len(fine):
         base = coarse.reindex(fine.index)

@@ -193,10 +193,16 @@ def test_a_sequence_case_passes_only_where_every_frame_does(tmp_path, monkeypatc
                        {"case": c.name, "default_config": True, "samples_factor": 1,
                         "expected_refusal": c.refusals.get(m, "")}, reference=QUADRATURE)
              for c in sequences for m in ("svs", "raymarch")]
+    # beside a static case and its 4x render, as in the suite: the convergence check reads the static rows only
+    cells += [Cell.make("cumulus", "svs", {"slices": n}, (RES,), {"case": "plain", "default_config": True,
+                                                                  "samples_factor": k, "expected_refusal": ""},
+                        reference=QUADRATURE) for n, k in ((32, 1), (128, 4))]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False, count=False)
-    assert len(table) == 3 * 2 * 3 and stability.verdict(table) == []
+    assert len(table) == 3 * 2 * 3 + 2 and stability.verdict(table) == []
     pairs = stability.pairs(stability.judge(table))
-    assert len(pairs) == 6 and pairs["passes"].all()
+    assert len(pairs) == 6 + 2 and pairs["passes"].all()
+    assert pairs.loc[pairs["case"] == "plain", "observed_order"].notna().any()
+    assert stability.report(table, tmp_path / "ok", quick=True)  # the report reads the same rows
 
     read = GLMethod.read
 
