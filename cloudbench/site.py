@@ -526,7 +526,7 @@ def _row_images(ok: pd.DataFrame, folder: Path, page_dir: Path,
             # written whenever the cache has it (the same bytes leave the file alone): a reference whose code
             # changed keeps its tag, and an image kept because it existed would sit beside a new difference
             _png(page_dir / ref_name, imageio.preview(scene, ref.radiance, ref.transmittance))
-            _png(img / f"{key}-difference.png", _difference(radiance, ref.radiance))
+            _png(img / f"{key}-difference.png", difference_map(radiance, ref.radiance))
             shots[1:] = [ref_name, f"img/{key}-difference.png"]
         elif not changed:  # the reference is not cached here, but the render is the one the page showed
             shots[1:] = kept.get(key, ("", "", ""))[1:]
@@ -538,12 +538,15 @@ def _luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
 
 
-def _difference(radiance: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """A diverging map of image - reference in luminance, box-averaged to thumbnail size first (so that what
-    is drawn is the scale stated): white at 0, pure red at +DIFF_SCALE and pure blue at -DIFF_SCALE of the
-    reference's peak, clipped beyond; black where the image is not finite."""
+def difference_map(radiance: np.ndarray, reference: np.ndarray, scale: float = DIFF_SCALE,
+                   shrink: bool = True) -> np.ndarray:
+    """A diverging map of image - reference in luminance, box-averaged to thumbnail size first where `shrink`
+    (so that what is drawn is the scale stated): white at 0, pure red at +scale and pure blue at -scale of the
+    reference's peak, clipped beyond; black where the image is not finite. The site's row images, and the
+    animation report's videos (at full size)."""
     peak = float(np.nanmax(_luminance(reference))) or 1.0
-    d = _shrink((_luminance(radiance) - _luminance(reference))[..., None])[..., 0] / (DIFF_SCALE * peak)
+    d = (_luminance(radiance) - _luminance(reference))[..., None]
+    d = (_shrink(d) if shrink else d)[..., 0] / (scale * peak)
     bad = ~np.isfinite(d)
     d = np.clip(np.nan_to_num(d), -1.0, 1.0)
     rgb = np.ones(d.shape + (3,))

@@ -154,17 +154,8 @@ VIDEO_SCALE = {True: 4, False: 2}
 VIDEO_FPS = 4
 
 
-def _difference_tile(radiance, reference):
-    """Image minus reference in luminance, white at 0, red where brighter and blue where darker, full colour at
-    20% of the reference's peak (the site's difference maps' scale)."""
-    lum = np.array([0.2126, 0.7152, 0.0722])
-    peak = float(np.max(reference @ lum)) or 1.0
-    d = np.clip(np.nan_to_num((radiance - reference) @ lum / (0.2 * peak)), -1.0, 1.0)
-    rgb = np.ones(d.shape + (3,))
-    rgb[..., 0] -= np.clip(-d, 0, 1)
-    rgb[..., 1] -= np.abs(d)
-    rgb[..., 2] -= np.clip(d, 0, 1)
-    return rgb
+# the video's difference tiles: full colour at this share of the reference's peak luminance
+VIDEO_DIFF_SCALE = 0.2
 
 
 def video(t, name: str, out, quick: bool) -> str:
@@ -176,6 +167,7 @@ def video(t, name: str, out, quick: bool) -> str:
     from cloudbench.imageio import display_srgb
     from cloudbench.refcache import lookup
     from cloudbench.scene import load_sequence
+    from cloudbench.site import difference_map
 
     s = t[t["sequence"] == name]
     if not len(s):
@@ -183,8 +175,8 @@ def video(t, name: str, out, quick: bool) -> str:
     path = out / f"animation_{name}.mp4"
     variants = sorted(s["variant"].unique())
     caption = (f"{name}: each row one variant ({', '.join(variants)}), beside the frame's quadrature and their "
-               f"difference (red brighter, blue darker, full at 20% of the reference's peak), {VIDEO_FPS} frames a "
-               f"second.")
+               f"difference (red brighter, blue darker, full at {VIDEO_DIFF_SCALE:.0%} of the reference's peak), "
+               f"{VIDEO_FPS} frames a second.")
     # where the renders or references are not here (a fresh clone has neither), the video made with them stays
     kept = f'<video src="{path.name}" controls loop muted playsinline></video>\n\n{caption}' if path.exists() else ""
     first = s.iloc[0]
@@ -204,8 +196,9 @@ def video(t, name: str, out, quick: bool) -> str:
             if not saved.exists():
                 return kept
             image = np.load(saved)
-            tiles.append(np.concatenate([display_srgb(image, scene.exposure), display_srgb(ref.radiance,
-                                         scene.exposure), _difference_tile(image, ref.radiance)], axis=1))
+            difference = difference_map(image, ref.radiance, VIDEO_DIFF_SCALE, shrink=False)
+            tiles.append(np.concatenate([display_srgb(image, scene.exposure),
+                                         display_srgb(ref.radiance, scene.exposure), difference], axis=1))
         rows.append(np.concatenate(tiles, axis=0))
     k = VIDEO_SCALE[quick]
     frames = [np.repeat(np.repeat(np.round(f * 255).astype(np.uint8), k, axis=0), k, axis=1) for f in rows]

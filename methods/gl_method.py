@@ -217,15 +217,14 @@ class GLMethod(CostAccounting, Method):
         for obj in reversed(self.owned):
             if id(obj) not in kept:
                 obj.release()
-        if self.query is not None and hasattr(self.query, "release"):
-            self.query.release()
         measured = (self.gpu_ns, self.cpu_ns, self.samples)
+        query = self.query  # the frames' timer and samples query: one object for the whole sequence
         self.owned, self.ctx = [], None  # __init__ would make them anew; close() must not release them twice
         type(self).__init__(self, scene, **self.given)
         self.gpu_ns, self.cpu_ns, self.samples = measured
         self.in_sequence = True
         self.carried = {"ctx": (ctx, ctx_shared), "volume": (volume, volume_shared), "resources": keep,
-                        "valid": valid, "diffusion": kept_diffusion, "programs": programs}
+                        "valid": valid, "diffusion": kept_diffusion, "programs": programs, "query": query}
         try:
             self.setup()
         finally:  # kept for a resource or a program this set-up did not make again
@@ -269,7 +268,7 @@ class GLMethod(CostAccounting, Method):
         cam = s.camera
         self.eye_target = self.allocate("eye_buffer", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
-        self.query, self.query_pending = None, False
+        self.query, self.query_pending = self.carried.get("query"), False
         self._bound_target = None
         self.setup_diffusion()
 

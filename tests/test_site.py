@@ -136,7 +136,7 @@ class _Rows(html.parser.HTMLParser):
 
 
 def test_difference_map_is_drawn_at_the_stated_scale():
-    from cloudbench.site import DIFF_SCALE, _difference
+    from cloudbench.site import DIFF_SCALE, difference_map
 
     reference = np.zeros((2, 3, 3))
     reference[0, 0] = 1.0  # peak luminance 1
@@ -145,7 +145,7 @@ def test_difference_map_is_drawn_at_the_stated_scale():
     image[0, 2] = -DIFF_SCALE / 2  # half of it below: half way to blue
     image[1, 0] = 5.0 * DIFF_SCALE  # beyond the scale: clipped red
     image[1, 1] = np.nan  # not finite: black
-    d = _difference(image, reference)
+    d = difference_map(image, reference)
     np.testing.assert_allclose(d[0, 0], [1, 1, 1])
     np.testing.assert_allclose(d[0, 1], [1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(d[0, 2], [0.5, 0.5, 1], atol=1e-12)
