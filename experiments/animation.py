@@ -9,6 +9,9 @@ quadrature of that frame.
   a cached shadow or light volume;
 - `evolving`: the cumulus evolves in time (`volume.time`) under a fixed view and sun: every frame uploads a new
   density and invalidates every cache.
+
+Mitsuba renders every frame of the three at quick size, in both runs: the ground truth the quadrature must agree
+with, frame by frame, to within the path tracer's own noise (the verdict).
 """
 
 from __future__ import annotations
@@ -93,11 +96,53 @@ def variants() -> list[tuple[str, dict]]:
     return out
 
 
+# Mitsuba (single scattering, its default) at quick size in both runs: the ground truth of every frame, beside
+# the quadrature that scores the real-time methods. Its own noise floor comes with every frame (estimate_noise:
+# a second estimate from four quarter-spp seeds), so its difference from the quadrature reads against it.
+MITSUBA_SPP = {True: 64, False: 256}
+# Mitsuba's pixel is a box filter: against the pixel-centre quadrature a 32-pixel cumulus differs by 16% in
+# rel-L2 from the filter alone (measured). Its frames are scored against the quadrature's box average of 4 x 4
+# rays a pixel, 0.6% from 8 x 8's, at the auto step (refine 1: 1e-4 from a quarter of it) - both far under the
+# path tracer's noise (0.1 rel-L2 at 64 spp, 32x32), at 1.2 s a frame instead of 70 s (measured, quick volume).
+BOX_QUADRATURE = ("reference", {"error_estimate": False, "pixel_samples": 4, "refine": 1})
+# A Mitsuba frame agrees with the quadrature where its rel-L2 from it is at most this many times its own
+# noise: rel_l2^2 ~ noise^2 + bias^2, so 1.5 lets through a bias of at most 1.1 times the noise (0.11 at 64 spp,
+# 0.06 at 256); measured ratios 0.98 to 1.2 (quick run, 18 frames).
+MITSUBA_AGREEMENT = 1.5
+
+
 def cells(quick: bool) -> list[Cell]:
-    n = size(quick)
-    base = [f"camera.resolution=[{n},{n}]", *(["volume.resolution=[64,64,32]"] if quick else [])]
-    return [Cell.make(SCENE, method, params, (*base, *over), {"sequence": name}, reference=QUADRATURE)
-            for name, over in sequences(quick).items() for method, params in variants()]
+    n, q = size(quick), size(True)
+    volume = ["volume.resolution=[64,64,32]"] if quick else []
+    out = [Cell.make(SCENE, method, params, (f"camera.resolution=[{n},{n}]", *volume, *over), {"sequence": name},
+                     reference=QUADRATURE)
+           for name, over in sequences(quick).items() for method, params in variants()]
+    out += [Cell.make(SCENE, "mitsuba", {"spp": MITSUBA_SPP[quick], "estimate_noise": True},
+                      (f"camera.resolution=[{q},{q}]", *volume, *over), {"sequence": name}, reference=BOX_QUADRATURE)
+            for name, over in sequences(quick).items()]
+    return out
+
+
+def realtime(t):
+    """The rows of the real-time methods (every variant but the path tracer's)."""
+    return t[t["method"] != "mitsuba"]
+
+
+def mitsuba_agreement(t) -> list[dict]:
+    """Per sequence, Mitsuba's frames against the box-filtered quadrature: the median and largest rel-L2, its
+    median noise floor, and the largest ratio of the two over the frames (`agrees`: at most
+    MITSUBA_AGREEMENT)."""
+    m = t[t["method"] == "mitsuba"]
+    out = []
+    for name, g in m.groupby("sequence", sort=False):
+        ratio = g["rel_l2"] / g["stat_noise_rel_l2"]
+        worst = int(g["frame"].iloc[int(np.argmax(ratio.to_numpy()))])
+        out.append({"sequence": name, "frames": len(g), "spp": int(g["param_spp"].iloc[0]),
+                    "median_rel_l2": float(g["rel_l2"].median()), "largest_rel_l2": float(g["rel_l2"].max()),
+                    "median_noise": float(g["stat_noise_rel_l2"].median()), "largest_ratio": float(ratio.max()),
+                    "at_frame": worst, "temporal_error": float(g["temporal_error"].iloc[0]),
+                    "agrees": bool(ratio.max() <= MITSUBA_AGREEMENT)})
+    return out
 
 
 def _summary(t):
@@ -138,15 +183,25 @@ def cache_payment(t) -> list[dict]:
 
 def verdict(table) -> list[str]:
     """A cached variant must rebuild its cache in every frame of the sun sweep after the first (its sun moved
-    in each): a frame that kept it would render a stale shadow and cost less than it should."""
+    in each): a frame that kept it would render a stale shadow and cost less than it should. Mitsuba's every
+    frame, on every sequence, must agree with the quadrature to within its own noise (`mitsuba_agreement`):
+    the quadrature scores every other method's frames."""
     t = ok_rows(table)
     if not len(t):
         return [f"nothing rendered: all {len(table)} rows are refused"]
     paid = cache_payment(t)
     missing = [f"{cached} or {uncached}: no rows on the sun sweep to compare" for cached, uncached in CACHED_PAIRS
                if cached not in {p["cached"] for p in paid}]
-    return missing + [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} "
-                      f"frames whose sun moved" for p in paid if p["frames_rebuilt"] != p["frames"]]
+    stale = [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} frames "
+             f"whose sun moved" for p in paid if p["frames_rebuilt"] != p["frames"]]
+    agreement = mitsuba_agreement(t)
+    expected = {name for name in table["sequence"].unique()}
+    truth = [f"mitsuba: no rendered frames on the {name} sequence to check the quadrature against"
+             for name in sorted(expected - {a["sequence"] for a in agreement})]
+    truth += [f"mitsuba on the {a['sequence']} sequence: frame {a['at_frame']} is {a['largest_ratio']:.2f} times "
+              f"its own noise from the quadrature (at most {MITSUBA_AGREEMENT}): the reference and the ground truth "
+              f"disagree" for a in agreement if not a["agrees"]]
+    return missing + stale + truth
 
 
 # each tile of a video upscaled this many times (nearest), so a 32- or 64-pixel frame is not a speck
@@ -169,13 +224,15 @@ def video(t, name: str, out, quick: bool) -> str:
     from cloudbench.scene import load_sequence
     from cloudbench.site import difference_map
 
-    s = t[t["sequence"] == name]
+    # the real-time variants, at the run's size and scored against the pixel-centre quadrature the tiles show
+    # (Mitsuba's frames are box-filtered, at quick size, and its noise is in its own table)
+    s = realtime(t[t["sequence"] == name])
     if not len(s):
         return ""
     path = out / f"animation_{name}.mp4"
     variants = sorted(s["variant"].unique())
-    caption = (f"{name}: each row one variant ({', '.join(variants)}), beside the frame's quadrature and their "
-               f"difference (red brighter, blue darker, full at {VIDEO_DIFF_SCALE:.0%} of the reference's peak), "
+    caption = (f"{name}: each row one real-time variant ({', '.join(variants)}), beside the frame's quadrature and "
+               f"their difference (red brighter, blue darker, full at {VIDEO_DIFF_SCALE:.0%} of the reference's peak), "
                f"{VIDEO_FPS} frames a second.")
     # where the renders or references are not here (a fresh clone has neither), the video made with them stays
     kept = f'<video src="{path.name}" controls loop muted playsinline></video>\n\n{caption}' if path.exists() else ""
@@ -221,7 +278,11 @@ def report(table, out, quick):
         def draw(fig, ax, s=s, name=name):
             for variant, g in s.groupby("variant"):
                 g = g.sort_values("frame")
-                ax.plot(g["frame"], g["rel_l2"], marker=".", label=variant)
+                if variant == "mitsuba":
+                    ax.plot(g["frame"], g["rel_l2"], "k--", marker=".", label=f"mitsuba ({size(True)}x{size(True)}, "
+                            f"{int(g['param_spp'].iloc[0])} spp; box-filtered quadrature)")
+                else:
+                    ax.plot(g["frame"], g["rel_l2"], marker=".", label=variant)
             if name == "orbit":  # between the frames either side of v . l = 0
                 az = np.linspace(ORBIT_FROM, ORBIT_TO, frames(quick))
                 ax.axvline(float(np.interp(switch_azimuth(), az[::-1], np.arange(len(az))[::-1])), color="k",
@@ -237,7 +298,7 @@ def report(table, out, quick):
         clip = video(t, name, out, quick)
         if clip:
             lines += [clip, ""]
-    summary = _summary(t)
+    summary = _summary(realtime(t))
 
     def draw_cost(fig, ax):
         for name, g in summary.groupby("sequence"):
@@ -259,6 +320,13 @@ def report(table, out, quick):
               "Per sequence and variant: the mean rel-L2, the temporal error, the largest jump and its frame, and "
               "the mean frame cost (update_ms + frame_ms) and update:", "",
               markdown(summary), ""]
+    agreement = mitsuba_agreement(t)
+    if agreement:
+        lines += [f"Mitsuba, the ground truth, at {size(True)}x{size(True)} on every frame of each sequence, against "
+                  f"the quadrature's box filter ({BOX_QUADRATURE[1]['pixel_samples']}^2 rays a pixel, as Mitsuba's "
+                  f"pixel): its rel-L2 beside its own noise floor (a second estimate). `agrees`: no frame is more "
+                  f"than {MITSUBA_AGREEMENT} times its noise from the quadrature. Its temporal error is its "
+                  f"noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]
     paid = cache_payment(t)
     if paid:
         lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "
@@ -269,7 +337,7 @@ def report(table, out, quick):
 
 
 def headline(table) -> str:
-    t = ok_rows(table)
+    t = realtime(ok_rows(table))
     s = _summary(t)
     orbit = s[(s["sequence"] == "orbit")].sort_values("largest_jump", ascending=False)
     if not len(orbit):

@@ -46,6 +46,9 @@ class Reference(Method):
         Param("error_estimate", bool, True, "as a reference: also render at 4x and 2x its step to estimate its own "
               "error (Richardson); false = the same image alone, in about 3/4 of the time, its error not estimated "
               "(reference_noise NaN). No effect on a plain render"),
+        Param("refine", int, 4, "as a reference: the image at step / refine (view and shadow step); 1 = the step "
+              "itself, 16 times cheaper and about 3e-4 from converged on cumulus: enough against an image whose "
+              "own error is far larger (a path tracer's noise). No effect on a plain render", lo=1, hi=64),
     )
 
     @classmethod
@@ -58,8 +61,9 @@ class Reference(Method):
 
     @classmethod
     def reference(cls, scene, params: dict) -> ReferenceImage:
-        """The image at a quarter of the step (`step`, or the auto step) and the shadow step. With
-        `error_estimate` (the default) also rendered at the step h and h/2, the finest image's error estimated
+        """The image at the step (`step`, or the auto step) and the shadow step over `refine` (4: a quarter of
+        each). With `error_estimate` (the default) also rendered at 4 and 2 times that step, h and h/2 below
+        with the default refine, the finest image's error estimated
         by Richardson with the convergence ratio the three measure, q = |I_h - I_h/2| / |I_h/2 - I_h/4|:
         error(I_h/4) ~ |I_h/2 - I_h/4| / (q - 1), or |I_h/2 - I_h/4| itself where q <= 1 (no convergence to
         extrapolate). The auto step is not yet asymptotic: q is about 3 on cumulus, not the 4 of second order,
@@ -70,20 +74,21 @@ class Reference(Method):
         12.7 s without)."""
         params = dict(params)
         step, shadow_step = cls(scene, **params).steps()
+        r = cls.resolve_params(params)["refine"]
         # the finest image first and alone: the same render, bit for bit, whether or not an estimate follows
-        finest = render(cls, scene, {**params, "step": step / 4, "shadow_step": shadow_step / 4})
+        finest = render(cls, scene, {**params, "step": step / r, "shadow_step": shadow_step / r})
         if not cls.resolve_params(params)["error_estimate"]:
             return ReferenceImage(finest.radiance, finest.transmittance, math.nan, finest.timings,
-                                  {"step": step / 4, "error_estimate": False})
+                                  {"step": step / r, "error_estimate": False})
         images = [render(cls, scene, {**params, "step": step / k, "shadow_step": shadow_step / k})
-                  for k in (1, 2)] + [finest]
+                  for k in (r / 4, r / 2)] + [finest]
         radiance = [np.asarray(r.radiance, np.float64) for r in images]
         d_coarse, d_fine = (float(np.linalg.norm(a - b)) for a, b in zip(radiance, radiance[1:]))
         norm = float(np.linalg.norm(radiance[2]))
         ratio = d_coarse / d_fine if d_fine > 0 else float("inf")
         error = d_fine / (ratio - 1.0) if ratio > 1.0 else d_fine  # q <= 1: not converging, no extrapolation
         return ReferenceImage(finest.radiance, finest.transmittance, error / norm if norm > 0 else 0.0,
-                              finest.timings, {"convergence_ratio": ratio, "step": step / 4})
+                              finest.timings, {"convergence_ratio": ratio, "step": step / r})
 
     def steps(self) -> tuple[float, float]:
         """(step, shadow_step) this render takes, known before set-up: the reference renders at fractions."""

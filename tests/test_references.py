@@ -221,6 +221,21 @@ def test_quadrature_reference_without_its_error_estimate_is_the_same_image_and_s
         assert (row["reference_noise"] == full.noise) if estimated else np.isnan(row["reference_noise"]), row
 
 
+def test_quadrature_reference_refine_sets_the_finest_step_and_its_estimate_ladder():
+    """`refine` r: the reference is the render at the step / r, bit for bit (r = 1 the auto step itself, which
+    the animation experiment scores Mitsuba's noisy frames against), and its error estimate's ladder is 4 and 2
+    times that step: r = 8 estimates a smaller error than the default 4 (second order, ratio about 3)."""
+    R = get_method("reference")
+    scene = load_scene("cumulus", ["camera.resolution=[12,12]"])
+    h = R(scene).auto_step()
+    for r in (1, 4):
+        ref = R.reference(scene, {"error_estimate": False, "refine": r})
+        plain = render(R, scene, {"step": h / r, "shadow_step": h / r})
+        assert np.array_equal(ref.radiance, plain.radiance) and ref.stats["step"] == h / r, r
+    coarse, fine = (R.reference(scene, {"refine": r}) for r in (4, 8))
+    assert 0 < 2 * fine.noise < coarse.noise, (fine.noise, coarse.noise)
+
+
 # ---------------------------------------------------------------------------- the path tracer's noise check
 
 

@@ -293,6 +293,59 @@ def test_the_animation_sequences_cross_the_switch_sweep_the_sun_and_evolve_the_c
     assert all(changes(evolving.scene(i), evolving.scene(i + 1)) == {"volume"} for i in range(evolving.frames - 1))
 
 
+def _mitsuba_rows(sequences, ratio=None, frames=4):
+    """Mitsuba's rows on `sequences`, each frame's rel-L2 its noise (no bias), or `ratio[(sequence, frame)]`
+    times it."""
+    import pandas as pd
+
+    ratio = ratio or {}
+    return pd.DataFrame([{"sequence": name, "status": "ok", "method": "mitsuba", "param_spp": 64, "frame": f,
+                          "rel_l2": 0.1 * ratio.get((name, f), 1.0), "stat_noise_rel_l2": 0.1, "temporal_error": 0.1}
+                         for name in sequences for f in range(frames)])
+
+
+def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_on_a_frame():
+    import pandas as pd
+
+    from cloudbench.experiments import animation
+
+    seqs = ["orbit", "sun_sweep"]
+    verdict = animation.verdict
+
+    def truth(lines):
+        return [line for line in lines if line.startswith("mitsuba")]
+
+    assert truth(verdict(_mitsuba_rows(seqs))) == []
+    assert truth(verdict(_mitsuba_rows(seqs, {("orbit", 2): 1.49}))) == []
+    assert truth(verdict(_mitsuba_rows(seqs, {("orbit", 2): 1.6}))) == [
+        "mitsuba on the orbit sequence: frame 2 is 1.60 times its own noise from the quadrature (at most 1.5): the "
+        "reference and the ground truth disagree"]
+    # a sequence whose Mitsuba frames are missing (refused, or not rendered) fails, not passes by omission
+    other = pd.DataFrame([{"sequence": "evolving", "status": "ok", "method": "svs", "frame": 0}])
+    assert truth(verdict(pd.concat([_mitsuba_rows(seqs), other], ignore_index=True))) == [
+        "mitsuba: no rendered frames on the evolving sequence to check the quadrature against"]
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_with_the_pixel_centres(tmp_path):
+    """The experiment's Mitsuba cells on the sun sweep (32x32, 64 spp, quick volume). Scored against the
+    pixel-centre quadrature instead (the plant: the GL cells' reference), the box filter's 16% difference from
+    pixel centres shows, the agreement check fails (ratio 1.6 to 1.9 times the noise, measured), which is how it
+    would catch a reference that is not the image Mitsuba renders."""
+    from cloudbench.experiments import animation
+    from cloudbench.experiments.common import QUADRATURE
+    from cloudbench.report import ok_rows
+    from cloudbench.runner import Cell, run_cells
+
+    cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "sun_sweep")
+    planted = Cell.make(cell.scene, cell.method, dict(cell.params), cell.overrides, dict(cell.labels),
+                        reference=QUADRATURE)
+    good, bad = (animation.mitsuba_agreement(ok_rows(run_cells([c], tmp_path / str(i), progress=False)))
+                 for i, c in enumerate((cell, planted)))
+    assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good
+    assert not bad[0]["agrees"] and bad[0]["largest_ratio"] > 1.5, bad
+
+
 def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_the_sun_moved():
     import pandas as pd
 
@@ -309,7 +362,7 @@ def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_t
                             "frame_ms": 15.0, "stat_shadow_volume_builds": builds})
                 out.append({**common, "param_cache_shadow_volume": False, "frame": f, "frame_cost_ms": 310.0,
                             "frame_ms": 300.0, "stat_shadow_volume_builds": 1})
-        return pd.DataFrame(out)
+        return pd.concat([pd.DataFrame(out), _mitsuba_rows(["sun_sweep"])], ignore_index=True)
 
     assert animation.verdict(rows(1)) == []
     assert [p["paid"] for p in animation.cache_payment(ok_rows(rows(1)))] == [True, True]
