@@ -5,7 +5,9 @@ no back end and not even numpy):
 
 - `load_scene(name_or_path, overrides)` -> Scene
 - `render(scene, method, **params)` -> `Render` (radiance, transmittance, timings, stats, memory, params;
-  `Render.save(folder)` writes what `cloudbench render` writes)
+  `Render.save(folder)` writes what `cloudbench render` writes); of an animated file, `frame=K`
+- `render_sequence(scene, method, **params)` -> a `Render` per frame of an animated scene, each frame's update
+  timed in it; `save_sequence(renders, folder)`
 - `compare(render_or_array, reference)` -> dict of the project's metrics
 - `methods()`, `scenes()`, `experiments()`: what is registered, built in or from plug-in distributions
 - `run(name, quick=False, out=None, executor="local")` -> pandas.DataFrame, and `sweep(...)` -> DataFrame
@@ -23,7 +25,8 @@ from cloudbench.errors import CloudbenchError
 
 __version__ = "0.1.0"
 
-_API = ("ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "load_scene", "render", "run")
+_API = ("ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "load_scene", "render", "render_sequence",
+        "run", "save_sequence")
 __all__ = ["CloudbenchError", "__version__", *_API, "methods", "scenes", "experiments", "sweep"]
 
 if TYPE_CHECKING:
@@ -35,7 +38,9 @@ if TYPE_CHECKING:
         compare,
         load_scene,
         render,
+        render_sequence,
         run,
+        save_sequence,
     )
 
 

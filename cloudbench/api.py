@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from cloudbench.scene import Scene
 
 __all__ = ["ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "experiments", "load_scene",
-           "methods", "render", "run", "scenes", "sweep"]
+           "methods", "render", "render_sequence", "run", "save_sequence", "scenes", "sweep"]
 
 
 def load_scene(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Scene:
@@ -89,12 +89,26 @@ class Render:
         render.json, all of them or none."""
         folder = Path(folder)
         with atomic.AtomicDir(folder) as target:
-            imageio.write_exr(target.path("radiance.exr"), self.radiance)
-            imageio.write_exr(target.path("transmittance.exr"), self.transmittance)
-            imageio.write_png(target.path("preview.png"),
-                              imageio.preview(self.scene, self.radiance, self.transmittance))
-            target.path("render.json").write_text(json.dumps(self.record(), indent=2, default=_json_default) + "\n")
+            self._write(target)
         return folder
+
+    def _write(self, target, prefix: str = "") -> None:
+        imageio.write_exr(target.path(f"{prefix}radiance.exr"), self.radiance)
+        imageio.write_exr(target.path(f"{prefix}transmittance.exr"), self.transmittance)
+        imageio.write_png(target.path(f"{prefix}preview.png"),
+                          imageio.preview(self.scene, self.radiance, self.transmittance))
+        target.path(f"{prefix}render.json").write_text(json.dumps(self.record(), indent=2,
+                                                                  default=_json_default) + "\n")
+
+
+def save_sequence(renders: Sequence[Render], folder: str | Path) -> Path:
+    """Write a sequence's renders (`render_sequence`) as `folder/frame_0000/`, `frame_0001/`, ..., each what
+    `Render.save` writes: every frame's files, or none of them."""
+    folder = Path(folder)
+    with atomic.AtomicDir(folder) as target:
+        for i, r in enumerate(renders):
+            r._write(target, f"frame_{i:04d}/")
+    return folder
 
 
 def _provenance() -> dict:
@@ -110,20 +124,62 @@ def _json_default(obj):
     return str(obj)
 
 
-def render(scene: Scene | str | Path, method: str, *, warmup: int | None = None, frames: int | None = None,
-           **params: Any) -> Render:
-    """Render `scene` (a Scene, or a name or path to load) with `method` and its parameters (`slices=128`), by
-    the shared measuring protocol: set-up timed apart, warm-up frames, then timed frames (median and spread),
-    then the untimed counting frame whose cost is in `stats`. A refusal raises `cloudbench.errors.Refused`."""
+def _frame_of(scene: Scene | str | Path, frame: int | None) -> Scene:
+    """The Scene to render: a Scene as given; of a file, its only frame, or frame `frame` of an animated one
+    (which must name one: its first frame alone is not the animation)."""
+    if not isinstance(scene, (str, Path)):
+        if frame is not None:
+            raise ParameterError(f"render: frame = {frame!r} with a Scene, which is one frame already")
+        return scene
+    from cloudbench.scene import load_sequence
+
+    seq = load_sequence(scene)
+    if frame is None and seq.frames > 1:
+        raise ParameterError(f"render: scene {str(scene)!r} is animated ({seq.frames} frames): render one with "
+                             f"frame = 0 .. {seq.frames - 1}, or every frame with render_sequence")
+    return seq.scene(0 if frame is None else frame)
+
+
+def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, warmup: int | None = None,
+           frames: int | None = None, **params: Any) -> Render:
+    """Render `scene` (a Scene, or a name or path to load; of an animated file, the frame `frame`) with `method`
+    and its parameters (`slices=128`), by the shared measuring protocol: set-up timed apart, warm-up frames,
+    then timed frames (median and spread), then the untimed counting frame whose cost is in `stats`. A refusal
+    raises `cloudbench.errors.Refused`."""
     from cloudbench.method import render as _render
 
-    scene = _scene(scene)
+    scene = _frame_of(scene, frame)
     cls = plugins.get_method(method)
     cls.resolve_params(params)  # unknown names and values out of range fail before any work
     with cls.session():
         result = _render(cls, scene, params, warmup=warmup, frames=frames, count=True)
     return Render(method, scene, result.radiance, result.transmittance, result.timings, result.stats,
                   result.params, _provenance())
+
+
+def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrides: Sequence[str] = (),
+                    warmup: int | None = None, frames: int | None = None, **params: Any) -> list[Render]:
+    """Render every frame of an animated scene (a name or path, with `overrides`; or a list of Scenes) as the
+    runner does (docs/design.md §16): one set-up, then per frame the method's update to that frame's scene and
+    its timed frames. Each Render's timings add `update_ms` and `frame_cost_ms`, what the frame cost with its
+    update. A static scene is a sequence of one frame."""
+    from cloudbench.method import render_sequence as _render_sequence
+    from cloudbench.scene import load_sequence
+
+    if isinstance(scene, (str, Path)):
+        seq = load_sequence(scene, [overrides] if isinstance(overrides, str) else list(overrides))
+        scenes = [seq.scene(i) for i in range(seq.frames)]
+    else:
+        if overrides:
+            raise ParameterError(f"render_sequence: overrides = {list(overrides)!r} with Scenes: override the file")
+        scenes = list(scene)
+    cls = plugins.get_method(method)
+    cls.resolve_params(params)
+    with cls.session():
+        results = _render_sequence(cls, scenes, params, warmup=warmup, frames=frames, count=True)
+    where = _provenance()
+    return [Render(method, s, r.radiance, r.transmittance, r.timings, r.stats, r.params, where)
+            for s, r in zip(scenes, results)]
 
 
 def _radiance(what: str, value) -> np.ndarray:

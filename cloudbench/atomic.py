@@ -61,9 +61,16 @@ class AtomicDir:
     def __init__(self, folder: str | os.PathLike):
         self.folder = Path(folder)
         self.pending: list[tuple[Path, Path]] = []
+        self.made: list[Path] = []  # sub-folders this write created, removed again if it fails
 
     def path(self, name: str) -> Path:
+        """The temporary path to write `name` (which may name a sub-folder: "frame_0000/radiance.exr") at."""
         final = self.folder / name
+        for sub in reversed(Path(name).parents[:-1]):  # "a/b/f" -> a, a/b
+            folder = self.folder / sub
+            if not folder.exists():
+                folder.mkdir()
+                self.made.append(folder)
         self.pending.append((_temporary(final), final))
         return self.pending[-1][0]
 
@@ -77,6 +84,10 @@ class AtomicDir:
                 os.replace(tmp, final)
         for tmp, _ in self.pending:
             tmp.unlink(missing_ok=True)
+        if exc_type is not None:
+            for folder in reversed(self.made):
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
         return False
 
 

@@ -49,8 +49,33 @@ def cmd_methods(args) -> int:
 
 
 def cmd_render(args) -> int:
-    scene = api.load_scene(args.scene, args.set)
+    from cloudbench.scene import load_sequence
+
+    seq = load_sequence(args.scene, args.set)
     params = plugins.get_method(args.method).parse_params(args.param)
+    if args.frame is not None or seq.frames == 1:
+        return _render_one(args, seq.scene(args.frame or 0), params)
+    scenes = [seq.scene(i) for i in range(seq.frames)]  # every frame validated before any work
+    out = Path(args.output or f"results/render/{seq.name}-{args.method}")
+    atomic.ensure_writable(out)
+    renders = api.render_sequence(scenes, args.method, warmup=args.warmup, frames=args.frames, **params)
+    api.save_sequence(renders, out)
+    cost = sorted(r.timings["frame_cost_ms"] for r in renders[1:]) or [renders[0].timings["frame_cost_ms"]]
+    update = sorted(r.timings["update_ms"] for r in renders[1:]) or [0.0]
+    cam = scenes[0].camera
+    print(f"{args.method} on {seq.name} ({cam.width}x{cam.height}), {len(renders)} frames: setup "
+          f"{renders[0].timings['setup_ms']:.0f} ms, frame cost {cost[len(cost) // 2]:.1f} ms with its update "
+          f"{update[len(update) // 2]:.1f} ms (medians over the frames after the first), memory "
+          f"{max(r.stats['memory_bytes'] for r in renders)} B -> {out}/frame_0000 .. frame_{len(renders) - 1:04d}")
+    invalid = [i for i, r in enumerate(renders) if r.invalid_output]
+    for i in invalid:
+        counts = metrics.output_counts(renders[i].radiance, renders[i].transmittance)
+        print(f"cloudbench: error: {args.method} on {seq.name}, frame {i}: invalid output, "
+              f"{metrics.describe_counts(counts)} (files kept in {out / f'frame_{i:04d}'})", file=sys.stderr)
+    return 1 if invalid else 0
+
+
+def _render_one(args, scene, params) -> int:
     out = Path(args.output or f"results/render/{scene.name}-{args.method}")
     atomic.ensure_writable(out)  # before the render, whose results would have nowhere to go
     result = api.render(scene, args.method, warmup=args.warmup, frames=args.frames, **params)
@@ -157,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenes", help="list the scenes and what each needs").set_defaults(func=cmd_scenes)
     sub.add_parser("methods", help="list the methods and their parameters").set_defaults(func=cmd_methods)
-    r = sub.add_parser("render", help="render one scene with one method")
+    r = sub.add_parser("render", help="render one scene with one method (an animated one: every frame, as a "
+                       "sequence, into OUTPUT/frame_NNNN)")
     r.add_argument("scene", help="scene name in scenes/ or path to a .toml file")
     r.add_argument("-m", "--method", required=True)
     r.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="method parameter")
@@ -166,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", help="output folder (default results/render/SCENE-METHOD)")
     r.add_argument("--warmup", type=int, help="warm-up frames (default: the method's)")
     r.add_argument("--frames", type=int, help="timed frames (default: the method's)")
+    r.add_argument("--frame", type=int, metavar="K", help="an animated scene: render its frame K alone, as a "
+                   "static scene (default: every frame)")
     r.set_defaults(func=cmd_render)
     ex = sub.add_parser("export", help="write a scene (after overrides) as OpenVDB (vdb) or as a renderer's own "
                         "scene (mitsuba), to open without cloudbench")

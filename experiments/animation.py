@@ -129,19 +129,39 @@ def realtime(t):
 
 
 def mitsuba_agreement(t) -> list[dict]:
-    """Per sequence, Mitsuba's frames against the box-filtered quadrature: the median and largest rel-L2, its
-    median noise floor, and the largest ratio of the two over the frames (`agrees`: at most
-    MITSUBA_AGREEMENT)."""
+    """Per sequence, Mitsuba's frames against the box-filtered quadrature: the median rel-L2 and noise floor, the
+    largest ratio of the two and its frame, and over the frames (independent draws: each frame has its own seeds)
+    the pooled ratio sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, sqrt(mean(rel_l2^2 - noise^2)).
+    `problems` says why a sequence does not agree: a frame more than MITSUBA_AGREEMENT times its noise from the
+    quadrature, a frame whose ratio is not a number (an invalid image, no noise estimate), a noise estimate not
+    to be trusted (`noise_warning`), or frames missing."""
     m = t[t["method"] == "mitsuba"]
     out = []
     for name, g in m.groupby("sequence", sort=False):
-        ratio = g["rel_l2"] / g["stat_noise_rel_l2"]
-        worst = int(g["frame"].iloc[int(np.argmax(ratio.to_numpy()))])
+        g = g.sort_values("frame")
+        frame = g["frame"].to_numpy(int)
+        rel = g["rel_l2"].to_numpy(float)
+        noise = g["stat_noise_rel_l2"].to_numpy(float) if "stat_noise_rel_l2" in g else np.full(len(g), np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = rel / noise
+        ok = np.isfinite(ratio)
+        worst = int(np.argmax(np.where(ok, ratio, np.inf)))
+        warned = frame[g["stat_noise_warning"].notna().to_numpy()] if "stat_noise_warning" in g else frame[:0]
+        expected = int(g["sequence_frames"].iloc[0]) if "sequence_frames" in g else len(g)
+        problems = [f"frame {f}: rel-L2 / noise is not a number (rel_l2 {r:.3g}, noise {n:.3g})"
+                    for f, r, n in zip(frame[~ok], rel[~ok], noise[~ok])]
+        problems += [f"frame {f}: {ratio[i]:.2f} times its own noise from the quadrature (at most "
+                     f"{MITSUBA_AGREEMENT})" for i, f in enumerate(frame) if ok[i] and ratio[i] > MITSUBA_AGREEMENT]
+        problems += [f"frame {f}: its noise estimate is not to be trusted" for f in warned]
+        if len(g) != expected:
+            problems.append(f"{len(g)} of its {expected} frames rendered")
+        pooled = float(np.sqrt(np.sum(rel[ok] ** 2) / np.sum(noise[ok] ** 2))) if ok.any() else math.nan
+        bias = float(np.sqrt(max(np.mean(rel[ok] ** 2 - noise[ok] ** 2), 0.0))) if ok.any() else math.nan
         out.append({"sequence": name, "frames": len(g), "spp": int(g["param_spp"].iloc[0]),
-                    "median_rel_l2": float(g["rel_l2"].median()), "largest_rel_l2": float(g["rel_l2"].max()),
-                    "median_noise": float(g["stat_noise_rel_l2"].median()), "largest_ratio": float(ratio.max()),
-                    "at_frame": worst, "temporal_error": float(g["temporal_error"].iloc[0]),
-                    "agrees": bool(ratio.max() <= MITSUBA_AGREEMENT)})
+                    "median_rel_l2": float(np.median(rel)), "median_noise": float(np.median(noise)),
+                    "largest_ratio": float(ratio[worst]), "at_frame": int(frame[worst]), "pooled_ratio": pooled,
+                    "bias_estimate": bias, "temporal_error": float(g["temporal_error"].iloc[0]),
+                    "agrees": not problems, "problems": "; ".join(problems)})
     return out
 
 
@@ -198,9 +218,8 @@ def verdict(table) -> list[str]:
     expected = {name for name in table["sequence"].unique()}
     truth = [f"mitsuba: no rendered frames on the {name} sequence to check the quadrature against"
              for name in sorted(expected - {a["sequence"] for a in agreement})]
-    truth += [f"mitsuba on the {a['sequence']} sequence: frame {a['at_frame']} is {a['largest_ratio']:.2f} times "
-              f"its own noise from the quadrature (at most {MITSUBA_AGREEMENT}): the reference and the ground truth "
-              f"disagree" for a in agreement if not a["agrees"]]
+    truth += [f"mitsuba on the {a['sequence']} sequence, against the quadrature that scores every frame: "
+              f"{a['problems']}" for a in agreement if not a["agrees"]]
     return missing + stale + truth
 
 
@@ -322,11 +341,14 @@ def report(table, out, quick):
               markdown(summary), ""]
     agreement = mitsuba_agreement(t)
     if agreement:
-        lines += [f"Mitsuba, the ground truth, at {size(True)}x{size(True)} on every frame of each sequence, against "
-                  f"the quadrature's box filter ({BOX_QUADRATURE[1]['pixel_samples']}^2 rays a pixel, as Mitsuba's "
-                  f"pixel): its rel-L2 beside its own noise floor (a second estimate). `agrees`: no frame is more "
-                  f"than {MITSUBA_AGREEMENT} times its noise from the quadrature. Its temporal error is its "
-                  f"noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]
+        lines += [f"Mitsuba, the ground truth, at {size(True)}x{size(True)} on every frame of each sequence (each "
+                  f"frame its own seeds), against the quadrature's box filter ({BOX_QUADRATURE[1]['pixel_samples']}^2 "
+                  f"rays a pixel, as Mitsuba's pixel): its rel-L2 beside its own noise floor (a second estimate). "
+                  f"`agrees`: no frame is more than {MITSUBA_AGREEMENT} times its noise from the quadrature, every "
+                  f"noise estimate is trusted and every frame rendered (`problems` says which failed). Over the "
+                  f"frames, `pooled_ratio` = sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, "
+                  f"`bias_estimate` = sqrt(mean(rel_l2^2 - noise^2)), 0 where the noise explains it all. Its "
+                  f"temporal error is its noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]
     paid = cache_payment(t)
     if paid:
         lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "

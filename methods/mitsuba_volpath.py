@@ -25,6 +25,7 @@ whether a few pixels carry it (a heavy tail); either is a warning in the stats, 
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -49,6 +50,9 @@ MULTIPLE_DEPTH = 1 << 16  # "all orders": volpath's max_depth for multiple scatt
 # largest 0.1% of pixels (inhomogeneous images more), fireflies most of it.
 SPP_SCALING_RANGE = (1.5, 2.7)
 TAIL_SHARE_LIMIT = 0.25
+# Seeds a frame draws from: its render and its noise estimate's four quarters (seed, seed + 1 .. seed + 4). Frame f
+# of a sequence starts at seed + SEEDS_PER_FRAME f, so no two frames share a draw.
+SEEDS_PER_FRAME = 5
 
 
 def _pick_variant(wanted: str) -> str:
@@ -131,6 +135,20 @@ class MitsubaVolpath(Method):
             warnings.warn(f"mitsuba reference of scene {scene.name!r}: {stats['noise_warning']}", stacklevel=2)
         return ReferenceImage(r.radiance, r.transmittance, r.stats["noise_rel_l2"], r.timings, stats)
 
+    sequence_frame = 0  # which frame of a sequence this is (`update` counts them): its seeds
+
+    def update(self, scene):
+        """A sequence's next frame: set up again (the default update), drawing from that frame's own seeds, so
+        that the frames are independent draws of the noise, as a path tracer's animation is, and not one noise
+        pattern that a still camera would hold in place (a flicker the temporal error would not see)."""
+        frame = self.sequence_frame + 1
+        super().update(scene)
+        self.sequence_frame = frame
+
+    def seed(self) -> int:
+        """This frame's first seed (its render's; the noise estimate's quarters take the next four)."""
+        return self.p["seed"] + SEEDS_PER_FRAME * self.sequence_frame
+
     def setup(self):
         mi = import_mitsuba()
         self.mi, self.variant = mi, _set_variant(mi, self.p["variant"])
@@ -204,24 +222,24 @@ class MitsubaVolpath(Method):
         return img[..., :3], 1.0 - img[..., 3]
 
     def frame(self):
-        self.images = self._render(self.p["seed"])
+        self.images = self._render(self.seed())
 
     def noise_floor(self, first: np.ndarray) -> dict:
         """Noise of one render from a second estimate made of four quarter-spp seeds (noise_statistics)."""
         if self.p["spp"] < 4:
-            quarters = [self._render(self.p["seed"] + 1)[0]]
+            quarters = [self._render(self.seed() + 1)[0]]
         else:
             saved = self.p["spp"]
             self.p["spp"] = saved // 4
             try:
-                quarters = [self._render(self.p["seed"] + 1 + k)[0] for k in range(4)]
+                quarters = [self._render(self.seed() + 1 + k)[0] for k in range(4)]
             finally:
                 self.p["spp"] = saved
         return noise_statistics(first, quarters, saved_spp_ratio(self.p["spp"]))
 
     def extra_stats(self):
         out = {"renderer": f"Mitsuba {self.mi.__version__} ({self.variant})", "max_depth": self.depth(),
-               "rr_depth": self.rr_depth()}
+               "rr_depth": self.rr_depth(), "seed": self.seed()}
         if self.p["estimate_noise"] and self.images is not None:
             out.update(self.noise_floor(self.images[0]))
         return out
@@ -307,8 +325,9 @@ def noise_statistics(first: np.ndarray, quarters: list, quarter_ratio: float = 4
     second = np.mean([np.asarray(q, np.float64) for q in quarters], axis=0)
     diff = (first - second) / np.sqrt(2.0)
     norm = float(np.linalg.norm(first))
-    out = {"noise_rel_l2": float(np.linalg.norm(diff) / norm) if norm > 0 else 0.0,
-           "noise_rmse": float(np.sqrt(np.mean(diff**2)))}
+    # a black image has no noise to measure (0); a non-finite one no noise that means anything (NaN, never 0)
+    noise = float(np.linalg.norm(diff) / norm) if norm > 0 else (0.0 if norm == 0 else math.nan)
+    out = {"noise_rel_l2": noise, "noise_rmse": float(np.sqrt(np.mean(diff**2)))}
     if len(quarters) != 4 or norm == 0:
         return out
     q = [np.asarray(x, np.float64) for x in quarters]

@@ -79,7 +79,7 @@ class Reference(Method):
         finest = render(cls, scene, {**params, "step": step / r, "shadow_step": shadow_step / r})
         if not cls.resolve_params(params)["error_estimate"]:
             return ReferenceImage(finest.radiance, finest.transmittance, math.nan, finest.timings,
-                                  {"step": step / r, "error_estimate": False})
+                                  {"step": step / r, "refine": r, "error_estimate": False})
         images = [render(cls, scene, {**params, "step": step / k, "shadow_step": shadow_step / k})
                   for k in (r / 4, r / 2)] + [finest]
         radiance = [np.asarray(r.radiance, np.float64) for r in images]
@@ -88,7 +88,7 @@ class Reference(Method):
         ratio = d_coarse / d_fine if d_fine > 0 else float("inf")
         error = d_fine / (ratio - 1.0) if ratio > 1.0 else d_fine  # q <= 1: not converging, no extrapolation
         return ReferenceImage(finest.radiance, finest.transmittance, error / norm if norm > 0 else 0.0,
-                              finest.timings, {"convergence_ratio": ratio, "step": step / r})
+                              finest.timings, {"convergence_ratio": ratio, "step": step / r, "refine": r})
 
     def steps(self) -> tuple[float, float]:
         """(step, shadow_step) this render takes, known before set-up: the reference renders at fractions."""

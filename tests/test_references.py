@@ -223,17 +223,26 @@ def test_quadrature_reference_without_its_error_estimate_is_the_same_image_and_s
 
 def test_quadrature_reference_refine_sets_the_finest_step_and_its_estimate_ladder():
     """`refine` r: the reference is the render at the step / r, bit for bit (r = 1 the auto step itself, which
-    the animation experiment scores Mitsuba's noisy frames against), and its error estimate's ladder is 4 and 2
-    times that step: r = 8 estimates a smaller error than the default 4 (second order, ratio about 3)."""
+    the animation experiment scores Mitsuba's noisy frames against), and its error estimate is Richardson's over
+    the ladder 4, 2 and 1 times that step, rendered here by hand."""
     R = get_method("reference")
     scene = load_scene("cumulus", ["camera.resolution=[12,12]"])
     h = R(scene).auto_step()
+
+    def at(step):
+        return render(R, scene, {"step": step, "shadow_step": step}).radiance.astype(np.float64)
+
     for r in (1, 4):
         ref = R.reference(scene, {"error_estimate": False, "refine": r})
-        plain = render(R, scene, {"step": h / r, "shadow_step": h / r})
-        assert np.array_equal(ref.radiance, plain.radiance) and ref.stats["step"] == h / r, r
-    coarse, fine = (R.reference(scene, {"refine": r}) for r in (4, 8))
-    assert 0 < 2 * fine.noise < coarse.noise, (fine.noise, coarse.noise)
+        assert np.array_equal(ref.radiance, at(h / r)) and ref.stats["step"] == h / r and ref.stats["refine"] == r
+    for r in (1, 8):
+        ref = R.reference(scene, {"refine": r})
+        coarse, middle, fine = (at(h * k / r) for k in (4, 2, 1))
+        q = np.linalg.norm(coarse - middle) / np.linalg.norm(middle - fine)
+        # q converging (> 1); at refine 1 the ladder's 4h is past the asymptotic range (q 5.1 here, 3 at h/4)
+        assert np.isclose(ref.stats["convergence_ratio"], q, rtol=1e-12) and q > 1.0, (r, q)
+        expected = np.linalg.norm(middle - fine) / (q - 1) / np.linalg.norm(fine)
+        assert np.isclose(ref.noise, expected, rtol=1e-6), (r, ref.noise, expected)
 
 
 # ---------------------------------------------------------------------------- the path tracer's noise check

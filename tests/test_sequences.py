@@ -293,15 +293,17 @@ def test_the_animation_sequences_cross_the_switch_sweep_the_sun_and_evolve_the_c
     assert all(changes(evolving.scene(i), evolving.scene(i + 1)) == {"volume"} for i in range(evolving.frames - 1))
 
 
-def _mitsuba_rows(sequences, ratio=None, frames=4):
+def _mitsuba_rows(sequences, ratio=None, frames=4, **column):
     """Mitsuba's rows on `sequences`, each frame's rel-L2 its noise (no bias), or `ratio[(sequence, frame)]`
-    times it."""
+    times it; `column` sets one more column (name -> {(sequence, frame): value})."""
     import pandas as pd
 
     ratio = ratio or {}
-    return pd.DataFrame([{"sequence": name, "status": "ok", "method": "mitsuba", "param_spp": 64, "frame": f,
-                          "rel_l2": 0.1 * ratio.get((name, f), 1.0), "stat_noise_rel_l2": 0.1, "temporal_error": 0.1}
-                         for name in sequences for f in range(frames)])
+    rows = [{"sequence": name, "status": "ok", "method": "mitsuba", "param_spp": 64, "frame": f,
+             "sequence_frames": frames, "rel_l2": 0.1 * ratio.get((name, f), 1.0), "stat_noise_rel_l2": 0.1,
+             "temporal_error": 0.1, **{k: v.get((name, f)) for k, v in column.items()}}
+            for name in sequences for f in range(frames)]
+    return pd.DataFrame(rows)
 
 
 def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_on_a_frame():
@@ -310,28 +312,50 @@ def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_o
     from cloudbench.experiments import animation
 
     seqs = ["orbit", "sun_sweep"]
-    verdict = animation.verdict
+    head = "mitsuba on the orbit sequence, against the quadrature that scores every frame: "
 
-    def truth(lines):
-        return [line for line in lines if line.startswith("mitsuba")]
+    def truth(table):
+        return [line for line in animation.verdict(table) if line.startswith("mitsuba")]
 
-    assert truth(verdict(_mitsuba_rows(seqs))) == []
-    assert truth(verdict(_mitsuba_rows(seqs, {("orbit", 2): 1.49}))) == []
-    assert truth(verdict(_mitsuba_rows(seqs, {("orbit", 2): 1.6}))) == [
-        "mitsuba on the orbit sequence: frame 2 is 1.60 times its own noise from the quadrature (at most 1.5): the "
-        "reference and the ground truth disagree"]
+    assert truth(_mitsuba_rows(seqs)) == []
+    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.49})) == []
+    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.6})) == [
+        head + "frame 2: 1.60 times its own noise from the quadrature (at most 1.5)"]
+    # an invalid frame (NaN error) or a frame with no noise estimate is a failure, not a frame skipped by max()
+    assert truth(_mitsuba_rows(seqs, {("orbit", 1): float("nan")})) == [
+        head + "frame 1: rel-L2 / noise is not a number (rel_l2 nan, noise 0.1)"]
+    assert truth(_mitsuba_rows(seqs).drop(columns="stat_noise_rel_l2"))[0].startswith(
+        head + "frame 0: rel-L2 / noise is not a number (rel_l2 0.1, noise nan); frame 1:")
+    warned = _mitsuba_rows(seqs, stat_noise_warning={("orbit", 3): "heavy tail"})
+    assert truth(warned) == [head + "frame 3: its noise estimate is not to be trusted"]
+    assert truth(_mitsuba_rows(seqs).query("not (sequence == 'orbit' and frame == 3)")) == [
+        head + "3 of its 4 frames rendered"]
     # a sequence whose Mitsuba frames are missing (refused, or not rendered) fails, not passes by omission
     other = pd.DataFrame([{"sequence": "evolving", "status": "ok", "method": "svs", "frame": 0}])
-    assert truth(verdict(pd.concat([_mitsuba_rows(seqs), other], ignore_index=True))) == [
+    assert truth(pd.concat([_mitsuba_rows(seqs), other], ignore_index=True)) == [
         "mitsuba: no rendered frames on the evolving sequence to check the quadrature against"]
+    refused = _mitsuba_rows(["evolving"]).assign(status="refused")
+    assert truth(pd.concat([_mitsuba_rows(seqs), refused], ignore_index=True)) == [
+        "mitsuba: no rendered frames on the evolving sequence to check the quadrature against"]
+    # the pooled ratio and the bias it implies: rel-L2 sqrt(2) times the noise in every frame is a bias of
+    # one noise
+    a = animation.mitsuba_agreement(ok_rows_of(_mitsuba_rows(["orbit"], {("orbit", f): 2**0.5 for f in range(4)})))
+    assert np.isclose(a[0]["pooled_ratio"], 2**0.5) and np.isclose(a[0]["bias_estimate"], 0.1)
+
+
+def ok_rows_of(table):
+    from cloudbench.report import ok_rows
+
+    return ok_rows(table)
 
 
 @pytest.mark.mitsuba
 def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_with_the_pixel_centres(tmp_path):
     """The experiment's Mitsuba cells on the sun sweep (32x32, 64 spp, quick volume). Scored against the
     pixel-centre quadrature instead (the plant: the GL cells' reference), the box filter's 16% difference from
-    pixel centres shows, the agreement check fails (ratio 1.6 to 1.9 times the noise, measured), which is how it
-    would catch a reference that is not the image Mitsuba renders."""
+    pixel centres shows: every frame is 1.59 to 1.85 times its noise from it and fails, and the pooled bias
+    estimate comes out 0.14 (measured), which is how the check would catch a reference that is not the image
+    Mitsuba renders. Against the box filter the pooled ratio was 0.98 (bias estimate 0)."""
     from cloudbench.experiments import animation
     from cloudbench.experiments.common import QUADRATURE
     from cloudbench.report import ok_rows
@@ -343,7 +367,8 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
     good, bad = (animation.mitsuba_agreement(ok_rows(run_cells([c], tmp_path / str(i), progress=False)))
                  for i, c in enumerate((cell, planted)))
     assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good
-    assert not bad[0]["agrees"] and bad[0]["largest_ratio"] > 1.5, bad
+    assert good[0]["bias_estimate"] < 0.05, good
+    assert not bad[0]["agrees"] and bad[0]["largest_ratio"] > 1.5 and 0.1 < bad[0]["bias_estimate"] < 0.2, bad
 
 
 def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_the_sun_moved():
@@ -396,3 +421,64 @@ def test_a_frame_that_changes_nothing_reports_no_rebuild(tmp_path):
     assert last.stats["changed"] == "" and last.timings["upload_ms"] is None
     assert last.stats["shadow_volume_builds"] == 0 and last.timings["shadow_volume_ms"] is None
     assert np.array_equal(last.radiance, sequence[1].radiance)
+
+
+# ---------------------------------------------------------------------------- render of an animated scene
+
+
+def test_cloudbench_render_of_an_animated_scene_writes_every_frame_as_its_sequence_renders_it(tmp_path, capsys):
+    """`cloudbench render` of an animated file renders the sequence (each frame's update timed in it), every
+    frame into OUT/frame_NNNN, each the fresh render of its frame's scene; `--frame K` renders frame K alone."""
+    from cloudbench.cli import main
+    from cloudbench.imageio import read_exr
+
+    scenes = _sequence(tmp_path, *MOVING)
+    path, out = str(tmp_path / "moving.toml"), tmp_path / "out"
+    args = ["-m", "svs", "-p", "slices=32", "--warmup", "0", "--frames", "1"]
+    assert main(["render", path, *args, "-o", str(out)]) == 0
+    assert "3 frames" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["frame_0000", "frame_0001", "frame_0002"]
+    fresh = _fresh("svs", scenes, {"slices": 32})
+    for i, f in enumerate(fresh):
+        folder = out / f"frame_{i:04d}"
+        assert sorted(p.name for p in folder.iterdir()) == ["preview.png", "radiance.exr", "render.json",
+                                                           "transmittance.exr"]
+        assert np.array_equal(read_exr(folder / "radiance.exr"), f.radiance), i
+        timings = __import__("json").loads((folder / "render.json").read_text())["timings"]
+        assert (timings["update_ms"] == 0) == (i == 0) and timings["frame_cost_ms"] >= timings["update_ms"]
+    one = tmp_path / "one"
+    assert main(["render", path, *args, "--frame", "1", "-o", str(one)]) == 0
+    assert np.array_equal(read_exr(one / "radiance.exr"), fresh[1].radiance)
+    bad = tmp_path / "bad"
+    assert main(["render", path, *args, "--frame", "3", "-o", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "frame 3 is not an integer in [0, 2]" in err and len(err.splitlines()) == 1 and not bad.exists()
+
+
+def test_the_api_renders_an_animated_file_by_frame_or_as_a_sequence_never_its_first_frame_unasked(tmp_path):
+    import cloudbench as cb
+
+    scenes = _sequence(tmp_path, *MOVING)
+    path = tmp_path / "moving.toml"
+    with pytest.raises(cb.CloudbenchError, match=r"is animated \(3 frames\): render one with frame = 0 \.\. 2"):
+        cb.render(path, "svs", slices=32)
+    with pytest.raises(cb.CloudbenchError, match=r"frame = 1 with a Scene"):
+        cb.render(scenes[0], "svs", frame=1, slices=32)
+    fresh = _fresh("svs", scenes, {"slices": 32})
+    assert np.array_equal(cb.render(path, "svs", frame=2, slices=32, warmup=0, frames=1).radiance, fresh[2].radiance)
+    renders = cb.render_sequence(path, "svs", slices=32, warmup=0, frames=1)
+    assert [r.scene.content_hash() for r in renders] == [s.content_hash() for s in scenes]
+    assert all(np.array_equal(r.radiance, f.radiance) for r, f in zip(renders, fresh))
+    saved = cb.save_sequence(renders, tmp_path / "saved")
+    assert sorted(p.name for p in saved.iterdir()) == ["frame_0000", "frame_0001", "frame_0002"]
+
+
+def test_a_failed_sequence_write_leaves_no_frame_folder_behind(tmp_path):
+    from cloudbench import atomic
+
+    target = tmp_path / "out"
+    with pytest.raises(RuntimeError), atomic.AtomicDir(target) as d:
+        d.path("frame_0000/radiance.exr").write_bytes(b"x")
+        d.path("frame_0001/radiance.exr").write_bytes(b"x")
+        raise RuntimeError("the second frame's write failed")
+    assert list(target.iterdir()) == []
