@@ -359,14 +359,22 @@ def report(table, out, quick):
 
 
 def headline(table) -> str:
+    """svs's largest jump on the orbit (the method whose compositing order switches there), and the largest of
+    any real-time variant where another's is larger."""
     t = realtime(ok_rows(table))
     s = _summary(t)
     orbit = s[(s["sequence"] == "orbit")].sort_values("largest_jump", ascending=False)
     if not len(orbit):
         return "nothing rendered"
     worst = orbit.iloc[0]
-    return (f"On the orbit through the SVS switch the largest frame-to-frame jump is {worst['variant']}'s, "
-            f"{worst['largest_jump']:.3g} of the image at frame {int(worst['at_frame'])}.")
+    svs = orbit[orbit["variant"] == "svs"]
+    text = (f"On the orbit through the SVS switch svs's largest frame-to-frame jump is "
+            f"{svs['largest_jump'].iloc[0]:.3g} of the image, at frame {int(svs['at_frame'].iloc[0])}"
+            if len(svs) else "On the orbit through the SVS switch")
+    if not len(svs) or worst["variant"] != "svs":
+        text += (f"{';' if len(svs) else ''} the largest of any variant is {worst['variant']}'s, "
+                 f"{worst['largest_jump']:.3g} at frame {int(worst['at_frame'])}")
+    return text + "."
 
 
 EXPERIMENT = Experiment(
