@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -60,6 +61,7 @@ class Render:
     params: dict  # every parameter of the method, resolved (defaults filled in)
     # where and when it rendered: versions, commit, cpu, date (taken when it rendered, not when it is saved)
     provenance: dict = dataclasses.field(default_factory=dict)
+    frame: int | None = None  # of an animated scene: which frame (its index in the sequence rendered)
 
     @property
     def memory(self) -> dict[str, int]:
@@ -78,6 +80,7 @@ class Render:
             "method": self.method,
             "params": self.params,
             "scene": {"name": self.scene.name, "content_hash": self.scene.content_hash(), **self.scene.source},
+            **({} if self.frame is None else {"frame": self.frame}),
             "timings": self.timings,
             "stats": self.stats,
             **metrics.output_counts(self.radiance, self.transmittance),  # NaN, Inf, negative values
@@ -86,11 +89,9 @@ class Render:
 
     def save(self, folder: str | Path) -> Path:
         """Write what `cloudbench render` writes into `folder`: radiance.exr, transmittance.exr, preview.png and
-        render.json, all of them or none."""
-        folder = Path(folder)
-        with atomic.AtomicDir(folder) as target:
-            self._write(target)
-        return folder
+        render.json. The folder is replaced whole (`atomic.replace_dir`): the old files or the new, never a mix
+        with an earlier render's (a sequence's frame folders); a folder that holds anything else is refused."""
+        return atomic.replace_dir(lambda tmp: _write_all(tmp, [("", self)]), folder, render_output)
 
     def _write(self, target, prefix: str = "") -> None:
         imageio.write_exr(target.path(f"{prefix}radiance.exr"), self.radiance)
@@ -101,14 +102,28 @@ class Render:
                                                                   default=_json_default) + "\n")
 
 
-def save_sequence(renders: Sequence[Render], folder: str | Path) -> Path:
-    """Write a sequence's renders (`render_sequence`) as `folder/frame_0000/`, `frame_0001/`, ..., each what
-    `Render.save` writes: every frame's files, or none of them."""
-    folder = Path(folder)
+RENDER_FILES = ("radiance.exr", "transmittance.exr", "preview.png", "render.json")
+_FRAME_FOLDER = re.compile(r"frame_\d{4,}")
+
+
+def render_output(name: str) -> bool:
+    """Whether `name`, in a render's output folder, is something a render writes there (a file, or a sequence's
+    frame folder)."""
+    return name in RENDER_FILES or bool(_FRAME_FOLDER.fullmatch(name))
+
+
+def _write_all(folder: Path, renders) -> None:
     with atomic.AtomicDir(folder) as target:
-        for i, r in enumerate(renders):
-            r._write(target, f"frame_{i:04d}/")
-    return folder
+        for prefix, r in renders:
+            r._write(target, prefix)
+
+
+def save_sequence(renders: Sequence[Render], folder: str | Path) -> Path:
+    """Write a sequence's renders (`render_sequence`) as `folder/frame_0000/`, `frame_0001/`, ... (by position),
+    each what `Render.save` writes; the folder is replaced whole, as by `Render.save`: every frame of this
+    sequence, and nothing of an earlier one."""
+    return atomic.replace_dir(lambda tmp: _write_all(tmp, [(f"frame_{i:04d}/", r) for i, r in enumerate(renders)]),
+                              folder, render_output)
 
 
 def _provenance() -> dict:
@@ -154,7 +169,7 @@ def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, 
     with cls.session():
         result = _render(cls, scene, params, warmup=warmup, frames=frames, count=True)
     return Render(method, scene, result.radiance, result.transmittance, result.timings, result.stats,
-                  result.params, _provenance())
+                  result.params, _provenance(), frame)
 
 
 def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrides: Sequence[str] = (),
@@ -178,8 +193,8 @@ def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrid
     with cls.session():
         results = _render_sequence(cls, scenes, params, warmup=warmup, frames=frames, count=True)
     where = _provenance()
-    return [Render(method, s, r.radiance, r.transmittance, r.timings, r.stats, r.params, where)
-            for s, r in zip(scenes, results)]
+    return [Render(method, s, r.radiance, r.transmittance, r.timings, r.stats, r.params, where, i)
+            for i, (s, r) in enumerate(zip(scenes, results))]
 
 
 def _radiance(what: str, value) -> np.ndarray:

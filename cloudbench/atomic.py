@@ -91,6 +91,52 @@ class AtomicDir:
         return False
 
 
+def check_replaceable(folder: str | os.PathLike, owned) -> None:
+    """Before any work whose results replace `folder` whole (`replace_dir`): the folder's parent must be writable,
+    and an existing folder may hold only entries that `owned(name)` says such a write makes (hidden names too: an
+    interrupted write's leftovers), since everything in it is replaced."""
+    from cloudbench.errors import CloudbenchError
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise CloudbenchError(f"output folder {str(folder)!r}: not writable (a file is there)")
+    if folder.is_dir():
+        foreign = sorted(p.name for p in folder.iterdir() if not (p.name.startswith(".") or owned(p.name)))
+        if foreign:
+            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+            raise CloudbenchError(f"output folder {str(folder)!r} holds {foreign[0]!r}{more}, which this write does "
+                                  f"not make: the folder is replaced whole, so give another folder")
+    ensure_writable(folder.parent)
+
+
+def replace_dir(build, folder: str | os.PathLike, owned) -> Path:
+    """Write a folder whole: `build(tmp)` fills a fresh hidden sibling, which then takes `folder`'s place (an old
+    folder moved aside, then removed). A reader finds the old folder or the new one, never a mix (for a moment
+    between the two renames, neither), and a failed build leaves the old folder as it was. An old folder holding
+    anything `owned` does not claim is refused before any work (`check_replaceable`)."""
+    folder = Path(folder)
+    check_replaceable(folder, owned)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    old = None
+    try:
+        build(tmp)
+        if folder.exists():
+            old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
+            os.rename(folder, old)
+        try:
+            os.rename(tmp, folder)
+        except OSError:
+            if old is not None:  # put the old folder back: nothing is lost by a failed swap
+                os.rename(old, folder)
+                old = None
+            raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    return folder
+
+
 def publish_dir(build, folder: str | os.PathLike) -> bool:
     """Fill a fresh temporary folder with `build(tmp)` and rename it to `folder` in one step (a cache entry
     that readers see whole or not at all). Returns False when another writer published `folder` first."""

@@ -4,11 +4,12 @@ Python API (`cloudbench.api`): parse, call, print."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 from cloudbench import api, atomic, metrics, plugins
-from cloudbench.errors import CloudbenchError
+from cloudbench.errors import CloudbenchError, ParameterError
 
 
 def cmd_scenes(args) -> int:
@@ -49,24 +50,30 @@ def cmd_methods(args) -> int:
 
 
 def cmd_render(args) -> int:
+    import statistics
+
     from cloudbench.scene import load_sequence
 
     seq = load_sequence(args.scene, args.set)
     params = plugins.get_method(args.method).parse_params(args.param)
     if args.frame is not None or seq.frames == 1:
-        return _render_one(args, seq.scene(args.frame or 0), params)
+        scene = seq.scene(args.frame or 0)
+        # a frame of an animated scene has a folder of its own, not the sequence's
+        name = f"{seq.name}-{args.method}" + (f"-frame_{args.frame:04d}" if seq.frames > 1 else "")
+        return _render_one(args, scene, params, Path(args.output or f"results/render/{name}"),
+                           args.frame if seq.frames > 1 else None)
     scenes = [seq.scene(i) for i in range(seq.frames)]  # every frame validated before any work
     out = Path(args.output or f"results/render/{seq.name}-{args.method}")
-    atomic.ensure_writable(out)
+    atomic.check_replaceable(out, api.render_output)  # before the render, whose results would have nowhere to go
     renders = api.render_sequence(scenes, args.method, warmup=args.warmup, frames=args.frames, **params)
     api.save_sequence(renders, out)
-    cost = sorted(r.timings["frame_cost_ms"] for r in renders[1:]) or [renders[0].timings["frame_cost_ms"]]
-    update = sorted(r.timings["update_ms"] for r in renders[1:]) or [0.0]
+    later = renders[1:] or renders
+    cost, update = (statistics.median(r.timings[k] for r in later) for k in ("frame_cost_ms", "update_ms"))
     cam = scenes[0].camera
     print(f"{args.method} on {seq.name} ({cam.width}x{cam.height}), {len(renders)} frames: setup "
-          f"{renders[0].timings['setup_ms']:.0f} ms, frame cost {cost[len(cost) // 2]:.1f} ms with its update "
-          f"{update[len(update) // 2]:.1f} ms (medians over the frames after the first), memory "
-          f"{max(r.stats['memory_bytes'] for r in renders)} B -> {out}/frame_0000 .. frame_{len(renders) - 1:04d}")
+          f"{renders[0].timings['setup_ms']:.0f} ms, frame cost {cost:.1f} ms with its update {update:.1f} ms "
+          f"(medians over the frames after the first), memory {max(r.stats['memory_bytes'] for r in renders)} B -> "
+          f"{out}/frame_0000 .. frame_{len(renders) - 1:04d}")
     invalid = [i for i, r in enumerate(renders) if r.invalid_output]
     for i in invalid:
         counts = metrics.output_counts(renders[i].radiance, renders[i].transmittance)
@@ -75,13 +82,15 @@ def cmd_render(args) -> int:
     return 1 if invalid else 0
 
 
-def _render_one(args, scene, params) -> int:
-    out = Path(args.output or f"results/render/{scene.name}-{args.method}")
-    atomic.ensure_writable(out)  # before the render, whose results would have nowhere to go
+def _render_one(args, scene, params, out: Path, frame: int | None) -> int:
+    atomic.check_replaceable(out, api.render_output)  # before the render, whose results would have nowhere to go
     result = api.render(scene, args.method, warmup=args.warmup, frames=args.frames, **params)
+    if frame is not None:
+        result = dataclasses.replace(result, frame=frame)
     result.save(out)
     t = result.timings
-    print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height}): "
+    print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height})"
+          + ("" if frame is None else f", frame {frame}") + ": "
           f"setup {t['setup_ms']:.0f} ms, frame {t['frame_ms']:.1f} ms (median of {t['frames']}"
           + (f"; {t['cpu_ms']:.1f} ms of it issuing commands" if t.get("cpu_ms") is not None else "")
           + (f"; device {t['gpu_ms']:.1f} ms" if t.get("gpu_ms") is not None else "") + "), "
@@ -96,10 +105,15 @@ def _render_one(args, scene, params) -> int:
 
 def cmd_export(args) -> int:
     from cloudbench.export import export_scene
-    from cloudbench.scene import load_scene
+    from cloudbench.scene import load_sequence
 
-    scene = load_scene(args.scene, args.set)
-    out = Path(args.output or f"results/export/{scene.name}-{args.format}")
+    seq = load_sequence(args.scene, args.set)
+    if args.frame is None and seq.frames > 1:
+        raise ParameterError(f"export: scene {str(args.scene)!r} is animated ({seq.frames} frames): export one "
+                             f"with --frame 0 .. {seq.frames - 1}")
+    scene = seq.scene(args.frame or 0)
+    name = f"{scene.name}-{args.format}" + (f"-frame_{args.frame:04d}" if seq.frames > 1 else "")
+    out = Path(args.output or f"results/export/{name}")
     for path in export_scene(scene, args.format, args.param, out):
         print(f"wrote {path}")
     return 0
@@ -204,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the exporting method's parameters (mitsuba: spp, seed, scattering, ...)")
     ex.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE", help="scene override")
     ex.add_argument("-o", "--output", help="output folder (default results/export/SCENE-FORMAT)")
+    ex.add_argument("--frame", type=int, metavar="K", help="an animated scene: the frame to export (required)")
     ex.set_defaults(func=cmd_export)
     run = sub.add_parser("run", help=f"run an experiment: {', '.join(plugins.experiment_names())}")
     run.add_argument("experiment")

@@ -133,7 +133,7 @@ def mitsuba_agreement(t) -> list[dict]:
     largest ratio of the two and its frame, and over the frames (independent draws: each frame has its own seeds)
     the pooled ratio sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, sqrt(mean(rel_l2^2 - noise^2)).
     `problems` says why a sequence does not agree: a frame more than MITSUBA_AGREEMENT times its noise from the
-    quadrature, a frame whose ratio is not a number (an invalid image, no noise estimate), a noise estimate not
+    quadrature, a frame with no ratio to judge (an invalid image, no finite positive noise), a noise estimate not
     to be trusted (`noise_warning`), or frames missing."""
     m = t[t["method"] == "mitsuba"]
     out = []
@@ -144,17 +144,20 @@ def mitsuba_agreement(t) -> list[dict]:
         noise = g["stat_noise_rel_l2"].to_numpy(float) if "stat_noise_rel_l2" in g else np.full(len(g), np.nan)
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = rel / noise
-        ok = np.isfinite(ratio)
+        ok = np.isfinite(ratio) & np.isfinite(noise) & (noise > 0)  # an infinite noise would pass as ratio 0
         worst = int(np.argmax(np.where(ok, ratio, np.inf)))
         warned = frame[g["stat_noise_warning"].notna().to_numpy()] if "stat_noise_warning" in g else frame[:0]
         expected = int(g["sequence_frames"].iloc[0]) if "sequence_frames" in g else len(g)
-        problems = [f"frame {f}: rel-L2 / noise is not a number (rel_l2 {r:.3g}, noise {n:.3g})"
+        problems = [f"frame {f}: no ratio to judge it by (rel_l2 {r:.3g}, noise {n:.3g})"
                     for f, r, n in zip(frame[~ok], rel[~ok], noise[~ok])]
         problems += [f"frame {f}: {ratio[i]:.2f} times its own noise from the quadrature (at most "
                      f"{MITSUBA_AGREEMENT})" for i, f in enumerate(frame) if ok[i] and ratio[i] > MITSUBA_AGREEMENT]
         problems += [f"frame {f}: its noise estimate is not to be trusted" for f in warned]
-        if len(g) != expected:
-            problems.append(f"{len(g)} of its {expected} frames rendered")
+        missing = sorted(set(range(expected)) - set(frame.tolist()))
+        if missing or len(g) != expected:  # a frame twice hides one missing from a count of rows
+            problems.append(f"{expected - len(missing)} of its {expected} frames rendered"
+                            + (f" (frames {', '.join(map(str, missing))} missing)" if missing else "")
+                            + (f", {len(g)} rows" if len(g) != expected - len(missing) else ""))
         pooled = float(np.sqrt(np.sum(rel[ok] ** 2) / np.sum(noise[ok] ** 2))) if ok.any() else math.nan
         bias = float(np.sqrt(max(np.mean(rel[ok] ** 2 - noise[ok] ** 2), 0.0))) if ok.any() else math.nan
         out.append({"sequence": name, "frames": len(g), "spp": int(g["param_spp"].iloc[0]),

@@ -242,7 +242,9 @@ def test_quadrature_reference_refine_sets_the_finest_step_and_its_estimate_ladde
         # q converging (> 1); at refine 1 the ladder's 4h is past the asymptotic range (q 5.1 here, 3 at h/4)
         assert np.isclose(ref.stats["convergence_ratio"], q, rtol=1e-12) and q > 1.0, (r, q)
         expected = np.linalg.norm(middle - fine) / (q - 1) / np.linalg.norm(fine)
-        assert np.isclose(ref.noise, expected, rtol=1e-6), (r, ref.noise, expected)
+        assert np.isclose(ref.noise, expected, rtol=1e-6) and ref.stats["refine"] == r, (r, ref.noise, expected)
+    # and it means something: the finer reference estimates a smaller error (second order: about a quarter)
+    assert 0 < 2 * R.reference(scene, {"refine": 8}).noise < R.reference(scene, {}).noise
 
 
 # ---------------------------------------------------------------------------- the path tracer's noise check
@@ -271,6 +273,28 @@ def test_noise_check_passes_gaussian_noise_and_flags_a_heavy_tail():
     assert "heavy tail" in flagged["noise_warning"] and flagged["tail_share"] > 0.5
     stuck = noise_statistics(first, [estimate(1.0) for _ in range(4)])  # quarters as noisy as the whole
     assert "1 / sqrt(spp)" in stuck["noise_warning"]
+    # a non-finite image has no noise that means anything: NaN, never the 0 of a black image
+    broken = first.copy()
+    broken[3, 4, 1] = np.nan
+    assert np.isnan(noise_statistics(broken, quarters)["noise_rel_l2"])
+    assert noise_statistics(np.zeros_like(first), [np.zeros_like(first)] * 4)["noise_rel_l2"] == 0.0
+
+
+@pytest.mark.mitsuba
+def test_a_mitsuba_sequence_draws_each_frame_from_its_own_seeds():
+    """Frame f of a sequence renders with seed + 5f (its noise estimate's quarters the next four): each frame is,
+    bit for bit, the static render of its scene at that seed, and frame 0 the static render as it always was."""
+    from cloudbench.method import render_sequence
+    from cloudbench.methods.mitsuba_volpath import SEEDS_PER_FRAME
+
+    cls = get_method("mitsuba")
+    scenes = [load_scene("homogeneous_box", ["camera.resolution=[8,8]", f"camera.fov={fov}"]) for fov in (30, 31, 32)]
+    frames = render_sequence(cls, scenes, {"spp": 8, "estimate_noise": True})
+    assert [r.stats["seed"] for r in frames] == [0, SEEDS_PER_FRAME, 2 * SEEDS_PER_FRAME]
+    for i, (scene, r) in enumerate(zip(scenes, frames)):
+        static = render(cls, scene, {"spp": 8, "estimate_noise": True, "seed": SEEDS_PER_FRAME * i})
+        assert np.array_equal(r.radiance, static.radiance), i
+        assert r.stats["noise_rel_l2"] == static.stats["noise_rel_l2"], i
 
 
 def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_one_over_sqrt_spp():

@@ -323,13 +323,19 @@ def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_o
         head + "frame 2: 1.60 times its own noise from the quadrature (at most 1.5)"]
     # an invalid frame (NaN error) or a frame with no noise estimate is a failure, not a frame skipped by max()
     assert truth(_mitsuba_rows(seqs, {("orbit", 1): float("nan")})) == [
-        head + "frame 1: rel-L2 / noise is not a number (rel_l2 nan, noise 0.1)"]
+        head + "frame 1: no ratio to judge it by (rel_l2 nan, noise 0.1)"]
     assert truth(_mitsuba_rows(seqs).drop(columns="stat_noise_rel_l2"))[0].startswith(
-        head + "frame 0: rel-L2 / noise is not a number (rel_l2 0.1, noise nan); frame 1:")
+        head + "frame 0: no ratio to judge it by (rel_l2 0.1, noise nan); frame 1:")
     warned = _mitsuba_rows(seqs, stat_noise_warning={("orbit", 3): "heavy tail"})
     assert truth(warned) == [head + "frame 3: its noise estimate is not to be trusted"]
     assert truth(_mitsuba_rows(seqs).query("not (sequence == 'orbit' and frame == 3)")) == [
-        head + "3 of its 4 frames rendered"]
+        head + "3 of its 4 frames rendered (frames 3 missing)"]
+    twice = _mitsuba_rows(seqs)
+    twice.loc[(twice["sequence"] == "orbit") & (twice["frame"] == 3), "frame"] = 2  # four rows, frame 2 twice
+    assert truth(twice) == [head + "3 of its 4 frames rendered (frames 3 missing), 4 rows"]
+    infinite = _mitsuba_rows(seqs)
+    infinite.loc[(infinite["sequence"] == "orbit") & (infinite["frame"] == 0), "stat_noise_rel_l2"] = float("inf")
+    assert truth(infinite) == [head + "frame 0: no ratio to judge it by (rel_l2 0.1, noise inf)"]
     # a sequence whose Mitsuba frames are missing (refused, or not rendered) fails, not passes by omission
     other = pd.DataFrame([{"sequence": "evolving", "status": "ok", "method": "svs", "frame": 0}])
     assert truth(pd.concat([_mitsuba_rows(seqs), other], ignore_index=True)) == [
@@ -449,6 +455,7 @@ def test_cloudbench_render_of_an_animated_scene_writes_every_frame_as_its_sequen
     one = tmp_path / "one"
     assert main(["render", path, *args, "--frame", "1", "-o", str(one)]) == 0
     assert np.array_equal(read_exr(one / "radiance.exr"), fresh[1].radiance)
+    assert __import__("json").loads((one / "render.json").read_text())["frame"] == 1
     bad = tmp_path / "bad"
     assert main(["render", path, *args, "--frame", "3", "-o", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
@@ -473,12 +480,59 @@ def test_the_api_renders_an_animated_file_by_frame_or_as_a_sequence_never_its_fi
     assert sorted(p.name for p in saved.iterdir()) == ["frame_0000", "frame_0001", "frame_0002"]
 
 
-def test_a_failed_sequence_write_leaves_no_frame_folder_behind(tmp_path):
+def test_a_failed_write_leaves_no_sub_folder_it_made_and_keeps_the_ones_there(tmp_path):
     from cloudbench import atomic
 
     target = tmp_path / "out"
+    (target / "kept").mkdir(parents=True)
     with pytest.raises(RuntimeError), atomic.AtomicDir(target) as d:
         d.path("frame_0000/radiance.exr").write_bytes(b"x")
-        d.path("frame_0001/radiance.exr").write_bytes(b"x")
+        d.path("a/b/radiance.exr").write_bytes(b"x")
+        d.path("kept/radiance.exr").write_bytes(b"x")
         raise RuntimeError("the second frame's write failed")
-    assert list(target.iterdir()) == []
+    assert [p.name for p in target.iterdir()] == ["kept"] and list((target / "kept").iterdir()) == []
+
+
+def test_a_render_folder_is_replaced_whole_and_a_failed_sequence_leaves_the_old_one(tmp_path, monkeypatch, capsys):
+    """The sequence's frames, and nothing of an earlier render there (a longer sequence's last frames, a static
+    render's files); a render that fails in its second frame changes nothing; a folder holding something a
+    render does not write is refused before any work."""
+    import json
+
+    from cloudbench.cli import main
+    from cloudbench.methods.gl_method import GLMethod
+
+    _sequence(tmp_path, *MOVING, frames=3)
+    _sequence(tmp_path, *MOVING, frames=2, name="short")
+    path, out = str(tmp_path / "moving.toml"), tmp_path / "out"
+    args = ["-m", "svs", "-p", "slices=16", "--warmup", "0", "--frames", "1", "-o", str(out)]
+    assert main(["render", path, *args]) == 0
+    assert main(["render", str(tmp_path / "short.toml"), *args]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["frame_0000", "frame_0001"]
+    assert [json.loads((out / f"frame_{i:04d}" / "render.json").read_text())["frame"] for i in (0, 1)] == [0, 1]
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    calls = []
+
+    def failing(self, scene):
+        calls.append(scene)
+        raise RuntimeError("planted: the second frame's update fails")
+
+    monkeypatch.setattr(GLMethod, "update", failing)
+    with pytest.raises(RuntimeError, match="planted"):
+        main(["render", path, *args])
+    assert calls and {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary left
+    monkeypatch.undo()
+    (out / "notes.txt").write_text("mine")
+    assert main(["render", path, *args]) == 2
+    assert "holds 'notes.txt'" in capsys.readouterr().err and (out / "notes.txt").exists()
+
+
+def test_export_of_an_animated_scene_needs_its_frame(tmp_path, capsys):
+    from cloudbench.cli import main
+
+    _sequence(tmp_path, *MOVING, frames=3)
+    path = str(tmp_path / "moving.toml")
+    assert main(["export", path, "--format", "vdb", "-o", str(tmp_path / "x")]) == 2
+    assert "is animated (3 frames): export one with --frame 0 .. 2" in capsys.readouterr().err
+    assert main(["export", path, "--format", "vdb", "--frame", "2", "-o", str(tmp_path / "x")]) == 0
