@@ -175,11 +175,19 @@ def renderer(ctx) -> str:
     return f"{info.get('GL_RENDERER', '?')} | {info.get('GL_VERSION', '?')}"
 
 
+@functools.cache
+def _shader_text(path: Path) -> str:
+    # read once a process: a sequence's every update looks its kept programs up by their sources, and reading
+    # six files each time was 0.7 ms of an orbit frame's 2.5 ms update, work no renderer does between frames
+    # (keyed by the full path, so a SHADER_DIR pointed elsewhere reads its own files)
+    return path.read_text()
+
+
 def _source(name: str, header: str, with_common: bool, counting: bool, compute: bool = False) -> str:
     """#version, #defines, common.glsl, the shader; a counting variant renames the shader's main and wraps
     it in one that adds the invocation's counts to cost_counts (common.glsl)."""
-    common = (SHADER_DIR / "common.glsl").read_text() if with_common else ""
-    body = (SHADER_DIR / name).read_text()
+    common = _shader_text(SHADER_DIR / "common.glsl") if with_common else ""
+    body = _shader_text(SHADER_DIR / name)
     if not counting:
         return header + common + body
     lane = "gl_LocalInvocationIndex" if compute else "uint(gl_FragCoord.x) * 7u + uint(gl_FragCoord.y) * 13u"
