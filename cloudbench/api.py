@@ -44,10 +44,6 @@ def load_scene(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Scene
     return _load_scene(name_or_path, list(overrides))
 
 
-def _scene(scene: Scene | str | Path) -> Scene:
-    return load_scene(scene) if isinstance(scene, (str, Path)) else scene
-
-
 @dataclasses.dataclass(frozen=True)
 class Render:
     """One render by the shared measuring protocol (docs/design.md §5)."""

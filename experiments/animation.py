@@ -102,12 +102,13 @@ def variants() -> list[tuple[str, dict]]:
 MITSUBA_SPP = {True: 64, False: 256}
 # Mitsuba's pixel is a box filter: against the pixel-centre quadrature a 32-pixel cumulus differs by 16% in
 # rel-L2 from the filter alone (measured). Its frames are scored against the quadrature's box average of 4 x 4
-# rays a pixel, 0.6% from 8 x 8's, at the auto step (refine 1: 1e-4 from a quarter of it) - both far under the
+# rays a pixel, 0.7% from 8 x 8's, at the auto step (refine 1: 1e-4 from a quarter of it) - both far under the
 # path tracer's noise (0.1 rel-L2 at 64 spp, 32x32), at 1.2 s a frame instead of 70 s (measured, quick volume).
 BOX_QUADRATURE = ("reference", {"error_estimate": False, "pixel_samples": 4, "refine": 1})
 # A Mitsuba frame agrees with the quadrature where its rel-L2 from it is at most this many times its own
 # noise: rel_l2^2 ~ noise^2 + bias^2, so 1.5 lets through a bias of at most 1.1 times the noise (0.11 at 64 spp,
-# 0.06 at 256); measured ratios 0.98 to 1.2 (quick run, 18 frames).
+# 0.06 at 256); measured, the largest ratio of each sequence: 1.06 to 1.12 (quick run, 64 spp), 1.13 to 1.20 (full
+# run, 256 spp).
 MITSUBA_AGREEMENT = 1.5
 
 
@@ -218,7 +219,7 @@ def verdict(table) -> list[str]:
     stale = [f"{p['cached']}: rebuilt its cache in {p['frames_rebuilt']} of the sun sweep's {p['frames']} frames "
              f"whose sun moved" for p in paid if p["frames_rebuilt"] != p["frames"]]
     agreement = mitsuba_agreement(t)
-    expected = {name for name in table["sequence"].unique()}
+    expected = set(table["sequence"].unique())
     truth = [f"mitsuba: no rendered frames on the {name} sequence to check the quadrature against"
              for name in sorted(expected - {a["sequence"] for a in agreement})]
     truth += [f"mitsuba on the {a['sequence']} sequence, against the quadrature that scores every frame: "
