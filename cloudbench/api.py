@@ -34,14 +34,15 @@ __all__ = ["ExperimentInfo", "MethodInfo", "Render", "SceneInfo", "compare", "ex
            "methods", "render", "render_sequence", "run", "save_sequence", "scenes", "sweep"]
 
 
-def load_scene(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Scene:
+def load_scene(name_or_path: str | Path, overrides: Sequence[str] = (), *, frame: int | None = None) -> Scene:
     """A scene by name (the shipped scenes and plug-ins') or by path to a `.toml` file, with dotted overrides
-    (`"camera.resolution=[64,64]"`, TOML values), every key validated."""
+    (`"camera.resolution=[64,64]"`, TOML values), every key validated. Of an animated file, the frame `frame`,
+    which must be named (its first frame alone is not the animation: `render_sequence` renders every frame)."""
     from cloudbench.scene import load_scene as _load_scene
 
     if isinstance(overrides, str):  # one override, not its characters
         overrides = [overrides]
-    return _load_scene(name_or_path, list(overrides))
+    return _load_scene(name_or_path, list(overrides), frame)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +103,13 @@ RENDER_FILES = ("radiance.exr", "transmittance.exr", "preview.png", "render.json
 _FRAME_FOLDER = re.compile(r"frame_\d{4,}")
 
 
-def render_output(name: str) -> bool:
-    """Whether `name`, in a render's output folder, is something a render writes there (a file, or a sequence's
-    frame folder)."""
-    return name in RENDER_FILES or bool(_FRAME_FOLDER.fullmatch(name))
+def render_output(path: str) -> bool:
+    """Whether `path` (relative, "/"-separated), in a render's output folder, is something a render writes there:
+    a file of RENDER_FILES, a sequence's frame folder, or a file of RENDER_FILES in one."""
+    parts = path.split("/")
+    if len(parts) == 2 and not _FRAME_FOLDER.fullmatch(parts[0]):
+        return False
+    return len(parts) <= 2 and (parts[-1] in RENDER_FILES or (len(parts) == 1 and bool(_FRAME_FOLDER.fullmatch(path))))
 
 
 def _write_all(folder: Path, renders) -> None:
@@ -135,50 +139,51 @@ def _json_default(obj):
     return str(obj)
 
 
-def _frame_of(scene: Scene | str | Path, frame: int | None) -> Scene:
-    """The Scene to render: a Scene as given; of a file, its only frame, or frame `frame` of an animated one
-    (which must name one: its first frame alone is not the animation)."""
+def _scene_of(scene: Scene | str | Path, frame: int | None, overrides: Sequence[str], what: str) -> Scene:
+    """The Scene to render: a Scene as given (it is one frame already, and knows which: `Scene.frame`); of a
+    file, with `overrides`, its only frame, or frame `frame` of an animated one, which must be named, as
+    `load_scene` asks."""
     if not isinstance(scene, (str, Path)):
         if frame is not None:
-            raise ParameterError(f"render: frame = {frame!r} with a Scene, which is one frame already")
+            raise ParameterError(f"{what}: frame = {frame!r} with a Scene, which is one frame already: give the "
+                                 f"scene's file, or load the frame (load_scene(path, frame={frame!r}))")
+        if overrides:
+            raise ParameterError(f"{what}: overrides = {list(overrides)!r} with a Scene: override the file")
         return scene
-    from cloudbench.scene import load_sequence
-
-    seq = load_sequence(scene)
-    if frame is None and seq.frames > 1:
-        raise ParameterError(f"render: scene {str(scene)!r} is animated ({seq.frames} frames): render one with "
-                             f"frame = 0 .. {seq.frames - 1}, or every frame with render_sequence")
-    return seq.scene(0 if frame is None else frame)
+    return load_scene(scene, overrides, frame=frame)
 
 
-def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, warmup: int | None = None,
-           frames: int | None = None, **params: Any) -> Render:
-    """Render `scene` (a Scene, or a name or path to load; of an animated file, the frame `frame`) with `method`
-    and its parameters (`slices=128`), by the shared measuring protocol: set-up timed apart, warm-up frames,
-    then timed frames (median and spread), then the untimed counting frame whose cost is in `stats`. A refusal
-    raises `cloudbench.errors.Refused`."""
+def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, overrides: Sequence[str] = (),
+           warmup: int | None = None, timed_frames: int | None = None, **params: Any) -> Render:
+    """Render `scene` (a Scene, or a name or path to load with `overrides`; of an animated file, its frame
+    `frame`) with `method` and its parameters (`slices=128`), by the shared measuring protocol: set-up timed
+    apart, `warmup` frames, then `timed_frames` (median and spread; each default the method's), then the untimed
+    counting frame whose cost is in `stats`. A frame of an animated scene renders as its sequence renders it
+    (a path tracer's seeds too). A refusal raises `cloudbench.errors.Refused`."""
     from cloudbench.method import render as _render
 
-    scene = _frame_of(scene, frame)
+    scene = _scene_of(scene, frame, overrides, "render")
     cls = plugins.get_method(method)
     cls.resolve_params(params)  # unknown names and values out of range fail before any work
     with cls.session():
-        result = _render(cls, scene, params, warmup=warmup, frames=frames, count=True)
+        result = _render(cls, scene, params, warmup=warmup, frames=timed_frames, count=True)
     return Render(method, scene, result.radiance, result.transmittance, result.timings, result.stats,
-                  result.params, _provenance(), frame)
+                  result.params, _provenance(), scene.frame)
 
 
 def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrides: Sequence[str] = (),
-                    warmup: int | None = None, frames: int | None = None, **params: Any) -> list[Render]:
+                    warmup: int | None = None, timed_frames: int | None = None, **params: Any) -> list[Render]:
     """Render every frame of an animated scene (a name or path, with `overrides`; or a list of Scenes) as the
     runner does (docs/design.md §16): one set-up, then per frame the method's update to that frame's scene and
-    its timed frames. Each Render's timings add `update_ms` and `frame_cost_ms`, what the frame cost with its
-    update. A static scene is a sequence of one frame."""
+    its `warmup` and `timed_frames`. Each Render's timings add `update_ms` and `frame_cost_ms`, what the frame
+    cost with its update. A static scene is a sequence of one frame."""
     from cloudbench.method import render_sequence as _render_sequence
     from cloudbench.scene import load_sequence
 
+    if isinstance(overrides, str):  # one override, not its characters
+        overrides = [overrides]
     if isinstance(scene, (str, Path)):
-        seq = load_sequence(scene, [overrides] if isinstance(overrides, str) else list(overrides))
+        seq = load_sequence(scene, list(overrides))
         scenes = [seq.scene(i) for i in range(seq.frames)]
     else:
         if overrides:
@@ -187,7 +192,7 @@ def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrid
     cls = plugins.get_method(method)
     cls.resolve_params(params)
     with cls.session():
-        results = _render_sequence(cls, scenes, params, warmup=warmup, frames=frames, count=True)
+        results = _render_sequence(cls, scenes, params, warmup=warmup, frames=timed_frames, count=True)
     where = _provenance()
     return [Render(method, s, r.radiance, r.transmittance, r.timings, r.stats, r.params, where, i)
             for i, (s, r) in enumerate(zip(scenes, results))]
@@ -281,9 +286,11 @@ def methods() -> dict[str, MethodInfo]:
 
 def scenes() -> dict[str, SceneInfo]:
     """Every scene by name, each loaded (so an invalid scene file is an error here, naming it)."""
+    from cloudbench.scene import load_sequence
+
     out = {}
     for name, (path, dist) in plugins.scene_files().items():
-        scene = load_scene(path)
+        scene = load_sequence(path).scene(0)  # an animated file's voxels and needs: its first frame's
         out[name] = SceneInfo(name, path, scene.description, tuple(int(n) for n in scene.resolution),
                               tuple(scene.needs), dist)
     return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -91,22 +92,50 @@ class AtomicDir:
         return False
 
 
-def check_replaceable(folder: str | os.PathLike, owned) -> None:
-    """Before any work whose results replace `folder` whole (`replace_dir`): the folder's parent must be writable,
-    and an existing folder may hold only entries that `owned(name)` says such a write makes (hidden names too: an
-    interrupted write's leftovers), since everything in it is replaced."""
+# `_temporary`'s names, ".NAME.PID.tmp[.SUFFIX]": what an interrupted write leaves beside the file it wrote
+_TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+\.tmp(\.[^.]*)?")
+
+
+def _first_foreign(folder: Path, owned, prefix: str = "") -> str | None:
+    """The first entry under `folder` (a path relative to it) that `owned` does not claim, or None. A link is
+    never claimed (a write makes none, and replacing the folder would drop whatever it points at from view), and
+    a claimed sub-folder is searched too: a frame folder holding a file of the user's is the user's."""
+    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        rel = prefix + entry.name
+        temporary = _TEMPORARY.fullmatch(entry.name)
+        claimed = owned(rel) or (temporary is not None and owned(prefix + temporary["name"]))
+        if not claimed or entry.is_symlink():
+            return rel
+        if entry.is_dir():
+            inner = _first_foreign(Path(entry.path), owned, rel + "/")
+            if inner is not None:
+                return inner
+    return None
+
+
+def check_replaceable(folder: str | os.PathLike, owned) -> Path:
+    """Before any work whose results replace `folder` whole (`replace_dir`): the folder, resolved (so that "." and
+    ".." are folders with names), must not be the working directory or hold it; its parent must be writable; and
+    an existing folder may hold only what `owned(relative_path)` says such a write makes, and `_temporary` names
+    of those (an interrupted write's leftovers), at every depth, since everything in it is deleted. Anything
+    else, hidden names included (.git), is refused. Returns the resolved folder."""
     from cloudbench.errors import CloudbenchError
 
-    folder = Path(folder)
+    given = str(folder)
+    folder = Path(folder).resolve()
+    cwd = Path.cwd().resolve()
+    if folder == cwd or folder in cwd.parents:
+        raise CloudbenchError(f"output folder {given!r} ({folder}) is the working directory or holds it: the "
+                              f"folder is replaced whole, so give one of its own (e.g. -o out)")
     if folder.exists() and not folder.is_dir():
-        raise CloudbenchError(f"output folder {str(folder)!r}: not writable (a file is there)")
+        raise CloudbenchError(f"output folder {given!r}: not writable (a file is there)")
     if folder.is_dir():
-        foreign = sorted(p.name for p in folder.iterdir() if not (p.name.startswith(".") or owned(p.name)))
-        if foreign:
-            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
-            raise CloudbenchError(f"output folder {str(folder)!r} holds {foreign[0]!r}{more}, which this write does "
-                                  f"not make: the folder is replaced whole, so give another folder")
+        foreign = _first_foreign(folder, owned)
+        if foreign is not None:
+            raise CloudbenchError(f"output folder {given!r} holds {foreign!r}, which this write does not make: "
+                                  f"the folder is replaced whole, so give another folder (nothing was changed)")
     ensure_writable(folder.parent)
+    return folder
 
 
 def replace_dir(build, folder: str | os.PathLike, owned) -> Path:
@@ -114,13 +143,14 @@ def replace_dir(build, folder: str | os.PathLike, owned) -> Path:
     folder moved aside, then removed). A reader finds the old folder or the new one, never a mix (for a moment
     between the two renames, neither), and a failed build leaves the old folder as it was. An old folder holding
     anything `owned` does not claim is refused before any work (`check_replaceable`)."""
-    folder = Path(folder)
-    check_replaceable(folder, owned)
+    folder = check_replaceable(folder, owned)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     old = None
     try:
         build(tmp)
         if folder.exists():
+            # checked again: what appeared there while `build` ran is the user's too (refused, nothing removed)
+            check_replaceable(folder, owned)
             old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
             os.rename(folder, old)
         try:

@@ -4,7 +4,6 @@ Python API (`cloudbench.api`): parse, call, print."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -15,15 +14,19 @@ from cloudbench.errors import CloudbenchError, ParameterError
 def cmd_scenes(args) -> int:
     """Every scene; one that fails to load (or a plug-in scene folder that does) is reported after the others are
     listed (exit 2)."""
+    from cloudbench.scene import load_sequence
+
     failed = list(plugins.scene_folder_errors())
     for name, (path, _) in plugins.scene_files().items():
         try:
-            scene = api.load_scene(path)
+            seq = load_sequence(path)
+            scene = seq.scene(0)  # an animated file's voxels and needs: its first frame's
         except CloudbenchError as exc:
             failed.append(exc)
             continue
         nx, ny, nz = scene.resolution
-        print(f"{name:18s} {nx}x{ny}x{nz}  needs: {', '.join(scene.needs):24s} {scene.description}")
+        animated = f" ({seq.frames} frames)" if seq.frames > 1 else ""
+        print(f"{name:18s} {nx}x{ny}x{nz}  needs: {', '.join(scene.needs):24s} {scene.description}{animated}")
     for exc in failed:
         print(f"cloudbench: error: {exc}", file=sys.stderr)
     return 2 if failed else 0
@@ -57,15 +60,15 @@ def cmd_render(args) -> int:
     seq = load_sequence(args.scene, args.set)
     params = plugins.get_method(args.method).parse_params(args.param)
     if args.frame is not None or seq.frames == 1:
-        scene = seq.scene(args.frame or 0)
+        scene = seq.scene(args.frame or 0)  # of an animated file it knows its frame (a path tracer's seeds)
         # a frame of an animated scene has a folder of its own, not the sequence's
         name = f"{seq.name}-{args.method}" + (f"-frame_{args.frame:04d}" if seq.frames > 1 else "")
-        return _render_one(args, scene, params, Path(args.output or f"results/render/{name}"),
-                           args.frame if seq.frames > 1 else None)
+        return _render_one(args, scene, params, Path(args.output or f"results/render/{name}"))
     scenes = [seq.scene(i) for i in range(seq.frames)]  # every frame validated before any work
     out = Path(args.output or f"results/render/{seq.name}-{args.method}")
     atomic.check_replaceable(out, api.render_output)  # before the render, whose results would have nowhere to go
-    renders = api.render_sequence(scenes, args.method, warmup=args.warmup, frames=args.frames, **params)
+    renders = api.render_sequence(scenes, args.method, warmup=args.warmup, timed_frames=args.timed_frames,
+                                  **params)
     api.save_sequence(renders, out)
     later = renders[1:] or renders
     cost, update = (statistics.median(r.timings[k] for r in later) for k in ("frame_cost_ms", "update_ms"))
@@ -82,11 +85,10 @@ def cmd_render(args) -> int:
     return 1 if invalid else 0
 
 
-def _render_one(args, scene, params, out: Path, frame: int | None) -> int:
+def _render_one(args, scene, params, out: Path) -> int:
     atomic.check_replaceable(out, api.render_output)  # before the render, whose results would have nowhere to go
-    result = api.render(scene, args.method, warmup=args.warmup, frames=args.frames, **params)
-    if frame is not None:
-        result = dataclasses.replace(result, frame=frame)
+    result = api.render(scene, args.method, warmup=args.warmup, timed_frames=args.timed_frames, **params)
+    frame = result.frame
     result.save(out)
     t = result.timings
     print(f"{args.method} on {scene.name} ({scene.camera.width}x{scene.camera.height})"
@@ -104,7 +106,7 @@ def _render_one(args, scene, params, out: Path, frame: int | None) -> int:
 
 
 def cmd_export(args) -> int:
-    from cloudbench.export import export_scene
+    from cloudbench.export import export_scene, exported
     from cloudbench.scene import load_sequence
 
     seq = load_sequence(args.scene, args.set)
@@ -114,6 +116,7 @@ def cmd_export(args) -> int:
     scene = seq.scene(args.frame or 0)
     name = f"{scene.name}-{args.format}" + (f"-frame_{args.frame:04d}" if seq.frames > 1 else "")
     out = Path(args.output or f"results/export/{name}")
+    atomic.check_replaceable(out, exported(out))  # before the export's work (a Mitsuba scene's set-up)
     for path in export_scene(scene, args.format, args.param, out):
         print(f"wrote {path}")
     return 0
@@ -205,7 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene override by dotted key, TOML value: -s camera.resolution=[96,96]")
     r.add_argument("-o", "--output", help="output folder (default results/render/SCENE-METHOD)")
     r.add_argument("--warmup", type=int, help="warm-up frames (default: the method's)")
-    r.add_argument("--frames", type=int, help="timed frames (default: the method's)")
+    # --frames, its first name, beside --frame K: kept so that scripts written for it still run
+    r.add_argument("--timed-frames", "--frames", type=int, dest="timed_frames", metavar="N",
+                   help="timed frames, after the warm-up (default: the method's)")
     r.add_argument("--frame", type=int, metavar="K", help="an animated scene: render its frame K alone, as a "
                    "static scene (default: every frame)")
     r.set_defaults(func=cmd_render)

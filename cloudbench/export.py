@@ -52,14 +52,32 @@ def export_scene(scene, fmt: str, param_items, out: str | Path) -> list[Path]:
         refusal = method.refuse()  # a scene the method will not render is not "the method's image" either
         if refusal is not None:
             raise Refused(cls.name, refusal.reason, refusal.message)
-    with atomic.AtomicDir(out) as target:
-        names = _export_vdb(scene, target) if method is None else method.export(target)
-        record = {"format": fmt, "files": names, "method": cls.name if cls else None, "params": params,
-                  "stats": method.extra_stats() if method else {},  # e.g. the renderer and variant used
-                  "scene": {"name": scene.name, "content_hash": scene.content_hash(), **scene.source},
-                  "commit": provenance.commit(), "versions": provenance.versions(), "date": provenance.now()}
-        target.path("export.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    names: list[str] = []
+
+    def build(tmp: Path) -> None:
+        with atomic.AtomicDir(tmp) as target:
+            names.extend(_export_vdb(scene, target) if method is None else method.export(target))
+            record = {"format": fmt, "files": names, "method": cls.name if cls else None, "params": params,
+                      "stats": method.extra_stats() if method else {},  # e.g. the renderer and variant used
+                      "scene": {"name": scene.name, "content_hash": scene.content_hash(), **scene.source},
+                      "commit": provenance.commit(), "versions": provenance.versions(), "date": provenance.now()}
+            target.path("export.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+
+    # replaced whole, as a render's folder is: an earlier export's files in another format never stay beside these
+    out = atomic.replace_dir(build, out, exported(out))
     return [out / n for n in [*names, "export.json"]]
+
+
+def exported(folder: str | Path):
+    """What an export made in `folder`, for `atomic.replace_dir`: the files its export.json lists, and that file.
+    A format's file names are its method's, so the record is the only way to tell them from the user's: a folder
+    without one holds nothing an export made."""
+    try:
+        files = json.loads((Path(folder) / "export.json").read_text())["files"]
+        made = {str(f) for f in files} | {"export.json"}
+    except (OSError, ValueError, KeyError, TypeError):
+        made = set()
+    return made.__contains__
 
 
 def _export_vdb(scene, target) -> list[str]:

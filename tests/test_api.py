@@ -56,7 +56,7 @@ def test_errors_are_the_clis_one_line_messages(call, argv, capsys, tmp_path):
 
 
 def test_a_render_saves_what_the_cli_writes(tmp_path):
-    r = cb.render(cb.load_scene("homogeneous_box", SMALL), "svs", slices=16, warmup=0, frames=2)
+    r = cb.render(cb.load_scene("homogeneous_box", SMALL), "svs", slices=16, warmup=0, timed_frames=2)
     assert r.radiance.shape == (8, 12, 3) and r.transmittance.shape == (8, 12) and r.radiance.dtype == np.float32
     assert r.params == plugins.get_method("svs").resolve_params({"slices": 16})
     assert r.timings["frames"] == 2 and sum(r.memory.values()) == r.stats["memory_bytes"] > 0

@@ -467,13 +467,23 @@ def test_the_api_renders_an_animated_file_by_frame_or_as_a_sequence_never_its_fi
 
     scenes = _sequence(tmp_path, *MOVING)
     path = tmp_path / "moving.toml"
-    with pytest.raises(cb.CloudbenchError, match=r"is animated \(3 frames\): render one with frame = 0 \.\. 2"):
+    with pytest.raises(cb.CloudbenchError, match=r"is animated \(3 frames\): give one with frame = 0 \.\. 2"):
         cb.render(path, "svs", slices=32)
     with pytest.raises(cb.CloudbenchError, match=r"frame = 1 with a Scene"):
         cb.render(scenes[0], "svs", frame=1, slices=32)
+    # the scene object of an animated file is one frame, named: its first alone is not the animation either
+    with pytest.raises(cb.CloudbenchError, match=r"is animated \(3 frames\): give one with frame = 0 \.\. 2"):
+        cb.load_scene(path)
     fresh = _fresh("svs", scenes, {"slices": 32})
-    assert np.array_equal(cb.render(path, "svs", frame=2, slices=32, warmup=0, frames=1).radiance, fresh[2].radiance)
-    renders = cb.render_sequence(path, "svs", slices=32, warmup=0, frames=1)
+    two = cb.render(path, "svs", frame=2, slices=32, warmup=0, timed_frames=1)
+    assert np.array_equal(two.radiance, fresh[2].radiance) and two.frame == 2 and two.scene.frame == 2
+    loaded = cb.render(cb.load_scene(path, frame=2), "svs", slices=32, warmup=0, timed_frames=1)
+    assert np.array_equal(loaded.radiance, fresh[2].radiance) and loaded.frame == 2
+    wide = cb.render(path, "svs", frame=2, overrides=["camera.fov=50"], slices=32, warmup=0, timed_frames=1)
+    assert wide.scene.camera.fov == 50 and wide.scene.content_hash() != scenes[2].content_hash()
+    with pytest.raises(cb.CloudbenchError, match=r"overrides = \['camera.fov=50'\] with a Scene"):
+        cb.render(scenes[2], "svs", overrides=["camera.fov=50"], slices=32)
+    renders = cb.render_sequence(path, "svs", slices=32, warmup=0, timed_frames=1)
     assert [r.scene.content_hash() for r in renders] == [s.content_hash() for s in scenes]
     assert all(np.array_equal(r.radiance, f.radiance) for r, f in zip(renders, fresh))
     saved = cb.save_sequence(renders, tmp_path / "saved")

@@ -3,6 +3,7 @@ validated (docs/design.md §8), the volume read or generated, and the model buil
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import tomllib
 from collections.abc import Callable
@@ -83,9 +84,14 @@ def _pop_table(top: Table, name: str) -> dict:
     return top.data.pop(name)
 
 
-def load_scene(name_or_path: str | Path, overrides=()) -> Scene:
-    """The scene of a file (by name or path) with overrides; of an animated one, its first frame."""
-    return load_sequence(name_or_path, overrides).scene(0)
+def load_scene(name_or_path: str | Path, overrides=(), frame: int | None = None) -> Scene:
+    """The scene of a file (by name or path) with overrides; of an animated one, the frame `frame`, which must be
+    named: the first frame alone is not the animation (`load_sequence` gives every frame)."""
+    seq = load_sequence(name_or_path, overrides)
+    if frame is None and seq.frames > 1:
+        raise SceneError(f"scene file {str(seq.path)!r} is animated ({seq.frames} frames): give one with frame = "
+                         f"0 .. {seq.frames - 1}, or take every frame (load_sequence, render_sequence)")
+    return seq.scene(0 if frame is None else frame)
 
 
 @dataclass(frozen=True)
@@ -111,13 +117,15 @@ class Sequence:
         return animation_.frame_document(self.doc, self.animation, index)
 
     def scene(self, frame: int = 0) -> Scene:
+        """Frame `frame`'s scene; of an animated file it knows its frame (`Scene.frame`), a static one has none."""
         doc = self.document(frame)
         if self.animation is None:
             return scene_from_dict(doc, name=self.name, base_dir=self.base_dir, path=self.path)
         try:
-            return scene_from_dict(doc, name=self.name, base_dir=self.base_dir, path=self.path)
+            scene = scene_from_dict(doc, name=self.name, base_dir=self.base_dir, path=self.path)
         except SceneError as exc:
             raise SceneError(f"{exc} (at animation frame {frame})") from None
+        return dataclasses.replace(scene, frame=int(frame))
 
 
 def _check_cameras(seq: Sequence) -> None:

@@ -98,6 +98,9 @@ class Scene:
     exposure: float  # stops applied before display encoding (previews, CIEDE2000, FLIP)
     source: dict  # the resolved TOML (overrides applied, defaults filled): what render.json records
     path: Path | None = None
+    # of an animated file, which frame this is (its index in the sequence; None: a static scene). Not content: two
+    # frames alike render alike, but a path tracer draws each frame's noise from that frame's own seeds.
+    frame: int | None = None
 
     @property
     def resolution(self) -> tuple[int, int, int]:
