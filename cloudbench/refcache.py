@@ -61,10 +61,20 @@ def method_code_hash(method: str) -> str:
     return hashlib.sha256(json.dumps([code, provenance.versions()], sort_keys=True).encode()).hexdigest()[:20]
 
 
+def key_params(scene, method: str, params: dict) -> dict:
+    """The parameters as they decide `method`'s image of `scene`: resolved (so leaving one at its default and
+    naming the default are the same entry), then the method's `key_params(scene, resolved)` where it has one,
+    which makes what the method decides at render time (a back end "auto" picks on this machine, a frame's seed)."""
+    cls = plugins.get_method(method)
+    resolved = cls.resolve_params(dict(params))
+    hook = getattr(cls, "key_params", None)
+    return dict(hook(scene, resolved)) if hook is not None else resolved
+
+
 def key(scene, method: str, params: dict) -> str:
-    """The cache key of `method`'s reference of `scene` with `params`: contents only (see the module's doc).
-    Parameters are resolved first, so leaving one at its default and naming the default are the same entry."""
-    resolved = plugins.get_method(method).resolve_params(dict(params))
+    """The cache key of `method`'s reference of `scene` with `params`: contents only (see the module's doc),
+    the parameters as `key_params` makes them."""
+    resolved = key_params(scene, method, params)
     blob = json.dumps([scene.content_hash(), method, sorted(resolved.items()), method_code_hash(method)], default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 

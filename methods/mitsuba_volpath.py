@@ -51,8 +51,14 @@ MULTIPLE_DEPTH = 1 << 16  # "all orders": volpath's max_depth for multiple scatt
 SPP_SCALING_RANGE = (1.5, 2.7)
 TAIL_SHARE_LIMIT = 0.25
 # Seeds a frame draws from: its render and its noise estimate's four quarters (seed, seed + 1 .. seed + 4). Frame f
-# of a sequence starts at seed + SEEDS_PER_FRAME f, so no two frames share a draw.
+# of a sequence starts at seed + SEEDS_PER_FRAME f (`frame_seed`), so no two frames share a draw.
 SEEDS_PER_FRAME = 5
+
+
+def frame_seed(seed: int, frame: int) -> int:
+    """Frame `frame`'s first seed, for a render of the frame in its sequence or alone (`--frame K`), an export of it
+    and the reference cache's key alike: the one place the per-frame seeds are made."""
+    return seed + SEEDS_PER_FRAME * frame
 
 
 def _pick_variant(wanted: str) -> str:
@@ -135,19 +141,36 @@ class MitsubaVolpath(Method):
             warnings.warn(f"mitsuba reference of scene {scene.name!r}: {stats['noise_warning']}", stacklevel=2)
         return ReferenceImage(r.radiance, r.transmittance, r.stats["noise_rel_l2"], r.timings, stats)
 
-    sequence_frame = 0  # which frame of a sequence this is (`update` counts them): its seeds
+    sequence_frame = 0  # how many updates led to this frame: which frame it is where its scene does not say
 
     def update(self, scene):
         """A sequence's next frame: set up again (the default update), drawing from that frame's own seeds, so
         that the frames are independent draws of the noise, as a path tracer's animation is, and not one noise
         pattern that a still camera would hold in place (a flicker the temporal error would not see)."""
-        frame = self.sequence_frame + 1
+        frame = self.frame_index() + 1
         super().update(scene)
         self.sequence_frame = frame
 
+    def frame_index(self) -> int:
+        """Which frame of its sequence this is: the scene's own index where it has one (a frame of an animated
+        file, rendered in its sequence or alone: frame K is the same image either way), else the updates counted
+        (a sequence of scenes made one by one)."""
+        return self.sequence_frame if self.scene.frame is None else self.scene.frame
+
     def seed(self) -> int:
         """This frame's first seed (its render's; the noise estimate's quarters take the next four)."""
-        return self.p["seed"] + SEEDS_PER_FRAME * self.sequence_frame
+        return frame_seed(self.p["seed"], self.frame_index())
+
+    @classmethod
+    def key_params(cls, scene, params: dict) -> dict:
+        """What decides the image besides the scene's content and the code, for the reference cache's key: the
+        variant "auto" resolves to here (LLVM and CUDA round differently), and the first seed of the scene's frame
+        (frame K at seed 0 is the draw of a static render at seed 5K)."""
+        try:
+            variant = _pick_variant(params["variant"])
+        except ImportError:  # no Dr.Jit here: nothing of this variant was rendered here either
+            variant = params["variant"]
+        return {**params, "variant": variant, "seed": frame_seed(params["seed"], scene.frame or 0)}
 
     def setup(self):
         mi = import_mitsuba()
@@ -189,7 +212,7 @@ class MitsubaVolpath(Method):
                          "component_format": "float32", "rfilter": {"type": "box"}, "sample_border": False},
                 # mi.render adds its seed to the sampler's: frame() passes the seed, an export stores it here
                 "sampler": {"type": "independent", "sample_count": self.p["spp"],
-                            "seed": 0 if volume_file is None else self.p["seed"]},
+                            "seed": 0 if volume_file is None else self.seed()},
             },
             "volume": {"type": "cube", "to_world": cube_to_world, "bsdf": {"type": "null"}, "interior": medium},
         }

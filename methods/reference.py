@@ -112,12 +112,25 @@ class Reference(Method):
             h = max(h, float(np.linalg.norm(extent)) / 4096.0)
         return h
 
+    @staticmethod
+    def _backend(wanted: str) -> str:
+        if wanted != "auto":
+            return wanted
+        dr = import_drjit()
+        return "cuda" if dr.has_backend(dr.JitBackend.CUDA) else "llvm"
+
+    @classmethod
+    def key_params(cls, scene, params: dict) -> dict:
+        """For the reference cache's key: the back end "auto" resolves to here (LLVM and CUDA round differently)."""
+        try:
+            return {**params, "backend": cls._backend(params["backend"])}
+        except (ImportError, EnvironmentError_):  # no usable Dr.Jit here: nothing was rendered with it here either
+            return params
+
     def setup(self):
         dr = import_drjit()
         self.dr = dr
-        backend = self.p["backend"]
-        if backend == "auto":
-            backend = "cuda" if dr.has_backend(dr.JitBackend.CUDA) else "llvm"
+        backend = self._backend(self.p["backend"])
         self.backend = backend
         self.m = __import__(f"drjit.{backend}", fromlist=["Float"])
         s = self.scene

@@ -297,6 +297,64 @@ def test_a_mitsuba_sequence_draws_each_frame_from_its_own_seeds():
         assert r.stats["noise_rel_l2"] == static.stats["noise_rel_l2"], i
 
 
+ANIMATED_BOX = ["camera.resolution=[8,8]", "animation.frames=3",
+                "animation.key=[{frame=0, camera.fov=30.0}, {frame=2, camera.fov=32.0}]"]
+
+
+@pytest.mark.mitsuba
+def test_cloudbench_render_of_frame_k_alone_is_frame_k_of_its_sequence_bit_for_bit(tmp_path):
+    """`--frame K` draws from frame K's seeds, as the sequence does (the scene knows its frame), not from frame
+    0's: the same image, bit for bit, and the same seed recorded."""
+    import json
+
+    from cloudbench.cli import main
+    from cloudbench.imageio import read_exr
+
+    args = ["homogeneous_box", "-m", "mitsuba", "-p", "spp=16", "--warmup", "0", "--timed-frames", "1"]
+    args += [a for o in ANIMATED_BOX for a in ("-s", o)]
+    assert main(["render", *args, "-o", str(tmp_path / "seq")]) == 0
+    for k in (1, 2):
+        assert main(["render", *args, "--frame", str(k), "-o", str(tmp_path / f"one{k}")]) == 0
+        whole, alone = tmp_path / "seq" / f"frame_{k:04d}", tmp_path / f"one{k}"
+        assert np.array_equal(read_exr(alone / "radiance.exr"), read_exr(whole / "radiance.exr")), k
+        assert np.array_equal(read_exr(alone / "transmittance.exr"), read_exr(whole / "transmittance.exr")), k
+        seeds = [json.loads((f / "render.json").read_text())["stats"]["seed"] for f in (alone, whole)]
+        assert seeds == [5 * k, 5 * k], seeds
+
+
+def test_a_back_end_left_at_auto_is_keyed_as_what_it_resolves_to_here():
+    """An entry rendered on CUDA is not the LLVM image: "auto" is keyed as the variant (Mitsuba) or back end (the
+    quadrature) it picks on this machine, so naming that one is the same entry and the other one another."""
+    from cloudbench.methods.mitsuba_volpath import _pick_variant
+    from cloudbench.refcache import key
+
+    scene = load_scene("homogeneous_box", ["camera.resolution=[6,6]"])
+    here = _pick_variant("auto")
+    other = {"llvm_ad_rgb": "cuda_ad_rgb", "cuda_ad_rgb": "llvm_ad_rgb"}[here]
+    assert key(scene, "mitsuba", {}) == key(scene, "mitsuba", {"variant": here})
+    assert key(scene, "mitsuba", {}) != key(scene, "mitsuba", {"variant": other})
+    backend = here.partition("_")[0]  # llvm or cuda, as the variant's
+    assert key(scene, "reference", {}) == key(scene, "reference", {"backend": backend})
+    elsewhere = {"llvm": "cuda", "cuda": "llvm"}[backend]
+    assert key(scene, "reference", {}) != key(scene, "reference", {"backend": elsewhere})
+
+
+def test_a_mitsuba_reference_of_frame_k_is_keyed_by_frame_ks_seed():
+    """Frame K of an animated scene draws from seed + 5K: its cache entry is the static render's at that seed, not
+    the one at seed 0 of the same content (the quadrature's, which draws nothing, is the same for both)."""
+    import dataclasses
+
+    from cloudbench.refcache import key
+    from cloudbench.scene import load_sequence
+
+    frame = load_sequence("homogeneous_box", ANIMATED_BOX).scene(2)
+    static = dataclasses.replace(frame, frame=None)
+    assert frame.frame == 2 and frame.content_hash() == static.content_hash()
+    assert key(frame, "mitsuba", {}) == key(static, "mitsuba", {"seed": 10})
+    assert key(frame, "mitsuba", {}) != key(static, "mitsuba", {})
+    assert key(frame, "reference", {}) == key(static, "reference", {})
+
+
 def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_one_over_sqrt_spp():
     """With roulette off (the default) the noise of a quarter of the samples is twice that of all of them
     and no handful of pixels carries it; albedo 0.99 is where roulette made fireflies."""
