@@ -14,7 +14,10 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from cloudbench import plugins
+from cloudbench.errors import Refused
 
 from .test_architecture import check_interface, check_no_sun
 
@@ -79,6 +82,42 @@ def test_the_example_method_meets_the_interface(monkeypatch):
 
     check_interface(EmissionAbsorption)
     check_no_sun(EmissionAbsorption)
+
+
+def readme_method() -> type:
+    """The plain `Method` subclass README.md's "Adding a method" shows, executed as it is written there."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Adding a method"):readme.index("### As your own package")]
+    code = section[section.index("```python\n") + len("```python\n"):]
+    namespace: dict = {}
+    exec(compile(code[:code.index("```")], "README.md (Adding a method)", "exec"), namespace)
+    return namespace["Unshadowed"]
+
+
+def test_the_readme_method_runs_through_the_protocol_and_reads_the_scene_by_the_files_names(monkeypatch):
+    """Not a GL method: a plain numpy Method, checked as every registered one is, through cloudbench render (a
+    plug-in registered for the test) and against the quadrature's transmittance, which on the homogeneous box it
+    gets exactly (a constant density, sampled at any point, is the density); its radiance lacks the shadow only,
+    so it lies above the quadrature's everywhere the cloud is."""
+    import numpy as np
+
+    from cloudbench.method import render
+    from cloudbench.refcache import reference_for
+    from cloudbench.scene import load_scene
+
+    cls = readme_method()
+    check_interface(cls)
+    check_no_sun(cls)
+    scene = load_scene("homogeneous_box", ["camera.resolution=[16,12]"])
+    r = render(cls, scene, {"steps": 32})
+    ref = reference_for(scene, "reference", {"error_estimate": False})
+    assert r.radiance.shape == (12, 16, 3) and r.stats["renderer"].startswith("numpy")
+    assert np.abs(r.transmittance - ref.transmittance).max() < 1e-4
+    cloud = ref.transmittance < 0.9
+    assert cloud.any() and (r.radiance[cloud] > ref.radiance[cloud]).all()
+    dark = load_scene("homogeneous_box", ["camera.resolution=[4,4]", "medium.albedo=0.0"])
+    with pytest.raises(Refused, match="medium.albedo = 0"):
+        render(cls, dark, {})
 
 
 def test_a_name_clash_is_one_error_naming_both_distributions(tmp_path):

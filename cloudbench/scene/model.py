@@ -45,6 +45,11 @@ class Camera:
     height: int
 
     @property
+    def resolution(self) -> tuple[int, int]:
+        """(width, height) in pixels: the file's camera.resolution."""
+        return self.width, self.height
+
+    @property
     def forward(self) -> np.ndarray:
         f = self.look_at - self.position
         return f / np.linalg.norm(f)
@@ -85,6 +90,20 @@ class Camera:
 
 
 @dataclass(frozen=True)
+class Volume:
+    """The [volume] table as the scene resolved it (a view of the Scene's own arrays, `Scene.volume`)."""
+
+    density: np.ndarray  # float32 [x, y, z] at cell centres: what volume.generator or volume.file gave
+    box_min: np.ndarray
+    box_max: np.ndarray
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        """Voxels per axis: the file's volume.resolution (of a generator; a file's grid has its own)."""
+        return tuple(int(n) for n in self.density.shape)
+
+
+@dataclass(frozen=True)
 class Scene:
     name: str
     description: str
@@ -101,6 +120,11 @@ class Scene:
     # of an animated file, which frame this is (its index in the sequence; None: a static scene). Not content: two
     # frames alike render alike, but a path tracer draws each frame's noise from that frame's own seeds.
     frame: int | None = None
+
+    @property
+    def volume(self) -> Volume:
+        """The scene's [volume] under the file's names: volume.box_min, volume.box_max, volume.resolution."""
+        return Volume(self.density, self.box_min, self.box_max)
 
     @property
     def resolution(self) -> tuple[int, int, int]:
