@@ -205,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-m", "--method", required=True)
     r.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="method parameter")
     r.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="scene override by dotted key, TOML value: -s camera.resolution=[96,96]")
+                   help="scene override by dotted key, TOML value, quoted where it has brackets: "
+                        "-s \"camera.resolution=[96,96]\"")
     r.add_argument("-o", "--output", help="output folder (default results/render/SCENE-METHOD)")
     r.add_argument("--warmup", type=int, help="warm-up frames (default: the method's)")
     # --frames, its first name, beside --frame K: kept so that scripts written for it still run

@@ -55,3 +55,20 @@ def test_the_site_index_links_the_tutorial_and_the_api_reference_where_they_are(
     build_site({}, root, quick=True)
     index = (root / "index.html").read_text()
     assert 'href="tutorial.html"' in index and 'href="api/index.html"' in index
+
+
+def test_every_override_with_brackets_in_the_docs_and_the_help_is_quoted():
+    """`-s camera.resolution=[128,128]` unquoted is an error in zsh ("no matches found") and a glob in bash: every
+    shown command quotes it. Planted: one unquoted example in README.md is caught by name and line."""
+    import re
+
+    from cloudbench.cli import build_parser
+
+    unquoted = re.compile(r"-[sp]\s+[A-Za-z_][\w.]*=[^\s\"']*[\[{*?]")  # help text wraps: \s+
+    texts = {p.relative_to(ROOT): p.read_text() for p in [ROOT / "README.md", *(ROOT / "docs").rglob("*.md"),
+                                                          *(ROOT / "examples").rglob("*.py"),
+                                                          *(ROOT / ".ci").glob("*")] if p.is_file()}
+    texts["cloudbench render --help"] = build_parser()._subparsers._group_actions[0].choices["render"].format_help()
+    found = [f"{name}:{text[:m.start()].count(chr(10)) + 1}: {m.group()}" for name, text in texts.items()
+             for m in unquoted.finditer(text)]
+    assert not found, found
