@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import cloudbench as cb
+from cloudbench.imageio import display_srgb, preview
 
 work = Path(tempfile.mkdtemp(prefix="cloudbench-tutorial-"))  # every table this notebook writes goes here
 
@@ -57,11 +58,18 @@ for name, r in (("svs", svs), ("behrens_ratering", br)):
           f"frame {r.timings['frame_ms']:.1f} ms  memory {r.stats['memory_bytes'] / 2**20:.1f} MiB")
 assert all(np.isfinite(e["rel_l2"]) and e["rel_l2"] < 0.2 for e in rows.values())
 
+# %% [markdown]
+# The images as `preview.png` shows them: `cloudbench.imageio.preview` is its display transform (the scene's
+# background composited, its fixed exposure, clipped, the sRGB curve). Row 0 of an image is its top, which is
+# matplotlib's default origin.
+
 # %%
+shown = (("svs", preview(scene, svs.radiance, svs.transmittance)),
+         ("behrens_ratering", preview(scene, br.radiance, br.transmittance)),
+         ("|svs - BR|", display_srgb(np.abs(svs.radiance - br.radiance), scene.exposure)))
 fig, axes = plt.subplots(1, 3, figsize=(9, 3))
-for ax, (title, image) in zip(axes, (("svs", svs.radiance), ("behrens_ratering", br.radiance),
-                                     ("|svs - BR|", np.abs(svs.radiance - br.radiance)))):
-    ax.imshow(np.clip(image * 2.0**scene.exposure, 0, 1) ** (1 / 2.2), origin="lower")
+for ax, (title, image) in zip(axes, shown):
+    ax.imshow(image)
     ax.set_title(title)
     ax.axis("off")
 plt.show()

@@ -72,3 +72,50 @@ def test_every_override_with_brackets_in_the_docs_and_the_help_is_quoted():
     found = [f"{name}:{text[:m.start()].count(chr(10)) + 1}: {m.group()}" for name, text in texts.items()
              for m in unquoted.finditer(text)]
     assert not found, found
+
+
+def test_the_tutorial_shows_the_images_as_preview_png_does(monkeypatch):
+    """The tutorial's figure, run with renders stood in by images bright at the top: each panel is the display
+    transform of preview.png (`imageio.preview`), row 0 at the top as preview.png has it. Before, the tutorial
+    drew with origin="lower" (the cloud upside down) and a gamma of its own."""
+    from types import SimpleNamespace
+
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import cloudbench as cb
+    from cloudbench.imageio import display_srgb, preview
+
+    exposure = cb.load_scene("cumulus", ["camera.resolution=[64,64]"]).exposure
+    top = np.zeros((64, 64, 3), np.float32)
+    top[:8] = 0.3 * 2.0**-exposure  # the top rows bright: upside down is not the same image; below the clip,
+    top[:4] = 0.02 * 2.0**-exposure  # in two levels, where sRGB and a gamma of 2.2 differ
+    images = {"svs": top, "behrens_ratering": 0.8 * top}
+    transmittance = np.ones((64, 64), np.float32)
+
+    def render(scene, method, **params):
+        return SimpleNamespace(radiance=images[method], transmittance=transmittance, timings={"frame_ms": 1.0},
+                               stats={"memory_bytes": 0})
+
+    monkeypatch.setattr(cb, "render", render)
+    monkeypatch.setattr(cb, "compare", lambda r, ref: {"rel_l2": 0.1, "delta_e_mean": 1.0})
+    monkeypatch.setattr(plt, "show", lambda: None)
+    text = TUTORIAL.read_text()
+    figure = text.index("ax.imshow")
+    namespace: dict = {}
+    for cell in text[:text.index("# %%", figure)].split("# %%")[1:]:
+        if not cell.startswith(" [markdown]"):
+            exec(compile(cell, str(TUTORIAL), "exec"), namespace)
+    scene = namespace["scene"]
+    expected = [preview(scene, images["svs"], transmittance), preview(scene, images["behrens_ratering"], transmittance),
+                display_srgb(np.abs(images["svs"] - images["behrens_ratering"]), scene.exposure)]
+    axes = plt.gcf().axes
+    assert len(axes) == 3
+    for ax, want in zip(axes, expected):
+        (shown,) = ax.get_images()
+        assert shown.origin == "upper", ax.get_title()
+        assert np.allclose(np.asarray(shown.get_array()), want), ax.get_title()
+    plt.close("all")
