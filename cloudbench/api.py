@@ -153,6 +153,14 @@ def _scene_of(scene: Scene | str | Path, frame: int | None, overrides: Sequence[
     return load_scene(scene, overrides, frame=frame)
 
 
+def _renamed(cls, params: dict, what: str) -> None:
+    """`frames`, the timed count's first name, beside `frame`: said as what it became, not as an unknown parameter
+    (unless the method declares a parameter of that name)."""
+    if "frames" in params and not any(p.name == "frames" for p in cls.params):
+        raise ParameterError(f"{what}: frames = {params['frames']!r}: the timed frames are timed_frames (frame is "
+                             f"which frame of an animated file)")
+
+
 def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, overrides: Sequence[str] = (),
            warmup: int | None = None, timed_frames: int | None = None, **params: Any) -> Render:
     """Render `scene` (a Scene, or a name or path to load with `overrides`; of an animated file, its frame
@@ -164,6 +172,7 @@ def render(scene: Scene | str | Path, method: str, *, frame: int | None = None, 
 
     scene = _scene_of(scene, frame, overrides, "render")
     cls = plugins.get_method(method)
+    _renamed(cls, params, "render")
     cls.resolve_params(params)  # unknown names and values out of range fail before any work
     with cls.session():
         result = _render(cls, scene, params, warmup=warmup, frames=timed_frames, count=True)
@@ -190,6 +199,7 @@ def render_sequence(scene: Sequence[Scene] | str | Path, method: str, *, overrid
             raise ParameterError(f"render_sequence: overrides = {list(overrides)!r} with Scenes: override the file")
         scenes = list(scene)
     cls = plugins.get_method(method)
+    _renamed(cls, params, "render_sequence")
     cls.resolve_params(params)
     with cls.session():
         results = _render_sequence(cls, scenes, params, warmup=warmup, frames=timed_frames, count=True)

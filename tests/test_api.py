@@ -55,6 +55,15 @@ def test_errors_are_the_clis_one_line_messages(call, argv, capsys, tmp_path):
     assert not (tmp_path / "out").exists()  # nothing written, not even the folder
 
 
+def test_the_timed_count_is_timed_frames_and_frames_says_what_it_became():
+    """`frame` is which frame of an animated file; the count of timed frames beside it is `timed_frames`, and the
+    old name is an error that says so, not an unknown parameter of the method."""
+    scene = cb.load_scene("homogeneous_box", SMALL)
+    for call in (cb.render, cb.render_sequence):
+        with pytest.raises(ParameterError, match=r"frames = 2: the timed frames are timed_frames"):
+            call(scene if call is cb.render else [scene], "svs", frames=2)
+
+
 def test_a_render_saves_what_the_cli_writes(tmp_path):
     r = cb.render(cb.load_scene("homogeneous_box", SMALL), "svs", slices=16, warmup=0, timed_frames=2)
     assert r.radiance.shape == (8, 12, 3) and r.transmittance.shape == (8, 12) and r.radiance.dtype == np.float32
