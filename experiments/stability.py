@@ -226,14 +226,15 @@ def judge(table):
     """Add `bound`, `bounded`, `passes` (rendered and within all three), `not_applicable` (refused for the
     reason the case expects), `unexpected_refusal` and, for slice methods, `observed_order` and
     `converges` (see CONVERGENCE_SHARE)."""
-    from cloudbench.scene import load_scene
+    from cloudbench.scene import load_sequence
 
     t = table.copy()
     for column in ("refusal", "refused_by", "refusal_reason", "expected_refusal", "max_radiance", "nan_count",
                    "negative_count", "rel_l2"):
         if column not in t:  # a table with no refused row, or no rendered one, lacks the other kind's columns
             t[column] = np.nan
-    scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
+    # a sequence case's bound from its first frame: no key an animation sets (camera, sun direction, time) is in it
+    scenes = {ov: load_sequence(SCENE, json.loads(ov)).scene(0) for ov in set(t["scene_overrides"].dropna())}
     model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase",
                          "param_indirect_scattering", "stat_diffusion_max_fluence", "stat_diffusion_max_flux")
              if c in t]
