@@ -212,8 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     # --frames, its first name, beside --frame K: kept so that scripts written for it still run
     r.add_argument("--timed-frames", "--frames", type=int, dest="timed_frames", metavar="N",
                    help="timed frames, after the warm-up (default: the method's)")
-    r.add_argument("--frame", type=int, metavar="K", help="an animated scene: render its frame K alone, as a "
-                   "static scene (default: every frame)")
+    r.add_argument("--frame", type=int, metavar="K", help="an animated scene: render its frame K alone, the "
+                   "image its sequence renders for it, a path tracer's seeds too (default: every frame)")
     r.set_defaults(func=cmd_render)
     ex = sub.add_parser("export", help="write a scene (after overrides) as OpenVDB (vdb) or as a renderer's own "
                         "scene (mitsuba), to open without cloudbench")
