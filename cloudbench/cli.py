@@ -156,6 +156,8 @@ def cmd_report(args) -> int:
 
     from cloudbench.experiment import output_dir, write_report
 
+    if args.check_docs or args.write_docs:
+        return _docs(args)
     names = args.experiment or plugins.experiment_names()
     wrote = 0
     for name in names:
@@ -175,6 +177,21 @@ def cmd_report(args) -> int:
 
         print(f"wrote {write_site(args.quick, args.experiment or None)}")
     return 0
+
+
+def _docs(args) -> int:
+    """The documentation's figures against the committed tables (cloudbench/docfigures.py)."""
+    from cloudbench import docfigures
+
+    if args.write_docs:
+        for doc in docfigures.write():
+            print(f"wrote {doc}")
+    problems = docfigures.check()
+    for problem in problems:
+        print(f"cloudbench: report: {problem}", file=sys.stderr)
+    if not problems:
+        print(f"the figures of {', '.join(docfigures.DOCS)} agree with the committed tables")
+    return 1 if problems else 0
 
 
 def cmd_sweep(args) -> int:
@@ -246,6 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--quick", action="store_true", help="the quick runs' reports")
     rp.add_argument("--html", action="store_true", help="build the static results site from the stored tables and "
                     "reports instead, results/site/ (results/site-quick/ with --quick): open its index.html")
+    rp.add_argument("--check-docs", action="store_true", help="check the figures in README.md and docs/design.md "
+                    "against the committed tables (exit 1 naming each that differs); run in the repository root")
+    rp.add_argument("--write-docs", action="store_true", help="rewrite the docs' generated blocks from the committed "
+                    "tables, then check")
     rp.set_defaults(func=cmd_report)
     return parser
 

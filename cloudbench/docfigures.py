@@ -1,0 +1,426 @@
+"""The numbers in the documentation, checked against the committed tables (`cloudbench report --check-docs`).
+
+A figure that comes from a run names where it comes from, in an HTML comment right after it (markdown renders the
+comment invisibly; spaces and a unit word may sit between the number and the comment):
+
+    SVS is within 0.65%<!-- fig fig4: one(rel_l2, method="svs") --> in 248<!-- fig fig4: one(frame_ms,
+    method="svs") --> ms
+
+`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet. The expression is arithmetic (+ - * /,
+numbers, parentheses) over selections: `one(COLUMN, **where)` (the rows selected hold one value), `median`,
+`mean`, `min`, `max`, `sum` (COLUMN over the selected rows, NaN left out), `count(**where)`, and
+`harness(KEY)` (results/EXPERIMENT/harness.json). For what a report derives from its table,
+`report(COLUMN, after=None, **where)` is the one row of a markdown table in results/EXPERIMENT/report.md that has
+the column and matches (with `after`: only the first table after the first line holding that text), and
+`said(PHRASE, after=None)` the first number after PHRASE in the report's text. A `where` keyword is a column equal to the value
+(`method="svs"`), in a list (`method=["svs", "half_angle"]`), or compared through a suffix: `frame__gt=0`,
+`__ge`, `__lt`, `__le`, `__ne`; `param_cache_shadow_volume=None` selects the rows where it is empty.
+
+The written number is compared at the precision written: it must equal the table's value rounded to the written
+number's last digit (0.00109 stands for 0.001085 to 0.001095). A `%` after the number divides it by 100; any
+other unit is the expression's to match (`memory_bytes / 2**20` for MiB).
+
+Three other tags declare a number that no committed table holds, each covering the untagged numbers before it
+back to the previous comment or the start of its paragraph or list item:
+
+    <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file must exist, the commit be a hash
+    <!-- measured COMMIT -->                   measured at that commit, in no committed table
+    <!-- setting -->                           a parameter of the scene or the run, not a result
+
+Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME writes from the
+tables (`--write-docs` rewrites it; the check fails where it is stale).
+
+Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
+the simple rules below see as no result; a figure copied in by hand fails the check. The rules: numbers inside
+`code`, link targets and comments; dates (2026-12-22); hashes; section signs (§16, §14.3); dimensions (64x64,
+128x128x64); a number right after `=`, `/` or `sqrt(` (g = 0.8, phi / 2); the integers of a fraction or ratio (1/3, 1 : 2); and a number
+followed by a word that names a setting (SETTING_UNITS: 200 slices, 4096 spp, 24 frames, 2 cores).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+import operator
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from cloudbench.errors import CloudbenchError
+
+# The files checked by default, relative to the repository root.
+DOCS = ("README.md", "docs/design.md")
+
+# Words that, after a number, say it is a setting of the run rather than something it measured.
+SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
+                 "texel buffer", "layers", "layer", "cores", "core", "degrees", "workers", "samples per pixel", "degrees a frame",
+                 "bits", "bit", "cells", "seeds", "repetitions", "issue")
+
+_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
+_TAG = re.compile(r"<!--\s*(fig|probe|measured|setting)\b(.*?)-->", re.S)
+_COMMENT = re.compile(r"<!--.*?-->", re.S)
+_GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
+_GEN_END = "<!-- end generated -->"
+_CHECK_START = "<!-- figures: checked -->"
+_CHECK_END = "<!-- figures: end -->"
+_PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] ")  # where a paragraph or a list item starts
+_HASH = re.compile(r"^[0-9a-f]{7,40}$")
+
+
+@dataclass
+class Problem:
+    path: str
+    line: int
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}: {self.message}"
+
+
+def tolerance(written: str) -> float:
+    """Half a unit of the written number's last digit: 0.00109 -> 5e-6, 248 -> 0.5, 1.2e-3 -> 5e-5."""
+    mantissa, _, exponent = written.lower().lstrip("+-\u2212").partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return 0.5 * 10.0 ** (int(exponent or 0) - decimals)
+
+
+def agrees(written: str, value: float, percent: bool = False) -> bool:
+    """Whether `written` (as in the docs, % already split off) is `value` rounded to its last digit."""
+    w = float(written.replace("\u2212", "-"))
+    tol = tolerance(written)
+    if percent:
+        w, tol = w / 100, tol / 100
+    return math.isfinite(value) and abs(w - value) <= tol * (1 + 1e-9) + 1e-15
+
+
+class Tables:
+    """The committed tables of results/, read once each."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self._tables: dict = {}
+
+    def table(self, experiment: str):
+        import pandas as pd
+
+        if experiment not in self._tables:
+            path = self.root / "results" / experiment / "table.parquet"
+            if not path.exists():
+                raise CloudbenchError(f"figure tag: experiment {experiment!r} has no committed table at {path}")
+            self._tables[experiment] = pd.read_parquet(path)
+        return self._tables[experiment]
+
+    def report_text(self, experiment: str) -> str:
+        path = self.root / "results" / experiment / "report.md"
+        if not path.exists():
+            raise CloudbenchError(f"figure tag: experiment {experiment!r} has no report at {path}")
+        return path.read_text()
+
+    def report(self, experiment: str, after: str | None = None) -> list:
+        """The markdown tables of results/EXPERIMENT/report.md (those after the first line holding `after`), each
+        as a list of {header: cell} rows."""
+        text = self.report_text(experiment)
+        if after is not None:
+            at = text.find(after)
+            if at < 0:
+                raise CloudbenchError(f"figure tag: {after!r} is not in results/{experiment}/report.md")
+            text = text[at:]
+        tables, rows, header = [], None, None
+        for line in text.splitlines() + [""]:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")] if line.startswith("|") else None
+            if cells is None:
+                if rows:
+                    tables.append(rows)
+                rows = header = None
+            elif header is None:
+                header, rows = cells, []
+            elif not all(set(c) <= set(":-") for c in cells):
+                rows.append(dict(zip(header, cells)))
+        return tables
+
+    def harness(self, experiment: str) -> dict:
+        path = self.root / "results" / experiment / "harness.json"
+        if not path.exists():
+            raise CloudbenchError(f"figure tag: experiment {experiment!r} has no harness.json at {path}")
+        return json.loads(path.read_text())
+
+
+_OPS = {"gt": "__gt__", "ge": "__ge__", "lt": "__lt__", "le": "__le__", "ne": "__ne__"}
+
+
+def _select(t, where: dict):
+    mask = None
+    for key, value in where.items():
+        column, _, op = key.partition("__")
+        if column not in t.columns:
+            raise CloudbenchError(f"figure tag: no column {column!r} in the table")
+        c = t[column]
+        if op:
+            if op not in _OPS:
+                raise CloudbenchError(f"figure tag: unknown comparison {op!r} in {key!r} (one of {sorted(_OPS)})")
+            m = getattr(c, _OPS[op])(value)
+        elif value is None:
+            m = c.isna()
+        elif isinstance(value, list):
+            m = c.isin(value)
+        else:
+            m = c == value
+        mask = m if mask is None else mask & m
+    rows = t if mask is None else t[mask.fillna(False).astype(bool)]
+    if not len(rows):
+        raise CloudbenchError(f"figure tag: no row where {where}")
+    return rows
+
+
+def evaluate(experiment: str, expression: str, tables: Tables) -> float:
+    """The value a `fig` tag names: `expression` over results/EXPERIMENT's table (the grammar in the module's
+    docstring; nothing else is evaluated)."""
+    t = tables.table(experiment)
+
+    def column(rows, name):
+        if name not in rows.columns:
+            raise CloudbenchError(f"figure tag: no column {name!r} in results/{experiment}")
+        return rows[name].dropna().astype(float)
+
+    def one(name, **where):
+        values = column(_select(t, where), name).unique()
+        if len(values) != 1:
+            raise CloudbenchError(f"figure tag: {name} where {where} holds {len(values)} values, not one "
+                                  f"({sorted(values)[:5]}): select further or aggregate")
+        return float(values[0])
+
+    def agg(how):
+        def f(name, **where):
+            values = column(_select(t, where), name)
+            if not len(values):
+                raise CloudbenchError(f"figure tag: {name} where {where} is empty in every selected row")
+            return float(getattr(values, how)())
+        return f
+
+    def report(name, after=None, **where):
+        def match(cell, value):
+            try:
+                return float(cell) == float(value)
+            except (TypeError, ValueError):
+                return cell == str(value)
+
+        found = [r[name] for rows in tables.report(experiment, after)[:1 if after else None] for r in rows
+                 if name in r and all(k in r and match(r[k], v) for k, v in where.items())]
+        if len(found) != 1:
+            raise CloudbenchError(f"figure tag: report {name} where {where} is in {len(found)} rows of "
+                                  f"results/{experiment}/report.md, not one")
+        return float(found[0])
+
+    def said(phrase, after=None):
+        text = tables.report_text(experiment)
+        start = text.find(after) if after is not None else 0
+        at = text.find(phrase, max(start, 0)) if start >= 0 else -1
+        number = _NUMBER.search(text, at + len(phrase)) if at >= 0 else None
+        if number is None:
+            raise CloudbenchError(f"figure tag: no number after {phrase!r}"
+                                  f"{f' (after {after!r})' if after else ''} in results/{experiment}/report.md")
+        return float(number.group(1))
+
+    functions = {"one": one, "report": report, "said": said, "median": agg("median"), "mean": agg("mean"), "min": agg("min"), "max": agg("max"),
+                 "sum": agg("sum"), "count": lambda **where: float(len(_select(t, where))),
+                 "harness": lambda key: float(tables.harness(experiment)[key])}
+
+    def walk(node):
+        if isinstance(node, ast.Expression):
+            return walk(node.body)
+        if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
+            return node.value
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+            return -walk(node.operand)
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div | ast.Pow):
+            a, b = walk(node.left), walk(node.right)
+            if isinstance(node.op, ast.Div):
+                return a / b if b else math.nan
+            return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+                    ast.Pow: operator.pow}[type(node.op)](a, b)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in functions:
+            args = [a.id if isinstance(a, ast.Name) else ast.literal_eval(a) for a in node.args]
+            kwargs = {k.arg: _literal(k.value, walk) for k in node.keywords}
+            return functions[node.func.id](*args, **kwargs)
+        raise CloudbenchError(f"figure tag: {ast.unparse(node)!r} is not part of the tag grammar "
+                              f"(arithmetic over {', '.join(functions)})")
+
+    try:
+        tree = ast.parse(" ".join(expression.split()), mode="eval")  # a tag wraps over lines
+    except SyntaxError as e:
+        raise CloudbenchError(f"figure tag: {expression.strip()!r} does not parse: {e.msg}") from None
+    return walk(tree)
+
+
+def _literal(node, walk):
+    """A keyword's value: a literal, or arithmetic over numbers (param_ratio=1/3)."""
+    try:
+        return ast.literal_eval(node)
+    except ValueError:
+        return walk(node)
+
+
+# Generators: NAME -> a function (root) -> the markdown between the markers.
+def _runs(root: Path) -> str:
+    """Which run each committed table comes from: its commit, date, machine, rows and wall time."""
+    import pandas as pd
+
+    lines = ["| experiment | commit | date | cpu | rows | wall time |", "|:--|:--|:--|:--|--:|--:|"]
+    for path in sorted((root / "results").glob("*/table.parquet")):
+        t = pd.read_parquet(path, columns=["commit", "date", "cpu"])
+        harness = path.parent / "harness.json"
+        wall = f"{json.loads(harness.read_text())['wall_s']:.0f} s" if harness.exists() else "not recorded"
+        dates = sorted({str(d)[:10] for d in t["date"]})
+        date = dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
+        commits = ", ".join(sorted({str(c)[:7] for c in t["commit"]}))
+        name = path.parent.name
+        lines.append(f"| [{name}](results/{name}/report.md) | {commits} | {date} | "
+                     f"{', '.join(sorted(set(t['cpu'].astype(str))))} | {len(t)} | {wall} |")
+    return "\n".join(lines)
+
+
+GENERATORS = {"runs": _runs}
+
+
+def _line_of(text: str, pos: int) -> int:
+    return text.count("\n", 0, pos) + 1
+
+
+def _spans(text: str, start: str, end_pattern: str) -> list[tuple[int, int]]:
+    out, i = [], 0
+    while (a := text.find(start, i)) >= 0:
+        b = text.find(end_pattern, a)
+        b = len(text) if b < 0 else b
+        out.append((a, b))
+        i = b + 1
+    return out
+
+
+def _in(pos: int, spans) -> bool:
+    return any(a <= pos < b for a, b in spans)
+
+
+_UNIT_AFTER = re.compile(r"\s*(%|x\b|ms\b|s\b|us\b|MB\b|MiB\b|GB\b|KB\b)?\s*")
+
+
+def _whitelisted(text: str, m: re.Match) -> bool:
+    """The simple rules for a number that is no result (the module's docstring lists them)."""
+    a, b = m.span(1)
+    before, after = text[max(0, a - 12):a], text[b:b + 30]
+    token = m.group(1)
+    if re.match(r"-\d\d-\d\d", after) or re.search(r"\d{4}-(\d\d-)?$", before):  # a date
+        return True
+    if re.search(r"§[\d.]*$", before):  # a section
+        return True
+    if re.match(r"x\d", after) or re.search(r"\dx$", before):  # a dimension
+        return True
+    if re.search(r"(=|/|sqrt\()\s*$", before):  # a parameter's value, a denominator
+        return True
+    if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
+        return True
+    if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
+        return True
+    words = after.lstrip(" \n-").lower()
+    return any(re.match(re.escape(u) + r"\b", words) for u in SETTING_UNITS)
+
+
+def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
+    """Every problem with the figures of one markdown text."""
+    problems: list[Problem] = []
+    generated = []
+    for m in _GEN_START.finditer(text):
+        end = text.find(_GEN_END, m.end())
+        if end < 0:
+            problems.append(Problem(path, _line_of(text, m.start()), f"generated block {m.group(1)!r} has no "
+                                    f"{_GEN_END}"))
+            continue
+        generated.append((m.start(), end))
+        name = m.group(1)
+        if name not in GENERATORS:
+            problems.append(Problem(path, _line_of(text, m.start()), f"unknown generator {name!r} (one of "
+                                    f"{sorted(GENERATORS)})"))
+        elif text[m.end():end].strip("\n") != GENERATORS[name](root):
+            problems.append(Problem(path, _line_of(text, m.start()), f"generated block {name!r} is stale against "
+                                    "the committed tables: run cloudbench report --write-docs"))
+    covered: set[int] = set()  # start offsets of numbers a tag accounts for
+    for tag in _TAG.finditer(text):
+        kind, body = tag.group(1), tag.group(2).strip()
+        line = _line_of(text, tag.start())
+        breaks = [b.end() for b in _PARAGRAPH.finditer(text, 0, tag.start())]
+        line_start = breaks[-1] if breaks else 0
+        prev = [c.end() for c in _COMMENT.finditer(text, line_start, tag.start())]
+        lead = text[prev[-1] if prev else line_start:tag.start()]
+        base = tag.start() - len(lead)
+        numbers = [n for n in _NUMBER.finditer(lead) if not _in(base + n.start(1), generated)]
+        if kind == "fig":
+            experiment, colon, expression = body.partition(":")
+            # the number right before the tag, a unit word allowed between them
+            last = re.search(r"([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)\s*(%|[A-Za-z]+)?\s*$", lead)
+            if not colon or not last:
+                problems.append(Problem(path, line, f"figure tag {tag.group(0)!r}: want a number before "
+                                        "`<!-- fig EXPERIMENT: EXPRESSION -->`"))
+                continue
+            covered.add(base + last.start(1))
+            try:
+                value = evaluate(experiment.strip(), expression, tables)
+            except CloudbenchError as e:
+                problems.append(Problem(path, line, str(e)))
+                continue
+            written = last.group(1)
+            if not agrees(written, value, last.group(2) == "%"):
+                shown = f"{value * 100:.6g}%" if last.group(2) == "%" else f"{value:.6g}"
+                problems.append(Problem(path, line, f"{written}{last.group(2) or ''} written, the table "
+                                        f"(results/{experiment.strip()}) says {shown}"))
+        else:
+            if kind in ("probe", "measured"):
+                words = body.split()
+                probe = words[0] if kind == "probe" and words else None
+                commit = words[1 if kind == "probe" else 0] if len(words) > (kind == "probe") else ""
+                if probe is not None and not (root / probe).is_file():
+                    problems.append(Problem(path, line, f"probe tag names {probe!r}, which is not a file"))
+                if not _HASH.match(commit):
+                    problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
+                                            "measured at (a hash)"))
+            covered.update(base + n.start(1) for n in numbers)
+    checked = _spans(text, _CHECK_START, _CHECK_END)
+    comments = [c.span() for c in _COMMENT.finditer(text)]
+    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)]
+    links = [c.span() for c in re.finditer(r"\]\([^)\s]*\)", text)]
+    for n in _NUMBER.finditer(text):
+        pos = n.start(1)
+        if not _in(pos, checked) or pos in covered or _in(pos, generated) or _in(pos, comments) \
+                or _in(pos, code) or _in(pos, links) or _whitelisted(text, n):
+            continue
+        problems.append(Problem(path, _line_of(text, pos), f"{n.group(1)}: a number in a checked region with no "
+                                "figure tag (<!-- fig EXPERIMENT: ... -->, probe, measured or setting)"))
+    return problems
+
+
+def check(root: Path = Path("."), docs=DOCS) -> list[Problem]:
+    tables = Tables(root)
+    problems: list[Problem] = []
+    for doc in docs:
+        path = root / doc
+        problems += check_text(path.read_text(), doc, tables, root)
+    return problems
+
+
+def write(root: Path = Path("."), docs=DOCS) -> list[str]:
+    """Rewrite every generated block from its generator; the files it changed."""
+    changed = []
+    for doc in docs:
+        path = root / doc
+        text = path.read_text()
+        parts, i = [], 0
+        for m in _GEN_START.finditer(text):
+            end = text.find(_GEN_END, m.end())
+            if end < 0 or m.group(1) not in GENERATORS:
+                continue  # the check names it
+            parts += [text[i:m.end()], "\n", GENERATORS[m.group(1)](root), "\n"]
+            i = end
+        new = "".join(parts) + text[i:]
+        if new != text:
+            path.write_text(new)
+            changed.append(doc)
+    return changed
