@@ -1,40 +1,44 @@
 """The numbers in the documentation, checked against the committed tables (`cloudbench report --check-docs`).
 
 A figure that comes from a run names where it comes from, in an HTML comment right after it (markdown renders the
-comment invisibly; spaces and a unit word may sit between the number and the comment):
+comment invisibly; spaces and one unit word may sit between the number and the comment; a tag may wrap lines):
 
-    SVS is within 0.65%<!-- fig fig4: one(rel_l2, method="svs") --> in 248<!-- fig fig4: one(frame_ms,
-    method="svs") --> ms
+    SVS is within 0.65%<!-- fig fig4: one(rel_l2, method="svs") --> in 248 ms<!-- fig fig4: one(frame_ms,
+    method="svs") -->
 
-`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet. The expression is arithmetic (+ - * /,
-numbers, parentheses) over selections: `one(COLUMN, **where)` (the rows selected hold one value), `median`,
-`mean`, `min`, `max`, `sum` (COLUMN over the selected rows, NaN left out), `count(**where)`, and
-`harness(KEY)` (results/EXPERIMENT/harness.json). For what a report derives from its table,
-`report(COLUMN, after=None, **where)` is the one row of a markdown table in results/EXPERIMENT/report.md that has
-the column and matches (with `after`: only the first table after the first line holding that text), and
-`said(PHRASE, after=None)` the first number after PHRASE in the report's text. A `where` keyword is a column equal to the value
-(`method="svs"`), in a list (`method=["svs", "half_angle"]`), or compared through a suffix: `frame__gt=0`,
-`__ge`, `__lt`, `__le`, `__ne`; `param_cache_shadow_volume=None` selects the rows where it is empty.
+`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet. The expression is arithmetic (+ - * / **,
+numbers, parentheses) over selections:
+- `one(COLUMN, **where)`: the selected rows hold one value of COLUMN (else an error: select further);
+- `median`, `mean`, `min`, `max`, `sum` (COLUMN, **where): over the selected rows, NaN left out;
+- `count(**where)`: the number of selected rows;
+- `harness(KEY)`: results/EXPERIMENT/harness.json;
+- `report(COLUMN, after=None, **where)`: for what a report derives from its table, the one row of a markdown
+  table in results/EXPERIMENT/report.md that has the column and matches (with `after`: only the first table
+  after the first line holding that text);
+- `said(PHRASE, after=None)`: the first number after PHRASE in the report's text.
+A `where` keyword is a column equal to the value (`method="svs"`), in a list (`method=["svs", "half_angle"]`),
+or compared through a suffix (`frame__gt=0`, `__ge`, `__lt`, `__le`, `__ne`); `=None` selects empty cells.
 
 The written number is compared at the precision written: it must equal the table's value rounded to the written
 number's last digit (0.00109 stands for 0.001085 to 0.001095). A `%` after the number divides it by 100; any
-other unit is the expression's to match (`memory_bytes / 2**20` for MiB).
+other unit is the expression's to match (`memory_bytes / 1e6` for MB, `frame_ms / 1000` for s).
 
 Three other tags declare a number that no committed table holds, each covering the untagged numbers before it
 back to the previous comment or the start of its paragraph or list item:
 
     <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file must exist, the commit be a hash
-    <!-- measured COMMIT -->                   measured at that commit, in no committed table
+    <!-- measured COMMIT -->                   measured at (or recorded by) that commit, in no committed table
     <!-- setting -->                           a parameter of the scene or the run, not a result
 
-Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME writes from the
-tables (`--write-docs` rewrites it; the check fails where it is stale).
+Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME (GENERATORS)
+writes from the tables: `--write-docs` rewrites it, and the check fails where it is stale.
 
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
-the simple rules below see as no result; a figure copied in by hand fails the check. The rules: numbers inside
-`code`, link targets and comments; dates (2026-12-22); hashes; section signs (§16, §14.3); dimensions (64x64,
-128x128x64); a number right after `=`, `/` or `sqrt(` (g = 0.8, phi / 2); the integers of a fraction or ratio (1/3, 1 : 2); and a number
-followed by a word that names a setting (SETTING_UNITS: 200 slices, 4096 spp, 24 frames, 2 cores).
+the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
+inside `code`, link targets and comments; dates (2026-12-22); hashes (4863454); section signs and issue numbers
+(§14.3, issue 21); dimensions (64x64, 128x128x64); a number right after `=`, `/` or `sqrt(` (g = 0.8, phi / 2);
+the integers of a fraction or ratio (1/3, 1 : 2); and a number followed by a word of SETTING_UNITS (200 slices,
+4096 spp, 24 frames, 8-texel).
 """
 
 from __future__ import annotations
@@ -54,8 +58,8 @@ DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
 SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
-                 "texel buffer", "layers", "layer", "cores", "core", "degrees", "workers", "samples per pixel", "degrees a frame",
-                 "bits", "bit", "cells", "seeds", "repetitions", "issue")
+                 "layers", "layer", "cores", "core", "degrees", "workers", "samples per pixel", "bits", "bit",
+                 "cells", "seeds", "repetitions")
 
 _NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
 _TAG = re.compile(r"<!--\s*(fig|probe|measured|setting)\b(.*?)-->", re.S)
@@ -222,7 +226,8 @@ def evaluate(experiment: str, expression: str, tables: Tables) -> float:
                                   f"{f' (after {after!r})' if after else ''} in results/{experiment}/report.md")
         return float(number.group(1))
 
-    functions = {"one": one, "report": report, "said": said, "median": agg("median"), "mean": agg("mean"), "min": agg("min"), "max": agg("max"),
+    functions = {"one": one, "report": report, "said": said, "median": agg("median"), "mean": agg("mean"),
+                 "min": agg("min"), "max": agg("max"),
                  "sum": agg("sum"), "count": lambda **where: float(len(_select(t, where))),
                  "harness": lambda key: float(tables.harness(experiment)[key])}
 
@@ -311,7 +316,7 @@ def _whitelisted(text: str, m: re.Match) -> bool:
     token = m.group(1)
     if re.match(r"-\d\d-\d\d", after) or re.search(r"\d{4}-(\d\d-)?$", before):  # a date
         return True
-    if re.search(r"§[\d.]*$", before):  # a section
+    if re.search(r"(§[\d.]*|\bissues? )$", before):  # a section, an issue
         return True
     if re.match(r"x\d", after) or re.search(r"\dx$", before):  # a dimension
         return True

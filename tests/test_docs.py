@@ -55,3 +55,104 @@ def test_the_site_index_links_the_tutorial_and_the_api_reference_where_they_are(
     build_site({}, root, quick=True)
     index = (root / "index.html").read_text()
     assert 'href="tutorial.html"' in index and 'href="api/index.html"' in index
+
+
+# The documentation's figures against the committed tables (cloudbench/docfigures.py, `report --check-docs`).
+
+def _toy(tmp_path, text: str):
+    """A repository of one experiment, `toy` (rel_l2 0.001093 for method a, 0.25 for b), and one checked doc."""
+    import pandas as pd
+
+    from cloudbench import docfigures
+
+    (tmp_path / "results" / "toy").mkdir(parents=True)
+    pd.DataFrame({"method": ["a", "b"], "rel_l2": [0.001093, 0.25], "frame_ms": [12.4, 30.0],
+                  "commit": "0123456789ab", "date": "2026-12-22", "cpu": "toy"}).to_parquet(
+        tmp_path / "results" / "toy" / "table.parquet")
+    (tmp_path / "doc.md").write_text(f"{docfigures._CHECK_START}\n{text}\n{docfigures._CHECK_END}\n")
+    return docfigures.check(tmp_path, ["doc.md"])
+
+
+def test_the_docs_figures_agree_with_the_committed_tables():
+    from cloudbench import docfigures
+
+    assert docfigures.check(ROOT) == []
+    assert (ROOT / "README.md").read_text().count("<!-- fig ") > 100  # the results section is tagged, not skipped
+
+
+def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
+    from cloudbench import docfigures
+
+    text = (ROOT / "README.md").read_text()
+    tag = '0.0069<!-- fig animation: max(largest_jump, method="svs", sequence="orbit") -->'
+    assert tag in text
+    planted = text.replace(tag, tag.replace("0.0069", "0.0079"))
+    problems = docfigures.check_text(planted, "README.md", docfigures.Tables(ROOT), ROOT)
+    line = planted[:planted.index("0.0079<!--")].count("\n") + 1
+    assert [str(p) for p in problems] == [f"README.md:{line}: 0.0079 written, the table (results/animation) says "
+                                          "0.00694367"]
+
+
+def test_the_cli_names_the_file_line_and_both_values(tmp_path):
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "results").symlink_to(ROOT / "results")
+    (tmp_path / "docs" / "design.md").write_text((ROOT / "docs" / "design.md").read_text())
+    readme = (ROOT / "README.md").read_text()
+    (tmp_path / "README.md").write_text(readme.replace("0.65%<!-- fig fig4:", "0.75%<!-- fig fig4:"))
+    done = subprocess.run([sys.executable, "-m", "cloudbench.cli", "report", "--check-docs"], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "README.md:" in done.stderr and "0.75% written, the table (results/fig4) says 0.654" in done.stderr
+
+
+def test_an_untagged_result_in_a_checked_region_fails(tmp_path):
+    problems = _toy(tmp_path, "SVS is at 0.42% now, in 31 ms a frame (64x64, 200 slices, 4096 spp, 2026-12-22).")
+    assert [p.message.split(":")[0] for p in problems] == ["0.42", "31"]
+    assert all(p.line == 2 for p in problems)
+
+
+def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
+    from cloudbench import docfigures
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "doc.md").write_text("SVS is at 0.42% now.\n")
+    assert docfigures.check(tmp_path, ["doc.md"]) == []
+
+
+def test_a_figure_is_compared_at_the_precision_written(tmp_path):
+    from cloudbench.docfigures import agrees
+
+    assert agrees("0.00109", 0.001093) and not agrees("0.00119", 0.001093)
+    assert agrees("0.109", 0.001093, percent=True) and not agrees("0.12", 0.001093, percent=True)
+    assert agrees("12", 12.4) and not agrees("12.0", 12.4) and not agrees("1.2", float("nan"))
+    assert _toy(tmp_path, '0.00109<!-- fig toy: one(rel_l2, method="a") -->') == []
+    (bad,) = _toy(tmp_path / "x", 'at 0.00119<!-- fig toy: one(rel_l2, method="a") --> rel-L2')
+    assert bad.message == "0.00119 written, the table (results/toy) says 0.001093"
+    assert _toy(tmp_path / "y", '0.109%<!-- fig toy: one(rel_l2, method="a") -->, 2.4x<!-- fig toy: '
+                "one(frame_ms, method='b') / one(frame_ms, method='a') -->, 12 ms<!-- fig toy: min(frame_ms) -->") == []
+
+
+def test_a_tag_that_selects_nothing_or_too_much_or_reaches_outside_its_grammar_fails(tmp_path):
+    problems = _toy(tmp_path, '1<!-- fig toy: one(rel_l2) --> 2<!-- fig toy: one(rel_l2, method="c") --> '
+                    '3<!-- fig toy: __import__("os").getpid() --> 4<!-- fig nothing: count() -->')
+    messages = [p.message for p in problems]
+    assert "holds 2 values, not one" in messages[0] and "no row where {'method': 'c'}" in messages[1]
+    assert "is not part of the tag grammar" in messages[2] and "'nothing' has no committed table" in messages[3]
+
+
+def test_probe_and_measured_tags_name_a_file_and_a_commit(tmp_path):
+    problems = _toy(tmp_path, "303.1 ms<!-- probe docs/probes/none.py e30699c --> 4.2x<!-- measured soon -->"
+                    " 0.7%<!-- measured 3284e4e -->")
+    assert [p.message for p in problems] == ["probe tag names 'docs/probes/none.py', which is not a file",
+                                             "measured tag '<!-- measured soon -->': want the commit it was "
+                                             "measured at (a hash)"]
+
+
+def test_a_stale_generated_block_fails_and_write_docs_brings_it_current(tmp_path):
+    from cloudbench import docfigures
+
+    assert _toy(tmp_path, "<!-- generated: runs -->\n| stale |\n<!-- end generated -->") != []
+    assert docfigures.write(tmp_path, ["doc.md"]) == ["doc.md"]
+    assert docfigures.check(tmp_path, ["doc.md"]) == []
+    assert "| [toy](results/toy/report.md) | 0123456 | 2026-12-22 | toy | 2 | not recorded |" in (
+        tmp_path / "doc.md").read_text()
