@@ -37,8 +37,8 @@ Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number mus
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
 inside `code`, link targets and comments; dates (2026-12-22); hashes (4863454); section signs and issue numbers
 (§14.3, issue 21); dimensions (64x64, 128x128x64); a number right after `=`, `/` or `sqrt(` (g = 0.8, phi / 2);
-the integers of a fraction or ratio (1/3, 1 : 2); and a number followed by a word of SETTING_UNITS (200 slices,
-4096 spp, 24 frames, 8-texel).
+the integers of a fraction or ratio (1/3, 1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number
+followed by a word of SETTING_UNITS (200 slices, 4096 spp, 24 frames, 8-texel).
 """
 
 from __future__ import annotations
@@ -323,6 +323,8 @@ def _whitelisted(text: str, m: re.Match) -> bool:
     if re.search(r"(=|/|sqrt\()\s*$", before):  # a parameter's value, a denominator
         return True
     if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
+        return True
+    if token in ("0", "1", "2"):  # the small integers of formulas (f = 1 .. N-1, 1 / sqrt(spp), frame 0)
         return True
     if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
         return True
