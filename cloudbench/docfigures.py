@@ -37,9 +37,9 @@ Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number mus
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
 inside `code`, link targets and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
 headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
-number right after `=`, `/` or `sqrt(` (g = 0.8, phi / 2); the integers of a fraction or ratio (1/3, 1 : 2); the
-integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200 slices,
-4096 spp, 24 frames, 8-texel).
+number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
+1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
+slices, 4096 spp, 24 frames, 8-texel).
 """
 
 from __future__ import annotations
@@ -321,7 +321,7 @@ def _whitelisted(text: str, m: re.Match) -> bool:
         return True
     if re.match(r"x\d", after) or re.search(r"\dx$", before):  # a dimension
         return True
-    if re.search(r"(=|/|sqrt\()\s*$", before):  # a parameter's value, a denominator
+    if re.search(r"(=|/|sqrt\(|\^-?)\s*$", before):  # a parameter's value, a denominator, an exponent
         return True
     if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
         return True
