@@ -35,11 +35,11 @@ writes from the tables: `--write-docs` rewrites it, and the check fails where it
 
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
-inside `code`, link targets and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
+in `code`, code blocks, links and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
 headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
 number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
 1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
-slices, 4096 spp, 24 frames, 8-texel).
+slices, 4096 spp, 24 frames, 8-texel, 4 pi).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
 SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
-                 "layers", "layer", "cores", "core", "degrees", "workers", "samples per pixel", "bits", "bit",
+                 "layers", "layer", "cores", "core", "degrees", "pi", "workers", "samples per pixel", "bits", "bit",
                  "cells", "seeds", "repetitions")
 
 _NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
@@ -289,6 +289,14 @@ def _runs(root: Path) -> str:
 GENERATORS = {"runs": _runs}
 
 
+def _code_blocks(text: str) -> list[tuple[int, int]]:
+    """Fenced blocks, and indented ones (4 spaces after a blank line, so a list item's continuation is not one):
+    formulas and commands, not results."""
+    spans = [m.span() for m in re.finditer(r"^```.*?^```", text, re.S | re.M)]
+    spans += [m.span() for m in re.finditer(r"(?<=\n\n)(?:(?:    |\t)(?![-*] ).*\n(?:[ \t]*\n)*)+", text)]
+    return spans
+
+
 def _line_of(text: str, pos: int) -> int:
     return text.count("\n", 0, pos) + 1
 
@@ -396,7 +404,7 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
             covered.update(base + n.start(1) for n in numbers)
     checked = _spans(text, _CHECK_START, _CHECK_END)
     comments = [c.span() for c in _COMMENT.finditer(text)]
-    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)]
+    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
     links = [c.span() for c in re.finditer(r"\]\([^)\s]*\)", text)]
     for n in _NUMBER.finditer(text):
         pos = n.start(1)
