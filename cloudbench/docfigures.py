@@ -39,7 +39,7 @@ in `code`, code blocks, links and comments; dates (2026-12-22); hashes (4863454)
 headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
 number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
 1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
-slices, 4096 spp, 24 frames, 8-texel, 4 pi).
+slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D).
 """
 
 from __future__ import annotations
@@ -59,8 +59,8 @@ DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
 SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
-                 "layers", "layer", "cores", "core", "degrees", "pi", "workers", "samples per pixel", "bits", "bit",
-                 "cells", "seeds", "repetitions")
+                 "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers", "samples per pixel",
+                 "bits", "bit", "cells", "seeds", "repetitions")
 
 _NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
 _TAG = re.compile(r"<!--\s*(fig|probe|measured|setting)\b(.*?)-->", re.S)
