@@ -36,7 +36,7 @@ writes from the tables: `--write-docs` rewrites it, and the check fails where it
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
 in `code`, code blocks, links and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
-headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
+versions, headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
 number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
 1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
 slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D).
@@ -336,6 +336,8 @@ def _whitelisted(text: str, m: re.Match) -> bool:
     if re.search(r"(^|\n)#+ [\d.]*$", before) or re.search(r"([A-Z][a-z]+|et al\.) $", before) and \
             re.fullmatch(r"(19|20)\d\d", token):  # a heading's number, a citation's year
         return True
+    if re.match(r"\.\d", after) or re.search(r"\d\.$", before) or re.search(r"Mitsuba $", before):
+        return True  # a version (3.9.1), a product's number (Mitsuba 3)
     if token in ("0", "1", "2"):  # the small integers of formulas (f = 1 .. N-1, 1 / sqrt(spp), frame 0)
         return True
     if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
