@@ -70,6 +70,7 @@ _GEN_END = "<!-- end generated -->"
 _CHECK_START = "<!-- figures: checked -->"
 _CHECK_END = "<!-- figures: end -->"
 _PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] ")  # where a paragraph or a list item starts
+_PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon)"
 _HASH = re.compile(r"^[0-9a-f]{7,40}$")
 
 
@@ -333,11 +334,14 @@ def _whitelisted(text: str, m: re.Match) -> bool:
         return True
     if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
         return True
-    if re.search(r"(^|\n)#+ [\d.]*$", before) or re.search(r"([A-Z][a-z]+|et al\.) $", before) and \
-            re.fullmatch(r"(19|20)\d\d", token):  # a heading's number, a citation's year
+    if re.search(r"(^|\n)#+ [\d.]*$", before) or re.fullmatch(r"(19|20)\d\d", token) and (
+            re.search(r"([A-Z][a-z]+|et al\.|E) $", before) or re.search(r"\($", before) and after.startswith(")")):
+        # a heading's number, a citation's year (Kniss et al. 2003, Behrens-Ratering (1998)), CIEDE 2000
         return True
-    if re.match(r"\.\d", after) or re.search(r"\d\.$", before) or re.search(r"Mitsuba $", before):
+    if re.match(r"\.\d", after) or re.search(r"\d\.$", before) or re.search(_PRODUCT + r" $", before):
         return True  # a version (3.9.1), a product's number (Mitsuba 3)
+    if re.search(r"\b([Ff]igure|[Ss]ections?|[Tt]able) $", before):  # a reference to a figure or a section
+        return True
     if token in ("0", "1", "2"):  # the small integers of formulas (f = 1 .. N-1, 1 / sqrt(spp), frame 0)
         return True
     if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
