@@ -427,6 +427,9 @@ def check(root: Path = Path("."), docs=DOCS) -> list[Problem]:
     problems: list[Problem] = []
     for doc in docs:
         path = root / doc
+        if not path.is_file():
+            raise CloudbenchError(f"{doc}: not found under {root.resolve()} (check the docs from the repository's "
+                                  "root)")
         problems += check_text(path.read_text(), doc, tables, root)
     return problems
 

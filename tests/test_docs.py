@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTE = ROOT / "examples" / "execute_notebook.py"
 TUTORIAL = ROOT / "examples" / "tutorial.py"
@@ -78,6 +80,9 @@ def test_the_docs_figures_agree_with_the_committed_tables():
 
     assert docfigures.check(ROOT) == []
     assert (ROOT / "README.md").read_text().count("<!-- fig ") > 100  # the results section is tagged, not skipped
+    design = (ROOT / "docs" / "design.md").read_text()  # the design document is checked whole
+    assert design.index(docfigures._CHECK_START) < design.index("## 1. ") and design.rstrip().endswith(
+        docfigures._CHECK_END) and design.count(docfigures._CHECK_START) == 1
 
 
 def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
@@ -109,6 +114,14 @@ def test_an_untagged_result_in_a_checked_region_fails(tmp_path):
     problems = _toy(tmp_path, "SVS is at 0.42% now, in 31 ms a frame (64x64, 200 slices, 4096 spp, 2026-12-22).")
     assert [p.message.split(":")[0] for p in problems] == ["0.42", "31"]
     assert all(p.line == 2 for p in problems)
+
+
+def test_checking_docs_that_are_not_there_is_one_clear_error(tmp_path):
+    from cloudbench import docfigures
+    from cloudbench.errors import CloudbenchError
+
+    with pytest.raises(CloudbenchError, match="README.md: not found under .* the repository's root"):
+        docfigures.check(tmp_path)
 
 
 def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
