@@ -24,7 +24,7 @@ number's last digit (0.00109 stands for 0.001085 to 0.001095). A `%` after the n
 other unit is the expression's to match (`memory_bytes / 1e6` for MB, `frame_ms / 1000` for s).
 
 Three other tags declare a number that no committed table holds, each covering the untagged numbers before it
-back to the previous comment or the start of its paragraph or list item:
+back to the previous comment or the start of its sentence, list item or paragraph (a table is one paragraph):
 
     <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file must exist, the commit be a hash
     <!-- measured COMMIT -->                   measured at (or recorded by) that commit, in no committed table
@@ -69,7 +69,9 @@ _GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
 _GEN_END = "<!-- end generated -->"
 _CHECK_START = "<!-- figures: checked -->"
 _CHECK_END = "<!-- figures: end -->"
-_PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] ")  # where a paragraph or a list item starts
+# Where a span tag's reach starts: a paragraph, a list item or a sentence (a full stop after a word and before a
+# space, so neither a decimal nor a dot product ends one). A figure added by hand to another sentence stays out.
+_PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] |(?<=\S)[.!?][)]?\s")
 _PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon)"
 _HASH = re.compile(r"^[0-9a-f]{7,40}$")
 

@@ -124,6 +124,14 @@ def test_checking_docs_that_are_not_there_is_one_clear_error(tmp_path):
         docfigures.check(tmp_path)
 
 
+def test_a_span_tag_covers_its_own_sentence_only(tmp_path):
+    """A `measured` tag accounts for the numbers of its sentence; a figure copied into the sentence before it is
+    still a figure with no source."""
+    assert _toy(tmp_path, "Timings vary by 25 to 50% between runs<!-- measured 8c7098f -->.") == []
+    (bad,) = _toy(tmp_path / "x", "SVS runs at 4.2 fps here. Timings vary by 25 to 50%<!-- measured 8c7098f -->.")
+    assert bad.message.startswith("4.2: a number in a checked region with no figure tag")
+
+
 def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
     from cloudbench import docfigures
 
