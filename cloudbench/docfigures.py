@@ -304,10 +304,15 @@ def _line_of(text: str, pos: int) -> int:
     return text.count("\n", 0, pos) + 1
 
 
-def _spans(text: str, start: str, end_pattern: str) -> list[tuple[int, int]]:
+def _spans(text: str, start: str, end_pattern: str, code=()) -> list[tuple[int, int]]:
     out, i = [], 0
     while (a := text.find(start, i)) >= 0:
+        if _in(a, code):
+            i = a + 1
+            continue
         b = text.find(end_pattern, a)
+        while b >= 0 and _in(b, code):
+            b = text.find(end_pattern, b + 1)
         b = len(text) if b < 0 else b
         out.append((a, b))
         i = b + 1
@@ -355,8 +360,12 @@ def _whitelisted(text: str, m: re.Match) -> bool:
 def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
     """Every problem with the figures of one markdown text."""
     problems: list[Problem] = []
+    # markers and tags quoted in `code` (as in the docs that describe them) are text, not markers
+    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
     generated = []
     for m in _GEN_START.finditer(text):
+        if _in(m.start(), code):
+            continue
         end = text.find(_GEN_END, m.end())
         if end < 0:
             problems.append(Problem(path, _line_of(text, m.start()), f"generated block {m.group(1)!r} has no "
@@ -372,6 +381,8 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                                     "the committed tables: run cloudbench report --write-docs"))
     covered: set[int] = set()  # start offsets of numbers a tag accounts for
     for tag in _TAG.finditer(text):
+        if _in(tag.start(), code):
+            continue
         kind, body = tag.group(1), tag.group(2).strip()
         line = _line_of(text, tag.start())
         breaks = [b.end() for b in _PARAGRAPH.finditer(text, 0, tag.start())]
@@ -410,9 +421,8 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                     problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
                                             "measured at (a hash)"))
             covered.update(base + n.start(1) for n in numbers)
-    checked = _spans(text, _CHECK_START, _CHECK_END)
+    checked = _spans(text, _CHECK_START, _CHECK_END, code)
     comments = [c.span() for c in _COMMENT.finditer(text)]
-    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
     links = [c.span() for c in re.finditer(r"\]\([^)\s]*\)", text)]
     for n in _NUMBER.finditer(text):
         pos = n.start(1)
@@ -443,9 +453,10 @@ def write(root: Path = Path("."), docs=DOCS) -> list[str]:
         path = root / doc
         text = path.read_text()
         parts, i = [], 0
+        code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
         for m in _GEN_START.finditer(text):
             end = text.find(_GEN_END, m.end())
-            if end < 0 or m.group(1) not in GENERATORS:
+            if end < 0 or m.group(1) not in GENERATORS or _in(m.start(), code):
                 continue  # the check names it
             parts += [text[i:m.end()], "\n", GENERATORS[m.group(1)](root), "\n"]
             i = end

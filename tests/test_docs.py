@@ -82,7 +82,7 @@ def test_the_docs_figures_agree_with_the_committed_tables():
     assert (ROOT / "README.md").read_text().count("<!-- fig ") > 100  # the results section is tagged, not skipped
     design = (ROOT / "docs" / "design.md").read_text()  # the design document is checked whole
     assert design.index(docfigures._CHECK_START) < design.index("## 1. ") and design.rstrip().endswith(
-        docfigures._CHECK_END) and design.count(docfigures._CHECK_START) == 1
+        docfigures._CHECK_END) and design.count(docfigures._CHECK_START + "\n") == 1  # (§8.6 quotes it)
 
 
 def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
@@ -130,6 +130,14 @@ def test_a_span_tag_covers_its_own_sentence_only(tmp_path):
     assert _toy(tmp_path, "Timings vary by 25 to 50% between runs<!-- measured 8c7098f -->.") == []
     (bad,) = _toy(tmp_path / "x", "SVS runs at 4.2 fps here. Timings vary by 25 to 50%<!-- measured 8c7098f -->.")
     assert bad.message.startswith("4.2: a number in a checked region with no figure tag")
+
+
+def test_markers_and_tags_quoted_in_code_are_text(tmp_path):
+    """The docs that describe the syntax quote it: `<!-- fig EXPERIMENT: ... -->` in code is no tag, and a quoted
+    `<!-- figures: end -->` does not end the checked region."""
+    problems = _toy(tmp_path, "Write `<!-- fig EXPERIMENT: EXPRESSION -->`, `<!-- probe docs/probes/NAME.py COMMIT -->`"
+                    " or `<!-- figures: end -->`, and 0.42 is still checked.")
+    assert [p.message.split(":")[0] for p in problems] == ["0.42"]
 
 
 def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
