@@ -13,7 +13,7 @@ import pandas as pd
 from cloudbench import plugins
 from cloudbench.errors import CloudbenchError
 
-_KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max", "reference"}
+_KEYS = {"name", "scene", "overrides", "method", "params", "metric", "max", "reference", "at_frame"}
 METRICS = ("rel_l2", "rmse", "delta_e_mean", "delta_e_p95", "flip", "transmittance_mae", "nan_count",
            "negative_count")
 # an animated scene's (docs/design.md §16): the sequence's, where a per-frame metric gates its worst frame
@@ -38,6 +38,10 @@ def load_thresholds(path: Path | None = None) -> list[dict]:
         if case["metric"] not in METRICS + SEQUENCE_METRICS:
             raise CloudbenchError(f"{where}: metric = {case['metric']!r}: must be one of "
                                   f"{', '.join(METRICS + SEQUENCE_METRICS)}")
+        if "at_frame" in case and (case["metric"] != "largest_jump" or type(case["at_frame"]) is not int
+                                   or case["at_frame"] < 1):
+            raise CloudbenchError(f"{where}: at_frame = {case['at_frame']!r}: the frame (1 or more) where a "
+                                  f"largest_jump gate's largest jump must be; metric is {case['metric']!r}")
         plugins.get_method(case["method"]).resolve_params(case.get("params", {}))  # names and ranges checked now
         ref = case.get("reference", {"method": plugins.DEFAULT_REFERENCE})
         if not isinstance(ref, dict) or set(ref) - {"method", "params"} or "method" not in ref:
@@ -54,7 +58,10 @@ def _reference(case: dict):
 def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | None = None) -> pd.DataFrame:
     """Every case (or those named in `only`) rendered and scored; `result` is pass, BREACH, or REFUSED (a gate
     case is meant to render, so a refusal fails it too). A missing back end is an error, not a row. Each row
-    has its reference's own noise estimate, against which a Mitsuba-referenced case's margin is set."""
+    has its reference's own noise estimate, against which a Mitsuba-referenced case's margin is set, and a
+    sequence's row the frame of its largest jump (`at_frame`): a case that states `at_frame` gates the jump
+    there, so a largest jump at another frame breaches it whatever its size (a popping gate whose largest jump
+    is elsewhere measures something else)."""
     from cloudbench.runner import Cell, Frames, evaluate, evaluate_sequence, load_frames, sessions
 
     cases = load_thresholds(path)
@@ -70,11 +77,13 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
         for case, cell in zip(cases, cells):
             # no counting frame: the gate reports no cost columns, and it cost about three frames per case
             scene = load_frames(cell.scene, cell.overrides)
+            frame = None
             if isinstance(scene, Frames):  # every frame's row; a per-frame metric gates the worst frame
                 frame_rows, _ = evaluate_sequence(cell, scene, cell.key(scene.content_hash()), warmup=0, frames=1)
                 row = frame_rows[0]
                 values = [r.get(case["metric"], math.nan) for r in frame_rows]
                 value = math.nan if any(v is None or not math.isfinite(v) for v in values) else max(values)
+                frame = row.get("largest_jump_frame")
             elif case["metric"] in SEQUENCE_METRICS:
                 raise CloudbenchError(f"check {case['name']}: metric {case['metric']} needs an animated scene "
                                       f"([animation] with more than one frame); {cell.scene!r} is static")
@@ -82,9 +91,11 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
                 row, _, _ = evaluate(cell, scene, warmup=0, frames=1, count=False)
                 value = row.get(case["metric"], math.nan)
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
+            ok = ok and case.get("at_frame", frame) == frame
             result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"
             rows.append({"check": case["name"], "method": case["method"], "metric": case["metric"], "value": value,
-                         "max": case["max"], "margin": case["max"] / value if value else math.inf,
+                         "max": case["max"], "at_frame": frame,
+                         "expected_frame": case.get("at_frame"), "margin": case["max"] / value if value else math.inf,
                          "reference_noise": row.get("reference_noise"), "result": result})
     table = pd.DataFrame(rows)
     if verbose:

@@ -441,35 +441,69 @@ def test_commit_ignores_results_but_not_code(tmp_path):
     assert commit().startswith(clean + "-dirty-")  # and a hash of the changes: two edits, two identities
 
 
-def test_check_catches_popping_a_frame_late(monkeypatch):
-    """The plant of issue "Clouds that move": the compositing order switched one frame late on the orbit through
-    the SVS switch. The first frame past v . l = 0 (frame 3) slices for its own view but blends in the order of the
-    frame before: a largest jump of 0.435 (svs) and 0.436 (half_angle) against maxima of 0.012 and 0.0068."""
-    import numpy as np
+SWITCH_GATES = ["svs-switch-popping", "half-angle-switch-popping"]
 
+
+def _one_frame_late(monkeypatch, keep):
+    """Plant: the first frame past the SVS switch (v . l = 0) gets `keep(axes, before)` of its own axes and the
+    frame before's; what happened, per method instance (one a sequence): its "late" the view past the switch and
+    the axes of the frame before it."""
     from cloudbench.methods.slice_method import GLSliceMethod
 
-    real, state = GLSliceMethod.frame_axes, {}
+    real, states = GLSliceMethod.frame_axes, {}
+
+    def late(self, sun, ratio):
+        axes = real(self, sun, ratio)
+        state = states.setdefault(id(self), {})
+        view = tuple(np.round(self.scene.camera.view_vector, 12))
+        before = state.get("before")
+        if before is not None and before[0] != view and before[1].case != axes.case and "late" not in state:
+            state["late"] = (view, before[1])  # the first view past the switch, and the axes before it
+        if state.get("late", (None,))[0] == view:
+            return keep(axes, state["late"][1])
+        state["before"] = (view, axes)
+        return axes
+
+    monkeypatch.setattr(GLSliceMethod, "frame_axes", late)
+    return states
+
+
+def test_check_catches_popping_a_frame_late(monkeypatch):
+    """The compositing order switched one frame late on the orbit through the SVS switch: the first frame past
+    v . l = 0 (frame 3) slices for its own view but blends in the order of the frame before: a largest jump of
+    0.474 (svs) and 0.478 (half_angle) against maxima of 0.0050 and 0.0054."""
 
     class Late:  # the frame's axes, with the order of the frame before
-        def __init__(self, axes, back_to_front):
-            self._axes, self.back_to_front = axes, back_to_front
+        def __init__(self, axes, before):
+            self._axes, self.back_to_front = axes, before.back_to_front
 
         def __getattr__(self, name):
             return getattr(self._axes, name)
 
-    def late(self, sun, ratio):
-        axes = real(self, sun, ratio)
-        view = tuple(np.round(self.scene.camera.view_vector, 9))
-        before = state.get("before")
-        if before is not None and before[0] != view and before[1] != axes.back_to_front and "late" not in state:
-            state["late"] = (view, before[1])  # the first view past the switch, and the order before it
-        if state.get("late", (None,))[0] == view:
-            return Late(axes, state["late"][1])
-        state["before"] = (view, axes.back_to_front)
-        return axes
-
-    monkeypatch.setattr(GLSliceMethod, "frame_axes", late)
-    table = run_check(verbose=False, only=["svs-orbit-popping", "half-angle-orbit-popping"]).set_index("check")
+    states = _one_frame_late(monkeypatch, Late)
+    table = run_check(verbose=False, only=SWITCH_GATES).set_index("check")
     assert list(table["result"]) == ["BREACH", "BREACH"] and (table["value"] > 0.3).all()
-    assert state["late"][1] is False  # frame 2 composites front to back (case b): frame 3 kept it
+    # frame 2 composites front to back (case b): frame 3 kept it, in both sequences
+    assert [s["late"][1].back_to_front for s in states.values()] == [False, False]
+
+
+def test_check_catches_the_switch_a_frame_late(monkeypatch):
+    """The slicing of the frame before the switch kept for one frame past it (a cache of the slice axes that
+    missed one camera move): the pop is the same size (0.00318 and 0.00343, within the maxima) but at frame 4, and
+    a popping gate whose largest jump is not at the switch breaches (`at_frame`)."""
+    states = _one_frame_late(monkeypatch, lambda axes, before: before)
+    table = run_check(verbose=False, only=SWITCH_GATES).set_index("check")
+    assert list(table["result"]) == ["BREACH", "BREACH"], table.to_dict()
+    assert (table["value"] <= table["max"]).all() and list(table["at_frame"]) == [4, 4], table.to_dict()
+    assert [s["late"][1].case for s in states.values()] == ["b", "b"]
+
+
+def test_check_at_frame_is_a_largest_jump_gate_only(tmp_path):
+    """`at_frame` names the frame of a largest jump: on another metric, or not a frame, it is one clear error."""
+    case = ('[[check]]\nname = "x"\nscene = "cumulus"\nmethod = "svs"\nmetric = "{metric}"\nat_frame = {frame}\n'
+            'max = 1.0  # measured 0\n')
+    for metric, frame in (("rel_l2", 3), ("largest_jump", 0), ("largest_jump", '"3"')):
+        path = tmp_path / "t.toml"
+        path.write_text(case.format(metric=metric, frame=frame))
+        with pytest.raises(CloudbenchError, match="at_frame = .*3|at_frame = 0"):
+            load_thresholds(path)

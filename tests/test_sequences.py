@@ -293,6 +293,24 @@ def test_the_animation_sequences_cross_the_switch_sweep_the_sun_and_evolve_the_c
     assert all(changes(evolving.scene(i), evolving.scene(i + 1)) == {"volume"} for i in range(evolving.frames - 1))
 
 
+def test_the_popping_gates_orbit_switches_case_at_the_frame_it_gates():
+    """The `*-switch-popping` gates (experiments/thresholds.toml) are the experiment's orbit 0.05 degrees a frame
+    around v . l = 0 (`animation.switch_orbit`), and v . l changes sign once, into the frame their `at_frame`
+    names: a gate of the switch's pop on frames that do not cross it, or cross it elsewhere, gates something else."""
+    from cloudbench.check import load_thresholds
+    from cloudbench.experiments import animation
+
+    gates = [c for c in load_thresholds() if c["metric"] == "largest_jump"]
+    assert {c["name"] for c in gates} == {"svs-switch-popping", "half-angle-switch-popping"}
+    for case in gates:
+        assert [o for o in case["overrides"] if o.startswith("animation.")] == animation.switch_orbit(), case["name"]
+        seq = load_sequence(case["scene"], case["overrides"])
+        v_dot_l = [float(seq.scene(i).camera.view_vector @ seq.scene(i).sun.direction) for i in range(seq.frames)]
+        crossings = [i for i in range(1, seq.frames) if (v_dot_l[i - 1] > 0) != (v_dot_l[i] > 0)]
+        assert crossings == [case["at_frame"]], (case["name"], v_dot_l)
+        assert max(abs(x) for x in v_dot_l) < 0.01, "a small arc around the switch"
+
+
 def _mitsuba_rows(sequences, ratio=None, frames=4, **column):
     """Mitsuba's rows on `sequences`, each frame's rel-L2 its noise (no bias), or `ratio[(sequence, frame)]`
     times it; `column` sets one more column (name -> {(sequence, frame): value})."""
