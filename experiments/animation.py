@@ -75,6 +75,23 @@ def switch_azimuth() -> float:
     return (lo + hi) / 2
 
 
+# The popping gate's orbit (`cloudbench check`, experiments/thresholds.toml's `*-switch-popping`): SWITCH_FRAMES
+# frames SWITCH_STEP degrees apart on the orbit's circle, the switch half a step before frame SWITCH_FRAMES // 2.
+# The slices' artefacts decorrelate within a fraction of a degree (svs, 32x32, measured: the jump of a frame away
+# from the switch is 0.0022 at 0.5 degrees a frame and at 1 degree alike, 0.0017 at 0.25, 0.0005 at 0.05, 0.0001
+# at 0.01, while the switch's own pop stays 0.0030 to 0.0033): at 0.05 degrees a frame (an orbit of 3 degrees a
+# second at 60 frames a second) the pop is six times any other frame's jump, so the largest jump is the switch's.
+SWITCH_STEP, SWITCH_FRAMES = 0.05, 6
+
+
+def switch_orbit() -> list[str]:
+    """The overrides of the popping gate's orbit: a keyframe on the circle at every frame, descending azimuth
+    (as `orbit`), the case switch v . l = 0 between frames SWITCH_FRAMES // 2 - 1 and SWITCH_FRAMES // 2."""
+    az = switch_azimuth() - SWITCH_STEP * (np.arange(SWITCH_FRAMES) - (SWITCH_FRAMES - 1) / 2)
+    keys = [{"frame": i, "camera.position": orbit_position(a)} for i, a in enumerate(az)]
+    return [f"animation.frames={SWITCH_FRAMES}", f"animation.key={_keys(keys)}"]
+
+
 def sequences(quick: bool) -> dict[str, list[str]]:
     """Each sequence's overrides of the cumulus: its frames and keyframes (the orbit a keyframe on the circle at
     every frame, so the camera's path is the circle itself, not chords of it)."""
@@ -110,6 +127,23 @@ BOX_QUADRATURE = ("reference", {"error_estimate": False, "pixel_samples": 4, "re
 # 0.06 at 256); measured, the largest ratio of each sequence: 1.06 to 1.12 (quick run, 64 spp), 1.13 to 1.20 (full
 # run, 256 spp).
 MITSUBA_AGREEMENT = 1.5
+# The per-frame bound lets a bias of 1.1 noises through (6% at 256 spp), far above the quadrature's errors it vouches
+# for (0.16 to 1.9%), so each sequence's pooled bias is gated too, in units of its noise: bias_estimate over the rms
+# noise, sqrt(max(pooled_ratio^2 - 1, 0)), at most MITSUBA_POOLED_BIAS. Its scatter without a bias, measured over
+# 8 seeds (0, 1000, .., 7000) of the quick run's three sequences (24 pooled estimates, 6 frames each, 32x32, 64 spp;
+# /tmp probe at 3284e4e, 50 s a seed): pooled_ratio 1.004 +- 0.020 (sd; 0.977 to 1.041), pooled_ratio^2 - 1
+# 0.0086 +- 0.0407, mean + 3 sd 0.131, whose root is 0.36: a bias of 0.036 at 64 spp, about 0.018 at 256 (where 24
+# frames halve the scatter, so the full run's gate is the looser). The committed full run (fded7b8: pooled 1.025 to
+# 1.034, bias 1.1 to 1.3%) is 0.22 to 0.26 noises. Planted (seed 0), Mitsuba's radiance x1.05 is 0.50 to 0.58
+# noises (bias 0.051 to 0.054) and fails every sequence, whose largest per-frame ratios (1.24 to 1.30) pass;
+# x1.02 is 0.17 to 0.20 noises (bias 0.017 to 0.018) and passes at 64 spp (at 256, noise 0.05, the same bias is
+# about 0.36 noises: at the bound).
+# The box reference at refine 1 is within what this resolves: the 4 x 4 box is 0.7% from 8 x 8's and refine 1 1e-4
+# from a quarter step, so the quadrature's own error adds at most 0.007^2 to bias^2, 4% of the tolerance's square at
+# 64 spp (0.036^2) and 15% at 256 (0.018^2). The no-bias mean above, 7.7e-5 in rel_l2^2 - noise^2, a bias of
+# 0.9%, is that 0.7% and Mitsuba's 0.2% (4096 spp, static). It checks the quadrature's kernel, which the
+# real-time rows' pixel-centre, refine-4 reference runs too, with another pixel filter and step.
+MITSUBA_POOLED_BIAS = 0.36
 
 
 def cells(quick: bool) -> list[Cell]:
@@ -134,8 +168,9 @@ def mitsuba_agreement(t) -> list[dict]:
     largest ratio of the two and its frame, and over the frames (independent draws: each frame has its own seeds)
     the pooled ratio sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, sqrt(mean(rel_l2^2 - noise^2)).
     `problems` says why a sequence does not agree: a frame more than MITSUBA_AGREEMENT times its noise from the
-    quadrature, a frame with no ratio to judge (an invalid image, no finite positive noise), a noise estimate not
-    to be trusted (`noise_warning`), or frames missing."""
+    quadrature, a pooled bias above MITSUBA_POOLED_BIAS times the rms noise (`bias_in_noises`), a frame with no
+    ratio to judge (an invalid image, no finite positive noise), a noise estimate not to be trusted
+    (`noise_warning`), or frames missing."""
     m = t[t["method"] == "mitsuba"]
     out = []
     for name, g in m.groupby("sequence", sort=False):
@@ -154,17 +189,22 @@ def mitsuba_agreement(t) -> list[dict]:
         problems += [f"frame {f}: {ratio[i]:.2f} times its own noise from the quadrature (at most "
                      f"{MITSUBA_AGREEMENT})" for i, f in enumerate(frame) if ok[i] and ratio[i] > MITSUBA_AGREEMENT]
         problems += [f"frame {f}: its noise estimate is not to be trusted" for f in warned]
+        pooled = float(np.sqrt(np.sum(rel[ok] ** 2) / np.sum(noise[ok] ** 2))) if ok.any() else math.nan
+        bias = float(np.sqrt(max(np.mean(rel[ok] ** 2 - noise[ok] ** 2), 0.0))) if ok.any() else math.nan
+        in_noises = math.sqrt(max(pooled**2 - 1, 0.0)) if ok.any() else math.nan
+        if in_noises > MITSUBA_POOLED_BIAS:
+            problems.append(f"a pooled bias of {bias:.3g} over its frames, {in_noises:.2f} times its rms noise (at "
+                            f"most {MITSUBA_POOLED_BIAS})")
         missing = sorted(set(range(expected)) - set(frame.tolist()))
         if missing or len(g) != expected:  # a frame twice hides one missing from a count of rows
             problems.append(f"{expected - len(missing)} of its {expected} frames rendered"
                             + (f" (frames {', '.join(map(str, missing))} missing)" if missing else "")
                             + (f", {len(g)} rows" if len(g) != expected - len(missing) else ""))
-        pooled = float(np.sqrt(np.sum(rel[ok] ** 2) / np.sum(noise[ok] ** 2))) if ok.any() else math.nan
-        bias = float(np.sqrt(max(np.mean(rel[ok] ** 2 - noise[ok] ** 2), 0.0))) if ok.any() else math.nan
         out.append({"sequence": name, "frames": len(g), "spp": int(g["param_spp"].iloc[0]),
                     "median_rel_l2": float(np.median(rel)), "median_noise": float(np.median(noise)),
                     "largest_ratio": float(ratio[worst]), "at_frame": int(frame[worst]), "pooled_ratio": pooled,
-                    "bias_estimate": bias, "temporal_error": float(g["temporal_error"].iloc[0]),
+                    "bias_estimate": bias, "bias_in_noises": in_noises,
+                    "temporal_error": float(g["temporal_error"].iloc[0]),
                     "agrees": not problems, "problems": "; ".join(problems)})
     return out
 
@@ -348,8 +388,9 @@ def report(table, out, quick):
         lines += [f"Mitsuba, the ground truth, at {size(True)}x{size(True)} on every frame of each sequence (each "
                   f"frame its own seeds), against the quadrature's box filter ({BOX_QUADRATURE[1]['pixel_samples']}^2 "
                   f"rays a pixel, as Mitsuba's pixel): its rel-L2 beside its own noise floor (a second estimate). "
-                  f"`agrees`: no frame is more than {MITSUBA_AGREEMENT} times its noise from the quadrature, every "
-                  f"noise estimate is trusted and every frame rendered (`problems` says which failed). Over the "
+                  f"`agrees`: no frame is more than {MITSUBA_AGREEMENT} times its noise from the quadrature, the "
+                  f"pooled bias is at most {MITSUBA_POOLED_BIAS} times the rms noise (`bias_in_noises`), every noise "
+                  f"estimate is trusted and every frame rendered (`problems` says which failed). Over the "
                   f"frames, `pooled_ratio` = sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, "
                   f"`bias_estimate` = sqrt(mean(rel_l2^2 - noise^2)), 0 where the noise explains it all. Its "
                   f"temporal error is its noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]

@@ -336,9 +336,15 @@ def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_o
         return [line for line in animation.verdict(table) if line.startswith("mitsuba")]
 
     assert truth(_mitsuba_rows(seqs)) == []
-    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.49})) == []
-    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.6})) == [
+    # one frame's ratio, among 24 (so the pooled bias stays under its bound: 0.23 and 0.25 noises)
+    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.49}, frames=24)) == []
+    assert truth(_mitsuba_rows(seqs, {("orbit", 2): 1.6}, frames=24)) == [
         head + "frame 2: 1.60 times its own noise from the quadrature (at most 1.5)"]
+    # a bias every frame lets through, pooled: at ratio 1.06 in every frame 0.35 noises, at 1.07 0.38 (the bound
+    # 0.36, from the pooled estimate's scatter over seeds: experiments/animation.py)
+    assert truth(_mitsuba_rows(seqs, {("orbit", f): 1.06 for f in range(4)})) == []
+    assert truth(_mitsuba_rows(seqs, {("orbit", f): 1.07 for f in range(4)})) == [
+        head + "a pooled bias of 0.0381 over its frames, 0.38 times its rms noise (at most 0.36)"]
     # an invalid frame (NaN error) or a frame with no noise estimate is a failure, not a frame skipped by max()
     assert truth(_mitsuba_rows(seqs, {("orbit", 1): float("nan")})) == [
         head + "frame 1: no ratio to judge it by (rel_l2 nan, noise 0.1)"]
@@ -365,6 +371,7 @@ def test_the_animation_verdict_fails_where_mitsuba_and_the_quadrature_disagree_o
     # one noise
     a = animation.mitsuba_agreement(ok_rows_of(_mitsuba_rows(["orbit"], {("orbit", f): 2**0.5 for f in range(4)})))
     assert np.isclose(a[0]["pooled_ratio"], 2**0.5) and np.isclose(a[0]["bias_estimate"], 0.1)
+    assert np.isclose(a[0]["bias_in_noises"], 1.0) and not a[0]["agrees"]
 
 
 def ok_rows_of(table):
@@ -393,6 +400,30 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
     assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good
     assert good[0]["bias_estimate"] < 0.05, good
     assert not bad[0]["agrees"] and bad[0]["largest_ratio"] > 1.5 and 0.1 < bad[0]["bias_estimate"] < 0.2, bad
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_biased_by_five_per_cent_fails_the_pooled_bias_and_no_frame(tmp_path, monkeypatch):
+    """The experiment's Mitsuba cell on the orbit (32x32, 64 spp, quick volume), its radiance planted 5% too
+    bright: every frame stays within 1.5 times its noise (the per-frame bound lets a bias of 0.11 through), and the
+    pooled bias gate catches it (0.50 noises against at most 0.36; largest per-frame ratio 1.24, measured)."""
+    from cloudbench.experiments import animation
+    from cloudbench.methods.mitsuba_volpath import MitsubaVolpath
+    from cloudbench.report import ok_rows
+    from cloudbench.runner import run_cells
+
+    real = MitsubaVolpath._render
+
+    def brighter(self, seed):
+        radiance, transmittance = real(self, seed)
+        return radiance * 1.05, transmittance
+
+    monkeypatch.setattr(MitsubaVolpath, "_render", brighter)
+    cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "orbit")
+    a = animation.mitsuba_agreement(ok_rows(run_cells([cell], tmp_path, progress=False)))
+    assert [x["frames"] for x in a] == [animation.frames(True)], a
+    assert not a[0]["agrees"] and a[0]["largest_ratio"] < animation.MITSUBA_AGREEMENT, a
+    assert a[0]["problems"].startswith("a pooled bias of ") and ";" not in a[0]["problems"], a
 
 
 def test_the_animation_verdict_fails_a_cached_variant_that_kept_its_cache_when_the_sun_moved():
