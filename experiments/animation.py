@@ -130,8 +130,8 @@ MITSUBA_AGREEMENT = 1.5
 # The per-frame bound lets a bias of 1.1 noises through (6% at 256 spp), far above the quadrature's errors it vouches
 # for (0.16 to 1.9%), so each sequence's pooled bias is gated too, in units of its noise: bias_estimate over the rms
 # noise, sqrt(max(pooled_ratio^2 - 1, 0)), at most MITSUBA_POOLED_BIAS. Its scatter without a bias, measured over
-# 8 seeds (0, 1000, .., 7000) of the quick run's three sequences (24 pooled estimates, 6 frames each, 32x32, 64 spp;
-# /tmp probe at 3284e4e, 50 s a seed): pooled_ratio 1.004 +- 0.020 (sd; 0.977 to 1.041), pooled_ratio^2 - 1
+# 8 seeds (the quick run's Mitsuba cells with seed 0, 1000, .., 7000: 24 pooled estimates, 6 frames each, 32x32,
+# 64 spp; at 3284e4e, 50 s a seed here): pooled_ratio 1.004 +- 0.020 (sd; 0.977 to 1.041), pooled_ratio^2 - 1
 # 0.0086 +- 0.0407, mean + 3 sd 0.131, whose root is 0.36: a bias of 0.036 at 64 spp, about 0.018 at 256 (where 24
 # frames halve the scatter, so the full run's gate is the looser). The committed full run (fded7b8: pooled 1.025 to
 # 1.034, bias 1.1 to 1.3%) is 0.22 to 0.26 noises. Planted (seed 0), Mitsuba's radiance x1.05 is 0.50 to 0.58
@@ -140,9 +140,10 @@ MITSUBA_AGREEMENT = 1.5
 # about 0.36 noises: at the bound).
 # The box reference at refine 1 is within what this resolves: the 4 x 4 box is 0.7% from 8 x 8's and refine 1 1e-4
 # from a quarter step, so the quadrature's own error adds at most 0.007^2 to bias^2, 4% of the tolerance's square at
-# 64 spp (0.036^2) and 15% at 256 (0.018^2). The no-bias mean above, 7.7e-5 in rel_l2^2 - noise^2, a bias of
-# 0.9%, is that 0.7% and Mitsuba's 0.2% (4096 spp, static). It checks the quadrature's kernel, which the
-# real-time rows' pixel-centre, refine-4 reference runs too, with another pixel filter and step.
+# 64 spp (0.036^2) and 15% at 256 (0.018^2). The no-bias mean of rel_l2^2 - noise^2 above, about 7.7e-5 +- 8e-5
+# (its sd over the 24, 3.9e-4, over sqrt(24)), is a bias of 0.9% or less: that 0.7% and Mitsuba's at most 0.2%
+# (4096 spp, static). What it checks is the quadrature's kernel, which the real-time rows' reference (pixel
+# centres, refine 4) runs too, with another pixel filter and step.
 MITSUBA_POOLED_BIAS = 0.36
 
 
