@@ -65,6 +65,12 @@ class Render:
         return dict(self.stats.get("memory", {}))
 
     @property
+    def problems(self) -> list[str]:
+        """What the method found wrong with this image, one line each (a solve that stopped on its budget, not its
+        tolerance): `cloudbench render` exits 1 naming each. Empty: the image is what the method claims."""
+        return list(self.stats.get("problems", ()))
+
+    @property
     def invalid_output(self) -> bool:
         """Whether any radiance is NaN, infinite or negative, or any transmittance outside [0, 1]."""
         return bool(metrics.output_counts(self.radiance, self.transmittance)["invalid_output"])

@@ -79,7 +79,12 @@ def cmd_render(args) -> int:
         counts = metrics.output_counts(renders[i].radiance, renders[i].transmittance)
         print(f"cloudbench: error: {args.method} on {seq.name}, frame {i}: invalid output, "
               f"{metrics.describe_counts(counts)} (files kept in {out / f'frame_{i:04d}'})", file=sys.stderr)
-    return 1 if invalid else 0
+    flawed = [i for i, r in enumerate(renders) if r.problems]
+    for i in flawed:
+        for line in renders[i].problems:
+            print(f"cloudbench: error: {args.method} on {seq.name}, frame {i}: {line} (files kept in "
+                  f"{out / f'frame_{i:04d}'})", file=sys.stderr)
+    return 1 if invalid or flawed else 0
 
 
 def _render_one(args, scene, params, out: Path, frame: int | None) -> int:
@@ -99,8 +104,9 @@ def _render_one(args, scene, params, out: Path, frame: int | None) -> int:
         counts = metrics.output_counts(result.radiance, result.transmittance)
         print(f"cloudbench: error: {args.method} on {scene.name}: invalid output, {metrics.describe_counts(counts)} "
               f"(files kept in {out})", file=sys.stderr)
-        return 1
-    return 0
+    for line in result.problems:  # the image is not what the method claims: the files stay, the exit says so
+        print(f"cloudbench: error: {args.method} on {scene.name}: {line} (files kept in {out})", file=sys.stderr)
+    return 1 if result.invalid_output or result.problems else 0
 
 
 def cmd_export(args) -> int:

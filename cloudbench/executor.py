@@ -197,8 +197,9 @@ def _timed(row: dict, item: dict) -> dict:
     """A scored row completed by its cell's timing part: the frame times and, from the same render, every
     column that describes the machine (renderer, cpu, versions, host, worker), so that a time is never
     reported against the hardware of another render."""
-    return {**row, **runner.timing_columns(item["result"].timings),
-            "renderer": item["result"].stats.get("renderer", ""), **item["machine"],
+    result = item["result"]
+    return {**row, **runner.timing_columns(result.timings, result.stats.get("columns", ())),
+            "renderer": result.stats.get("renderer", ""), **item["machine"],
             **runner.where_rendered(DASK_TIMING, item["worker"], item["start"], item["end"], item["host"])}
 
 

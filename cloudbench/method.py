@@ -32,6 +32,9 @@ class Param:
     choices: tuple | None = None
     lo: float | None = None  # inclusive bounds
     hi: float | None = None
+    # (mode parameter, its values) where this parameter does anything: given explicitly under another mode it is
+    # an error (`Method.resolve_params`), not a silent no-op that would make a row of its own
+    applies: tuple[str, tuple] | None = None
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -179,7 +182,14 @@ class Method:
         for name in sorted(given):
             cls.param(name)
         resolved = {p.name: (p.validate(given[p.name]) if p.name in given else p.default) for p in cls.params}
-        return {**resolved, **cls.fixed_params}
+        resolved = {**resolved, **cls.fixed_params}
+        for p in cls.params:
+            if p.applies is not None and p.name in given and resolved[p.applies[0]] not in p.applies[1]:
+                mode, values = p.applies
+                raise ParameterError(f"method {cls.name}: parameter {p.name} = {resolved[p.name]!r} does nothing "
+                                     f"with {mode} = {resolved[mode]!r} (it applies with {mode} = "
+                                     f"{' | '.join(map(str, values))})")
+        return resolved
 
     @classmethod
     def split_assignment(cls, item: str, what: str = "NAME=VALUE") -> tuple[Param, str]:
@@ -249,6 +259,19 @@ class Method:
     def extra_stats(self) -> dict:
         return {}
 
+    def columns(self) -> tuple[str, ...]:
+        """The names among its stats and timings that the method reports as result-row columns of their own
+        name (a solve's sweeps, a cache's build time), where every other stat is a `stat_NAME` column. The
+        runner stores each as it is and knows none of them (a benchopt solver's dict): a stat comes from the
+        render whose image is scored, a timing from the render that was timed."""
+        return ()
+
+    def problems(self) -> list[str]:
+        """One line per way the last render's image is not what the method claims it is (a solve that stopped on
+        its budget, not its tolerance): the CLI exits 1 naming each, a run's verdict fails the row. Empty: none.
+        A declared refusal is decided before set-up instead (`refuse`); this is what set-up and frames found."""
+        return []
+
     def extra_timings(self) -> dict:
         """Method-specific timings (GPU timer queries, cached passes), merged into `timings`."""
         return {}
@@ -270,7 +293,8 @@ class Method:
     # -- shared protocol
     def stats(self) -> dict:
         return {"passes": list(dict.fromkeys(self.passes)), "memory_bytes": int(sum(self.memory.values())),
-                "memory": dict(self.memory), **self.extra_stats()}
+                "memory": dict(self.memory), **self.extra_stats(), "columns": list(self.columns()),
+                "problems": list(self.problems())}
 
 
 def check_refusal(method: Method) -> None:

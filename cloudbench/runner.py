@@ -196,14 +196,14 @@ def _identity(cell: Cell, scene, key: str, params: dict, frame: int = 0, frames:
 COST_STATS = ("draw_calls", "dispatches", "target_switches", "fragments", "texture_fetches", "texture_fetches_3d",
               "texture_fetches_2d", "fetches_per_pixel")
 COST_TIMINGS = ("floor_frame_ms", "fill_rate_floor_ratio")
-# the grid diffusion solve (scattering = diffusion, docs/design.md §14): its cost, memory and whether it converged
-DIFFUSION_STATS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped",
-                   "diffusion_bytes")
+# what the protocol itself adds to a method's stats (cloudbench.method.Method.stats): not stat_NAME columns
+_PROTOCOL_STATS = ("renderer", "case", "memory_bytes", "columns", "problems")
 
 
 def score(cell: Cell, scene, key: str, result, ref, frame: int = 0, frames: int = 1) -> dict:
     """The row of a rendered cell (or of one frame of a sequence): identity, errors against `ref`, timings, cost,
-    stats, provenance."""
+    stats, the method's own columns (`Method.columns`, stored as they are), what it found wrong with its image
+    (`problems`: one line each, joined; empty when none), provenance."""
     from cloudbench.metrics import compare
 
     row = {**_identity(cell, scene, key, result.params, frame, frames), "status": "ok"}
@@ -211,26 +211,37 @@ def score(cell: Cell, scene, key: str, result, ref, frame: int = 0, frames: int 
     s = result.stats
     row.update({"reference_noise": ref.noise, "reference_warning": ref.stats.get("noise_warning", ""),
                 "memory_bytes": s["memory_bytes"], "passes": ",".join(s["passes"]),
-                "slice_case": s.get("case"), "renderer": s.get("renderer", "")})
-    row.update(timing_columns(result.timings))
+                "slice_case": s.get("case"), "renderer": s.get("renderer", ""),
+                "problems": PROBLEM_SEPARATOR.join(s.get("problems", ()))})
+    row.update(timing_columns(result.timings, s.get("columns", ())))
     row.update({k: s.get(k) for k in COST_STATS})
-    row.update({k: s[k] for k in DIFFUSION_STATS if k in s})
+    own = method_columns(s, s.get("columns", ()))
+    row.update(own)
     # whatever else the method reports as a number or a word (order check, steps, noise, ...): stat_NAME
-    named = ("renderer", "case", "memory_bytes", *COST_STATS, *DIFFUSION_STATS)
+    named = (*_PROTOCOL_STATS, *COST_STATS, *own)
     row.update({f"stat_{k}": v for k, v in s.items() if k not in named and isinstance(v, (bool, int, float, str))})
     row.update(provenance_columns())
     return row
 
 
-def timing_columns(t: dict) -> dict:
-    """The row's columns that come from the timed frames (the Dask executor takes them from a second render)."""
+PROBLEM_SEPARATOR = "; "  # a row's `problems`: the method's lines, joined
+
+
+def method_columns(stats: dict, names) -> dict:
+    """The method's own columns that are stats (what describes its image), by the names it declares."""
+    return {k: stats.get(k) for k in names if k in stats}
+
+
+def timing_columns(t: dict, names=()) -> dict:
+    """The row's columns that come from the timed frames (the Dask executor takes them from a second render),
+    with the method's own columns (`names`, `Method.columns`) that are timings."""
     return {"frame_ms": t["frame_ms"], "frame_ms_spread": t["frame_ms_spread"], "setup_ms": t["setup_ms"],
             "frames": t["frames"], "cpu_ms": t.get("cpu_ms"), "gpu_ms": t.get("gpu_ms"),
-            "gpu_timer": t.get("gpu_timer"), "shadow_volume_ms": t.get("shadow_volume_ms"),
-            "diffusion_ms": t.get("diffusion_ms"),
+            "gpu_timer": t.get("gpu_timer"),
             **{k: t.get(k) for k in COST_TIMINGS},
             # a frame of a sequence after its first: its update (a changed density's upload in it) and their sum
-            **{k: t[k] for k in ("update_ms", "upload_ms", "frame_cost_ms") if k in t}}
+            **{k: t[k] for k in ("update_ms", "upload_ms", "frame_cost_ms") if k in t},
+            **{k: t.get(k) for k in names if k in t}}
 
 
 def refused_row(cell: Cell, scene, key: str, refused: Refused, frames: int = 1) -> dict:

@@ -14,7 +14,8 @@ from __future__ import annotations
 from cloudbench.method import Param
 
 from . import gl, slicing
-from .gl_method import SHADOW_VOLUME_CACHE
+from .shadow_volume import CACHE as SHADOW_VOLUME_CACHE
+from .shadow_volume import ShadowVolumeCache
 from .slice_method import INTEGRATION, SLICE_PARAMS, GLSliceMethod
 
 _BR_PARAMS = {
@@ -31,7 +32,7 @@ _BR_PARAMS = {
 }
 
 
-class BehrensRatering(GLSliceMethod):
+class BehrensRatering(ShadowVolumeCache, GLSliceMethod):
     name = "behrens_ratering"
     summary = "Behrens-Ratering two-pass slicing: light slices -> shadow volume, then view slices"
     caches = {**GLSliceMethod.caches, **SHADOW_VOLUME_CACHE}
@@ -71,8 +72,7 @@ class BehrensRatering(GLSliceMethod):
         eye = self.make_program("eye", "slice.vert", "br_eye.frag", self.defines())
         self.set_common_uniforms(eye)
         gl.set_uniforms(eye, u_has_sun=s.sun is not None, u_shadow_volume=1)
-        self.shadow_volume_ms = None
-        self.shadow_volume_builds = 0
+        self.reset_shadow_volume()
         if s.sun is None:  # no sun: no shadow map, no shadow volume, no pass 1
             self.slice_arrays(self.p["slices"])  # the slice index buffer, once
             return
@@ -158,9 +158,3 @@ class BehrensRatering(GLSliceMethod):
             self.draw_slice(vao, i)
         self.ctx.disable(moderngl.BLEND)
         self.passes.append("eye")
-
-    def extra_stats(self):
-        return {**super().extra_stats(), "shadow_volume_builds": self.shadow_volume_builds}
-
-    def extra_timings(self):
-        return {**super().extra_timings(), "shadow_volume_ms": self.shadow_volume_ms}

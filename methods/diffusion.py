@@ -40,26 +40,27 @@ LIMITERS = ("milne", "marshak", "levermore_pomraning", "none")
 # and Levermore and Pomraning's free streaming
 _FREE_STREAMING_DIVISOR = {"milne": math.sqrt(3.0), "marshak": 2.0, "levermore_pomraning": 1.0}
 
+_APPLIES = ("scattering", ("diffusion",))  # where the solve's parameters do anything
 DIFFUSION_PARAMS = (
     Param("diffusion_cell", int, 2, "diffusion: voxels per side of a solve cell (2 = half the voxel resolution)",
-          lo=1, hi=16),
+          lo=1, hi=16, applies=_APPLIES),
     Param("diffusion_padding", int, 4, "diffusion: cells of vacuum around the occupied voxels, where the light "
-          "that leaves the cloud streams out", lo=0, hi=32),
+          "that leaves the cloud streams out", lo=0, hi=32, applies=_APPLIES),
     Param("diffusion_limiter", str, "milne", "diffusion: flux limiter; milne = Levermore-Pomraning's curve "
           "with the free-streaming flux phi / sqrt(3) (the exact value where light leaves a conservative "
           "scattering half-space, Milne's problem), marshak = the same with phi / 2 (Marshak's half-range P1 value), "
           "levermore_pomraning = as published (flux up to phi), none = classical D = 1 / (3 sigma_tr), which "
-          "needs diffusion_sigma_floor", choices=LIMITERS),
+          "needs diffusion_sigma_floor", choices=LIMITERS, applies=_APPLIES),
     Param("diffusion_sigma_floor", float, 0.0, "diffusion, limiter = none: floor on sigma_tr [per world unit] "
-          "so that D stays finite in vacuum (a free parameter: a fit, not a default)", lo=0.0),
+          "so that D stays finite in vacuum (a free parameter: a fit, not a default)", lo=0.0, applies=_APPLIES),
     Param("diffusion_tolerance", float, 1e-3, "diffusion: stop once the residual of the solve is below this "
-          "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0),
+          "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0, applies=_APPLIES),
     Param("diffusion_max_sweeps", int, 4000, "diffusion: sweep budget; a solve that does not reach the "
-          "tolerance within it is reported (diffusion_converged = false), not hidden", lo=1, hi=1_000_000),
+          "tolerance within it is reported (diffusion_converged = false), not hidden", lo=1, hi=1_000_000, applies=_APPLIES),
     Param("diffusion_refresh", int, 20, "diffusion: sweeps between refreshes of the limiter's D from the "
-          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000),
+          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000, applies=_APPLIES),
     Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each solve "
-          "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096),
+          "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096, applies=_APPLIES),
 )
 
 

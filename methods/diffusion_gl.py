@@ -161,3 +161,100 @@ class DiffusionSolve:
         if self.flux is not None:  # the largest |F| of any cell and channel (the P1 term's bound)
             self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
         return fluence
+
+
+# The fluence is a function of the sun, the density and the medium: a frame that changes none keeps the solve.
+CACHES = {"diffusion": ("sun", "volume", "medium")}
+# What a result row holds of the solve under its own names (the rest of its stats are stat_NAME columns)
+COLUMNS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes",
+           "diffusion_ms")
+
+
+class Diffusion:
+    """scattering = diffusion's part of a GL render, called by `GLMethod` through the light model's component
+    hooks (planned textures, defines, uniforms, set-up, frame binding, caches, stats, timings, row columns and
+    problems): the solve runs once in set-up (a static sun and volume), timed as diffusion_ms (docs/design.md
+    §14). Without a sun or medium there is nothing to solve: single scattering is exact. Every GL render has
+    one, `active` where scattering = diffusion, so that its row columns and defines are the same in every row."""
+
+    caches = CACHES
+
+    def __init__(self, method, active: bool):
+        self.m, self.active = method, active
+        self.solve: DiffusionSolve | None = None
+        self.ms: float | None = None
+
+    def grid(self):
+        return grid_for(self.m.scene, self.m.p) if self.active else None
+
+    def planned_textures(self) -> dict:
+        return planned_textures(self.m.scene, self.grid())
+
+    def defines(self) -> dict:
+        return {"DIFFUSION": self.solve is not None, "DIFFUSION_P1": self.solve is not None and self.solve.p1}
+
+    def uniforms(self) -> dict:
+        return self.solve.view_uniforms() if self.solve is not None else {}
+
+    def built(self, name: str) -> bool:
+        return name == "diffusion" and self.solve is not None
+
+    def keep(self, valid) -> dict:
+        """What an update hands the next set-up: the solve, where nothing it depends on changed."""
+        return {"diffusion": self.solve} if "diffusion" in valid and self.solve is not None else {}
+
+    def unchanged(self) -> None:
+        """A frame whose scene did not change: it solves nothing, and reports no solve time."""
+        self.ms = None
+
+    def setup(self) -> None:
+        from cloudbench.errors import CloudbenchError
+
+        m = self.m
+        grid = self.grid()
+        if grid is None:
+            return
+        kept = m.carried.get("kept", {}).get("diffusion")
+        if kept is not None:  # an update that left the sun, density and medium as they were: the same fluence
+            self.solve = kept
+            kept.m = m
+            for name, tex in kept.textures.items():
+                m.adopt(name, tex)
+            m.adopt_programs(kept.programs.values())
+            return
+        solve = DiffusionSolve(m, grid)
+        self.ms = m.timed_build(solve.solve)
+        self.solve = solve  # after the solve's own programs compiled: they do not read the fluence
+        st = solve.stats
+        if not st["diffusion_finite"]:  # the sweeps project onto phi >= 0: a negative fluence cannot come out
+            raise CloudbenchError(f"method {m.name}: the diffusion solve is not finite (residual "
+                                  f"{st['diffusion_residual']:g}, fluence in [{st['diffusion_min_fluence']:g}, "
+                                  f"{st['diffusion_max_fluence']:g}], or its flux)")
+
+    def bind(self) -> None:
+        if self.solve is not None:
+            self.solve.bind()
+
+    def stats(self) -> dict:
+        if self.solve is None:
+            return {}
+        return {**self.solve.stats, "diffusion_bytes": sum(self.m.memory.get(n, 0)
+                                                           for n in texture_names(self.m.scene))}
+
+    def timings(self) -> dict:
+        return {"diffusion_ms": self.ms}
+
+    def columns(self) -> tuple:
+        return COLUMNS
+
+    def problems(self) -> list[str]:
+        """A solve that stopped on its sweep budget, not at its tolerance, is not the multiple scattering the image
+        claims (its fluence is short of the fixed point by the residual)."""
+        st = self.solve.stats if self.solve is not None else {}
+        if not st or st["diffusion_converged"]:
+            return []
+        p = self.m.p
+        damped = ", damped" if st["diffusion_damped"] else ""
+        return [f"diffusion solve not converged: residual {st['diffusion_residual']:.3g} after "
+                f"{st['diffusion_sweeps']} sweeps{damped} (diffusion_tolerance {p['diffusion_tolerance']:g}, "
+                f"diffusion_max_sweeps {p['diffusion_max_sweeps']})"]

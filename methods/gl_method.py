@@ -1,8 +1,13 @@
 """What every GL method shares (slice methods and the ray marcher): the GL plumbing. Context, density
 texture, eye target, programs, vertex arrays, targets and draws, timer and samples-passed queries, resource
 accounting and refusals. The rest lives in one place each: the light model (single scattering, octaves,
-Kniss) in `light_model`, the cost accounting (counts, counting and floor frames) in `gl_cost`, the slice
-geometry in `slicing` and `shaders/slice.vert`."""
+Kniss, and the components it adds to a render: `LightModel.components`) in `light_model`, the cost accounting
+(counts, counting and floor frames) in `gl_cost`, the slice geometry in `slicing` and `shaders/slice.vert`.
+
+A component is a part of the render with textures, set-up passes and caches of its own (a solve the view
+shaders read). GLMethod calls each through the same hooks and names none: `planned_textures`, `defines`,
+`uniforms`, `setup` (at the end of `setup_gl`), `bind` (every frame), `caches` and `built` / `keep` /
+`unchanged` (sequences), `stats`, `timings`, `columns` and `problems` (the result)."""
 
 from __future__ import annotations
 
@@ -11,10 +16,9 @@ import time
 
 import numpy as np
 
-from cloudbench.errors import CloudbenchError
 from cloudbench.method import Method, Param, Refusal
 
-from . import diffusion_gl, gl
+from . import gl
 from .gl import (
     PRECISION,
     acquire_context,
@@ -25,6 +29,7 @@ from .gl import (
     texture_bytes,
 )
 from .gl_cost import CostAccounting
+from .light_model import CACHES as LIGHT_CACHES
 from .light_model import LightModel
 
 # The per-sample rules of docs/design.md §3 and §9, in the order of the shader's INTEGRATION define, and the
@@ -42,8 +47,6 @@ GL_PARAMS = {p.name: p for p in (
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )}
 
-SHADOW_VOLUME_CACHE = {"shadow_volume": ("sun", "volume", "medium")}  # the sun's transmittance on a grid
-
 
 class GLMethod(CostAccounting, Method):
     """Context, volume texture, eye target, programs, queries, accounting and cost for one GL render."""
@@ -55,15 +58,15 @@ class GLMethod(CostAccounting, Method):
         "device_limit": "a texture larger than the device allows (GL_MAX_TEXTURE_SIZE, GL_MAX_3D_TEXTURE_SIZE)",
         "memory_budget": "buffers that together exceed memory_budget_mb",
     }
-    # the diffusion solve's fluence (scattering = diffusion) is a function of the sun, the density and the medium;
-    # so is a cached shadow or light volume (`SHADOW_VOLUME_CACHE`, the methods with cache_shadow_volume)
-    caches = {"diffusion": ("sun", "volume", "medium")}
+    # the light model's components' caches (a method with caches of its own adds them)
+    caches = dict(LIGHT_CACHES)
     has_floor = False  # whether the programs have a FLOOR variant (the slice methods)
     samples_param = ""  # the parameter that sets the samples along a ray (slices, steps)
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
         self.light_model = LightModel(self.name, self.p)
+        self.components = self.light_model.components(self)  # parts of the render with their own set-up
         self.ctx = None  # set up by setup_gl; None again after close
         self.ctx_shared = self.volume_shared = False
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
@@ -79,8 +82,6 @@ class GLMethod(CostAccounting, Method):
         self.counts = self._zero_counts()
         self.cost: dict = {}  # what the counting frame measured (stats)
         self.floor_ms: float | None = None
-        self.diffusion: diffusion_gl.DiffusionSolve | None = None  # set up by setup_gl where scattering = diffusion
-        self.diffusion_ms: float | None = None
         self.resources: dict[str, object] = {}  # name -> the texture or buffer `allocate` made under it
         self.compiled: dict[tuple, object] = {}  # (vertex, shader, defines) -> a program this render owns
         # `update`'s hand-over to the next set-up: what it keeps (context, density texture, resources whose size
@@ -103,23 +104,6 @@ class GLMethod(CostAccounting, Method):
         return {**params, **cls.sampling(factor * base[cls.samples_param])}
 
     @classmethod
-    def diffusion_history(cls, scene, params: dict) -> list[tuple[int, float]]:
-        """(sweeps, relative residual) at each refresh of this method's diffusion solve (scattering = diffusion),
-        from its CPU mirror (methods/diffusion.py: the same sweeps in float64), for reports' convergence plots;
-        [] where there is nothing to solve."""
-        from . import diffusion
-
-        p = cls.resolve_params(params)
-        grid = diffusion_gl.grid_for(scene, p)
-        if grid is None:
-            return []
-        problem = diffusion.problems(scene, grid, diffusion.sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
-        history: list = []
-        diffusion.solve_sweeps(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], p["diffusion_tolerance"],
-                               p["diffusion_max_sweeps"], p["diffusion_refresh"], history=history)
-        return history
-
-    @classmethod
     def session(cls):
         """Renders inside one session share a context and each scene's uploaded density texture."""
         return gl.sharing()
@@ -131,8 +115,8 @@ class GLMethod(CostAccounting, Method):
         one dimension is a buffer, which the texture size limits do not bound."""
         cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
         out = {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
-        if self.light_model.diffusion():
-            out.update(diffusion_gl.planned_textures(self.scene, diffusion_gl.grid_for(self.scene, self.p)))
+        for component in self.components:
+            out.update(component.planned_textures())
         return out
 
     def refuse(self) -> Refusal | None:
@@ -171,13 +155,31 @@ class GLMethod(CostAccounting, Method):
         """Whether an update kept cache `name` of the frame before (what it depends on did not change)."""
         return name in self.carried.get("valid", ())
 
+    def adopt(self, name: str, obj) -> None:
+        """A GL object a kept cache hands this set-up (an update's): accounted and owned as if made here."""
+        self.resources[name] = obj
+        self.memory[name] = texture_bytes(obj) if hasattr(obj, "components") else int(obj.size)
+        self.carried.get("resources", {}).pop(name, None)
+        self.own(obj)
+
+    def adopt_programs(self, programs) -> None:
+        """A kept cache's programs, where this render owns them (outside a session), owned again."""
+        mine = [id(p) for p in programs]
+        for spec, prog in list(self.carried.get("programs", {}).items()):
+            if id(prog) in mine:
+                self.compiled[spec] = self.own(self.carried["programs"].pop(spec))
+
     # ------------------------------------------------------------------------ sequences
 
     def cache_built(self, name: str) -> bool:
         """Whether cache `name` holds a result to keep (a method with caches of its own extends this)."""
-        if name == "shadow_volume":  # BR's shadow volume, the ray marcher's light volume (`volume_built`)
-            return bool(getattr(self, "volume_built", False))
-        return name == "diffusion" and self.diffusion is not None
+        return any(component.built(name) for component in self.components)
+
+    def unchanged(self) -> None:
+        """An update to a frame whose scene is the same: nothing is rebuilt, so nothing reports a build (a method
+        with caches of its own extends this)."""
+        for component in self.components:
+            component.unchanged()
 
     def update(self, scene):
         """The next frame's scene (docs/design.md §16), as a renderer whose scene moved: the context, the programs
@@ -190,13 +192,11 @@ class GLMethod(CostAccounting, Method):
         changed = changes(self.scene, scene)
         if not changed:  # nothing to upload or rebuild; this frame reports only what it does itself
             self.scene, self.changed, self.upload_ms, self.updated = scene, changed, None, True
-            self.diffusion_ms = None
-            if hasattr(self, "shadow_volume_builds"):
-                self.shadow_volume_builds, self.shadow_volume_ms = 0, None
+            self.unchanged()
             return
         valid = {name for name, deps in self.caches.items() if not set(deps) & changed and self.cache_built(name)}
         before = self.planned_textures()
-        kept_diffusion = self.diffusion if "diffusion" in valid else None
+        kept_caches = {name: obj for component in self.components for name, obj in component.keep(valid).items()}
         ctx, ctx_shared = self.ctx, self.ctx_shared
         self.scene = scene
         after = self.planned_textures()
@@ -224,7 +224,7 @@ class GLMethod(CostAccounting, Method):
         self.gpu_ns, self.cpu_ns, self.samples = measured
         self.in_sequence = True
         self.carried = {"ctx": (ctx, ctx_shared), "volume": (volume, volume_shared), "resources": keep,
-                        "valid": valid, "diffusion": kept_diffusion, "programs": programs, "query": query}
+                        "valid": valid, "kept": kept_caches, "programs": programs, "query": query}
         try:
             self.setup()
         finally:  # kept for a resource or a program this set-up did not make again
@@ -247,8 +247,7 @@ class GLMethod(CostAccounting, Method):
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
             self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(),
-            "DIFFUSION": self.diffusion is not None,
-            "DIFFUSION_P1": self.diffusion is not None and self.diffusion.p1, **extra}
+            **{k: v for component in self.components for k, v in component.defines().items()}, **extra}
 
     def setup_gl(self):
         s = self.scene
@@ -270,36 +269,9 @@ class GLMethod(CostAccounting, Method):
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
         self.query, self.query_pending = self.carried.get("query"), False
         self._bound_target = None
-        self.setup_diffusion()
+        for component in self.components:  # last: their passes use the context, volume and common uniforms
+            component.setup()
 
-    def setup_diffusion(self):
-        """scattering = diffusion: solve for the fluence once (a static sun and volume), timed as diffusion_ms
-        (docs/design.md §14). Without a sun or medium there is nothing to solve: single scattering is exact."""
-        if not self.light_model.diffusion():
-            return
-        grid = diffusion_gl.grid_for(self.scene, self.p)
-        if grid is None:
-            return
-        kept = self.carried.get("diffusion")
-        if kept is not None:  # an update that left the sun, density and medium as they were: the same fluence
-            self.diffusion = kept
-            kept.m = self
-            for name, tex in kept.textures.items():
-                self.resources[name] = tex
-                self.memory[name] = texture_bytes(tex)
-                self.carried["resources"].pop(name, None)
-                self.own(tex)
-            for spec, prog in list(self.carried["programs"].items()):  # its passes' programs, if this render owns them
-                if any(prog is mine for mine in kept.programs.values()):
-                    self.compiled[spec] = self.own(self.carried["programs"].pop(spec))
-            return
-        self.diffusion = diffusion_gl.DiffusionSolve(self, grid)
-        self.diffusion_ms = self.timed_build(self.diffusion.solve)
-        st = self.diffusion.stats
-        if not st["diffusion_finite"]:  # the sweeps project onto phi >= 0: a negative fluence cannot come out
-            raise CloudbenchError(f"method {self.name}: the diffusion solve is not finite (residual "
-                                  f"{st['diffusion_residual']:g}, fluence in [{st['diffusion_min_fluence']:g}, "
-                                  f"{st['diffusion_max_fluence']:g}], or its flux)")
     def set_common_uniforms(self, prog):
         # the scene's values go to every program; a shader that does not read one simply lacks it
         s = self.scene
@@ -311,8 +283,8 @@ class GLMethod(CostAccounting, Method):
         if s.sun is not None:
             broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
         broadcast_uniforms(prog, **self.light_model.uniforms())
-        if self.diffusion is not None:
-            broadcast_uniforms(prog, **self.diffusion.view_uniforms())
+        for component in self.components:
+            broadcast_uniforms(prog, **component.uniforms())
 
     # ------------------------------------------------------------------------ programs and their variants
 
@@ -374,8 +346,8 @@ class GLMethod(CostAccounting, Method):
         self._bound_target = None
         t0 = time.perf_counter_ns()
         with self.query:
-            if self.diffusion is not None:
-                self.diffusion.bind()
+            for component in self.components:
+                component.bind()
             self.draw_frame()
         self.cpu_ns.append(time.perf_counter_ns() - t0)
         self.query_pending = True
@@ -405,10 +377,15 @@ class GLMethod(CostAccounting, Method):
         out.update(self.cost)
         if self.updated:
             out["changed"] = ",".join(sorted(self.changed))
-        if self.diffusion is not None:
-            out.update(self.diffusion.stats, diffusion_bytes=sum(self.memory.get(n, 0) for n in
-                                                                  diffusion_gl.texture_names(self.scene)))
+        for component in self.components:
+            out.update(component.stats())
         return out
+
+    def columns(self):
+        return tuple(name for component in self.components for name in component.columns())
+
+    def problems(self):
+        return [line for component in self.components for line in component.problems()]
 
     def extra_timings(self):
         """cpu_ms: the median time to issue a timed frame's commands (Python and driver, before the finish);
@@ -421,7 +398,8 @@ class GLMethod(CostAccounting, Method):
         timed = [ns for ns in last(self.gpu_ns) if 0 < ns < 2**32 - 1]
         if valid and timed:
             out["gpu_ms"] = float(np.median(timed)) / 1e6
-        out["diffusion_ms"] = self.diffusion_ms
+        for component in self.components:
+            out.update(component.timings())
         if self.updated:
             out["upload_ms"] = self.upload_ms
         return out

@@ -12,7 +12,7 @@ import numpy as np
 from cloudbench.errors import ParameterError
 from cloudbench.method import Param
 
-from . import diffusion
+from . import diffusion, diffusion_gl
 
 # Wrenninge's octave approximation of multiple scattering (docs/design.md §10), for every GL method:
 # L = sum_i L_1(sigma_s a^i, sun path extinction sigma_t b^i, anisotropy g c^i); the view keeps sigma_t.
@@ -21,13 +21,19 @@ OCTAVE_PARAMS = (
     Param("scattering", str, "single", "single = single scattering (the paper's); octaves = Wrenninge's octave "
           "approximation of multiple scattering; diffusion = exact single scattering plus orders >= 2 from a "
           "flux-limited diffusion solve on a grid (no fitted constant)", choices=("single", "octaves", "diffusion")),
-    Param("octaves", int, 3, "octaves N (scattering = octaves): one light channel each", lo=1, hi=4),
-    Param("octave_scattering", float, 0.5, "a: octave i scatters with sigma_s a^i", lo=0.0, hi=1.0),
+    Param("octaves", int, 3, "octaves N (scattering = octaves): one light channel each", lo=1, hi=4,
+          applies=("scattering", ("octaves",))),
+    Param("octave_scattering", float, 0.5, "a: octave i scatters with sigma_s a^i", lo=0.0, hi=1.0,
+          applies=("scattering", ("octaves",))),
     Param("octave_extinction", float, 0.5, "b: octave i's sun path has extinction sigma_t b^i (a <= b: no "
-          "energy created)", lo=0.0, hi=1.0),
-    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0),
+          "energy created)", lo=0.0, hi=1.0, applies=("scattering", ("octaves",))),
+    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0,
+          applies=("scattering", ("octaves",))),
 )
 
+
+# What the light model's components keep from one frame of a sequence to the next (GLMethod.caches)
+CACHES = dict(diffusion_gl.CACHES)
 
 # Every GL method's light parameters: the scattering choice, the octaves' and the diffusion solve's.
 LIGHT_PARAMS = OCTAVE_PARAMS + diffusion.DIFFUSION_PARAMS
@@ -38,20 +44,23 @@ LIGHT_PARAMS = OCTAVE_PARAMS + diffusion.DIFFUSION_PARAMS
 # blurred as they propagate. The blur's variance per axis grows as spread^2 mean free paths^2 (at density 1)
 # per unit optical depth crossed: zero in empty space, independent of the slice count.
 SPREAD_MAX = 16.0
+_KNISS = ("scattering", ("kniss",))  # where the Kniss parameters do anything
 KNISS_PARAMS = (
     Param("indirect_scattering", float, 1.0, "Kniss: the indirect light scatters albedo x this of what it "
-          "extinguishes, isotropically (above 1 it adds light, as the octaves' sum of a^i does)", lo=0.0, hi=4.0),
+          "extinguishes, isotropically (above 1 it adds light, as the octaves' sum of a^i does)", lo=0.0, hi=4.0,
+          applies=_KNISS),
     Param("indirect_extinction_r", float, 0.25, "Kniss: scale of sigma_t on the indirect light's path, red",
-          lo=0.0, hi=1.0),
-    Param("indirect_extinction_g", float, 0.25, "Kniss: the same, green", lo=0.0, hi=1.0),
-    Param("indirect_extinction_b", float, 0.25, "Kniss: the same, blue", lo=0.0, hi=1.0),
+          lo=0.0, hi=1.0, applies=_KNISS),
+    Param("indirect_extinction_g", float, 0.25, "Kniss: the same, green", lo=0.0, hi=1.0, applies=_KNISS),
+    Param("indirect_extinction_b", float, 0.25, "Kniss: the same, blue", lo=0.0, hi=1.0, applies=_KNISS),
     Param("indirect_spread", float, 1.0, "Kniss: sideways spread of the indirect light (its blur's standard "
-          "deviation: spread mean free paths at density 1 x sqrt(optical depth crossed))", lo=0.0, hi=SPREAD_MAX),
+          "deviation: spread mean free paths at density 1 x sqrt(optical depth crossed))", lo=0.0, hi=SPREAD_MAX,
+          applies=_KNISS),
 )
 OCTAVE_SPREAD_PARAM = Param(
     "octave_spread", float, 0.0, "octaves: sideways spread of octave i's light, blurred as it propagates (standard "
     "deviation i x spread mean free paths at density 1 x sqrt(optical depth crossed)); 0 = none, no second buffer",
-    lo=0.0, hi=SPREAD_MAX)
+    lo=0.0, hi=SPREAD_MAX, applies=("scattering", ("octaves",)))
 
 
 def spreading_params() -> tuple:
@@ -62,7 +71,7 @@ def spreading_params() -> tuple:
     resolution = Param("spread_resolution", int, 0, "texels per side of the spread buffer, which carries the "
                        "channels that spread (they are blurred: coarser than the shadow buffer); 0 = auto: a "
                        "quarter of the widest channel's spread across the box per texel, 8 to 128 and at most the "
-                       "shadow buffer's", lo=0, hi=4096)
+                       "shadow buffer's", lo=0, hi=4096, applies=("scattering", ("octaves", "kniss")))
     return (scattering, *LIGHT_PARAMS[1:], OCTAVE_SPREAD_PARAM, *KNISS_PARAMS, resolution)
 
 
@@ -134,6 +143,11 @@ class LightModel:
 
     def defines(self) -> dict:
         return {"OCTAVES": self.octaves(), "KNISS": int(self.kniss())}
+
+    def components(self, method) -> list:
+        """The parts of `method`'s render that have textures, passes and caches of their own (`gl_method`'s
+        component hooks): the diffusion solve, active where scattering = diffusion."""
+        return [diffusion_gl.Diffusion(method, self.diffusion())]
 
     def uniforms(self) -> dict:
         """What every program of the method gets (a shader that does not read one simply lacks it)."""

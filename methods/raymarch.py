@@ -23,8 +23,10 @@ import numpy as np
 from cloudbench.method import Param
 
 from . import gl
-from .gl_method import GL_PARAMS, ORDER, SHADOW_VOLUME_CACHE, GLMethod
+from .gl_method import GL_PARAMS, ORDER, GLMethod
 from .light_model import LIGHT_PARAMS, octave_label
+from .shadow_volume import CACHE as SHADOW_VOLUME_CACHE
+from .shadow_volume import ShadowVolumeCache
 
 # the light volume's image format per `precision` and channels (one, or one per octave)
 _IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8", (16, 4): "rgba16f",
@@ -35,7 +37,7 @@ _IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8"
 LIGHT_VOLUME_MIN = 64
 
 
-class Raymarch(GLMethod):
+class Raymarch(ShadowVolumeCache, GLMethod):
     name = "raymarch"
     kind = "march"
     caches = {**GLMethod.caches, **SHADOW_VOLUME_CACHE}
@@ -49,8 +51,9 @@ class Raymarch(GLMethod):
         Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to the occupied box's exit",
               lo=1, hi=4096),
         Param("shadow_resolution", int, 0, "light volume texels on every axis; 0 = the density grid's own "
-              f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048),
-        Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up"),
+              f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048, applies=("shadow", ("volume",))),
+        Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up",
+              applies=("shadow", ("volume",))),
         Param("integration", str, "exact", "per-sample rule: riemann sigma h at the interval's start; exact_step = "
               "exact view step, sample at the start; exact = exact view step, sample at the midpoint",
               choices=("riemann", "exact_step", "exact")),
@@ -139,8 +142,7 @@ class Raymarch(GLMethod):
         for k in range(min(len(self.march_plan) - 1, 2)):
             tex = self.allocate(f"march_state_{k}", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype="f4"))
             self.states.append((tex, self.own(self.ctx.framebuffer([tex]))))
-        self.shadow_volume_ms = None
-        self.shadow_volume_builds = 0
+        self.reset_shadow_volume()
         if not use_volume:  # no sun or a secondary march: no light volume and no light pass
             return
         dims = self.light_volume_dims()
@@ -219,11 +221,7 @@ class Raymarch(GLMethod):
         out = super().extra_stats()
         out.update(max_step=self.max_step(), termination_bias_bound=self.termination_bias_bound(),
                    march_passes=len(self.march_passes()),
-                   order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1,
-                   shadow_volume_builds=self.shadow_volume_builds)
+                   order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1)
         if self.uses_volume():
             out["light_volume_dims"] = "x".join(map(str, self.light_volume_dims()))
         return out
-
-    def extra_timings(self):
-        return {**super().extra_timings(), "shadow_volume_ms": self.shadow_volume_ms}
