@@ -329,11 +329,11 @@ def run(name: str, quick: bool = False, out: str | Path | None = None, executor:
 
     from cloudbench.experiment import problems, run_experiment
 
-    plugins.get_experiment(name)  # an unknown name fails before any work
-    folder = run_experiment(name, quick, None if out is None else str(out), progress=progress,
+    exp = plugins.get_experiment(name)  # looked up once (an unknown name fails before any work), then passed on
+    folder = run_experiment(exp, name, quick, None if out is None else str(out), progress=progress,
                             executor=_executor(executor, workers, scheduler))
     table = pd.read_parquet(folder / "table.parquet")
-    table.attrs["problems"] = problems(name, table)
+    table.attrs["problems"] = problems(exp, table)
     table.attrs["out"] = str(folder)
     if check and table.attrs["problems"]:
         raise CloudbenchError(f"experiment {name!r}: " + "; ".join(table.attrs["problems"]))

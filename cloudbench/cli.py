@@ -165,14 +165,14 @@ def cmd_report(args) -> int:
     names = args.experiment or plugins.experiment_names()
     wrote = 0
     for name in names:
-        plugins.get_experiment(name)  # an unknown name is an error of its own, before looking for its table
+        exp = plugins.get_experiment(name)  # an unknown name is an error of its own, before looking for its table
         out = output_dir(name, args.quick)
         if not (out / "table.parquet").exists():
             if args.experiment:
                 raise CloudbenchError(f"experiment {name!r}: no stored table at {out / 'table.parquet'}")
             continue
         if not args.html:  # the site shows the stored reports as they are (a report may need references)
-            print(f"wrote {write_report(name, pd.read_parquet(out / 'table.parquet'), out, args.quick)}")
+            print(f"wrote {write_report(exp, name, pd.read_parquet(out / 'table.parquet'), out, args.quick)}")
         wrote += 1
     if not wrote:
         raise CloudbenchError("no stored experiment tables under results/ to report on")
@@ -184,14 +184,14 @@ def cmd_report(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from cloudbench.report import invalid_problems, ok_rows
+    from cloudbench.report import ok_rows, row_problems
 
     table = api.sweep(args.scene, args.method, args.param, args.set, args.output, args.reference, _executor(args))
     print(f"wrote {Path(table.attrs['out']) / 'report.md'}")
     if not len(ok_rows(table)):  # refusals are the user's to read; none ok fails
         print("cloudbench: sweep: no cell rendered (every one refused)", file=sys.stderr)
         return 1
-    problems = invalid_problems(table)  # a sweep's cells expect none: every such row is kept, and fails the sweep
+    problems = row_problems(table)  # a sweep's cells expect none: every such row is kept, and fails the sweep
     for line in problems:
         print(f"cloudbench: sweep: FAIL {line}", file=sys.stderr)
     return 1 if problems else 0

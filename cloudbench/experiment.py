@@ -45,9 +45,9 @@ def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
     return Path(output) if output else Path("results") / (f"{name}-quick" if quick else name)
 
 
-def run_experiment(name: str, quick: bool = False, output: str | None = None, progress: bool = True,
-                   executor: Executor = LOCAL) -> Path:
-    exp = plugins.get_experiment(name)
+def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str | None = None,
+                   progress: bool = True, executor: Executor = LOCAL) -> Path:
+    """Run experiment `exp` (looked up once, by the caller) into its folder; `name` names the folder and report."""
     out = output_dir(name, quick, output)
     warmup, frames = exp.timing["quick" if quick else "full"]
     start = time.time()
@@ -55,7 +55,7 @@ def run_experiment(name: str, quick: bool = False, output: str | None = None, pr
                       image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames,
                       count=exp.cost, executor=executor)
     write_harness(out, table, start, time.time())
-    write_report(name, table, out, quick)
+    write_report(exp, name, table, out, quick)
     return out
 
 
@@ -89,8 +89,7 @@ def harness_line(out: Path) -> list[str]:
             f"references, scoring and writing.", ""]
 
 
-def write_report(name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path:
-    exp = plugins.get_experiment(name)
+def write_report(exp: Experiment, name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path:
     lines = [f"# {name}: {exp.title}", ""]
     if quick:
         lines += ["*Quick (CI-sized) run: small images, few cells; numbers are for checking the pipeline, "
@@ -119,9 +118,10 @@ def write_site(quick: bool, only: list[str] | None = None) -> Path:
     return build_site(folders, site_dir(quick), quick, only)
 
 
-def problems(name: str, table: pd.DataFrame) -> list[str]:
+def problems(exp: Experiment, table: pd.DataFrame) -> list[str]:
     """What fails a run: its verdict (an experiment's own covers refusals), else any refusal its cells did not
-    expect; and invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect."""
-    exp = plugins.get_experiment(name)
+    expect; invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect; and
+    any row whose method says its image is not what it claims (`Method.problems`: an unconverged solve), which no
+    verdict of an experiment's own can pass."""
     found = exp.verdict(table) if exp.verdict is not None else report.refusal_problems(table)
-    return [*found, *report.invalid_problems(table)]
+    return [*found, *report.row_problems(table)]

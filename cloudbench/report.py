@@ -108,13 +108,45 @@ def invalid_problems(table: pd.DataFrame) -> list[str]:
     for _, r in table[invalid_rows(table)].iterrows():
         if invalid_expected(r):
             continue
-        defaults = plugins.get_method(r["method"]).resolve_params({})  # name only the parameters that differ
-        params = ", ".join(f"{k[len('param_'):]}={v}" for k, v in r.items() if k.startswith("param_")
-                           and not pd.isna(v) and defaults.get(k[len("param_"):]) != v)
         case = r.get("case") if isinstance(r.get("case"), str) else f"{r.get('scene')} {r.get('scene_overrides', '')}"
-        method = f"{r['method']} ({params})" if params else r["method"]
-        lines.append(f"{method} on {case}: invalid output, {describe_counts(r)}, which the cell does not expect")
+        lines.append(f"{_method_text(r)} on {case}: invalid output, {describe_counts(r)}, which the cell does not "
+                     f"expect")
     return lines
+
+
+def flawed_rows(table: pd.DataFrame) -> pd.Series:
+    """Per row, whether its method said its image is not what it claims (`Method.problems`, the row's
+    `problems`: one line each, joined; empty or missing where none)."""
+    if "problems" not in table:
+        return pd.Series(False, index=table.index, dtype=bool)
+    flawed = table["problems"].map(lambda v: isinstance(v, str) and bool(v.strip()))
+    return flawed & (table["status"] == "ok") if "status" in table else flawed
+
+
+def method_problems(table: pd.DataFrame) -> list[str]:
+    """What fails a run besides refusals and invalid output: one line per row whose method reports a problem
+    with its image (an unconverged solve), unless its cell says it expects one (`expected_problems` true)."""
+    lines = []
+    for _, r in table[flawed_rows(table)].iterrows():
+        flag = r.get("expected_problems")
+        if flag is not None and not pd.isna(flag) and bool(flag):
+            continue
+        case = r.get("case") if isinstance(r.get("case"), str) else f"{r.get('scene')} {r.get('scene_overrides', '')}"
+        lines.append(f"{_method_text(r)} on {case}: {r['problems']}")
+    return lines
+
+
+def row_problems(table: pd.DataFrame) -> list[str]:
+    """Every row a run or sweep must not pass silently: invalid output, and a method's own problems."""
+    return [*invalid_problems(table), *method_problems(table)]
+
+
+def _method_text(r) -> str:
+    """The row's method and the parameters in which it differs from the method's defaults."""
+    defaults = plugins.get_method(r["method"]).resolve_params({})
+    params = ", ".join(f"{k[len('param_'):]}={v}" for k, v in r.items() if k.startswith("param_")
+                       and not pd.isna(v) and defaults.get(k[len("param_"):]) != v)
+    return f"{r['method']} ({params})" if params else r["method"]
 
 
 def invalid_note(t: pd.DataFrame, what: str) -> str:

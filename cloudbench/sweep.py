@@ -43,8 +43,10 @@ def run_sweep(scene: str, method: str, params, overrides, output=None, reference
     out = Path(output) if output else Path("results") / "sweep" / f"{loaded.name}-{method}"
     names = list(grid)
     ref = (reference, dict(plugins.get_method(reference).reference_params))
-    cells = [Cell.make(scene, method, dict(zip(names, combo)), tuple(overrides), reference=ref)
-             for combo in itertools.product(*grid.values())] if grid else [
+    combos = [dict(zip(names, combo)) for combo in itertools.product(*grid.values())]
+    for combo in combos:  # every point of the grid, before any work (a parameter its mode does not read fails here)
+        cls.resolve_params(combo)
+    cells = [Cell.make(scene, method, combo, tuple(overrides), reference=ref) for combo in combos] if grid else [
         Cell.make(scene, method, {}, tuple(overrides), reference=ref)]
     table = run_cells(cells, out, executor=executor or LOCAL)
     t = report.ok_rows(table)

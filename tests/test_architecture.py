@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cloudbench import experiment, refcache
+from cloudbench import experiment, plugins, refcache
 from cloudbench.check import run_check
 from cloudbench.cli import main
 from cloudbench.errors import EnvironmentError_, Refused
@@ -143,7 +143,7 @@ def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
     cells = [Cell.make("cumulus", "mitsuba", {"spp": 4}, (RES, *INSIDE), {"case": "inside", "default_config": True,
                                                                            "samples_factor": 1})]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
-    report = experiment.write_report("fig4", table, tmp_path / "exp", quick=True).read_text()
+    report = experiment.write_report(plugins.get_experiment("fig4"), "fig4", table, tmp_path / "exp", quick=True).read_text()
     assert "1 rows, none ok" in report and "camera_in_medium" in report
     assert stability.verdict(table) == ["nothing rendered: all 1 rows are refused"]
     assert report_problems(table) == ["nothing rendered: none of the 1 rows is ok"]
@@ -243,3 +243,54 @@ def test_the_import_contract_covers_every_framework_module():
     (forbidden,) = [c for c in doc["tool"]["importlinter"]["contracts"] if c["type"] == "forbidden"]
     assert set(forbidden["source_modules"]) == modules
     assert set(forbidden["forbidden_modules"]) == {"cloudbench.methods", "cloudbench.scenes", "cloudbench.experiments"}
+
+
+# ---------------------------------------------------------------------------- the framework names no method
+
+
+def _framework_files():
+    from pathlib import Path
+
+    import cloudbench
+
+    root = Path(cloudbench.__file__).parent
+    return sorted([*root.glob("*.py"), *(root / "scene").glob("*.py")])
+
+
+def _code_words(path) -> list[tuple[int, str]]:
+    """(line, text) of every identifier and string literal that is code, not a docstring or a comment."""
+    import io
+    import tokenize
+
+    out, previous = [], tokenize.NEWLINE
+    for tok in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+        if tok.type == tokenize.NAME or (tok.type == tokenize.STRING and previous not in
+                                         (tokenize.NEWLINE, tokenize.NL, tokenize.INDENT, tokenize.DEDENT)):
+            out.append((tok.start[0], tok.string))
+        if tok.type not in (tokenize.COMMENT, tokenize.NL):
+            previous = tok.type
+    return out
+
+
+def test_the_framework_knows_no_method_by_name():
+    """cloudbench/ (and cloudbench/scene/) holds the protocol; every method's own columns, caches, problems and
+    parameters are the method's (issue 35, item 6). Nowhere, comments included, a diffusion solve or a shadow
+    volume; in code (identifiers and string literals, docstrings aside) no registered method's name and no light
+    model's. Allowed, and why: `reference`, the default reference every error is measured against
+    (plugins.DEFAULT_REFERENCE), and `mitsuba`, also the name of a library and of its `.vol` grid format, which
+    the framework reads, versions and configures (provenance, env, scene.volumes) without the method."""
+    import re
+
+    from cloudbench.plugins import DEFAULT_REFERENCE
+
+    everywhere = re.compile(r"diffusion|shadow_volume", re.IGNORECASE)
+    names = [n for n in method_names(builtin=True) if n not in (DEFAULT_REFERENCE, "mitsuba")]
+    assert {"svs", "half_angle", "behrens_ratering", "raymarch"} <= set(names)
+    in_code = re.compile(r"\b(" + "|".join(names) + r")\b|octave|kniss", re.IGNORECASE)
+    found = []
+    for path in _framework_files():
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            if everywhere.search(line):
+                found.append(f"{path.name}:{i}: {line.strip()}")
+        found += [f"{path.name}:{i}: {text}" for i, text in _code_words(path) if in_code.search(text)]
+    assert not found, "\n".join(found)
