@@ -496,9 +496,9 @@ def _diffusion_cost_plot(rows, path):
 
 
 def _convergence_lines(out, quick) -> list[str]:
-    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps (the method's
-    `diffusion_history`: the same algorithm in float64), at the experiment's parameters with a tenth of the
-    tolerance."""
+    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps
+    (`diffusion_tools.convergence_history`: the same algorithm in float64), at the experiment's parameters with a
+    tenth of the tolerance."""
     from cloudbench import plugins
     from cloudbench.scene import load_scene
 
@@ -508,8 +508,8 @@ def _convergence_lines(out, quick) -> list[str]:
     curves = {}
     for setting in settings(quick):
         scene = load_scene(SCENE, overrides(setting, quick))
-        curves[setting] = np.array(method.diffusion_history(scene, {**diffusion_params(quick),
-                                                                    "diffusion_tolerance": tol}))
+        history = method.light_model_type.convergence_history(scene, {**p, "diffusion_tolerance": tol})
+        curves[setting] = np.array(history)
 
     def draw(fig, ax):
         for setting, h in curves.items():

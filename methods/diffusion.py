@@ -56,9 +56,12 @@ DIFFUSION_PARAMS = (
     Param("diffusion_tolerance", float, 1e-3, "diffusion: stop once the residual of the solve is below this "
           "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0, applies=_APPLIES),
     Param("diffusion_max_sweeps", int, 4000, "diffusion: sweep budget; a solve that does not reach the "
-          "tolerance within it is reported (diffusion_converged = false), not hidden", lo=1, hi=1_000_000, applies=_APPLIES),
+          "tolerance within it is reported (diffusion_converged = false, a problem of the render: exit 1), not "
+          "hidden", lo=1, hi=1_000_000,
+          applies=_APPLIES),
     Param("diffusion_refresh", int, 20, "diffusion: sweeps between refreshes of the limiter's D from the "
-          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000, applies=_APPLIES),
+          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000,
+          applies=_APPLIES),
     Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each solve "
           "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096, applies=_APPLIES),
 )
@@ -352,27 +355,6 @@ def right_hand_side(problem: Problem, d: np.ndarray) -> np.ndarray:
     return problem.source - div
 
 
-def flux(problem: Problem, d: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """F = -D grad phi + 3 D S1 at cell centres (dims + (3,)), central differences (one-sided at the faces)."""
-    grads = gradient(phi, problem.cell)
-    g = problem.first_moment_factor()
-    beam = problem.beam if g else np.zeros(3)
-    return np.stack([-d * grads[a] + 3.0 * d * g * problem.source * beam[a] for a in range(3)], axis=-1)
-
-
-def outflow(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
-    """Power leaving through the grid's outer faces [W per unit E]: the Marshak coefficient x phi, plus the
-    first moment's flux where it has one, x the face area."""
-    _, boundary = _face_weights(problem, d)
-    out = float(np.sum(boundary * phi) * np.prod(problem.cell))
-    if problem.first_moment_factor():
-        area = np.prod(problem.cell) / problem.cell
-        for axis, f in enumerate(_beam_face_fluxes(problem, d)):
-            n = f.shape[axis]
-            out += float((np.take(f, n - 1, axis=axis).sum() - np.take(f, 0, axis=axis).sum()) * area[axis])
-    return out
-
-
 def relative_residual(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
     """|b - A phi| / |S0| (2-norms, b the right-hand side at D): the GPU's stopping measure."""
     r = right_hand_side(problem, d).ravel() - operator(problem, d) @ phi.ravel()
@@ -520,71 +502,13 @@ def solve_sweeps(problem: Problem, limiter: str = "milne", sigma_floor: float = 
     return Solution(phi, d, refreshes, sweeps, residual, residual < tol, damped)
 
 
-def fluence_at(grid: SolveGrid, phi: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """phi (dims + channels) at world points, trilinear between cell centres, clamped to the edge cells (the
-    GPU's LINEAR + CLAMP_TO_EDGE); points outside the grid lie in vacuum, where no one reads it."""
-    from scipy.ndimage import map_coordinates
-
-    idx = ((points - grid.lo) / grid.cell - 0.5).reshape(-1, 3).T
-    out = [map_coordinates(phi[..., c], idx, order=1, mode="nearest") for c in range(phi.shape[-1])]
-    return np.stack(out, axis=-1).reshape(*points.shape[:-1], phi.shape[-1])
+# The test tooling and report helpers that lived here (diffusion_tools): still importable by their old names
+_MOVED = ("flux", "outflow", "fluence_at", "view_term", "solve_scene")
 
 
-def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, steps: int = 400,
-              flux_rgb: np.ndarray | None = None) -> np.ndarray:
-    """The image of the multiple-scattering term alone: the view-ray integral of T_view sigma_s (phi_d + 3 g
-    F . w) / (4 pi) (phi_rgb, flux_rgb with E in them; w the direction toward the eye; the P1 part only where
-    flux_rgb, [x, y, z, channel, axis], is given), `steps` midpoint samples per chord through the occupied box,
-    each sample's contribution integrated exactly over its interval for a constant sigma (sigma_s / sigma_t
-    (1 - e^-tau)), box-averaged over `subsamples`^2 rays per pixel. For tests of the GPU term and the probes."""
-    from .geometry import ray_box
+def __getattr__(name):
+    if name in _MOVED:
+        from . import diffusion_tools
 
-    cam = scene.camera
-    dirs = cam.pixel_directions(subsamples).reshape(-1, 3)
-    occupied = scene.occupied_box
-    radiance = np.zeros((len(dirs), 3))
-    g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
-    if occupied is not None:
-        t0, t1 = ray_box(cam.position[None, :], dirs, *occupied)
-        dt = np.maximum(t1 - t0, 0.0) / steps
-        transmittance = np.ones(len(dirs))
-        albedo = np.asarray(scene.medium.albedo)
-        field = phi_rgb if flux_rgb is None else np.concatenate([phi_rgb, flux_rgb.reshape(*phi_rgb.shape[:3], 9)], -1)
-        for j in range(steps):
-            x = cam.position + (t0 + (j + 0.5) * dt)[:, None] * dirs
-            tau = scene.medium.extinction * density_at(scene, x) * dt
-            a = np.exp(-tau)
-            values = fluence_at(grid, field, x)
-            emitted = values[:, :3]
-            if flux_rgb is not None:  # clamped at 0 where the P1 closure would emit negative light (3 g |F| > phi)
-                emitted = np.maximum(emitted + 3.0 * g * np.einsum("ncx,nx->nc", values[:, 3:].reshape(-1, 3, 3),
-                                                                   -dirs), 0.0)
-            radiance += (transmittance * (1.0 - a))[:, None] * albedo * emitted / (4 * math.pi)
-            transmittance *= a
-    shape = (cam.height, cam.width) + ((subsamples**2,) if subsamples > 1 else ()) + (3,)
-    radiance = radiance.reshape(shape)
-    return radiance.mean(axis=2) if subsamples > 1 else radiance
-
-
-def solve_scene(scene, p: dict, reference: bool = True):
-    """(grid, phi, flux, solutions) for a scene and a method's diffusion parameters, by the CPU reference solver
-    (or its sweeps): phi_d with E in it (dims + 3 channels), the flux F (dims + (3 channels, 3 axes)) where the
-    phase function is anisotropic (else None), the solutions per distinct albedo. phi None: nothing to solve."""
-    grid = solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
-    if grid is None or scene.sun is None:
-        return grid, None, None, []
-    probs, channel = problems(scene, grid, sun_steps(grid, p["diffusion_sun_steps"]))
-    solutions = []
-    for prob in probs:
-        if reference:
-            solutions.append(solve_reference(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"]))
-        else:
-            solutions.append(solve_sweeps(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],
-                                          p["diffusion_tolerance"], p["diffusion_max_sweeps"], p["diffusion_refresh"]))
-    e = scene.sun.irradiance
-    phi = np.stack([solutions[channel[c]].phi * e[c] for c in range(3)], axis=-1)
-    fluxes = None
-    if probs[0].first_moment_factor():
-        per = [flux(probs[i], solutions[i].d, solutions[i].phi) for i in range(len(probs))]
-        fluxes = np.stack([per[channel[c]] * e[c] for c in range(3)], axis=-2)
-    return grid, phi, fluxes, solutions
+        return getattr(diffusion_tools, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -60,12 +60,13 @@ class GLMethod(CostAccounting, Method):
     }
     # the light model's components' caches (a method with caches of its own adds them)
     caches = dict(LIGHT_CACHES)
+    light_model_type = LightModel  # what the sun's light carries, and the render's components (and their tools)
     has_floor = False  # whether the programs have a FLOOR variant (the slice methods)
     samples_param = ""  # the parameter that sets the samples along a ray (slices, steps)
 
     def __init__(self, scene, **params):
         super().__init__(scene, **params)
-        self.light_model = LightModel(self.name, self.p)
+        self.light_model = self.light_model_type(self.name, self.p)
         self.components = self.light_model.components(self)  # parts of the render with their own set-up
         self.ctx = None  # set up by setup_gl; None again after close
         self.ctx_shared = self.volume_shared = False

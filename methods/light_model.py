@@ -144,6 +144,15 @@ class LightModel:
     def defines(self) -> dict:
         return {"OCTAVES": self.octaves(), "KNISS": int(self.kniss())}
 
+    @staticmethod
+    def convergence_history(scene, params: dict) -> list[tuple[int, float]]:
+        """(sweeps, relative residual) at each refresh of the diffusion solve's CPU mirror, for a report's plot
+        (`diffusion_tools.convergence_history`; experiments reach it through the method class, which they may
+        import, as `light_model_type`)."""
+        from .diffusion_tools import convergence_history
+
+        return convergence_history(scene, params)
+
     def components(self, method) -> list:
         """The parts of `method`'s render that have textures, passes and caches of their own (`gl_method`'s
         component hooks): the diffusion solve, active where scattering = diffusion."""

@@ -143,7 +143,8 @@ def test_a_run_where_every_row_is_refused_reports_it(tmp_path, cache):
     cells = [Cell.make("cumulus", "mitsuba", {"spp": 4}, (RES, *INSIDE), {"case": "inside", "default_config": True,
                                                                            "samples_factor": 1})]
     table = run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)
-    report = experiment.write_report(plugins.get_experiment("fig4"), "fig4", table, tmp_path / "exp", quick=True).read_text()
+    exp = plugins.get_experiment("fig4")
+    report = experiment.write_report(exp, "fig4", table, tmp_path / "exp", quick=True).read_text()
     assert "1 rows, none ok" in report and "camera_in_medium" in report
     assert stability.verdict(table) == ["nothing rendered: all 1 rows are refused"]
     assert report_problems(table) == ["nothing rendered: none of the 1 rows is ok"]

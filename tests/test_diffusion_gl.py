@@ -10,6 +10,7 @@ import pytest
 from cloudbench.errors import ParameterError
 from cloudbench.method import render
 from cloudbench.methods import diffusion as dm
+from cloudbench.methods import diffusion_tools as dt
 from cloudbench.plugins import get_method
 
 from .conftest import make_scene
@@ -46,9 +47,9 @@ def test_gpu_solve_agrees_with_the_cpu_solvers(g, albedo):
     scene = _sphere(albedo=albedo, **({"phase": "hg", "hg_g": g} if g else {}))
     phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4)
     assert stats["diffusion_converged"] and stats["diffusion_residual"] < 1e-4
-    grid, cpu_sweeps, cpu_flux, sols = dm.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    grid, cpu_sweeps, cpu_flux, sols = dt.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
     assert stats["diffusion_damped"] == sols[0].damped == (albedo == 0.8)
-    _, exact, exact_flux, exact_solutions = dm.solve_scene(scene, _defaults())
+    _, exact, exact_flux, exact_solutions = dt.solve_scene(scene, _defaults())
     assert all(s.converged for s in exact_solutions)
     assert phi.shape == exact.shape
     # the same sweeps in float32 against float64, stopped at the same tolerance (their refreshes may differ by one)
@@ -80,9 +81,9 @@ def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method, g):
     with_term = render(cls, scene, {**params, "scattering": "diffusion"}, warmup=0, frames=1)
     without = render(cls, scene, params, warmup=0, frames=1)
     term = with_term.radiance - without.radiance
-    expected = dm.view_term(scene, grid, phi, subsamples=1, steps=400, flux_rgb=flux)
+    expected = dt.view_term(scene, grid, phi, subsamples=1, steps=400, flux_rgb=flux)
     if g:  # the P1 term matters here: leaving it out would be off by more than the tolerance
-        isotropic = dm.view_term(scene, grid, phi, subsamples=1, steps=400)
+        isotropic = dt.view_term(scene, grid, phi, subsamples=1, steps=400)
         assert np.linalg.norm(isotropic - expected) / np.linalg.norm(expected) > 0.1
     assert expected.max() > 0.01
     assert np.linalg.norm(term - expected) / np.linalg.norm(expected) < 0.02
