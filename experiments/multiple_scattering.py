@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from cloudbench.experiment import Experiment
-from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows
+from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows, refusal_problems
 from cloudbench.runner import Cell, box_down
 
 from .common import realtime_methods
@@ -604,10 +604,44 @@ def _image_grid(d, out, quick):
     return figure(out / "ms_images.png", draw, size=(1.6 * (len(labels) + 1), 3.0 * len(entries)))
 
 
+def _is_quick(table) -> bool:
+    """Whether the table is the quick run's: its images are size(True) pixels wide."""
+    return any(f"camera.resolution=[{size(True)},{size(True)}]" in str(o) for o in table["scene_overrides"])
+
+
+def verdict(table) -> list[str]:
+    """What fails the run: a refusal no cell expects (or nothing rendered); a diffusion row whose solve did not
+    converge (damped or not: its cut would be of another fluence than the one the method claims; every method's
+    own problems fail the run besides, cloudbench.experiment.problems); and in the full run, where the report,
+    the README and docs/design.md §14 state it met on every setting, diffusion's goal (DIFFUSION_GOAL) missed on
+    any row. The quick run (32x32, cells of 4 voxels) only reports the goal: it was never stated there."""
+    problems = refusal_problems(table)
+    t = ok_rows(table)
+    if not len(t):
+        return problems
+    rows = t[t["approximation"] == "diffusion"]
+    if "diffusion_converged" in rows:
+        for _, r in rows[~rows["diffusion_converged"].fillna(True).astype(bool)].iterrows():
+            damped = ", damped" if bool(r.get("diffusion_damped")) else ""
+            problems.append(f"{r['method']} diffusion on {r['setting']}: the solve did not converge (residual "
+                            f"{r['diffusion_residual']:.3g} after {r['diffusion_sweeps']:.0f} sweeps{damped})")
+    if not _is_quick(table):
+        d = _default_rows(t)
+        single = d[d["approximation"] == "single"].set_index(["method", "setting"])["rel_l2"]
+        for _, r in _default_rows(rows).iterrows():
+            cut = single.get((r["method"], r["setting"]), math.nan) / r["rel_l2"]
+            goal = _diffusion_goal(r["setting"])
+            if not cut >= goal:
+                problems.append(f"{r['method']} diffusion on {r['setting']}: cuts single scattering's rel-L2 "
+                                f"{cut:.2f}x, short of its goal of {goal:g}x")
+    return problems
+
+
 EXPERIMENT = Experiment(
     title="multiple-scattering approximations of every real-time method against Mitsuba's path-traced truth",
     cells=cells,
     report=report,
+    verdict=verdict,
     save_images=True,
     cost=True,  # the error-against-fetches plot
 )

@@ -189,22 +189,19 @@ def single_scattering_bound(scene, g: float | None = None) -> float:
     return float(m.albedo.max() * p_max * scene.sun.irradiance.max())
 
 
-def radiance_bound(scene, params: dict) -> float:
+def radiance_bound(scene, params: dict, fluence: tuple[float, float] = (0.0, 0.0)) -> float:
     """The bound of the row's model: single scattering's; with octaves (docs/design.md §10)
     sum_i a^i albedo max p(g c^i) E, each octave being single scattering with less light (spread or not: the
     blur is a convex combination, so every channel stays at or below 1); with Kniss's term single
     scattering's plus w albedo E / (4 pi), its isotropic indirect light being at most the sun; with grid
     diffusion single scattering's plus albedo max(phi_d) / (4 pi) (its term is albedo phi_d / (4 pi) x
-    integral T sigma dt <= 1; with an anisotropic phase the P1 term, clamped at 0, adds at most 3 |g| max|F|),
-    max(phi_d) and max|F| the row's solved fluence and flux. This bounds the
-    view side only (a missing 4 pi, a wrong weight): a fluence too large from the solve raises its own bound;
-    the solve is held to the CPU reference by tests/test_diffusion_gl.py and is finite or fails the render."""
+    integral T sigma dt <= 1; with an anisotropic phase the P1 term, clamped at 0, adds at most 3 |g| max|F|).
+    For diffusion `fluence` is (max phi_d, max |F|) from a solve that is not the one judged (`reference_fluence`,
+    with FLUENCE_MARGIN): a bound made of the row's own fluence doubled with a solve twice too bright."""
     mode = params.get("scattering")
     if mode == "diffusion":
-        # a row without them solved nothing (no sun, an empty volume): its term is 0
-        fluence, flux = (float(np.nan_to_num(params.get(k) or 0.0)) for k in ("diffusion_max_fluence",
-                                                                               "diffusion_max_flux"))
-        emitted = fluence + 3.0 * abs(scene.medium.hg_g if scene.medium.phase == "hg" else 0.0) * flux
+        phi, flux = (FLUENCE_MARGIN * v for v in fluence)
+        emitted = phi + 3.0 * abs(scene.medium.hg_g if scene.medium.phase == "hg" else 0.0) * flux
         return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * emitted / (4 * math.pi)
     if mode == "kniss":
         indirect = 0.0 if scene.sun is None else (float(params["indirect_scattering"]) * scene.medium.albedo.max()
@@ -214,6 +211,33 @@ def radiance_bound(scene, params: dict) -> float:
         return single_scattering_bound(scene)
     n, a, c = int(params["octaves"]), float(params["octave_scattering"]), float(params["octave_phase"])
     return sum(a**i * single_scattering_bound(scene, scene.medium.hg_g * c**i) for i in range(n))
+
+
+# How far a diffusion row's solve may be from the CPU reference solver's, converged, on the same grid: its max
+# fluence within this factor of the reference's. The GPU solve stops at a residual of diffusion_tolerance (1e-3 of
+# the source by default), a float32 solve of the same equations. Measured on the quick suite's six diffusion cases
+# (svs, 40x40, cells of 4 voxels): the GPU's max fluence over the reference's 0.99999 to 1.0001, and its max |F|
+# 0.99999 of the reference's on the P1 case. 1.01 leaves that a hundred times room and fails a solve 1% too bright.
+FLUENCE_MARGIN = 1.01
+_FLUENCE: dict = {}  # (overrides, method, parameters) -> the reference solve's (max phi, max |F|), per process
+
+
+def _row_params(row) -> dict:
+    """The row's resolved parameters of its own method (a table's param_ columns hold every method's)."""
+    cls = plugins.get_method(row["method"])
+    return {p.name: p.validate(row[f"param_{p.name}"]) for p in cls.params
+            if f"param_{p.name}" in row and not pd.isna(row[f"param_{p.name}"])}
+
+
+def reference_fluence(scene, row) -> tuple[float, float]:
+    """The CPU reference solve's (max phi_d, max |F|) for a diffusion row's scene and parameters, once each."""
+    cls = plugins.get_method(row["method"])
+    params = {**cls.resolve_params({"scattering": "diffusion"}), **_row_params(row)}
+    key = (row["scene_overrides"], json.dumps({k: v for k, v in params.items() if k.startswith("diffusion_")},
+                                              sort_keys=True, default=str))
+    if key not in _FLUENCE:
+        _FLUENCE[key] = cls.light_model_type.reference_fluence(scene, params)
+    return _FLUENCE[key]
 
 
 # "converges": at 4x the slices or steps the error falls at no less than this share of the order the method's
@@ -235,13 +259,21 @@ def judge(table):
             t[column] = np.nan
     scenes = {ov: load_scene(SCENE, json.loads(ov)) for ov in set(t["scene_overrides"].dropna())}
     model = [c for c in ("param_scattering", "param_octaves", "param_octave_scattering", "param_octave_phase",
-                         "param_indirect_scattering", "stat_diffusion_max_fluence", "stat_diffusion_max_flux")
-             if c in t]
-    t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c.split("_", 1)[1]: r[c] for c in model})
-                  for _, r in t.iterrows()]
+                         "param_indirect_scattering") if c in t]
     ok = t["status"] == "ok"
+    diffusion = ok & (t["param_scattering"] == "diffusion") if "param_scattering" in t else ok & False
+    fluence = {i: reference_fluence(scenes[t.at[i, "scene_overrides"]], t.loc[i]) for i in t.index[diffusion]}
+    t["reference_max_fluence"] = pd.Series({i: f[0] for i, f in fluence.items()}, dtype=float)
+    t["bound"] = [radiance_bound(scenes[r["scene_overrides"]], {c.split("_", 1)[1]: r[c] for c in model},
+                                 fluence.get(i, (0.0, 0.0))) for i, r in t.iterrows()]
+    # the solve's own fluence (where it reports one) within the reference solve's: a solve too bright fails here
+    # whatever the view does with it
+    solved = pd.to_numeric(t["stat_diffusion_max_fluence"], errors="coerce") if "stat_diffusion_max_fluence" in t \
+        else pd.Series(np.nan, index=t.index)
+    fluence_ok = ~diffusion | solved.isna() | (solved <= FLUENCE_MARGIN * t["reference_max_fluence"] * (1 + 1e-6))
     # 1e-6 absolute: float32 rounding on images whose bound is about 0.1
-    t["bounded"] = ok & (t["max_radiance"] <= t["bound"] * (1 + 1e-4) + 1e-6)
+    t["fluence_bounded"] = fluence_ok
+    t["bounded"] = ok & (t["max_radiance"] <= t["bound"] * (1 + 1e-4) + 1e-6) & fluence_ok
     t["finite"] = ok & (t["nan_count"] == 0)
     t["non_negative"] = ok & (t["negative_count"] == 0)
     refused = t["status"] == "refused"
@@ -303,6 +335,9 @@ def verdict(table) -> list[str]:
                        f"{' (frames ' + r['failing_frames'] + ')' if r['failing_frames'] else ''}: "
                        f"{r['nan_count']:.0f} NaN/Inf, {r['negative_count']:.0f} "
                        f"negative, max {r['max_radiance']:.4g} against bound {r['bound']:.4g}"
+                       + ("" if r.get("fluence_bounded", True) else
+                          f", solved max fluence {r['stat_diffusion_max_fluence']:.4g} above {FLUENCE_MARGIN:g} x "
+                          f"the reference solve's {r['reference_max_fluence']:.4g}")
                        for _, r in bad.iterrows()]
 
 
@@ -315,6 +350,7 @@ def report(table, out, quick):
     failures = base[~base["passes"] & ~base["not_applicable"]]
     cols = ["case", "method", "status", "refusal", "nan_count", "negative_count", "max_radiance", "bound", "rel_l2",
             "observed_order", "promised_order", "converges"]
+    cols += [c for c in ("stat_diffusion_max_fluence", "reference_max_fluence") if c in base]
 
     def counts(rows):
         applicable = rows[~rows["not_applicable"]]

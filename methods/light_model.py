@@ -153,6 +153,18 @@ class LightModel:
 
         return convergence_history(scene, params)
 
+    @staticmethod
+    def reference_fluence(scene, params: dict) -> tuple[float, float]:
+        """(max phi_d, max |F|) of the CPU reference solver (`diffusion.solve_reference`, converged: not the GPU
+        solve) for a method's resolved parameters `params`, both with E in them; (0, 0) where nothing is solved.
+        For bounds on a render that must not come from the solve being judged."""
+        from .diffusion_tools import solve_scene
+
+        _, phi, flux, _ = solve_scene(scene, params)
+        if phi is None:
+            return 0.0, 0.0
+        return float(phi.max()), 0.0 if flux is None else float(np.linalg.norm(flux, axis=-1).max())
+
     def components(self, method) -> list:
         """The parts of `method`'s render that have textures, passes and caches of their own (`gl_method`'s
         component hooks): the diffusion solve, active where scattering = diffusion."""

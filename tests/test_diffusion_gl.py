@@ -10,6 +10,7 @@ import pytest
 from cloudbench.errors import ParameterError
 from cloudbench.method import render
 from cloudbench.methods import diffusion as dm
+from cloudbench.methods import diffusion_gl as dg
 from cloudbench.methods import diffusion_tools as dt
 from cloudbench.plugins import get_method
 
@@ -35,7 +36,8 @@ def _gpu_solve(scene, **params):
     m = get_method("svs")(scene, scattering="diffusion", **params)
     try:
         m.setup()
-        return m.diffusion.fluence, m.diffusion.flux, dict(m.diffusion.stats)
+        (solve,) = [c.solve for c in m.components if isinstance(c, dg.Diffusion)]  # the light model's component
+        return solve.fluence, solve.flux, dict(solve.stats)
     finally:
         m.close()
 

@@ -217,3 +217,41 @@ def test_a_sequence_case_passes_only_where_every_frame_does(tmp_path, monkeypatc
     bad = run_cells(cells[:1], tmp_path / "bad", warmup=0, frames=1, progress=False, count=False)
     (problem,) = stability.verdict(bad)
     assert problem.startswith("svs on 'sequence: the volume empty for a frame' (frames 1): 1 NaN/Inf, 0 negative")
+
+
+def test_a_diffusion_solve_too_bright_fails_the_suite(tmp_path, monkeypatch):
+    """The bound of a diffusion row comes from the CPU reference solve of its scene, not from the row's own solve:
+    before, a solve twice too bright doubled its own bound and passed (planted here: the GPU fluence x2, its stats
+    saying so, as a real bug's would)."""
+    from cloudbench.methods import diffusion_gl as dg
+
+    labels = {"case": "diffusion, albedo 1", "default_config": True, "samples_factor": 1}
+    cells = [Cell.make("cumulus", "svs", {"scattering": "diffusion", "diffusion_cell": 4},
+                       (RES, "medium.albedo=1.0"), labels, reference=QUADRATURE)]
+    table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
+    assert stability.verdict(table) == []
+    original = dg.DiffusionSolve.solve
+
+    def too_bright(self):
+        original(self)
+        tex = self.textures["diffusion_fluence"]
+        raw = np.frombuffer(tex.read(), np.float32).copy().reshape(-1, 4)
+        raw[:, :3] *= 2.0
+        tex.write(raw.tobytes())
+        self.fluence = self.fluence * 2.0
+        self.stats.update(diffusion_max_fluence=2 * self.stats["diffusion_max_fluence"],
+                          diffusion_min_fluence=2 * self.stats["diffusion_min_fluence"])
+        return self.fluence
+
+    monkeypatch.setattr(dg.DiffusionSolve, "solve", too_bright)
+    bad = run_cells(cells, tmp_path / "bad", warmup=0, frames=1, progress=False)
+    row = bad.iloc[0]
+    assert row["stat_diffusion_max_fluence"] > 1.9 * table.iloc[0]["stat_diffusion_max_fluence"]
+    assert row["max_radiance"] > table.iloc[0]["max_radiance"]  # the view reads the doubled fluence
+    # the bound the suite had: the row's own max fluence (and flux) in the radiance bound, accepting the plant
+    scene = load_scene("cumulus", [RES, "medium.albedo=1.0"])
+    own = stability.radiance_bound(scene, {"scattering": "diffusion"},
+                                   (row["stat_diffusion_max_fluence"] / stability.FLUENCE_MARGIN, 0.0))
+    assert row["max_radiance"] <= own
+    (problem,) = stability.verdict(bad)
+    assert "svs on 'diffusion, albedo 1'" in problem and "above 1.01 x the reference solve's" in problem
