@@ -92,3 +92,53 @@ def test_params_are_declared_and_validated():
         ref.resolve_params({"bogus": 1})
     with pytest.raises(ParameterError, match="must be one of"):
         ref.resolve_params({"backend": "metal"})
+
+
+def test_an_unconverged_solve_exits_1_naming_residual_and_sweeps(tmp_path, capsys):
+    """Issue 35 item 2: this render exited 0 and printed nothing, its render.json saying diffusion_converged false.
+    The files stay, as for invalid output: they are what there is to look at."""
+    out = tmp_path / "r"
+    argv = ["render", "homogeneous_box", "-m", "svs", "-p", "scattering=diffusion", "-p", "diffusion_max_sweeps=2",
+            "-s", "camera.resolution=[16,16]", "-o", str(out)]
+    assert main(argv) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("cloudbench: error: svs on homogeneous_box: diffusion solve not converged: residual ")
+    assert "after 2 sweeps" in line and "diffusion_max_sweeps 2" in line and str(out) in line
+    record = json.loads((out / "render.json").read_text())
+    assert record["stats"]["problems"] == [line.removeprefix("cloudbench: error: svs on homogeneous_box: ")
+                                           .removesuffix(f" (files kept in {out})")]
+    import cloudbench as cb
+
+    r = cb.render(cb.load_scene("homogeneous_box", ["camera.resolution=[16,16]"]), "svs", scattering="diffusion",
+                  diffusion_max_sweeps=2, warmup=0, frames=1)
+    assert len(r.problems) == 1 and "residual" in r.problems[0]
+    converged = cb.render(cb.load_scene("homogeneous_box", ["camera.resolution=[16,16]"]), "svs",
+                          scattering="diffusion", warmup=0, frames=1)
+    assert converged.problems == [] and converged.stats["diffusion_converged"]
+
+
+@pytest.mark.parametrize("method, given, message", [
+    ("svs", {"diffusion_cell": 4}, "parameter diffusion_cell = 4 does nothing with scattering = 'single'"),
+    ("svs", {"scattering": "octaves", "indirect_spread": 2.0}, "indirect_spread = 2.0 does nothing with scattering "
+                                                               "= 'octaves' (it applies with scattering = kniss)"),
+    ("raymarch", {"scattering": "diffusion", "octaves": 2}, "octaves = 2 does nothing with scattering = 'diffusion'"),
+    ("raymarch", {"cache_shadow_volume": True}, "cache_shadow_volume = True does nothing with shadow = 'march' (it "
+                                                "applies with shadow = volume)"),
+    ("half_angle", {"spread_resolution": 16}, "spread_resolution = 16 does nothing with scattering = 'single' (it "
+                                              "applies with scattering = octaves | kniss)"),
+])
+def test_a_parameter_that_does_nothing_in_its_mode_is_an_error(method, given, message):
+    """Issue 35 item 7: such a parameter was accepted silently and made a row of its own, the same render."""
+    with pytest.raises(ParameterError) as error:
+        get_method(method).resolve_params(given)
+    assert str(error.value).startswith(f"method {method}: parameter ") and message in str(error.value), error.value
+    cls = get_method(method)
+    mode = next(p for p in cls.params if p.name == next(iter(k for k in given if cls.param(k).applies))).applies
+    cls.resolve_params({**given, mode[0]: mode[1][0]})  # in its own mode it is a parameter like any other
+
+
+def test_a_sweep_over_a_parameter_its_mode_ignores_fails_before_any_work(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["sweep", "homogeneous_box", "-m", "svs", "-p", "diffusion_cell=2,4", *SMALL, "-o", str(out)]) == 2
+    assert "diffusion_cell = 2 does nothing with scattering = 'single'" in capsys.readouterr().err
+    assert not out.exists()
