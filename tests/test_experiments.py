@@ -473,3 +473,57 @@ def test_check_catches_popping_a_frame_late(monkeypatch):
     table = run_check(verbose=False, only=["svs-orbit-popping", "half-angle-orbit-popping"]).set_index("check")
     assert list(table["result"]) == ["BREACH", "BREACH"] and (table["value"] > 0.3).all()
     assert state["late"][1] is False  # frame 2 composites front to back (case b): frame 3 kept it
+
+
+def test_a_row_with_an_unconverged_solve_fails_every_verdict(tmp_path, cache):
+    """Issue 35 item 2: no verdict read `diffusion_converged`. The method reports what is wrong with its image
+    (`Method.problems`), the row holds it (`problems`), and the run fails on it whatever the experiment's own
+    verdict says; the method's own columns keep their names (`Method.columns`), which the runner does not know."""
+    import dataclasses
+
+    from cloudbench.experiment import Experiment, problems
+
+    small = ("camera.resolution=[16,16]",)
+    cells = [Cell.make("homogeneous_box", "svs", {"scattering": "diffusion", "diffusion_max_sweeps": 2}, small),
+             Cell.make("homogeneous_box", "svs", {"scattering": "diffusion"}, small),
+             Cell.make("homogeneous_box", "raymarch", {"shadow": "volume", "cache_shadow_volume": True}, small)]
+    table = run_cells(cells, tmp_path / "run", warmup=0, frames=1, progress=False)
+    for column in ("diffusion_ms", "diffusion_converged", "diffusion_residual", "diffusion_sweeps",
+                   "diffusion_damped", "diffusion_bytes", "shadow_volume_ms", "stat_shadow_volume_builds"):
+        assert column in table, column
+    by = {(r["method"], r.get("param_diffusion_max_sweeps")): r for _, r in table.iterrows()}
+    short, converged, cached = by["svs", 2], by["svs", 4000], by["raymarch", 4000]
+    assert cached["shadow_volume_ms"] > 0 and converged["diffusion_ms"] > 0 and short["diffusion_ms"] > 0
+    assert not short["diffusion_converged"] and converged["diffusion_converged"]
+    assert converged["problems"] == cached["problems"] == ""
+    exp = Experiment(title="t", cells=lambda quick: cells, report=lambda table, out, quick: [])
+    (line,) = problems(exp, table)
+    assert line.startswith("svs (scattering=diffusion, diffusion_max_sweeps=2) on homogeneous_box")
+    assert "diffusion solve not converged: residual" in line and "after 2 sweeps" in line
+    assert problems(dataclasses.replace(exp, verdict=lambda table: []), table) == [line]  # its own verdict too
+    assert problems(exp, table.assign(expected_problems=True)) == []  # a cell may say it expects one
+    assert report.row_problems(table) == [line]  # what `cloudbench sweep` fails on
+
+
+def test_multiple_scattering_verdict():
+    """The experiment had no verdict. On its committed full table it passes; an unconverged solve, or a cut short
+    of the goal the report, the README and design §14 state met, fails it; the quick run only reports the goal."""
+    from cloudbench.experiments import multiple_scattering as ms
+
+    table = pd.read_parquet(Path(__file__).parent.parent / "results" / "multiple_scattering" / "table.parquet")
+    assert ms.verdict(table) == []
+    diffusion = table.index[(table["approximation"] == "diffusion") & (table["setting"] == "B-iso")
+                            & (table["method"] == "svs")]
+    unconverged = table.copy()
+    unconverged.loc[diffusion, ["diffusion_converged", "diffusion_damped"]] = [False, True]
+    (line,) = ms.verdict(unconverged)
+    assert line.startswith("svs diffusion on B-iso: the solve did not converge") and "damped" in line
+    short = table.copy()
+    short.loc[diffusion, "rel_l2"] *= 3.0
+    (line,) = ms.verdict(short)
+    assert line.startswith("svs diffusion on B-iso: cuts single scattering's rel-L2") and "goal of 5x" in line
+    quick = short.assign(scene_overrides=short["scene_overrides"].str.replace("[64,64]", "[32,32]", regex=False))
+    assert ms.verdict(quick) == []
+    refused = table.copy()
+    refused.loc[diffusion, "status"] = "refused"
+    assert any("which the cell does not expect" in p for p in ms.verdict(refused))
