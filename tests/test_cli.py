@@ -142,3 +142,20 @@ def test_a_sweep_over_a_parameter_its_mode_ignores_fails_before_any_work(tmp_pat
     assert main(["sweep", "homogeneous_box", "-m", "svs", "-p", "diffusion_cell=2,4", *SMALL, "-o", str(out)]) == 2
     assert "diffusion_cell = 2 does nothing with scattering = 'single'" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_an_unconverged_solve_fails_a_sequence_on_every_frame_it_shows(tmp_path, capsys):
+    """The second frame moves only the camera: it keeps the first frame's solve, unconverged, and says so too."""
+    out = tmp_path / "seq"
+    keys = "animation.key=[{frame=0, camera.position=[0.0,-3.0,0.3]}, {frame=1, camera.position=[0.3,-3.0,0.3]}]"
+    argv = ["render", "homogeneous_box", "-m", "svs", "-p", "scattering=diffusion", "-p", "diffusion_max_sweeps=2",
+            "-s", "camera.resolution=[8,8]", "-s", "animation.frames=2", "-s", keys, "--warmup", "0", "--frames", "1",
+            "-o", str(out)]
+    assert main(argv) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert [line.split(":")[2].strip() for line in lines] == ["svs on homogeneous_box, frame 0",
+                                                              "svs on homogeneous_box, frame 1"]
+    assert all("diffusion solve not converged" in line and "after 2 sweeps" in line for line in lines)
+    assert sorted(p.name for p in out.iterdir()) == ["frame_0000", "frame_0001"]
+    second = json.loads((out / "frame_0001" / "render.json").read_text())
+    assert second["timings"]["diffusion_ms"] is None and second["stats"]["changed"] == "camera"  # kept, not solved
