@@ -45,7 +45,8 @@ class Param:
             rng = f"[{lo}, {hi}]"
         else:
             rng = "any"
-        return f"{self.name}: {self.type.__name__} = {self.default!r} ({rng}) {self.help}"
+        only = "" if self.applies is None else f" [with {self.applies[0]} = {' | '.join(map(str, self.applies[1]))}]"
+        return f"{self.name}: {self.type.__name__} = {self.default!r} ({rng}){only} {self.help}"
 
     def parse(self, text: str):
         """Value from command-line text, then validated."""
