@@ -236,3 +236,23 @@ def test_the_local_executor_starts_no_dask(tmp_path):
     env = {**os.environ, "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     assert out.stdout.split() == ["False", "False"], out.stdout + out.stderr
+
+
+def test_a_methods_own_columns_come_from_the_render_they_describe():
+    """A method's own columns (`Method.columns`): its timings from the timing part (the render that was timed), its
+    stats from the error part (the image scored); the executor names none of them."""
+    import numpy as np
+
+    from cloudbench.executor import _timed
+    from cloudbench.method import RenderResult
+
+    def result(build_ms, residual):
+        timings = {"setup_ms": 1.0, "frame_ms": 2.0, "frame_ms_spread": 0.0, "frames": 1, "build_ms": build_ms}
+        return RenderResult(np.zeros((1, 1, 3), np.float32), np.ones((1, 1), np.float32), timings,
+                            {"passes": [], "memory_bytes": 0, "columns": ["build_ms", "residual"],
+                             "residual": residual, "renderer": "timed"}, {})
+
+    row = {"build_ms": 5.0, "residual": 0.25, "renderer": "error part"}  # as runner.score made it, from the error part
+    item = {"result": result(7.0, 0.5), "machine": {}, "worker": "w", "start": 0.0, "end": 1.0, "host": "h"}
+    timed = _timed(row, item)
+    assert timed["build_ms"] == 7.0 and timed["residual"] == 0.25 and timed["renderer"] == "timed"
