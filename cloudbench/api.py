@@ -66,6 +66,12 @@ class Render:
         return dict(self.stats.get("memory", {}))
 
     @property
+    def problems(self) -> list[str]:
+        """What the method found wrong with this image, one line each (a solve that stopped on its budget, not its
+        tolerance): `cloudbench render` exits 1 naming each. Empty: the image is what the method claims."""
+        return list(self.stats.get("problems", ()))
+
+    @property
     def invalid_output(self) -> bool:
         """Whether any radiance is NaN, infinite or negative, or any transmittance outside [0, 1]."""
         return bool(metrics.output_counts(self.radiance, self.transmittance)["invalid_output"])
@@ -340,11 +346,11 @@ def run(name: str, quick: bool = False, out: str | Path | None = None, executor:
 
     from cloudbench.experiment import problems, run_experiment
 
-    plugins.get_experiment(name)  # an unknown name fails before any work
-    folder = run_experiment(name, quick, None if out is None else str(out), progress=progress,
+    exp = plugins.get_experiment(name)  # looked up once (an unknown name fails before any work), then passed on
+    folder = run_experiment(exp, name, quick, None if out is None else str(out), progress=progress,
                             executor=_executor(executor, workers, scheduler))
     table = pd.read_parquet(folder / "table.parquet")
-    table.attrs["problems"] = problems(name, table)
+    table.attrs["problems"] = problems(exp, table)
     table.attrs["out"] = str(folder)
     if check and table.attrs["problems"]:
         raise CloudbenchError(f"experiment {name!r}: " + "; ".join(table.attrs["problems"]))
