@@ -56,12 +56,13 @@ def _reference(case: dict):
 
 
 def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | None = None) -> pd.DataFrame:
-    """Every case (or those named in `only`) rendered and scored; `result` is pass, BREACH, or REFUSED (a gate
-    case is meant to render, so a refusal fails it too). A missing back end is an error, not a row. Each row
-    has its reference's own noise estimate, against which a Mitsuba-referenced case's margin is set, and a
-    sequence's row the frame of its largest jump (`at_frame`): a case that states `at_frame` gates the jump
-    there, so a largest jump at another frame breaches it whatever its size (a popping gate whose largest jump
-    is elsewhere measures something else)."""
+    """Every case (or those named in `only`) rendered and scored; `result` is pass, BREACH, REFUSED (a gate
+    case is meant to render, so a refusal fails it too) or PROBLEM (within its threshold, but the method says its
+    image is not what it claims: `Method.problems`, e.g. a solve stopped on its budget). A missing back end is an
+    error, not a row. Each row has its reference's own noise estimate, against which a Mitsuba-referenced case's
+    margin is set, and a sequence's row the frame of its largest jump (`at_frame`): a case that states
+    `at_frame` gates the jump there, so a largest jump at another frame breaches it whatever its size (a popping
+    gate whose largest jump is elsewhere measures something else)."""
     from cloudbench.runner import Cell, Frames, evaluate, evaluate_sequence, load_frames, sessions
 
     cases = load_thresholds(path)
@@ -92,15 +93,22 @@ def run_check(path: Path | None = None, verbose: bool = True, only: list[str] | 
                 value = row.get(case["metric"], math.nan)
             ok = row["status"] == "ok" and value is not None and math.isfinite(value) and value <= case["max"]
             ok = ok and case.get("at_frame", frame) == frame
-            result = "pass" if ok else "REFUSED" if row["status"] == "refused" else "BREACH"
+            # what the method says is wrong with its image (an unconverged solve) fails the case whatever its error
+            problem = row.get("problems") if isinstance(row.get("problems"), str) else ""
+            result = ("PROBLEM" if problem else "pass") if ok else "REFUSED" if row["status"] == "refused" else \
+                "BREACH"
             rows.append({"check": case["name"], "method": case["method"], "metric": case["metric"], "value": value,
                          "max": case["max"], "at_frame": frame,
                          "expected_frame": case.get("at_frame"), "margin": case["max"] / value if value else math.inf,
-                         "reference_noise": row.get("reference_noise"), "result": result})
+                         "reference_noise": row.get("reference_noise"), "result": result, "problems": problem})
     table = pd.DataFrame(rows)
     if verbose:
         print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         refused = int((table["result"] == "REFUSED").sum())
         bad = int((table["result"] == "BREACH").sum())
-        print(f"check: {len(table) - bad - refused} within thresholds, {bad} breached, {refused} refused")
+        problem = int((table["result"] == "PROBLEM").sum())
+        for _, r in table[table["result"] == "PROBLEM"].iterrows():
+            print(f"check {r['check']}: {r['problems']}")
+        print(f"check: {len(table) - bad - refused - problem} within thresholds, {bad} breached, {refused} refused, "
+              f"{problem} with a problem the method reported")
     return table

@@ -233,6 +233,13 @@ class Method:
         """Render `scene` as a reference, with an estimate of the image's own error."""
         raise ParameterError(f"method {cls.name} cannot serve as a reference: it gives no estimate of its own error")
 
+    @classmethod
+    def key_params(cls, scene, params: dict) -> dict:
+        """The resolved `params` as they decide this method's image of `scene`, for the reference cache's key
+        (`refcache.key`): a method that decides something at render time from the machine or the scene (a back
+        end left at "auto", a frame's seed) returns it made, so two images that differ never share a key."""
+        return params
+
     def setup(self) -> None:
         """Compile, upload, allocate. Timed as setup_ms, apart from frames."""
 

@@ -63,12 +63,10 @@ def method_code_hash(method: str) -> str:
 
 def key_params(scene, method: str, params: dict) -> dict:
     """The parameters as they decide `method`'s image of `scene`: resolved (so leaving one at its default and
-    naming the default are the same entry), then the method's `key_params(scene, resolved)` where it has one,
+    naming the default are the same entry), then the method's `Method.key_params(scene, resolved)`,
     which makes what the method decides at render time (a back end "auto" picks on this machine, a frame's seed)."""
     cls = plugins.get_method(method)
-    resolved = cls.resolve_params(dict(params))
-    hook = getattr(cls, "key_params", None)
-    return dict(hook(scene, resolved)) if hook is not None else resolved
+    return dict(cls.key_params(scene, cls.resolve_params(dict(params))))
 
 
 def key(scene, method: str, params: dict) -> str:

@@ -405,6 +405,22 @@ def test_check_catches_the_papers_per_slice_rule_against_mitsuba(monkeypatch):
     assert _breaches(*cases) == cases
 
 
+def test_check_fails_a_case_whose_method_reports_a_problem(tmp_path):
+    """An unconverged diffusion solve within a generous threshold is not a pass: the gate reads what the method
+    says of its image (`Method.problems`). Seen passing before the gate read it."""
+    from cloudbench.cli import main
+
+    path = tmp_path / "t.toml"
+    path.write_text('[[check]]\nname = "short-solve"\nscene = "homogeneous_box"\n'
+                    'overrides = ["camera.resolution=[16,16]"]\nmethod = "svs"\n'
+                    'params = { scattering = "diffusion", diffusion_max_sweeps = 2 }\nmetric = "rel_l2"\n'
+                    'max = 100.0  # measured: no matter, the solve stops on its budget\n')
+    (row,) = run_check(path, verbose=False).to_dict("records")
+    assert row["result"] == "PROBLEM" and row["value"] < 100.0, row
+    assert "diffusion solve not converged" in row["problems"] and "after 2 sweeps" in row["problems"]
+    assert main(["check", "--thresholds", str(path)]) == 1
+
+
 def test_check_runs_only_the_cases_named():
     with pytest.raises(CloudbenchError, match="no case named nonesuch"):
         run_check(verbose=False, only=["svs-default", "nonesuch"])
