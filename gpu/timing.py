@@ -132,7 +132,8 @@ def run(quick: bool, out: Path) -> None:
                          "method": cell.method, "params": json.dumps(packed["params"], sort_keys=True),
                          "overrides": json.dumps(list(cell.overrides)), "supersample": cell.supersample,
                          "rel_l2": rel_l2(r.radiance, ref["radiance"]), "reference_noise": packed["reference_noise"],
-                         "warmup_frames": r.timings["warmup_frames"], **runner.timing_columns(r.timings),
+                         "warmup_frames": r.timings["warmup_frames"],
+                         **runner.timing_columns(r.timings, r.stats.get("columns", ())),
                          **{k: r.stats.get(k) for k in (*runner.COST_STATS, "memory_bytes", "renderer")},
                          **runner.provenance_columns(), "pack_commit": manifest["commit"]})
             print(f"[{i + 1}/{len(manifest['cells'])}] {rows[-1]['label']} {packed['params']}: "
@@ -148,7 +149,8 @@ def _write_table(rows, out):
 
     with atomic.atomic_path(out / "table.csv") as tmp:
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, list(rows[0]))  # every row has the same columns, in this order
+            # the protocol's columns in every row, a method's own (a cache's build time) in its rows only
+            writer = csv.DictWriter(f, list(dict.fromkeys(k for row in rows for k in row)), restval="")
             writer.writeheader()
             writer.writerows(rows)
 
