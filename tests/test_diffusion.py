@@ -1,9 +1,14 @@
 """The grid diffusion solve of multiple scattering (docs/design.md §14), CPU reference solver: the limiter's
-two limits, an infinite medium, a slab against the closed form with Marshak boundaries, energy balance, the
-free-streaming flux in vacuum, symmetry, and convergence of the sweeps and of the grid."""
+two limits, an infinite medium, a slab against the closed form with Marshak boundaries (its profile and the
+split of the deposited light into reflected, transmitted and absorbed, with the first moment S1 either way),
+the deep interior of a box lit by the sun against the limiter's closed form, the free-streaming flux in vacuum,
+symmetry, positivity of the unprojected solve, and convergence of the sweeps and of the grid. Every expected
+value is a formula of this file, never the operator's own face weights or beam fluxes (a balance computed from
+those holds for any boundary coefficient or sign of S1)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -43,54 +48,180 @@ def test_infinite_homogeneous_medium_absorbs_what_it_scatters():
         assert phi[20, 20, 20] == pytest.approx(3.0 / 5.0, rel=1e-4)
 
 
-def _slab_closed_form(u, L, sigma_t, albedo, E=1.0):
-    """Classical diffusion in a slab lit at normal incidence at depth u = 0: -D phi'' + sigma_a phi =
-    sigma_s E exp(-sigma_t u), Marshak's vacuum condition (outward flux phi / 2) at u = 0 and u = L."""
-    sigma_s, sigma_a = albedo * sigma_t, (1 - albedo) * sigma_t
-    D = 1.0 / (3.0 * (sigma_a + sigma_s))
-    k = math.sqrt(sigma_a / D)
-    A = sigma_s * E / (sigma_a - D * sigma_t**2)
-    # phi = A e^{-st u} + B e^{-k u} + C e^{k u}; u = 0: D phi' = phi / 2; u = L: -D phi' = phi / 2
-    m = np.array([[-D * k - 0.5, D * k - 0.5],
-                  [(D * k - 0.5) * math.exp(-k * L), (-D * k - 0.5) * math.exp(k * L)]])
-    rhs = np.array([(D * sigma_t + 0.5) * A, (0.5 - D * sigma_t) * A * math.exp(-sigma_t * L)])
-    B, C = np.linalg.solve(m, rhs)
-    return A * np.exp(-sigma_t * u) + B * np.exp(-k * u) + C * np.exp(k * u)
+def _marshak_slab(L, D, sigma_a, terms):
+    """The closed form of classical diffusion in a slab, -D phi'' + sigma_a phi = sum of a e^(m u) over `terms`
+    ((a, m), m complex for a periodic source), with Marshak's vacuum condition at u = 0 and u = L (outward flux
+    phi / 2; a source whose first moment vanishes at both faces, so the flux there is -D phi' alone). Returns
+    phi as a function of u."""
+
+    def particular(u):
+        p, dp = np.zeros(np.shape(u), complex), np.zeros(np.shape(u), complex)
+        for a, m in terms:
+            if m == 0 and sigma_a == 0:  # -D phi'' = a
+                p, dp = p - a * u**2 / (2 * D), dp - a * u / D
+            else:
+                c = a / (sigma_a - D * m**2)
+                p, dp = p + c * np.exp(m * u), dp + c * m * np.exp(m * u)
+        return p, dp
+
+    def homogeneous(u):  # two solutions of -D phi'' + sigma_a phi = 0 and their derivatives
+        if sigma_a == 0:
+            return (np.ones_like(u), np.zeros_like(u)), (u, np.ones_like(u))
+        k = math.sqrt(sigma_a / D)
+        return (np.exp(-k * u), -k * np.exp(-k * u)), (np.exp(k * (u - L)), k * np.exp(k * (u - L)))
+
+    def faces(u, value, slope):  # Marshak at u = 0 (outward -u: D phi' = phi / 2) and u = L (-D phi' = phi / 2)
+        return D * slope - value / 2 if u == 0 else -D * slope - value / 2
+
+    m = np.array([[faces(u, *h) for h in homogeneous(np.float64(u))] for u in (0.0, L)], complex)
+    rhs = np.array([-faces(u, *particular(np.float64(u))) for u in (0.0, L)])
+    b, c = np.linalg.solve(m, rhs)
+
+    def phi(u):
+        u = np.asarray(u, np.float64)
+        (h1, _), (h2, _) = homogeneous(u)
+        return (particular(u)[0] + b * h1 + c * h2).real
+
+    return phi
 
 
-def _slab(n, L=1.0, sigma_t=6.0, albedo=0.9):
+def _face_fluence(phi, end):
+    """phi at the grid's outer face (end 0 or -1), extrapolated from the three nearest cell centres (quadratic:
+    the test's own estimate, third order, not the operator's Marshak coefficient)."""
+    a = phi if end == 0 else phi[::-1]
+    return (15.0 * a[0] - 10.0 * a[1] + 3.0 * a[2]) / 8.0
+
+
+def _slab_case(source, albedo, g=0.0, sign=1.0, n=100, L=1.0, sigma_t=6.0):
+    """(u, the solve's phi at the cell centres, the closed form, the cells' source, the closed form's source) of a
+    slab of n cells whose only open axis is u (x and y reflect): the sun's first collisions sigma_s e^(-sigma_t u)
+    (lit at u = 0, g = 0), or a bump S sin^2(pi u / L) with the first moment S1 = g S0 l, l = `sign` along u (zero
+    at both faces, so Marshak's condition holds there unchanged). Classical D (limiter none; no vacuum cells, so
+    the floor never binds)."""
     h = L / n
-    u = (np.arange(n) + 0.5) * h  # depth of the cell centres from the lit face
-    source = albedo * sigma_t * np.exp(-sigma_t * u)
-    p = dm.Problem(np.full((1, 1, n), sigma_t), albedo, 0.0, source[None, None, :], np.full(3, h),
-                   (False, False, True))
-    return u, dm.solve_reference(p, "none", sigma_floor=1e-9).phi[0, 0]
+    u = (np.arange(n) + 0.5) * h
+    sigma_a, sigma_s = (1 - albedo) * sigma_t, albedo * sigma_t
+    D = 1.0 / (3.0 * (sigma_a + sigma_s * (1 - g)))
+    if source == "sun":
+        s0 = lambda x: sigma_s * np.exp(-sigma_t * x)  # noqa: E731
+        terms = [(sigma_s, -sigma_t)]
+    else:
+        S, w = 5.0, 2 * math.pi / L
+        s0 = lambda x: S * np.sin(math.pi * x / L) ** 2  # noqa: E731
+        # the balance's source S0 - div(3 D S1) = S0 - 3 D g sign S0', S0' = (S pi / L) sin(w u) = b (e^iwu - e^-iwu)
+        b = 3 * D * g * sign * S * math.pi / L / 2j
+        terms = [(S / 2, 0), (-S / 4, 1j * w), (-S / 4, -1j * w), (-b, 1j * w), (b, -1j * w)]
+    p = dm.Problem(np.full((1, 1, n), sigma_t), albedo, g, s0(u)[None, None, :], np.full(3, h), (False, False, True),
+                   beam=np.array([0.0, 0.0, sign]) if g else None)
+    phi = dm.solve_reference(p, "none", sigma_floor=1e-9).phi[0, 0]
+    return u, phi, _marshak_slab(L, D, sigma_a, terms), s0
 
 
 def test_slab_matches_the_closed_form_with_marshak_boundaries():
     errors = []
     for n in (50, 100):
-        u, phi = _slab(n)
-        exact = _slab_closed_form(u, 1.0, 6.0, 0.9)
-        errors.append(np.abs(phi - exact).max() / exact.max())
+        u, phi, exact, _ = _slab_case("sun", 0.9, n=n)
+        errors.append(np.abs(phi - exact(u)).max() / exact(u).max())
     # a cell-centred scheme with point-sampled source: second order in h
     assert errors[1] < 2e-3
     assert errors[0] / errors[1] > 3.0
 
 
-def test_closed_form_satisfies_its_equation_and_boundaries():
+@pytest.mark.parametrize("source, albedo, g, sign", [("sun", 1.0, 0.0, 1.0), ("sun", 0.8, 0.0, 1.0),
+                                                     ("bump", 0.9, 0.8, 1.0), ("bump", 0.9, 0.8, -1.0),
+                                                     ("bump", 1.0, 0.8, 1.0)])
+def test_slab_splits_the_deposited_light_as_the_closed_form(source, albedo, g, sign):
+    # reflected (out of u = 0), transmitted (out of u = L) and absorbed power, each against the closed form's:
+    # phi(0) / 2, phi(L) / 2 and the integral of sigma_a phi (Marshak's outward flux; S1 is zero at the faces).
+    # The solve's side is read from its fluence alone (face values extrapolated from the cells), so a wrong
+    # boundary coefficient or a flipped S1 moves it off the closed form; each error is a fraction of the deposited
+    # total, second order in h (measured at most 6e-4 at 100 cells, 2.8e-3 at 50)
+    u, phi, exact, s0 = _slab_case(source, albedo, g, sign)
+    L, h = 1.0, u[1] - u[0]
+    x = np.linspace(0.0, L, 200_001)
+    deposited = np.trapezoid(s0(x), x)
+    sigma_a = (1 - albedo) * 6.0
+    closed = {"reflected": exact(0.0) / 2, "transmitted": exact(L) / 2, "absorbed": np.trapezoid(sigma_a * exact(x), x)}
+    solved = {"reflected": _face_fluence(phi, 0) / 2, "transmitted": _face_fluence(phi, -1) / 2,
+              "absorbed": float((sigma_a * phi).sum() * h)}
+    # the closed form conserves what it deposits (div S1 integrates to zero: S1 vanishes at both faces)
+    assert sum(closed.values()) == pytest.approx(deposited, rel=1e-8)
+    for part in closed:
+        assert abs(solved[part] - closed[part]) < 1.5e-3 * deposited, part
+    if g:  # the beam pushes the collided light its way: most of what escapes leaves by the face it travels to
+        far, near = ("transmitted", "reflected") if sign > 0 else ("reflected", "transmitted")
+        assert closed[far] > 3 * closed[near]
+
+
+@pytest.mark.parametrize("source, albedo, g, sign", [("sun", 0.9, 0.0, 1.0), ("sun", 1.0, 0.0, 1.0),
+                                                     ("bump", 0.9, 0.8, 1.0)])
+def test_closed_form_satisfies_its_equation_and_boundaries(source, albedo, g, sign):
     # the test's own closed form, checked by finite differences (a wrong closed form would pass anything)
-    L, st, al = 1.0, 6.0, 0.9
-    D = 1.0 / (3.0 * st)
+    L, st = 1.0, 6.0
+    sigma_a, sigma_s = (1 - albedo) * st, albedo * st
+    D = 1.0 / (3.0 * (sigma_a + sigma_s * (1 - g)))
+    _, _, exact, s0 = _slab_case(source, albedo, g, sign, n=8)
     u = np.linspace(0.0, L, 20001)
-    phi = _slab_closed_form(u, L, st, al)
     du = u[1] - u[0]
-    d2 = np.gradient(np.gradient(phi, du), du)
-    lhs = -D * d2 + (1 - al) * st * phi
-    assert np.allclose(lhs[100:-100], al * st * np.exp(-st * u[100:-100]), rtol=1e-3)
+    phi = exact(u)
     d1 = np.gradient(phi, du)
+    lhs = -D * np.gradient(d1, du) + sigma_a * phi
+    rhs = s0(u) - 3 * D * g * sign * np.gradient(s0(u), du)
+    assert np.allclose(lhs[100:-100], rhs[100:-100], rtol=1e-3, atol=1e-6 * np.abs(rhs).max())
     assert D * d1[0] == pytest.approx(phi[0] / 2, rel=1e-3)
     assert -D * d1[-1] == pytest.approx(phi[-1] / 2, rel=1e-3)
+
+
+def _lambda_lp(x):
+    """Levermore and Pomraning's lambda, (coth x - 1/x) / x, from its definition (x well above the series' 0.5)."""
+    return (1.0 / math.tanh(x) - 1.0 / x) / x
+
+
+BEAM_BOX = {"n": 48, "extinction": 12.0, "albedo": 0.1}
+
+
+def beam_box_scene(irradiance=1.0):
+    """A homogeneous box (48^3 voxels, sigma_t 12, albedo 0.1: 12 optical depths a side) lit from straight above."""
+    b = BEAM_BOX
+    return make_scene(np.ones((b["n"],) * 3, np.float32), extinction=b["extinction"], albedo=b["albedo"],
+                      sun=(0.0, 0.0, 1.0), irradiance=irradiance)
+
+
+def beam_box_interior(scene, grid, phi, divisor):
+    """(phi / its closed form) on the box's central column, at the cells 7.5 to 9 optical depths below the lit
+    face. There the fluence is the beam's exponential alone, phi = a e^(-sigma_t u): its gradient ratio is the
+    same in every cell, so R and the limiter's D are one constant, and the three-point balance of the exponential
+    gives a = S_c / (sigma_a - D (2 cosh(sigma_t h) - 2) / h^2) with D = lambda_LP(c R) / sigma_t, R = sinh(sigma_t
+    h) / (h sigma_t) (the central difference's), S_c = E sigma_s cosh(sigma_t h / 4) (each cell's mean over its
+    two voxel centres in depth). The lit face's term falls as e^(-(k - sigma_t) u), k = sqrt(sigma_a / D) = 1.8
+    sigma_t, and light that the vacuum carries around to the bottom reaches 2.5 optical depths up: each leaves
+    about 1e-3 there (measured, both solvers); the divisor moves it by 2% (milne against marshak)."""
+    b = BEAM_BOX
+    st, h = b["extinction"], float(grid.cell[2])
+    sigma_a, sigma_s = (1 - b["albedo"]) * st, b["albedo"] * st
+    cx, cy = grid.dims[0] // 2, grid.dims[1] // 2
+    u = float(scene.box_max[2]) - grid.centres()[cx, cy, :, 2]  # depth below the lit face
+    d = _lambda_lp(divisor * math.sinh(st * h) / (h * st)) / st
+    a = scene.sun.irradiance[0] * sigma_s * math.cosh(st * h / 4) / (sigma_a - d * (2 * math.cosh(st * h) - 2) / h**2)
+    deep = (u * st >= 7.5) & (u * st <= 9.0)
+    assert deep.sum() >= 3
+    return phi[cx, cy, deep] / (a * np.exp(-st * u[deep]))
+
+
+@functools.cache
+def _beam_box_problem():
+    scene = beam_box_scene()
+    grid = dm.solve_grid(scene, 2, 4)
+    return scene, grid, dm.problems(scene, grid, dm.sun_steps(grid, 0))[0][0]
+
+
+@pytest.mark.parametrize("limiter, divisor", DIVISORS[:2])
+def test_deep_inside_a_lit_box_the_fluence_is_the_limiters_closed_form(limiter, divisor):
+    scene, grid, p = _beam_box_problem()
+    # (the GPU's solve: tests/test_diffusion_gl.py; the sweeps' mirror agrees with this solver elsewhere)
+    s = dm.solve_reference(p, limiter)
+    assert s.converged
+    assert np.abs(beam_box_interior(scene, grid, s.phi, divisor) - 1.0).max() < 3e-3
 
 
 def _cloud_problem(albedo, g=0.0):
@@ -105,38 +236,39 @@ def _cloud_problem(albedo, g=0.0):
     return scene, grid, probs[0]
 
 
-@pytest.mark.parametrize("albedo, g", [(1.0, 0.0), (0.8, 0.0), (0.9, 0.8)])
-def test_energy_balance(albedo, g):
-    # what the uncollided sun scatters either escapes through the grid's faces or is absorbed; with g the
-    # first moment S1 moves light forward, conservatively (its divergence integrates to its flux through the faces)
-    _, grid, p = _cloud_problem(albedo, g)
-    assert bool(p.first_moment_factor()) == bool(g)
-    s = dm.solve_reference(p)
-    volume = float(np.prod(p.cell))
-    incident = float(p.source.sum()) * volume
-    absorbed = float((p.sigma_a * s.phi).sum()) * volume
-    assert absorbed + dm.outflow(p, s.d, s.phi) == pytest.approx(incident, rel=1e-6)
-    if albedo == 1.0:
-        assert absorbed == 0.0
+def _cell_flux(phi, d, h):
+    """|F| at cell centres from the fluxes through the faces, -D_face (phi_hi - phi_lo) / h with D_face the
+    harmonic mean, averaged over each cell's two faces per axis (NaN in the outermost layer, which has one)."""
+    components = []
+    for axis in range(3):
+        lo, hi = (np.take(d, range(a, d.shape[axis] - 1 + a), axis=axis) for a in (0, 1))
+        face = -2 * lo * hi / (lo + hi) * np.diff(phi, axis=axis) / h
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        face = np.pad(face, pad, constant_values=np.nan)
+        n = face.shape[axis]
+        components.append(0.5 * (np.take(face, range(0, n - 1), axis=axis) + np.take(face, range(1, n), axis=axis)))
+    return np.sqrt(sum(c * c for c in components))
 
 
 @pytest.mark.parametrize("limiter, divisor", DIVISORS)
 def test_free_streaming_flux_in_vacuum(limiter, divisor):
-    # Beside a sphere lit from above, in the vacuum padding, light streams away: the outward flux through a
-    # face over the mean fluence of its two cells approaches the limiter's free-streaming value 1 / divisor
-    # from below (the flux is not purely radial there: measured 0.8 of it with marshak, 0.66-0.8 with
-    # levermore_pomraning). A slab
+    # Around a sphere lit from above, in the vacuum padding, light streams away at the limiter's free-streaming
+    # flux, |F| = phi / divisor (milne: phi / sqrt(3), docs/design.md §14.1). |F| here is the fluxes through the
+    # faces averaged to each cell centre, over vacuum cells whose neighbours are all vacuum (not the outermost
+    # layer, where Marshak's condition holds, nor where D is capped). That average of a flux that turns from cell
+    # to cell, with D varying as 1 / |grad phi|, comes out a little low: measured median 0.970 of phi / divisor
+    # (milne), 0.963 (marshak), 0.956 (levermore_pomraning). The window is 6% below and none above (the
+    # limiter's bound); the next limiter's value is 13% off or more (marshak's phi / 2 is 0.87 of milne's). A slab
     # would not do: in 1-D vacuum the flux is constant, so the fluence is flat and the far face sets it.
+    from scipy.ndimage import binary_erosion
+
     _, grid, p = _cloud_problem(0.99)
     s = dm.solve_reference(p, limiter)
-    _, cy, cz = (n // 2 for n in grid.dims)
-    phi, d, h = s.phi[:, cy, cz], s.d[:, cy, cz], grid.cell[0]
-    assert p.sigma_t[:3, cy, cz].max() == 0  # cells 0-2 are vacuum
-    for i in (0, 1):
-        d_face = 2 * d[i] * d[i + 1] / (d[i] + d[i + 1])
-        outward = d_face * (phi[i + 1] - phi[i]) / h  # toward -x, away from the sphere
-        ratio = outward / (0.5 * (phi[i] + phi[i + 1]))
-        assert 0.6 / divisor < ratio <= 1.0 / divisor
+    ratio = _cell_flux(s.phi, s.d, grid.cell[0]) / s.phi * divisor
+    far = binary_erosion(p.sigma_t == 0, np.ones((3, 3, 3)), border_value=0) & (s.d < p.d_max)
+    assert far.sum() > 500 and np.isfinite(ratio[far]).all()
+    assert 0.94 < float(np.median(ratio[far])) <= 1.0
 
 
 def test_symmetric_cloud_has_a_symmetric_fluence():
@@ -145,7 +277,21 @@ def test_symmetric_cloud_has_a_symmetric_fluence():
     assert np.allclose(phi, phi[::-1, :, :], rtol=1e-7, atol=1e-12 * phi.max())
     assert np.allclose(phi, phi[:, ::-1, :], rtol=1e-7, atol=1e-12 * phi.max())
     assert np.allclose(phi, phi.transpose(1, 0, 2), rtol=1e-7, atol=1e-12 * phi.max())
-    assert phi.min() >= 0 and np.isfinite(phi).all()
+
+
+def test_the_unprojected_solve_is_non_negative():
+    # the operator is an M-matrix (docs/design.md §14.1), so A phi = S >= 0 has phi >= 0 without the projection
+    # the solvers apply (np.maximum in solve_reference, the sweeps' clamp): solved directly at the converged D,
+    # unclamped, it is non-negative and the reference's fluence, whose clamp therefore never bound
+    import scipy.sparse.linalg as sla
+
+    _, _, p = _cloud_problem(0.99)
+    s = dm.solve_reference(p)
+    a = dm.operator(p, s.d)
+    assert abs(a - a.T).max() == 0.0  # symmetric
+    x = sla.spsolve(a.tocsc(), p.source.ravel()).reshape(p.source.shape)
+    assert x.min() >= 0.0
+    assert np.linalg.norm(x - s.phi) / np.linalg.norm(x) < 1e-6
 
 
 def test_sweeps_converge_to_the_reference_solve():
@@ -237,8 +383,8 @@ def test_sun_transmittance_of_a_homogeneous_box():
 
 def _slab_exits(beam):
     """(reflected, transmitted) power per unit area of a slab lit from above (+z) at normal incidence, g = 0.8,
-    vacuum padding above and below: Marshak outflow plus the first moment's flux through the grid's top and bottom
-    faces."""
+    vacuum padding above and below: phi / 2 at the grid's top and bottom faces, its face values extrapolated from
+    the cells (no S1 in the vacuum there, so Marshak's outward flux is all that leaves)."""
     n, pad, h, sigma = 40, 10, 1.0 / 40, 6.0
     sigma_t = np.zeros(n + 2 * pad)
     sigma_t[pad:pad + n] = sigma
@@ -248,20 +394,14 @@ def _slab_exits(beam):
                    beam=beam)
     s = dm.solve_reference(p)
     assert s.converged
-    d, phi = s.d[0, 0], s.phi[0, 0]
-    marshak = lambda i: 2.0 * d[i] / (h * (4.0 * d[i] + h)) * phi[i] * h  # noqa: E731
-    beam_flux = dm._beam_face_fluxes(p, s.d)[2][0, 0] if beam is not None else np.zeros(len(phi) + 1)
-    reflected, transmitted = marshak(-1) + beam_flux[-1], marshak(0) - beam_flux[0]
-    # the two exits are all that leaves: with what is absorbed, what the beam deposited
-    absorbed = float((p.sigma_a * s.phi).sum() * h)
-    assert reflected + transmitted + absorbed == pytest.approx(float(source.sum() * h), rel=1e-6)
-    return reflected, transmitted
+    phi = s.phi[0, 0]
+    return _face_fluence(phi, -1) / 2, _face_fluence(phi, 0) / 2
 
 
 def test_the_first_moment_pushes_the_collided_light_forward():
     # with g = 0.8 the first-collision source keeps the beam's direction (S1 = g S0 l): against the same solve
-    # without S1 less light comes back out of the lit face and more leaves the far one, the total conserved
-    # (a flipped beam direction or sign would swap them)
+    # without S1 less light comes back out of the lit face and more leaves the far one (a flipped beam direction
+    # or sign would swap them; the slab's closed form with S1 is test_slab_splits_the_deposited_light_...)
     r1, t1 = _slab_exits(np.array([0.0, 0.0, -1.0]))
     r0, t0 = _slab_exits(None)
     assert t1 > 1.2 * t0 and r1 < 0.9 * r0
