@@ -1,6 +1,9 @@
 """The GPU diffusion solve and its term in every GL method (docs/design.md §14): the solve agrees with the CPU
-sweeps and the reference solver, each method's image adds exactly the view integral of albedo phi_d / (4 pi),
-a solve that runs out of sweeps says so, and what needs no solve gets none."""
+sweeps and the reference solver, it meets the closed forms a scene can pose (the deep interior of a sun-lit box,
+with the limiter's D; symmetry), each method's image adds exactly the view integral of albedo phi_d / (4 pi),
+a solve that runs out of sweeps says so, and what needs no solve gets none. The slab's closed form with Marshak
+boundaries is the CPU solver's alone (tests/test_diffusion.py): the GPU solves scenes, whose grid has vacuum
+padding on every side and no reflecting axis, so no scene is a 1-D slab with Marshak faces."""
 
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ from cloudbench.methods import diffusion as dm
 from cloudbench.plugins import get_method
 
 from .conftest import make_scene
+from .test_diffusion import beam_box_interior, beam_box_scene
 
 GL_METHODS = ["svs", "half_angle", "behrens_ratering", "raymarch"]
 
@@ -64,6 +68,28 @@ def test_gpu_solve_agrees_with_the_cpu_solvers(g, albedo):
     assert np.linalg.norm(flux - exact_flux) / np.linalg.norm(exact_flux) < 1e-2
     # the beam pushes the collided light along l = -sun: the flux's mean has a positive component along it
     assert float((flux[..., 0, :] @ -np.asarray(scene.sun.direction)).sum()) > 0
+
+
+def test_gpu_solve_deep_inside_a_lit_box_is_the_limiters_closed_form():
+    # the closed form of tests/test_diffusion.py (the beam's exponential, with milne's D at its constant R): float32
+    # at the default tolerance meets it as the CPU solver does (measured within 1.6e-3)
+    scene = beam_box_scene(irradiance=2.0)
+    phi, _, stats = _gpu_solve(scene)
+    assert stats["diffusion_converged"]
+    ratio = beam_box_interior(scene, dm.solve_grid(scene, 2, 4), phi[..., 0], 3.0**0.5)
+    assert np.abs(ratio - 1.0).max() < 3e-3
+
+
+def test_gpu_solve_of_a_symmetric_cloud_is_symmetric():
+    # a sphere lit straight from above: its fluence is unchanged by flipping x or y or swapping them (the grid is
+    # symmetric about the sphere). Red-black sweeps keep a symmetric iterate symmetric whatever the order within
+    # a colour, so only float32 rounding is left (measured 2.3e-7 of the maximum); an axis or stride mixed up in
+    # the shader is not symmetric
+    scene = _sphere(sun=(0.0, 0.0, 1.0))
+    phi, _, stats = _gpu_solve(scene)
+    assert stats["diffusion_converged"] and phi.max() > 0
+    for other in (phi[::-1], phi[:, ::-1], phi.transpose(1, 0, 2, 3)):
+        assert np.abs(other - phi).max() < 1e-5 * phi.max()
 
 
 @pytest.mark.parametrize("g", [0.0, 0.8])
