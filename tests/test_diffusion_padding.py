@@ -33,8 +33,9 @@ def re_emitted_power(scene, padding: int, cell: int = 2) -> float:
 
 def test_re_emitted_power_is_converged_in_the_padding_from_its_default():
     # 4 (the default) -> 8 -> 16 cells of vacuum: each step moves the re-emitted power by under 1e-3 of itself
-    # (measured 8e-5 and 6e-5 here; 2.3e-4 and 1.9e-4 on cumulus at 64x64x32 voxels). Seen failing with the
-    # vacuum's D held at its cap (a conductor out to Marshak's faces: 1.0e-2 from 4 to 8)
+    # (measured 8e-5 and 6e-5 here; on cumulus as shipped 3.8e-4 and 1.9e-4, with g = 0.8 from setting B's sun
+    # 2.9e-4 and 5e-5). Seen failing with the vacuum's D held at its cap (a conductor out to Marshak's faces:
+    # 1.0e-2 from 4 to 8)
     power = {pad: re_emitted_power(_sphere(), pad) for pad in (4, 8, 16)}
     assert abs(power[4] - power[8]) < 1e-3 * power[16]
     assert abs(power[8] - power[16]) < 1e-3 * power[16]
