@@ -5,8 +5,9 @@ Ten settings: `cumulus` as shipped (A), another sun and camera (B), a thinner cl
 shapes under other suns and views (D, seed 23, in no fit, but its results were read when the diffusion limiter
 was chosen; E, seed 101, held out: its parameters were set before anything was rendered of it), each isotropic
 and with Henyey-Greenstein g = 0.8. Every real-time method renders single scattering, Wrenninge's octaves at
-their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §14: no parameter fitted,
-its defaults from theory); `svs` and `half_angle` also Kniss's indirect term and octaves whose light spreads
+their literature values (N = 3, a = b = c = 0.5) and grid diffusion (docs/design.md §14: no constant fitted to an
+image, but its source, first moment and limiter chosen after A-D were seen, §14.1); `svs` and `half_angle`
+also Kniss's indirect term and octaves whose light spreads
 sideways. Each fitted approximation's parameters are fitted on setting A of its phase function (`calibrate`,
 a grid search) and reported on B, C and D, where they were not fitted. The fit is
 cached under a key of its inputs and code (`fit_key`) and found only when a fitted cell's parameters are first
@@ -433,7 +434,8 @@ def report(table, out, quick):
     return lines
 
 
-# The goal for the zero-parameter diffusion term: single scattering's rel-L2 over its own, per setting
+# The goal for the diffusion term (no constant fitted; its defaults chosen on A-D, design §14.1): single
+# scattering's rel-L2 over its own, per setting
 DIFFUSION_GOAL = {"iso": 5.0, "A-hg": 3.0, "hg": 2.0}
 
 
