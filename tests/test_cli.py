@@ -110,10 +110,10 @@ def test_an_unconverged_solve_exits_1_naming_residual_and_sweeps(tmp_path, capsy
     import cloudbench as cb
 
     r = cb.render(cb.load_scene("homogeneous_box", ["camera.resolution=[16,16]"]), "svs", scattering="diffusion",
-                  diffusion_max_sweeps=2, warmup=0, frames=1)
+                  diffusion_max_sweeps=2, warmup=0, timed_frames=1)
     assert len(r.problems) == 1 and "residual" in r.problems[0]
     converged = cb.render(cb.load_scene("homogeneous_box", ["camera.resolution=[16,16]"]), "svs",
-                          scattering="diffusion", warmup=0, frames=1)
+                          scattering="diffusion", warmup=0, timed_frames=1)
     assert converged.problems == [] and converged.stats["diffusion_converged"]
 
 
