@@ -226,10 +226,10 @@ def _breaches(*only: str) -> set:
     return set(table.loc[table["result"] != "pass", "check"])
 
 
-# one test per case: together the gate's longest test (67 s here), apart they spread over the xdist workers
-@pytest.mark.parametrize("case", [c["name"] for c in load_thresholds()])
-def test_check_passes_unmodified(case):
-    assert _breaches(case) == set()
+# That every case passes unmodified is the gate itself, `cloudbench check`, a CI stage of its own (.ci/run: "accuracy
+# thresholds"), which exits 1 on any breach; run here as well, its 19 cases were the suite's largest share (125 s
+# for the 11 of them among the 100 slowest tests, of one loaded run's 1420 worker-seconds). The plants below are
+# what the tests add: each case named fails under its fault, against that baseline.
 
 
 def test_check_runs_no_counting_frame(monkeypatch):
