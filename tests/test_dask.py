@@ -130,7 +130,7 @@ def _processing_counts(dask_scheduler):
 def test_a_killed_worker_loses_and_duplicates_no_row(tmp_path, cache, cluster):
     """SIGKILL the worker that is running a timing part: the scheduler runs that task again elsewhere, and
     every cell still has exactly one row."""
-    cells = _cells(n_slices=(8, 16, 24, 32, 48, 64, 96, 128))
+    cells = _cells()  # 8 cells (16 until issue 35's time budget): the kill needs one timing task in flight
     client = distributed.Client(cluster)
     pids = client.run(os.getpid)  # worker address -> pid
     killed = []
@@ -150,7 +150,7 @@ def test_a_killed_worker_loses_and_duplicates_no_row(tmp_path, cache, cluster):
                 time.sleep(0.01)
         threading.Thread(target=kill, daemon=True).start()
 
-    table = run_cells(cells, tmp_path / "dask", warmup=2, frames=5, progress=False, executor=_dask(cluster),
+    table = run_cells(cells, tmp_path / "dask", warmup=1, frames=3, progress=False, executor=_dask(cluster),
                       on_phase=kill_when_timing)
     rerun = [k for k, n in client.run_on_scheduler(_processing_counts).items() if "render_group" in str(k) and n > 1]
     client.close()

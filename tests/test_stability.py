@@ -52,8 +52,10 @@ def test_riemann_sum_is_unbounded_when_stiff(stiff):
 
 
 def test_eight_bit_buffers_stop_converging():
+    from cloudbench.refcache import reference_for
+
     scene = load_scene("cumulus", [RES])
-    ref = render(get_method("reference"), scene)
+    ref = reference_for(scene)  # the cached reference the slice-method tests share, not a render of its own
     err = {(bits, n): rel_l2(_svs(scene, precision=bits, slices=n).radiance, ref.radiance)
            for bits in (8, 32) for n in (200, 800)}
     assert err[(32, 800)] < err[(32, 200)] / 3  # float targets converge

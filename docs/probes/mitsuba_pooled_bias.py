@@ -14,7 +14,7 @@ import time
 import pandas as pd
 
 from cloudbench.runner import Cell, evaluate_sequence, load_frames, sessions
-from experiments import animation as A
+from cloudbench.experiments import animation as A
 
 seeds = [int(s) for s in sys.argv[1].split(",")]
 scale = float(sys.argv[2]) if len(sys.argv) > 2 else 1.0
