@@ -109,13 +109,16 @@ RENDER_FILES = ("radiance.exr", "transmittance.exr", "preview.png", "render.json
 _FRAME_FOLDER = re.compile(r"frame_\d{4,}")
 
 
-def render_output(path: str) -> bool:
-    """Whether `path` (relative, "/"-separated), in a render's output folder, is something a render writes there:
-    a file of RENDER_FILES, a sequence's frame folder, or a file of RENDER_FILES in one."""
+def render_output(path: str) -> str | None:
+    """What a render writes at `path` (relative, "/"-separated) in its output folder, for `atomic.replace_dir`:
+    "file" for a file of RENDER_FILES, at the top or in a sequence's frame folder, "folder" for a frame folder,
+    else None."""
     parts = path.split("/")
+    if len(parts) == 1 and _FRAME_FOLDER.fullmatch(path):
+        return "folder"
     if len(parts) == 2 and not _FRAME_FOLDER.fullmatch(parts[0]):
-        return False
-    return len(parts) <= 2 and (parts[-1] in RENDER_FILES or (len(parts) == 1 and bool(_FRAME_FOLDER.fullmatch(path))))
+        return None
+    return "file" if len(parts) <= 2 and parts[-1] in RENDER_FILES else None
 
 
 def _write_all(folder: Path, renders) -> None:

@@ -97,14 +97,16 @@ _TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+\.tmp(\.[^.]*)?")
 
 
 def _first_foreign(folder: Path, owned, prefix: str = "") -> str | None:
-    """The first entry under `folder` (a path relative to it) that `owned` does not claim, or None. A link is
-    never claimed (a write makes none, and replacing the folder would drop whatever it points at from view), and
-    a claimed sub-folder is searched too: a frame folder holding a file of the user's is the user's."""
+    """The first entry under `folder` (a path relative to it) that `owned` does not claim, or None. `owned(rel)`
+    says what a write makes at `rel`: "folder", a file (any other true value), or nothing; an entry of the other
+    kind is not the write's (a file the user named like a frame folder, a folder named like a render's file). A
+    link is never claimed (a write makes none, and replacing the folder would drop whatever it points at from
+    view), and a claimed sub-folder is searched too: a frame folder holding a file of the user's is the user's."""
     for entry in sorted(os.scandir(folder), key=lambda e: e.name):
         rel = prefix + entry.name
         temporary = _TEMPORARY.fullmatch(entry.name)
-        claimed = owned(rel) or (temporary is not None and owned(prefix + temporary["name"]))
-        if not claimed or entry.is_symlink():
+        made = owned(rel) or (temporary is not None and owned(prefix + temporary["name"]))
+        if not made or entry.is_symlink() or entry.is_dir() != (made == "folder"):
             return rel
         if entry.is_dir():
             inner = _first_foreign(Path(entry.path), owned, rel + "/")
@@ -116,7 +118,8 @@ def _first_foreign(folder: Path, owned, prefix: str = "") -> str | None:
 def check_replaceable(folder: str | os.PathLike, owned) -> Path:
     """Before any work whose results replace `folder` whole (`replace_dir`): the folder, resolved (so that "." and
     ".." are folders with names), must not be the working directory or hold it; its parent must be writable; and
-    an existing folder may hold only what `owned(relative_path)` says such a write makes, and `_temporary` names
+    an existing folder may hold only what `owned(relative_path)` says such a write makes, of the kind it says
+    (`_first_foreign`), and `_temporary` names
     of those (an interrupted write's leftovers), at every depth, since everything in it is deleted. Anything
     else, hidden names included (.git), is refused. Returns the resolved folder."""
     from cloudbench.errors import CloudbenchError

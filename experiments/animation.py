@@ -3,8 +3,10 @@ variants, which pay their rebuilds in the frames whose sun or cloud changed, eac
 quadrature of that frame.
 
 - `orbit`: the camera circles the cloud under a fixed sun, through the SVS case switch (v . l = 0, where svs and
-  half_angle turn their compositing order around): the popping that the reference does not have is the jump at
-  the switch;
+  half_angle turn their compositing order around). At 15 degrees a frame its largest jump is the slicing
+  artefacts sweeping across the image as much as the switch's pop (the committed full run has svs's at frame 13,
+  one after the switch): the popping gate (`cloudbench check`, `switch_orbit`) turns 0.05 degrees a frame instead,
+  where the switch's pop is the largest jump;
 - `sun_sweep`: the sun climbs from 7 to 77 degrees above the horizon under a fixed view: every frame invalidates
   a cached shadow or light volume;
 - `evolving`: the cumulus evolves in time (`volume.time`) under a fixed view and sun: every frame uploads a new
@@ -129,15 +131,15 @@ BOX_QUADRATURE = ("reference", {"error_estimate": False, "pixel_samples": 4, "re
 MITSUBA_AGREEMENT = 1.5
 # The per-frame bound lets a bias of 1.1 noises through (6% at 256 spp), far above the quadrature's errors it vouches
 # for (0.16 to 1.9%), so each sequence's pooled bias is gated too, in units of its noise: bias_estimate over the rms
-# noise, sqrt(max(pooled_ratio^2 - 1, 0)), at most MITSUBA_POOLED_BIAS. Its scatter without a bias, measured over
-# 8 seeds (the quick run's Mitsuba cells with seed 0, 1000, .., 7000: 24 pooled estimates, 6 frames each, 32x32,
-# 64 spp; at 3284e4e, 50 s a seed here): pooled_ratio 1.004 +- 0.020 (sd; 0.977 to 1.041), pooled_ratio^2 - 1
-# 0.0086 +- 0.0407, mean + 3 sd 0.131, whose root is 0.36: a bias of 0.036 at 64 spp, about 0.018 at 256 (where 24
-# frames halve the scatter, so the full run's gate is the looser). The committed full run (fded7b8: pooled 1.025 to
-# 1.034, bias 1.1 to 1.3%) is 0.22 to 0.26 noises. Planted (seed 0), Mitsuba's radiance x1.05 is 0.50 to 0.58
-# noises (bias 0.051 to 0.054) and fails every sequence, whose largest per-frame ratios (1.24 to 1.30) pass;
-# x1.02 is 0.17 to 0.20 noises (bias 0.017 to 0.018) and passes at 64 spp (at 256, noise 0.05, the same bias is
-# about 0.36 noises: at the bound).
+# noise, sqrt(max(pooled_ratio^2 - 1, 0)), at most MITSUBA_POOLED_BIAS. Its scatter without a bias, measured over 8
+# seeds (the quick run's Mitsuba cells with seed 0, 1000, .., 7000: 24 pooled estimates, 6 frames each, 32x32, 64 spp;
+# docs/probes/mitsuba_pooled_bias.py at 5950276, 50 s a seed here): pooled_ratio 1.004 +- 0.020 (sd; 0.977 to 1.041),
+# pooled_ratio^2 - 1 0.0086 +- 0.0407, mean + 3 sd 0.131, whose root is 0.36: a bias of 0.036 at 64 spp, about 0.018
+# at 256 (where 24 frames halve the scatter, so the full run's gate is the looser). The committed full run (fded7b8:
+# pooled 1.025 to 1.034, bias 1.1 to 1.3%) is 0.22 to 0.26 noises. Planted (seed 0), Mitsuba's radiance x1.05 is 0.50
+# to 0.58 noises (bias 0.051 to 0.054) and fails every sequence, whose largest per-frame ratios (1.24 to 1.30) pass;
+# x1.02 is 0.17 to 0.20 noises (bias 0.017 to 0.018) and passes at 64 spp (at 256, noise 0.05, the same bias is about
+# 0.36 noises: at the bound).
 # The box reference at refine 1 is within what this resolves: the 4 x 4 box is 0.7% from 8 x 8's and refine 1 1e-4
 # from a quarter step, so the quadrature's own error adds at most 0.007^2 to bias^2, 4% of the tolerance's square at
 # 64 spp (0.036^2) and 15% at 256 (0.018^2). The no-bias mean of rel_l2^2 - noise^2 above, about 7.7e-5 +- 8e-5

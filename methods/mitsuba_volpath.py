@@ -30,7 +30,7 @@ import warnings
 
 import numpy as np
 
-from cloudbench.env import import_mitsuba
+from cloudbench.env import import_drjit, import_mitsuba
 from cloudbench.errors import EnvironmentError_
 from cloudbench.method import Method, Param, ReferenceImage, Refusal, render
 
@@ -64,7 +64,7 @@ def frame_seed(seed: int, frame: int) -> int:
 def _pick_variant(wanted: str) -> str:
     if wanted != "auto":
         return wanted
-    import drjit as dr
+    dr = import_drjit()  # LLVM configured first: the reference cache asks this before Mitsuba is imported
 
     return "cuda_ad_rgb" if dr.has_backend(dr.JitBackend.CUDA) else "llvm_ad_rgb"
 

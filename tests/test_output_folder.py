@@ -53,6 +53,25 @@ def test_a_render_into_a_folder_holding_git_and_notes_is_refused_before_any_work
     assert (out / ".notes").read_text() == "keep"
 
 
+@pytest.mark.parametrize("entry, make", [("frame_0000", "file"), ("render.json", "folder"),
+                                         ("frame_0001/radiance.exr", "folder")])
+def test_an_entry_of_the_other_kind_than_a_render_makes_is_the_users(tmp_path, capsys, no_work, entry, make):
+    """A render makes frame folders and files: a file the user named like a frame folder, or a folder named like a
+    render's file, is not one (seen deleted when the check read names alone)."""
+    out = tmp_path / "out"
+    path = out / entry
+    path.parent.mkdir(parents=True)
+    if make == "file":
+        path.write_text("keep")
+    else:
+        path.mkdir()
+        (path / "inside").write_text("keep")
+    before = _tree(out)
+    assert main([*RENDER, "-o", str(out)]) == 2
+    _refused(capsys, str(out), entry)
+    assert _tree(out) == before and not no_work
+
+
 def test_a_frame_folder_holding_a_file_of_the_users_is_the_users(tmp_path, capsys, no_work):
     out = tmp_path / "out"
     (out / "frame_0000").mkdir(parents=True)

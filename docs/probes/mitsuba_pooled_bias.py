@@ -13,8 +13,8 @@ import time
 
 import pandas as pd
 
-from cloudbench.runner import Cell, evaluate_sequence, load_frames, sessions
 from cloudbench.experiments import animation as A
+from cloudbench.runner import Cell, evaluate_sequence, load_frames, sessions
 
 seeds = [int(s) for s in sys.argv[1].split(",")]
 scale = float(sys.argv[2]) if len(sys.argv) > 2 else 1.0
