@@ -49,6 +49,8 @@ import json
 import math
 import operator
 import re
+import subprocess
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,12 +60,15 @@ from cloudbench.errors import CloudbenchError
 DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
-SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
-                 "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers", "samples per pixel",
+SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "light slices", "frames", "frame",
+                 "texels", "texel", "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers", "samples per pixel",
                  "bits", "bit", "cells", "seeds", "repetitions")
 
-_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
-_TAG = re.compile(r"<!--\s*(fig|probe|measured|setting)\b(.*?)-->", re.S)
+# A number, whole (no digit and no decimal part after it) and with the letters of a unit glued on allowed ("4.1x",
+# "12.5ms": one number; "64x64" and a hash such as 8c7098f: none).
+_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?!\.?\d)"
+                     r"(?=[^\W\d_]*(?![\w]))")
+_TAG = re.compile(r"<!--\s*(fig|probe|measured|setting|const|threshold)\b(.*?)-->", re.S)
 _COMMENT = re.compile(r"<!--.*?-->", re.S)
 _GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
 _GEN_END = "<!-- end generated -->"
@@ -102,20 +107,50 @@ def agrees(written: str, value: float, percent: bool = False) -> bool:
     return math.isfinite(value) and abs(w - value) <= tol * (1 + 1e-9) + 1e-15
 
 
+def _git(root: Path, *args: str) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, timeout=60)
+    except OSError as e:  # no git on the PATH
+        raise CloudbenchError(f"the docs check needs git (git {' '.join(args)} in {root}): {e}") from None
+
+
+def committed_tables(root: Path) -> list[str]:
+    """The experiments whose results/EXPERIMENT/table.parquet git tracks. CI's quick runs write gitignored
+    results/*-quick*/ tables before the docs stage; they are no source for the docs."""
+    done = _git(root, "ls-files", "-z", "--", "results/*/table.parquet")
+    if done.returncode:
+        raise CloudbenchError(f"git ls-files in {root.resolve()} failed ({done.stderr.decode().strip()}): the docs "
+                              "are checked against the tables git tracks, from a git checkout")
+    return sorted(Path(p).parent.name for p in done.stdout.decode().split("\0") if p)
+
+
 class Tables:
     """The committed tables of results/, read once each."""
 
     def __init__(self, root: Path):
         self.root = root
         self._tables: dict = {}
+        self._committed: list[str] | None = None
+        self._commits: dict[str, bool] = {}
+
+    def committed(self) -> list[str]:
+        if self._committed is None:
+            self._committed = committed_tables(self.root)
+        return self._committed
+
+    def is_commit(self, commit: str) -> bool:
+        if commit not in self._commits:
+            self._commits[commit] = _git(self.root, "cat-file", "-e", f"{commit}^{{commit}}").returncode == 0
+        return self._commits[commit]
 
     def table(self, experiment: str):
         import pandas as pd
 
         if experiment not in self._tables:
             path = self.root / "results" / experiment / "table.parquet"
-            if not path.exists():
-                raise CloudbenchError(f"figure tag: experiment {experiment!r} has no committed table at {path}")
+            if experiment not in self.committed():
+                raise CloudbenchError(f"figure tag: experiment {experiment!r} has no committed table at {path} "
+                                      "(one git does not track, as a quick run's, is no source)")
             self._tables[experiment] = pd.read_parquet(path)
         return self._tables[experiment]
 
@@ -123,7 +158,25 @@ class Tables:
         path = self.root / "results" / experiment / "report.md"
         if not path.exists():
             raise CloudbenchError(f"figure tag: experiment {experiment!r} has no report at {path}")
-        return path.read_text()
+        text = path.read_text()
+        self._footer(experiment, text)
+        return text
+
+    def _footer(self, experiment: str, text: str) -> None:
+        """The report's footer names its table's rows and commits (report.footer): a report from another run than
+        the table's fails. A cell edited by hand would still agree."""
+        found = re.findall(r"^Rows: (\d+)\. Commit\(s\): ([^.]*)\.", text, re.M)
+        name = f"results/{experiment}/report.md"
+        if not found:
+            raise CloudbenchError(f"figure tag: {name} has no footer (Rows: N. Commit(s): ...) to tie it to its "
+                                  "table.parquet")
+        t = self.table(experiment)
+        rows, commits = int(found[-1][0]), sorted(c.strip() for c in found[-1][1].split(",") if c.strip())
+        want = sorted({str(c) for c in t["commit"].dropna()}) if "commit" in t else []
+        if rows != len(t) or commits != want:
+            raise CloudbenchError(f"figure tag: {name} says {rows} rows from {', '.join(commits) or 'no commit'}, "
+                                  f"its table.parquet holds {len(t)} from {', '.join(want) or 'no commit'}: "
+                                  f"regenerate the report (cloudbench report {experiment})")
 
     def report(self, experiment: str, after: str | None = None) -> list:
         """The markdown tables of results/EXPERIMENT/report.md (those after the first line holding `after`), each
@@ -276,7 +329,7 @@ def _runs(root: Path) -> str:
     import pandas as pd
 
     lines = ["| experiment | commit | date | cpu | rows | wall time |", "|:--|:--|:--|:--|--:|--:|"]
-    for path in sorted((root / "results").glob("*/table.parquet")):
+    for path in (root / "results" / name / "table.parquet" for name in committed_tables(root)):
         t = pd.read_parquet(path, columns=["commit", "date", "cpu"])
         harness = path.parent / "harness.json"
         wall = f"{json.loads(harness.read_text())['wall_s']:.0f} s" if harness.exists() else "not recorded"
@@ -292,11 +345,40 @@ def _runs(root: Path) -> str:
 GENERATORS = {"runs": _runs}
 
 
+_ITEM = re.compile(r"[ \t]*(?:[-*+]|\d+[.)])[ \t]")
+
+
 def _code_blocks(text: str) -> list[tuple[int, int]]:
-    """Fenced blocks, and indented ones (4 spaces after a blank line, so a list item's continuation is not one):
-    formulas and commands, not results."""
+    """Fenced blocks, and indented ones (4 spaces after a blank line): formulas and commands, not results. Inside a
+    list (after an item of -, *, + or N., to the next line that is neither indented nor blank) an indented paragraph
+    is the item's continuation, prose, as markdown renders it; a code block there is indented 8."""
     spans = [m.span() for m in re.finditer(r"^```.*?^```", text, re.S | re.M)]
-    spans += [m.span() for m in re.finditer(r"(?<=\n\n)(?:(?:    |\t)(?![-*] ).*\n(?:[ \t]*\n)*)+", text)]
+    in_list, blank, block = False, True, None
+    pos = 0
+    for line in text.splitlines(keepends=True):
+        start, pos = pos, pos + len(line)
+        if _in(start, spans):
+            continue
+        body = line.rstrip("\n")
+        if not body.strip():
+            blank = True
+            continue
+        indent = len(body.expandtabs(4)) - len(body.expandtabs(4).lstrip())
+        item = _ITEM.match(body)
+        code = indent >= (8 if in_list else 4) and not item and (blank or block is not None)
+        if code:
+            block = (block[0] if block else start, pos)
+        else:
+            if block:
+                spans.append(block)
+            block = None
+            if item:
+                in_list = True
+            elif indent == 0 and blank:  # a line right after an item continues it (markdown's lazy line)
+                in_list = False
+        blank = False
+    if block:
+        spans.append(block)
     return spans
 
 
@@ -353,8 +435,54 @@ def _whitelisted(text: str, m: re.Match) -> bool:
         return True
     if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
         return True
-    words = after.lstrip(" \n-").lower()
+    if re.fullmatch(r"[0-9a-f]{7,40}", token + re.match(r"[a-z]*", after).group()):  # a hash: 05130ed
+        return True
+    if re.match(r"(st|nd|rd|th)\b", after):  # an ordinal (the 95th percentile)
+        return True
+    words = re.sub(r"^x\s", "", after).lstrip(" \n-").lower()  # a multiple of a setting: 4x slices
     return any(re.match(re.escape(u) + r"\b", words) for u in SETTING_UNITS)
+
+
+def constant(root: Path, body: str) -> tuple[float, str]:
+    """`const FILE:NAME`: the number a top-level `NAME = ...` of FILE assigns (read with ast, not imported: the
+    module's imports are no part of the check); arithmetic over numbers (1 / 3) allowed."""
+    file, _, name = body.strip().partition(":")
+    if not (root / file).is_file():
+        raise CloudbenchError(f"{file} is not a file")
+    for node in ast.parse((root / file).read_text()).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+            node, ast.AnnAssign) and node.value is not None else []
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+            try:
+                value = _literal(node.value, lambda n: _arithmetic(n))
+            except (CloudbenchError, ValueError, TypeError):
+                break
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                return float(value), f"{file}:{name}"
+            break
+    raise CloudbenchError(f"{file} has no top-level {name} = <number>")
+
+
+def threshold(root: Path, body: str) -> tuple[float, str]:
+    """`threshold CASE`: the `max` of that case of experiments/thresholds.toml (`cloudbench check`'s gates)."""
+    file, case = "experiments/thresholds.toml", body.strip()
+    checks = tomllib.loads((root / file).read_text()).get("check", []) if (root / file).is_file() else []
+    found = [c["max"] for c in checks if c.get("name") == case and isinstance(c.get("max"), int | float)]
+    if len(found) != 1:
+        raise CloudbenchError(f"{file} has no case {case!r} with a max")
+    return float(found[0]), f"the threshold {case!r} ({file})"
+
+
+def _arithmetic(node):
+    if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
+        return node.value
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+        return -_arithmetic(node.operand)
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div | ast.Pow):
+        a, b = _arithmetic(node.left), _arithmetic(node.right)
+        return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
+                ast.Pow: operator.pow}[type(node.op)](a, b)
+    raise CloudbenchError(f"{ast.unparse(node)!r} is not arithmetic over numbers")
 
 
 def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
@@ -391,25 +519,35 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
         lead = text[prev[-1] if prev else line_start:tag.start()]
         base = tag.start() - len(lead)
         numbers = [n for n in _NUMBER.finditer(lead) if not _in(base + n.start(1), generated)]
-        if kind == "fig":
+        if kind in ("fig", "const", "threshold"):
             experiment, colon, expression = body.partition(":")
             # the number right before the tag, a unit word allowed between them
             last = re.search(r"([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)\s*(%|[A-Za-z]+)?\s*$", lead)
-            if not colon or not last:
+            if kind == "fig" and not colon or not last:
                 problems.append(Problem(path, line, f"figure tag {tag.group(0)!r}: want a number before "
                                         "`<!-- fig EXPERIMENT: EXPRESSION -->`"))
                 continue
             covered.add(base + last.start(1))
             try:
-                value = evaluate(experiment.strip(), expression, tables)
+                if kind == "fig":
+                    value, source = evaluate(experiment.strip(), expression, tables), \
+                        f"the table (results/{experiment.strip()})"
+                else:
+                    value, source = (constant if kind == "const" else threshold)(root, body)
             except CloudbenchError as e:
-                problems.append(Problem(path, line, str(e)))
+                shown = " ".join(tag.group(0).split())
+                problems.append(Problem(path, line, f"{e}, in {shown}" if kind == "fig" else
+                                        f"{kind} tag {shown!r}: {e}"))
+                continue
+            except (ArithmeticError, LookupError, TypeError, ValueError, AttributeError) as e:
+                # a tag's own mistake (harness(nope), a report cell holding a unit): the tag's problem, not a crash
+                problems.append(Problem(path, line, f"figure tag {' '.join(tag.group(0).split())!r}: "
+                                        f"{type(e).__name__}: {e}"))
                 continue
             written = last.group(1)
             if not agrees(written, value, last.group(2) == "%"):
                 shown = f"{value * 100:.6g}%" if last.group(2) == "%" else f"{value:.6g}"
-                problems.append(Problem(path, line, f"{written}{last.group(2) or ''} written, the table "
-                                        f"(results/{experiment.strip()}) says {shown}"))
+                problems.append(Problem(path, line, f"{written}{last.group(2) or ''} written, {source} says {shown}"))
         else:
             if kind in ("probe", "measured"):
                 words = body.split()
@@ -420,6 +558,9 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                 if not _HASH.match(commit):
                     problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
                                             "measured at (a hash)"))
+                elif not tables.is_commit(commit):
+                    problems.append(Problem(path, line, f"{kind} tag {' '.join(tag.group(0).split())!r}: {commit} "
+                                            "is no commit here"))
             covered.update(base + n.start(1) for n in numbers)
     checked = _spans(text, _CHECK_START, _CHECK_END, code)
     comments = [c.span() for c in _COMMENT.finditer(text)]

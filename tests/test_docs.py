@@ -125,8 +125,14 @@ def test_the_tutorial_shows_the_images_as_preview_png_does(monkeypatch):
 
 # The documentation's figures against the committed tables (cloudbench/docfigures.py, `report --check-docs`).
 
-def _toy(tmp_path, text: str):
-    """A repository of one experiment, `toy` (rel_l2 0.001093 for method a, 0.25 for b), and one checked doc."""
+def _git(root, *args) -> str:
+    return subprocess.run(["git", "-c", "user.name=toy", "-c", "user.email=toy@example.org", *args], cwd=root,
+                          check=True, capture_output=True, text=True).stdout.strip()
+
+
+def _toy(tmp_path, text: str, files: dict | None = None):
+    """A git repository of one committed experiment, `toy` (rel_l2 0.001093 for method a, 0.25 for b), with
+    `files` ({path: text}) committed beside it, and one checked doc; `{head}` in the text is the commit."""
     import pandas as pd
 
     from cloudbench import docfigures
@@ -135,6 +141,13 @@ def _toy(tmp_path, text: str):
     pd.DataFrame({"method": ["a", "b"], "rel_l2": [0.001093, 0.25], "frame_ms": [12.4, 30.0],
                   "commit": "0123456789ab", "date": "2026-12-22", "cpu": "toy"}).to_parquet(
         tmp_path / "results" / "toy" / "table.parquet")
+    for name, content in (files or {}).items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(content)
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "add", ".")
+    _git(tmp_path, "commit", "-q", "-m", "toy")
+    text = text.replace("{head}", _git(tmp_path, "rev-parse", "HEAD")[:7])
     (tmp_path / "doc.md").write_text(f"{docfigures._CHECK_START}\n{text}\n{docfigures._CHECK_END}\n")
     return docfigures.check(tmp_path, ["doc.md"])
 
@@ -163,13 +176,14 @@ def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
 
 
 def test_the_cli_names_the_file_line_and_both_values(tmp_path):
-    (tmp_path / "docs").mkdir()
-    (tmp_path / "results").symlink_to(ROOT / "results")
-    (tmp_path / "docs" / "design.md").write_text((ROOT / "docs" / "design.md").read_text())
+    # a clone (sharing the objects): the check reads the tables git tracks and the commits the tags name
+    _git(tmp_path, "clone", "-q", "--shared", str(ROOT), "repo")
+    repo = tmp_path / "repo"
+    (repo / "docs" / "design.md").write_text((ROOT / "docs" / "design.md").read_text())
     readme = (ROOT / "README.md").read_text()
-    (tmp_path / "README.md").write_text(readme.replace("0.65%<!-- fig fig4:", "0.75%<!-- fig fig4:"))
+    (repo / "README.md").write_text(readme.replace("0.65%<!-- fig fig4:", "0.75%<!-- fig fig4:"))
     done = subprocess.run([sys.executable, "-m", "cloudbench.cli", "report", "--check-docs"], capture_output=True,
-                          text=True, cwd=tmp_path, timeout=120)
+                          text=True, cwd=repo, timeout=120)
     assert done.returncode == 1, done.stdout + done.stderr
     assert "README.md:" in done.stderr and "0.75% written, the table (results/fig4) says 0.654" in done.stderr
 
@@ -191,8 +205,8 @@ def test_checking_docs_that_are_not_there_is_one_clear_error(tmp_path):
 def test_a_span_tag_covers_its_own_sentence_only(tmp_path):
     """A `measured` tag accounts for the numbers of its sentence; a figure copied into the sentence before it is
     still a figure with no source."""
-    assert _toy(tmp_path, "Timings vary by 25 to 50% between runs<!-- measured 8c7098f -->.") == []
-    (bad,) = _toy(tmp_path / "x", "SVS runs at 4.2 fps here. Timings vary by 25 to 50%<!-- measured 8c7098f -->.")
+    assert _toy(tmp_path, "Timings vary by 25 to 50% between runs<!-- measured {head} -->.") == []
+    (bad,) = _toy(tmp_path / "x", "SVS runs at 4.2 fps here. Timings vary by 25 to 50%<!-- measured {head} -->.")
     assert bad.message.startswith("4.2: a number in a checked region with no figure tag")
 
 
@@ -208,6 +222,7 @@ def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
     from cloudbench import docfigures
 
     (tmp_path / "results").mkdir()
+    _git(tmp_path, "init", "-q")
     (tmp_path / "doc.md").write_text("SVS is at 0.42% now.\n")
     assert docfigures.check(tmp_path, ["doc.md"]) == []
 
@@ -234,8 +249,8 @@ def test_a_tag_that_selects_nothing_or_too_much_or_reaches_outside_its_grammar_f
 
 
 def test_probe_and_measured_tags_name_a_file_and_a_commit(tmp_path):
-    problems = _toy(tmp_path, "303.1 ms<!-- probe docs/probes/none.py e30699c --> 4.2x<!-- measured soon -->"
-                    " 0.7%<!-- measured 3284e4e -->")
+    problems = _toy(tmp_path, "303.1 ms<!-- probe docs/probes/none.py {head} --> 4.2x<!-- measured soon -->"
+                    " 0.7%<!-- measured {head} -->")
     assert [p.message for p in problems] == ["probe tag names 'docs/probes/none.py', which is not a file",
                                              "measured tag '<!-- measured soon -->': want the commit it was "
                                              "measured at (a hash)"]
@@ -249,3 +264,99 @@ def test_a_stale_generated_block_fails_and_write_docs_brings_it_current(tmp_path
     assert docfigures.check(tmp_path, ["doc.md"]) == []
     assert "| [toy](results/toy/report.md) | 0123456 | 2026-12-22 | toy | 2 | not recorded |" in (
         tmp_path / "doc.md").read_text()
+
+
+def test_only_the_tables_git_tracks_are_read(tmp_path):
+    """CI's quick runs write results/*-quick/ (gitignored) before the docs stage: the runs block and the tags read
+    the committed tables only, and a tag naming an untracked one fails."""
+    import pandas as pd
+
+    from cloudbench import docfigures
+    from cloudbench.errors import CloudbenchError
+
+    bare, tmp_path = tmp_path / "bare", tmp_path / "repo"
+    _toy(tmp_path, "")
+    (tmp_path / "results" / "x-quick").mkdir()
+    pd.DataFrame({"method": ["a"], "rel_l2": [0.5], "commit": "fedcba987654", "date": "2026-12-23",
+                  "cpu": "quick"}).to_parquet(tmp_path / "results" / "x-quick" / "table.parquet")
+    runs = docfigures._runs(tmp_path)
+    assert "toy" in runs and "x-quick" not in runs
+    (tmp_path / "doc.md").write_text(f"{docfigures._CHECK_START}\n<!-- generated: runs -->\n{runs}\n"
+                                     f"<!-- end generated -->\n0.5<!-- fig x-quick: one(rel_l2) -->\n"
+                                     f"{docfigures._CHECK_END}\n")
+    (bad,) = docfigures.check(tmp_path, ["doc.md"])
+    assert bad.line == 7 and "x-quick" in bad.message and "no committed table" in bad.message
+    bare.mkdir()  # not a git checkout: one clear error
+    with pytest.raises(CloudbenchError, match="git ls-files .* from a git checkout"):
+        docfigures._runs(bare)
+
+
+def test_a_number_glued_to_its_unit_is_one_number(tmp_path):
+    """4.1x was read as 4 (then taken for a version's) and 12.5ms not at all: both are results to tag; a
+    dimension, a hash and a setting stay no result."""
+    problems = _toy(tmp_path, "SVS is 9.87x faster than BR. A frame costs 12.5ms, 3.7% of it in 64x64 and "
+                    "128x128x64 (8-bit, 3-D, 200 slices, 4096spp, 8c7098f).")
+    assert [p.message.split(":")[0] for p in problems] == ["9.87", "12.5", "3.7"]
+    assert _toy(tmp_path / "x", 'SVS is 2.4x<!-- fig toy: one(frame_ms, method="b") / one(frame_ms, method="a") '
+                "--> faster.") == []
+
+
+def test_a_list_items_indented_paragraph_is_prose(tmp_path):
+    """Markdown reads an indented paragraph after a list item as the item's; an indented block after prose and a
+    fenced block stay code."""
+    tagged = _toy(tmp_path, '1. An item.\n\n    SVS is within 9.99%<!-- fig toy: one(rel_l2, method="a") -->.')
+    assert [p.message for p in tagged] == ["9.99% written, the table (results/toy) says 0.1093%"]
+    for i, item in enumerate(["1.", "-", "*", "+"]):
+        (bad,) = _toy(tmp_path / str(i), f"{item} An item.\n\n    SVS is within 9.99% here.\n")
+        assert bad.message.startswith("9.99: a number") and bad.line == 4
+    assert _toy(tmp_path / "code", "Prose.\n\n    f = 3.5 * 7.25\n\n```\n- 4.5\n\n    8.5\n```\n") == []
+
+
+def test_a_span_tag_names_a_commit_of_the_repository(tmp_path):
+    (bad, probe) = _toy(tmp_path, "4.2x<!-- measured deadbee --> and 3.1%<!-- probe doc.md 0badc0de -->.")
+    assert bad.line == 2 and bad.message == "measured tag '<!-- measured deadbee -->': deadbee is no commit here"
+    assert probe.message == "probe tag '<!-- probe doc.md 0badc0de -->': 0badc0de is no commit here"
+
+
+def test_const_and_threshold_tags_read_the_code_and_the_thresholds(tmp_path):
+    files = {"experiments/x.py": "import math\n\nBIAS = 0.36  # a comment\nNAMED: float = 1 / 3\n",
+             "experiments/thresholds.toml": '[[check]]\nname = "gate"\nmax = 0.0050  # measured 0.0033\n'}
+    good = ("a bias of 0.36<!-- const experiments/x.py:BIAS -->, a third, 0.333<!-- const experiments/x.py:NAMED -->"
+            ", at most 0.0050<!-- threshold gate -->")
+    assert _toy(tmp_path, good, files) == []
+    bad = _toy(tmp_path / "x", "0.37<!-- const experiments/x.py:BIAS --> 0.0060<!-- threshold gate --> "
+               "1.5<!-- const experiments/x.py:NONE --> 2.5<!-- threshold none --> 3.5<!-- const nofile.py:A -->",
+               files)
+    assert [p.message for p in bad] == [
+        "0.37 written, experiments/x.py:BIAS says 0.36",
+        "0.0060 written, the threshold 'gate' (experiments/thresholds.toml) says 0.005",
+        "const tag '<!-- const experiments/x.py:NONE -->': experiments/x.py has no top-level NONE = <number>",
+        "threshold tag '<!-- threshold none -->': experiments/thresholds.toml has no case 'none' with a max",
+        "const tag '<!-- const nofile.py:A -->': nofile.py is not a file"]
+
+
+def test_every_bad_tag_is_one_problem_naming_its_line(tmp_path):
+    """Before, harness(nope) raised KeyError and report() on a cell holding a unit ValueError, out of the check."""
+    files = {"results/toy/harness.json": '{"wall_s": 12.0}',
+             "results/toy/report.md": "| method | ms |\n|:--|--:|\n| a | 12 ms |\n\n---\nRows: 2. "
+                                      "Commit(s): 0123456789ab. Renderer(s): toy. CPU: toy.\n"}
+    problems = _toy(tmp_path, "12<!-- fig toy: harness(nope) -->\n\n12<!-- fig toy: report(ms, method=\"a\") -->\n"
+                    "\n12<!-- fig toy: min(rel_l2, method__gt=\"x\") -->", files)
+    assert [p.line for p in problems] == [2, 4, 6]
+    assert "harness(nope)" in problems[0].message and "'nope'" in problems[0].message
+    assert "report(ms" in problems[1].message and "'12 ms'" in problems[1].message
+    assert "min(rel_l2" in problems[2].message
+
+
+def test_a_report_read_by_a_tag_agrees_with_its_table(tmp_path):
+    """The footer's rows and commits tie report.md to table.parquet; a report left from another run fails."""
+    report = ("| method | rel_l2 |\n|:--|--:|\n| a | 0.0011 |\n\n---\nRows: {rows}. Commit(s): {commits}. "
+              "Renderer(s): toy. CPU: toy.\n")
+    tag = '0.0011<!-- fig toy: report(rel_l2, method="a") -->'
+    good = {"results/toy/report.md": report.format(rows=2, commits="0123456789ab")}
+    assert _toy(tmp_path, tag, good) == []
+    for i, (rows, commits) in enumerate([(3, "0123456789ab"), (2, "0123456789ab, fedcba987654"), (2, "abc")]):
+        (bad,) = _toy(tmp_path / str(i), tag, {"results/toy/report.md": report.format(rows=rows, commits=commits)})
+        assert "results/toy/report.md" in bad.message and "table.parquet" in bad.message, bad.message
+    (bad,) = _toy(tmp_path / "none", tag, {"results/toy/report.md": "| method | rel_l2 |\n|:--|--:|\n| a | 0.0011 |\n"})
+    assert "no footer" in bad.message
