@@ -61,8 +61,8 @@ DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
 SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "light slices", "frames", "frame",
-                 "texels", "texel", "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers", "samples per pixel",
-                 "bits", "bit", "cells", "seeds", "repetitions")
+                 "texels", "texel", "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers",
+                 "samples per pixel", "bits", "bit", "cells", "seeds", "repetitions")
 
 # A number, whole (no digit and no decimal part after it) and with the letters of a unit glued on allowed ("4.1x",
 # "12.5ms": one number; "64x64" and a hash such as 8c7098f: none).
