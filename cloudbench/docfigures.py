@@ -382,6 +382,16 @@ def _code_blocks(text: str) -> list[tuple[int, int]]:
     return spans
 
 
+def _code(text: str) -> list[tuple[int, int]]:
+    """Code blocks and `code` spans. A span may wrap a line within its paragraph (markdown's, and read one line at
+    a time its backticks would pair across the text between them); a fence's backticks are no span's."""
+    blocks = _code_blocks(text)
+    masked = list(text)
+    for a, b in blocks:
+        masked[a:b] = " " * (b - a)
+    return [c.span() for c in re.finditer(r"`(?:[^`\n]|\n(?![ \t]*\n))*`", "".join(masked))] + blocks
+
+
 def _line_of(text: str, pos: int) -> int:
     return text.count("\n", 0, pos) + 1
 
@@ -489,7 +499,7 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
     """Every problem with the figures of one markdown text."""
     problems: list[Problem] = []
     # markers and tags quoted in `code` (as in the docs that describe them) are text, not markers
-    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
+    code = _code(text)
     generated = []
     for m in _GEN_START.finditer(text):
         if _in(m.start(), code):
@@ -594,7 +604,7 @@ def write(root: Path = Path("."), docs=DOCS) -> list[str]:
         path = root / doc
         text = path.read_text()
         parts, i = [], 0
-        code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
+        code = _code(text)
         for m in _GEN_START.finditer(text):
             end = text.find(_GEN_END, m.end())
             if end < 0 or m.group(1) not in GENERATORS or _in(m.start(), code):
