@@ -166,7 +166,7 @@ def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
     from cloudbench import docfigures
 
     text = (ROOT / "README.md").read_text()
-    tag = '0.0069<!-- fig animation: max(largest_jump, method="svs", sequence="orbit") -->'
+    tag = '0.0069<!-- fig animation: one(largest_jump, method="svs", sequence="orbit") -->'
     assert tag in text
     planted = text.replace(tag, tag.replace("0.0069", "0.0079"))
     problems = docfigures.check_text(planted, "README.md", docfigures.Tables(ROOT), ROOT)
