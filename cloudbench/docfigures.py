@@ -6,8 +6,9 @@ comment invisibly; spaces and one unit word may sit between the number and the c
     SVS is within 0.65%<!-- fig fig4: one(rel_l2, method="svs") --> in 248 ms<!-- fig fig4: one(frame_ms,
     method="svs") -->
 
-`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet. The expression is arithmetic (+ - * / **,
-numbers, parentheses) over selections:
+`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet, one git tracks (CI's quick runs write
+gitignored results/*-quick*/ tables before the docs are checked: they are no source). The expression is
+arithmetic (+ - * / **, numbers, parentheses) over selections:
 - `one(COLUMN, **where)`: the selected rows hold one value of COLUMN (else an error: select further);
 - `median`, `mean`, `min`, `max`, `sum` (COLUMN, **where): over the selected rows, NaN left out;
 - `count(**where)`: the number of selected rows;
@@ -16,6 +17,7 @@ numbers, parentheses) over selections:
   table in results/EXPERIMENT/report.md that has the column and matches (with `after`: only the first table
   after the first line holding that text);
 - `said(PHRASE, after=None)`: the first number after PHRASE in the report's text.
+A report read so must end with its footer (report.footer), whose rows and commits must be its table's.
 A `where` keyword is a column equal to the value (`method="svs"`), in a list (`method=["svs", "half_angle"]`),
 or compared through a suffix (`frame__gt=0`, `__ge`, `__lt`, `__le`, `__ne`); `=None` selects empty cells.
 
@@ -26,20 +28,26 @@ other unit is the expression's to match (`memory_bytes / 1e6` for MB, `frame_ms 
 Three other tags declare a number that no committed table holds, each covering the untagged numbers before it
 back to the previous comment or the start of its sentence, list item or paragraph (a table is one paragraph):
 
-    <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file must exist, the commit be a hash
+    <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file and the commit must exist
     <!-- measured COMMIT -->                   measured at (or recorded by) that commit, in no committed table
     <!-- setting -->                           a parameter of the scene or the run, not a result
+
+Two more compare the number right before them, as `fig` does, with the code:
+
+    <!-- const FILE:NAME -->                   a top-level NAME = <number> of FILE (read with ast, not imported)
+    <!-- threshold CASE -->                    the `max` of CASE in experiments/thresholds.toml
 
 Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME (GENERATORS)
 writes from the tables: `--write-docs` rewrites it, and the check fails where it is stale.
 
+A number is whole, with the letters of its unit glued on ("4.1x", "12.5ms" and "3.7%" are 4.1, 12.5 and 3.7).
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
-in `code`, code blocks, links and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
-versions, headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
-number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
+in `code`, code blocks (a list item's indented paragraph is prose), links and comments; ordinals (95th); dates
+(2026-12-22); hashes (4863454, 05130ed); section signs, issue numbers, versions, headings' numbers and citations'
+years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
 1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
-slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D).
+slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D, 4x slices).
 """
 
 from __future__ import annotations
