@@ -45,9 +45,10 @@ Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number mus
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
 in `code`, code blocks (a list item's indented paragraph is prose), links and comments; ordinals (95th); dates
 (2026-12-22); hashes (4863454, 05130ed); section signs, issue numbers, versions, headings' numbers and citations'
-years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
-1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
-slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D, 4x slices).
+years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a number right after `=`, `/`,
+`sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3, 1 : 2); the integers 0, 1 and
+2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200 slices, 4096 spp, 24 frames,
+8-texel, 4 pi, 3-D, 4x slices).
 """
 
 from __future__ import annotations
