@@ -299,6 +299,13 @@ def test_a_number_glued_to_its_unit_is_one_number(tmp_path):
     assert [p.message.split(":")[0] for p in problems] == ["9.87", "12.5", "3.7"]
     assert _toy(tmp_path / "x", 'SVS is 2.4x<!-- fig toy: one(frame_ms, method="b") / one(frame_ms, method="a") '
                 "--> faster.") == []
+    assert _toy(tmp_path / "y", "The 95th percentile at 05130ed, 4x slices.") == []
+
+
+def test_a_code_span_may_wrap_a_line(tmp_path):
+    """Read a line at a time, the backticks of a wrapped span paired across the prose between two spans."""
+    (bad,) = _toy(tmp_path, "Run (`cloudbench render\n--frame K` at 4.5 fps, `seed`) and `f = 3.5`.")
+    assert bad.message.startswith("4.5: a number") and bad.line == 3
 
 
 def test_a_list_items_indented_paragraph_is_prose(tmp_path):
