@@ -86,7 +86,7 @@ _CHECK_END = "<!-- figures: end -->"
 # Where a span tag's reach starts: a paragraph, a list item or a sentence (a full stop after a word and before a
 # space, so neither a decimal nor a dot product ends one). A figure added by hand to another sentence stays out.
 _PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] |(?<=\S)[.!?][)]?\s")
-_PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon)"
+_PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon|Dr\.Jit)"
 _HASH = re.compile(r"^[0-9a-f]{7,40}$")
 
 
@@ -434,13 +434,15 @@ def _whitelisted(text: str, m: re.Match) -> bool:
     token = m.group(1)
     if re.match(r"-\d\d-\d\d", after) or re.search(r"\d{4}-(\d\d-)?$", before):  # a date
         return True
-    if re.search(r"(§[\d.]*|\bissues? )$", before):  # a section, an issue
+    if re.search(r"(§[\d.]*|\bissues? |\bversions? )$", before):  # a section, an issue, a version
         return True
     if re.match(r"x\d", after) or re.search(r"\dx$", before):  # a dimension
         return True
     if re.search(r"(=|/|sqrt\(|\^-?)\s*$", before):  # a parameter's value, a denominator, an exponent
         return True
-    if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
+    # the integers of a fraction or a ratio (1/3, 1 : 2, 1:2); not a figure after a label's colon (64x64x32: 0.33)
+    if "." not in token and (re.match(r"\s*/\s*\d|(\s+:\s*|:)\d", after)
+                             or re.search(r"\d\s*/\s*$|\d(\s+:\s*|:)$", before)):
         return True
     if re.search(r"(^|\n)#+ [\d.]*$", before) or re.fullmatch(r"(19|20)\d\d", token) and (
             re.search(r"([A-Z][a-z]+|et al\.|E) $", before) or re.search(r"\($", before) and after.startswith(")")):

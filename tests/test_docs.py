@@ -156,7 +156,10 @@ def test_the_docs_figures_agree_with_the_committed_tables():
     from cloudbench import docfigures
 
     assert docfigures.check(ROOT) == []
-    assert (ROOT / "README.md").read_text().count("<!-- fig ") > 100  # the results section is tagged, not skipped
+    readme = (ROOT / "README.md").read_text()
+    assert readme.count("<!-- fig ") > 100  # the results section is tagged, not skipped
+    assert readme.index(docfigures._CHECK_START) < readme.index("## Quick start") and readme.rstrip().endswith(
+        docfigures._CHECK_END) and readme.count(docfigures._CHECK_START) == 1  # the README is checked whole
     design = (ROOT / "docs" / "design.md").read_text()  # the design document is checked whole
     assert design.index(docfigures._CHECK_START) < design.index("## 1. ") and design.rstrip().endswith(
         docfigures._CHECK_END) and design.count(docfigures._CHECK_START + "\n") == 1  # (§8.6 quotes it)
@@ -299,7 +302,9 @@ def test_a_number_glued_to_its_unit_is_one_number(tmp_path):
     assert [p.message.split(":")[0] for p in problems] == ["9.87", "12.5", "3.7"]
     assert _toy(tmp_path / "x", 'SVS is 2.4x<!-- fig toy: one(frame_ms, method="b") / one(frame_ms, method="a") '
                 "--> faster.") == []
-    assert _toy(tmp_path / "y", "The 95th percentile at 05130ed, 4x slices.") == []
+    assert _toy(tmp_path / "y", "The 95th percentile at 05130ed, 4x slices, Dr.Jit 1.5, version 10.0.") == []
+    (bad,) = _toy(tmp_path / "z", "A ratio of 1 : 3 or 1:3 or 1/3, where a label's colon (64x64x32: 0.33 s) is none.")
+    assert bad.message.startswith("0.33: a number")
 
 
 def test_a_code_span_may_wrap_a_line(tmp_path):
