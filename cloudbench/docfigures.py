@@ -152,6 +152,11 @@ class Tables:
             self._commits[commit] = _git(self.root, "cat-file", "-e", f"{commit}^{{commit}}").returncode == 0
         return self._commits[commit]
 
+    def shallow(self) -> bool:
+        """A shallow clone lacks the older commits the tags name: its check says so rather than blame the tag."""
+        done = _git(self.root, "rev-parse", "--is-shallow-repository")
+        return done.stdout.decode().strip() == "true"
+
     def table(self, experiment: str):
         import pandas as pd
 
@@ -580,8 +585,10 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                     problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
                                             "measured at (a hash)"))
                 elif not tables.is_commit(commit):
+                    shallow = " (this is a shallow clone: fetch the history, git fetch --unshallow)" \
+                        if tables.shallow() else ""
                     problems.append(Problem(path, line, f"{kind} tag {' '.join(tag.group(0).split())!r}: {commit} "
-                                            "is no commit here"))
+                                            f"is no commit here{shallow}"))
             covered.update(base + n.start(1) for n in numbers)
     checked = _spans(text, _CHECK_START, _CHECK_END, code)
     comments = [c.span() for c in _COMMENT.finditer(text)]
