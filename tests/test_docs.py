@@ -282,13 +282,15 @@ def test_only_the_tables_git_tracks_are_read(tmp_path):
     (tmp_path / "results" / "x-quick").mkdir()
     pd.DataFrame({"method": ["a"], "rel_l2": [0.5], "commit": "fedcba987654", "date": "2026-12-23",
                   "cpu": "quick"}).to_parquet(tmp_path / "results" / "x-quick" / "table.parquet")
+    (tmp_path / "results" / "x-quick" / "harness.json").write_text('{"wall_s": 5.0}')
     runs = docfigures._runs(tmp_path)
     assert "toy" in runs and "x-quick" not in runs
     (tmp_path / "doc.md").write_text(f"{docfigures._CHECK_START}\n<!-- generated: runs -->\n{runs}\n"
-                                     f"<!-- end generated -->\n0.5<!-- fig x-quick: one(rel_l2) -->\n"
-                                     f"{docfigures._CHECK_END}\n")
-    (bad,) = docfigures.check(tmp_path, ["doc.md"])
-    assert bad.line == 7 and "x-quick" in bad.message and "no committed table" in bad.message
+                                     f"<!-- end generated -->\n0.5<!-- fig x-quick: one(rel_l2) -->\n\n"
+                                     f"5<!-- fig x-quick: harness(wall_s) -->\n{docfigures._CHECK_END}\n")
+    problems = docfigures.check(tmp_path, ["doc.md"])
+    assert [p.line for p in problems] == [7, 9]
+    assert all("x-quick" in p.message and "no committed table" in p.message for p in problems)
     bare.mkdir()  # not a git checkout: one clear error
     with pytest.raises(CloudbenchError, match="git ls-files .* from a git checkout"):
         docfigures._runs(bare)
