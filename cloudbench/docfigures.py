@@ -215,7 +215,6 @@ class Tables:
         return tables
 
     def harness(self, experiment: str) -> dict:
-        self.table(experiment)  # a quick run's harness.json is no source either
         path = self.root / "results" / experiment / "harness.json"
         if not path.exists():
             raise CloudbenchError(f"figure tag: experiment {experiment!r} has no harness.json at {path}")
