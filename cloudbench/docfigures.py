@@ -73,10 +73,9 @@ SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "ligh
                  "texels", "texel", "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers",
                  "samples per pixel", "bits", "bit", "cells", "seeds", "repetitions")
 
-# A number, whole (no digit and no decimal part after it) and with the letters of a unit glued on allowed ("4.1x",
-# "12.5ms": one number; "64x64" and a hash such as 8c7098f: none).
-_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?!\.?\d)"
-                     r"(?=[^\W\d_]*(?![\w]))")
+# A number with the letters of a unit glued on allowed ("4.1x", "12.5ms": one number, not 4 then a version's .1);
+# letters then a digit make no number ("64x64", a hash such as 8c7098f).
+_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?=[^\W\d_]*(?![\w]))")
 _TAG = re.compile(r"<!--\s*(fig|probe|measured|setting|const|threshold)\b(.*?)-->", re.S)
 _COMMENT = re.compile(r"<!--.*?-->", re.S)
 _GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
