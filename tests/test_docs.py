@@ -225,7 +225,6 @@ def test_a_number_outside_a_checked_region_is_not_read(tmp_path):
     from cloudbench import docfigures
 
     (tmp_path / "results").mkdir()
-    _git(tmp_path, "init", "-q")
     (tmp_path / "doc.md").write_text("SVS is at 0.42% now.\n")
     assert docfigures.check(tmp_path, ["doc.md"]) == []
 
