@@ -363,8 +363,8 @@ _ITEM = re.compile(r"[ \t]*(?:[-*+]|\d+[.)])[ \t]")
 
 def _code_blocks(text: str) -> list[tuple[int, int]]:
     """Fenced blocks, and indented ones (4 spaces after a blank line): formulas and commands, not results. Inside a
-    list (after an item of -, *, + or N., to the next line that is neither indented nor blank) an indented paragraph
-    is the item's continuation, prose, as markdown renders it; a code block there is indented 8."""
+    list (after an item of -, *, + or N., to the next unindented line after a blank one) an indented paragraph is
+    the item's continuation, prose, as markdown renders it; a code block there is indented 8."""
     spans = [m.span() for m in re.finditer(r"^```.*?^```", text, re.S | re.M)]
     in_list, blank, block = False, True, None
     pos = 0
