@@ -6,8 +6,9 @@ comment invisibly; spaces and one unit word may sit between the number and the c
     SVS is within 0.65%<!-- fig fig4: one(rel_l2, method="svs") --> in 248 ms<!-- fig fig4: one(frame_ms,
     method="svs") -->
 
-`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet. The expression is arithmetic (+ - * / **,
-numbers, parentheses) over selections:
+`fig EXPERIMENT: EXPRESSION` reads results/EXPERIMENT/table.parquet, one git tracks (CI's quick runs write
+gitignored results/*-quick*/ tables before the docs are checked: they are no source). The expression is
+arithmetic (+ - * / **, numbers, parentheses) over selections:
 - `one(COLUMN, **where)`: the selected rows hold one value of COLUMN (else an error: select further);
 - `median`, `mean`, `min`, `max`, `sum` (COLUMN, **where): over the selected rows, NaN left out;
 - `count(**where)`: the number of selected rows;
@@ -16,6 +17,7 @@ numbers, parentheses) over selections:
   table in results/EXPERIMENT/report.md that has the column and matches (with `after`: only the first table
   after the first line holding that text);
 - `said(PHRASE, after=None)`: the first number after PHRASE in the report's text.
+A report read so must end with its footer (report.footer), whose rows and commits must be its table's.
 A `where` keyword is a column equal to the value (`method="svs"`), in a list (`method=["svs", "half_angle"]`),
 or compared through a suffix (`frame__gt=0`, `__ge`, `__lt`, `__le`, `__ne`); `=None` selects empty cells.
 
@@ -26,20 +28,27 @@ other unit is the expression's to match (`memory_bytes / 1e6` for MB, `frame_ms 
 Three other tags declare a number that no committed table holds, each covering the untagged numbers before it
 back to the previous comment or the start of its sentence, list item or paragraph (a table is one paragraph):
 
-    <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file must exist, the commit be a hash
+    <!-- probe docs/probes/NAME.py COMMIT -->   a probe's figure: the file and the commit must exist
     <!-- measured COMMIT -->                   measured at (or recorded by) that commit, in no committed table
     <!-- setting -->                           a parameter of the scene or the run, not a result
+
+Two more compare the number right before them, as `fig` does, with the code:
+
+    <!-- const FILE:NAME -->                   a top-level NAME = <number> of FILE (read with ast, not imported)
+    <!-- threshold CASE -->                    the `max` of CASE in experiments/thresholds.toml
 
 Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME (GENERATORS)
 writes from the tables: `--write-docs` rewrites it, and the check fails where it is stale.
 
+A number is whole, with the letters of its unit glued on ("4.1x", "12.5ms" and "3.7%" are 4.1, 12.5 and 3.7).
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
 the simple rules below see as no result, so that a figure copied in by hand fails the check. The rules: numbers
-in `code`, code blocks, links and comments; dates (2026-12-22); hashes (4863454); section signs, issue numbers,
-versions, headings' numbers and citations' years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a
-number right after `=`, `/`, `sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3,
-1 : 2); the integers 0, 1 and 2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200
-slices, 4096 spp, 24 frames, 8-texel, 4 pi, 3-D).
+in `code`, code blocks (a list item's indented paragraph is prose), links and comments; ordinals (95th); dates
+(2026-12-22); hashes (4863454, 05130ed); section signs, issue numbers, versions, headings' numbers and citations'
+years (§14.3, issue 21, Kniss et al. 2003); dimensions (64x64, 128x128x64); a number right after `=`, `/`,
+`sqrt(` or `^` (g = 0.8, phi / 2, 2^-11); the integers of a fraction or ratio (1/3, 1 : 2); the integers 0, 1 and
+2 (formulas: f = 1 .. N-1); and a number followed by a word of SETTING_UNITS (200 slices, 4096 spp, 24 frames,
+8-texel, 4 pi, 3-D, 4x slices).
 """
 
 from __future__ import annotations
@@ -49,6 +58,8 @@ import json
 import math
 import operator
 import re
+import subprocess
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,12 +69,14 @@ from cloudbench.errors import CloudbenchError
 DOCS = ("README.md", "docs/design.md")
 
 # Words that, after a number, say it is a setting of the run rather than something it measured.
-SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "frames", "frame", "texels", "texel",
-                 "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers", "samples per pixel",
-                 "bits", "bit", "cells", "seeds", "repetitions")
+SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "light slices", "frames", "frame",
+                 "texels", "texel", "layers", "layer", "cores", "core", "degrees", "pi", "d", "workers",
+                 "samples per pixel", "bits", "bit", "cells", "seeds", "repetitions")
 
-_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?![\w])")
-_TAG = re.compile(r"<!--\s*(fig|probe|measured|setting)\b(.*?)-->", re.S)
+# A number with the letters of a unit glued on allowed ("4.1x", "12.5ms": one number, not 4 then a version's .1);
+# letters then a digit make no number ("64x64", a hash such as 8c7098f).
+_NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?=[^\W\d_]*(?![\w]))")
+_TAG = re.compile(r"<!--\s*(fig|probe|measured|setting|const|threshold)\b(.*?)-->", re.S)
 _COMMENT = re.compile(r"<!--.*?-->", re.S)
 _GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
 _GEN_END = "<!-- end generated -->"
@@ -72,7 +85,7 @@ _CHECK_END = "<!-- figures: end -->"
 # Where a span tag's reach starts: a paragraph, a list item or a sentence (a full stop after a word and before a
 # space, so neither a decimal nor a dot product ends one). A figure added by hand to another sentence stays out.
 _PARAGRAPH = re.compile(r"\n[ \t]*\n|\n[ \t]*[-*] |(?<=\S)[.!?][)]?\s")
-_PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon)"
+_PRODUCT = r"\b(Mitsuba|Debian|OpenVDB|Python|LLVM|Mesa|OpenGL|CUDA|Radeon|Dr\.Jit)"
 _HASH = re.compile(r"^[0-9a-f]{7,40}$")
 
 
@@ -102,20 +115,55 @@ def agrees(written: str, value: float, percent: bool = False) -> bool:
     return math.isfinite(value) and abs(w - value) <= tol * (1 + 1e-9) + 1e-15
 
 
+def _git(root: Path, *args: str) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, timeout=60)
+    except OSError as e:  # no git on the PATH
+        raise CloudbenchError(f"the docs check needs git (git {' '.join(args)} in {root}): {e}") from None
+
+
+def committed_tables(root: Path) -> list[str]:
+    """The experiments whose results/EXPERIMENT/table.parquet git tracks. CI's quick runs write gitignored
+    results/*-quick*/ tables before the docs stage; they are no source for the docs."""
+    done = _git(root, "ls-files", "-z", "--", "results/*/table.parquet")
+    if done.returncode:
+        raise CloudbenchError(f"git ls-files in {root.resolve()} failed ({done.stderr.decode().strip()}): the docs "
+                              "are checked against the tables git tracks, from a git checkout")
+    return sorted(Path(p).parent.name for p in done.stdout.decode().split("\0") if p)
+
+
 class Tables:
     """The committed tables of results/, read once each."""
 
     def __init__(self, root: Path):
         self.root = root
         self._tables: dict = {}
+        self._committed: list[str] | None = None
+        self._commits: dict[str, bool] = {}
+
+    def committed(self) -> list[str]:
+        if self._committed is None:
+            self._committed = committed_tables(self.root)
+        return self._committed
+
+    def is_commit(self, commit: str) -> bool:
+        if commit not in self._commits:
+            self._commits[commit] = _git(self.root, "cat-file", "-e", f"{commit}^{{commit}}").returncode == 0
+        return self._commits[commit]
+
+    def shallow(self) -> bool:
+        """A shallow clone lacks the older commits the tags name: its check says so rather than blame the tag."""
+        done = _git(self.root, "rev-parse", "--is-shallow-repository")
+        return done.stdout.decode().strip() == "true"
 
     def table(self, experiment: str):
         import pandas as pd
 
         if experiment not in self._tables:
             path = self.root / "results" / experiment / "table.parquet"
-            if not path.exists():
-                raise CloudbenchError(f"figure tag: experiment {experiment!r} has no committed table at {path}")
+            if experiment not in self.committed():
+                raise CloudbenchError(f"figure tag: experiment {experiment!r} has no committed table at {path} "
+                                      "(one git does not track, as a quick run's, is no source)")
             self._tables[experiment] = pd.read_parquet(path)
         return self._tables[experiment]
 
@@ -123,7 +171,25 @@ class Tables:
         path = self.root / "results" / experiment / "report.md"
         if not path.exists():
             raise CloudbenchError(f"figure tag: experiment {experiment!r} has no report at {path}")
-        return path.read_text()
+        text = path.read_text()
+        self._footer(experiment, text)
+        return text
+
+    def _footer(self, experiment: str, text: str) -> None:
+        """The report's footer names its table's rows and commits (report.footer): a report from another run than
+        the table's fails. A cell edited by hand would still agree."""
+        found = re.findall(r"^Rows: (\d+)\. Commit\(s\): ([^.]*)\.", text, re.M)
+        name = f"results/{experiment}/report.md"
+        if not found:
+            raise CloudbenchError(f"figure tag: {name} has no footer (Rows: N. Commit(s): ...) to tie it to its "
+                                  "table.parquet")
+        t = self.table(experiment)
+        rows, commits = int(found[-1][0]), sorted(c.strip() for c in found[-1][1].split(",") if c.strip())
+        want = sorted({str(c) for c in t["commit"].dropna()}) if "commit" in t else []
+        if rows != len(t) or commits != want:
+            raise CloudbenchError(f"figure tag: {name} says {rows} rows from {', '.join(commits) or 'no commit'}, "
+                                  f"its table.parquet holds {len(t)} from {', '.join(want) or 'no commit'}: "
+                                  f"regenerate the report (cloudbench report {experiment})")
 
     def report(self, experiment: str, after: str | None = None) -> list:
         """The markdown tables of results/EXPERIMENT/report.md (those after the first line holding `after`), each
@@ -276,7 +342,7 @@ def _runs(root: Path) -> str:
     import pandas as pd
 
     lines = ["| experiment | commit | date | cpu | rows | wall time |", "|:--|:--|:--|:--|--:|--:|"]
-    for path in sorted((root / "results").glob("*/table.parquet")):
+    for path in (root / "results" / name / "table.parquet" for name in committed_tables(root)):
         t = pd.read_parquet(path, columns=["commit", "date", "cpu"])
         harness = path.parent / "harness.json"
         wall = f"{json.loads(harness.read_text())['wall_s']:.0f} s" if harness.exists() else "not recorded"
@@ -292,12 +358,51 @@ def _runs(root: Path) -> str:
 GENERATORS = {"runs": _runs}
 
 
+_ITEM = re.compile(r"[ \t]*(?:[-*+]|\d+[.)])[ \t]")
+
+
 def _code_blocks(text: str) -> list[tuple[int, int]]:
-    """Fenced blocks, and indented ones (4 spaces after a blank line, so a list item's continuation is not one):
-    formulas and commands, not results."""
+    """Fenced blocks, and indented ones (4 spaces after a blank line): formulas and commands, not results. Inside a
+    list (after an item of -, *, + or N., to the next unindented line after a blank one) an indented paragraph is
+    the item's continuation, prose, as markdown renders it; a code block there is indented 8."""
     spans = [m.span() for m in re.finditer(r"^```.*?^```", text, re.S | re.M)]
-    spans += [m.span() for m in re.finditer(r"(?<=\n\n)(?:(?:    |\t)(?![-*] ).*\n(?:[ \t]*\n)*)+", text)]
+    in_list, blank, block = False, True, None
+    pos = 0
+    for line in text.splitlines(keepends=True):
+        start, pos = pos, pos + len(line)
+        if _in(start, spans):
+            continue
+        body = line.rstrip("\n")
+        if not body.strip():
+            blank = True
+            continue
+        indent = len(body.expandtabs(4)) - len(body.expandtabs(4).lstrip())
+        item = _ITEM.match(body)
+        code = indent >= (8 if in_list else 4) and not item and (blank or block is not None)
+        if code:
+            block = (block[0] if block else start, pos)
+        else:
+            if block:
+                spans.append(block)
+            block = None
+            if item:
+                in_list = True
+            elif indent == 0 and blank:  # a line right after an item continues it (markdown's lazy line)
+                in_list = False
+        blank = False
+    if block:
+        spans.append(block)
     return spans
+
+
+def _code(text: str) -> list[tuple[int, int]]:
+    """Code blocks and `code` spans. A span may wrap a line within its paragraph (markdown's, and read one line at
+    a time its backticks would pair across the text between them); a fence's backticks are no span's."""
+    blocks = _code_blocks(text)
+    masked = list(text)
+    for a, b in blocks:
+        masked[a:b] = " " * (b - a)
+    return [c.span() for c in re.finditer(r"`(?:[^`\n]|\n(?![ \t]*\n))*`", "".join(masked))] + blocks
 
 
 def _line_of(text: str, pos: int) -> int:
@@ -333,13 +438,15 @@ def _whitelisted(text: str, m: re.Match) -> bool:
     token = m.group(1)
     if re.match(r"-\d\d-\d\d", after) or re.search(r"\d{4}-(\d\d-)?$", before):  # a date
         return True
-    if re.search(r"(§[\d.]*|\bissues? )$", before):  # a section, an issue
+    if re.search(r"(§[\d.]*|\bissues? |\bversions? )$", before):  # a section, an issue, a version
         return True
     if re.match(r"x\d", after) or re.search(r"\dx$", before):  # a dimension
         return True
     if re.search(r"(=|/|sqrt\(|\^-?)\s*$", before):  # a parameter's value, a denominator, an exponent
         return True
-    if re.match(r"\s*(/|:)\s*\d", after) and "." not in token or re.search(r"\d\s*(/|:)\s*$", before):
+    # the integers of a fraction or a ratio (1/3, 1 : 2, 1:2); not a figure after a label's colon (64x64x32: 0.33)
+    if "." not in token and (re.match(r"\s*/\s*\d|(\s+:\s*|:)\d", after)
+                             or re.search(r"\d\s*/\s*$|\d(\s+:\s*|:)$", before)):
         return True
     if re.search(r"(^|\n)#+ [\d.]*$", before) or re.fullmatch(r"(19|20)\d\d", token) and (
             re.search(r"([A-Z][a-z]+|et al\.|E) $", before) or re.search(r"\($", before) and after.startswith(")")):
@@ -353,15 +460,61 @@ def _whitelisted(text: str, m: re.Match) -> bool:
         return True
     if len(token) >= 7 and token.isdigit():  # an all-digit commit hash (no result here is written this way)
         return True
-    words = after.lstrip(" \n-").lower()
+    if re.fullmatch(r"[0-9a-f]{7,40}", token + re.match(r"[a-z]*", after).group()):  # a hash: 05130ed
+        return True
+    if re.match(r"(st|nd|rd|th)\b", after):  # an ordinal (the 95th percentile)
+        return True
+    words = re.sub(r"^x\s", "", after).lstrip(" \n-").lower()  # a multiple of a setting: 4x slices
     return any(re.match(re.escape(u) + r"\b", words) for u in SETTING_UNITS)
+
+
+def constant(root: Path, body: str) -> tuple[float, str]:
+    """`const FILE:NAME`: the number a top-level `NAME = ...` of FILE assigns (read with ast, not imported: the
+    module's imports are no part of the check); arithmetic over numbers (1 / 3) allowed."""
+    file, _, name = body.strip().partition(":")
+    if not (root / file).is_file():
+        raise CloudbenchError(f"{file} is not a file")
+    for node in ast.parse((root / file).read_text()).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+            node, ast.AnnAssign) and node.value is not None else []
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+            try:
+                value = _literal(node.value, lambda n: _arithmetic(n))
+            except (CloudbenchError, ValueError, TypeError):
+                break
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                return float(value), f"{file}:{name}"
+            break
+    raise CloudbenchError(f"{file} has no top-level {name} = <number>")
+
+
+def threshold(root: Path, body: str) -> tuple[float, str]:
+    """`threshold CASE`: the `max` of that case of experiments/thresholds.toml (`cloudbench check`'s gates)."""
+    file, case = "experiments/thresholds.toml", body.strip()
+    checks = tomllib.loads((root / file).read_text()).get("check", []) if (root / file).is_file() else []
+    found = [c["max"] for c in checks if c.get("name") == case and isinstance(c.get("max"), int | float)]
+    if len(found) != 1:
+        raise CloudbenchError(f"{file} has no case {case!r} with a max")
+    return float(found[0]), f"the threshold {case!r} ({file})"
+
+
+def _arithmetic(node):
+    if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
+        return node.value
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+        return -_arithmetic(node.operand)
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div | ast.Pow):
+        a, b = _arithmetic(node.left), _arithmetic(node.right)
+        return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
+                ast.Pow: operator.pow}[type(node.op)](a, b)
+    raise CloudbenchError(f"{ast.unparse(node)!r} is not arithmetic over numbers")
 
 
 def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
     """Every problem with the figures of one markdown text."""
     problems: list[Problem] = []
     # markers and tags quoted in `code` (as in the docs that describe them) are text, not markers
-    code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
+    code = _code(text)
     generated = []
     for m in _GEN_START.finditer(text):
         if _in(m.start(), code):
@@ -391,25 +544,35 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
         lead = text[prev[-1] if prev else line_start:tag.start()]
         base = tag.start() - len(lead)
         numbers = [n for n in _NUMBER.finditer(lead) if not _in(base + n.start(1), generated)]
-        if kind == "fig":
+        if kind in ("fig", "const", "threshold"):
             experiment, colon, expression = body.partition(":")
             # the number right before the tag, a unit word allowed between them
             last = re.search(r"([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)\s*(%|[A-Za-z]+)?\s*$", lead)
-            if not colon or not last:
+            if kind == "fig" and not colon or not last:
                 problems.append(Problem(path, line, f"figure tag {tag.group(0)!r}: want a number before "
                                         "`<!-- fig EXPERIMENT: EXPRESSION -->`"))
                 continue
             covered.add(base + last.start(1))
             try:
-                value = evaluate(experiment.strip(), expression, tables)
+                if kind == "fig":
+                    value, source = evaluate(experiment.strip(), expression, tables), \
+                        f"the table (results/{experiment.strip()})"
+                else:
+                    value, source = (constant if kind == "const" else threshold)(root, body)
             except CloudbenchError as e:
-                problems.append(Problem(path, line, str(e)))
+                shown = " ".join(tag.group(0).split())
+                problems.append(Problem(path, line, f"{e}, in {shown}" if kind == "fig" else
+                                        f"{kind} tag {shown!r}: {e}"))
+                continue
+            except (ArithmeticError, LookupError, TypeError, ValueError, AttributeError) as e:
+                # a tag's own mistake (harness(nope), a report cell holding a unit): the tag's problem, not a crash
+                problems.append(Problem(path, line, f"figure tag {' '.join(tag.group(0).split())!r}: "
+                                        f"{type(e).__name__}: {e}"))
                 continue
             written = last.group(1)
             if not agrees(written, value, last.group(2) == "%"):
                 shown = f"{value * 100:.6g}%" if last.group(2) == "%" else f"{value:.6g}"
-                problems.append(Problem(path, line, f"{written}{last.group(2) or ''} written, the table "
-                                        f"(results/{experiment.strip()}) says {shown}"))
+                problems.append(Problem(path, line, f"{written}{last.group(2) or ''} written, {source} says {shown}"))
         else:
             if kind in ("probe", "measured"):
                 words = body.split()
@@ -420,6 +583,11 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                 if not _HASH.match(commit):
                     problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
                                             "measured at (a hash)"))
+                elif not tables.is_commit(commit):
+                    shallow = " (this is a shallow clone: fetch the history, git fetch --unshallow)" \
+                        if tables.shallow() else ""
+                    problems.append(Problem(path, line, f"{kind} tag {' '.join(tag.group(0).split())!r}: {commit} "
+                                            f"is no commit here{shallow}"))
             covered.update(base + n.start(1) for n in numbers)
     checked = _spans(text, _CHECK_START, _CHECK_END, code)
     comments = [c.span() for c in _COMMENT.finditer(text)]
@@ -453,7 +621,7 @@ def write(root: Path = Path("."), docs=DOCS) -> list[str]:
         path = root / doc
         text = path.read_text()
         parts, i = [], 0
-        code = [c.span() for c in re.finditer(r"`[^`\n]*`", text)] + _code_blocks(text)
+        code = _code(text)
         for m in _GEN_START.finditer(text):
             end = text.find(_GEN_END, m.end())
             if end < 0 or m.group(1) not in GENERATORS or _in(m.start(), code):
