@@ -59,6 +59,7 @@ import math
 import operator
 import re
 import subprocess
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,6 +141,7 @@ class Tables:
         self._tables: dict = {}
         self._committed: list[str] | None = None
         self._commits: dict[str, bool] = {}
+        self.unverified: set[str] = set()  # commits a shallow clone cannot say exist or not
 
     def committed(self) -> list[str]:
         if self._committed is None:
@@ -584,10 +586,11 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
                     problems.append(Problem(path, line, f"{kind} tag {tag.group(0)!r}: want the commit it was "
                                             "measured at (a hash)"))
                 elif not tables.is_commit(commit):
-                    shallow = " (this is a shallow clone: fetch the history, git fetch --unshallow)" \
-                        if tables.shallow() else ""
-                    problems.append(Problem(path, line, f"{kind} tag {' '.join(tag.group(0).split())!r}: {commit} "
-                                            f"is no commit here{shallow}"))
+                    if tables.shallow():  # the history is not here to say: said once by `check`, not blamed on a tag
+                        tables.unverified.add(commit)
+                    else:
+                        problems.append(Problem(path, line, f"{kind} tag {' '.join(tag.group(0).split())!r}: "
+                                                f"{commit} is no commit here"))
             covered.update(base + n.start(1) for n in numbers)
     checked = _spans(text, _CHECK_START, _CHECK_END, code)
     comments = [c.span() for c in _COMMENT.finditer(text)]
@@ -611,6 +614,9 @@ def check(root: Path = Path("."), docs=DOCS) -> list[Problem]:
             raise CloudbenchError(f"{doc}: not found under {root.resolve()} (check the docs from the repository's "
                                   "root)")
         problems += check_text(path.read_text(), doc, tables, root)
+    if tables.unverified:  # every figure is still checked against its table; only the commits' existence is not
+        print(f"docs: a shallow clone: {len(tables.unverified)} commits the measured and probe tags name are not in "
+              f"its history and were not verified (git fetch --unshallow checks them)", file=sys.stderr)
     return problems
 
 

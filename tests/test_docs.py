@@ -331,6 +331,30 @@ def test_a_span_tag_names_a_commit_of_the_repository(tmp_path):
     assert probe.message == "probe tag '<!-- probe doc.md 0badc0de -->': 0badc0de is no commit here"
 
 
+def test_a_shallow_clone_checks_every_figure_but_says_the_commits_are_unverified(tmp_path, capsys):
+    """A clone with --depth 1 lacks the commits the tags name: it cannot tell a real one from a made-up one, so it
+    says so once, and still checks every figure against its table (a wrong one fails there as anywhere)."""
+    from cloudbench import docfigures
+
+    full = tmp_path / "full"
+    full.mkdir()
+    assert _toy(full, "x") == []
+    first = _git(full, "rev-parse", "HEAD")[:7]
+    (full / "later.txt").write_text("a second commit, so that the first is not in a clone of depth 1")
+    _git(full, "add", ".")
+    _git(full, "commit", "-q", "-m", "later")
+    shallow = tmp_path / "shallow"
+    _git(tmp_path, "clone", "-q", "--depth", "1", full.as_uri(), str(shallow))
+    doc = shallow / "doc.md"
+    good = f"4.2x<!-- measured {first} --> and 0.1093%<!-- fig toy: one(rel_l2, method=\"a\") -->."
+    doc.write_text(f"{docfigures._CHECK_START}\n{good}\n{docfigures._CHECK_END}\n")
+    assert docfigures.check(shallow, ["doc.md"]) == []
+    assert "1 commits the measured and probe tags name are not in its history" in capsys.readouterr().err
+    doc.write_text(doc.read_text().replace("0.1093%", "0.1193%"))
+    (problem,) = docfigures.check(shallow, ["doc.md"])
+    assert "0.1193% written" in problem.message
+
+
 def test_const_and_threshold_tags_read_the_code_and_the_thresholds(tmp_path):
     files = {"experiments/x.py": "import math\n\nBIAS = 0.36  # a comment\nNAMED: float = 1 / 3\n",
              "experiments/thresholds.toml": '[[check]]\nname = "gate"\nmax = 0.0050  # measured 0.0033\n'}
