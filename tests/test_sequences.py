@@ -389,14 +389,21 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
     Mitsuba renders. Against the box filter the pooled ratio was 0.98 (bias estimate 0)."""
     from cloudbench.experiments import animation
     from cloudbench.experiments.common import QUADRATURE
+    from cloudbench.metrics import rel_l2
+    from cloudbench.refcache import reference_for
     from cloudbench.report import ok_rows
-    from cloudbench.runner import Cell, run_cells
+    from cloudbench.runner import load_frames, run_cells
 
     cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "sun_sweep")
-    planted = Cell.make(cell.scene, cell.method, dict(cell.params), cell.overrides, dict(cell.labels),
-                        reference=QUADRATURE)
-    good, bad = (animation.mitsuba_agreement(ok_rows(run_cells([c], tmp_path / str(i), progress=False)))
-                 for i, c in enumerate((cell, planted)))
+    rows = ok_rows(run_cells([cell], tmp_path / "run", progress=False, image_dir=tmp_path / "renders"))
+    # the planted reference scores the same frames (one path-traced sequence, not two): each frame's image against
+    # the pixel-centre quadrature of that frame
+    (key,) = set(rows["cell_key"])
+    scenes = load_frames(cell.scene, cell.overrides)
+    against_centres = [rel_l2(np.load(tmp_path / "renders" / key / f"frame_{i:04d}" / "radiance.npy"),
+                              reference_for(scene, *QUADRATURE).radiance) for i, scene in enumerate(scenes)]
+    planted = rows.sort_values("frame").assign(rel_l2=against_centres)
+    good, bad = animation.mitsuba_agreement(rows), animation.mitsuba_agreement(planted)
     assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good
     assert good[0]["bias_estimate"] < 0.05, good
     assert not bad[0]["agrees"] and bad[0]["largest_ratio"] > 1.5 and 0.1 < bad[0]["bias_estimate"] < 0.2, bad
