@@ -303,25 +303,16 @@ def evaluate(experiment: str, expression: str, tables: Tables) -> float:
                  "sum": agg("sum"), "count": lambda **where: float(len(_select(t, where))),
                  "harness": lambda key: float(tables.harness(experiment)[key])}
 
-    def walk(node):
-        if isinstance(node, ast.Expression):
-            return walk(node.body)
-        if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
-            return node.value
-        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
-            return -walk(node.operand)
-        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div | ast.Pow):
-            a, b = walk(node.left), walk(node.right)
-            if isinstance(node.op, ast.Div):
-                return a / b if b else math.nan
-            return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
-                    ast.Pow: operator.pow}[type(node.op)](a, b)
+    def call(node):
         if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in functions:
             args = [a.id if isinstance(a, ast.Name) else ast.literal_eval(a) for a in node.args]
             kwargs = {k.arg: _literal(k.value, walk) for k in node.keywords}
             return functions[node.func.id](*args, **kwargs)
         raise CloudbenchError(f"figure tag: {ast.unparse(node)!r} is not part of the tag grammar "
                               f"(arithmetic over {', '.join(functions)})")
+
+    def walk(node):
+        return _arithmetic(node.body if isinstance(node, ast.Expression) else node, call)
 
     try:
         tree = ast.parse(" ".join(expression.split()), mode="eval")  # a tag wraps over lines
@@ -481,7 +472,7 @@ def constant(root: Path, body: str) -> tuple[float, str]:
             node, ast.AnnAssign) and node.value is not None else []
         if any(isinstance(t, ast.Name) and t.id == name for t in targets):
             try:
-                value = _literal(node.value, lambda n: _arithmetic(n))
+                value = _literal(node.value, _arithmetic)
             except (CloudbenchError, ValueError, TypeError):
                 break
             if isinstance(value, int | float) and not isinstance(value, bool):
@@ -500,16 +491,24 @@ def threshold(root: Path, body: str) -> tuple[float, str]:
     return float(found[0]), f"the threshold {case!r} ({file})"
 
 
-def _arithmetic(node):
+def _not_arithmetic(node):
+    raise CloudbenchError(f"{ast.unparse(node)!r} is not arithmetic over numbers")
+
+
+def _arithmetic(node, other=_not_arithmetic):
+    """Numbers and + - * / ** over them (a division by zero is NaN: it agrees with no written figure); any other
+    node is `other`'s (a tag's table functions), by default an error."""
     if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
         return node.value
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
-        return -_arithmetic(node.operand)
+        return -_arithmetic(node.operand, other)
     if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div | ast.Pow):
-        a, b = _arithmetic(node.left), _arithmetic(node.right)
-        return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
+        a, b = _arithmetic(node.left, other), _arithmetic(node.right, other)
+        if isinstance(node.op, ast.Div):
+            return a / b if b else math.nan
+        return {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
                 ast.Pow: operator.pow}[type(node.op)](a, b)
-    raise CloudbenchError(f"{ast.unparse(node)!r} is not arithmetic over numbers")
+    return other(node)
 
 
 def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
