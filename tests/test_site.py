@@ -498,6 +498,7 @@ def _check_one_page_per_table(site: Path, results: Path) -> None:
         assert index.index.get(name) == str(n), f"{name}: the index says {index.index.get(name)} rows, not {n}"
 
 
+@pytest.mark.committed
 def test_the_committed_site_passes_the_same_checks():
     """The site committed with the full runs (README links to it): one page per stored table with all its
     rows, every link resolves, every page loads clean in chromium."""

@@ -43,6 +43,7 @@ def _snapshot(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.committed
 def test_report_html_on_a_fresh_clone_changes_no_result(tmp_path):
     if not (REPO / ".git").exists():
         pytest.skip("not a git checkout: nothing says which files a clone would have")

@@ -89,17 +89,18 @@ BACK_TO_FRONT_SUN = "sun.direction=[-0.054161639,0.722155192,0.689607421]"  # 13
 @pytest.mark.parametrize("sun", [None, BACK_TO_FRONT_SUN])
 def test_second_order_in_the_slice_spacing(sun, method="svs"):
     """Heterogeneous medium, oblique sun, both compositing cases: each halving of the spacing divides the
-    error by about 4 out to 800 slices. With the committed fixed 512-texel shadow buffer the error stalled
-    at about 0.2% (200 -> 800 slices: 6.7x instead of 16x): the auto resolution grows with the slices.
-    svs only: half_angle is svs at ratio 1/2 bit for bit (test_svs_with_ratio_half_is_half_angle), and the ratio
-    tilts the slices without changing their spacing's order; its two cases took 149 s of this file's 489 s (one
-    loaded run: the suite's time budget). Measured per doubling when they ran: 4.16 4.01, case (a) 4.69 3.53."""
+    error by about 4, 100 to 400 slices, with the auto shadow buffer growing with the slices. A fixed 512-texel
+    buffer stalls (measured per doubling 4.08 3.47, case (a) 3.45 1.95; at 800 slices 6.7x instead of 16x over
+    200 -> 800). svs only: half_angle is svs at ratio 1/2 bit for bit (test_svs_with_ratio_half_is_half_angle),
+    and the ratio tilts the slices without changing their spacing's order. 100-400 rather than 200-800: the
+    800-slice render's 2048-texel light pass was 13 s of the suite's time budget, and the order shows as well."""
     scene = load_scene("cumulus", [RES] + ([sun] if sun else []))
     ref = _ref_cached(scene)
-    errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (200, 400, 800)]
-    # measured per doubling: 4.15 4.14; case (a): 4.26 4.02
-    assert all(a / b > 3.2 for a, b in zip(errors, errors[1:])), errors
-    assert errors[0] / errors[2] > 3.5**2, errors  # measured 16.6 to 17.2
+    errors = [rel_l2(_gl(method, scene, slices=n).radiance, ref.radiance) for n in (100, 200, 400)]
+    # measured per doubling: 4.16 4.11; case (a): 4.07 4.10. 3.7 leaves 8% for the next order's term and fails
+    # the fixed buffer's 3.47
+    assert all(a / b > 3.7 for a, b in zip(errors, errors[1:])), errors
+    assert errors[0] / errors[2] > 15, errors  # measured 17.1 and 16.7; the fixed buffer 14.2 and 6.7
 
 
 def test_default_shadow_buffer_does_not_limit_accuracy():

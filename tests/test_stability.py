@@ -56,10 +56,12 @@ def test_eight_bit_buffers_stop_converging():
 
     scene = load_scene("cumulus", [RES])
     ref = reference_for(scene)  # the cached reference the slice-method tests share, not a render of its own
+    # 100 and 400 slices: at 800 each render's 2048-texel light pass took 13 s of the suite's time budget
     err = {(bits, n): rel_l2(_svs(scene, precision=bits, slices=n).radiance, ref.radiance)
-           for bits in (8, 32) for n in (200, 800)}
-    assert err[(32, 800)] < err[(32, 200)] / 3  # float targets converge
-    assert err[(8, 800)] > err[(8, 200)]  # 8 bits: each slice's attenuation rounds toward 1, more slices is worse
+           for bits in (8, 32) for n in (100, 400)}
+    assert err[(32, 400)] < err[(32, 100)] / 8  # float targets converge at second order (measured 17.5x)
+    # 8 bits: each slice's attenuation rounds toward 1, more slices is worse (measured 0.049 -> 0.090)
+    assert err[(8, 400)] > err[(8, 100)]
 
 
 def test_mitsuba_refuses_what_it_cannot_do():
