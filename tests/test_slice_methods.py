@@ -282,8 +282,10 @@ def test_wide_field_near_the_switch_composites_every_pixel_in_order(angle, measu
     assert slicing.order_margins(used, dirs[t1 > t0]).min() >= slicing.ORDER_MARGIN - 1e-9
     err = rel_l2(r.radiance[reversed_], ref.radiance[reversed_])
     assert err < 1.5 * measured, err  # tolerance: another GPU's filtering; the unbent code gives 1.2 to 1.8
-    fine = _gl("half_angle", scene, slices=800)  # measured 0.064 and 0.063: those pixels converge now
-    assert rel_l2(fine.radiance[reversed_], ref.radiance[reversed_]) < err / 2.5
+    # those pixels converge now: at 400 slices measured 0.133 and 0.094 (1.87x and 1.68x; 800 gave 0.064 and 0.063,
+    # at 10 s a render of the suite's time budget), where the reversed order did not improve with slices
+    fine = _gl("half_angle", scene, slices=400)
+    assert rel_l2(fine.radiance[reversed_], ref.radiance[reversed_]) < err / 1.5
 
 
 # A stratus deck: a wide, thin layer (box 400 x 400 x 1, vertical optical depth 0.7), sun 30 degrees from its
