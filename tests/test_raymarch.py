@@ -140,10 +140,12 @@ def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeyp
     if gl.device_limits()["loop_iterations"] is None:
         pytest.skip("this device has no loop limit: the march is one pass")
     scene, ref = cumulus
-    params = {"steps": 1600, "light_steps": 256}
+    # 400 x 256 iterations: two passes (1600 steps took 7, and a third of this file's time)
+    params = {"steps": 400, "light_steps": 256}
     split = _march(scene, **params)
     assert split.stats["march_passes"] > 1
-    # planted: one pass over the whole march, as before the split; llvmpipe cuts the longest rays short
+    # planted: one pass over the whole march, as before the split; llvmpipe cuts the longest rays short (measured:
+    # 0.0285 against 0.00023, 124x)
     monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(10**6))
     whole = _march(scene, **params)
     assert rel_l2(whole.radiance, ref.radiance) > 20 * rel_l2(split.radiance, ref.radiance)
