@@ -117,7 +117,8 @@ def test_reference_grid_convention_matches_independent_filter():
 def test_mitsuba_grid_convention_matches_independent_filter():
     scene = _convention_scene(resolution=(24, 24))
     spp = 1024
-    expected = transmittance_numpy(scene, samples=600, subsamples=6)
+    # 150 midpoints per ray: within 5.6e-6 of 600 (measured), against a per-pixel noise of at least 0.006 at 1024 spp
+    expected = transmittance_numpy(scene, samples=150, subsamples=6)
     z = _bernoulli_z(_mitsuba(scene, spp=spp).transmittance, expected, spp)
     assert abs(z.mean()) * np.sqrt(z.size) < 4.0, "mean transmittance biased: grid placement differs"
     assert (z**2).mean() < 1.5, "per-pixel transmittance differs from the cell-centred trilinear model"
