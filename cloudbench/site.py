@@ -34,7 +34,6 @@ import pandas as pd
 from cloudbench import atomic, plugins, report
 
 ASSETS = "assets"
-MAX_FRONTS = 8  # a plot over more cases than this draws no Pareto front (one per case would hide the points)
 MARKERS = ("circle", "square", "triangle", "diamond", "inverted_triangle", "star")
 FAILED_ABOVE = 2.0  # rows with invalid output are drawn at this times the largest error of the scored rows
 THUMBNAIL = 128  # largest side of a row's images in the site, pixels
@@ -57,7 +56,9 @@ table.sortable th { cursor: pointer; } table.sortable th:after { content: " \\21
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
 .scroll { max-height: 40em; overflow: auto; }
 img.thumb { width: 64px; height: auto; image-rendering: pixelated; }
-.report img { max-width: 100%; } dl.prov dt { font-weight: bold; } dl.prov dd { margin: 0 0 0.4em 1em; }
+.report img { max-width: 100%; }
+.plots { display: flex; flex-wrap: wrap; gap: 0.5em; }
+dl.prov dt { font-weight: bold; } dl.prov dd { margin: 0 0 0.4em 1em; }
 """
 
 # Sortable tables: click a header to sort by it (numbers numerically, the rest as text), again to reverse.
@@ -159,9 +160,11 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
         f'<p class="finding">{_e(headline(name, table))}</p>',
         "<h2>Provenance</h2>", _provenance(table),
         "<h2>Error against cost</h2>" if divs else "",
-        "<p>Log axes. A dashed line is the Pareto front of one case (scene and overrides: no other row of that "
-        "case is both cheaper and more accurate). Hover a point for its case and parameters; click a legend entry "
-        "to hide or show that series.</p>" if divs else "",
+        "<p>Log axes, one plot per case (scene and overrides: rows of different cases are no alternatives to each "
+        "other). The dashed black line is the case's Pareto front (no other row of that case is both cheaper and "
+        "more accurate); a coloured line is one series' own front over its rows. Colours are methods, markers the "
+        "variants of a method. Hover a point for its case and parameters; click a legend entry to hide or show "
+        "that method.</p>" if divs else "",
         *divs,
         "<h2>Rows</h2>", _rows_table(table, images),
         "<h2>Report</h2>", f'<div class="report">{_report_html(folder, previous)}</div>',
@@ -226,13 +229,12 @@ def _param_columns(t: pd.DataFrame) -> list[str]:
 
 
 def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
-    """Bokeh error-against-cost figures: (scripts for the head, divs for the body)."""
+    """Bokeh error-against-cost figures, one per cost and case (small multiples: rows of different cases are no
+    alternatives to each other, so each case gets its own axes and Pareto front): (scripts for the head, divs
+    for the body, one per cost, holding that cost's figures)."""
     if not len(ok) or ERROR not in ok:
         return [], []
     from bokeh.embed import components
-    from bokeh.models import ColumnDataSource, HoverTool
-    from bokeh.palettes import Category10_10, Category20_20
-    from bokeh.plotting import figure
     from bokeh.util import serialization
 
     # Bokeh numbers its models p1000, p1001, ... from a counter that runs on over the process, so a page's ids
@@ -242,7 +244,11 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
     serialization._simple_id = 999
     params = _param_columns(ok)
     bad = report.invalid_rows(ok)
-    figures, keys = [], []
+    # one colour per method on every figure of the page (the legend is grouped by method), one marker per variant
+    # of a method
+    methods = sorted(ok["method"].astype(str).unique())
+    variants = {m: sorted(ok.loc[ok["method"] == m, "variant"].unique()) for m in methods}
+    figures, sections = [], []  # sections: (figures of one cost, the note under them)
     for cost, label in COSTS.items():
         t = ok[~bad & ok[ERROR].notna() & (ok[ERROR] > 0)] if cost in ok else ok.iloc[:0]
         t = t[t[cost].notna() & (t[cost] > 0)] if len(t) else t
@@ -250,58 +256,23 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
         failed = ok[bad & ok[cost].notna() & (ok[cost] > 0)] if cost in ok else ok.iloc[:0]
         if not len(t) and not len(failed):
             continue
-        series = sorted(t["variant"].unique())
-        cases = _cases(t)
-        fronts = cases if len(cases) <= MAX_FRONTS else []
-        # tall enough that every legend entry (and so every series' toggle) fits beside the axes
-        height = max(520, 22 * (len(series) + len(fronts) + bool(len(failed))) + 80)
-        p = figure(x_axis_type="log", y_axis_type="log", width=1000, height=height, x_axis_label=label,
-                   y_axis_label="relative L2 error", title=f"{ERROR} against {cost}",
-                   tools="pan,wheel_zoom,box_zoom,reset,save")  # no help tool: it links to bokeh.org
-        p.toolbar.logo = None  # the logo links to bokeh.org too: nothing on the page points outside the site
-        palette = Category10_10 if len(series) <= 10 else Category20_20
-        points = []
-        for i, variant in enumerate(series):
-            g = t[t["variant"] == variant].sort_values(cost)
-            src = ColumnDataSource(_hover_data(g, cost, g[ERROR].to_numpy(float), params, bool(len(failed))))
-            colour = palette[i % len(palette)]
-            if len(_cases(g)) <= 1:
-                # a sweep on one case: its points joined in cost order (rows of different cases are not)
-                p.line("x", "y", source=src, color=colour, alpha=0.5, legend_label=variant)
-            points.append(p.scatter("x", "y", source=src, color=colour, size=8, legend_label=variant, name="points",
-                                    marker=MARKERS[i % len(MARKERS)]))
-        if len(failed):
-            y = FAILED_ABOVE * float(t[ERROR].max()) if len(t) else 1.0
-            src = ColumnDataSource(_hover_data(failed, cost, np.full(len(failed), y), params, True))
-            points.append(p.scatter("x", "y", source=src, color="red", size=11, marker="x", line_width=2,
-                                    legend_label=f"invalid output ({report.n_rows(len(failed))})", name="failed"))
-        # The Pareto front is a statement about one case: rows of different scenes are not alternatives.
-        names = []
-        for k, case in enumerate(fronts):
-            rows = t[_case_key(t) == case]
-            front = report.pareto_rows(rows, cost=cost)
-            left_out = int((_case_key(failed) == case).sum()) if len(failed) else 0
-            p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color="black", line_dash="dashed",
-                   legend_label=("Pareto front" if len(fronts) == 1 else f"Pareto front {k + 1}")
-                   + (f" ({left_out} invalid left out)" if left_out else ""), name="pareto",
-                   alpha=1.0 if len(fronts) == 1 else 0.6)
-            names.append(f"{k + 1} = {_case_text(rows.iloc[0])}")
-        shown = [m for m in HOVER_METRICS if m in ok]
-        tips = [("series", "@variant"), ("method", "@method"), ("case", "@case"), ("parameters", "@params")]
-        tips += [(m, f"@{{{m}}}{{%.4g}}") for m in shown]
-        tips += [("commit", "@commit"), ("renderer", "@renderer")] + [("invalid", "@invalid")] * bool(len(failed))
-        p.add_tools(HoverTool(tooltips=tips, formatters={f"@{{{m}}}": "printf" for m in shown}, renderers=points))
-        p.legend.click_policy = "hide"
-        p.legend.label_text_font_size = "8pt"
-        p.add_layout(p.legend[0], "right")
-        if not fronts and len(t):
-            p.title.text += f" ({len(cases)} cases: no Pareto front, which compares rows of one case)"
-        figures.append(p)
-        keys.append((f"<p>Pareto fronts of {_e(cost)}, one per case: {_e('; '.join(names))}.</p>"
-                     if len(names) > 1 else "")
-                    + (f"<p>{report.n_rows(len(failed))} with invalid output ({_e(report.INVALID)}) have no error: "
-                       f"the red crosses, drawn at {FAILED_ABOVE:g} times the largest error of the rest"
-                       f"{', and no Pareto front includes them' if fronts else ''}.</p>" if len(failed) else ""))
+        cases = sorted(set(_cases(t)) | set(_cases(failed)))
+        many = len(cases) > 1
+        notes, first = [], len(figures)
+        for case in cases:
+            tc = t[_case_key(t) == case] if len(t) else t
+            fc = failed[_case_key(failed) == case] if len(failed) else failed
+            title = f"{ERROR} against {cost}"
+            if many:
+                title = f"{_case_text((tc if len(tc) else fc).iloc[0])}: {title}"
+            p = _case_figure(tc, fc, cost, label, title, methods, variants, params, small=many)
+            figures.append(p)
+            if len(fc):
+                notes.append(f"{_case_text(fc.iloc[0])}: {report.n_rows(len(fc))}")
+        note = (f"<p>Rows with invalid output ({_e(report.INVALID)}) have no error: the red crosses, drawn at "
+                f"{FAILED_ABOVE:g} times the largest error of the rest of their case, and no Pareto front includes "
+                f"them ({_e('; '.join(notes))}).</p>") if notes else ""
+        sections.append((len(figures) - first, note))
     if not figures:
         return [], []
     script, divs = components(figures)
@@ -311,7 +282,58 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
                                           script + "".join(divs))))
     for k, uuid in enumerate(uuids):
         script, divs = script.replace(uuid, f"cloudbench-{k}"), [d.replace(uuid, f"cloudbench-{k}") for d in divs]
-    return [script], [div + key for div, key in zip(divs, keys)]
+    out, k = [], 0
+    for n, note in sections:
+        out.append(f'<div class="plots">{"".join(divs[k:k + n])}</div>{note}')
+        k += n
+    return [script], out
+
+
+def _case_figure(t: pd.DataFrame, failed: pd.DataFrame, cost: str, label: str, title: str, methods: list[str],
+                 variants: dict[str, list[str]], params: list[str], small: bool):
+    """One case's figure: each variant's rows with its own front (the method's colour, the variant's marker; the
+    legend grouped by method), the case's Pareto front over every method, and the rows with invalid output."""
+    from bokeh.models import ColumnDataSource, HoverTool
+    from bokeh.palettes import Category10_10, Category20_20
+    from bokeh.plotting import figure
+
+    palette = Category10_10 if len(methods) <= 10 else Category20_20
+    p = figure(x_axis_type="log", y_axis_type="log", width=560 if small else 1000, height=400 if small else 520,
+               x_axis_label=label, y_axis_label="relative L2 error", title=title,
+               tools="pan,wheel_zoom,box_zoom,reset,save")  # no help tool: it links to bokeh.org
+    p.toolbar.logo = None  # the logo links to bokeh.org too: nothing on the page points outside the site
+    p.title.text_font_size = "9pt" if small else "10pt"
+    points = []
+    for variant in sorted(t["variant"].unique()) if len(t) else []:
+        g = t[t["variant"] == variant].sort_values(cost)
+        method = str(g["method"].iloc[0])
+        colour = palette[methods.index(method) % len(palette)]
+        src = ColumnDataSource(_hover_data(g, cost, g[ERROR].to_numpy(float), params, bool(len(failed))))
+        if len(g) > 1:  # the variant's own front over its rows: what its parameters can reach
+            front = report.pareto_rows(g, cost=cost)
+            p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color=colour, alpha=0.6,
+                   legend_label=method, name="variant_front")
+        points.append(p.scatter("x", "y", source=src, color=colour, size=7, legend_label=method, name="points",
+                                marker=MARKERS[variants[method].index(variant) % len(MARKERS)]))
+    if len(failed):
+        y = FAILED_ABOVE * float(t[ERROR].max()) if len(t) else 1.0
+        src = ColumnDataSource(_hover_data(failed, cost, np.full(len(failed), y), params, True))
+        points.append(p.scatter("x", "y", source=src, color="red", size=11, marker="x", line_width=2,
+                                legend_label=f"invalid output ({report.n_rows(len(failed))})", name="failed"))
+    if len(t):
+        front = report.pareto_rows(t, cost=cost)
+        p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color="black", line_dash="dashed",
+               legend_label="Pareto front" + (f" ({len(failed)} invalid left out)" if len(failed) else ""),
+               name="pareto")
+    shown = [m for m in HOVER_METRICS if m in (t if len(t) else failed)]
+    tips = [("series", "@variant"), ("method", "@method"), ("case", "@case"), ("parameters", "@params")]
+    tips += [(m, f"@{{{m}}}{{%.4g}}") for m in shown]
+    tips += [("commit", "@commit"), ("renderer", "@renderer")] + [("invalid", "@invalid")] * bool(len(failed))
+    p.add_tools(HoverTool(tooltips=tips, formatters={f"@{{{m}}}": "printf" for m in shown}, renderers=points))
+    p.legend.click_policy = "hide"
+    p.legend.label_text_font_size = "7pt" if small else "8pt"
+    p.add_layout(p.legend[0], "right")
+    return p
 
 
 def _hover_data(g: pd.DataFrame, cost: str, y: np.ndarray, params: list[str], invalid: bool) -> dict:

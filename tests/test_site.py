@@ -282,12 +282,15 @@ def _figures(page) -> list[dict]:
         return {scales: [f.x_scale.type, f.y_scale.type], legend: legend ? legend.click_policy : null,
                 tooltips: hover ? hover.tooltips : [], hover_renderers: hover ? hover.renderers.length : 0,
                 fronts: fronts, title: f.title.text,
+                variant_fronts: f.renderers.filter(r => r.name === 'variant_front').length,
+                legend_items: legend ? legend.items.map(i => i.label.value) : [],
                 points: f.renderers.filter(r => r.name === 'points').length};
     })""")
 
 
 def test_pages_load_in_chromium_with_no_errors_and_nothing_outside(site):
-    assert (site / "fig4" / "index.html").read_text().count("data-root-id=") == 2  # frame time and fetches
+    # frame time and fetches, each over the two cases
+    assert (site / "fig4" / "index.html").read_text().count("data-root-id=") == 4
     _check_in_browser(site, HOVER)
 
 
@@ -297,7 +300,7 @@ def test_pareto_front_per_case_as_drawn(site):
     from cloudbench import report
 
     table = pd.read_parquet(Path((site / ".results").read_text()) / "table.parquet")
-    ok = table[table["status"] == "ok"]
+    ok = report.ok_rows(table)  # with its variant column
     with _browser() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
@@ -308,14 +311,39 @@ def test_pareto_front_per_case_as_drawn(site):
             figures = _figures(page)
         finally:
             browser.close()
-    assert [f["title"] for f in figures] == ["rel_l2 against frame_ms", "rel_l2 against texture_fetches"]
-    for figure, cost in zip(figures, ("frame_ms", "texture_fetches")):
-        expected = []
-        for _, case in ok.groupby("scene_overrides"):  # one front per case, from that case's rows only
-            front = report.pareto_rows(case, cost=cost)
-            expected.append([front[cost].tolist(), front["rel_l2"].tolist()])
-        assert sorted(figure["fronts"]) == sorted(expected)
-        assert figure["points"] == ok["method"].nunique()  # one scatter per series (svs, raymarch)
+    # small multiples: one figure per cost and case, each with that case's front from that case's rows only
+    cases = dict(sorted(ok.groupby("scene_overrides")))  # a case's key: its overrides, a JSON list
+    titles = {f"slab {' '.join(json.loads(k))}: rel_l2 against {cost}": (cost, g)
+              for cost in ("frame_ms", "texture_fetches") for k, g in cases.items()}
+    assert [f["title"] for f in figures] == list(titles)
+    for figure in figures:
+        cost, case = titles[figure["title"]]
+        front = report.pareto_rows(case, cost=cost)
+        assert figure["fronts"] == [[front[cost].tolist(), front["rel_l2"].tolist()]]
+        assert figure["points"] == case["variant"].nunique()  # one scatter per series
+        assert figure["legend_items"] == sorted(case["method"].unique()) + ["Pareto front"]
+        # each series with more than one row draws its own front, in its method's colour
+        assert figure["variant_fronts"] == int((case.groupby("variant").size() > 1).sum())
+
+
+def test_a_case_figure_groups_its_legend_by_method_and_draws_each_series_front():
+    """Two variants of one method share its legend entry and colour, each with its own marker and front."""
+    import pandas as pd
+
+    from cloudbench.site import _case_figure
+
+    t = pd.DataFrame({"method": ["svs"] * 4 + ["behrens_ratering"],
+                      "variant": ["svs", "svs", "svs (shadow 512)", "svs (shadow 512)", "behrens_ratering"],
+                      "rel_l2": [0.02, 0.01, 0.03, 0.015, 0.005], "frame_ms": [10.0, 20.0, 8.0, 16.0, 40.0],
+                      "scene": "cumulus", "scene_overrides": "[]"})
+    methods = sorted(t["method"].unique())
+    variants = {m: sorted(t.loc[t["method"] == m, "variant"].unique()) for m in methods}
+    p = _case_figure(t, t.iloc[:0], "frame_ms", "ms", "title", methods, variants, [], small=True)
+    assert [item.label.value for item in p.legend[0].items] == ["behrens_ratering", "svs", "Pareto front"]
+    scatters = [r for r in p.renderers if r.name == "points"]
+    assert len(scatters) == 3 and len({r.glyph.marker for r in scatters[1:]}) == 2  # svs's two variants
+    assert len({r.glyph.fill_color for r in scatters[1:]}) == 1  # one colour per method
+    assert sum(r.name == "variant_front" for r in p.renderers) == 2  # the two svs series with two rows each
 
 
 def test_a_table_sorts_on_click(site):
