@@ -62,7 +62,7 @@ def needs_fixed_sun(table: pd.DataFrame) -> pd.Series:
         if v is None or (isinstance(v, float) and math.isnan(v)):
             return set()
         if not isinstance(v, str):
-            raise ParameterError(f"needs_static {v!r} is not a string of comma-joined scene parts")
+            raise ParameterError(f"needs_static {_plain(v)!r} is not a string of comma-joined scene parts")
         return {p.strip() for p in v.split(",")}
 
     return table["needs_static"].map(lambda v: "sun" in parts(v)).astype(bool)
@@ -88,9 +88,12 @@ def _order_key(v):
 
 def _by_cost(g: pd.DataFrame, cost: str) -> pd.DataFrame:
     """Cheapest first; at equal cost the more accurate, then the lower study and trial id."""
-    ids = [c for c in ("study", "trial") if c in g]
-    keys = [(float(r[cost]), float(r[ERROR]), *(_order_key(r[c]) for c in ids)) for _, r in g.iterrows()]
-    order = sorted(range(len(g)), key=lambda i: keys[i])
+    keys = pd.DataFrame({"cost": pd.to_numeric(g[cost]).to_numpy(float), "error": g[ERROR].to_numpy(float)})
+    for c in ("study", "trial"):
+        if c in g:
+            k = [_order_key(v) for v in g[c]]
+            keys[c + "_kind"], keys[c + "_number"], keys[c + "_text"] = zip(*k) if k else ((), (), ())
+    order = keys.sort_values(list(keys.columns), kind="stable").index.to_numpy()
     return g.iloc[order]
 
 
@@ -170,22 +173,25 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
     targets = tuple(targets)
     _check(table, cost, sun, targets)
     table = table.reset_index(drop=True)  # a table concatenated from several may repeat index labels
-    allowed = allowed_rows(table, cost, sun)
+    # one sort, then groups that keep its order: each group's first row at or below a target is its cheapest
+    allowed = _by_cost(allowed_rows(table, cost, sun), cost)
+    groups = dict(list(allowed.groupby(["scene", "method"], sort=False)))
+    every = dict(list(table.groupby(["scene", "method"], sort=False)))
     scenes, methods = sorted(table["scene"].unique(), key=str), sorted(table["method"].unique(), key=str)
     turned = {method: knobs(table, method) for method in methods}
     rows = []
     for scene in scenes:
         for method in methods:
-            mine = table[(table["scene"] == scene) & (table["method"] == method)]
-            g = _by_cost(allowed[(allowed["scene"] == scene) & (allowed["method"] == method)], cost)
-            best = float(g[ERROR].min()) if len(g) else math.nan
+            g = groups.get((scene, method), allowed.iloc[:0])
+            errors = g[ERROR].to_numpy(float)
+            best = float(errors.min()) if len(g) else math.nan
             for target in targets:
-                hit = g[g[ERROR] <= target]
+                at = np.flatnonzero(errors <= target)
                 row = {"scene": scene, "target": float(target), "method": method, "sun": sun, "cost_column": cost,
-                       "reached": bool(len(hit)), "cost": math.inf, ERROR: math.nan, "study": None, "trial": None,
+                       "reached": bool(len(at)), "cost": math.inf, ERROR: math.nan, "study": None, "trial": None,
                        "config": "", "params": {}, f"best_{ERROR}": best, "trials": len(g), "why": ""}
-                if len(hit):
-                    win = hit.iloc[0]
+                if len(at):
+                    win = g.iloc[at[0]]
                     params = configuration(win)
                     row.update({"cost": float(win[cost]), ERROR: float(win[ERROR]), "params": params,
                                 "config": configuration_text(params, turned[method]), "study": _plain(win.get("study")),
@@ -193,7 +199,7 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"
                 else:
-                    row["why"] = _left_out(mine, cost, sun)
+                    row["why"] = _left_out(every.get((scene, method), table.iloc[:0]), cost, sun)
                 rows.append(row)
     out = pd.DataFrame(rows)
     for column in ("study", "trial"):  # ids as given (ints or text), never floats padded with NaN
@@ -204,26 +210,30 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
 # ---------------------------------------------------------------------------- performance profiles
 
 
+def _ratios(c: pd.DataFrame) -> pd.DataFrame:
+    """`ratios` from a `cheapest` table of one target."""
+    bad = c[c["reached"] & ~(c["cost"] > 0)]
+    if len(bad):  # the ratio needs a positive cost; a zero one would make every other method infinitely worse
+        r = bad.iloc[0]
+        raise ParameterError(f"cost {r['cost_column']} is {r['cost']:g} for {r['method']} on {r['scene']} "
+                             f"(trial {r['trial']}): a performance ratio needs costs above 0")
+    costs = c.pivot(index="scene", columns="method", values="cost")
+    best = costs.min(axis=1)
+    return costs.div(best.where(np.isfinite(best)), axis=0).fillna(math.inf)
+
+
 def ratios(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str = "static") -> pd.DataFrame:
     """Dolan & More's performance ratios, scenes x methods: r = cost / (the least cost of any method on the
     scene), the costs being each method's cheapest reaching the target (`cheapest`); r = inf where the method
     never reaches it, and on a scene no method reaches, r = inf for every method (it stays a problem all of them
     fail, not a scene left out)."""
-    c = cheapest(table, (target,), cost, sun)
-    costs = c.pivot(index="scene", columns="method", values="cost")
-    bad = c[c["reached"] & ~(c["cost"] > 0)]
-    if len(bad):  # the ratio needs a positive cost; a zero one would make every other method infinitely worse
-        r = bad.iloc[0]
-        raise ParameterError(f"cost {cost} is {r['cost']!r} for {r['method']} on {r['scene']} (trial {r['trial']}): "
-                             f"a performance ratio needs costs above 0")
-    best = costs.min(axis=1)
-    out = costs.div(best.where(np.isfinite(best)), axis=0)
-    return out.fillna(math.inf)
+    return _ratios(cheapest(table, (target,), cost, sun))
 
 
 def _fraction(r: pd.Series, tau: float) -> float:
     """rho(tau): the fraction of scenes with r <= tau; at tau = inf, those the method reaches at all."""
-    return float((np.isfinite(r.to_numpy(float)) & (r.to_numpy(float) <= tau)).mean()) if len(r) else math.nan
+    r = r.to_numpy(float)
+    return float((np.isfinite(r) & (r <= tau)).mean()) if len(r) else math.nan
 
 
 def performance_profile(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str = "static",
@@ -258,23 +268,16 @@ def reaches(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str
 
 
 def _tau_name(tau: float) -> str:
-    return "reaches" if tau == math.inf else f"within_{tau:g}x"
+    return "fastest" if tau == 1.0 else "reaches" if tau == math.inf else f"within_{tau:g}x"
 
 
-def ranking(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str = "static",
-            taus=RANK_TAUS) -> pd.DataFrame:
-    """Methods ranked at one target: by rho(1), the fraction of scenes where a method is the cheapest; a tie by
-    rho(2), then rho(4), rho(8) and rho(inf), the fraction it reaches at all (`taus`, compared in that order, the
-    first that differs deciding). Methods equal at every tau share a rank (1, 1, 3) and are listed by name.
-    Columns: rank, method, scenes, fastest_scenes, reached_scenes, then rho at each tau (`within_2x`, ...,
-    `reaches`)."""
-    r = ratios(table, target, cost, sun)
+def _ranking(r: pd.DataFrame, taus) -> pd.DataFrame:
     taus = tuple(float(t) for t in taus)
     rows = []
     for m in r.columns:
         row = {"method": m, "scenes": len(r), "fastest_scenes": int((r[m] == 1.0).sum()),
                "reached_scenes": int(np.isfinite(r[m].to_numpy(float)).sum())}
-        row.update({_tau_name(tau) if tau != 1.0 else "fastest": _fraction(r[m], tau) for tau in taus})
+        row.update({_tau_name(tau): _fraction(r[m], tau) for tau in taus})
         row["key"] = tuple(-_fraction(r[m], tau) for tau in taus)
         rows.append(row)
     rows.sort(key=lambda row: (row["key"], str(row["method"])))
@@ -282,6 +285,17 @@ def ranking(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str
         row["rank"] = rows[i - 1]["rank"] if i and row["key"] == rows[i - 1]["key"] else i + 1
     out = pd.DataFrame(rows).drop(columns="key")
     out.insert(0, "rank", out.pop("rank"))
+    return out
+
+
+def ranking(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str = "static",
+            taus=RANK_TAUS) -> pd.DataFrame:
+    """Methods ranked at one target: by rho(1), the fraction of scenes where a method is the cheapest; a tie by
+    rho(2), then rho(4), rho(8) and rho(inf), the fraction it reaches at all (`taus`, compared in that order, the
+    first that differs deciding). Methods equal at every tau share a rank (1, 1, 3) and are listed by name.
+    Columns: rank, target, method, scenes, fastest_scenes, reached_scenes, rho at each tau (`fastest`,
+    `within_2x`, ..., `reaches`), cost_column, sun."""
+    out = _ranking(ratios(table, target, cost, sun), taus)
     out.insert(1, "target", float(target))
     out["cost_column"], out["sun"] = cost, sun
     return out
@@ -357,12 +371,12 @@ def verdict(table: pd.DataFrame, cost: str = "frame_ms", targets=TARGETS, within
     sentences = [f"Over {n} scene{'s' * (n != 1)}, ranked by {cost} of each method's cheapest configuration that "
                  f"reaches each {ERROR} target (Dolan-More profiles; a method that never reaches a target counts "
                  f"as failing it)."]
+    cheap = {sun: cheapest(table, targets, cost, sun) for sun in SUNS}
     for target in targets:
-        static = _leaders(ranking(table, target, cost, "static", taus), within)
-        moving = _leaders(ranking(table, target, cost, "moving", taus), within)
+        static, moving = (_leaders(_ranking(_ratios(c[c["target"] == target]), taus), within)
+                          for c in (cheap["static"], cheap["moving"]))
         tail = "; the same with a moving sun" if moving == static else f"; with a moving sun, {moving}"
         sentences.append(f"To reach {percent(target)} with a static sun, {static}{tail}.")
-    cheap = {sun: cheapest(table, targets, cost, sun) for sun in SUNS}
     (nobody, missed), (nobody_moving, missed_moving) = _failures(cheap["static"]), _failures(cheap["moving"])
     if nobody:
         sentences.append("No method reaches " + _names(f"{percent(t)} on {s}" for s, t in
