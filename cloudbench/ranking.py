@@ -10,6 +10,7 @@ stays in every profile's denominator."""
 from __future__ import annotations
 
 import math
+import numbers
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ def _check(table: pd.DataFrame, cost: str, sun: str = "static", targets=()) -> N
     if sun not in SUNS:
         raise ParameterError(f"sun must be one of {', '.join(SUNS)}, not {sun!r}")
     for target in targets:
-        if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < math.inf:
+        if isinstance(target, bool) or not isinstance(target, numbers.Real) or not 0 < target < math.inf:
             raise ParameterError(f"target {target!r} is not an error above 0 (a fraction: 0.01 is 1%)")
 
 
@@ -166,7 +167,8 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
     """Per scene x target x method, the cheapest competing trial (`allowed_rows`) whose rel_l2 is at or below the
     target, with its cost, error, study and trial (the row's index where the table has no `trial`) and its
     configuration: `params`, every parameter it set, and `config`, as text, the ones that differ between the
-    method's trials (`knobs`). At equal cost the more accurate trial wins, then the lower study and trial id.
+    method's trials (`knobs`; all of them where none differs). At equal cost the more accurate trial wins, then
+    the lower study and trial id.
     Every method that has a row anywhere in the table gets a row on every scene at every target: one that never
     reaches the target has `reached` False and an infinite cost, `best_rel_l2` its lowest error there (NaN when
     it has no competing trial) and `why` says which."""
@@ -194,8 +196,8 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                     win = g.iloc[at[0]]
                     params = configuration(win)
                     row.update({"cost": float(win[cost]), ERROR: float(win[ERROR]), "params": params,
-                                "config": configuration_text(params, turned[method]), "study": _plain(win.get("study")),
-                                "trial": _plain(win.get("trial", win.name))})
+                                "config": configuration_text(params, turned[method] or None),
+                                "study": _plain(win.get("study")), "trial": _plain(win.get("trial", win.name))})
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"
                 else:

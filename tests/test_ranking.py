@@ -57,15 +57,17 @@ def test_the_cheapest_trial_that_reaches_wins_with_its_own_configuration():
 
 def test_a_method_that_never_reaches_a_target_has_a_row_saying_so():
     """B's best is 3%: at 5% it reaches (cost 8), at 1% its row stays, unreached, at an infinite cost, with its
-    best error; C, with no row on s2, is unreached there too, not left out."""
+    best error; C, with no row on s2, is unreached there too, not left out. C's one trial has no knob (nothing
+    differs between its trials): its config names every parameter it set."""
     t = table(trial("s1", "A", 10, 0.004, 0), trial("s1", "B", 8, 0.03, 0), trial("s1", "B", 12, 0.04, 1),
-              trial("s1", "C", 9, 0.004, 0), trial("s2", "A", 10, 0.004, 0))
+              trial("s1", "C", 9, 0.004, 0, steps=64, jitter="none"), trial("s2", "A", 10, 0.004, 0))
     c = ranking.cheapest(t, targets=(0.05, 0.01))
     assert len(c) == 2 * 3 * 2
     assert one(c, scene="s1", method="B", target=0.05)["cost"] == 8.0
     miss = one(c, scene="s1", method="B", target=0.01)
     assert not miss["reached"] and miss["cost"] == math.inf and miss["best_rel_l2"] == 0.03 and miss["config"] == ""
     assert miss["why"] == "best rel_l2 0.03 in 2 trials"
+    assert one(c, scene="s1", method="C", target=0.05)["config"] == "jitter=none, steps=64"
     absent = one(c, scene="s2", method="C", target=0.05)
     assert not absent["reached"] and absent["why"] == "no trial" and math.isnan(absent["best_rel_l2"])
 
