@@ -1,7 +1,7 @@
 """The suite's answer (issue 36): from a table of trials (one row each, as the runner writes them, with the
 search's `study`, `trial` and `needs_static` columns), each method's error-cost Pareto front per scene, its
-cheapest configuration that reaches each error target, Dolan & More's performance profiles over the scenes, a
-ranking per target and a verdict paragraph written from those tables alone.
+cheapest configuration that reaches each error target, Dolan & Moré's performance profiles (2002) over the
+scenes, a ranking per target and a verdict paragraph written from those tables alone.
 
 Pure pandas: nothing here renders, loads a plug-in or knows a method. A method that never reaches a target is a
 failure in every table (an infinite cost, an infinite ratio), never a missing row, and a scene no method reaches
@@ -60,7 +60,7 @@ def needs_fixed_sun(table: pd.DataFrame) -> pd.Series:
         return pd.Series(False, index=table.index, dtype=bool)
 
     def parts(v):
-        if v is None or (isinstance(v, float) and math.isnan(v)):
+        if _unset(v):
             return set()
         if not isinstance(v, str):
             raise ParameterError(f"needs_static {_plain(v)!r} is not a string of comma-joined scene parts")
@@ -109,7 +109,7 @@ def _plain(v):
 
 def _unset(v) -> bool:
     """A parameter the row's method does not have: NaN or None in a column another method's rows fill."""
-    return v is None or (not isinstance(v, (str, bool, np.bool_)) and pd.isna(v))
+    return v is None or (pd.api.types.is_scalar(v) and not isinstance(v, (str, bool, np.bool_)) and pd.isna(v))
 
 
 def configuration(row) -> dict:
@@ -225,7 +225,7 @@ def _ratios(c: pd.DataFrame) -> pd.DataFrame:
 
 
 def ratios(table: pd.DataFrame, target: float, cost: str = "frame_ms", sun: str = "static") -> pd.DataFrame:
-    """Dolan & More's performance ratios, scenes x methods: r = cost / (the least cost of any method on the
+    """Dolan & Moré's performance ratios, scenes x methods: r = cost / (the least cost of any method on the
     scene), the costs being each method's cheapest reaching the target (`cheapest`); r = inf where the method
     never reaches it, and on a scene no method reaches, r = inf for every method (it stays a problem all of them
     fail, not a scene left out)."""
@@ -371,8 +371,8 @@ def verdict(table: pd.DataFrame, cost: str = "frame_ms", targets=TARGETS, within
     taus = tuple(sorted({*RANK_TAUS, float(within)}))
     n = table["scene"].nunique()
     sentences = [f"Over {n} scene{'s' * (n != 1)}, ranked by {cost} of each method's cheapest configuration that "
-                 f"reaches each {ERROR} target (Dolan-More profiles; a method that never reaches a target counts "
-                 f"as failing it)."]
+                 f"reaches each {ERROR} target (Dolan and Moré's profiles; a method that never reaches a target "
+                 f"counts as failing it)."]
     cheap = {sun: cheapest(table, targets, cost, sun) for sun in SUNS}
     for target in targets:
         static, moving = (_leaders(_ranking(_ratios(c[c["target"] == target]), taus), within)

@@ -200,7 +200,7 @@ def _verdict_table(b_on_s1=15.0):
 
 
 INTRO = ("Over 3 scenes, ranked by frame_ms of each method's cheapest configuration that reaches each rel_l2 target "
-         "(Dolan-More profiles; a method that never reaches a target counts as failing it).")
+         "(Dolan and Moré's profiles; a method that never reaches a target counts as failing it).")
 
 
 def test_the_verdict_is_written_from_the_tables():
