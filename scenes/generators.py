@@ -10,7 +10,9 @@ voxels): the longest axis spans [-1, 1].
 from __future__ import annotations
 
 import numpy as np
+from scipy import special
 
+from cloudbench.errors import SceneError
 from cloudbench.scene import Generator
 
 
@@ -122,6 +124,44 @@ def _axis_slice(centre: float, reach: float, coords: np.ndarray) -> slice:
     return slice(lo, max(hi, lo))
 
 
+FBM_SPREAD = 0.13  # standard deviation of a 4 to 5 octave 2D fbm (measured over seeds)
+
+
+def stratus(resolution, seed: int = 3, coverage: float = 0.9) -> np.ndarray:
+    """A stratus deck: one layer filling the frame's width, its top and base heights each displaced by its own
+    2D fbm (a lumpy top, a flatter, ragged base), broken by holes where a coarse field falls below its
+    1 - `coverage` quantile (one seed's share of cloud is within about 0.1 of `coverage`), and faded out near the
+    sides so that no vertical wall of medium meets the box. Heights are fractions of the frame's z half-extent,
+    so the layer fills the same share of the grid's height at any resolution."""
+    if not 0.0 < coverage <= 1.0:
+        raise SceneError(f"volume.coverage = {coverage}: must be in (0, 1], the share of the deck that is cloud")
+    rng = np.random.default_rng(seed)
+    x, y, z = _cell_centres(resolution)
+    x2, y2 = x[:, :, :1], y[:, :, :1]  # the height fields vary in x and y only
+    flat = np.zeros_like(x2)
+    z_half = float(z.max() + (z.max() - z.min()) / (2 * max(resolution[2] - 1, 1)))
+    # the 2D fbm's spread is about 0.13: the top moves by about a quarter of the half-extent, the base by half that
+    top = np.minimum(0.4 + 2.0 * _fbm(x2, y2, flat, 3.0, 5, rng), 0.95) * z_half
+    base = np.maximum(-0.45 + 1.0 * _fbm(x2, y2, flat, 4.0, 4, rng), -0.95) * z_half
+    # The soft edge as a share of the local thickness: a deck is a few voxels thick, a fixed width would eat it.
+    thickness = np.maximum(top - base, 1e-6)
+    inside = np.minimum(z - base, top - z) / (0.25 * thickness)
+    t = np.clip(inside, 0.0, 1.0)
+    density = t * t * (3.0 - 2.0 * t)
+    # Holes: a coarse 2D field cut softly where it falls below the `coverage` quantile of a normal law of its
+    # spread (about 0.13), so that about that share of the deck is cloud.
+    threshold = -FBM_SPREAD * float(special.ndtri(coverage))
+    cover = np.clip((_fbm(x2, y2, flat, 2.0, 4, rng) - threshold) / 0.04, 0.0, 1.0)
+    density *= cover * cover * (3.0 - 2.0 * cover)
+    # The sides: the deck thins out over the outer 8% of each horizontal half-extent.
+    for c in (x2, y2):
+        half = float(np.abs(c).max())
+        s = np.clip((half - np.abs(c)) / (0.08 * half), 0.0, 1.0)
+        density *= s * s * (3.0 - 2.0 * s)
+    density *= 0.8 + 0.4 * (_fbm(x, y, z, 8.0, 3, rng) + 0.5)  # interior variation, mean about 1
+    return np.clip(density, 0.0, None).astype(np.float32)
+
+
 def homogeneous(resolution, seed: int = 0, density: float = 1.0) -> np.ndarray:
     """Constant density: with clamped trilinear filtering, constant everywhere inside the box."""
     return np.full(tuple(resolution), density, dtype=np.float32)
@@ -133,6 +173,9 @@ GENERATORS: dict[str, Generator] = {
         Generator("cumulus", cumulus, "procedural cumulus (billowy, cauliflower top, flat base), seeded",
                   {"time": (float, 0.0, "time, >= 0: the cloud evolves continuously (drifting noise, rising and "
                                         "growing billows); 0 = the shipped cloud")}),
+        Generator("stratus", stratus, "procedural stratus deck (one wide layer, lumpy top, ragged base, holes), "
+                  "seeded", {"coverage": (float, 0.9, "about the share of the deck that is cloud, (0, 1]; the "
+                                                     "rest are holes")}),
         Generator("homogeneous", homogeneous, "constant density filling the box (Beer-Lambert box, slab)",
                   {"density": (float, 1.0, "density value, >= 0")}),
     )
