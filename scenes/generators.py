@@ -9,8 +9,9 @@ voxels): the longest axis spans [-1, 1].
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
-from scipy import special
 
 from cloudbench.errors import SceneError
 from cloudbench.scene import Generator
@@ -124,15 +125,12 @@ def _axis_slice(centre: float, reach: float, coords: np.ndarray) -> slice:
     return slice(lo, max(hi, lo))
 
 
-FBM_SPREAD = 0.13  # standard deviation of a 4 to 5 octave 2D fbm (measured over seeds)
-
-
 def stratus(resolution, seed: int = 3, coverage: float = 0.9) -> np.ndarray:
     """A stratus deck: one layer filling the frame's width, its top and base heights each displaced by its own
     2D fbm (a lumpy top, a flatter, ragged base), broken by holes where a coarse field falls below its
-    1 - `coverage` quantile (one seed's share of cloud is within about 0.1 of `coverage`), and faded out near the
-    sides so that no vertical wall of medium meets the box. Heights are fractions of the frame's z half-extent,
-    so the layer fills the same share of the grid's height at any resolution."""
+    1 - `coverage` quantile, and faded out near the sides so that no vertical wall of medium meets the box.
+    Heights are fractions of the frame's z half-extent, so the layer fills the same share of the grid's height at
+    any resolution."""
     if not 0.0 < coverage <= 1.0:
         raise SceneError(f"volume.coverage = {coverage}: must be in (0, 1], the share of the deck that is cloud")
     rng = np.random.default_rng(seed)
@@ -140,7 +138,8 @@ def stratus(resolution, seed: int = 3, coverage: float = 0.9) -> np.ndarray:
     x2, y2 = x[:, :, :1], y[:, :, :1]  # the height fields vary in x and y only
     flat = np.zeros_like(x2)
     z_half = float(z.max() + (z.max() - z.min()) / (2 * max(resolution[2] - 1, 1)))
-    # the 2D fbm's spread is about 0.13: the top moves by about a quarter of the half-extent, the base by half that
+    # the 2D fbm's spread is about 0.13 (measured): the top moves by about a quarter of the half-extent, the
+    # base by half that
     top = np.minimum(0.4 + 2.0 * _fbm(x2, y2, flat, 3.0, 5, rng), 0.95) * z_half
     base = np.maximum(-0.45 + 1.0 * _fbm(x2, y2, flat, 4.0, 4, rng), -0.95) * z_half
     # The soft edge as a share of the local thickness: a deck is a few voxels thick, a fixed width would eat it.
@@ -148,10 +147,19 @@ def stratus(resolution, seed: int = 3, coverage: float = 0.9) -> np.ndarray:
     inside = np.minimum(z - base, top - z) / (0.25 * thickness)
     t = np.clip(inside, 0.0, 1.0)
     density = t * t * (3.0 - 2.0 * t)
-    # Holes: a coarse 2D field cut softly where it falls below the `coverage` quantile of a normal law of its
-    # spread (about 0.13), so that about that share of the deck is cloud.
-    threshold = -FBM_SPREAD * float(special.ndtri(coverage))
-    cover = np.clip((_fbm(x2, y2, flat, 2.0, 4, rng) - threshold) / 0.04, 0.0, 1.0)
+    # Holes: a coarse 2D field cut softly below its 1 - `coverage` quantile. The quantile is taken on a fixed
+    # 128 x 128 probe of the same field (the same lattices: a copy of the generator's state), not on this grid's
+    # samples, so that the threshold, and the cloud, do not move with the resolution.
+    probe_rng = copy.deepcopy(rng)
+    field = _fbm(x2, y2, flat, 2.0, 4, rng)
+    if coverage < 1.0:
+        half = np.asarray(resolution[:2], np.float64) / max(resolution)
+        px, py = np.meshgrid(*[(((np.arange(128) + 0.5) / 128 * 2.0 - 1.0) * h).astype(np.float32) for h in half],
+                             indexing="ij")
+        threshold = float(np.quantile(_fbm(px, py, np.zeros_like(px), 2.0, 4, probe_rng), 1.0 - coverage))
+    else:
+        threshold = -np.inf
+    cover = np.clip((field - threshold) / 0.04, 0.0, 1.0)
     density *= cover * cover * (3.0 - 2.0 * cover)
     # The sides: the deck thins out over the outer 8% of each horizontal half-extent.
     for c in (x2, y2):
