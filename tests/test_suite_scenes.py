@@ -161,7 +161,7 @@ def test_the_stratus_deck_is_a_thin_wide_layer_of_several_voxels_seen_at_a_grazi
     occupied = scene.density > 0.01
     columns = occupied.any(axis=2)
     depth = occupied.sum(axis=2)[columns]
-    assert depth.mean() >= 4.0, depth.mean()  # measured 6.6
+    assert depth.mean() >= 4.0, depth.mean()  # measured 6.8
     top = scene.density.shape[2] - 1 - np.argmax(occupied[..., ::-1], axis=2)[columns]
     assert top.max() - top.min() >= 3, (top.min(), top.max())
     # grazing-ish: the view axis 60 to 80 degrees from the deck's normal, from above it, outside its box
