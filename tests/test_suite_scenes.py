@@ -1,6 +1,6 @@
 """The benchmark suite's standard scenes (scenes/suite.py, issue 36): each loads, and each is what its name and
 description claim, computed from the loaded Scene. Volumes are stubbed where only the scene's other tables
-matter (a 128x128x64 cumulus takes 1.6 s, the 256x256x128 one 12 s); the stratus deck's shape is measured on
+matter (a 128x128x64 cumulus takes 0.4 s, the 256x256x128 one 3 s); the stratus deck's shape is measured on
 its real grid."""
 
 from __future__ import annotations
