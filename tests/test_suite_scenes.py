@@ -29,9 +29,9 @@ def stub_volumes(monkeypatch):
     for name, gen in list(gens.items()):
         monkeypatch.setitem(gens, name, dataclasses.replace(
             gen, make=lambda resolution, seed=0, **options: np.ones(tuple(resolution), np.float32)))
-    loader._generate.cache_clear()
+    loader._generated.cache_clear()
     yield
-    loader._generate.cache_clear()
+    loader._generated.cache_clear()
 
 
 def _document(name: str) -> dict:

@@ -65,12 +65,21 @@ def apply_overrides(doc: dict, overrides) -> dict:
     return schema.apply_overrides(doc, overrides, _generator_keys())
 
 
-@functools.lru_cache(maxsize=8)
 def _generate(name: str, resolution: tuple, seed: int, options: tuple, where: str) -> np.ndarray:
-    """Generators are deterministic, and a 128x128x64 cumulus takes 1.5 s: scene variants (a sweep over
-    suns or cameras) share one read-only grid."""
+    """The generator's grid, an error naming the scene file (`where`) when it is not a density."""
+    try:
+        return _generated(name, resolution, seed, options)
+    except SceneError as exc:
+        raise SceneError(f"{where}: {exc}") from None
+
+
+@functools.lru_cache(maxsize=8)
+def _generated(name: str, resolution: tuple, seed: int, options: tuple) -> np.ndarray:
+    """Generators are deterministic, and a 128x128x64 cumulus takes 0.4 s: scene variants (a sweep over suns or
+    cameras, the suite's scene files of one cloud) share one read-only grid, whichever file asks for it (a key
+    without the file: seven suite scenes are one cumulus). A failure is not cached: the next file names itself."""
     made = plugins.generators()[name].make(resolution, seed, **dict(options))
-    grid = check_density(made, f"{where}: generator {name}")
+    grid = check_density(made, f"generator {name}")
     grid.flags.writeable = False
     return grid
 
