@@ -22,6 +22,24 @@ from cloudbench.errors import ParameterError, Refused
 
 
 @dataclass(frozen=True)
+class Search:
+    """Where a parameter search may take a tuning knob (docs/design.md §N, cloudbench/search.py): `lo`..`hi`
+    (`log`: sampled on a log scale, for a cost knob such as a slice count), or `choices`; neither: the
+    parameter's own choices (a bool: false and true). Apart from the parameter's validation range, which says
+    what is legal, this says what a researcher would try."""
+
+    lo: float | None = None
+    hi: float | None = None
+    log: bool = False
+    choices: tuple | None = None
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return " | ".join(map(str, self.choices))
+        return f"{self.lo:g}..{self.hi:g}" + (" log" if self.log else "")
+
+
+@dataclass(frozen=True)
 class Param:
     """A declared method parameter: the CLI, sweeps and validation all read this."""
 
@@ -35,6 +53,40 @@ class Param:
     # (mode parameter, its values) where this parameter does anything: given explicitly under another mode it is
     # an error (`Method.resolve_params`), not a silent no-op that would make a row of its own
     applies: tuple[str, tuple] | None = None
+    # a tuning knob: the searched space (`Search`); None: the search leaves the parameter at its default
+    search: Search | None = None
+    # the scene parts (cloudbench.scene.model CHANGES: camera, sun, volume, ...) that must stay fixed for a truthy
+    # value to be valid (a shadow volume built once needs a static sun): a moving-sun ranking leaves such rows out
+    static: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        s = self.search
+        if s is None:
+            return
+        where = f"parameter {self.name}: search"
+        if s.choices is not None:
+            if s.lo is not None or s.hi is not None:
+                raise ParameterError(f"{where} = {s!r}: give choices or lo..hi, not both")
+            if not s.choices:
+                raise ParameterError(f"{where}: choices must not be empty")
+            for c in s.choices:
+                self.validate(c)
+        elif s.lo is not None or s.hi is not None:
+            if self.type not in (int, float) or s.lo is None or s.hi is None or not s.lo < s.hi:
+                raise ParameterError(f"{where} = {s!r}: a range needs an int or float parameter and lo < hi")
+            if s.log and s.lo <= 0:
+                raise ParameterError(f"{where} = {s!r}: a log range needs lo > 0")
+            self.validate(self.type(s.lo))
+            self.validate(self.type(s.hi))
+        elif self.choices is None and self.type is not bool:
+            raise ParameterError(f"{where} = {s!r}: give a range or choices (the parameter has no choices)")
+
+    def search_choices(self) -> tuple | None:
+        """The values a search picks from, for a knob searched over choices; None for a range (or no knob)."""
+        s = self.search
+        if s is None or (s.choices is None and s.lo is not None):
+            return None
+        return s.choices if s.choices is not None else self.choices if self.choices is not None else (False, True)
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -46,6 +98,11 @@ class Param:
         else:
             rng = "any"
         only = "" if self.applies is None else f" [with {self.applies[0]} = {' | '.join(map(str, self.applies[1]))}]"
+        if self.search is not None:
+            choices = self.search_choices()
+            only += f" [searched: {self.search.describe() if choices is None else ' | '.join(map(str, choices))}]"
+        if self.static:
+            only += f" [true needs a static {', '.join(self.static)}]"
         return f"{self.name}: {self.type.__name__} = {self.default!r} ({rng}){only} {self.help}"
 
     def parse(self, text: str):
@@ -177,6 +234,19 @@ class Method:
                 return p
         raise ParameterError(f"method {cls.name}: unknown parameter {name!r} "
                              f"(declared: {', '.join(p.name for p in cls.params) or 'none'})")
+
+    @classmethod
+    def knobs(cls) -> tuple[Param, ...]:
+        """The tuning knobs a parameter search explores (declared `Param.search`), in declaration order; a
+        parameter a variant pins (`fixed_params`) is none."""
+        return tuple(p for p in cls.params if p.search is not None and p.name not in cls.fixed_params)
+
+    @classmethod
+    def needs_static(cls, params: dict) -> tuple[str, ...]:
+        """The scene parts that must stay fixed for `params` (resolved) to be valid: `Param.static` of each
+        truthy value, sorted (a row's `needs_static` column joins them)."""
+        parts = {part for p in cls.params if p.static and params.get(p.name) for part in p.static}
+        return tuple(sorted(parts))
 
     @classmethod
     def resolve_params(cls, given: dict) -> dict:

@@ -11,7 +11,7 @@ static: pass 1 runs once during set-up and frames run pass 2 only.
 
 from __future__ import annotations
 
-from cloudbench.method import Param
+from cloudbench.method import Param, Search
 
 from . import gl, slicing
 from .shadow_volume import CACHE as SHADOW_VOLUME_CACHE
@@ -28,7 +28,11 @@ _BR_PARAMS = {
     # is about 0.0019 whatever the slice count (0.0021 at 400, 0.0019 at 800).
     "shadow_resolution": Param("shadow_resolution", int, 512, "shadow map and shadow volume texels per side; 0 = "
                                "the slice methods' auto rule (2.5 x slices, rounded up to a power of two)",
-                               lo=0, hi=8192),
+                               lo=0, hi=8192,
+                               # fixed sizes only: the auto rule's 4096 texels at 1024 slices is a volume of many
+                               # GiB; 1024 x 1024 x more than about 360 layers exceeds llvmpipe's budget and is
+                               # refused (memory_budget), a failed trial
+                               search=Search(choices=(128, 256, 512, 1024))),
 }
 
 
@@ -38,8 +42,9 @@ class BehrensRatering(ShadowVolumeCache, GLSliceMethod):
     caches = {**GLSliceMethod.caches, **SHADOW_VOLUME_CACHE}
     params = SLICE_PARAMS[:1] + (
         Param("light_slices", int, 200, "slices perpendicular to the light in pass 1 (shadow volume layers - 1)",
-              lo=1, hi=4096),
-        Param("cache_shadow_volume", bool, False, "static sun: build the shadow volume once, in set-up"),
+              lo=1, hi=4096, search=Search(16, 512, log=True)),
+        Param("cache_shadow_volume", bool, False, "static sun: build the shadow volume once, in set-up",
+              search=Search(), static=("sun",)),
     ) + tuple(_BR_PARAMS.get(p.name, p) for p in SLICE_PARAMS[1:])
 
     @classmethod

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from cloudbench.method import Method, Param, Refusal
+from cloudbench.method import Method, Param, Refusal, Search
 
 from . import gl
 from .gl import (
@@ -42,7 +42,7 @@ ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
 GL_PARAMS = {p.name: p for p in (
     Param("attenuation", str, "exp", "per-sample transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
           choices=("exp", "linear")),
-    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32)),
+    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32), search=Search()),
     Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )}

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from cloudbench.method import Param
+from cloudbench.method import Param, Search
 
 from . import gl
 from .gl_method import GL_PARAMS, ORDER, GLMethod
@@ -45,15 +45,19 @@ class Raymarch(ShadowVolumeCache, GLMethod):
     summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
     params = (
         Param("steps", int, 200, "view samples per ray: its chord through the occupied box in this many intervals",
-              lo=1, hi=16384),
+              lo=1, hi=16384, search=Search(16, 1024, log=True)),
         Param("shadow", str, "march", "sun transmittance: a secondary march per sample, or a light volume",
-              choices=("march", "volume")),
+              choices=("march", "volume"), search=Search()),
+        # searched under both shadow modes, although the light volume does not read it (it declares no
+        # `applies`: experiments refine it with the view steps whatever the mode)
         Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to the occupied box's exit",
-              lo=1, hi=4096),
+              lo=1, hi=4096, search=Search(4, 256, log=True)),
+        # a light volume at the grid's resolution (0), or a fixed cube: 256^3 x 32 bits is 64 MiB
         Param("shadow_resolution", int, 0, "light volume texels on every axis; 0 = the density grid's own "
-              f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048, applies=("shadow", ("volume",))),
+              f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048, applies=("shadow", ("volume",)),
+              search=Search(choices=(0, 64, 128, 256))),
         Param("cache_shadow_volume", bool, False, "static sun: build the light volume once, in set-up",
-              applies=("shadow", ("volume",))),
+              applies=("shadow", ("volume",)), search=Search(), static=("sun",)),
         Param("integration", str, "exact", "per-sample rule: riemann sigma h at the interval's start; exact_step = "
               "exact view step, sample at the start; exact = exact view step, sample at the midpoint",
               choices=("riemann", "exact_step", "exact")),

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from cloudbench.method import Param
+from cloudbench.method import Param, Search
 
 from . import gl, slicing
 from .geometry import ray_box
@@ -18,7 +18,8 @@ from .light_model import LIGHT_PARAMS, octave_label
 __all__ = ["INTEGRATION", "ORDER", "SLICE_PARAMS", "GLSliceMethod", "auto_shadow_resolution"]
 
 SLICE_PARAMS = (
-    Param("slices", int, 200, "number of slices", lo=1, hi=16384),
+    # the cost knob: from 16 slices (a few percent off on cumulus) to 1024 (under 0.5%, a second a frame here)
+    Param("slices", int, 200, "number of slices", lo=1, hi=16384, search=Search(16, 1024, log=True)),
     Param("integration", str, "exact", "per-slice rule (docs/design.md §3): riemann is the paper's; exact_step "
           "= exact view step, sun at the slice; exact = exact step with the sun half an interval in; analytic = "
           "both exponentials integrated", choices=INTEGRATION),
@@ -27,7 +28,10 @@ SLICE_PARAMS = (
     Param("shadow_resolution", int, 0, "shadow buffer texels per side; 0 = auto: the smallest power of two >= "
           "2.5 x slices, where the buffer's own error stays under about 2% of the slicing error, and at most "
           "what the density grid resolves in light space (8 texels per period of the projected grid), 4096 and "
-          "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192),
+          "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192,
+          # the auto rule, or a fixed buffer: 512 texels reaches 1% on cumulus in less than half the auto one's
+          # time (issue 36); past 2048 the light pass's R^2 texels a slice cost seconds a frame on llvmpipe
+          search=Search(choices=(0, 256, 512, 1024, 2048))),
     GL_PARAMS["memory_budget_mb"],
 ) + LIGHT_PARAMS
 

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from cloudbench.method import Param, Refusal
+from cloudbench.method import Param, Refusal, Search
 
 from . import gl, slicing
 from .light_model import LIGHT_PARAMS, spreading_params
@@ -37,7 +37,7 @@ class SVS(GLSliceMethod):
     summary = "Shadow-View Slices: one pass, slices between eye and sun (theta_e : theta_s = 1 : 2)"
     params = SLICE_PARAMS[:1] + (
         Param("ratio", float, 1.0 / 3.0, "r = theta_e / (theta_e + theta_s): 0 view-aligned, 1/2 half-angle, "
-              "1 light-aligned", lo=0.0, hi=1.0),
+              "1 light-aligned", lo=0.0, hi=1.0, search=Search(0.0, 1.0)),
         Param("eye_interval", str, "per_pixel", "eye path per slice: per_pixel d/|cos(w_p, n)| (paper 3.3) "
               "or constant d/cos(theta_e)", choices=("per_pixel", "constant")),
     ) + tuple(p for p in SLICE_PARAMS[1:] if p not in LIGHT_PARAMS) + spreading_params()

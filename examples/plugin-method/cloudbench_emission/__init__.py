@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from cloudbench.method import Param
+from cloudbench.method import Param, Search
 from cloudbench.methods import gl
 from cloudbench.methods.gl_method import GL_PARAMS, GLMethod
 
@@ -32,8 +32,8 @@ class EmissionAbsorption(GLMethod):
     summary = "emission-absorption ray marching: single scattering, no shadow (T_sun = 1): a ray marcher's cost floor"
     params = (
         Param("steps", int, 200, "view samples per ray: its chord through the occupied box in this many intervals",
-              lo=1, hi=4096),
-        *GL_PARAMS.values(),
+              lo=1, hi=4096, search=Search(16, 1024, log=True)),
+        *GL_PARAMS.values(),  # precision among them, a knob of every GL method
     )
     fixed_params = {"integration": "exact"}  # the shared shader code's per-sample rule: midpoint, exact step
 
