@@ -339,25 +339,35 @@ def _executor(executor, workers: int | None, scheduler: str | None):
 
 def run(name: str, quick: bool = False, out: str | Path | None = None, executor: str = "local", *,
         workers: int | None = None, scheduler: str | None = None, progress: bool = True,
-        check: bool = False) -> pd.DataFrame:
+        check: bool = False, methods: Sequence[str] = (), scenes: Sequence[str | Path] = ()) -> pd.DataFrame:
     """Run an experiment (its quick, CI-sized version with `quick`) into `out` (default results/NAME[-quick]):
     its table, report and figures; an interrupted run resumes from the rows already written. Returns the
     table; `table.attrs["problems"]` lists what its verdict failed (empty: it passed), `table.attrs["out"]` the
     folder. With `check`, a failed verdict raises CloudbenchError naming every problem (after the table is
-    written, as `cloudbench run` exits 1 after writing it)."""
+    written, as `cloudbench run` exits 1 after writing it). `methods` and `scenes` (names, or paths to scene
+    files) select what an experiment that searches (`Experiment.studies`, such as the suite) runs; any other
+    experiment refuses them."""
     import pandas as pd
 
-    from cloudbench.experiment import problems, run_experiment
+    from cloudbench.experiment import Selection, problems, run_experiment
 
     exp = plugins.get_experiment(name)  # looked up once (an unknown name fails before any work), then passed on
+    selection = Selection(tuple(_names(methods)), tuple(str(s) for s in _names(scenes)))
     folder = run_experiment(exp, name, quick, None if out is None else str(out), progress=progress,
-                            executor=_executor(executor, workers, scheduler))
+                            executor=_executor(executor, workers, scheduler), selection=selection)
     table = pd.read_parquet(folder / "table.parquet")
     table.attrs["problems"] = problems(exp, table)
     table.attrs["out"] = str(folder)
     if check and table.attrs["problems"]:
         raise CloudbenchError(f"experiment {name!r}: " + "; ".join(table.attrs["problems"]))
     return table
+
+
+def _names(values) -> list:
+    """A list of names from a list, or from one name given alone (not its characters)."""
+    if values is None:
+        return []
+    return [values] if isinstance(values, (str, Path)) else list(values)
 
 
 def sweep(scene: str, method: str, grid: Mapping[str, Sequence] | Sequence[str] = (),

@@ -131,7 +131,8 @@ def cmd_export(args) -> int:
 def cmd_run(args) -> int:
     from cloudbench.experiment import write_site
 
-    table = api.run(args.experiment, quick=args.quick, out=args.output, executor=_executor(args))
+    table = api.run(args.experiment, quick=args.quick, out=args.output, executor=_executor(args),
+                    methods=args.methods, scenes=args.scenes)
     print(f"wrote {Path(table.attrs['out']) / 'report.md'}")
     if args.output is None:  # a run into a folder of its own is not the experiment's stored result: no site page
         print(f"wrote {write_site(args.quick, [args.experiment])}")
@@ -253,6 +254,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("experiment")
     run.add_argument("--quick", action="store_true", help="CI-sized version")
     run.add_argument("-o", "--output", help="results folder (default results/EXPERIMENT)")
+    run.add_argument("-m", "--method", action="append", default=[], dest="methods", metavar="NAME",
+                     help="an experiment that searches (suite): run these methods, built-in or plug-in, instead of "
+                          "its own (repeatable)")
+    run.add_argument("--scene", action="append", default=[], dest="scenes", metavar="PATH",
+                     help="an experiment that searches (suite): add this scene, a name or a scene file, beside its "
+                          "own (repeatable)")
     _executor_arguments(run)
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="sweep any declared parameters of one method on one scene")

@@ -2,7 +2,9 @@
 
 An experiment module in the `experiments/` plug-in folder defines `EXPERIMENT = Experiment(...)` and has
 one entry in that folder's `REGISTRY`. The runner does the rest: resumable table, reference cache,
-progress, the report, and the verdict when the experiment has one.
+progress, the report, and the verdict when the experiment has one. An experiment may declare parameter
+searches (`studies`, cloudbench/search.py) beside or instead of its cells; only such an experiment takes the
+user's selection of methods and scenes (`Selection`: `cloudbench run NAME -m METHOD --scene PATH`).
 """
 
 from __future__ import annotations
@@ -16,15 +18,44 @@ from pathlib import Path
 import pandas as pd
 
 from cloudbench import atomic, plugins, report
+from cloudbench.errors import CloudbenchError, ParameterError
 from cloudbench.executor import LOCAL, Executor, run_cells
 
 DEFAULT_TIMING = {"quick": (1, 2), "full": (2, 7)}  # (warm-up frames, timed frames) of real-time methods
 
 
 @dataclass(frozen=True)
+class Selection:
+    """The methods (registered names) and scenes (names in scenes/ or paths to scene files) a user names for
+    one run of an experiment that takes them (`Experiment.studies`); empty: the experiment's own."""
+
+    methods: tuple[str, ...] = ()
+    scenes: tuple[str, ...] = ()
+
+    def __bool__(self) -> bool:
+        return bool(self.methods or self.scenes)
+
+    def check(self) -> None:
+        """Every method registered and every scene loading, before any work: one error naming the first that
+        is not."""
+        from cloudbench.runner import load_frames
+
+        known = plugins.method_names()
+        for name in self.methods:
+            if name not in known:
+                raise ParameterError(f"-m/--method {name!r}: unknown method (registered: {', '.join(known)})")
+        for scene in self.scenes:
+            try:
+                load_frames(scene)
+            except CloudbenchError as exc:
+                raise ParameterError(f"--scene {scene!r}: does not load: {exc}") from None
+
+
+@dataclass(frozen=True)
 class Experiment:
     title: str  # one line
-    cells: Callable[[bool], list]  # cells(quick) -> list[Cell]; `quick` sizes the grid for CI on 2 cores
+    # cells(quick) -> list[Cell]; `quick` sizes the grid for CI on 2 cores; None: the experiment only searches
+    cells: Callable[[bool], list] | None
     report: Callable[[pd.DataFrame, Path, bool], list[str]]  # (table, folder, quick) -> markdown lines; called
     # only when some row rendered (report.ok_rows selects them)
     timing: dict = field(default_factory=lambda: dict(DEFAULT_TIMING))
@@ -38,6 +69,9 @@ class Experiment:
     # headline(table) -> the one-line finding on the results site's index (default: the most accurate row
     # and the Pareto front of error against frame time, cloudbench/site.py)
     headline: Callable[[pd.DataFrame], str] | None = None
+    # studies(quick, selection) -> list[search.Study]: parameter searches run after the cells (cloudbench/search.py);
+    # only an experiment with studies takes a user's selection of methods and scenes
+    studies: Callable[[bool, Selection], list] | None = None
 
 
 def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
@@ -46,14 +80,29 @@ def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
 
 
 def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str | None = None,
-                   progress: bool = True, executor: Executor = LOCAL) -> Path:
-    """Run experiment `exp` (looked up once, by the caller) into its folder; `name` names the folder and report."""
+                   progress: bool = True, executor: Executor = LOCAL, selection: Selection | None = None) -> Path:
+    """Run experiment `exp` (looked up once, by the caller) into its folder; `name` names the folder and report.
+    `selection`: the methods and scenes the user names, for an experiment with `studies` (any other refuses
+    one). Runs with different selections may share a folder: rows are keyed by cell (a trial's by its study,
+    number and parameters), so a study run before is not rendered again, and the table and report hold them all."""
+    selection = selection or Selection()
+    if selection and exp.studies is None:
+        raise ParameterError(f"experiment {name!r} takes no selection of methods or scenes (-m/--method, --scene; "
+                             f"methods=, scenes=): it runs its own cells")
+    selection.check()
     out = output_dir(name, quick, output)
     warmup, frames = exp.timing["quick" if quick else "full"]
     start = time.time()
-    table = run_cells(exp.cells(quick), out, warmup=warmup, frames=frames, progress=progress,
-                      image_dir=out / "renders" if exp.save_images else None, floor_frames=exp.floor_frames,
-                      count=exp.cost, executor=executor)
+    common = {"warmup": warmup, "frames": frames, "progress": progress,
+              "image_dir": out / "renders" if exp.save_images else None, "floor_frames": exp.floor_frames,
+              "count": exp.cost, "executor": executor}
+    table = run_cells(exp.cells(quick), out, **common) if exp.cells is not None else None
+    if exp.studies is not None:
+        from cloudbench.search import run_studies
+
+        table = run_studies(exp.studies(quick, selection), out, **common)
+    if table is None:
+        raise ParameterError(f"experiment {name!r} declares neither cells nor studies")
     write_harness(out, table, start, time.time())
     write_report(exp, name, table, out, quick)
     return out

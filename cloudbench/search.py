@@ -1,0 +1,257 @@
+"""A method's error-cost Pareto set on a scene, searched over its declared tuning knobs (docs/design.md §N).
+
+A `Study` is one (scene, method) search: Optuna's multi-objective samplers (TPE for small budgets, NSGA-II)
+minimise rel_l2 and a cost (`frame_ms`, or the rasteriser-independent `fetches_per_pixel`) over the method's
+knobs (`Method.knobs`, `Param.search`), asked define-by-run: a knob that applies only under a mode
+(`Param.applies`) is asked only where that mode was chosen. Every trial is a cell of the shared runner, so each
+is a row of its journal: `run_studies` goes in rounds, each study asking `batch` trials, every round's cells in
+one `run_cells` call on the executor chosen (local or Dask), then each trial told its row's values.
+
+Resume is replay: a sampler with a fixed seed asks the same trials when told the same values, and the values
+come from the table, so a new process asks the trials the killed one asked, finds their rows (cells in the
+table are not rendered again) and goes on from where it stopped, ending in the table an unbroken run makes.
+Optuna is imported inside functions: it is a heavy import that no other command needs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from cloudbench import executor as executors
+from cloudbench import plugins
+from cloudbench.errors import ParameterError
+from cloudbench.runner import Cell
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+OBJECTIVES = ("frame_ms", "fetches_per_pixel")
+SAMPLERS = ("tpe", "nsga2")
+ERROR = "rel_l2"  # the error every search minimises beside its cost
+
+
+@dataclass(frozen=True)
+class Study:
+    """One search: `method` on `scene` (a name in scenes/ or a path to a scene file) with `overrides`, each trial
+    scored against `reference` ((method, params), as `Cell.make` takes it); `trials` the budget, `batch` the
+    trials asked per round (rendered together, in parallel on Dask), `seed` the sampler's."""
+
+    scene: str
+    method: str
+    overrides: tuple = ()
+    reference: tuple = (plugins.DEFAULT_REFERENCE, {})
+    trials: int = 20
+    seed: int = 0
+    objective: str = "frame_ms"
+    sampler: str = "tpe"
+    batch: int = 1
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ParameterError(f"study {self.name}: objective = {self.objective!r}: must be one of "
+                                 f"{', '.join(OBJECTIVES)}")
+        if self.sampler not in SAMPLERS:
+            raise ParameterError(f"study {self.name}: sampler = {self.sampler!r}: must be one of {', '.join(SAMPLERS)}")
+        if self.trials < 1:
+            raise ParameterError(f"study {self.name}: trials = {self.trials}: at least 1")
+        if self.batch < 1 or (self.sampler == "nsga2" and self.batch < 2):
+            raise ParameterError(f"study {self.name}: batch = {self.batch}: at least 1 (2 with nsga2, whose "
+                                 f"generation it is)")
+        plugins.get_method(self.method)  # an unknown method fails here, naming the registered ones
+
+    @property
+    def name(self) -> str:
+        """The study's label in every row of its trials (the `study` column)."""
+        return f"{self.method}@{self.scene}" + (f" {' '.join(self.overrides)}" if self.overrides else "")
+
+
+def check_knobs(method_cls) -> None:
+    """Errors in a method's knob declarations that the method module cannot check without the scene model."""
+    from cloudbench.scene.model import CHANGES
+
+    for p in method_cls.params:
+        unknown = [part for part in p.static if part not in CHANGES]
+        if unknown:
+            raise ParameterError(f"method {method_cls.name}: parameter {p.name}: static = {unknown[0]!r}: not a "
+                                 f"scene part (one of {', '.join(CHANGES)})")
+        if p.applies is not None and p.search is not None:
+            method_cls.param(p.applies[0])  # a mode that is not a parameter is a declaration error
+
+
+def suggest(trial, method_cls) -> dict:
+    """The trial's value of every knob of `method_cls` that applies, asked of the Optuna `trial` define-by-run:
+    knobs without a mode first, then each knob whose mode (`Param.applies`) has a value it applies under (the
+    mode a knob asked here, else its pinned or default value). Knobs that do not apply are left out (they are at
+    their default: giving one is an error, `Method.resolve_params`)."""
+    check_knobs(method_cls)
+    knobs = method_cls.knobs()
+    out: dict = {}
+    for p in sorted(knobs, key=lambda p: p.applies is not None):  # stable: declaration order within each group
+        if p.applies is not None:
+            mode, values = p.applies
+            value = out.get(mode, method_cls.fixed_params.get(mode, method_cls.param(mode).default))
+            if value not in values:
+                continue
+        choices = p.search_choices()
+        if choices is not None:
+            out[p.name] = trial.suggest_categorical(p.name, list(choices))
+        elif p.type is int:
+            out[p.name] = trial.suggest_int(p.name, int(p.search.lo), int(p.search.hi), log=p.search.log)
+        else:
+            out[p.name] = trial.suggest_float(p.name, float(p.search.lo), float(p.search.hi), log=p.search.log)
+    return out
+
+
+def outcome(row, objective: str) -> tuple[tuple[float, float] | None, str]:
+    """What a trial is told from its row: ((rel_l2, cost), "") where it rendered a valid image the method stands
+    by, else (None, why it failed): refused (its declared reason), invalid output, the method's own problems
+    with its image, or no error or cost (a cost the run did not count)."""
+    import pandas as pd
+
+    from cloudbench import report
+
+    one = pd.DataFrame([row])
+    if row.get("status") != "ok":
+        return None, f"refused ({row.get('refusal')}): {row.get('refusal_reason')}"
+    if report.invalid_rows(one).iloc[0]:
+        return None, f"invalid output ({report.INVALID})"
+    if report.flawed_rows(one).iloc[0]:
+        return None, f"method problems: {row['problems']}"
+    values = []
+    for column in (ERROR, objective):
+        value = pd.to_numeric(row.get(column), errors="coerce")
+        if value is None or not math.isfinite(value):
+            return None, f"no {column}"
+        values.append(float(value))
+    return (values[0], values[1]), ""
+
+
+def outcomes(table: pd.DataFrame) -> pd.DataFrame:
+    """Per trial row of a search's table (a `study` column): study, trial, state (complete or fail) and failure
+    (why, empty where complete), as the search told them."""
+    import pandas as pd
+
+    rows = table[table["study"].notna()] if "study" in table else table.iloc[:0]
+    out = []
+    for _, r in rows.iterrows():
+        values, why = outcome(r.to_dict(), r["objective"])
+        out.append({"study": r["study"], "trial": int(r["trial"]), "state": "complete" if values else "fail",
+                    "failure": why})
+    return pd.DataFrame(out, columns=["study", "trial", "state", "failure"])
+
+
+def _sampler(study: Study):
+    import optuna
+
+    if study.sampler == "nsga2":
+        return optuna.samplers.NSGAIISampler(population_size=study.batch, seed=study.seed)
+    # constant liar: the trials of one round, asked before any is told, are kept apart
+    return optuna.samplers.TPESampler(seed=study.seed, constant_liar=True,
+                                      n_startup_trials=max(study.batch, min(10, study.trials // 3)))
+
+
+@dataclass
+class _Search:
+    """A study under way: its Optuna study, the scene content hash of its cells' keys, the values told per
+    configuration (a repeat of one is told the same, not rendered again), and a record of every trial."""
+
+    study: Study
+    optuna: object
+    method_cls: type
+    scene_hash: str
+    asked: int = 0
+    told: dict | None = None
+    record: list | None = None
+
+
+def _start(study: Study) -> _Search:
+    import optuna
+
+    from cloudbench.runner import Frames, load_frames
+
+    scene = load_frames(study.scene, list(study.overrides))
+    if isinstance(scene, Frames):
+        raise ParameterError(f"study {study.name}: scene {study.scene!r} is animated ({len(scene)} frames); a "
+                             f"search scores static scenes")
+    directions = ["minimize", "minimize"]
+    return _Search(study, optuna.create_study(directions=directions, sampler=_sampler(study)),
+                   plugins.get_method(study.method), scene.content_hash(), told={}, record=[])
+
+
+def trial_cell(study: Study, method_cls, params: dict, trial: int) -> Cell:
+    """The cell of one trial: labelled with its study, trial number, objective, the scene parts its
+    configuration needs static (`needs_static`, joined; "" where none), and what a searched configuration may
+    do without failing the run (any declared refusal, invalid output, problems: a failed trial, told so)."""
+    needs = method_cls.needs_static(method_cls.resolve_params(params))
+    labels = {"study": study.name, "trial": trial, "objective": study.objective, "needs_static": ",".join(needs),
+              "expected_invalid": True, "expected_problems": True}
+    if method_cls.refusals:
+        labels["expected_refusal"] = "|".join(method_cls.refusals)
+    return Cell.make(study.scene, study.method, params, study.overrides, labels, reference=study.reference)
+
+
+def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,
+                frames: int | None = None, progress: bool = True, count: bool = True, **kw) -> pd.DataFrame:
+    """Run every study to its trial budget into `out` (one table, one journal); returns the table, whose
+    `attrs["trials"]` is every trial of these studies: study, trial, params (JSON), state (complete, fail or
+    repeat: a configuration asked before, told the same values and counted in the budget, with no row of its
+    own), failure (why), same_as (the trial whose row a repeat is), and its values."""
+    import optuna
+    import pandas as pd
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    names = [s.name for s in studies]
+    if len(set(names)) != len(names):
+        raise ParameterError(f"run_studies: study {next(n for n in names if names.count(n) > 1)!r} given twice")
+    if not count and any(s.objective == "fetches_per_pixel" for s in studies):
+        raise ParameterError("objective fetches_per_pixel needs the counting frame (count=True)")
+    searches = [_start(s) for s in studies]
+    table = pd.DataFrame()
+    while True:
+        round_ = []  # (search, optuna trial, number, params, configuration, cell or None)
+        for s in searches:
+            for _ in range(min(s.study.batch, s.study.trials - s.asked)):
+                trial = s.optuna.ask()
+                params = suggest(trial, s.method_cls)
+                config = tuple(sorted(params.items()))
+                fresh = config not in s.told and all(r[4] != config for r in round_ if r[0] is s)
+                cell = trial_cell(s.study, s.method_cls, params, trial.number) if fresh else None
+                round_.append((s, trial, trial.number, params, config, cell))
+                s.asked += 1
+        if not round_:
+            break
+        cells = [r[5] for r in round_ if r[5] is not None]
+        if cells:
+            table = executors.run_cells(cells, out, executor=executor, warmup=warmup, frames=frames,
+                                        progress=progress, count=count, **kw)
+        rows = table.set_index("cell_key", drop=False) if "cell_key" in table else None
+        for s, trial, number, params, config, cell in round_:
+            if cell is not None:
+                key = cell.key(s.scene_hash)
+                if rows is None or key not in rows.index:
+                    raise RuntimeError(f"study {s.study.name}: trial {number}'s row ({key}) is not in the table")
+                row = rows.loc[key]
+                row = (row.iloc[-1] if isinstance(row, pd.DataFrame) else row).to_dict()
+                values, why = outcome(row, s.study.objective)
+                s.told[config] = (values, why, number)
+                state = "complete" if values else "fail"
+            else:
+                values, why, first = s.told[config]
+                state = "repeat"
+            if values is None:
+                trial.set_user_attr("failure", why)
+                s.optuna.tell(trial, state=optuna.trial.TrialState.FAIL)
+            else:
+                s.optuna.tell(trial, list(values))
+            s.record.append({"study": s.study.name, "method": s.study.method, "scene": s.study.scene,
+                             "trial": number, "params": json.dumps(params, sort_keys=True), "state": state,
+                             "failure": why, "same_as": number if cell is not None else first,
+                             ERROR: values[0] if values else math.nan,
+                             "cost": values[1] if values else math.nan, "objective": s.study.objective})
+    table = table.copy()
+    table.attrs["trials"] = pd.DataFrame([r for s in searches for r in s.record])
+    return table
