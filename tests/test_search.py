@@ -66,7 +66,12 @@ def test_every_real_time_method_declares_knobs_and_a_pinned_parameter_is_none():
         assert cls.samples_param in knobs, name
         search.check_knobs(cls)
     assert "ratio" in {p.name for p in plugins.get_method("svs").knobs()}
-    assert "ratio" not in {p.name for p in plugins.get_method("half_angle").knobs()}  # pinned: fixed_params
+    assert "ratio" not in {p.name for p in plugins.get_method("half_angle").knobs()}
+
+    class Pinned(plugins.get_method("svs")):  # a variant that pins a knob it keeps among its params
+        fixed_params = {"ratio": 0.5}
+
+    assert "ratio" in {p.name for p in Pinned.params} and "ratio" not in {p.name for p in Pinned.knobs()}
     raymarch = {p.name: p for p in plugins.get_method("raymarch").knobs()}
     assert raymarch["cache_shadow_volume"].static == ("sun",)
     assert "[searched: 16..1024 log]" in raymarch["steps"].describe()
@@ -236,12 +241,16 @@ def test_every_round_goes_to_the_executors_run_cells(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------- any method, any scene
 
 
-def test_a_selection_for_an_experiment_without_studies_is_one_error_exit_2(capsys):
-    assert main(["run", "fig4", "-m", "svs"]) == 2
+def test_a_selection_for_an_experiment_without_studies_is_one_error_exit_2(tmp_path, capsys, monkeypatch):
+    import cloudbench.experiment
+
+    monkeypatch.setattr(cloudbench.experiment, "run_cells", lambda *a, **k: pytest.fail("ran its cells"))
+    assert main(["run", "fig4", "--quick", "-m", "svs", "-o", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err
     assert "experiment 'fig4'" in err and "-m/--method" in err and err.count("\n") == 1
     with pytest.raises(ParameterError, match="experiment 'fig4'"):
-        cb.run("fig4", scenes=["cumulus"])
+        cb.run("fig4", quick=True, out=tmp_path / "b", scenes=["cumulus"])
+    assert not any(tmp_path.iterdir())
 
 
 def test_an_unknown_method_or_a_scene_that_does_not_load_is_named(tmp_path, capsys):
@@ -289,3 +298,14 @@ def test_the_suite_takes_every_registered_real_time_method_plug_ins_too(tmp_path
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == ("['svs', 'half_angle', 'behrens_ratering', 'raymarch', 'emission'] "
                                    "['steps', 'precision'] ['svs']")
+
+
+def test_optuna_is_imported_only_by_a_search():
+    import subprocess
+    import sys
+
+    code = ("import sys; import cloudbench.search, cloudbench.experiment, cloudbench.cli, cloudbench.api; "
+            "from cloudbench.experiments import suite; from cloudbench import plugins; "
+            "[plugins.get_method(m).knobs() for m in plugins.method_names()]; print('optuna' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
