@@ -256,3 +256,22 @@ def test_a_methods_own_columns_come_from_the_render_they_describe():
     item = {"result": result(7.0, 0.5), "machine": {}, "worker": "w", "start": 0.0, "end": 1.0, "host": "h"}
     timed = _timed(row, item)
     assert timed["build_ms"] == 7.0 and timed["residual"] == 0.25 and timed["renderer"] == "timed"
+
+
+def test_a_search_runs_its_rounds_on_dask_and_resumes_locally_from_its_rows(tmp_path, cluster, monkeypatch):
+    """The search's trials are cells on the executor given: on Dask the rows name their workers, and a local run of
+    the same study afterwards asks the same trials and finds every row (nothing rendered again)."""
+    from cloudbench import plugins
+    from cloudbench.method import Param, Search
+    from cloudbench.search import Study, run_studies
+
+    # the knobs are the client's (it asks the trials); narrowed so the workers' renders are cheap
+    monkeypatch.setattr(plugins.get_method("svs"), "knobs", classmethod(lambda cls: (
+        Param("slices", int, 200, "", lo=1, hi=16384, search=Search(8, 32, log=True)),)))
+    studies = [Study("homogeneous_box", "svs", SMALL, trials=2, batch=2)]  # one round: two cells
+    on_dask = run_studies(studies, tmp_path / "t", executor=_dask(cluster), warmup=0, frames=1, progress=False)
+    assert set(on_dask["worker"]) <= set(cluster.scheduler_info["workers"]) and len(on_dask) == 2
+    again = run_studies(studies, tmp_path / "t", warmup=0, frames=1, progress=False)
+    assert set(again["timing_start"]) == set(on_dask["timing_start"])
+    cols = ["trial", "params", "state", "rel_l2"]
+    pd.testing.assert_frame_equal(again.attrs["trials"][cols], on_dask.attrs["trials"][cols])
