@@ -199,7 +199,8 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
     """Run every study to its trial budget into `out` (one table, one journal); returns the table, whose
     `attrs["trials"]` is every trial of these studies: study, trial, params (JSON), state (complete, fail or
     repeat: a configuration asked before, told the same values and counted in the budget, with no row of its
-    own), failure (why), same_as (the trial whose row a repeat is), and its values."""
+    own), failure (why), same_as (the trial whose row a repeat is), its values, and sampler_state (complete or
+    fail: what the Optuna study holds)."""
     import optuna
     import pandas as pd
 
@@ -252,6 +253,10 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                              "failure": why, "same_as": number if cell is not None else first,
                              ERROR: values[0] if values else math.nan,
                              "cost": values[1] if values else math.nan, "objective": s.study.objective})
+    for s in searches:  # what the sampler holds, beside what the search meant to tell it
+        held = {t.number: t.state.name.lower() for t in s.optuna.get_trials(deepcopy=False)}
+        for r in s.record:
+            r["sampler_state"] = held[r["trial"]]
     table = table.copy()
     table.attrs["trials"] = pd.DataFrame([r for s in searches for r in s.record])
     return table

@@ -42,9 +42,12 @@ def _knob_columns(t: pd.DataFrame) -> list[str]:
 
 
 def report(table, out, quick):
+    told = outcomes(table)
     t = ok_rows(table)
     t = t[t["study"].notna()] if "study" in t else t.iloc[:0]
-    told = outcomes(table)
+    # a front of the trials told a success: an image with invalid output or a method's problems is a failed trial
+    complete = set(map(tuple, told.loc[told["state"] == "complete", ["study", "trial"]].to_numpy()))
+    t = t[[(s, int(n)) in complete for s, n in zip(t["study"], t["trial"])]]
     lines = ["Each (scene, method) is a search over the method's tuning knobs (`cloudbench methods` lists them as "
              "[searched: ...]) minimising relative L2 error against the quadrature and the median frame time; "
              "below, each search's Pareto set (no other trial of it is both faster and more accurate).", ""]

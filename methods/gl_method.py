@@ -42,7 +42,10 @@ ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
 GL_PARAMS = {p.name: p for p in (
     Param("attenuation", str, "exp", "per-sample transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
           choices=("exp", "linear")),
-    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32), search=Search()),
+    # searched at 16 and 32 bits: 8 is unsigned normalised, clamped to [0, 1] in steps of 1/255 (docs/design.md
+    # §3.7), a stability variant expected to misbehave, not a setting that reaches an error target
+    Param("precision", int, 32, "bits per channel of eye and shadow buffers", choices=(8, 16, 32),
+          search=Search(choices=(16, 32))),
     Param("memory_budget_mb", float, 0.0, "refuse a configuration whose buffers exceed this many MiB; 0 = the "
           f"device's default ({gl.SOFTWARE_BUDGET_MB} on llvmpipe, {gl.HARDWARE_BUDGET_MB} elsewhere)", lo=0.0),
 )}

@@ -30,8 +30,9 @@ SLICE_PARAMS = (
           "what the density grid resolves in light space (8 texels per period of the projected grid), 4096 and "
           "GL_MAX_TEXTURE_SIZE (docs/design.md §3.7)", lo=0, hi=8192,
           # the auto rule, or a fixed buffer: 512 texels reaches 1% on cumulus in less than half the auto one's
-          # time (issue 36); past 2048 the light pass's R^2 texels a slice cost seconds a frame on llvmpipe
-          search=Search(choices=(0, 256, 512, 1024, 2048))),
+          # time (issue 36); the light pass draws R^2 texels a slice: 2048 at 428 slices took 7.7 s a frame at
+          # 64x64 on llvmpipe (measured), a trial of a minute
+          search=Search(choices=(0, 256, 512, 1024))),
     GL_PARAMS["memory_budget_mb"],
 ) + LIGHT_PARAMS
 

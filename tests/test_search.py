@@ -133,23 +133,27 @@ def test_needs_static_names_the_parts_a_truthy_knob_needs_fixed(tmp_path, monkey
 
 
 def test_a_failed_trial_is_told_failed_with_its_reason_never_a_success(tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "evaluate", fake(refuse=lambda p: p["precision"] == 8,
-                                                 invalid=lambda p: p["precision"] == 16 and p["slices"] < 200,
-                                                 flawed=lambda p: p["precision"] == 16 and p["slices"] >= 200))
+    res = "shadow_resolution"
+    monkeypatch.setattr(runner, "evaluate", fake(refuse=lambda p: p[res] == 256,
+                                                 invalid=lambda p: p[res] == 512 and p["slices"] < 200,
+                                                 flawed=lambda p: p[res] == 512 and p["slices"] >= 200))
     table = run_studies([study("svs", trials=12)], tmp_path, progress=False)
     trials = table.attrs["trials"].set_index("trial")
     rows = table.set_index("trial")
     assert set(trials["state"]) <= {"complete", "fail"}
+    asked = trials[trials["state"] != "repeat"]
+    assert (asked["sampler_state"] == asked["state"]).all()  # the sampler learns nothing from a failed trial
     for n, r in rows.iterrows():
         t = trials.loc[n]
-        if r["param_precision"] == 8:
+        if r[f"param_{res}"] == 256:
             assert t["state"] == "fail" and t["failure"].startswith("refused (memory_budget)"), t
-        elif r["param_precision"] == 16:
+        elif r[f"param_{res}"] == 512:
             why = "invalid output" if r["param_slices"] < 200 else "method problems: solve stopped"
             assert t["state"] == "fail" and t["failure"].startswith(why), t
         else:
             assert t["state"] == "complete" and t["failure"] == "" and t["rel_l2"] == r["rel_l2"], t
-    assert set(rows["param_precision"]) == {8, 16, 32}
+    assert set(rows[f"param_{res}"]) == {0, 256, 512, 1024}
+    assert {"invalid output", "method problems"} <= {why.split(" (")[0].split(":")[0] for why in trials["failure"]}
     # the same judgement from the table alone (the report's and the verdict's)
     told = search.outcomes(table).set_index("trial")
     assert (told["state"] == trials.loc[told.index, "state"]).all()
@@ -158,6 +162,10 @@ def test_a_failed_trial_is_told_failed_with_its_reason_never_a_success(tmp_path,
     from cloudbench.experiments import suite
 
     assert problems(suite.EXPERIMENT, table) == []
+    # the report's fronts are of trials told a success (a flawed image has an error, and is not one)
+    front = {int(line.split("|")[1]) for line in "\n".join(suite.report(table, tmp_path, True)).splitlines()
+             if line.startswith("|") and line.split("|")[1].strip().isdigit()}
+    assert front and front <= set(trials.index[trials["state"] == "complete"])
 
 
 def test_a_search_that_finds_nothing_fails_the_suite_verdict(tmp_path, monkeypatch):
