@@ -30,8 +30,8 @@ _BR_PARAMS = {
                                "the slice methods' auto rule (2.5 x slices, rounded up to a power of two)",
                                lo=0, hi=8192,
                                # fixed sizes only: the auto rule's 4096 texels at 1024 slices is a volume of many
-                               # GiB; 1024 x 1024 x more than about 360 layers exceeds llvmpipe's budget and is
-                               # refused (memory_budget), a failed trial
+                               # GiB; at 1024 texels and 32 bits, 380 light slices or more exceed llvmpipe's budget
+                               # (checked on cumulus: 360 renders) and are refused (memory_budget), a failed trial
                                search=Search(choices=(128, 256, 512, 1024))),
 }
 
