@@ -23,7 +23,7 @@ from cloudbench.errors import ParameterError, Refused
 
 @dataclass(frozen=True)
 class Search:
-    """Where a parameter search may take a tuning knob (docs/design.md §N, cloudbench/search.py): `lo`..`hi`
+    """Where a parameter search may take a tuning knob (docs/design.md §17, cloudbench/search.py): `lo`..`hi`
     (`log`: sampled on a log scale, for a cost knob such as a slice count), or `choices`; neither: the
     parameter's own choices (a bool: false and true). Apart from the parameter's validation range, which says
     what is legal, this says what a researcher would try."""

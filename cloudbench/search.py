@@ -1,4 +1,4 @@
-"""A method's error-cost Pareto set on a scene, searched over its declared tuning knobs (docs/design.md §N).
+"""A method's error-cost Pareto set on a scene, searched over its declared tuning knobs (docs/design.md §17).
 
 A `Study` is one (scene, method) search: Optuna's multi-objective samplers (TPE for small budgets, NSGA-II)
 minimise rel_l2 and a cost (`frame_ms`, or the rasteriser-independent `fetches_per_pixel`) over the method's
