@@ -72,6 +72,9 @@ class Experiment:
     # studies(quick, selection) -> list[search.Study]: parameter searches run after the cells (cloudbench/search.py);
     # only an experiment with studies takes a user's selection of methods and scenes
     studies: Callable[[bool, Selection], list] | None = None
+    # scene parts the experiment's rankings let change every frame (a moving sun): each searched configuration that
+    # needs one of them fixed (`Param.static`) is also rendered without that setting (`search.twin_cell`)
+    changing: tuple[str, ...] = ()
 
 
 def output_dir(name: str, quick: bool, output: str | None = None) -> Path:
@@ -100,7 +103,7 @@ def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str 
     if exp.studies is not None:
         from cloudbench.search import run_studies
 
-        table = run_studies(exp.studies(quick, selection), out, **common)
+        table = run_studies(exp.studies(quick, selection), out, changing=exp.changing, **common)
     if table is None:
         raise ParameterError(f"experiment {name!r} declares neither cells nor studies")
     write_harness(out, table, start, time.time())

@@ -194,13 +194,36 @@ def trial_cell(study: Study, method_cls, params: dict, trial: int) -> Cell:
     return Cell.make(study.scene, study.method, params, study.overrides, labels, reference=study.reference)
 
 
+def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tuple[str, ...]) -> Cell | None:
+    """The trial's configuration with every setting that needs one of the `changing` scene parts fixed
+    (`Param.static`) at its default: what the configuration costs where that part changes every frame (a cached
+    shadow volume rebuilt each frame is the same image, at the uncached price), or None where it needs none. Its
+    row is labelled `twin_of` the trial, in a study of its own (`STUDY [per frame]`), so the search's own trials
+    and their outcomes stay as told."""
+    twin = dict(params)
+    for p in method_cls.params:
+        if set(p.static) & set(changing) and params.get(p.name):
+            twin.pop(p.name)  # its default: a static-only setting is falsy by default (checked below)
+    if twin == params:
+        return None
+    if set(method_cls.needs_static(method_cls.resolve_params(twin))) & set(changing):
+        raise ParameterError(f"method {method_cls.name}: a static-only setting's default still needs "
+                             f"{', '.join(changing)} fixed")
+    cell = trial_cell(study, method_cls, twin, trial)
+    labels = {**dict(cell.labels), "study": f"{study.name} [per frame]", "twin_of": trial}
+    return Cell.make(study.scene, study.method, twin, study.overrides, labels, reference=study.reference)
+
+
 def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,
-                frames: int | None = None, progress: bool = True, count: bool = True, **kw) -> pd.DataFrame:
+                frames: int | None = None, progress: bool = True, count: bool = True, changing: tuple = (),
+                **kw) -> pd.DataFrame:
     """Run every study to its trial budget into `out` (one table, one journal); returns the table, whose
     `attrs["trials"]` is every trial of these studies: study, trial, params (JSON), state (complete, fail or
     repeat: a configuration asked before, told the same values and counted in the budget, with no row of its
     own), failure (why), same_as (the trial whose row a repeat is), its values, and sampler_state (complete or
-    fail: what the Optuna study holds)."""
+    fail: what the Optuna study holds). `changing`: scene parts a ranking lets change every frame (the sun): each
+    completed trial whose configuration needs one fixed is rendered again without those settings (`twin_cell`),
+    after the searches, never told to them."""
     import optuna
     import pandas as pd
 
@@ -253,6 +276,13 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                              "failure": why, "same_as": number if cell is not None else first,
                              ERROR: values[0] if values else math.nan,
                              "cost": values[1] if values else math.nan, "objective": s.study.objective})
+    if changing:  # each valid configuration that needs a changing part fixed, again at its per-frame price
+        twins = [twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing)
+                 for s in searches for r in s.record if r["state"] == "complete"]
+        twins = [c for c in twins if c is not None]
+        if twins:
+            table = executors.run_cells(twins, out, executor=executor, warmup=warmup, frames=frames,
+                                        progress=progress, count=count, **kw)
     for s in searches:  # what the sampler holds, beside what the search meant to tell it
         held = {t.number: t.state.name.lower() for t in s.optuna.get_trials(deepcopy=False)}
         for r in s.record:

@@ -1,24 +1,46 @@
-"""The suite (issue 36): every real-time method, built-in or plug-in, at its best settings on a set of scenes. Each
-(scene, method) is a search over the method's declared tuning knobs (cloudbench/search.py) for its error-cost
-Pareto set, against the quadrature. `cloudbench run suite -m NAME --scene PATH` runs the methods named instead of
-every registered one, and adds the scene files named beside the suite's own."""
+"""The suite (docs/design.md §17): every real-time method, built-in or plug-in, at its best settings on a declared
+set of standard scenes, ranked over them. Each (scene, method) is a seeded search over the method's declared
+tuning knobs (cloudbench/search.py) for its error-cost Pareto set against the quadrature; the report turns the
+trials into the answer (cloudbench/ranking.py): each method's cheapest configuration that reaches each error
+target on each scene, Dolan & Moré performance profiles with a static and a moving sun, and a verdict paragraph
+written from those tables. `cloudbench run suite -m NAME --scene PATH` ranks the methods named instead of every
+registered one, with the scene files named beside the suite's own."""
 
 from __future__ import annotations
 
+import math
+
 import pandas as pd
 
-from cloudbench import plugins
+from cloudbench import plugins, ranking
 from cloudbench.experiment import Experiment, Selection
-from cloudbench.report import markdown, ok_rows, pareto_rows
+from cloudbench.report import markdown
 from cloudbench.search import Study, outcomes
 
 from .common import QUADRATURE, REALTIME_KINDS, resolution
 
-# TODO(lead): the suite's scene files (issue 36 item 1, from the scenes helper) replace this placeholder
-SCENES = ("cumulus", "cumulus_vdb")
+# The standard scenes, in the order the suite reports them: each a scene file in scenes/ whose `description` says
+# in one line what it stresses (tests/test_suite_scenes.py checks each is what its name claims).
+SCENES = (
+    "suite_frontlit",  # the base case: the figure-4 cumulus, sun behind the viewer
+    "suite_backlit",  # sun ahead
+    "suite_switch",  # 3 degrees from the SVS case switch
+    "suite_vdb",  # the shipped OpenVDB file
+    "suite_stratus",  # a thin wide layer
+    "suite_dense",  # extinction x10
+    "suite_wispy",  # extinction x0.1
+    "suite_widefield",  # fov 95, close to the cloud
+    "suite_large",  # 256x256x128
+    "suite_hg",  # Henyey-Greenstein g = 0.8
+)
+# CI's three: the base case, and two where the slice methods miss 5% at their defaults (measured at 64x64: svs
+# 0.204 on the deck, 0.058 dense), so the search has something to find
+QUICK_SCENES = ("suite_frontlit", "suite_stratus", "suite_dense")
 SEED = 0
-# (scenes, trials per (scene, method), trials asked per round) of each size
-SIZE = {"quick": (2, 4, 2), "full": (len(SCENES), 30, 6)}
+SIZE = {"quick": (4, 2), "full": (30, 6)}  # (trials per (scene, method), trials asked per round)
+COST = "frame_ms"  # what ranks: this machine's median frame time; fetches per pixel are shown beside it
+COSTS = {"frame_ms": "ms", "fetches_per_pixel": "fetches/px"}
+PROFILE_TARGETS = (0.02, 0.01)  # the targets whose profiles are drawn (every target has its ranking table)
 
 
 def methods(selection: Selection) -> list[str]:
@@ -29,51 +51,109 @@ def methods(selection: Selection) -> list[str]:
 
 
 def studies(quick: bool, selection: Selection) -> list[Study]:
-    n_scenes, trials, batch = SIZE["quick" if quick else "full"]
-    scenes = [*SCENES[:n_scenes], *selection.scenes]
+    trials, batch = SIZE["quick" if quick else "full"]
+    scenes = [*(QUICK_SCENES if quick else SCENES), *selection.scenes]
     res = (resolution(quick),)
-    return [Study(scene, method, res, QUADRATURE, trials=trials, seed=SEED, batch=batch)
+    return [Study(scene, method, res, QUADRATURE, trials=trials, seed=SEED, batch=batch, objective=COST)
             for scene in scenes for method in methods(selection)]
 
 
-def _knob_columns(t: pd.DataFrame) -> list[str]:
-    names = {p.name for m in t["method"].unique() for p in plugins.get_method(m).knobs()}
-    return [f"param_{n}" for n in sorted(names) if f"param_{n}" in t]
+def trials(table: pd.DataFrame) -> pd.DataFrame:
+    """The rows of searches (and their per-frame twins): what the suite ranks."""
+    return table[table["study"].notna()] if "study" in table else table.iloc[:0]
+
+
+def _cell(c: pd.Series, unit: str) -> str:
+    if c["reached"]:
+        return f"{c['cost']:.4g} {unit} ({c['config']})"
+    best = c[f"best_{ranking.ERROR}"]
+    return "never" + (f" (best {ranking.percent(best)})" if not math.isnan(best) else f" ({c['why']})")
+
+
+def best_configurations(t: pd.DataFrame, cost: str, sun: str) -> list[str]:
+    """Per scene, a table of each method's cheapest configuration reaching each target."""
+    c = ranking.cheapest(t, ranking.TARGETS, cost, sun)
+    lines = []
+    for scene, g in c.groupby("scene", sort=False):
+        rows = []
+        for method, m in g.groupby("method", sort=True):
+            row = {"method": method}
+            for _, r in m.sort_values("target", ascending=False).iterrows():
+                row[f"to {ranking.percent(r['target'])}"] = _cell(r, COSTS[cost])
+            rows.append(row)
+        lines += [f"**{scene}** ({sun} sun, by {cost}):", "", markdown(pd.DataFrame(rows)), ""]
+    return lines
+
+
+def rankings(t: pd.DataFrame, cost: str, sun: str) -> str:
+    frames = []
+    for target in ranking.TARGETS:
+        r = ranking.ranking(t, target, cost, sun)
+        r.insert(0, "to", ranking.percent(target))
+        frames.append(r[["to", "rank", "method", "fastest_scenes", "reached_scenes", "scenes", "within_2x"]])
+    return markdown(pd.concat(frames, ignore_index=True))
 
 
 def report(table, out, quick):
-    told = outcomes(table)
-    t = ok_rows(table)
-    t = t[t["study"].notna()] if "study" in t else t.iloc[:0]
-    # a front of the trials told a success: an image with invalid output or a method's problems is a failed trial
-    complete = set(map(tuple, told.loc[told["state"] == "complete", ["study", "trial"]].to_numpy()))
-    t = t[[(s, int(n)) in complete for s, n in zip(t["study"], t["trial"])]]
-    lines = ["Each (scene, method) is a search over the method's tuning knobs (`cloudbench methods` lists them as "
-             "[searched: ...]) minimising relative L2 error against the quadrature and the median frame time; "
-             "below, each search's Pareto set (no other trial of it is both faster and more accurate).", ""]
-    for study, g in t.groupby("study", sort=False):
-        front = pareto_rows(g, "frame_ms")
-        cols = ["trial", "rel_l2", "frame_ms", "fetches_per_pixel", "needs_static", *_knob_columns(g)]
-        failed = told[(told["study"] == study) & (told["state"] == "fail")]
-        lines += [f"### {study}", "", markdown(front[[c for c in cols if c in front]]), ""]
-        if len(failed):
-            lines += [f"{len(failed)} failed trials: " + "; ".join(f"{r.trial}: {r.failure}"
-                                                                  for r in failed.itertuples()), ""]
+    t = trials(table)
+    lines = ["Each (scene, method) is a seeded search over the method's tuning knobs (`cloudbench methods` lists them "
+             "as [searched: ...]) minimising relative L2 error against the quadrature and the median frame time, "
+             f"{SIZE['quick' if quick else 'full'][0]} trials each. A configuration that needs the sun fixed (a cached "
+             "shadow volume) is also rendered without it, at its per-frame price: the moving-sun ranking compares "
+             "those. Frame time on this machine's rasteriser ranks; texture fetches per pixel, which do not depend on "
+             "it, rank below as well.", "",
+             "**Verdict** (written from the tables below):", "", ranking.verdict(t, COST), ""]
+    for cost in COSTS:
+        if cost not in t or t[cost].isna().all():
+            continue
+        for sun in ranking.SUNS:
+            lines += [f"### Ranking by {cost}, {sun} sun", "",
+                      "Per target: the rank by performance profile (fraction of scenes where the method is the "
+                      "cheapest, then within 2x, 4x, 8x of it, then reached at all; a method that never reaches "
+                      "counts as failing there), with its counts of scenes.", "", rankings(t, cost, sun), ""]
+            if cost == COST:
+                for target in PROFILE_TARGETS:
+                    profile = ranking.performance_profile(t, target, cost, sun)
+                    lines += [ranking.profile_plot(profile, out / f"profile_{sun}_{int(target * 1000):03d}.png"), ""]
+    lines += ["### Cheapest configuration to each target", "",
+              "A cell is the method's cheapest trial at or below the target: its cost and the knobs that vary between "
+              "the method's trials; `never`: no trial reached it (the best error is given).", ""]
+    for sun in ranking.SUNS:
+        lines += best_configurations(t, COST, sun)
+    told = outcomes(t)
+    failed = told[told["state"] == "fail"]
+    if len(failed):
+        lines += [f"{len(failed)} of {len(told)} trials failed (the sampler learned nothing from them):", "",
+                  markdown(failed.groupby(["study", "failure"]).size().reset_index(name="trials")), ""]
     return lines
 
 
 def verdict(table) -> list[str]:
     """A search that found no configuration fails the run (its trials all refused, invalid or flawed)."""
-    told = outcomes(table)
+    told = outcomes(trials(table))
     return [f"study {s}: no trial rendered a valid image ({len(g)} failed: {g['failure'].iloc[0]})"
             for s, g in told.groupby("study") if not (g["state"] == "complete").any()]
 
 
+def headline(table) -> str:
+    t = trials(table)
+    if not len(t):
+        return "no trials."
+    r = ranking.ranking(t, 0.01, COST, "static")
+    first = r[r["rank"] == 1]
+    return (f"To reach 1% with a static sun, {', '.join(first['method'])} "
+            f"{'is' if len(first) == 1 else 'are'} cheapest on {int(first['fastest_scenes'].iloc[0])} of "
+            f"{int(first['scenes'].iloc[0])} scenes ({t['method'].nunique()} methods, {len(t)} trials).")
+
+
 EXPERIMENT = Experiment(
-    title="every method at its searched best settings, per scene: error-cost Pareto sets",
+    title="every method at its searched best settings on the standard scenes, ranked by performance profiles",
     cells=None,
     studies=studies,
+    changing=("sun",),
     report=report,
     verdict=verdict,
+    headline=headline,
     cost=True,
+    timing={"quick": (1, 2), "full": (1, 5)},
 )

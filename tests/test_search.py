@@ -162,10 +162,12 @@ def test_a_failed_trial_is_told_failed_with_its_reason_never_a_success(tmp_path,
     from cloudbench.experiments import suite
 
     assert problems(suite.EXPERIMENT, table) == []
-    # the report's fronts are of trials told a success (a flawed image has an error, and is not one)
-    front = {int(line.split("|")[1]) for line in "\n".join(suite.report(table, tmp_path, True)).splitlines()
-             if line.startswith("|") and line.split("|")[1].strip().isdigit()}
-    assert front and front <= set(trials.index[trials["state"] == "complete"])
+    # the report's winners are trials told a success (a flawed image has an error, and is not one)
+    from cloudbench import ranking
+
+    best = ranking.cheapest(suite.trials(table), ranking.TARGETS)
+    won = set(best.loc[best["reached"], "trial"])
+    assert won and won <= set(trials.index[trials["state"] == "complete"])
 
 
 def test_a_search_that_finds_nothing_fails_the_suite_verdict(tmp_path, monkeypatch):
@@ -280,8 +282,8 @@ def test_the_suite_runs_a_named_method_on_a_named_scene_file_through_the_cli(tmp
     scene = tmp_path / "my_box.toml"
     scene.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
     svs = plugins.get_method("svs")
-    monkeypatch.setattr(suite, "SCENES", ())
-    monkeypatch.setattr(suite, "SIZE", {"quick": (0, 2, 2)})
+    monkeypatch.setattr(suite, "QUICK_SCENES", ())
+    monkeypatch.setattr(suite, "SIZE", {"quick": (2, 2)})
     monkeypatch.setattr(suite, "resolution", lambda quick: "camera.resolution=[32,32]")
     monkeypatch.setattr(svs, "knobs", classmethod(lambda cls: (
         Param("slices", int, 200, "", lo=1, hi=16384, search=Search(8, 24, log=True)),)))
@@ -292,7 +294,8 @@ def test_the_suite_runs_a_named_method_on_a_named_scene_file_through_the_cli(tmp
     assert set(table["method"]) == {"svs"} and set(table["scene"]) == {"my_box"}
     assert len(table) == table["param_slices"].nunique() <= 2 and (table["status"] == "ok").all()
     assert table["rel_l2"].map(math.isfinite).all() and table["reference_method"].eq("reference").all()
-    assert "### svs@" in (out / "report.md").read_text()
+    text = (out / "report.md").read_text()
+    assert "**my_box** (static sun, by frame_ms)" in text and "| svs " in text
 
 
 def test_the_suite_takes_every_registered_real_time_method_plug_ins_too(tmp_path):

@@ -1,0 +1,71 @@
+"""The suite experiment (experiments/suite.py, docs/design.md §17): per-frame twins of the configurations that need
+the sun fixed, and its report and site page from a search's table (renders faked: tests/test_search.py's law)."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+
+from cloudbench import runner
+from cloudbench.experiment import Selection, run_experiment
+from cloudbench.search import run_studies
+
+from .test_search import RES, SCENE, fake, study
+
+
+def test_a_configuration_that_needs_the_sun_fixed_is_rendered_again_at_its_per_frame_price(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "evaluate", fake())
+    table = run_studies([study("behrens_ratering", trials=10)], tmp_path / "t", progress=False, changing=("sun",))
+    searched = table[~table["study"].str.endswith("[per frame]")]
+    twins = table[table["study"].str.endswith("[per frame]")]
+    cached = searched[searched["param_cache_shadow_volume"].astype(bool)]
+    assert len(cached) and len(twins) == len(cached)  # one twin per cached trial, none for the others
+    assert (twins["needs_static"] == "").all() and not twins["param_cache_shadow_volume"].astype(bool).any()
+    knobs = ["param_slices", "param_light_slices", "param_shadow_resolution", "param_precision"]
+    for _, twin in twins.iterrows():  # the same configuration but the cache
+        trial = cached[cached["trial"] == twin["twin_of"]].iloc[0]
+        assert [twin[k] for k in knobs] == [trial[k] for k in knobs]
+    # the trials the search told are its own: a twin is no trial of the study
+    assert set(table.attrs["trials"]["study"]) == set(searched["study"])
+    # without a changing part, no twin
+    again = run_studies([study("behrens_ratering", trials=10)], tmp_path / "u", progress=False)
+    assert not again["study"].str.endswith("[per frame]").any()
+
+
+def test_the_report_and_page_rank_a_named_method_on_a_named_scene_file(tmp_path, monkeypatch):
+    """The report's tables hold every method asked for on every scene (a user's scene file too), its profiles are
+    drawn, the site page shows them, and the page passes the browser checks every page passes."""
+    from cloudbench import plugins
+    from cloudbench.experiments import suite
+    from cloudbench.site import build_site
+
+    from .test_site import _check_in_browser
+
+    monkeypatch.setattr(runner, "evaluate", fake())
+    monkeypatch.setattr(suite, "QUICK_SCENES", (SCENE,))
+    monkeypatch.setattr(suite, "SIZE", {"quick": (4, 2)})
+    monkeypatch.setattr(suite, "resolution", lambda quick: RES[0])
+    mine = tmp_path / "my_cloud.toml"
+    mine.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
+    out = tmp_path / "suite-quick"
+    run_experiment(plugins.get_experiment("suite"), "suite", quick=True, output=str(out), progress=False,
+                   selection=Selection(("svs", "behrens_ratering"), (str(mine),)))
+    table = pd.read_parquet(out / "table.parquet")
+    assert set(table["scene"]) == {SCENE, "my_cloud"} and set(table["method"]) == {"svs", "behrens_ratering"}
+    text = (out / "report.md").read_text()
+    assert "**Verdict**" in text and "Over 2 scenes" in text
+    for scene in (SCENE, "my_cloud"):
+        for sun in ("static", "moving"):
+            assert f"**{scene}** ({sun} sun, by frame_ms)" in text
+    assert text.count("| behrens_ratering |") >= 2 * 4  # a row per target in each sun's ranking by frame time
+    for png in ("profile_static_010.png", "profile_moving_020.png"):
+        assert (out / png).stat().st_size > 1000
+    root = tmp_path / "site"
+    monkeypatch.chdir(tmp_path)  # the page's relative links are the site's own
+    build_site({"suite": out}, root, quick=True)
+    page = (root / "suite" / "index.html").read_text()
+    assert "my_cloud" in page and "profile_static_010.png" in page
+    assert page.count("data-root-id=") == 2  # frame time (the fake rows count no fetches), one plot per scene
+    assert json.dumps("behrens_ratering")[1:-1] in page
+    _check_in_browser(root)
