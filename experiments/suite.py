@@ -67,7 +67,7 @@ def _cell(c: pd.Series, unit: str) -> str:
     if c["reached"]:
         return f"{c['cost']:.4g} {unit} ({c['config']})"
     best = c[f"best_{ranking.ERROR}"]
-    return "never" + (f" (best {ranking.percent(best)})" if not math.isnan(best) else f" ({c['why']})")
+    return "never" + (f" (best {100 * best:.2g}%)" if not math.isnan(best) else f" ({c['why']})")
 
 
 def best_configurations(t: pd.DataFrame, cost: str, sun: str) -> list[str]:
