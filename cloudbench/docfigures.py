@@ -37,8 +37,9 @@ Two more compare the number right before them, as `fig` does, with the code:
     <!-- const FILE:NAME -->                   a top-level NAME = <number> of FILE (read with ast, not imported)
     <!-- threshold CASE -->                    the `max` of CASE in experiments/thresholds.toml
 
-Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME (GENERATORS)
-writes from the tables: `--write-docs` rewrites it, and the check fails where it is stale.
+Between `<!-- generated: NAME -->` and `<!-- end generated -->` the text is what generator NAME (GENERATORS, or
+`EXPERIMENT.BLOCK`: a block an experiment declares in `Experiment.docs`, from its committed table) writes from the
+tables: `--write-docs` rewrites it, and the check fails where it is stale.
 
 A number is whole, with the letters of its unit glued on ("4.1x", "12.5ms" and "3.7%" are 4.1, 12.5 and 3.7).
 Between `<!-- figures: checked -->` and `<!-- figures: end -->` every number must be tagged, generated, or one
@@ -79,7 +80,7 @@ SETTING_UNITS = ("spp", "slices", "slice", "steps", "step", "light steps", "ligh
 _NUMBER = re.compile(r"(?<![\w.])([+\-\u2212]?\d+(?:\.\d+)?(?:e[+\-]?\d+)?)(?=[^\W\d_]*(?![\w]))")
 _TAG = re.compile(r"<!--\s*(fig|probe|measured|setting|const|threshold)\b(.*?)-->", re.S)
 _COMMENT = re.compile(r"<!--.*?-->", re.S)
-_GEN_START = re.compile(r"<!--\s*generated:\s*([\w-]+)\s*-->")
+_GEN_START = re.compile(r"<!--\s*generated:\s*([\w.-]+)\s*-->")
 _GEN_END = "<!-- end generated -->"
 _CHECK_START = "<!-- figures: checked -->"
 _CHECK_END = "<!-- figures: end -->"
@@ -351,6 +352,33 @@ def _runs(root: Path) -> str:
 GENERATORS = {"runs": _runs}
 
 
+def generator(root: Path, name: str):
+    """Generator `name`: one of GENERATORS, or `EXPERIMENT.BLOCK`, a block experiment EXPERIMENT declares
+    (`Experiment.docs`: BLOCK -> a function of its table) written from its committed table (the suite's verdict
+    paragraph is the README's answer). None where there is no such generator (the check names it)."""
+    if name in GENERATORS:
+        return GENERATORS[name]
+    experiment, _, block = name.partition(".")
+    if not block:
+        return None
+    from cloudbench import plugins
+
+    if experiment not in plugins.experiment_names():
+        return None
+    make = plugins.get_experiment(experiment).docs.get(block)
+    if make is None:
+        return None
+
+    def write(root: Path) -> str:
+        import pandas as pd
+
+        if experiment not in committed_tables(root):
+            raise CloudbenchError(f"generated block {name!r}: results/{experiment}/table.parquet is not committed "
+                                  "(git tracks no such table): run the experiment and commit its table")
+        return make(pd.read_parquet(root / "results" / experiment / "table.parquet")).strip("\n")
+    return write
+
+
 _ITEM = re.compile(r"[ \t]*(?:[-*+]|\d+[.)])[ \t]")
 
 
@@ -527,10 +555,11 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
             continue
         generated.append((m.start(), end))
         name = m.group(1)
-        if name not in GENERATORS:
+        make = generator(root, name)
+        if make is None:
             problems.append(Problem(path, _line_of(text, m.start()), f"unknown generator {name!r} (one of "
-                                    f"{sorted(GENERATORS)})"))
-        elif text[m.end():end].strip("\n") != GENERATORS[name](root):
+                                    f"{sorted(GENERATORS)}, or EXPERIMENT.BLOCK of an experiment's docs)"))
+        elif text[m.end():end].strip("\n") != make(root):
             problems.append(Problem(path, _line_of(text, m.start()), f"generated block {name!r} is stale against "
                                     "the committed tables: run cloudbench report --write-docs"))
     covered: set[int] = set()  # start offsets of numbers a tag accounts for
@@ -629,9 +658,10 @@ def write(root: Path = Path("."), docs=DOCS) -> list[str]:
         code = _code(text)
         for m in _GEN_START.finditer(text):
             end = text.find(_GEN_END, m.end())
-            if end < 0 or m.group(1) not in GENERATORS or _in(m.start(), code):
+            make = generator(root, m.group(1))
+            if end < 0 or make is None or _in(m.start(), code):
                 continue  # the check names it
-            parts += [text[i:m.end()], "\n", GENERATORS[m.group(1)](root), "\n"]
+            parts += [text[i:m.end()], "\n", make(root), "\n"]
             i = end
         new = "".join(parts) + text[i:]
         if new != text:

@@ -75,6 +75,9 @@ class Experiment:
     # scene parts the experiment's rankings let change every frame (a moving sun): each searched configuration that
     # needs one of them fixed (`Param.static`) is also rendered without that setting (`search.twin_cell`)
     changing: tuple[str, ...] = ()
+    # blocks of text the documentation embeds (`<!-- generated: NAME.BLOCK -->`, cloudbench/docfigures.py): BLOCK ->
+    # a function of the committed table giving the markdown (the suite's verdict paragraph, in the README)
+    docs: dict[str, Callable[[pd.DataFrame], str]] = field(default_factory=dict)
 
 
 def output_dir(name: str, quick: bool, output: str | None = None) -> Path:

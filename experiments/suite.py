@@ -156,4 +156,5 @@ EXPERIMENT = Experiment(
     headline=headline,
     cost=True,
     timing={"quick": (1, 2), "full": (1, 5)},
+    docs={"verdict": lambda table: ranking.verdict(trials(table), COST)},
 )

@@ -397,3 +397,42 @@ def test_a_report_read_by_a_tag_agrees_with_its_table(tmp_path):
         assert "results/toy/report.md" in bad.message and "table.parquet" in bad.message, bad.message
     (bad,) = _toy(tmp_path / "none", tag, {"results/toy/report.md": "| method | rel_l2 |\n|:--|--:|\n| a | 0.0011 |\n"})
     assert "no footer" in bad.message
+
+
+def _suite_table(cost_b: float):
+    import pandas as pd
+
+    rows = [("s1", "A", 0.004, 10.0), ("s1", "B", 0.004, cost_b), ("s2", "A", 0.03, 5.0), ("s2", "B", 0.008, 8.0)]
+    return pd.DataFrame([{"scene": s, "method": m, "rel_l2": e, "frame_ms": c, "status": "ok", "study": f"{m}@{s}",
+                          "trial": 0, "needs_static": "", "commit": "0123456789ab", "date": "2026-12-23",
+                          "cpu": "toy"} for s, m, e, c in rows])
+
+
+def test_an_experiments_generated_block_is_its_committed_tables_and_fails_when_they_change(tmp_path):
+    """`<!-- generated: suite.verdict -->`: the suite's verdict paragraph, written from its committed table (the
+    README's answer); a hand edit, or a table that changed under it, fails the check; no committed table fails."""
+    from cloudbench import docfigures, ranking
+    from cloudbench.errors import CloudbenchError
+
+    (tmp_path / "results" / "suite").mkdir(parents=True)
+    _suite_table(20.0).to_parquet(tmp_path / "results" / "suite" / "table.parquet")
+    text = "<!-- generated: suite.verdict -->\nTo reach 1%, B is cheapest everywhere.\n<!-- end generated -->"
+    (tmp_path / "doc.md").write_text(f"{docfigures._CHECK_START}\n{text}\n{docfigures._CHECK_END}\n")
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "add", "doc.md")
+    _git(tmp_path, "commit", "-q", "-m", "the doc alone")
+    with pytest.raises(CloudbenchError, match="is not committed"):  # a table on disk is no committed table
+        docfigures.check(tmp_path, ["doc.md"])
+    _git(tmp_path, "add", ".")
+    _git(tmp_path, "commit", "-q", "-m", "suite")
+    assert [p.message for p in docfigures.check(tmp_path, ["doc.md"])] == [
+        "generated block 'suite.verdict' is stale against the committed tables: run cloudbench report --write-docs"]
+    assert docfigures.write(tmp_path, ["doc.md"]) == ["doc.md"]
+    assert docfigures.check(tmp_path, ["doc.md"]) == []
+    written = (tmp_path / "doc.md").read_text()
+    assert ranking.verdict(_suite_table(20.0), "frame_ms") in written and "A is cheapest on 1 of 2 scenes" in written
+    _suite_table(5.0).to_parquet(tmp_path / "results" / "suite" / "table.parquet")  # B now cheapest on s1 too
+    _git(tmp_path, "commit", "-qam", "B faster")
+    assert len(docfigures.check(tmp_path, ["doc.md"])) == 1
+    (tmp_path / "doc.md").write_text(written.replace("suite.verdict", "suite.nothing"))
+    assert "unknown generator 'suite.nothing'" in docfigures.check(tmp_path, ["doc.md"])[0].message

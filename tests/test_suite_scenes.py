@@ -1,5 +1,5 @@
-"""The benchmark suite's standard scenes (experiments/suite.py SCENES, issue 36): each loads, and each is what its name and
-description claim, computed from the loaded Scene. Volumes are stubbed where only the scene's other tables
+"""The benchmark suite's standard scenes (experiments/suite.py SCENES, issue 36): each loads, and each is what its
+name and description claim, computed from the loaded Scene. Volumes are stubbed where only the scene's other tables
 matter (a 128x128x64 cumulus takes 0.4 s, the 256x256x128 one 3 s); the stratus deck's shape is measured on
 its real grid."""
 
@@ -14,9 +14,9 @@ import pytest
 
 from cloudbench import plugins
 from cloudbench.errors import SceneError
+from cloudbench.experiments.suite import SCENES as SUITE
 from cloudbench.scene import load_scene, loader
 from cloudbench.scenes.generators import stratus
-from cloudbench.experiments.suite import SCENES as SUITE
 
 BASE = "suite_frontlit"  # the cumulus every other cumulus scene is a variant of
 
