@@ -192,11 +192,13 @@ def cmd_report(args) -> int:
 def _docs(args) -> int:
     """The documentation's figures against the committed tables (cloudbench/docfigures.py)."""
     from cloudbench import docfigures
+    from cloudbench.experiment import doc_blocks
 
+    blocks = doc_blocks()
     if args.write_docs:
-        for doc in docfigures.write():
+        for doc in docfigures.write(blocks=blocks):
             print(f"wrote {doc}")
-    problems = docfigures.check()
+    problems = docfigures.check(blocks=blocks)
     for problem in problems:
         print(f"cloudbench: report: {problem}", file=sys.stderr)
     if not problems:

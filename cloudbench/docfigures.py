@@ -352,22 +352,17 @@ def _runs(root: Path) -> str:
 GENERATORS = {"runs": _runs}
 
 
-def generator(root: Path, name: str):
-    """Generator `name`: one of GENERATORS, or `EXPERIMENT.BLOCK`, a block experiment EXPERIMENT declares
-    (`Experiment.docs`: BLOCK -> a function of its table) written from its committed table (the suite's verdict
-    paragraph is the README's answer). None where there is no such generator (the check names it)."""
+def generator(name: str, blocks: dict | None = None):
+    """Generator `name`: one of GENERATORS, or `EXPERIMENT.BLOCK` of `blocks` (the caller's: a block an experiment
+    declares in `Experiment.docs`, `experiment.doc_blocks()`, a function of its table), written from that
+    experiment's committed table (the suite's verdict paragraph is the README's answer). None where there is no
+    such generator (the check names it)."""
     if name in GENERATORS:
         return GENERATORS[name]
-    experiment, _, block = name.partition(".")
-    if not block:
-        return None
-    from cloudbench import plugins
-
-    if experiment not in plugins.experiment_names():
-        return None
-    make = plugins.get_experiment(experiment).docs.get(block)
+    make = (blocks or {}).get(name)
     if make is None:
         return None
+    experiment = name.partition(".")[0]
 
     def write(root: Path) -> str:
         import pandas as pd
@@ -539,7 +534,7 @@ def _arithmetic(node, other=_not_arithmetic):
     return other(node)
 
 
-def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem]:
+def check_text(text: str, path: str, tables: Tables, root: Path, blocks: dict | None = None) -> list[Problem]:
     """Every problem with the figures of one markdown text."""
     problems: list[Problem] = []
     # markers and tags quoted in `code` (as in the docs that describe them) are text, not markers
@@ -555,7 +550,7 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
             continue
         generated.append((m.start(), end))
         name = m.group(1)
-        make = generator(root, name)
+        make = generator(name, blocks)
         if make is None:
             problems.append(Problem(path, _line_of(text, m.start()), f"unknown generator {name!r} (one of "
                                     f"{sorted(GENERATORS)}, or EXPERIMENT.BLOCK of an experiment's docs)"))
@@ -633,7 +628,7 @@ def check_text(text: str, path: str, tables: Tables, root: Path) -> list[Problem
     return problems
 
 
-def check(root: Path = Path("."), docs=DOCS) -> list[Problem]:
+def check(root: Path = Path("."), docs=DOCS, blocks: dict | None = None) -> list[Problem]:
     tables = Tables(root)
     problems: list[Problem] = []
     for doc in docs:
@@ -641,14 +636,14 @@ def check(root: Path = Path("."), docs=DOCS) -> list[Problem]:
         if not path.is_file():
             raise CloudbenchError(f"{doc}: not found under {root.resolve()} (check the docs from the repository's "
                                   "root)")
-        problems += check_text(path.read_text(), doc, tables, root)
+        problems += check_text(path.read_text(), doc, tables, root, blocks)
     if tables.unverified:  # every figure is still checked against its table; only the commits' existence is not
         print(f"docs: a shallow clone: {len(tables.unverified)} commits the measured and probe tags name are not in "
               f"its history and were not verified (git fetch --unshallow checks them)", file=sys.stderr)
     return problems
 
 
-def write(root: Path = Path("."), docs=DOCS) -> list[str]:
+def write(root: Path = Path("."), docs=DOCS, blocks: dict | None = None) -> list[str]:
     """Rewrite every generated block from its generator; the files it changed."""
     changed = []
     for doc in docs:
@@ -658,7 +653,7 @@ def write(root: Path = Path("."), docs=DOCS) -> list[str]:
         code = _code(text)
         for m in _GEN_START.finditer(text):
             end = text.find(_GEN_END, m.end())
-            make = generator(root, m.group(1))
+            make = generator(m.group(1), blocks)
             if end < 0 or make is None or _in(m.start(), code):
                 continue  # the check names it
             parts += [text[i:m.end()], "\n", make(root), "\n"]

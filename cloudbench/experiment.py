@@ -173,6 +173,13 @@ def write_site(quick: bool, only: list[str] | None = None) -> Path:
     return build_site(folders, site_dir(quick), quick, only)
 
 
+def doc_blocks() -> dict:
+    """Every registered experiment's documentation blocks (`Experiment.docs`), as `EXPERIMENT.BLOCK` -> a function
+    of its table: what `<!-- generated: EXPERIMENT.BLOCK -->` in the docs is checked against (docfigures)."""
+    return {f"{name}.{block}": make for name in plugins.experiment_names()
+            for block, make in plugins.get_experiment(name).docs.items()}
+
+
 def problems(exp: Experiment, table: pd.DataFrame) -> list[str]:
     """What fails a run: its verdict (an experiment's own covers refusals), else any refusal its cells did not
     expect; invalid output (NaN, Inf, negative, transmittance out of [0, 1]) that the cell does not expect; and

@@ -154,8 +154,9 @@ def _toy(tmp_path, text: str, files: dict | None = None):
 
 def test_the_docs_figures_agree_with_the_committed_tables():
     from cloudbench import docfigures
+    from cloudbench.experiment import doc_blocks
 
-    assert docfigures.check(ROOT) == []
+    assert docfigures.check(ROOT, blocks=doc_blocks()) == []
     readme = (ROOT / "README.md").read_text()
     assert readme.count("<!-- fig ") > 100  # the results section is tagged, not skipped
     assert readme.index(docfigures._CHECK_START) < readme.index("## Quick start") and readme.rstrip().endswith(
@@ -413,7 +414,10 @@ def test_an_experiments_generated_block_is_its_committed_tables_and_fails_when_t
     README's answer); a hand edit, or a table that changed under it, fails the check; no committed table fails."""
     from cloudbench import docfigures, ranking
     from cloudbench.errors import CloudbenchError
+    from cloudbench.experiment import doc_blocks
 
+    blocks = doc_blocks()
+    assert "suite.verdict" in blocks
     (tmp_path / "results" / "suite").mkdir(parents=True)
     _suite_table(20.0).to_parquet(tmp_path / "results" / "suite" / "table.parquet")
     text = "<!-- generated: suite.verdict -->\nTo reach 1%, B is cheapest everywhere.\n<!-- end generated -->"
@@ -422,17 +426,17 @@ def test_an_experiments_generated_block_is_its_committed_tables_and_fails_when_t
     _git(tmp_path, "add", "doc.md")
     _git(tmp_path, "commit", "-q", "-m", "the doc alone")
     with pytest.raises(CloudbenchError, match="is not committed"):  # a table on disk is no committed table
-        docfigures.check(tmp_path, ["doc.md"])
+        docfigures.check(tmp_path, ["doc.md"], blocks)
     _git(tmp_path, "add", ".")
     _git(tmp_path, "commit", "-q", "-m", "suite")
-    assert [p.message for p in docfigures.check(tmp_path, ["doc.md"])] == [
+    assert [p.message for p in docfigures.check(tmp_path, ["doc.md"], blocks)] == [
         "generated block 'suite.verdict' is stale against the committed tables: run cloudbench report --write-docs"]
-    assert docfigures.write(tmp_path, ["doc.md"]) == ["doc.md"]
-    assert docfigures.check(tmp_path, ["doc.md"]) == []
+    assert docfigures.write(tmp_path, ["doc.md"], blocks) == ["doc.md"]
+    assert docfigures.check(tmp_path, ["doc.md"], blocks) == []
     written = (tmp_path / "doc.md").read_text()
     assert ranking.verdict(_suite_table(20.0), "frame_ms") in written and "A is cheapest on 1 of 2 scenes" in written
     _suite_table(5.0).to_parquet(tmp_path / "results" / "suite" / "table.parquet")  # B now cheapest on s1 too
     _git(tmp_path, "commit", "-qam", "B faster")
-    assert len(docfigures.check(tmp_path, ["doc.md"])) == 1
+    assert len(docfigures.check(tmp_path, ["doc.md"], blocks)) == 1
     (tmp_path / "doc.md").write_text(written.replace("suite.verdict", "suite.nothing"))
-    assert "unknown generator 'suite.nothing'" in docfigures.check(tmp_path, ["doc.md"])[0].message
+    assert "unknown generator 'suite.nothing'" in docfigures.check(tmp_path, ["doc.md"], blocks)[0].message
