@@ -43,12 +43,14 @@ def _check(table: pd.DataFrame, cost: str, sun: str = "static", targets=()) -> N
 
 
 def valid_rows(table: pd.DataFrame, cost: str = "frame_ms") -> pd.Series:
-    """Per row, whether it is a result that can reach a target: rendered (status ok), with a finite error and
-    cost, no invalid output (report.invalid_rows) and no problem its method reported with its image
-    (report.flawed_rows). Every other row reaches no target, whatever its error column says."""
+    """Per row, whether it is a result that can reach a target: rendered (status ok), with a finite error and a
+    finite cost above zero (a zero cost has no ratio: a timer or counter that did not run), no invalid output
+    (report.invalid_rows) and no problem its method reported with its image (report.flawed_rows). Every other row
+    reaches no target, whatever its error column says."""
     ok = table["status"] == "ok" if "status" in table else pd.Series(True, index=table.index)
-    finite = np.isfinite(pd.to_numeric(table[ERROR], errors="coerce").to_numpy(float)) \
-        & np.isfinite(pd.to_numeric(table[cost], errors="coerce").to_numpy(float))
+    costs = pd.to_numeric(table[cost], errors="coerce").to_numpy(float)
+    finite = np.isfinite(pd.to_numeric(table[ERROR], errors="coerce").to_numpy(float)) & np.isfinite(costs) \
+        & (costs > 0)
     return ok & finite & ~invalid_rows(table) & ~flawed_rows(table)
 
 
@@ -358,12 +360,14 @@ def _missed_text(missed: dict, method) -> str:
     return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
 
 
-def verdict(table: pd.DataFrame, cost: str = "frame_ms", targets=TARGETS, within: float = 2.0) -> str:
+def verdict(table: pd.DataFrame, cost: str = "frame_ms", targets=TARGETS, within: float = 2.0,
+            static: pd.DataFrame | None = None) -> str:
     """A paragraph of markdown saying which method to use for what, written only from `ranking` and `cheapest`
     (static and moving sun) of this table: per target who is cheapest on most scenes and on how many it is
     within `within`x of the cheapest; the scenes where no method reaches a target; and each method's misses, the
     loosest target it never reaches on a scene where another method does. Deterministic: scenes and methods in
-    name order, targets loosest first."""
+    name order, targets loosest first. `static`: the rows of the static-sun sentences where they are not all of
+    `table`'s (the suite leaves out the per-frame twins there)."""
     _check(table, cost, "static", tuple(targets))
     targets = sorted((float(t) for t in targets), reverse=True)
     if not within > 1.0:
@@ -373,7 +377,8 @@ def verdict(table: pd.DataFrame, cost: str = "frame_ms", targets=TARGETS, within
     sentences = [f"Over {n} scene{'s' * (n != 1)}, ranked by {cost} of each method's cheapest configuration that "
                  f"reaches each {ERROR} target (Dolan and Moré's profiles; a method that never reaches a target "
                  f"counts as failing it)."]
-    cheap = {sun: cheapest(table, targets, cost, sun) for sun in SUNS}
+    cheap = {sun: cheapest(table if static is None or sun != "static" else static, targets, cost, sun)
+             for sun in SUNS}
     for target in targets:
         static, moving = (_leaders(_ranking(_ratios(c[c["target"] == target]), taus), within)
                           for c in (cheap["static"], cheap["moving"]))

@@ -126,6 +126,8 @@ def outcome(row, objective: str) -> tuple[tuple[float, float] | None, str]:
         value = pd.to_numeric(row.get(column), errors="coerce")
         if value is None or not math.isfinite(value):
             return None, f"no {column}"
+        if column == objective and value <= 0:  # a cost of nothing: a timer or counter that did not run
+            return None, f"{column} = {value:g}, not a cost"
         values.append(float(value))
     return (values[0], values[1]), ""
 

@@ -37,7 +37,9 @@ SCENES = (
 # 0.204 on the deck, 0.058 dense), so the search has something to find
 QUICK_SCENES = ("suite_frontlit", "suite_stratus", "suite_dense")
 SEED = 0
-SIZE = {"quick": (4, 2), "full": (30, 6)}  # (trials per (scene, method), trials asked per round)
+# (trials per (scene, method), trials asked per round): quick checks the pipeline (a ranking of three trials is no
+# finding, as its report's banner says); full is what the committed ranking rests on
+SIZE = {"quick": (3, 3), "full": (30, 6)}
 COST = "frame_ms"  # what ranks: this machine's median frame time; fetches per pixel are shown beside it
 COSTS = {"frame_ms": "ms", "fetches_per_pixel": "fetches/px"}
 PROFILE_TARGETS = (0.02, 0.01)  # the targets whose profiles are drawn (every target has its ranking table)
@@ -63,6 +65,26 @@ def trials(table: pd.DataFrame) -> pd.DataFrame:
     return table[table["study"].notna()] if "study" in table else table.iloc[:0]
 
 
+def searched(t: pd.DataFrame) -> pd.DataFrame:
+    """The search's own trials, without the per-frame twins: the static-sun ranking's rows (a twin is the same
+    image as its trial at a price a static sun never pays, so it could win there only by timing noise)."""
+    return t[t["twin_of"].isna()] if "twin_of" in t else t
+
+
+def holes(t: pd.DataFrame) -> list[tuple[str, str]]:
+    """(scene, method) pairs of the table's scenes and methods with no trial: a method never run on a scene would
+    count as failing it (runs of different selections into one folder); the verdict fails on them."""
+    have = set(zip(t["scene"], t["method"])) if len(t) else set()
+    return [(s, m) for s in sorted(t["scene"].unique()) for m in sorted(t["method"].unique())
+            if (s, m) not in have] if len(t) else []
+
+
+def ranked(t: pd.DataFrame, sun: str) -> pd.DataFrame:
+    """The rows a ranking with this sun compares: with a static sun the searched trials, with a moving one every
+    row (the twins price the configurations that need the sun fixed; ranking leaves those out)."""
+    return searched(t) if sun == "static" else t
+
+
 def _cell(c: pd.Series, unit: str) -> str:
     if c["reached"]:
         return f"{c['cost']:.4g} {unit} ({c['config']})"
@@ -72,7 +94,7 @@ def _cell(c: pd.Series, unit: str) -> str:
 
 def best_configurations(t: pd.DataFrame, cost: str, sun: str) -> list[str]:
     """Per scene, a table of each method's cheapest configuration reaching each target."""
-    c = ranking.cheapest(t, ranking.TARGETS, cost, sun)
+    c = ranking.cheapest(ranked(t, sun), ranking.TARGETS, cost, sun)
     lines = []
     for scene, g in c.groupby("scene", sort=False):
         rows = []
@@ -88,7 +110,7 @@ def best_configurations(t: pd.DataFrame, cost: str, sun: str) -> list[str]:
 def rankings(t: pd.DataFrame, cost: str, sun: str) -> str:
     frames = []
     for target in ranking.TARGETS:
-        r = ranking.ranking(t, target, cost, sun)
+        r = ranking.ranking(ranked(t, sun), target, cost, sun)
         r.insert(0, "to", ranking.percent(target))
         frames.append(r[["to", "rank", "method", "fastest_scenes", "reached_scenes", "scenes", "within_2x"]])
     return markdown(pd.concat(frames, ignore_index=True))
@@ -102,7 +124,12 @@ def report(table, out, quick):
              "shadow volume) is also rendered without it, at its per-frame price: the moving-sun ranking compares "
              "those. Frame time on this machine's rasteriser ranks; texture fetches per pixel, which do not depend on "
              "it, rank below as well.", "",
-             "**Verdict** (written from the tables below):", "", ranking.verdict(t, COST), ""]
+             "**Verdict** (written from the tables below):", "", verdict_text(t), ""]
+    missing = holes(t)
+    if missing:
+        lines[-1:-1] = ["**Incomplete:** no trial of " + "; ".join(f"{m} on {s}" for s, m in missing) + ": those "
+                        "count as failures below (runs of different selections in one folder; `-o` keeps one apart).",
+                        ""]
     for cost in COSTS:
         if cost not in t or t[cost].isna().all():
             continue
@@ -113,14 +140,14 @@ def report(table, out, quick):
                       "counts as failing there), with its counts of scenes.", "", rankings(t, cost, sun), ""]
             if cost == COST:
                 for target in PROFILE_TARGETS:
-                    profile = ranking.performance_profile(t, target, cost, sun)
+                    profile = ranking.performance_profile(ranked(t, sun), target, cost, sun)
                     lines += [ranking.profile_plot(profile, out / f"profile_{sun}_{int(target * 1000):03d}.png"), ""]
     lines += ["### Cheapest configuration to each target", "",
               "A cell is the method's cheapest trial at or below the target: its cost and the knobs that vary between "
               "the method's trials; `never`: no trial reached it (the best error is given).", ""]
     for sun in ranking.SUNS:
         lines += best_configurations(t, COST, sun)
-    told = outcomes(t)
+    told = outcomes(searched(t))
     failed = told[told["state"] == "fail"]
     if len(failed):
         lines += [f"{len(failed)} of {len(told)} trials failed (the sampler learned nothing from them):", "",
@@ -128,22 +155,37 @@ def report(table, out, quick):
     return lines
 
 
+def verdict_text(t: pd.DataFrame) -> str:
+    """The verdict paragraph: the static-sun sentences from the searched trials, the moving-sun ones with the
+    per-frame twins too (`ranked`)."""
+    return ranking.verdict(t, COST, static=searched(t))
+
+
 def verdict(table) -> list[str]:
-    """A search that found no configuration fails the run (its trials all refused, invalid or flawed)."""
-    told = outcomes(trials(table))
-    return [f"study {s}: no trial rendered a valid image ({len(g)} failed: {g['failure'].iloc[0]})"
-            for s, g in told.groupby("study") if not (g["state"] == "complete").any()]
+    """What fails the run: no trial at all; a (scene, method) of the table with no trial (it would be ranked as
+    failing there); a search that found no configuration (its trials all refused, invalid or flawed)."""
+    t = trials(table)
+    if not len(t):
+        return ["no trial in the table: nothing was searched"]
+    told = outcomes(searched(t))
+    return [*(f"{m} has no trial on {s}: a run of another selection into this folder? (-o keeps one apart)"
+              for s, m in holes(t)),
+            *(f"study {s}: no trial rendered a valid image ({len(g)} failed: {g['failure'].iloc[0]})"
+              for s, g in told.groupby("study") if not (g["state"] == "complete").any())]
 
 
 def headline(table) -> str:
-    t = trials(table)
+    t = searched(trials(table))
     if not len(t):
         return "no trials."
     r = ranking.ranking(t, 0.01, COST, "static")
-    first = r[r["rank"] == 1]
+    first = r[(r["rank"] == 1) & (r["fastest_scenes"] > 0)]
+    size = f"({t['method'].nunique()} methods, {t['scene'].nunique()} scenes, {len(t)} trials)"
+    if not len(first):
+        return f"No method reaches 1% on any scene with a static sun {size}."
     return (f"To reach 1% with a static sun, {', '.join(first['method'])} "
             f"{'is' if len(first) == 1 else 'are'} cheapest on {int(first['fastest_scenes'].iloc[0])} of "
-            f"{int(first['scenes'].iloc[0])} scenes ({t['method'].nunique()} methods, {len(t)} trials).")
+            f"{int(first['scenes'].iloc[0])} scenes {size}.")
 
 
 EXPERIMENT = Experiment(
@@ -156,5 +198,5 @@ EXPERIMENT = Experiment(
     headline=headline,
     cost=True,
     timing={"quick": (1, 2), "full": (1, 5)},
-    docs={"verdict": lambda table: ranking.verdict(trials(table), COST)},
+    docs={"verdict": lambda table: verdict_text(trials(table))},
 )

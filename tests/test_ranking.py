@@ -245,7 +245,6 @@ def test_the_verdict_names_scenes_no_method_reaches_and_says_when_the_sun_change
     (lambda t: ranking.cheapest(t, cost="ms"), "cost 'ms' is not a column"),
     (lambda t: ranking.cheapest(t, targets=(0.01, 0)), "target 0 is not an error above 0"),
     (lambda t: ranking.cheapest(t.assign(needs_static=1), sun="moving"), "needs_static 1 is not a string"),
-    (lambda t: ranking.ratios(t.assign(frame_ms=0.0), 0.01), "cost frame_ms is 0 for A on s1 (trial 0)"),
     (lambda t: ranking.performance_profile(t, 0.01, taus=(0.5, 1)), "tau 0.5 is below 1"),
 ])
 def test_bad_input_is_one_error_naming_the_field_and_value(call, message):
@@ -266,3 +265,14 @@ def test_the_profile_plot_draws_every_method_including_one_that_never_reaches(tm
     assert np.all(lines["G"] == 0.0) and lines["B"][-1] == pytest.approx(2 / 3)
     assert ranking.profile_plot(profile, tmp_path / "profile.png") == "![profile](profile.png)"
     assert (tmp_path / "profile.png").stat().st_size > 1000
+
+
+def test_a_cost_of_zero_reaches_nothing():
+    """A timer or counter that did not run gives 0: such a row is no result (it would have no ratio to the
+    cheapest), so it never wins and never makes a profile."""
+    t = pd.DataFrame({"scene": ["s1", "s1"], "method": ["A", "B"], "rel_l2": [0.001, 0.001],
+                      "frame_ms": [0.0, 4.0], "status": "ok", "trial": [0, 1]})
+    assert list(ranking.valid_rows(t)) == [False, True]
+    c = ranking.cheapest(t, (0.01,))
+    assert c.set_index("method").loc["A", "reached"] == False  # noqa: E712 (a numpy bool)
+    assert ranking.fastest(t, 0.01).to_dict() == {"A": 0.0, "B": 1.0}

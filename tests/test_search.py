@@ -233,6 +233,18 @@ def test_the_cost_objective_is_the_one_told(tmp_path, monkeypatch):
         study("svs", objective="ms")
 
 
+def test_a_cost_of_zero_is_a_failed_trial_not_the_cheapest(tmp_path, monkeypatch):
+    """A timer or counter that did not run gives 0: no ratio to the cheapest exists, so it is no success."""
+    evaluate = fake()
+
+    def zero_cost(cell, scene=None, key=None, **kw):
+        row, result, extra = evaluate(cell, scene, key, **kw)
+        return {**row, "frame_ms": 0.0}, result, extra
+    monkeypatch.setattr(runner, "evaluate", zero_cost)
+    trials = run_studies([study("svs", trials=2)], tmp_path, progress=False).attrs["trials"]
+    assert set(trials["state"]) == {"fail"} and trials["failure"].str.startswith("frame_ms = 0").all()
+
+
 def test_every_round_goes_to_the_executors_run_cells(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "evaluate", fake())
     calls = []

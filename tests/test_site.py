@@ -204,13 +204,14 @@ def _watched_page(browser):
 HOVER_ALWAYS = ["series", "method", "case", "parameters", "rel_l2", "commit", "renderer"]
 
 
-def _check_in_browser(root: Path, hover: list[str] | None = None) -> None:
-    """Each page from file://: no console error or warning, no script error, no failed request, no request
-    outside the site, every image decoded, a screenshot that is not blank, and each plot laid out."""
+def _check_in_browser(root: Path, hover: list[str] | None = None, only: list[Path] | None = None) -> None:
+    """Each page from file:// (`only`: those of them): no console error or warning, no script error, no failed
+    request, no request outside the site, every image decoded, a screenshot that is not blank, and each plot laid
+    out."""
     with _browser() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
-            for page_path in _pages(root):
+            for page_path in [p for p in _pages(root) if only is None or p in only]:
                 page, problems, requests = _watched_page(browser)
                 page.goto(page_path.as_uri(), wait_until="load")
                 plots = page_path.read_text().count("data-root-id=")  # one per figure the page embeds
@@ -404,14 +405,15 @@ def test_each_check_fails_on_its_fault(site, tmp_path, fault, match):
         return '<!doctype html><html><head><meta charset="utf-8"></head><body></body></html>'
 
     broken = _broken(site, tmp_path, fault.replace(" ", "-"), change)
+    faulty = [broken / "fig4" / "index.html"]  # the page with the fault (the others pass: test_pages_load_...)
     with pytest.raises(AssertionError, match=match):
         if fault == "missing image":
             _check_links(broken)
         else:
-            _check_in_browser(broken)
+            _check_in_browser(broken, only=faulty)
     if fault == "missing image":  # the browser sees it too
         with pytest.raises(AssertionError, match="failed: file://"):
-            _check_in_browser(broken)
+            _check_in_browser(broken, only=faulty)
 
 
 def test_site_index_lists_the_experiment(site):

@@ -103,10 +103,20 @@ def test_second_order_in_the_slice_spacing(sun, method="svs"):
     assert errors[0] / errors[2] > 15, errors  # measured 17.1 and 16.7; the fixed buffer 14.2 and 6.7
 
 
+def test_the_auto_shadow_buffer_grows_with_the_slices_past_the_rendered_tests():
+    """The rule the renders below hold to second order out to 400 slices (1024 texels) goes on growing: 2.5 texels
+    a slice, rounded up to a power of two, to its cap and the device's limit (a cap of 1024 would pass every
+    render test here, which stop at 400 slices for the suite's time budget)."""
+    from cloudbench.methods.slice_method import AUTO_SHADOW_MAX, auto_shadow_resolution
+
+    assert [auto_shadow_resolution(n, 16384) for n in (100, 200, 400, 800, 1600)] == [256, 512, 1024, 2048, 4096]
+    assert AUTO_SHADOW_MAX >= 4096 and auto_shadow_resolution(1600, 2048) == 2048
+
+
 def test_default_shadow_buffer_does_not_limit_accuracy():
     """At 400 slices the auto shadow resolution (1024) is as good as twice it (measured 0.001580 / 0.001557);
-    half of it, 512, gives 0.001871 (1.20x). Out to 800 slices test_second_order_in_the_slice_spacing holds the
-    auto buffer to the slices' order; 400 here because the 2048 / 4096 pair at 800 costs 8x (slices x texels)."""
+    half of it, 512, gives 0.001871 (1.20x). test_second_order_in_the_slice_spacing holds the auto buffer to the
+    slices' order from 100 to 400 slices, and the rule's growth beyond is checked without a render."""
     scene = load_scene("cumulus", [RES])
     ref = _ref_cached(scene)
     auto = _gl("svs", scene, slices=400)

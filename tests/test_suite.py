@@ -69,3 +69,46 @@ def test_the_report_and_page_rank_a_named_method_on_a_named_scene_file(tmp_path,
     assert page.count("data-root-id=") == 2  # frame time (the fake rows count no fetches), one plot per scene
     assert json.dumps("behrens_ratering")[1:-1] in page
     _check_in_browser(root)
+
+
+def test_a_method_never_run_on_a_scene_fails_the_verdict_not_ranked_as_failing(tmp_path, monkeypatch):
+    """Two selections into one folder: behrens_ratering never ran on the user's scene. The verdict names the hole
+    and the report says so, rather than ranking it as failing there; an empty table fails too."""
+    from cloudbench import plugins
+    from cloudbench.experiments import suite
+
+    monkeypatch.setattr(runner, "evaluate", fake())
+    monkeypatch.setattr(suite, "QUICK_SCENES", (SCENE,))
+    monkeypatch.setattr(suite, "SIZE", {"quick": (2, 2)})
+    monkeypatch.setattr(suite, "resolution", lambda quick: RES[0])
+    mine = tmp_path / "my_cloud.toml"
+    mine.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
+    out, exp = tmp_path / "suite-quick", plugins.get_experiment("suite")
+    run_experiment(exp, "suite", quick=True, output=str(out), progress=False,
+                   selection=Selection(("svs", "behrens_ratering")))
+    table = pd.read_parquet(out / "table.parquet")
+    assert suite.verdict(table) == []
+    run_experiment(exp, "suite", quick=True, output=str(out), progress=False,
+                   selection=Selection(("svs",), (str(mine),)))
+    table = pd.read_parquet(out / "table.parquet")
+    assert [p for p in suite.verdict(table) if "no trial on" in p] == [
+        "behrens_ratering has no trial on my_cloud: a run of another selection into this folder? (-o keeps one apart)"]
+    assert "**Incomplete:** no trial of behrens_ratering on my_cloud" in (out / "report.md").read_text()
+    assert suite.verdict(table.iloc[:0]) == ["no trial in the table: nothing was searched"]
+
+
+def test_the_headline_names_no_winner_where_nobody_reaches_and_twins_rank_only_with_a_moving_sun():
+    from cloudbench.experiments import suite
+
+    def row(method, error, cost, twin=None):
+        return {"scene": "s", "method": method, "rel_l2": error, "frame_ms": cost, "status": "ok", "study": method,
+                "trial": 0, "needs_static": "sun" if method == "B" and twin is None else "", "twin_of": twin}
+
+    t = pd.DataFrame([row("A", 0.03, 10.0), row("B", 0.04, 5.0)])
+    assert suite.headline(t).startswith("No method reaches 1% on any scene with a static sun")
+    # B's cached trial reaches 1% at 5 ms; its twin, the same image at the per-frame price, at 1 ms (noise)
+    t = pd.DataFrame([row("A", 0.005, 10.0), row("B", 0.005, 5.0), row("B", 0.005, 1.0, twin=0)])
+    assert suite.headline(t).startswith("To reach 1% with a static sun, B is cheapest on 1 of 1 scenes")
+    static = suite.ranked(t, "static")
+    assert len(static) == 2 and static["twin_of"].isna().all()  # the twin never prices a static sun
+    assert len(suite.ranked(t, "moving")) == 3
