@@ -39,7 +39,7 @@ QUICK_SCENES = ("suite_frontlit", "suite_stratus", "suite_dense")
 SEED = 0
 # (trials per (scene, method), trials asked per round): quick checks the pipeline (a ranking of three trials is no
 # finding, as its report's banner says); full is what the committed ranking rests on
-SIZE = {"quick": (3, 3), "full": (30, 6)}
+SIZE = {"quick": (4, 2), "full": (30, 6)}  # quick at (3, 3), all three random, took twice (4, 2)'s CI time
 COST = "frame_ms"  # what ranks: this machine's median frame time; fetches per pixel are shown beside it
 COSTS = {"frame_ms": "ms", "fetches_per_pixel": "fetches/px"}
 PROFILE_TARGETS = (0.02, 0.01)  # the targets whose profiles are drawn (every target has its ranking table)

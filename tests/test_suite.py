@@ -33,21 +33,30 @@ def test_a_configuration_that_needs_the_sun_fixed_is_rendered_again_at_its_per_f
     assert not again["study"].str.endswith("[per frame]").any()
 
 
+def _faked_quick_suite(monkeypatch, tmp_path, trials: int):
+    """The quick suite on the test scene at RES with renders faked, `trials` each, and a user's scene file (a copy
+    of the test scene under another name): its path."""
+    from cloudbench import plugins
+    from cloudbench.experiments import suite
+
+    monkeypatch.setattr(runner, "evaluate", fake())
+    monkeypatch.setattr(suite, "QUICK_SCENES", (SCENE,))
+    monkeypatch.setattr(suite, "SIZE", {"quick": (trials, 2)})
+    monkeypatch.setattr(suite, "resolution", lambda quick: RES[0])
+    mine = tmp_path / "my_cloud.toml"
+    mine.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
+    return mine
+
+
 def test_the_report_and_page_rank_a_named_method_on_a_named_scene_file(tmp_path, monkeypatch):
     """The report's tables hold every method asked for on every scene (a user's scene file too), its profiles are
     drawn, the site page shows them, and the page passes the browser checks every page passes."""
     from cloudbench import plugins
-    from cloudbench.experiments import suite
     from cloudbench.site import build_site
 
     from .test_site import _check_in_browser
 
-    monkeypatch.setattr(runner, "evaluate", fake())
-    monkeypatch.setattr(suite, "QUICK_SCENES", (SCENE,))
-    monkeypatch.setattr(suite, "SIZE", {"quick": (4, 2)})
-    monkeypatch.setattr(suite, "resolution", lambda quick: RES[0])
-    mine = tmp_path / "my_cloud.toml"
-    mine.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
+    mine = _faked_quick_suite(monkeypatch, tmp_path, 4)
     out = tmp_path / "suite-quick"
     run_experiment(plugins.get_experiment("suite"), "suite", quick=True, output=str(out), progress=False,
                    selection=Selection(("svs", "behrens_ratering"), (str(mine),)))
@@ -77,12 +86,7 @@ def test_a_method_never_run_on_a_scene_fails_the_verdict_not_ranked_as_failing(t
     from cloudbench import plugins
     from cloudbench.experiments import suite
 
-    monkeypatch.setattr(runner, "evaluate", fake())
-    monkeypatch.setattr(suite, "QUICK_SCENES", (SCENE,))
-    monkeypatch.setattr(suite, "SIZE", {"quick": (2, 2)})
-    monkeypatch.setattr(suite, "resolution", lambda quick: RES[0])
-    mine = tmp_path / "my_cloud.toml"
-    mine.write_text((plugins.scene_dir() / f"{SCENE}.toml").read_text())
+    mine = _faked_quick_suite(monkeypatch, tmp_path, 2)
     out, exp = tmp_path / "suite-quick", plugins.get_experiment("suite")
     run_experiment(exp, "suite", quick=True, output=str(out), progress=False,
                    selection=Selection(("svs", "behrens_ratering")))
