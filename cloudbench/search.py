@@ -184,13 +184,13 @@ def _start(study: Study) -> _Search:
                    plugins.get_method(study.method), scene.content_hash(), told={}, record=[])
 
 
-def trial_cell(study: Study, method_cls, params: dict, trial: int) -> Cell:
+def trial_cell(study: Study, method_cls, params: dict, trial: int, relabel: dict | None = None) -> Cell:
     """The cell of one trial: labelled with its study, trial number, objective, the scene parts its
     configuration needs static (`needs_static`, joined; "" where none), and what a searched configuration may
     do without failing the run (any declared refusal, invalid output, problems: a failed trial, told so)."""
     needs = method_cls.needs_static(method_cls.resolve_params(params))
     labels = {"study": study.name, "trial": trial, "objective": study.objective, "needs_static": ",".join(needs),
-              "expected_invalid": True, "expected_problems": True}
+              "expected_invalid": True, "expected_problems": True, **(relabel or {})}
     if method_cls.refusals:
         labels["expected_refusal"] = "|".join(method_cls.refusals)
     return Cell.make(study.scene, study.method, params, study.overrides, labels, reference=study.reference)
@@ -211,9 +211,7 @@ def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tupl
     if set(method_cls.needs_static(method_cls.resolve_params(twin))) & set(changing):
         raise ParameterError(f"method {method_cls.name}: a static-only setting's default still needs "
                              f"{', '.join(changing)} fixed")
-    cell = trial_cell(study, method_cls, twin, trial)
-    labels = {**dict(cell.labels), "study": f"{study.name} [per frame]", "twin_of": trial}
-    return Cell.make(study.scene, study.method, twin, study.overrides, labels, reference=study.reference)
+    return trial_cell(study, method_cls, twin, trial, {"study": f"{study.name} [per frame]", "twin_of": trial})
 
 
 def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,

@@ -74,9 +74,8 @@ def searched(t: pd.DataFrame) -> pd.DataFrame:
 def holes(t: pd.DataFrame) -> list[tuple[str, str]]:
     """(scene, method) pairs of the table's scenes and methods with no trial: a method never run on a scene would
     count as failing it (runs of different selections into one folder); the verdict fails on them."""
-    have = set(zip(t["scene"], t["method"])) if len(t) else set()
-    return [(s, m) for s in sorted(t["scene"].unique()) for m in sorted(t["method"].unique())
-            if (s, m) not in have] if len(t) else []
+    have = set(zip(t["scene"], t["method"]))
+    return [(s, m) for s in sorted(t["scene"].unique()) for m in sorted(t["method"].unique()) if (s, m) not in have]
 
 
 def ranked(t: pd.DataFrame, sun: str) -> pd.DataFrame:
