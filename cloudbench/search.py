@@ -187,7 +187,8 @@ def _start(study: Study) -> _Search:
 def trial_cell(study: Study, method_cls, params: dict, trial: int, relabel: dict | None = None) -> Cell:
     """The cell of one trial: labelled with its study, trial number, objective, the scene parts its
     configuration needs static (`needs_static`, joined; "" where none), and what a searched configuration may
-    do without failing the run (any declared refusal, invalid output, problems: a failed trial, told so)."""
+    do without failing the run (any declared refusal, invalid output, problems: a failed trial, told so).
+    `relabel`: labels that replace these (a per-frame twin's study, and the trial it is the twin of)."""
     needs = method_cls.needs_static(method_cls.resolve_params(params))
     labels = {"study": study.name, "trial": trial, "objective": study.objective, "needs_static": ",".join(needs),
               "expected_invalid": True, "expected_problems": True, **(relabel or {})}
