@@ -275,6 +275,15 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
         sections.append((len(figures) - first, note))
     if not figures:
         return [], []
+    # One document holding every figure as a root, its model graph computed once: components() on bare figures
+    # adds them one by one, and each add_root recomputes the graph of all roots so far, quadratic in the figures
+    # (125 on the stability page: 88 of a fresh site build's 185 s). The ids and the output are the same.
+    from bokeh.document import Document
+
+    document = Document()
+    with document.models.freeze():
+        for p in figures:
+            document.add_root(p)
     script, divs = components(figures)
     # Bokeh names the document and the plots' elements by random UUIDs: the same table would give another page
     # at every build. Deterministic names keep a rebuilt site identical (and its git history readable).

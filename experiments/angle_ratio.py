@@ -9,7 +9,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, resolution, sun_at_angle
+from .common import quadrature, resolution, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -30,7 +30,7 @@ def cells(quick: bool) -> list[Cell]:
         for n in counts:
             for r in ratios:
                 out.append(Cell.make(SCENE, "svs", {"slices": n, "ratio": float(r)}, over, {"sun_angle": angle},
-                                     reference=QUADRATURE))
+                                     reference=quadrature(quick)))
     return out
 
 

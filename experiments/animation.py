@@ -27,7 +27,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, realtime_methods
+from .common import quadrature, realtime_methods
 
 SCENE = "cumulus"
 SUN = np.array([0.4, -0.3, 0.87])  # the scene's own sun, normalised below
@@ -153,7 +153,7 @@ def cells(quick: bool) -> list[Cell]:
     n, q = size(quick), size(True)
     volume = ["volume.resolution=[64,64,32]"] if quick else []
     out = [Cell.make(SCENE, method, params, (f"camera.resolution=[{n},{n}]", *volume, *over), {"sequence": name},
-                     reference=QUADRATURE)
+                     reference=quadrature(quick))
            for name, over in sequences(quick).items() for method, params in variants()]
     out += [Cell.make(SCENE, "mitsuba", {"spp": MITSUBA_SPP[quick], "estimate_noise": True},
                       (f"camera.resolution=[{q},{q}]", *volume, *over), {"sequence": name}, reference=BOX_QUADRATURE)
@@ -307,7 +307,7 @@ def video(t, name: str, out, quick: bool) -> str:
     rows = []
     for i in range(seq.frames):
         scene = seq.scene(i)
-        ref = lookup(scene, *QUADRATURE)
+        ref = lookup(scene, *quadrature(quick))
         if ref is None:
             return kept
         tiles = []

@@ -16,10 +16,19 @@ def slice_methods() -> list[str]:
 
 REALTIME_KINDS = ("slice", "march")
 
-# The quadrature at its finest step without its h, h/2, h/4 error estimate (a quarter of the time saved;
-# `reference_noise` is then NaN, not a number nobody computed): the reference of every experiment whose report
-# does not read the estimate. fig4 and error_vs_time show it and keep the default.
-QUADRATURE = ("reference", {"error_estimate": False})
+def quadrature(quick: bool) -> tuple[str, dict]:
+    """The quadrature at its finest step without its h, h/2, h/4 error estimate (a quarter of the time saved;
+    `reference_noise` is then NaN, not a number nobody computed): the reference of every experiment whose report
+    does not read the estimate. fig4 and error_vs_time show it and keep the default.
+
+    The quick runs (CI) take a step and a sun step half the auto ones (refine 2) instead of a quarter: a quarter of
+    the time, since every view step marches the sun, and 6.1e-5 from refine 8 on cumulus, 6.5e-5 on the stratus
+    deck, 1.2e-5 dense (64x64; refine 4: 1.5e-5, 1.2e-5, 4.5e-6; measured), far below the 1e-3 and more the quick
+    runs' rows are judged at."""
+    return "reference", {"error_estimate": False, **({"refine": 2} if quick else {})}
+
+
+QUADRATURE = quadrature(False)  # the full runs' (and the tests')
 
 
 def realtime_methods() -> list[str]:

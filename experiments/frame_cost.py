@@ -14,7 +14,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE
+from .common import quadrature
 
 SCENE = "cumulus"
 TINY = "camera.resolution=[8,8]"
@@ -40,12 +40,12 @@ DEFAULTS = {"svs": {}, "half_angle": {}, "behrens_ratering": {}, "raymarch": {}}
 def cells(quick: bool) -> list[Cell]:
     counts = (25, 100, 200) if quick else (25, 50, 100, 200, 400, 800)
     out = [Cell.make(SCENE, method, params(n), (TINY,), {"series": series, "count": n},
-                      reference=QUADRATURE)
+                      reference=quadrature(quick))
            for series, method, params in SERIES for n in counts]
     for method, params in DEFAULTS.items():  # the default frame, tiny and large: the share that stays
         for res in (TINY, _large(quick)):
             out.append(Cell.make(SCENE, method, params, (res,), {"series": f"{method} default", "count": 0},
-                                 reference=QUADRATURE))
+                                 reference=quadrature(quick)))
     return out
 
 

@@ -9,7 +9,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, resolution
+from .common import quadrature, resolution
 
 SCENE = "cumulus"
 
@@ -22,10 +22,11 @@ def _camera(fov: float) -> list[str]:
 def cells(quick: bool) -> list[Cell]:
     res = resolution(quick)
     fovs = (10.0, 90.0) if quick else (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0, 120.0)
-    out = [Cell.make(SCENE, "svs", {"eye_interval": mode}, [res, *_camera(fov)], {"fov": fov}, reference=QUADRATURE)
+    reference = quadrature(quick)
+    out = [Cell.make(SCENE, "svs", {"eye_interval": mode}, [res, *_camera(fov)], {"fov": fov}, reference=reference)
            for fov in fovs for mode in ("per_pixel", "constant")]
     # the ray marcher steps along each ray itself, so its interval is exact per pixel: the baseline at each fov
-    return out + [Cell.make(SCENE, "raymarch", {}, [res, *_camera(fov)], {"fov": fov}, reference=QUADRATURE)
+    return out + [Cell.make(SCENE, "raymarch", {}, [res, *_camera(fov)], {"fov": fov}, reference=reference)
                   for fov in fovs]
 
 

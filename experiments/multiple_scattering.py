@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from cloudbench.experiment import Experiment
+from cloudbench.experiment import DEFAULT_TIMING, Experiment
 from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows, refusal_problems
 from cloudbench.runner import Cell, box_down
 
@@ -646,4 +646,7 @@ EXPERIMENT = Experiment(
     verdict=verdict,
     save_images=True,
     cost=True,  # the error-against-fetches plot
+    # the quick run (CI) times one frame and warms none: its rows are judged on error, and three frames a row were
+    # 35 of its 140 s
+    timing={"quick": (0, 1), "full": DEFAULT_TIMING["full"]},
 )

@@ -7,22 +7,22 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, resolution
+from .common import quadrature, resolution
 
 SCENE = "cumulus"
 
 
 def cells(quick: bool) -> list[Cell]:
-    res = [resolution(quick)]
+    res, reference = [resolution(quick)], quadrature(quick)
     sizes = (32, 128) if quick else (16, 32, 64, 128, 256, 512, 1024)
     out = []
     for n in sizes + (() if quick else (2048, 4096)):
         for slices in ((200,) if quick else (200, 800)):  # at 800 slices the buffer's floor shows
-            out.append(Cell.make(SCENE, "svs", {"shadow_resolution": n, "slices": slices}, res, reference=QUADRATURE))
+            out.append(Cell.make(SCENE, "svs", {"shadow_resolution": n, "slices": slices}, res, reference=reference))
     for n in sizes:
         for layers in ((200,) if quick else (50, 200)):
             out.append(Cell.make(SCENE, "behrens_ratering", {"shadow_resolution": n, "light_slices": layers}, res,
-                                 reference=QUADRATURE))
+                                 reference=reference))
     return out
 
 

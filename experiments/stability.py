@@ -25,7 +25,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import expected, figure, markdown
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, realtime_methods, sun_at_angle
+from .common import quadrature, realtime_methods, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -151,7 +151,7 @@ QUICK_CONVERGENCE = ("density x1", "hg g=+0.99", "OpenVDB volume (cumulus 64x64x
 
 
 def cells(quick: bool) -> list[Cell]:
-    n = 40 if quick else 96
+    n = 32 if quick else 96
     res = f"camera.resolution=[{n},{n}]"
     spp = 16 if quick else 64
     realtime = set(realtime_methods())
@@ -169,13 +169,13 @@ def cells(quick: bool) -> list[Cell]:
                 params = {"spp": spp}
             labels = {"case": case.name, "default_config": case.default_config, "samples_factor": 1,
                       "expected_refusal": case.refusals.get(method, "")}
-            out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels, reference=QUADRATURE))
+            out.append(Cell.make(SCENE, method, params, (res, *case.overrides), labels, reference=quadrature(quick)))
             # at 4x slices BR's default shadow volume is 512 x 512 x 801 layers (840 MB): full runs only
             if (method in realtime and case.samples is None and not case.refusals and not case.sequence
                     and not (quick and (method == "behrens_ratering" or case.name not in QUICK_CONVERGENCE))):
                 finer = plugins.get_method(method).refined(params, 4)
                 out.append(Cell.make(SCENE, method, finer, (res, *case.overrides), {**labels, "samples_factor": 4},
-                                     reference=QUADRATURE))
+                                     reference=quadrature(quick)))
     return out
 
 
@@ -372,13 +372,13 @@ def report(table, out, quick):
              markdown(base[cols].sort_values(["case", "method"])), ""]
     if len(failures):
         lines += ["Failures:", "", markdown(failures[cols]), ""]
-    grid = _worst_grid(base, out)
+    grid = _worst_grid(base, out, quick)
     if grid:
         lines += [grid, "", "The worst cases by relative error (top) beside their references (bottom).", ""]
     return lines
 
 
-def _worst_grid(base, out, count=6):
+def _worst_grid(base, out, quick, count=6):
     from cloudbench.imageio import display_srgb
     from cloudbench.refcache import reference_for
     from cloudbench.scene import load_scene
@@ -391,7 +391,7 @@ def _worst_grid(base, out, count=6):
         if path.exists():
             scene = load_scene(SCENE, json.loads(row["scene_overrides"]))
             items.append((f"{row['case']}\n{row['method']} ({row['rel_l2']:.2g})", np.load(path),
-                          reference_for(scene, *QUADRATURE).radiance, scene.exposure))
+                          reference_for(scene, *quadrature(quick)).radiance, scene.exposure))
     if not items:
         return ""
 

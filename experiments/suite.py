@@ -17,7 +17,7 @@ from cloudbench.experiment import Experiment, Selection
 from cloudbench.report import markdown
 from cloudbench.search import Study, outcomes
 
-from .common import QUADRATURE, REALTIME_KINDS, resolution
+from .common import REALTIME_KINDS, quadrature, resolution
 
 # The standard scenes, in the order the suite reports them: each a scene file in scenes/ whose `description` says
 # in one line what it stresses (tests/test_suite_scenes.py checks each is what its name claims).
@@ -56,7 +56,7 @@ def studies(quick: bool, selection: Selection) -> list[Study]:
     trials, batch = SIZE["quick" if quick else "full"]
     scenes = [*(QUICK_SCENES if quick else SCENES), *selection.scenes]
     res = (resolution(quick),)
-    return [Study(scene, method, res, QUADRATURE, trials=trials, seed=SEED, batch=batch, objective=COST)
+    return [Study(scene, method, res, quadrature(quick), trials=trials, seed=SEED, batch=batch, objective=COST)
             for scene in scenes for method in methods(selection)]
 
 

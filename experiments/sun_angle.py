@@ -6,7 +6,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import QUADRATURE, realtime_methods, resolution, sun_at_angle
+from .common import quadrature, realtime_methods, resolution, sun_at_angle
 
 SCENE = "cumulus"
 
@@ -19,7 +19,7 @@ def cells(quick: bool) -> list[Cell]:
     for angle in angles:
         over = [res, sun_at_angle(SCENE, angle, [res])]
         for method in realtime_methods():
-            out.append(Cell.make(SCENE, method, {}, over, {"sun_angle": angle}, reference=QUADRATURE))
+            out.append(Cell.make(SCENE, method, {}, over, {"sun_angle": angle}, reference=quadrature(quick)))
     return out
 
 

@@ -388,7 +388,7 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
     estimate comes out 0.14 (measured), which is how the check would catch a reference that is not the image
     Mitsuba renders. Against the box filter the pooled ratio was 0.98 (bias estimate 0)."""
     from cloudbench.experiments import animation
-    from cloudbench.experiments.common import QUADRATURE
+    from cloudbench.experiments.common import quadrature
     from cloudbench.metrics import rel_l2
     from cloudbench.refcache import reference_for
     from cloudbench.report import ok_rows
@@ -401,7 +401,7 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
     (key,) = set(rows["cell_key"])
     scenes = load_frames(cell.scene, cell.overrides)
     against_centres = [rel_l2(np.load(tmp_path / "renders" / key / f"frame_{i:04d}" / "radiance.npy"),
-                              reference_for(scene, *QUADRATURE).radiance) for i, scene in enumerate(scenes)]
+                              reference_for(scene, *quadrature(True)).radiance) for i, scene in enumerate(scenes)]
     planted = rows.sort_values("frame").assign(rel_l2=against_centres)
     good, bad = animation.mitsuba_agreement(rows), animation.mitsuba_agreement(planted)
     assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good

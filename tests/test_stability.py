@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from cloudbench.experiments import stability
-from cloudbench.experiments.common import QUADRATURE
+from cloudbench.experiments.common import quadrature
 from cloudbench.method import render
 from cloudbench.metrics import rel_l2
 from cloudbench.plugins import get_method, method_names
@@ -18,6 +18,9 @@ from cloudbench.runner import Cell, run_cells
 from cloudbench.scene import load_scene
 
 RES = "camera.resolution=[32,32]"
+# The quick suite's resolution and reference: no verdict these tests read judges the error, and in CI the quick
+# suite has already rendered the references of the cases they share with it
+REFERENCE = quadrature(True)
 
 
 def _svs(scene, **params):
@@ -76,7 +79,7 @@ def test_mitsuba_refuses_what_it_cannot_do():
 def test_suite_verdict_catches_a_planted_nan(tmp_path, monkeypatch):
     # the verdict reads no error: the quadrature without its error ladder (the stiff ladder was most of this test)
     cells = [Cell.make("cumulus", "svs", {}, (RES, *ov), {"case": name, "default_config": True, "samples_factor": 1},
-                       reference=QUADRATURE) for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
+                       reference=REFERENCE) for name, ov in (("plain", ()), ("dense", ("medium.extinction=3000.0",)))]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
     assert stability.verdict(table) == []
 
@@ -165,7 +168,7 @@ def test_octave_rows_are_held_to_the_octave_bound(tmp_path):
     octaves = {"scattering": "octaves", "octaves": 4, "octave_scattering": 0.9, "octave_extinction": 0.9}
     over = ("camera.resolution=[24,24]", "medium.albedo=1.0", "medium.extinction=300")
     cells = [Cell.make("cumulus", "raymarch", octaves, over, {"case": "octaves", "default_config": True,
-                                                             "samples_factor": 1}, reference=QUADRATURE)]
+                                                             "samples_factor": 1}, reference=REFERENCE)]
     judged = stability.judge(run_cells(cells, tmp_path / "exp", warmup=0, frames=1, progress=False)).iloc[0]
     single = stability.single_scattering_bound(load_scene("cumulus", list(over)))
     assert judged["bound"] == pytest.approx(single * (1 + 0.9 + 0.81 + 0.729))
@@ -195,12 +198,12 @@ def test_a_sequence_case_passes_only_where_every_frame_does(tmp_path, monkeypatc
     assert len(sequences) == 3
     cells = [Cell.make("cumulus", m, {get_method(m).samples_param: 32}, (RES, *c.overrides),
                        {"case": c.name, "default_config": True, "samples_factor": 1,
-                        "expected_refusal": c.refusals.get(m, "")}, reference=QUADRATURE)
+                        "expected_refusal": c.refusals.get(m, "")}, reference=REFERENCE)
              for c in sequences for m in ("svs", "raymarch")]
     # beside a static case and its 4x render, as in the suite: the convergence check reads the static rows only
     cells += [Cell.make("cumulus", "svs", {"slices": n}, (RES,), {"case": "plain", "default_config": True,
                                                                   "samples_factor": k, "expected_refusal": ""},
-                        reference=QUADRATURE) for n, k in ((32, 1), (128, 4))]
+                        reference=REFERENCE) for n, k in ((32, 1), (128, 4))]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False, count=False)
     assert len(table) == 3 * 2 * 3 + 2 and stability.verdict(table) == []
     pairs = stability.pairs(stability.judge(table))
@@ -231,7 +234,7 @@ def test_a_diffusion_solve_too_bright_fails_the_suite(tmp_path, monkeypatch):
 
     labels = {"case": "diffusion, albedo 1", "default_config": True, "samples_factor": 1}
     cells = [Cell.make("cumulus", "svs", {"scattering": "diffusion", "diffusion_cell": 4},
-                       (RES, "medium.albedo=1.0"), labels, reference=QUADRATURE)]
+                       (RES, "medium.albedo=1.0"), labels, reference=REFERENCE)]
     table = run_cells(cells, tmp_path / "ok", warmup=0, frames=1, progress=False)
     assert stability.verdict(table) == []
     original = dg.DiffusionSolve.solve
