@@ -41,6 +41,19 @@ def _run_folder(config, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _grid_cache(request, tmp_path_factory):
+    """Generated grids kept on disk (scene.loader): beside the shared reference cache where CLOUDBENCH_CACHE names
+    one (their keys are content too), else in this run's folder."""
+    from cloudbench.scene import loader
+
+    saved = loader.GRID_CACHE_DIR
+    shared = os.environ.get("CLOUDBENCH_CACHE")
+    loader.GRID_CACHE_DIR = (Path(shared) if shared else _run_folder(request.config, tmp_path_factory)) / "grids"
+    yield
+    loader.GRID_CACHE_DIR = saved
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _vdb_cache(tmp_path_factory):
     """OpenVDB conversions the tests make are cached in a folder of their own, not the user's cache."""
     from cloudbench.scene import vdb

@@ -60,8 +60,9 @@ def _no_overlap(table):
 
 def test_dask_rows_equal_local_rows_and_timings_do_not_overlap(tmp_path, cache, cluster):
     cells = _cells() + [Cell.make("homogeneous_box", "reference", {}, SMALL)]  # an offline method too
-    local = run_cells(cells, tmp_path / "local", warmup=1, frames=2, progress=False)
-    dask = run_cells(cells, tmp_path / "dask", warmup=1, frames=2, progress=False, executor=_dask(cluster))
+    # the local rows are compared on their errors only, which no frame count changes
+    local = run_cells(cells, tmp_path / "local", warmup=0, frames=1, progress=False)
+    dask = run_cells(cells, tmp_path / "dask", warmup=0, frames=2, progress=False, executor=_dask(cluster))
     a, b = local.sort_values("cell_key").reset_index(drop=True), dask.sort_values("cell_key").reset_index(drop=True)
     assert list(a["cell_key"]) == list(b["cell_key"]) and len(b) == len(cells)
     for column in ERRORS:  # deterministic methods: bit for bit

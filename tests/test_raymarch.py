@@ -25,7 +25,7 @@ def _march(scene, **params):
 @pytest.fixture(scope="module")
 def cumulus():
     scene = load_scene("cumulus", ["camera.resolution=[96,96]"])
-    return scene, reference_for(scene)
+    return scene, reference_for(scene, "reference", {"error_estimate": False})  # no test here reads its estimate
 
 
 @pytest.mark.parametrize("shadow", ["march", "volume"])

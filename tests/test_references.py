@@ -155,7 +155,9 @@ def _assert_agree_within_noise(scene, quadrature, spp, block):
 
 @pytest.mark.mitsuba
 def test_mitsuba_and_quadrature_agree_on_cumulus():
-    scene = load_scene("cumulus", ["camera.resolution=[96,96]"])
+    # 64x64 in 8x8 blocks, each block mean from 64 pixels x 512 paths: the quadrature 2% too bright fails it
+    # (largest |z| 6.9, mean z^2 13.3; measured), as at 96x96
+    scene = load_scene("cumulus", ["camera.resolution=[64,64]"])
     q = render(get_method("reference"), scene, {"pixel_samples": 3}).radiance
     _assert_agree_within_noise(scene, q, spp=256, block=8)
 

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from cloudbench import plugins
 from cloudbench.errors import SceneError
 from cloudbench.scene import available_scenes, load_scene, parse_override, scene_from_dict
 from cloudbench.scene.volumes import read_npy, read_vol, write_vol
@@ -167,6 +171,48 @@ def test_bad_npy_files(tmp_path):
 
 
 # ---------------------------------------------------------------------------- generators
+
+
+def test_a_large_generated_grid_is_kept_on_disk_by_content(tmp_path, monkeypatch):
+    """From GRID_CACHE_VOXELS on, a built-in generator's grid is written once and read back by later processes:
+    the same bits as generating it; a kept file is read (planted: a file of other values at that path is what
+    loads, so the cache really is read); a file of another shape or a broken one is generated again; the key
+    holds the generator's code, and a plug-in generator's grid is never kept."""
+    from cloudbench.scene import loader
+
+    monkeypatch.setattr(loader, "GRID_CACHE_DIR", tmp_path)
+    over = ["volume.resolution=[128,128,64]"]  # exactly GRID_CACHE_VOXELS
+    assert 128 * 128 * 64 == loader.GRID_CACHE_VOXELS
+
+    def load():
+        loader._generated.cache_clear()
+        return load_scene("cumulus", over).density
+
+    grid = load()
+    (kept,) = tmp_path.glob("cumulus-*.npy")
+    np.testing.assert_array_equal(grid, cumulus((128, 128, 64), seed=load_scene("cumulus").source["volume"]["seed"]))
+    np.testing.assert_array_equal(np.load(kept), grid)
+    np.save(kept, np.full((128, 128, 64), 0.25, np.float32))
+    assert (load() == 0.25).all()  # read from the file, not generated
+    np.save(kept, np.zeros((4, 4, 4), np.float32))
+    np.testing.assert_array_equal(load(), grid)  # another shape: generated again, and kept again
+    np.testing.assert_array_equal(np.load(kept), grid)
+    kept.write_bytes(b"not an array")
+    np.testing.assert_array_equal(load(), grid)
+    np.save(kept, np.full((128, 128, 64), np.nan, np.float32))
+    with pytest.raises(SceneError, match="generator cumulus .kept in"):
+        load()  # a kept grid is checked as a generated one is
+    loader._generated.cache_clear()
+    gen = plugins.generators()["cumulus"]
+    key = loader._grid_file(gen, (128, 128, 64), 0, ())
+    module = sys.modules[gen.make.__module__]
+    edited = tmp_path / "generators.py"
+    edited.write_bytes(Path(module.__file__).read_bytes() + b"\n# edited\n")
+    monkeypatch.setattr(module, "__file__", str(edited))
+    assert loader._grid_file(gen, (128, 128, 64), 0, ()) != key  # the generator's code is in the key
+    assert loader._grid_file(gen, (64, 64, 32), 0, ()) is None  # small: generated each time
+    plugin = loader.Generator("plugin_ball", lambda resolution, seed: np.ones(resolution, np.float32), "a ball")
+    assert loader._grid_file(plugin, (128, 128, 64), 0, ()) is None
 
 
 def test_cumulus_is_deterministic_and_resolution_independent():

@@ -380,29 +380,45 @@ def ok_rows_of(table):
     return ok_rows(table)
 
 
+@pytest.fixture(scope="module")
+def sun_sweep_mitsuba(tmp_path_factory):
+    """The animation experiment's Mitsuba cell on the sun sweep (32x32, 64 spp, quick volume), rendered once with
+    its frames saved: (the cell, its rows, the folder of its frames). Both tests below score these same frames."""
+    from cloudbench.experiments import animation
+    from cloudbench.report import ok_rows
+    from cloudbench.runner import run_cells
+
+    out = tmp_path_factory.mktemp("sun-sweep-mitsuba")
+    cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "sun_sweep")
+    rows = ok_rows(run_cells([cell], out / "run", progress=False, image_dir=out / "renders"))
+    (key,) = set(rows["cell_key"])
+    return cell, rows.sort_values("frame").reset_index(drop=True), out / "renders" / key
+
+
+def _frames(folder, n):
+    return [np.load(folder / f"frame_{i:04d}" / "radiance.npy") for i in range(n)]
+
+
 @pytest.mark.mitsuba
-def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_with_the_pixel_centres(tmp_path):
-    """The experiment's Mitsuba cells on the sun sweep (32x32, 64 spp, quick volume). Scored against the
-    pixel-centre quadrature instead (the plant: the GL cells' reference), the box filter's 16% difference from
-    pixel centres shows: every frame is 1.59 to 1.85 times its noise from it and fails, and the pooled bias
-    estimate comes out 0.14 (measured), which is how the check would catch a reference that is not the image
-    Mitsuba renders. Against the box filter the pooled ratio was 0.98 (bias estimate 0)."""
+def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_with_the_pixel_centres(
+        sun_sweep_mitsuba):
+    """Scored against the pixel-centre quadrature instead (the plant: the GL cells' reference), the box filter's
+    16% difference from pixel centres shows: every frame is 1.59 to 1.85 times its noise from it and fails, and the
+    pooled bias estimate comes out 0.14 (measured), which is how the check would catch a reference that is not the
+    image Mitsuba renders. Against the box filter the pooled ratio was 0.98 (bias estimate 0)."""
     from cloudbench.experiments import animation
     from cloudbench.experiments.common import quadrature
     from cloudbench.metrics import rel_l2
     from cloudbench.refcache import reference_for
-    from cloudbench.report import ok_rows
-    from cloudbench.runner import load_frames, run_cells
+    from cloudbench.runner import load_frames
 
-    cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "sun_sweep")
-    rows = ok_rows(run_cells([cell], tmp_path / "run", progress=False, image_dir=tmp_path / "renders"))
-    # the planted reference scores the same frames (one path-traced sequence, not two): each frame's image against
-    # the pixel-centre quadrature of that frame
-    (key,) = set(rows["cell_key"])
+    cell, rows, folder = sun_sweep_mitsuba
     scenes = load_frames(cell.scene, cell.overrides)
-    against_centres = [rel_l2(np.load(tmp_path / "renders" / key / f"frame_{i:04d}" / "radiance.npy"),
-                              reference_for(scene, *quadrature(True)).radiance) for i, scene in enumerate(scenes)]
-    planted = rows.sort_values("frame").assign(rel_l2=against_centres)
+    # the planted reference scores the same frames: each frame's image against the pixel-centre quadrature of that
+    # frame
+    against_centres = [rel_l2(image, reference_for(scene, *quadrature(True)).radiance)
+                       for image, scene in zip(_frames(folder, len(scenes)), scenes)]
+    planted = rows.assign(rel_l2=against_centres)
     good, bad = animation.mitsuba_agreement(rows), animation.mitsuba_agreement(planted)
     assert [a["frames"] for a in good] == [animation.frames(True)] and good[0]["agrees"], good
     assert good[0]["bias_estimate"] < 0.05, good
@@ -410,24 +426,27 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
 
 
 @pytest.mark.mitsuba
-def test_mitsuba_biased_by_five_per_cent_fails_the_pooled_bias_and_no_frame(tmp_path, monkeypatch):
-    """The experiment's Mitsuba cell on the orbit (32x32, 64 spp, quick volume), its radiance planted 5% too
-    bright: every frame stays within 1.5 times its noise (the per-frame bound lets a bias of 0.11 through), and the
-    pooled bias gate catches it (0.50 noises against at most 0.36; largest per-frame ratio 1.24, measured)."""
+def test_mitsuba_biased_by_five_per_cent_fails_the_pooled_bias_and_no_frame(sun_sweep_mitsuba):
+    """The same frames 5% too bright, scored against the frames' own box-filtered references: every frame stays
+    within 1.5 times its noise (the per-frame bound lets a bias of 0.11 through), and the pooled bias gate catches
+    it (0.50 noises against at most 0.36; largest per-frame ratio 1.30, measured). The noise estimate is relative
+    (two seeds' images, both 5% too bright), so only rel-L2 moves: these are the rows a Mitsuba that rendered 5%
+    too bright would give."""
     from cloudbench.experiments import animation
-    from cloudbench.methods.mitsuba_volpath import MitsubaVolpath
-    from cloudbench.report import ok_rows
-    from cloudbench.runner import run_cells
+    from cloudbench.metrics import rel_l2
+    from cloudbench.refcache import reference_for
+    from cloudbench.runner import load_frames
 
-    real = MitsubaVolpath._render
+    cell, rows, folder = sun_sweep_mitsuba
+    scenes = load_frames(cell.scene, cell.overrides)
+    method, params = cell.reference[0], dict(cell.reference[1])
 
-    def brighter(self, seed):
-        radiance, transmittance = real(self, seed)
-        return radiance * 1.05, transmittance
+    def scored(scale):
+        return [rel_l2(scale * image, reference_for(scene, method, params).radiance)
+                for image, scene in zip(_frames(folder, len(scenes)), scenes)]
 
-    monkeypatch.setattr(MitsubaVolpath, "_render", brighter)
-    cell = next(c for c in animation.cells(True) if c.method == "mitsuba" and dict(c.labels)["sequence"] == "orbit")
-    a = animation.mitsuba_agreement(ok_rows(run_cells([cell], tmp_path, progress=False)))
+    assert np.allclose(scored(1.0), rows["rel_l2"], rtol=1e-5, atol=0)  # the replay scores as the run did
+    a = animation.mitsuba_agreement(rows.assign(rel_l2=scored(1.05)))
     assert [x["frames"] for x in a] == [animation.frames(True)], a
     assert not a[0]["agrees"] and a[0]["largest_ratio"] < animation.MITSUBA_AGREEMENT, a
     assert a[0]["problems"].startswith("a pooled bias of ") and ";" not in a[0]["problems"], a

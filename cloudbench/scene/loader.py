@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
+import os
+import sys
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudbench import plugins
+from cloudbench import atomic, plugins
 from cloudbench.errors import SceneError
 
 from . import animation as animation_
@@ -77,11 +81,58 @@ def _generate(name: str, resolution: tuple, seed: int, options: tuple, where: st
 def _generated(name: str, resolution: tuple, seed: int, options: tuple) -> np.ndarray:
     """Generators are deterministic, and a 128x128x64 cumulus takes 0.4 s: scene variants (a sweep over suns or
     cameras, the suite's scene files of one cloud) share one read-only grid, whichever file asks for it (a key
-    without the file: seven suite scenes are one cumulus). A failure is not cached: the next file names itself."""
-    made = plugins.generators()[name].make(resolution, seed, **dict(options))
-    grid = check_density(made, f"generator {name}")
+    without the file: seven suite scenes are one cumulus). Large grids of the built-in generators are also kept on
+    disk (`_grid_file`). A failure is not cached: the next file names itself."""
+    gen = plugins.generators()[name]
+    path = _grid_file(gen, resolution, seed, options)
+    kept = _read_grid(path, resolution) if path is not None else None
+    if kept is not None:
+        grid = check_density(kept, f"generator {name} (kept in {path})")  # 30 ms on 8M voxels: never trusted blind
+    else:
+        grid = check_density(gen.make(resolution, seed, **dict(options)), f"generator {name}")
+        if path is not None:
+            try:
+                with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
+                    np.save(f, grid)
+            except OSError:
+                pass  # an unwritable cache costs a generation next time, nothing else
     grid.flags.writeable = False
     return grid
+
+
+GRID_CACHE_DIR: Path | None = None  # tests point this at a folder of their own
+# From this many voxels on a built-in generator's grid is kept on disk: every process that loads the suite's
+# 256x256x128 cumulus (listing the scenes loads them all) paid 3.5 s for it; a 128x128x64 one costs 0.4 s.
+GRID_CACHE_VOXELS = 1 << 20
+
+
+def grid_cache_dir() -> Path:
+    if GRID_CACHE_DIR is not None:
+        return Path(GRID_CACHE_DIR)
+    if os.environ.get("CLOUDBENCH_CACHE"):
+        return Path(os.environ["CLOUDBENCH_CACHE"]) / "grids"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cloudbench" / "grids"
+
+
+def _grid_file(gen: Generator, resolution: tuple, seed: int, options: tuple) -> Path | None:
+    """Where a generated grid is kept, by content: the generator's name, resolution, seed and options, and the
+    bytes of the module that defines it. Only for the built-in generators (cloudbench.scenes.generators), whose
+    code is all in that module; a plug-in's may call code elsewhere that the key would not see, so it is never
+    kept. None: not kept."""
+    module = getattr(gen.make, "__module__", "")
+    if module != f"{plugins.SCENES}.generators" or int(np.prod(resolution)) < GRID_CACHE_VOXELS:
+        return None
+    source = Path(sys.modules[module].__file__).read_bytes()
+    what = json.dumps([gen.name, list(resolution), seed, [list(o) for o in options]], default=str).encode()
+    return grid_cache_dir() / f"{gen.name}-{hashlib.sha256(what + source).hexdigest()[:20]}.npy"
+
+
+def _read_grid(path: Path, resolution: tuple) -> np.ndarray | None:
+    try:
+        grid = np.load(path, allow_pickle=False)
+    except (OSError, ValueError):
+        return None  # absent or unreadable: generated again
+    return grid if grid.dtype == np.float32 and grid.shape == tuple(resolution) else None
 
 
 _OPTIONAL_TABLES = ("volume", "medium", "sun", "camera", "background", "display")
