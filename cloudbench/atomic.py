@@ -8,11 +8,13 @@ import os
 import re
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 
 def _temporary(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    # the thread too: two threads of one process (a Dask worker with several) writing one file must not share it
+    return path.with_name(f".{path.name}.{os.getpid()}-{threading.get_native_id()}.tmp{path.suffix}")
 
 
 @contextlib.contextmanager
@@ -92,8 +94,9 @@ class AtomicDir:
         return False
 
 
-# `_temporary`'s names, ".NAME.PID.tmp[.SUFFIX]": what an interrupted write leaves beside the file it wrote
-_TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+\.tmp(\.[^.]*)?")
+# `_temporary`'s names, ".NAME.PID-TID.tmp[.SUFFIX]" (".NAME.PID.tmp" before the thread joined them): what an
+# interrupted write leaves beside the file it wrote
+_TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+(?:-\d+)?\.tmp(\.[^.]*)?")
 
 
 def _first_foreign(folder: Path, owned, prefix: str = "") -> str | None:

@@ -145,7 +145,7 @@ MITSUBA_AGREEMENT = 1.5
 # 64 spp (0.036^2) and 15% at 256 (0.018^2). The no-bias mean of rel_l2^2 - noise^2 above, about 7.7e-5 +- 8e-5
 # (its sd over the 24, 3.9e-4, over sqrt(24)), is a bias of 0.9% or less: that 0.7% and Mitsuba's at most 0.2%
 # (4096 spp, static). What it checks is the quadrature's kernel, which the real-time rows' reference (pixel
-# centres, refine 4) runs too, with another pixel filter and step.
+# centres, refine 4; 2 in the quick run) runs too, with another pixel filter and step.
 MITSUBA_POOLED_BIAS = 0.36
 
 
@@ -307,7 +307,7 @@ def video(t, name: str, out, quick: bool) -> str:
     rows = []
     for i in range(seq.frames):
         scene = seq.scene(i)
-        ref = lookup(scene, *quadrature(quick))
+        ref = lookup(scene, first["reference_method"], json.loads(first["reference_params"]))  # what scored them
         if ref is None:
             return kept
         tiles = []

@@ -28,7 +28,7 @@ def quadrature(quick: bool) -> tuple[str, dict]:
     return "reference", {"error_estimate": False, **({"refine": 2} if quick else {})}
 
 
-QUADRATURE = quadrature(False)  # the full runs' (and the tests')
+QUADRATURE = quadrature(False)  # the full runs'
 
 
 def realtime_methods() -> list[str]:

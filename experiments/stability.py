@@ -216,7 +216,8 @@ def radiance_bound(scene, params: dict, fluence: tuple[float, float] = (0.0, 0.0
 # How far a diffusion row's solve may be from the CPU reference solver's, converged, on the same grid: its max
 # fluence within this factor of the reference's. The GPU solve stops at a residual of diffusion_tolerance (1e-3 of
 # the source by default), a float32 solve of the same equations. Measured on the quick suite's six diffusion cases
-# (svs, 40x40, cells of 4 voxels): the GPU's max fluence over the reference's 0.99999 to 1.0001, and its max |F|
+# (cells of 4 voxels): the GPU's max fluence over the reference's 0.99999 to 1.0001 (svs, 40x40; at 32x32, every
+# real-time method: 0.99996 to 1.0001), and its max |F|
 # 0.99999 of the reference's on the P1 case. 1.01 leaves that a hundred times room and fails a solve 1% too bright.
 FLUENCE_MARGIN = 1.01
 _FLUENCE: dict = {}  # (overrides, method, parameters) -> the reference solve's (max phi, max |F|), per process
@@ -241,7 +242,8 @@ def reference_fluence(scene, row) -> tuple[float, float]:
 
 
 # "converges": at 4x the slices or steps the error falls at no less than this share of the order the method's
-# rule promises (error ~ samples^-order), or is already below CONVERGED, about 30 times the quadrature's own error.
+# rule promises (error ~ samples^-order), or is already below CONVERGED, about 60 times the quadrature's own error
+# at refine 4 (16 times at the quick runs' refine 2).
 CONVERGENCE_SHARE = 0.75
 CONVERGED = 1e-3
 
@@ -372,13 +374,13 @@ def report(table, out, quick):
              markdown(base[cols].sort_values(["case", "method"])), ""]
     if len(failures):
         lines += ["Failures:", "", markdown(failures[cols]), ""]
-    grid = _worst_grid(base, out, quick)
+    grid = _worst_grid(base, out)
     if grid:
         lines += [grid, "", "The worst cases by relative error (top) beside their references (bottom).", ""]
     return lines
 
 
-def _worst_grid(base, out, quick, count=6):
+def _worst_grid(base, out, count=6):
     from cloudbench.imageio import display_srgb
     from cloudbench.refcache import reference_for
     from cloudbench.scene import load_scene
@@ -391,7 +393,8 @@ def _worst_grid(base, out, quick, count=6):
         if path.exists():
             scene = load_scene(SCENE, json.loads(row["scene_overrides"]))
             items.append((f"{row['case']}\n{row['method']} ({row['rel_l2']:.2g})", np.load(path),
-                          reference_for(scene, *quadrature(quick)).radiance, scene.exposure))
+                          reference_for(scene, row["reference_method"],  # the row's own, whichever run
+                                        json.loads(row["reference_params"])).radiance, scene.exposure))
     if not items:
         return ""
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import ast
 import importlib.metadata
 import re
+import sys
 import tomllib
 from pathlib import Path
 
@@ -90,3 +91,34 @@ def test_no_test_module_skips_on_a_missing_declared_dependency():
                 if dists & declared:
                     found.append(f"{path.name}:{node.lineno} importorskip({node.args[0].value!r})")
     assert not found, f"skips on a declared dependency: {found}"
+
+
+def test_the_package_imports_only_what_pyproject_declares():
+    """Every module the package's code imports (cloudbench/, methods/, scenes/, experiments/; at any depth, in any
+    function) is the standard library's, the package's own, or provided by a distribution [project] dependencies
+    installs: CI's non-editable install (.ci/installed-package) takes its dependencies from the test environment,
+    which has the test extras too, so a missing declaration would not show there."""
+    declared = _declared_distributions()
+    provides = importlib.metadata.packages_distributions()
+    # run by Debian's /usr/bin/python3, which setup.sh gives python3-openvdb (PyPI has no current wheel)
+    system_python = {"cloudbench/scene/vdb_tool.py"}
+    found = []
+    folders = [ROOT / f for f in ("cloudbench", "methods", "scenes", "experiments")]
+    for path in sorted(p for folder in folders for p in folder.rglob("*.py")):
+        if path.resolve() in {(ROOT / p).resolve() for p in system_python}:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                modules = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules = [node.module]
+            else:
+                continue
+            for module in (m.split(".")[0] for m in modules):
+                if module in sys.stdlib_module_names or module == "cloudbench" or module == "__future__":
+                    continue
+                # a bare extension module (OpenEXR's) is in no package list: its distribution has its name
+                dists = {re.sub(r"[-_.]+", "-", d).lower() for d in provides.get(module, [module])}
+                if not dists & declared:
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {module} (from {sorted(dists)})")
+    assert not found, "imports no [project] dependency provides: " + "; ".join(found)

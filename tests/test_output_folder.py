@@ -124,6 +124,7 @@ def test_a_render_replaces_its_own_files_and_an_interrupted_writes_temporaries(t
     (out / "radiance.exr").write_bytes(b"old")
     (out / ".radiance.exr.4242.tmp.exr").write_bytes(b"torn")
     (out / "frame_0003" / ".render.json.17.tmp.json").write_bytes(b"torn")
+    (out / ".transmittance.exr.4242-4250.tmp.exr").write_bytes(b"torn")  # a write's, naming its thread
     assert main([*RENDER, "-o", f"{out}/"]) == 0
     assert sorted(p.name for p in out.iterdir()) == FILES
     assert json.loads((out / "render.json").read_text())["method"] == "svs"

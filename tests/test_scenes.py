@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -176,8 +177,9 @@ def test_bad_npy_files(tmp_path):
 def test_a_large_generated_grid_is_kept_on_disk_by_content(tmp_path, monkeypatch):
     """From GRID_CACHE_VOXELS on, a built-in generator's grid is written once and read back by later processes:
     the same bits as generating it; a kept file is read (planted: a file of other values at that path is what
-    loads, so the cache really is read); a file of another shape or a broken one is generated again; the key
-    holds the generator's code, and a plug-in generator's grid is never kept."""
+    loads, so the cache really is read); a file of another shape or type, an empty or broken one, or one that is no
+    density is generated again and rewritten; the key holds everything the grid depends on, and a plug-in
+    generator's grid is never kept."""
     from cloudbench.scene import loader
 
     monkeypatch.setattr(loader, "GRID_CACHE_DIR", tmp_path)
@@ -194,25 +196,35 @@ def test_a_large_generated_grid_is_kept_on_disk_by_content(tmp_path, monkeypatch
     np.testing.assert_array_equal(np.load(kept), grid)
     np.save(kept, np.full((128, 128, 64), 0.25, np.float32))
     assert (load() == 0.25).all()  # read from the file, not generated
-    np.save(kept, np.zeros((4, 4, 4), np.float32))
-    np.testing.assert_array_equal(load(), grid)  # another shape: generated again, and kept again
-    np.testing.assert_array_equal(np.load(kept), grid)
-    kept.write_bytes(b"not an array")
-    np.testing.assert_array_equal(load(), grid)
-    np.save(kept, np.full((128, 128, 64), np.nan, np.float32))
-    with pytest.raises(SceneError, match="generator cumulus .kept in"):
-        load()  # a kept grid is checked as a generated one is
+    for planted in (np.zeros((4, 4, 4), np.float32), np.full((128, 128, 64), 0.25, np.float64),
+                    np.full((128, 128, 64), np.nan, np.float32), np.full((128, 128, 64), -1.0, np.float32), b"", b"x"):
+        if isinstance(planted, bytes):
+            kept.write_bytes(planted)
+        else:
+            np.save(kept, planted)
+        np.testing.assert_array_equal(load(), grid)  # generated again ...
+        np.testing.assert_array_equal(np.load(kept), grid)  # ... and kept again
     loader._generated.cache_clear()
     gen = plugins.generators()["cumulus"]
-    key = loader._grid_file(gen, (128, 128, 64), 0, ())
+    key = loader._grid_file(gen, (128, 128, 64), 7, ())
+    assert len({key, loader._grid_file(gen, (128, 128, 64), 8, ()), loader._grid_file(gen, (128, 64, 128), 7, ()),
+                loader._grid_file(gen, (128, 128, 64), 7, (("time", 0.5),)),
+                loader._grid_file(plugins.generators()["stratus"], (128, 128, 64), 7, ())}) == 5
+    monkeypatch.setattr(np, "__version__", "0.0.1")
+    assert loader._grid_file(gen, (128, 128, 64), 7, ()) != key  # another numpy may draw other numbers
+    monkeypatch.undo()
+    monkeypatch.setattr(loader, "GRID_CACHE_DIR", tmp_path)
     module = sys.modules[gen.make.__module__]
     edited = tmp_path / "generators.py"
     edited.write_bytes(Path(module.__file__).read_bytes() + b"\n# edited\n")
+    os.utime(edited, (loader._IMPORTED_AT - 60,) * 2)  # edited before this process started
     monkeypatch.setattr(module, "__file__", str(edited))
-    assert loader._grid_file(gen, (128, 128, 64), 0, ()) != key  # the generator's code is in the key
-    assert loader._grid_file(gen, (64, 64, 32), 0, ()) is None  # small: generated each time
+    assert loader._grid_file(gen, (128, 128, 64), 7, ()) not in (key, None)  # the generator's code is in the key
+    os.utime(edited, None)  # edited while this process runs: not kept at all, its code may be the older
+    assert loader._grid_file(gen, (128, 128, 64), 7, ()) is None
+    assert loader._grid_file(gen, (64, 64, 32), 7, ()) is None  # small: generated each time
     plugin = loader.Generator("plugin_ball", lambda resolution, seed: np.ones(resolution, np.float32), "a ball")
-    assert loader._grid_file(plugin, (128, 128, 64), 0, ()) is None
+    assert loader._grid_file(plugin, (128, 128, 64), 7, ()) is None
 
 
 def test_cumulus_is_deterministic_and_resolution_independent():

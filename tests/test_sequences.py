@@ -400,6 +400,7 @@ def _frames(folder, n):
 
 
 @pytest.mark.mitsuba
+@pytest.mark.xdist_group("sun_sweep_mitsuba")  # one worker, one render of the fixture
 def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_with_the_pixel_centres(
         sun_sweep_mitsuba):
     """Scored against the pixel-centre quadrature instead (the plant: the GL cells' reference), the box filter's
@@ -426,12 +427,13 @@ def test_mitsuba_agrees_with_the_box_filtered_quadrature_on_every_frame_and_not_
 
 
 @pytest.mark.mitsuba
+@pytest.mark.xdist_group("sun_sweep_mitsuba")  # one worker, one render of the fixture
 def test_mitsuba_biased_by_five_per_cent_fails_the_pooled_bias_and_no_frame(sun_sweep_mitsuba):
     """The same frames 5% too bright, scored against the frames' own box-filtered references: every frame stays
     within 1.5 times its noise (the per-frame bound lets a bias of 0.11 through), and the pooled bias gate catches
     it (0.50 noises against at most 0.36; largest per-frame ratio 1.30, measured). The noise estimate is relative
-    (two seeds' images, both 5% too bright), so only rel-L2 moves: these are the rows a Mitsuba that rendered 5%
-    too bright would give."""
+    (the image against quarter-spp renders of its own, all 5% too bright), so only rel-L2 moves: these are the
+    rows a Mitsuba that rendered 5% too bright would give."""
     from cloudbench.experiments import animation
     from cloudbench.metrics import rel_l2
     from cloudbench.refcache import reference_for

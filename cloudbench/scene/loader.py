@@ -9,6 +9,7 @@ import hashlib
 import json
 import os
 import sys
+import time
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -85,10 +86,8 @@ def _generated(name: str, resolution: tuple, seed: int, options: tuple) -> np.nd
     disk (`_grid_file`). A failure is not cached: the next file names itself."""
     gen = plugins.generators()[name]
     path = _grid_file(gen, resolution, seed, options)
-    kept = _read_grid(path, resolution) if path is not None else None
-    if kept is not None:
-        grid = check_density(kept, f"generator {name} (kept in {path})")  # 30 ms on 8M voxels: never trusted blind
-    else:
+    grid = _read_grid(path, resolution) if path is not None else None
+    if grid is None:
         grid = check_density(gen.make(resolution, seed, **dict(options)), f"generator {name}")
         if path is not None:
             try:
@@ -101,9 +100,11 @@ def _generated(name: str, resolution: tuple, seed: int, options: tuple) -> np.nd
 
 
 GRID_CACHE_DIR: Path | None = None  # tests point this at a folder of their own
-# From this many voxels on a built-in generator's grid is kept on disk: every process that loads the suite's
-# 256x256x128 cumulus (listing the scenes loads them all) paid 3.5 s for it; a 128x128x64 one costs 0.4 s.
+# From this many voxels on (the default 128x128x64 cumulus among them, 0.4 s to generate) a built-in generator's
+# grid is kept on disk: every process that loaded the suite's 256x256x128 cumulus (listing the scenes loads them
+# all) paid 3.5 s for it.
 GRID_CACHE_VOXELS = 1 << 20
+_IMPORTED_AT = time.time()  # a generator module edited after this may not be the code this process runs
 
 
 def grid_cache_dir() -> Path:
@@ -122,17 +123,28 @@ def _grid_file(gen: Generator, resolution: tuple, seed: int, options: tuple) -> 
     module = getattr(gen.make, "__module__", "")
     if module != f"{plugins.SCENES}.generators" or int(np.prod(resolution)) < GRID_CACHE_VOXELS:
         return None
-    source = Path(sys.modules[module].__file__).read_bytes()
-    what = json.dumps([gen.name, list(resolution), seed, [list(o) for o in options]], default=str).encode()
-    return grid_cache_dir() / f"{gen.name}-{hashlib.sha256(what + source).hexdigest()[:20]}.npy"
+    source_file = Path(sys.modules[module].__file__)
+    if source_file.stat().st_mtime > _IMPORTED_AT:
+        return None  # edited while this process runs: its bytes may not be the code that would generate the grid
+    # numpy's version too: the generators draw from its random streams and round in its SIMD kernels
+    what = json.dumps([gen.name, list(resolution), seed, [list(o) for o in options], np.__version__],
+                      default=str).encode()
+    return grid_cache_dir() / f"{gen.name}-{hashlib.sha256(what + source_file.read_bytes()).hexdigest()[:20]}.npy"
 
 
 def _read_grid(path: Path, resolution: tuple) -> np.ndarray | None:
+    """The kept grid, checked as a generated one is (30 ms on 8M voxels); None where it is absent, unreadable, of
+    another shape or type, or not a density: then it is generated again and the file rewritten."""
     try:
         grid = np.load(path, allow_pickle=False)
-    except (OSError, ValueError):
-        return None  # absent or unreadable: generated again
-    return grid if grid.dtype == np.float32 and grid.shape == tuple(resolution) else None
+    except (OSError, ValueError, EOFError):  # EOFError: an empty file
+        return None
+    if grid.dtype != np.float32 or grid.shape != tuple(resolution):
+        return None
+    try:
+        return check_density(grid, f"kept grid {path}")
+    except SceneError:
+        return None
 
 
 _OPTIONAL_TABLES = ("volume", "medium", "sun", "camera", "background", "display")
