@@ -7,7 +7,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import sys
 import time
 import tomllib
@@ -25,7 +24,7 @@ from . import schema
 from .model import Camera, Medium, Scene, Sun, sun_rgb_from_temperature
 from .schema import Table
 from .vdb import read_vdb
-from .volumes import MAX_VOXELS, check_density, read_npy, read_vol
+from .volumes import MAX_VOXELS, cache_folder, check_density, read_npy, read_vol
 
 
 @dataclass(frozen=True)
@@ -108,11 +107,7 @@ _IMPORTED_AT = time.time()  # a generator module edited after this may not be th
 
 
 def grid_cache_dir() -> Path:
-    if GRID_CACHE_DIR is not None:
-        return Path(GRID_CACHE_DIR)
-    if os.environ.get("CLOUDBENCH_CACHE"):
-        return Path(os.environ["CLOUDBENCH_CACHE"]) / "grids"
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cloudbench" / "grids"
+    return cache_folder("grids", GRID_CACHE_DIR)
 
 
 def _grid_file(gen: Generator, resolution: tuple, seed: int, options: tuple) -> Path | None:

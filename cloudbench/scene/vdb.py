@@ -28,7 +28,7 @@ import numpy as np
 from cloudbench import atomic
 from cloudbench.errors import EnvironmentError_, SceneError
 
-from .volumes import MAX_VOXELS, check_density
+from .volumes import MAX_VOXELS, cache_folder, check_density
 
 INTERPRETER_ENV = "CLOUDBENCH_OPENVDB_PYTHON"  # a Python that can import openvdb (or pyopenvdb)
 DEFAULT_INTERPRETER = "/usr/bin/python3"  # Debian's, where setup.sh installs python3-openvdb
@@ -51,11 +51,7 @@ class VdbVolume:
 
 
 def cache_dir() -> Path:
-    if CACHE_DIR is not None:
-        return Path(CACHE_DIR)
-    if os.environ.get("CLOUDBENCH_CACHE"):
-        return Path(os.environ["CLOUDBENCH_CACHE"]) / "vdb"
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cloudbench" / "vdb"
+    return cache_folder("vdb", CACHE_DIR)
 
 
 def interpreter() -> str:

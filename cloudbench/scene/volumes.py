@@ -15,6 +15,17 @@ import numpy as np
 from cloudbench import atomic
 from cloudbench.errors import SceneError
 
+
+def cache_folder(name: str, override: str | os.PathLike | None = None) -> Path:
+    """A cache of the scene package's (OpenVDB conversions, generated grids): `override` where set (tests), else
+    $CLOUDBENCH_CACHE/NAME, else cloudbench/NAME in the user's cache ($XDG_CACHE_HOME or ~/.cache)."""
+    if override is not None:
+        return Path(override)
+    if os.environ.get("CLOUDBENCH_CACHE"):
+        return Path(os.environ["CLOUDBENCH_CACHE"]) / name
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cloudbench" / name
+
+
 _VOL_HEADER = struct.Struct("<3sBiiiii6f")  # magic, version, encoding, nx, ny, nz, channels, bbox
 _VOL_FLOAT32 = 1
 MAX_VOXELS = 1024**3  # a dense grid above this (4 GiB of float32) is refused, generated or read
