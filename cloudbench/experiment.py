@@ -75,6 +75,9 @@ class Experiment:
     # scene parts the experiment's rankings let change every frame (a moving sun): each searched configuration that
     # needs one of them fixed (`Param.static`) is also rendered without that setting (`search.twin_cell`)
     changing: tuple[str, ...] = ()
+    # after the searches, render each configuration a ranking names cheapest once more and cost it at that timing
+    # (`search.winners`): the least of many noisy timings is biased low
+    retime: bool = False
     # blocks of text the documentation embeds (`<!-- generated: NAME.BLOCK -->`, cloudbench/docfigures.py): BLOCK ->
     # a function of the committed table giving the markdown (the suite's verdict paragraph, in the README)
     docs: dict[str, Callable[[pd.DataFrame], str]] = field(default_factory=dict)
@@ -106,7 +109,8 @@ def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str 
     if exp.studies is not None:
         from cloudbench.search import run_studies
 
-        table = run_studies(exp.studies(quick, selection), out, changing=exp.changing, **common)
+        table = run_studies(exp.studies(quick, selection), out, changing=exp.changing, retime=exp.retime,
+                            **common)
     if table is None:
         raise ParameterError(f"experiment {name!r} declares neither cells nor studies")
     write_harness(out, table, start, time.time())

@@ -145,7 +145,8 @@ def pareto(table: pd.DataFrame, cost: str = "frame_ms", sun: str = "static") -> 
     """Per (scene, method), the trials on the (cost, rel_l2) Pareto front, cheapest first; never an invalid
     row (`valid_rows`), and with a moving sun never one that needs the sun fixed. At equal cost only the more
     accurate trial is on the front."""
-    t = allowed_rows(table.reset_index(drop=True), cost, sun)
+    table = table.reset_index(drop=True)
+    t = allowed_rows(table[~retimes(table)], cost, sun)
     fronts = [pareto_rows(_by_cost(g, cost), cost=cost, error=ERROR)
               for _, g in t.groupby(["scene", "method"], sort=True)]
     return pd.concat(fronts) if fronts else t.iloc[:0]
@@ -165,6 +166,40 @@ def _left_out(table: pd.DataFrame, cost: str, sun: str) -> str:
     return "no valid trial (" + ", ".join(f"{n} {why}" for why, n in counts if n) + ")"
 
 
+RETIME = "retime_of"  # a row that re-measures the trial of this number in its study: no candidate of its own
+
+
+def retimes(table: pd.DataFrame) -> pd.Series:
+    """Per row, whether it is a re-measurement of another row (`retime_of` set): the trial it re-times is the
+    candidate, this row only its cost measured again."""
+    if RETIME not in table:
+        return pd.Series(False, index=table.index, dtype=bool)
+    return table[RETIME].map(lambda v: not _unset(v)).astype(bool)
+
+
+def _retimed_costs(table: pd.DataFrame, cost: str) -> dict:
+    """(study, trial) -> the valid re-measured costs of that trial, from the `retime_of` rows."""
+    again = table[retimes(table)]
+    again = again[valid_rows(again, cost)] if len(again) else again
+    out: dict = {}
+    for _, r in again.iterrows():
+        out.setdefault((_plain(r.get("study")), _plain(r[RETIME])), []).append(float(r[cost]))
+    return out
+
+
+def _no_dearer_when_looser(rows: list[dict]) -> None:
+    """One (scene, method)'s rows of `cheapest`, made monotone: a configuration that reaches a stricter target
+    reaches every looser one, so where its (re-timed) cost is below the looser target's winner's, it is the
+    looser target's winner too. Without re-timings the search costs are monotone already."""
+    best = None
+    for row in sorted(rows, key=lambda r: r["target"]):
+        if row["reached"] and best is not None and best["cost"] < row["cost"]:
+            row.update({k: best[k] for k in ("cost", "search_cost", "retimed", ERROR, "params", "config", "study",
+                                              "trial")})
+        if row["reached"] and (best is None or row["cost"] < best["cost"]):
+            best = row
+
+
 def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: str = "static") -> pd.DataFrame:
     """Per scene x target x method, the cheapest competing trial (`allowed_rows`) whose rel_l2 is at or below the
     target, with its cost, error, study and trial (the row's index where the table has no `trial`) and its
@@ -173,10 +208,15 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
     the lower study and trial id.
     Every method that has a row anywhere in the table gets a row on every scene at every target: one that never
     reaches the target has `reached` False and an infinite cost, `best_rel_l2` its lowest error there (NaN when
-    it has no competing trial) and `why` says which."""
+    it has no competing trial) and `why` says which.
+    A winner re-measured after the search (rows `retime_of` its trial, `retimes`) is costed at the median of
+    those measurements, `search_cost` keeping the one it won on: the least of many noisy timings is biased low
+    (the winner's curse), an independent timing of the configuration chosen is not. `retimed` counts them."""
     targets = tuple(targets)
     _check(table, cost, sun, targets)
     table = table.reset_index(drop=True)  # a table concatenated from several may repeat index labels
+    again = _retimed_costs(table, cost)
+    table = table[~retimes(table)].reset_index(drop=True)
     # one sort, then groups that keep its order: each group's first row at or below a target is its cheapest
     allowed = _by_cost(allowed_rows(table, cost, sun), cost)
     groups = dict(list(allowed.groupby(["scene", "method"], sort=False)))
@@ -193,18 +233,23 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                 at = np.flatnonzero(errors <= target)
                 row = {"scene": scene, "target": float(target), "method": method, "sun": sun, "cost_column": cost,
                        "reached": bool(len(at)), "cost": math.inf, ERROR: math.nan, "study": None, "trial": None,
-                       "config": "", "params": {}, f"best_{ERROR}": best, "trials": len(g), "why": ""}
+                       "config": "", "params": {}, f"best_{ERROR}": best, "trials": len(g), "why": "",
+                       "search_cost": math.inf, "retimed": 0}
                 if len(at):
                     win = g.iloc[at[0]]
                     params = configuration(win)
-                    row.update({"cost": float(win[cost]), ERROR: float(win[ERROR]), "params": params,
-                                "config": configuration_text(params, turned[method] or None),
-                                "study": _plain(win.get("study")), "trial": _plain(win.get("trial", win.name))})
+                    study, trial = _plain(win.get("study")), _plain(win.get("trial", win.name))
+                    timings = again.get((study, trial), [])
+                    row.update({"cost": float(np.median(timings)) if timings else float(win[cost]),
+                                "search_cost": float(win[cost]), "retimed": len(timings), ERROR: float(win[ERROR]),
+                                "params": params, "config": configuration_text(params, turned[method] or None),
+                                "study": study, "trial": trial})
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"
                 else:
                     row["why"] = _left_out(every.get((scene, method), table.iloc[:0]), cost, sun)
                 rows.append(row)
+            _no_dearer_when_looser(rows[len(rows) - len(targets):])
     out = pd.DataFrame(rows)
     for column in ("study", "trial"):  # ids as given (ints or text), never floats padded with NaN
         out[column] = pd.Series([row[column] for row in rows], index=out.index, dtype=object)

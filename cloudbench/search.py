@@ -15,6 +15,7 @@ Optuna is imported inside functions: it is a heavy import that no other command 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -133,11 +134,13 @@ def outcome(row, objective: str) -> tuple[tuple[float, float] | None, str]:
 
 
 def outcomes(table: pd.DataFrame) -> pd.DataFrame:
-    """Per trial row of a search's table (a `study` column): study, trial, state (complete or fail) and failure
-    (why, empty where complete), as the search told them."""
+    """Per trial row of a search's table (a `study` column; not the winners' re-timings): study, trial, state
+    (complete or fail) and failure (why, empty where complete), as the search told them."""
     import pandas as pd
 
-    rows = table[table["study"].notna()] if "study" in table else table.iloc[:0]
+    from cloudbench.ranking import retimes
+
+    rows = table[table["study"].notna() & ~retimes(table)] if "study" in table else table.iloc[:0]
     out = []
     for _, r in rows.iterrows():
         values, why = outcome(r.to_dict(), r["objective"])
@@ -215,16 +218,47 @@ def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tupl
     return trial_cell(study, method_cls, twin, trial, {"study": f"{study.name} [per frame]", "twin_of": trial})
 
 
+def winners(table: pd.DataFrame, changing: tuple = ()) -> list[tuple[str, int]]:
+    """(study, trial) of every configuration a ranking of this table names cheapest to some error target
+    (`ranking.cheapest` by each row's study objective): with a static sun over the searched trials, and where the
+    sun is among the `changing` parts with a moving sun over the per-frame twins too. In table order."""
+    from cloudbench import ranking
+
+    rows = table[table["study"].notna() & ~ranking.retimes(table)] if "study" in table else table.iloc[:0]
+    if not len(rows):
+        return []
+    chosen = set()
+    for objective, g in rows.groupby("objective", sort=True):
+        suns = {"static": g[g["twin_of"].isna()] if "twin_of" in g else g}
+        if "sun" in changing:
+            suns["moving"] = g
+        for sun, t in suns.items():
+            if len(t):
+                best = ranking.cheapest(t, ranking.TARGETS, objective, sun)
+                chosen |= {(r["study"], int(r["trial"])) for _, r in best[best["reached"]].iterrows()}
+    return [(s, int(n)) for s, n in zip(rows["study"], rows["trial"]) if (s, int(n)) in chosen]
+
+
+def retime_cell(cell: Cell, trial: int) -> Cell:
+    """A winning trial's cell again, labelled `retime_of` its trial and at repetition 1 (a cell of its own): the
+    same image, its cost measured a second time, after the search chose it."""
+    from cloudbench.ranking import RETIME
+
+    labels = tuple(sorted({**dict(cell.labels), RETIME: trial}.items()))
+    return dataclasses.replace(cell, labels=labels, repetition=1)
+
+
 def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,
                 frames: int | None = None, progress: bool = True, count: bool = True, changing: tuple = (),
-                **kw) -> pd.DataFrame:
+                retime: bool = False, **kw) -> pd.DataFrame:
     """Run every study to its trial budget into `out` (one table, one journal); returns the table, whose
     `attrs["trials"]` is every trial of these studies: study, trial, params (JSON), state (complete, fail or
     repeat: a configuration asked before, told the same values and counted in the budget, with no row of its
     own), failure (why), same_as (the trial whose row a repeat is), its values, and sampler_state (complete or
     fail: what the Optuna study holds). `changing`: scene parts a ranking lets change every frame (the sun): each
     completed trial whose configuration needs one fixed is rendered again without those settings (`twin_cell`),
-    after the searches, never told to them."""
+    after the searches, never told to them. `retime`: then every configuration a ranking names cheapest to a
+    target (`winners`) is rendered once more (`retime_cell`), and the rankings cost it at that timing."""
     import optuna
     import pandas as pd
 
@@ -236,6 +270,7 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
         raise ParameterError("objective fetches_per_pixel needs the counting frame (count=True)")
     searches = [_start(s) for s in studies]
     table = pd.DataFrame()
+    rendered: dict = {}  # (study name, trial) -> the cell of the trial's row, twins too: what a re-timing repeats
     while True:
         round_ = []  # (search, optuna trial, number, params, configuration, cell or None)
         for s in searches:
@@ -245,6 +280,8 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                 config = tuple(sorted(params.items()))
                 fresh = config not in s.told and all(r[4] != config for r in round_ if r[0] is s)
                 cell = trial_cell(s.study, s.method_cls, params, trial.number) if fresh else None
+                if cell is not None:
+                    rendered[(s.study.name, trial.number)] = cell
                 round_.append((s, trial, trial.number, params, config, cell))
                 s.asked += 1
         if not round_:
@@ -281,8 +318,14 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
         twins = [twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing)
                  for s in searches for r in s.record if r["state"] == "complete"]
         twins = [c for c in twins if c is not None]
+        rendered.update({(dict(c.labels)["study"], dict(c.labels)["trial"]): c for c in twins})
         if twins:
             table = executors.run_cells(twins, out, executor=executor, warmup=warmup, frames=frames,
+                                        progress=progress, count=count, **kw)
+    if retime:  # the winners' costs measured again, after every search: what the rankings cost them at
+        again = [retime_cell(rendered[w], w[1]) for w in winners(table, changing) if w in rendered]
+        if again:
+            table = executors.run_cells(again, out, executor=executor, warmup=warmup, frames=frames,
                                         progress=progress, count=count, **kw)
     for s in searches:  # what the sampler holds, beside what the search meant to tell it
         held = {t.number: t.state.name.lower() for t in s.optuna.get_trials(deepcopy=False)}

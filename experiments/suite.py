@@ -65,10 +65,17 @@ def trials(table: pd.DataFrame) -> pd.DataFrame:
     return table[table["study"].notna()] if "study" in table else table.iloc[:0]
 
 
-def searched(t: pd.DataFrame) -> pd.DataFrame:
-    """The search's own trials, without the per-frame twins: the static-sun ranking's rows (a twin is the same
-    image as its trial at a price a static sun never pays, so it could win there only by timing noise)."""
+def static_rows(t: pd.DataFrame) -> pd.DataFrame:
+    """The static-sun ranking's rows: the search's own trials and their winners' re-timings, without the
+    per-frame twins (a twin is the same image as its trial at a price a static sun never pays, so it could win
+    there only by timing noise)."""
     return t[t["twin_of"].isna()] if "twin_of" in t else t
+
+
+def searched(t: pd.DataFrame) -> pd.DataFrame:
+    """The search's own trials: neither the per-frame twins nor the winners' re-timings."""
+    t = static_rows(t)
+    return t[~ranking.retimes(t)]
 
 
 def holes(t: pd.DataFrame) -> list[tuple[str, str]]:
@@ -81,7 +88,7 @@ def holes(t: pd.DataFrame) -> list[tuple[str, str]]:
 def ranked(t: pd.DataFrame, sun: str) -> pd.DataFrame:
     """The rows a ranking with this sun compares: with a static sun the searched trials, with a moving one every
     row (the twins price the configurations that need the sun fixed; ranking leaves those out)."""
-    return searched(t) if sun == "static" else t
+    return static_rows(t) if sun == "static" else t
 
 
 def _cell(c: pd.Series, unit: str) -> str:
@@ -122,7 +129,8 @@ def report(table, out, quick):
              f"{SIZE['quick' if quick else 'full'][0]} trials each. A configuration that needs the sun fixed (a cached "
              "shadow volume) is also rendered without it, at its per-frame price: the moving-sun ranking compares "
              "those. Frame time on this machine's rasteriser ranks; texture fetches per pixel, which do not depend on "
-             "it, rank below as well.", "",
+             "it, rank below as well. Each configuration named cheapest to a target was rendered once more after "
+             "every search, and is costed at that second timing (the least of many noisy timings is biased low).", "",
              "**Verdict** (written from the tables below):", "", verdict_text(t), ""]
     missing = holes(t)
     if missing:
@@ -157,7 +165,7 @@ def report(table, out, quick):
 def verdict_text(t: pd.DataFrame) -> str:
     """The verdict paragraph: the static-sun sentences from the searched trials, the moving-sun ones with the
     per-frame twins too (`ranked`)."""
-    return ranking.verdict(t, COST, static=searched(t))
+    return ranking.verdict(t, COST, static=static_rows(t))
 
 
 def verdict(table) -> list[str]:
@@ -177,7 +185,7 @@ def headline(table) -> str:
     t = searched(trials(table))
     if not len(t):
         return "no trials."
-    r = ranking.ranking(t, 0.01, COST, "static")
+    r = ranking.ranking(static_rows(trials(table)), 0.01, COST, "static")
     first = r[(r["rank"] == 1) & (r["fastest_scenes"] > 0)]
     size = f"({t['method'].nunique()} methods, {t['scene'].nunique()} scenes, {len(t)} trials)"
     if not len(first):
@@ -192,6 +200,7 @@ EXPERIMENT = Experiment(
     cells=None,
     studies=studies,
     changing=("sun",),
+    retime=True,
     report=report,
     verdict=verdict,
     headline=headline,

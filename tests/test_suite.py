@@ -3,8 +3,10 @@ the sun fixed, and its report and site page from a search's table (renders faked
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import numpy as np
 import pandas as pd
 
 from cloudbench import runner
@@ -116,3 +118,44 @@ def test_the_headline_names_no_winner_where_nobody_reaches_and_twins_rank_only_w
     static = suite.ranked(t, "static")
     assert len(static) == 2 and static["twin_of"].isna().all()  # the twin never prices a static sun
     assert len(suite.ranked(t, "moving")) == 3
+
+
+def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(tmp_path, monkeypatch):
+    """The faked suite with re-timings that cost three times the search's timing: every configuration the tables
+    name cheapest (static and moving sun, every target) has one re-timing row, no other does, the tables cost
+    each winner at it, and the search's own trials are the same as without re-timing."""
+    from cloudbench import plugins, ranking
+    from cloudbench.experiments import suite
+
+    _faked_quick_suite(monkeypatch, tmp_path, 6)
+    law = runner.evaluate
+
+    def slower_again(cell, scene=None, key=None, **kw):
+        row, image, reference = law(cell, scene, key, **kw)
+        if cell.repetition:
+            row = {**row, "frame_ms": 3.0 * row["frame_ms"]}
+        return row, image, reference
+
+    monkeypatch.setattr(runner, "evaluate", slower_again)
+    out, exp = tmp_path / "suite-quick", plugins.get_experiment("suite")
+    selection = Selection(("svs", "behrens_ratering"))
+    run_experiment(exp, "suite", quick=True, output=str(out), progress=False, selection=selection)
+    t = suite.trials(pd.read_parquet(out / "table.parquet"))
+    again = t[ranking.retimes(t)]
+    winners = set()
+    for sun in ranking.SUNS:
+        c = ranking.cheapest(suite.ranked(t, sun), ranking.TARGETS, "frame_ms", sun)
+        reached = c[c["reached"]]
+        assert len(reached) and (reached["retimed"] == 1).all(), sun
+        assert np.allclose(reached["cost"], 3.0 * reached["search_cost"]), sun
+        winners |= set(zip(reached["study"], reached["trial"]))
+    assert set(zip(again["study"], again["retime_of"].astype(int))) == winners and len(again) == len(winners)
+    assert not ranking.retimes(suite.searched(t)).any()
+    # the search itself is the same with or without: re-timing comes after it, and tells it nothing
+    plain = run_experiment(dataclasses.replace(exp, retime=False), "suite", quick=True, output=str(tmp_path / "p"),
+                           progress=False, selection=selection)
+    p = suite.trials(pd.read_parquet(plain / "table.parquet"))
+    assert not ranking.retimes(p).any()
+    key = ["study", "trial", "rel_l2", "frame_ms"]
+    assert suite.searched(t)[key].sort_values(key).reset_index(drop=True).equals(
+        p[p["twin_of"].isna()][key].sort_values(key).reset_index(drop=True))
