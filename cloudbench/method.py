@@ -184,6 +184,7 @@ class RenderResult:
 
 # slice: GL slicing; march: GL ray marching; reference: deterministic, with an error estimate; path_tracer
 KINDS = ("slice", "march", "reference", "path_tracer", "other")
+TRANSPORTS = ("single", "multiple")  # what `Method.transport` may say
 
 
 class Method:
@@ -240,6 +241,13 @@ class Method:
         """The tuning knobs a parameter search explores (declared `Param.search`), in declaration order; a
         parameter a variant pins (`fixed_params`) is none."""
         return tuple(p for p in cls.params if p.search is not None and p.name not in cls.fixed_params)
+
+    @classmethod
+    def transport(cls, params: dict) -> str:
+        """The light transport the image models with these resolved parameters (one of TRANSPORTS): "single",
+        one scattering event, scored against the single-scattering quadrature; "multiple", every order, scored
+        against a path tracer's multiple scattering (the suite chooses each study's reference by it)."""
+        return "single"
 
     @classmethod
     def needs_static(cls, params: dict) -> tuple[str, ...]:

@@ -107,6 +107,19 @@ def suggest(trial, method_cls) -> dict:
     return out
 
 
+def check_transport(search: _Search, params: dict) -> None:
+    """A study scores every trial against one reference, chosen by the light transport of the method at its
+    defaults (`Method.transport`): a knob that changes the transport would score some trials against the wrong
+    one. One error naming the knobs, before any of it renders."""
+    cls = search.method_cls
+    default, here = cls.transport(cls.resolve_params({})), cls.transport(cls.resolve_params(params))
+    if here != default:
+        given = ", ".join(f"{k}={v!r}" for k, v in sorted(params.items()))
+        raise ParameterError(f"study {search.study.name}: trial {search.asked} ({given}) models {here} scattering, "
+                             f"the method at its defaults {default}: a knob must not change what a study is scored "
+                             f"against (declare no search on it, or register a variant that pins it)")
+
+
 def outcome(row, objective: str) -> tuple[tuple[float, float] | None, str]:
     """What a trial is told from its row: ((rel_l2, cost), "") where it rendered a valid image the method stands
     by, else (None, why it failed): refused (its declared reason), invalid output, the method's own problems
@@ -277,6 +290,7 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
             for _ in range(min(s.study.batch, s.study.trials - s.asked)):
                 trial = s.optuna.ask()
                 params = suggest(trial, s.method_cls)
+                check_transport(s, params)
                 config = tuple(sorted(params.items()))
                 fresh = config not in s.told and all(r[4] != config for r in round_ if r[0] is s)
                 cell = trial_cell(s.study, s.method_cls, params, trial.number) if fresh else None

@@ -31,6 +31,20 @@ def quadrature(quick: bool) -> tuple[str, dict]:
 QUADRATURE = quadrature(False)  # the full runs'
 
 
+def mitsuba_multiple(quick: bool) -> tuple[str, dict]:
+    """Mitsuba multiple scattering, Russian roulette off (the method's default): the reference of a method whose
+    image models every order (`Method.transport`). At 64x64 and 4096 spp its noise is 1.4% isotropic and about 5%
+    with g = 0.8 (forward scattering makes the sun's sample noisier)."""
+    return "mitsuba", {"scattering": "multiple", "spp": 256 if quick else 4096}
+
+
+def reference_for(method: str, quick: bool) -> tuple[str, dict]:
+    """What `method` at its defaults (and pinned parameters) is scored against: the quadrature where it models
+    single scattering, Mitsuba's multiple scattering where it models every order."""
+    cls = plugins.get_method(method)
+    return quadrature(quick) if cls.transport(cls.resolve_params({})) == "single" else mitsuba_multiple(quick)
+
+
 def realtime_methods() -> list[str]:
     """The real-time GL methods, slice methods and ray marchers, in registry order."""
     return [m for m in plugins.method_names(builtin=True) if plugins.get_method(m).kind in REALTIME_KINDS]

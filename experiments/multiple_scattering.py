@@ -28,7 +28,7 @@ from cloudbench.experiment import DEFAULT_TIMING, Experiment
 from cloudbench.report import error_vs_time_plot, figure, markdown, ok_rows, refusal_problems
 from cloudbench.runner import Cell, box_down
 
-from .common import realtime_methods
+from .common import mitsuba_multiple, realtime_methods
 
 SCENE = "cumulus"
 
@@ -68,10 +68,7 @@ def size(quick: bool) -> int:
     return 32 if quick else 64
 
 
-def reference(quick: bool) -> tuple[str, dict]:
-    """Mitsuba multiple scattering, Russian roulette off (the method's default). At 64x64 and 4096 spp the
-    noise is 1.4% isotropic and about 5% with g = 0.8 (forward scattering makes the sun's sample noisier)."""
-    return "mitsuba", {"scattering": "multiple", "spp": 256 if quick else 4096}
+reference = mitsuba_multiple
 
 
 def overrides(setting: str, quick: bool) -> list[str]:

@@ -17,7 +17,7 @@ from cloudbench.experiment import Experiment, Selection
 from cloudbench.report import markdown
 from cloudbench.search import Study, outcomes
 
-from .common import REALTIME_KINDS, quadrature, resolution
+from .common import REALTIME_KINDS, reference_for, resolution
 
 # The standard scenes, in the order the suite reports them: each a scene file in scenes/ whose `description` says
 # in one line what it stresses (tests/test_suite_scenes.py checks each is what its name claims).
@@ -56,8 +56,8 @@ def studies(quick: bool, selection: Selection) -> list[Study]:
     trials, batch = SIZE["quick" if quick else "full"]
     scenes = [*(QUICK_SCENES if quick else SCENES), *selection.scenes]
     res = (resolution(quick),)
-    return [Study(scene, method, res, quadrature(quick), trials=trials, seed=SEED, batch=batch, objective=COST)
-            for scene in scenes for method in methods(selection)]
+    return [Study(scene, method, res, reference_for(method, quick), trials=trials, seed=SEED, batch=batch,
+                  objective=COST) for scene in scenes for method in methods(selection)]
 
 
 def trials(table: pd.DataFrame) -> pd.DataFrame:
@@ -125,13 +125,13 @@ def rankings(t: pd.DataFrame, cost: str, sun: str) -> str:
 def report(table, out, quick):
     t = trials(table)
     lines = ["Each (scene, method) is a seeded search over the method's tuning knobs (`cloudbench methods` lists them "
-             "as [searched: ...]) minimising relative L2 error against the quadrature and the median frame time, "
+             "as [searched: ...]) minimising relative L2 error against its reference and the median frame time, "
              f"{SIZE['quick' if quick else 'full'][0]} trials each. A configuration that needs the sun fixed (a cached "
              "shadow volume) is also rendered without it, at its per-frame price: the moving-sun ranking compares "
              "those. Frame time on this machine's rasteriser ranks; texture fetches per pixel, which do not depend on "
              "it, rank below as well. Each configuration named cheapest to a target was rendered once more after "
              "every search, and is costed at that second timing (the least of many noisy timings is biased low).", "",
-             "**Verdict** (written from the tables below):", "", verdict_text(t), ""]
+             *references(t), "**Verdict** (written from the tables below):", "", verdict_text(t), ""]
     missing = holes(t)
     if missing:
         lines[-1:-1] = ["**Incomplete:** no trial of " + "; ".join(f"{m} on {s}" for s, m in missing) + ": those "
@@ -160,6 +160,17 @@ def report(table, out, quick):
         lines += [f"{len(failed)} of {len(told)} trials failed (the sampler learned nothing from them):", "",
                   markdown(failed.groupby(["study", "failure"]).size().reset_index(name="trials")), ""]
     return lines
+
+
+def references(t: pd.DataFrame) -> list[str]:
+    """What each method's trials were scored against, from its rows (the quadrature for a method that models
+    single scattering, Mitsuba's multiple scattering for one that models every order: `common.reference_for`)."""
+    if "reference_method" not in t or not len(t):
+        return []
+    params = t["reference_params"] if "reference_params" in t else pd.Series("", index=t.index)
+    used = (t["reference_method"].astype(str) + " " + params.fillna("").astype(str)).groupby(t["method"]).agg(
+        lambda v: "; ".join(sorted(set(v))))
+    return ["References: " + ", ".join(f"{m} against {r.strip()}" for m, r in used.items()) + ".", ""]
 
 
 def verdict_text(t: pd.DataFrame) -> str:

@@ -101,6 +101,12 @@ class GLMethod(CostAccounting, Method):
         return {cls.samples_param: n}
 
     @classmethod
+    def transport(cls, params: dict) -> str:
+        """Multiple where the light model adds orders beyond the first (octaves, diffusion, Kniss's indirect
+        term), single otherwise: what the image is to be scored against."""
+        return "single" if params.get("scattering", "single") == "single" else "multiple"
+
+    @classmethod
     def refined(cls, params: dict, factor: int) -> dict:
         """`params` with every discretisation along a ray `factor` times finer (a convergence check's
         second point)."""

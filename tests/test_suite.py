@@ -8,8 +8,10 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from cloudbench import runner
+from cloudbench.errors import ParameterError
 from cloudbench.experiment import Selection, run_experiment
 from cloudbench.search import run_studies
 
@@ -159,3 +161,58 @@ def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(t
     key = ["study", "trial", "rel_l2", "frame_ms"]
     assert suite.searched(t)[key].sort_values(key).reset_index(drop=True).equals(
         p[p["twin_of"].isna()][key].sort_values(key).reset_index(drop=True))
+
+
+def _variant(monkeypatch, name: str, **attrs):
+    """A variant of svs registered under `name` for the test, as a plug-in's entry point would register it."""
+    from cloudbench import plugins
+
+    cls = type(name, (plugins.get_method("svs"),), {"name": name, **attrs})
+    real = plugins.get_method
+    monkeypatch.setattr(plugins, "get_method", lambda n: cls if n == name else real(n))
+    return cls
+
+
+def test_a_method_that_models_multiple_scattering_is_scored_against_mitsuba_multiple(tmp_path, monkeypatch):
+    """A variant pinning svs's octaves (multiple scattering) is searched against Mitsuba's multiple scattering,
+    svs itself against the quadrature: the study's reference, and every trial row's."""
+    from cloudbench.experiments import common, suite
+
+    octaves = _variant(monkeypatch, "svs_octaves", fixed_params={"scattering": "octaves"})
+    assert octaves.transport(octaves.resolve_params({})) == "multiple"
+    studies = {s.method: s for s in suite.studies(True, Selection(("svs", "svs_octaves")))}
+    assert studies["svs"].reference == common.quadrature(True)
+    method, params = studies["svs_octaves"].reference
+    assert (method, params["scattering"]) == ("mitsuba", "multiple") and params == common.mitsuba_multiple(True)[1]
+    monkeypatch.setattr(runner, "evaluate", fake())
+    table = run_studies([study("svs_octaves", trials=4, reference=studies["svs_octaves"].reference),
+                         study("svs", trials=4, reference=studies["svs"].reference)], tmp_path, progress=False)
+    refs = table.groupby("method")["reference_method"].agg(set).to_dict()
+    assert refs == {"svs_octaves": {"mitsuba"}, "svs": {"reference"}}
+    assert table[table["method"] == "svs_octaves"]["reference_params"].str.contains('"multiple"').all()
+    (line, _) = suite.references(suite.trials(table))
+    assert line.startswith("References: svs against reference {") and ", svs_octaves against mitsuba {" in line
+
+
+def test_a_knob_that_changes_the_light_transport_is_one_error_before_any_render(tmp_path, monkeypatch):
+    """A study is scored against one reference: a method that searches its scattering mode would score its
+    octave trials against the single-scattering quadrature. The search stops at the first such trial, naming
+    it, with nothing rendered."""
+    from cloudbench.method import Param, Search
+
+    svs = plugins_svs()
+    searched = tuple(Param(p.name, p.type, p.default, p.help, choices=p.choices, search=Search(choices=p.choices))
+                     if p.name == "scattering" else p for p in svs.params)
+    _variant(monkeypatch, "svs_any_scattering", params=searched)
+    renders = []
+    monkeypatch.setattr(runner, "evaluate", fake(renders=renders))
+    with pytest.raises(ParameterError, match=r"study svs_any_scattering@.*models multiple scattering, the method "
+                                             r"at its defaults single"):
+        run_studies([study("svs_any_scattering", trials=12, batch=12)], tmp_path, progress=False)
+    assert renders == []
+
+
+def plugins_svs():
+    from cloudbench import plugins
+
+    return plugins.get_method("svs")
