@@ -124,9 +124,23 @@ def _text(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def configuration_text(params: dict, knobs=None) -> str:
-    """"slices=256, ratio=0.3": a configuration a reader can type back; only the `knobs` where given."""
-    return ", ".join(f"{k}={_text(v)}" for k, v in params.items() if knobs is None or k in knobs)
+def configuration_text(params: dict, knobs=None, resolved=None) -> str:
+    """"slices=256, ratio=0.3": a configuration a reader can type back; only the `knobs` where given. A value
+    in `resolved` (what an automatic setting came to) follows its parameter: "shadow_resolution=0 (resolved 512)"."""
+    resolved = resolved or {}
+    return ", ".join(f"{k}={_text(v)}" + (f" (resolved {_text(resolved[k])})" if k in resolved else "")
+                     for k, v in params.items() if knobs is None or k in knobs)
+
+
+def resolved_values(row, params: dict) -> dict:
+    """What the row's automatic settings came to: a `stat_NAME` column beside parameter NAME is the value the
+    method used (svs's shadow_resolution = 0 is auto, its stat the texels it chose); only those that differ."""
+    out = {}
+    for k, v in params.items():
+        used = row.get(f"stat_{k}")
+        if used is not None and not _unset(used) and _plain(used) != v:
+            out[k] = _plain(used)
+    return out
 
 
 def knobs(table: pd.DataFrame, method) -> set:
@@ -194,8 +208,8 @@ def _no_dearer_when_looser(rows: list[dict]) -> None:
     best = None
     for row in sorted(rows, key=lambda r: r["target"]):
         if row["reached"] and best is not None and best["cost"] < row["cost"]:
-            row.update({k: best[k] for k in ("cost", "search_cost", "retimed", ERROR, "params", "config", "study",
-                                              "trial")})
+            row.update({k: best[k] for k in ("cost", "search_cost", "retimed", ERROR, "params", "resolved", "config",
+                                              "study", "trial")})
         if row["reached"] and (best is None or row["cost"] < best["cost"]):
             best = row
 
@@ -234,7 +248,7 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                 row = {"scene": scene, "target": float(target), "method": method, "sun": sun, "cost_column": cost,
                        "reached": bool(len(at)), "cost": math.inf, ERROR: math.nan, "study": None, "trial": None,
                        "config": "", "params": {}, f"best_{ERROR}": best, "trials": len(g), "why": "",
-                       "search_cost": math.inf, "retimed": 0}
+                       "search_cost": math.inf, "retimed": 0, "resolved": {}}
                 if len(at):
                     win = g.iloc[at[0]]
                     params = configuration(win)
@@ -242,7 +256,9 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                     timings = again.get((study, trial), [])
                     row.update({"cost": float(np.median(timings)) if timings else float(win[cost]),
                                 "search_cost": float(win[cost]), "retimed": len(timings), ERROR: float(win[ERROR]),
-                                "params": params, "config": configuration_text(params, turned[method] or None),
+                                "params": params, "resolved": resolved_values(win, params),
+                                "config": configuration_text(params, turned[method] or None,
+                                                             resolved_values(win, params)),
                                 "study": study, "trial": trial})
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"

@@ -120,6 +120,20 @@ def check_transport(search: _Search, params: dict) -> None:
                              f"against (declare no search on it, or register a variant that pins it)")
 
 
+def at_bounds(method_cls, params: dict) -> list[str]:
+    """The range knobs (`Search(lo, hi)`) of `params` that sit at an end of their searched range: a winner there
+    may do better beyond it, so the range, not the method, may have decided."""
+    out = []
+    for p in method_cls.knobs():
+        if p.search_choices() is not None or p.name not in params:
+            continue
+        lo, hi, v = float(p.search.lo), float(p.search.hi), float(params[p.name])
+        if min(abs(v - lo), abs(v - hi)) <= 1e-9 * (hi - lo):
+            value = params[p.name]
+            out.append(f"{p.name}={value:g}" if isinstance(value, float) else f"{p.name}={value}")
+    return out
+
+
 def outcome(row, objective: str) -> tuple[tuple[float, float] | None, str]:
     """What a trial is told from its row: ((rel_l2, cost), "") where it rendered a valid image the method stands
     by, else (None, why it failed): refused (its declared reason), invalid output, the method's own problems

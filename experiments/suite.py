@@ -15,7 +15,7 @@ import pandas as pd
 from cloudbench import plugins, ranking
 from cloudbench.experiment import Experiment, Selection
 from cloudbench.report import markdown
-from cloudbench.search import Study, outcomes
+from cloudbench.search import Study, at_bounds, outcomes
 
 from .common import REALTIME_KINDS, reference_for, resolution
 
@@ -93,7 +93,8 @@ def ranked(t: pd.DataFrame, sun: str) -> pd.DataFrame:
 
 def _cell(c: pd.Series, unit: str) -> str:
     if c["reached"]:
-        return f"{c['cost']:.4g} {unit} ({c['config']})"
+        bounds = at_bounds(plugins.get_method(c["method"]), c["params"])
+        return f"{c['cost']:.4g} {unit} ({c['config']})" + (f" [at bound: {', '.join(bounds)}]" if bounds else "")
     best = c[f"best_{ranking.ERROR}"]
     return "never" + (f" (best {100 * best:.2g}%)" if not math.isnan(best) else f" ({c['why']})")
 
@@ -151,7 +152,9 @@ def report(table, out, quick):
                     lines += [ranking.profile_plot(profile, out / f"profile_{sun}_{int(target * 1000):03d}.png"), ""]
     lines += ["### Cheapest configuration to each target", "",
               "A cell is the method's cheapest trial at or below the target: its cost and the knobs that vary between "
-              "the method's trials; `never`: no trial reached it (the best error is given).", ""]
+              "the method's trials (an automatic setting with what it resolved to); `never`: no trial reached it (the "
+              "best error is given). `[at bound: ...]`: a knob at an end of its searched range, where the range and "
+              "not the method may have decided.", ""]
     for sun in ranking.SUNS:
         lines += best_configurations(t, COST, sun)
     told = outcomes(searched(t))

@@ -298,3 +298,14 @@ def test_a_cost_of_zero_reaches_nothing():
     c = ranking.cheapest(t, (0.01,))
     assert c.set_index("method").loc["A", "reached"] == False  # noqa: E712 (a numpy bool)
     assert ranking.fastest(t, 0.01).to_dict() == {"A": 0.0, "B": 1.0}
+
+
+def test_an_automatic_setting_is_shown_with_what_it_resolved_to():
+    """svs's shadow_resolution = 0 is auto; the row's stat_shadow_resolution is what it chose (512): the winning
+    configuration says both, and a stat equal to its parameter adds nothing."""
+    t = table({**trial("s", "A", 10, 0.009, 0, slices=64, shadow_resolution=0), "stat_shadow_resolution": 512},
+              {**trial("s", "A", 20, 0.004, 1, slices=128, shadow_resolution=256), "stat_shadow_resolution": 256})
+    c = ranking.cheapest(t, targets=(0.01, 0.005))
+    assert one(c, target=0.01)["config"] == "shadow_resolution=0 (resolved 512), slices=64"
+    assert one(c, target=0.01)["resolved"] == {"shadow_resolution": 512}
+    assert one(c, target=0.005)["config"] == "shadow_resolution=256, slices=128"

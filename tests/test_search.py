@@ -332,3 +332,14 @@ def test_optuna_is_imported_only_by_a_search():
             "[plugins.get_method(m).knobs() for m in plugins.method_names()]; print('optuna' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
+
+
+def test_a_winner_at_an_end_of_its_searched_range_is_flagged():
+    """svs searches slices over 16..1024 and ratio over 0..1: a configuration at 1024 slices or ratio 0 sits at a
+    bound (the range may have decided, not the method); one inside both, or at a choice knob's last value (a
+    shadow buffer of 1024), does not."""
+    svs = plugins.get_method("svs")
+    assert search.at_bounds(svs, {"slices": 1024, "ratio": 0.4, "shadow_resolution": 1024}) == ["slices=1024"]
+    assert search.at_bounds(svs, {"slices": 300, "ratio": 0.0}) == ["ratio=0"]
+    assert search.at_bounds(svs, {"slices": 16, "ratio": 1.0}) == ["slices=16", "ratio=1"]
+    assert search.at_bounds(svs, {"slices": 1023, "ratio": 0.3, "shadow_resolution": 1024}) == []

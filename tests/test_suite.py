@@ -216,3 +216,13 @@ def plugins_svs():
     from cloudbench import plugins
 
     return plugins.get_method("svs")
+
+
+def test_a_best_configuration_cell_flags_a_knob_at_its_searched_bound():
+    from cloudbench.experiments import suite
+
+    row = pd.Series({"reached": True, "cost": 12.5, "config": "slices=1024", "method": "svs",
+                     "params": {"slices": 1024, "ratio": 0.4}})
+    assert suite._cell(row, "ms") == "12.5 ms (slices=1024) [at bound: slices=1024]"
+    inside = pd.Series({**row.to_dict(), "params": {"slices": 600, "ratio": 0.4}})
+    assert suite._cell(inside, "ms") == "12.5 ms (slices=1024)"
