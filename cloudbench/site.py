@@ -147,7 +147,10 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     previous = (page_dir / "index.html").read_text() if (page_dir / "index.html").is_file() else ""
     exp = plugins.get_experiment(name)
     ok = report.ok_rows(table)
-    scripts, divs = _plots(ok)
+    from cloudbench.ranking import retimes
+
+    # a winner's re-timing is its trial measured again, no point of its own (the suite's tables read it)
+    scripts, divs = _plots(ok[~retimes(ok)], exp.front_by)
     images = _row_images(ok, folder, page_dir, _shown_images(previous, page_dir))
     _remove_unshown_images(page_dir, images)
     # the report's own figures and videos, beside the page that shows them
@@ -228,10 +231,11 @@ def _param_columns(t: pd.DataFrame) -> list[str]:
     return [c for c in t.columns if c.startswith("param_") and t[c].notna().any()]
 
 
-def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
+def _plots(ok: pd.DataFrame, front_by: str = "variant") -> tuple[list[str], list[str]]:
     """Bokeh error-against-cost figures, one per cost and case (small multiples: rows of different cases are no
     alternatives to each other, so each case gets its own axes and Pareto front): (scripts for the head, divs
-    for the body, one per cost, holding that cost's figures)."""
+    for the body, one per cost, holding that cost's figures). `front_by`: whose own fronts are drawn, each
+    variant's (a series of an experiment) or each method's (the suite: the front over its trials)."""
     if not len(ok) or ERROR not in ok:
         return [], []
     from bokeh.embed import components
@@ -265,7 +269,7 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
             title = f"{ERROR} against {cost}"
             if many:
                 title = f"{_case_text((tc if len(tc) else fc).iloc[0])}: {title}"
-            p = _case_figure(tc, fc, cost, label, title, methods, variants, params, small=many)
+            p = _case_figure(tc, fc, cost, label, title, methods, variants, params, small=many, front_by=front_by)
             figures.append(p)
             if len(fc):
                 notes.append(f"{_case_text(fc.iloc[0])}: {report.n_rows(len(fc))}")
@@ -299,7 +303,7 @@ def _plots(ok: pd.DataFrame) -> tuple[list[str], list[str]]:
 
 
 def _case_figure(t: pd.DataFrame, failed: pd.DataFrame, cost: str, label: str, title: str, methods: list[str],
-                 variants: dict[str, list[str]], params: list[str], small: bool):
+                 variants: dict[str, list[str]], params: list[str], small: bool, front_by: str = "variant"):
     """One case's figure: each variant's rows with its own front (the method's colour, the variant's marker; the
     legend grouped by method), the case's Pareto front over every method, and the rows with invalid output."""
     from bokeh.models import ColumnDataSource, HoverTool
@@ -318,12 +322,17 @@ def _case_figure(t: pd.DataFrame, failed: pd.DataFrame, cost: str, label: str, t
         method = str(g["method"].iloc[0])
         colour = palette[methods.index(method) % len(palette)]
         src = ColumnDataSource(_hover_data(g, cost, g[ERROR].to_numpy(float), params, bool(len(failed))))
-        if len(g) > 1:  # the variant's own front over its rows: what its parameters can reach
+        if front_by == "variant" and len(g) > 1:  # the variant's own front over its rows: what its parameters reach
             front = report.pareto_rows(g, cost=cost)
             p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color=colour, alpha=0.6,
                    legend_label=method, name="variant_front")
         points.append(p.scatter("x", "y", source=src, color=colour, size=7, legend_label=method, name="points",
                                 marker=MARKERS[variants[method].index(variant) % len(MARKERS)]))
+    for method in sorted(t["method"].astype(str).unique()) if front_by == "method" and len(t) else []:
+        g = t[t["method"].astype(str) == method]
+        front = report.pareto_rows(g, cost=cost)  # the method's own front over every trial it made here
+        p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color=palette[methods.index(method) %
+               len(palette)], alpha=0.8, line_width=2, legend_label=method, name="method_front")
     if len(failed):
         y = FAILED_ABOVE * float(t[ERROR].max()) if len(t) else 1.0
         src = ColumnDataSource(_hover_data(failed, cost, np.full(len(failed), y), params, True))

@@ -157,6 +157,8 @@ def report(table, out, quick):
               "not the method may have decided.", ""]
     for sun in ranking.SUNS:
         lines += best_configurations(t, COST, sun)
+    lines += ["Every trial the searches asked, as each was told (a repeated configuration, with no row of its own, "
+              "counts toward its budget), is in `trials.csv` beside this report.", ""]
     told = outcomes(searched(t))
     failed = told[told["state"] == "fail"]
     if len(failed):
@@ -215,6 +217,7 @@ EXPERIMENT = Experiment(
     studies=studies,
     changing=("sun",),
     retime=True,
+    front_by="method",
     report=report,
     verdict=verdict,
     headline=headline,

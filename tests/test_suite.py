@@ -81,6 +81,8 @@ def test_the_report_and_page_rank_a_named_method_on_a_named_scene_file(tmp_path,
     assert "my_cloud" in page and "profile_static_010.png" in page
     assert page.count("data-root-id=") == 2  # frame time (the fake rows count no fetches), one plot per scene
     assert json.dumps("behrens_ratering")[1:-1] in page
+    # each method's own front over its trials on each scene's figure, no per-variant one (a variant is a few trials)
+    assert page.count('method_front') == 2 * 2 and 'variant_front' not in page
     _check_in_browser(root)
 
 
@@ -99,6 +101,10 @@ def test_a_method_never_run_on_a_scene_fails_the_verdict_not_ranked_as_failing(t
     run_experiment(exp, "suite", quick=True, output=str(out), progress=False,
                    selection=Selection(("svs",), (str(mine),)))
     table = pd.read_parquet(out / "table.parquet")
+    # the searches' record: every trial asked (a repeat too: it has no row), of both runs' studies
+    told = pd.read_csv(out / "trials.csv")
+    assert told.groupby("study").size().to_dict() == {s: 2 for s in set(suite.searched(suite.trials(table))["study"])}
+    assert set(told["state"]) <= {"complete", "fail", "repeat"} and len(told) == 2 * 3
     assert [p for p in suite.verdict(table) if "no trial on" in p] == [
         "behrens_ratering has no trial on my_cloud: a run of another selection into this folder? (-o keeps one apart)"]
     assert "**Incomplete:** no trial of behrens_ratering on my_cloud" in (out / "report.md").read_text()
