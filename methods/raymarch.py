@@ -35,12 +35,15 @@ _IMAGE_FORMAT = {(8, 1): "r8", (16, 1): "r16f", (32, 1): "r32f", (8, 4): "rgba8"
 # trilinear transmittance over grid-sized texels is 24% off on a 5x4x3 grid (convention_grid, relative L2,
 # measured), 0.6% at 64 texels; a thin slab (2x2x2 grid, 0.2 thick) needs them across its thickness.
 LIGHT_VOLUME_MIN = 64
+OCCUPANCY_UNIT = 3  # texture unit of the occupancy grid (0 density, 1 light volume, 2 a split march's state)
+# what the occupancy grid depends on: the density alone (a volume update rebuilds it; docs/design.md §16)
+OCCUPANCY_CACHE = {"occupancy": ("volume",)}
 
 
 class Raymarch(ShadowVolumeCache, GLMethod):
     name = "raymarch"
     kind = "march"
-    caches = {**GLMethod.caches, **SHADOW_VOLUME_CACHE}
+    caches = {**GLMethod.caches, **SHADOW_VOLUME_CACHE, **OCCUPANCY_CACHE}
     samples_param = "steps"
     summary = "GPU ray marching: full-screen pass, view march, sun by secondary march or light volume"
     params = (
@@ -63,6 +66,12 @@ class Raymarch(ShadowVolumeCache, GLMethod):
               choices=("riemann", "exact_step", "exact")),
         Param("jitter", str, "none", "first-sample offset per pixel: none, or hash (a deterministic per-pixel "
               "shift in [0, 1) of a step: banding becomes noise)", choices=("none", "hash")),
+        Param("skip", str, "none", "empty-space skipping: none, or occupancy (a coarse grid of the density's "
+              "largest value per cell, built on the GPU in set-up: view and sun marches jump over the cells where "
+              "every sample reads 0, to their first sample past it; the same image, fewer samples)",
+              choices=("none", "occupancy")),
+        Param("skip_cell", int, 8, "occupancy: voxels per side of a coarse cell", lo=1, hi=256,
+              applies=("skip", ("occupancy",))),
         Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
               "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
               lo=0.0, hi=1.0),
@@ -84,6 +93,36 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             extras.append("jitter")
         return (f"{cls.name} ({', '.join(extras)})" if extras else cls.name) + octave_label(params)
 
+    def skips(self) -> bool:
+        return self.p["skip"] == "occupancy"
+
+    def occupancy_dims(self) -> tuple[int, int, int]:
+        """Coarse cells per axis: the density grid's voxels over skip_cell, rounded up."""
+        return tuple(-(-int(n) // self.p["skip_cell"]) for n in self.scene.resolution)
+
+    def occupancy_uniforms(self) -> dict:
+        s, cell = self.scene, self.p["skip_cell"]
+        size = (s.box_max - s.box_min) / np.asarray(s.resolution, np.float64) * cell  # world units per coarse cell
+        return {"u_occupancy": OCCUPANCY_UNIT, "u_occupancy_dims": self.occupancy_dims(), "u_occupancy_cell": size}
+
+    def build_occupancy(self):
+        """The coarse cells' largest density (occupancy.comp), one dispatch; a barrier before a march reads it."""
+        build = self.prog("occupancy")
+        self.volume.use(0)
+        self.occupancy.bind_to_image(0, read=False, write=True)
+        dims = self.occupancy_dims()
+        self.dispatch(build, *(math.ceil(n / 4) for n in dims))
+        self.ctx.memory_barrier()
+        self.passes.append("occupancy")
+        self.occupancy_built = True
+        peaks = np.frombuffer(self.occupancy.read(), dtype=np.float32)
+        self.empty_cells = float(np.mean(peaks == 0.0))
+
+    def cache_built(self, name: str) -> bool:
+        if name == "occupancy":
+            return bool(getattr(self, "occupancy_built", False))
+        return super().cache_built(name)
+
     def uses_volume(self) -> bool:
         return self.scene.sun is not None and self.p["shadow"] == "volume"
 
@@ -102,6 +141,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         if self.uses_volume():
             out["light_volume"] = (self.light_volume_dims(),
                                    self.light_model.channels() * gl.PRECISION[self.p["precision"]][1])
+        if self.skips():
+            out["occupancy"] = (self.occupancy_dims(), 32)
         return out
 
     def max_step(self) -> float:
@@ -129,9 +170,21 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.setup_gl()
         s, cam = self.scene, self.scene.camera
         use_volume = self.uses_volume()
+        skip = self.skips()
         march = self.make_program("march", "fullscreen.vert", "raymarch.frag",
-                                  self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash"))
+                                  self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=skip))
         self.set_common_uniforms(march)
+        if skip:
+            gl.set_uniforms(march, **self.occupancy_uniforms())
+            self.occupancy = self.allocate("occupancy", lambda: self.ctx.texture3d(self.occupancy_dims(), 1,
+                                                                                  dtype="f4"))
+            if not self.cache_valid("occupancy"):  # an update that changed the density builds it again
+                self.occupancy_built = False
+                occupancy = self.make_program("occupancy", None, "occupancy.comp", self.defines())
+                self.set_common_uniforms(occupancy)
+                gl.set_uniforms(occupancy, u_occupancy_dims=self.occupancy_dims(),
+                                u_occupancy_voxels=self.p["skip_cell"])
+                self.occupancy_ms = self.timed_build(self.build_occupancy)
         tan_half = math.tan(math.radians(cam.fov) / 2.0)
         gl.set_uniforms(march, u_cam_forward=cam.forward, u_cam_right=cam.right, u_cam_up=cam.true_up,
                         u_screen_scale=np.array([tan_half * cam.width / cam.height, tan_half]),
@@ -155,8 +208,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.light_volume = self.allocate("light_volume", lambda: self.ctx.texture3d(dims, channels, dtype=dtype))
         self.light_volume.repeat_x = self.light_volume.repeat_y = self.light_volume.repeat_z = False
         build = self.make_program("light", None, "light_volume.comp",
-                                  self.defines(IMAGE_FORMAT=_IMAGE_FORMAT[self.p["precision"], channels]))
+                                  self.defines(IMAGE_FORMAT=_IMAGE_FORMAT[self.p["precision"], channels], SKIP=skip))
         self.set_common_uniforms(build)
+        if skip:
+            gl.set_uniforms(build, **self.occupancy_uniforms())
         gl.set_uniforms(build, u_light_dims=dims, u_cell=(s.box_max - s.box_min) / np.asarray(dims, np.float64),
                         u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"])
         self.volume_built = self.cache_valid("shadow_volume")  # an update that left sun, density and medium
@@ -168,6 +223,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         dims = self.light_volume_dims()
         build = self.prog("light")
         self.volume.use(0)
+        if self.skips():
+            self.occupancy.use(OCCUPANCY_UNIT)
         self.light_volume.bind_to_image(0, read=False, write=True)
         for layer in range(dims[2]):
             build["u_layer"].value = layer
@@ -189,6 +246,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.volume.use(0)
         if self.uses_volume():
             self.light_volume.use(1)
+        if self.skips():
+            self.occupancy.use(OCCUPANCY_UNIT)
         vao = self.vertex_array(march)
         import moderngl
 
@@ -228,4 +287,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
                    order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1)
         if self.uses_volume():
             out["light_volume_dims"] = "x".join(map(str, self.light_volume_dims()))
+        if self.skips():
+            out.update(occupancy_dims="x".join(map(str, self.occupancy_dims())),
+                       occupancy_empty_fraction=getattr(self, "empty_cells", math.nan),
+                       occupancy_ms=getattr(self, "occupancy_ms", math.nan))
         return out

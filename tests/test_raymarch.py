@@ -149,3 +149,80 @@ def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeyp
     monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(10**6))
     whole = _march(scene, **params)
     assert rel_l2(whole.radiance, ref.radiance) > 20 * rel_l2(split.radiance, ref.radiance)
+
+
+# ---------------------------------------------------------------------------- empty-space skipping
+
+
+@pytest.fixture(scope="module")
+def holes():
+    """The OpenVDB cumulus: a real file's cloud, about half of whose coarse cells of 8 voxels are empty."""
+    return load_scene("cumulus_vdb", ["camera.resolution=[40,32]"])
+
+
+@pytest.mark.parametrize("params, cell", [
+    ({}, 8), ({"shadow": "volume"}, 8), ({"integration": "riemann", "jitter": "hash"}, 8),
+    ({"integration": "exact_step"}, 8), ({}, 1), ({"steps": 300, "light_steps": 64}, 3),
+    ({"steps": 24, "light_steps": 6}, 2), ({"steps": 24, "light_steps": 6, "jitter": "hash"}, 8),
+    ({"shadow": "volume", "light_steps": 6}, 2),
+], ids=["march", "volume", "riemann-jitter", "exact_step", "cell-1", "cell-3", "coarse", "coarse-jitter",
+        "coarse-volume"])
+def test_skipping_empty_space_gives_the_same_image(holes, params, cell):
+    """Every sample a march skips lies in a coarse cell whose trilinear footprint is zero, where the march without
+    skipping reads density 0 and adds nothing: the images are the same (bit for bit, measured; the tolerance is
+    float rounding of the jump's arithmetic, which may only re-sample a zero). The coarse cases put samples
+    farther apart than the half voxel past a cell's face that its footprint still covers, so a jump one sample
+    too far loses cloud there."""
+    plain = _march(holes, skip="none", **params)
+    skipped = _march(holes, skip="occupancy", skip_cell=cell, **params)
+    scale = float(plain.radiance.max())
+    assert scale > 0 and np.abs(skipped.radiance - plain.radiance).max() <= 1e-6 * scale
+    assert np.abs(skipped.transmittance - plain.transmittance).max() <= 1e-6
+    assert 0.2 < skipped.stats["occupancy_empty_fraction"] < 0.9  # the test crosses empty and occupied cells
+
+
+def test_skipping_saves_view_and_sun_samples(holes):
+    """With a cached light volume the counted frame is the view march alone; with the volume built every frame,
+    mostly the sun marches of its texels: both do fewer fetches with skipping, so both marches jump (each jump
+    costs a fetch of the grid, so a cell must span several samples to pay: view samples at 200 steps are a third
+    of a voxel apart, cells of 2 voxels; the light volume's marches at 32 steps, cells of 8)."""
+    def ratio(cell, **params):
+        runs = [_march(holes, skip=skip, skip_cell=cell, **params) if skip != "none" else _march(holes, **params)
+                for skip in ("none", "occupancy")]
+        return runs[1].stats["fetches_per_pixel"] / runs[0].stats["fetches_per_pixel"]
+
+    assert ratio(2, shadow="volume", cache_shadow_volume=True) < 0.8
+    assert ratio(8, shadow="volume") < 0.8
+
+
+def _edge_cell(scene, cell: int) -> tuple[int, int, int]:
+    """(x, y, z) of the coarse cell nearest the camera among those at the cloud's edge (at least half of its
+    voxels empty, not all): where a march meets a zero sample (it consults the grid only there) and then cloud
+    it can see."""
+    density, res = scene.density, np.asarray(scene.density.shape)
+    edge = [c for c in np.ndindex(*(-(-n // cell) for n in density.shape))
+            if 0.5 <= (density[tuple(slice(k * cell, (k + 1) * cell) for k in c)] == 0).mean() < 1.0]
+
+    def distance(c):
+        centre = scene.box_min + (np.asarray(c) + 0.5) * cell / res * (scene.box_max - scene.box_min)
+        return float(np.linalg.norm(centre - scene.camera.position))
+
+    return min(edge, key=distance)
+
+
+def test_a_cell_wrongly_marked_empty_changes_the_image(holes, monkeypatch):
+    """The plant: after the grid is built, one occupied cell at the cloud's edge is marked empty (0.037 of the
+    peak radiance changes, measured). Marches that reach a zero sample in it now jump over its cloud, and the
+    image differs from the one without skipping: the equality above is what catches a wrong grid."""
+    build = RAYMARCH.build_occupancy
+
+    def wrong(self):
+        build(self)
+        peaks = np.frombuffer(self.occupancy.read(), np.float32).reshape(self.occupancy_dims()[::-1]).copy()
+        peaks[_edge_cell(self.scene, self.p["skip_cell"])[::-1]] = 0.0
+        self.occupancy.write(peaks.tobytes())
+
+    plain = _march(holes)
+    monkeypatch.setattr(RAYMARCH, "build_occupancy", wrong)
+    skipped = _march(holes, skip="occupancy")
+    assert np.abs(skipped.radiance - plain.radiance).max() > 0.01 * float(plain.radiance.max())

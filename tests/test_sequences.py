@@ -43,6 +43,8 @@ CONFIGS = [
     ("behrens_ratering", {"slices": 32, "light_slices": 32, "shadow_resolution": 64, "cache_shadow_volume": True}),
     ("raymarch", {"steps": 32}),
     ("raymarch", {"steps": 32, "shadow": "volume", "cache_shadow_volume": True}),
+    ("raymarch", {"steps": 32, "skip": "occupancy", "skip_cell": 4}),
+    ("raymarch", {"steps": 32, "shadow": "volume", "cache_shadow_volume": True, "skip": "occupancy", "skip_cell": 4}),
     ("svs", {"slices": 32, "scattering": "diffusion", "diffusion_cell": 4}),
     ("svs", {"slices": 32, "scattering": "octaves", "octave_spread": 2.0}),
 ]
@@ -90,6 +92,24 @@ def test_a_camera_move_keeps_the_caches_and_still_renders_each_frame_fresh(tmp_p
         assert r.stats["changed"] == "camera" and r.timings["upload_ms"] is None
         assert r.timings.get("shadow_volume_ms") is None and r.timings["diffusion_ms"] is None  # nothing rebuilt
         assert r.stats.get("shadow_volume_builds", 0) == 0
+        assert "occupancy" not in r.stats["passes"]  # the occupancy grid depends on the density alone
+    if params.get("skip") == "occupancy":
+        assert "occupancy" in sequence[0].stats["passes"]
+
+
+def test_an_occupancy_grid_kept_when_the_density_changed_is_caught_stale(tmp_path, monkeypatch):
+    """The plant: the ray marcher's occupancy grid declared as depending on nothing is kept when the cloud
+    evolves, its empty cells now where cloud is, and the frame after differs from its fresh render."""
+    params = {"steps": 32, "skip": "occupancy", "skip_cell": 1}  # cells of one voxel: any change of support shows
+    monkeypatch.setattr(get_method("raymarch"), "caches", {**get_method("raymarch").caches, "occupancy": ()})
+    camera = "camera.position = [0.3, -4.0, 0.45]\n"
+    scenes = _sequence(tmp_path, camera + "volume.time = 0.0", camera + "volume.time = 0.6")
+    with gl.sharing():
+        sequence = render_sequence(get_method("raymarch"), scenes, params, warmup=0, frames=1)
+        fresh = _fresh("raymarch", scenes, params)
+    assert np.array_equal(sequence[0].radiance, fresh[0].radiance)
+    assert "occupancy" not in sequence[-1].stats["passes"]
+    assert np.abs(sequence[-1].radiance - fresh[-1].radiance).max() > 1e-4
 
 
 def test_a_cache_that_declares_no_dependency_is_caught_stale(tmp_path, monkeypatch):

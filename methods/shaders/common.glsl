@@ -15,6 +15,12 @@
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
 
+//   SKIP         empty-space skipping (the ray marcher, docs/design.md §9.3): marches jump over coarse cells the
+//                occupancy grid u_occupancy marks empty, to the first of their samples past the cell
+#ifndef SKIP
+#define SKIP 0
+#endif
+
 #if COUNT_FETCHES
 layout(std430, binding = 7) buffer CostCounts { uint cost_counts[]; };  // per program: invocations, 3-D, 2-D
 uniform int u_count_slot;
@@ -24,11 +30,13 @@ uint cost_fetch2d = 0u;
 #define FETCH2D(s, p) (cost_fetch2d++, texture(s, p))
 #define LOAD3D(i, p) (cost_fetch3d++, imageLoad(i, p))
 #define TEXEL2D(s, p) (cost_fetch2d++, texelFetch(s, p, 0))
+#define TEXEL3D(s, p) (cost_fetch3d++, texelFetch(s, p, 0))
 #else
 #define FETCH3D(s, p) texture(s, p)
 #define FETCH2D(s, p) texture(s, p)
 #define LOAD3D(i, p) imageLoad(i, p)
 #define TEXEL2D(s, p) texelFetch(s, p, 0)
+#define TEXEL3D(s, p) texelFetch(s, p, 0)
 #endif
 
 uniform sampler3D u_volume;      // density at cell centres, LINEAR + CLAMP_TO_EDGE = the scene model
@@ -151,6 +159,21 @@ vec2 box_hits(vec3 o, vec3 d) {
     return box_hits_between(o, d, u_box_min, u_box_min + u_box_size);
 }
 
+#if SKIP
+uniform sampler3D u_occupancy;    // per coarse cell, the largest density a sample in it can read (occupancy.comp)
+uniform ivec3 u_occupancy_dims;
+uniform vec3 u_occupancy_cell;    // world size of a coarse cell
+
+// How far o + t d, from t = 0, stays in the coarse cell of o where that cell is empty (every sample in it reads
+// density 0 exactly); -1 where it is occupied. A march at a sample there jumps to its first sample past the cell.
+float empty_run(vec3 o, vec3 d) {
+    ivec3 c = clamp(ivec3(floor((o - u_box_min) / u_occupancy_cell)), ivec3(0), u_occupancy_dims - 1);
+    if (TEXEL3D(u_occupancy, c).r > 0.0) return -1.0;
+    vec3 lo = u_box_min + vec3(c) * u_occupancy_cell;
+    return box_hits_between(o, d, lo, lo + u_occupancy_cell).y;
+}
+#endif
+
 // The sun's transmittance at x inside the box: `steps` midpoint samples from x to the box exit toward the
 // sun, stopped once below min_t (the rest could only lower it, by less than itself). A uniform count:
 // with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
@@ -160,8 +183,24 @@ vec4 sun_march(vec3 x, int steps, float min_t) {
     // exit <= 0 and T = 1; rounding may put x just outside a face
     float ds = max(box_hits_between(x, u_sun, u_occupied_lo, u_occupied_hi).y, 0.0) / float(steps);
     vec4 t = vec4(1.0);
+#if SKIP
+    if (ds <= 0.0) return t;
+#endif
     for (int j = 0; j < steps; ++j) {
-        t *= sun_attenuation(sigma_t(x + (float(j) + 0.5) * ds * u_sun) * ds);
+        vec3 p = x + (float(j) + 0.5) * ds * u_sun;
+        float sigma = sigma_t(p);
+        if (sigma <= 0.0) {  // attenuates by exp(0) = 1
+#if SKIP
+            // and where its whole cell is empty, so do the cell's other samples: go on from the first past it, the
+            // least j' with (j' + 1/2) ds >= (j + 1/2) ds + run (the loop's ++j makes j' - 1 the next; at least
+            // j + 1). A sample skipped by rounding lies within a rounding of the cell's face, where the trilinear
+            // footprint is still the cell's.
+            float run = empty_run(p, u_sun);
+            if (run >= 0.0) j = max(j, int(ceil(float(j) + run / ds)) - 1);
+#endif
+            continue;
+        }
+        t *= sun_attenuation(sigma * ds);
         float live = t.x;  // the octaves' sun paths have less extinction: the last channel in use lasts longest
 #if OCTAVES > 1
         live = max(live, t[OCTAVES - 1]);

@@ -7,6 +7,8 @@
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
 //   JITTER  0 = interval boundaries at t0 + k h, h = chord / u_steps; 1 = shifted back by a per-pixel hash
 //           in [0, 1) of h (one interval more)
+//   SKIP    1 = at a sample in a coarse cell the occupancy grid marks empty, go on from the first interval whose
+//           sample lies past the cell (the samples between read density 0 exactly, which the march skips anyway)
 // A pass marches intervals u_first .. u_first + u_count - 1 and carries on from the state (radiance, T) of
 // the pass before it: llvmpipe stops every loop of a shader once they have run 65535 iterations in all,
 // so there the march is split into passes that each stay under it (methods/raymarch.py).
@@ -69,7 +71,21 @@ void main() {
         vec3 x = u_eye + a * w;
 #endif
         float sigma = sigma_t(x);
-        if (sigma <= 0.0) continue;  // vacuum: nothing attenuates, nothing scatters, no sun march (exact)
+        if (sigma <= 0.0) {  // vacuum: nothing attenuates, nothing scatters, no sun march (exact)
+#if SKIP
+            // and where the sample's whole coarse cell is empty, go on from the least k' whose unclipped sample
+            // t0 + (k' + o - jitter) h is at or past the cell's exit (o = 1/2 for the midpoint, 0 for the start):
+            // the intervals between have their samples in [x, exit), inside the cell
+            float run = empty_run(x, w);
+#if INTEGRATION == 2
+            float along = 0.5 * (a + b), o = 0.5;
+#else
+            float along = a, o = 0.0;
+#endif
+            if (run >= 0.0) k = max(k, int(ceil((along + run - t0) / h + jitter - o)) - 1);
+#endif
+            continue;
+        }
         if (u_has_sun) {
             vec4 ca = slice_terms(sigma, dt, 0.0, sun_transmittance(x), cos_theta, true);
             ca.rgb += diffusion_term(x, -w, sigma, dt, ca.a);
