@@ -38,6 +38,12 @@ LIGHT_VOLUME_MIN = 64
 OCCUPANCY_UNIT = 3  # texture unit of the occupancy grid (0 density, 1 light volume, 2 a split march's state)
 # what the occupancy grid depends on: the density alone (a volume update rebuilds it; docs/design.md §16)
 OCCUPANCY_CACHE = {"occupancy": ("volume",)}
+FRESH_UNIT, HISTORY_UNIT = 4, 5  # temporal amortisation: this frame's marched pixels, the previous frame's image
+# The pixel each frame marches in its block, frame k taking entry k mod n (a sequence's first frame marches all):
+# each order visits every pixel of the block once per cycle, spread out as a Bayer matrix spreads its thresholds.
+BLOCK_ORDER = {2: ((0, 0), (1, 1), (1, 0), (0, 1)),
+               4: ((0, 0), (2, 2), (2, 0), (0, 2), (1, 1), (3, 3), (3, 1), (1, 3),
+                   (1, 0), (3, 2), (3, 0), (1, 2), (0, 1), (2, 3), (2, 1), (0, 3))}
 
 
 class Raymarch(ShadowVolumeCache, GLMethod):
@@ -72,6 +78,16 @@ class Raymarch(ShadowVolumeCache, GLMethod):
               choices=("none", "occupancy")),
         Param("skip_cell", int, 8, "occupancy: voxels per side of a coarse cell", lo=1, hi=256,
               applies=("skip", ("occupancy",))),
+        Param("temporal", str, "none", "temporal amortisation in a sequence: none, or reproject (each frame after the "
+              "first marches one pixel of each block, `interleave` pixels, in a fixed order; the others take the "
+              "previous frame's image reprojected to the cloud's front, clamped to the fresh pixels around them "
+              "where the scene changed, interpolated where the reprojection leaves the image)",
+              choices=("none", "reproject")),
+        Param("interleave", int, 16, "reproject: pixels per block (2x2 or 4x4), one marched per frame",
+              choices=(4, 16), applies=("temporal", ("reproject",))),
+        Param("history_clamp", str, "minmax", "reproject: where the scene changed, clamp the history to the range "
+              "of the 4 x 4 fresh pixels around it (minmax), or keep it as reprojected (none)",
+              choices=("minmax", "none"), applies=("temporal", ("reproject",))),
         Param("min_transmittance", float, 1e-4, "stop the view and the sun march below this transmittance; 0 = "
               "never (the bias is at most this x albedo x max phase x E, stat termination_bias_bound)",
               lo=0.0, hi=1.0),
@@ -91,10 +107,29 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             extras.append("volume, cached" if params.get("cache_shadow_volume") else "volume")
         if params.get("jitter", "none") != "none":
             extras.append("jitter")
+        if params.get("skip", "none") != "none":
+            extras.append("skip")
+        if params.get("temporal", "none") != "none":
+            clamp = "" if params.get("history_clamp", "minmax") == "minmax" else ", no clamp"
+            extras.append(f"reproject 1/{params.get('interleave', 16)}{clamp}")
         return (f"{cls.name} ({', '.join(extras)})" if extras else cls.name) + octave_label(params)
 
     def skips(self) -> bool:
         return self.p["skip"] == "occupancy"
+
+    def amortises(self) -> bool:
+        return self.p["temporal"] == "reproject"
+
+    def needs_occupancy(self) -> bool:
+        """The grid serves the marches' skipping and the temporal resolve's front depth."""
+        return self.skips() or self.amortises()
+
+    def block(self) -> int:
+        return int(round(math.sqrt(self.p["interleave"])))
+
+    def fresh_dims(self) -> tuple[int, int]:
+        cam, n = self.scene.camera, self.block()
+        return -(-cam.width // n), -(-cam.height // n)
 
     def occupancy_dims(self) -> tuple[int, int, int]:
         """Coarse cells per axis: the density grid's voxels over skip_cell, rounded up."""
@@ -104,6 +139,68 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         s, cell = self.scene, self.p["skip_cell"]
         size = (s.box_max - s.box_min) / np.asarray(s.resolution, np.float64) * cell  # world units per coarse cell
         return {"u_occupancy": OCCUPANCY_UNIT, "u_occupancy_dims": self.occupancy_dims(), "u_occupancy_cell": size}
+
+    def setup_temporal(self, use_volume: bool, camera_uniforms: dict, march_uniforms: dict) -> None:
+        """The sparse march (one pixel per block), the resolve pass and its textures: this frame's marched pixels
+        and two float images, the previous frame's (read) and this frame's (written), which swap at each update.
+        The images are kept across updates (their size stays): they are the history."""
+        cam = self.scene.camera
+        sparse = self.make_program("march_sparse", "fullscreen.vert", "raymarch.frag",
+                                   self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=self.skips(),
+                                                SPARSE=True))
+        self.set_common_uniforms(sparse)
+        gl.set_uniforms(sparse, **camera_uniforms, **march_uniforms, u_block=self.block())
+        if self.skips():
+            gl.set_uniforms(sparse, **self.occupancy_uniforms())
+        resolve = self.make_program("resolve", "fullscreen.vert", "temporal.frag", self.defines(SKIP=True))
+        self.set_common_uniforms(resolve)
+        gl.set_uniforms(resolve, **camera_uniforms, **self.occupancy_uniforms(),
+                        u_fresh=FRESH_UNIT, u_history=HISTORY_UNIT, u_fresh_dims=self.fresh_dims(),
+                        u_block=self.block())
+        self.passes.append("resolve")
+        make = lambda: self.ctx.texture((cam.width, cam.height), 4, dtype="f4")  # noqa: E731
+        self.fresh = self.allocate("temporal_fresh", make)
+        self.fresh_fbo = self.own(self.ctx.framebuffer([self.fresh]))
+        self.history = [self.allocate(f"temporal_history_{k}", make) for k in (0, 1)]
+        for tex in self.history:
+            tex.repeat_x = tex.repeat_y = False
+        self.history_fbos = [self.own(self.ctx.framebuffer([tex])) for tex in self.history]
+        # what the sequence carries (update restores it after the set-up it re-runs): the scene frame, the camera
+        # the history was seen with, which image is this frame's, and whether there is a history at all
+        self.temporal = getattr(self, "temporal", None) or {"frame": 0, "camera": None, "current": 0,
+                                                              "history": False, "rendered": False}
+
+    def update(self, scene):
+        """The next frame of a sequence; with temporal amortisation, the frame just shown becomes the history."""
+        state = dict(getattr(self, "temporal", None) or {}) if self.amortises() else None
+        camera = self.scene.camera
+        super().update(scene)
+        if state is None:
+            return
+        same_size = (camera.width, camera.height) == (scene.camera.width, scene.camera.height)
+        self.temporal = {"frame": state["frame"] + 1, "camera": camera, "current": 1 - state["current"],
+                         "history": state["rendered"] and same_size, "rendered": False}
+
+    def temporal_frame(self, march, vao):
+        """One amortised frame: the sparse march into `fresh`, then the resolve into this frame's image."""
+        prev, state = self.temporal["camera"], self.temporal
+        n, (fw, fh) = self.block(), self.fresh_dims()
+        offset = BLOCK_ORDER[n][state["frame"] % (n * n)]
+        sparse = self.prog("march_sparse")
+        gl.set_uniforms(sparse, u_offset=offset)
+        self.run_march(sparse, vao, self.fresh_fbo, viewport=(0, 0, fw, fh))
+        resolve = self.prog("resolve")
+        tan_half = math.tan(math.radians(prev.fov) / 2.0)
+        moved = "camera" in self.changed
+        gl.set_uniforms(resolve, u_offset=offset, u_prev_eye=prev.position, u_prev_forward=prev.forward,
+                        u_prev_right=prev.right, u_prev_up=prev.true_up,
+                        u_prev_screen_scale=np.array([tan_half * prev.width / prev.height, tan_half]),
+                        u_camera_moved=moved, u_clamp=bool(self.changed) and self.p["history_clamp"] == "minmax")
+        self.fresh.use(FRESH_UNIT)
+        self.history[1 - state["current"]].use(HISTORY_UNIT)
+        self.occupancy.use(OCCUPANCY_UNIT)
+        self.use_target(self.history_fbos[state["current"]])
+        self.draw(self.vertex_array(resolve), 3)
 
     def build_occupancy(self):
         """The coarse cells' largest density (occupancy.comp), one dispatch; a barrier before a march reads it."""
@@ -141,8 +238,11 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         if self.uses_volume():
             out["light_volume"] = (self.light_volume_dims(),
                                    self.light_model.channels() * gl.PRECISION[self.p["precision"]][1])
-        if self.skips():
+        if self.needs_occupancy():
             out["occupancy"] = (self.occupancy_dims(), 32)
+        if self.amortises():
+            for name in ("temporal_fresh", "temporal_history_0", "temporal_history_1"):
+                out[name] = ((cam.width, cam.height), 128)
         return out
 
     def max_step(self) -> float:
@@ -176,6 +276,7 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.set_common_uniforms(march)
         if skip:
             gl.set_uniforms(march, **self.occupancy_uniforms())
+        if self.needs_occupancy():
             self.occupancy = self.allocate("occupancy", lambda: self.ctx.texture3d(self.occupancy_dims(), 1,
                                                                                   dtype="f4"))
             if not self.cache_valid("occupancy"):  # an update that changed the density builds it again
@@ -186,12 +287,16 @@ class Raymarch(ShadowVolumeCache, GLMethod):
                                 u_occupancy_voxels=self.p["skip_cell"])
                 self.occupancy_ms = self.timed_build(self.build_occupancy)
         tan_half = math.tan(math.radians(cam.fov) / 2.0)
-        gl.set_uniforms(march, u_cam_forward=cam.forward, u_cam_right=cam.right, u_cam_up=cam.true_up,
-                        u_screen_scale=np.array([tan_half * cam.width / cam.height, tan_half]),
-                        u_resolution=np.array([float(cam.width), float(cam.height)]), u_steps=self.p["steps"],
-                        u_light_steps=self.p["light_steps"], u_min_transmittance=self.p["min_transmittance"],
-                        u_has_sun=s.sun is not None, u_light_volume=1, u_prev=2)
+        camera_uniforms = {"u_cam_forward": cam.forward, "u_cam_right": cam.right, "u_cam_up": cam.true_up,
+                           "u_screen_scale": np.array([tan_half * cam.width / cam.height, tan_half]),
+                           "u_resolution": np.array([float(cam.width), float(cam.height)])}
+        march_uniforms = {"u_steps": self.p["steps"], "u_light_steps": self.p["light_steps"],
+                          "u_min_transmittance": self.p["min_transmittance"], "u_has_sun": s.sun is not None,
+                          "u_light_volume": 1, "u_prev": 2}
+        gl.set_uniforms(march, **camera_uniforms, **march_uniforms)
         self.passes.append("march")
+        if self.amortises():
+            self.setup_temporal(use_volume, camera_uniforms, march_uniforms)
         self.march_plan = self.march_passes()
         # Split passes carry (radiance, T) in float buffers whatever `precision` is (only the image is stored
         # at that precision): two alternate from the third pass on; the last pass writes the eye buffer.
@@ -252,13 +357,33 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         import moderngl
 
         self.ctx.disable(moderngl.BLEND)  # the pass writes its state; a shared context may have blending on
+        if not self.amortises():
+            self.run_march(march, vao, self.eye_fbo)
+            return
+        state = self.temporal
+        if state["history"]:
+            self.temporal_frame(march, self.vertex_array(self.prog("march_sparse")))
+        else:  # a sequence's first frame, or a static render: every pixel marched
+            self.run_march(march, vao, self.history_fbos[state["current"]])
+        state["rendered"] = True
+        cam = self.scene.camera
+        self.ctx.copy_framebuffer(self.eye_fbo, self.history_fbos[state["current"]])
+        self.counts["copies"] += 1
+        self.use_target(self.eye_fbo)
+        self.ctx.viewport = (0, 0, cam.width, cam.height)
+
+    def run_march(self, march, vao, target_fbo, viewport=None):
+        """The march's passes (one, or split where the device ends long loops), the last into `target_fbo`;
+        `viewport`: the fragments marched (the sparse march's blocks), else the whole target."""
         plan = self.march_plan
         for i, (first, count) in enumerate(plan):
-            target = self.eye_fbo if i == len(plan) - 1 else self.states[i % 2][1]
+            target = target_fbo if i == len(plan) - 1 else self.states[i % 2][1]
             if len(plan) > 1:  # the state the pass carries on from; pass 0 reads none, but binds no buffer it writes
                 (self.states[(i - 1) % 2][0] if i else self.eye_target).use(2)
             gl.set_uniforms(march, u_first=first, u_count=count, u_has_prev=i > 0)
             self.use_target(target)
+            if viewport is not None:
+                self.ctx.viewport = viewport
             self.draw(vao, 3)
 
     def termination_bias_bound(self) -> float:
@@ -287,7 +412,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
                    order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1)
         if self.uses_volume():
             out["light_volume_dims"] = "x".join(map(str, self.light_volume_dims()))
-        if self.skips():
+        if self.amortises():  # the share of pixels this frame marched (a sequence's first frame: all)
+            amortised = bool(getattr(self, "temporal", {}).get("history"))
+            out["temporal_marched_fraction"] = 1.0 / self.p["interleave"] if amortised else 1.0
+        if self.needs_occupancy():
             out.update(occupancy_dims="x".join(map(str, self.occupancy_dims())),
                        occupancy_empty_fraction=getattr(self, "empty_cells", math.nan),
                        occupancy_ms=getattr(self, "occupancy_ms", math.nan))

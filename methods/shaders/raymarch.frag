@@ -7,6 +7,7 @@
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
 //   JITTER  0 = interval boundaries at t0 + k h, h = chord / u_steps; 1 = shifted back by a per-pixel hash
 //           in [0, 1) of h (one interval more)
+//   SPARSE  1 = temporal amortisation's frame: march one pixel per block (methods/shaders/temporal.frag resolves)
 //   SKIP    1 = at a sample in a coarse cell the occupancy grid marks empty, go on from the first interval whose
 //           sample lies past the cell (the samples between read density 0 exactly, which the march skips anyway)
 // A pass marches intervals u_first .. u_first + u_count - 1 and carries on from the state (radiance, T) of
@@ -27,6 +28,10 @@ uniform int u_first;              // the first interval this pass marches
 uniform int u_count;              // how many at most
 uniform bool u_has_prev;          // carry on from u_prev (radiance, T), else start at (0, 1)
 uniform sampler2D u_prev;
+#if SPARSE
+uniform int u_block;              // temporal amortisation: fragment (i, j) marches pixel (i, j) x u_block + u_offset
+uniform ivec2 u_offset;
+#endif
 out vec4 out_color;
 
 float pixel_hash(uvec2 p) {  // a 24-bit integer hash, as a float in [0, 1)
@@ -44,7 +49,12 @@ vec4 sun_transmittance(vec3 x) {  // .x, or one channel per octave
 }
 
 void main() {
-    vec2 ndc = gl_FragCoord.xy / u_resolution * 2.0 - 1.0;
+#if SPARSE
+    vec2 pixel = floor(gl_FragCoord.xy) * float(u_block) + vec2(u_offset) + 0.5;  // the same ray as a full frame's
+#else
+    vec2 pixel = gl_FragCoord.xy;
+#endif
+    vec2 ndc = pixel / u_resolution * 2.0 - 1.0;
     vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
     vec2 hit = box_hits_between(u_eye, w, u_occupied_lo, u_occupied_hi);
     float t0 = hit.x, t1 = hit.y;
@@ -53,7 +63,7 @@ void main() {
     vec3 radiance = state.rgb;
     float T = state.a;
 #if JITTER == 1
-    float jitter = pixel_hash(uvec2(gl_FragCoord.xy));
+    float jitter = pixel_hash(uvec2(pixel));
 #else
     float jitter = 0.0;
 #endif

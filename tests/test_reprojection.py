@@ -1,0 +1,152 @@
+"""The ray marcher's temporal amortisation (`temporal = reproject`, docs/design.md §9.4) in sequences: which pixels
+a frame marches, what the others take (the reprojected history, clamped where the scene changed; the fresh pixels
+interpolated where the history never saw the point), and that a still sequence converges to the full render.
+Expectations come from the full marcher's own image at the same frame: a fresh pixel is the same ray."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudbench.method import render, render_sequence
+from cloudbench.metrics import rel_l2
+from cloudbench.plugins import get_method
+from methods import gl
+from methods.raymarch import BLOCK_ORDER
+
+from .test_sequences import SMALL
+
+RAYMARCH = get_method("raymarch")
+FULL = {"steps": 48}
+CAMERA = "camera.position = [0.3, -4.0, 0.45]\n"
+
+
+def _sequence(tmp_path, keys0: str, keys1: str, frames: int, pixels: int = 32):
+    """The small cumulus (32^2 x 16 voxels) at `pixels` square, animated from keys0 to keys1."""
+    from cloudbench.scene import load_sequence
+
+    path = tmp_path / "moving.toml"
+    path.write_text(f"{SMALL.replace('resolution = [24, 24]', f'resolution = [{pixels}, {pixels}]')}\n"
+                    f"[animation]\nframes = {frames}\n[[animation.key]]\nframe = 0\n{keys0}\n"
+                    f"[[animation.key]]\nframe = {frames - 1}\n{keys1}\n")
+    seq = load_sequence(path)
+    return [seq.scene(i) for i in range(seq.frames)]
+
+
+def _amortised(scenes, frames=1, **params):
+    with gl.sharing():
+        return render_sequence(RAYMARCH, scenes, {**FULL, "temporal": "reproject", **params}, warmup=0, frames=frames)
+
+
+def _full(scenes):
+    return [render(RAYMARCH, s, FULL, warmup=0, frames=1) for s in scenes]
+
+
+def _fresh_mask(height: int, width: int, interleave: int, frame: int) -> np.ndarray:
+    """The pixels frame `frame` marches, as numpy rows (row 0 at the top; GL's y = 0 is the bottom)."""
+    n = int(round(np.sqrt(interleave)))
+    ox, oy = BLOCK_ORDER[n][frame % (n * n)]
+    x, y = np.meshgrid(np.arange(width), np.arange(height))
+    return ((x % n == ox) & (y % n == oy))[::-1]
+
+
+def _fresh_grid(image: np.ndarray, interleave: int, frame: int) -> tuple[np.ndarray, tuple[int, int], int]:
+    """The fresh pixels of `image` (a full render of the frame) at block coordinates, in GL's orientation."""
+    n = int(round(np.sqrt(interleave)))
+    ox, oy = BLOCK_ORDER[n][frame % (n * n)]
+    return image[::-1][oy::n, ox::n], (ox, oy), n
+
+
+def _interpolated(grid: np.ndarray, offset, n: int, x: int, y: int) -> np.ndarray:
+    """temporal.frag's fallback at GL pixel (x, y): the bilinear interpolation of the four fresh pixels around it."""
+    fx, fy = (x - offset[0]) / n, (y - offset[1]) / n
+    bx, by = int(np.floor(fx)), int(np.floor(fy))
+    tx, ty = fx - bx, fy - by
+
+    def at(i, j):
+        return grid[np.clip(j, 0, grid.shape[0] - 1), np.clip(i, 0, grid.shape[1] - 1)]
+
+    below = (1 - tx) * at(bx, by) + tx * at(bx + 1, by)
+    above = (1 - tx) * at(bx, by + 1) + tx * at(bx + 1, by + 1)
+    return (1 - ty) * below + ty * above
+
+
+@pytest.mark.parametrize("interleave", [4, 16])
+def test_a_still_sequence_is_the_full_render_at_every_frame(tmp_path, interleave):
+    """Nothing changes: each frame marches its pixels and keeps the rest as they were, so after the first (which
+    marches all) every frame is the full render, bit for bit; and the timed repeats of a frame march the same
+    pixels from the same history (3 timed frames give the image 1 gives)."""
+    scenes = _sequence(tmp_path, CAMERA, CAMERA, frames=5)
+    full = _full(scenes[:1])[0]
+    for sequence in (_amortised(scenes, interleave=interleave), _amortised(scenes, frames=3, interleave=interleave)):
+        for r in sequence:
+            assert np.array_equal(r.radiance, full.radiance) and np.array_equal(r.transmittance, full.transmittance)
+    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0] + [1.0 / interleave] * 4
+
+
+def test_the_pixels_a_frame_marches_are_the_full_renders(tmp_path):
+    """The camera moves; at each frame the pixels of that frame's place in the block order are the full marcher's
+    (the same rays), and the others are not all (they are reprojected)."""
+    scenes = _sequence(tmp_path, CAMERA, "camera.position = [0.9, -3.9, 0.5]\n", frames=4)
+    full, amortised = _full(scenes), _amortised(scenes, interleave=16)
+    for k in range(1, len(scenes)):
+        mask = _fresh_mask(*full[k].radiance.shape[:2], 16, k)
+        assert np.array_equal(amortised[k].radiance[mask], full[k].radiance[mask]), k
+        assert not np.array_equal(amortised[k].radiance[~mask], full[k].radiance[~mask]), k
+
+
+def test_history_is_rejected_where_the_reprojection_leaves_the_image(tmp_path):
+    """The camera turns in place (a pan of 6 degrees toward the cloud, which enters at the right edge): the points
+    along the new edge's rays were never in the previous image. There, every pixel is the interpolation of the
+    fresh pixels around it (computed here from the full render), not the history's edge."""
+    scenes = _sequence(tmp_path, CAMERA + "camera.look_at = [-1.5, 0.0, 0.0]\n",
+                       CAMERA + "camera.look_at = [-1.05, 0.0, 0.0]\n", frames=2)
+    # no clamp: it would pull a wrongly kept history toward the fresh pixels and hide the fault
+    full, amortised = _full(scenes), _amortised(scenes, interleave=4, history_clamp="none")
+    prev, cam = scenes[0].camera, scenes[1].camera
+    grid, offset, n = _fresh_grid(full[1].radiance, 4, 1)
+    out = amortised[1].radiance[::-1]  # GL's orientation: out[y, x]
+    rejected = seen = 0
+    for y in range(cam.height):
+        for x in range(cam.width):
+            w = _ray(cam, x, y)
+            z = w @ prev.forward
+            uv = 0.5 + 0.5 * np.array([w @ prev.right, w @ prev.true_up]) / (z * _scale(prev))
+            if (x - offset[0]) % n == 0 and (y - offset[1]) % n == 0 or (0.001 < uv).all() and (uv < 0.999).all():
+                continue  # marched, or seen before (the margin: float rounding at the image's edge)
+            if z > 0 and ((uv < 0) | (uv > 1)).any():
+                expected = _interpolated(grid, offset, n, x, y)
+                rejected += 1
+                seen += expected.max() > 0.01 * full[1].radiance.max()
+                assert np.allclose(out[y, x], expected, rtol=1e-5, atol=1e-7), (x, y)
+    assert rejected >= cam.height and seen >= 10  # a band along the edge, where the cloud comes into view
+
+
+def _scale(cam) -> np.ndarray:
+    tan_half = np.tan(np.radians(cam.fov) / 2)
+    return np.array([tan_half * cam.width / cam.height, tan_half])
+
+
+def _ray(cam, x: int, y: int) -> np.ndarray:
+    ndc = (np.array([x, y]) + 0.5) / np.array([cam.width, cam.height]) * 2 - 1
+    w = cam.forward + ndc[0] * _scale(cam)[0] * cam.right + ndc[1] * _scale(cam)[1] * cam.true_up
+    return w / np.linalg.norm(w)
+
+
+def test_after_a_jump_cut_the_clamp_bounds_every_pixel_by_its_fresh_neighbours(tmp_path):
+    """The camera jumps to the cloud's other side: the history shows another view. With the clamp every pixel
+    lies in the range of the 4 x 4 fresh pixels around it, and the frame is nearer the full render than without
+    the clamp. Only a little: 1.24 against 1.35 rel-L2 at 64x64 and interleave 16 (measured), a 16-pixel
+    neighbourhood spans both cloud and sky, so the cut's ghost stays (what the animation experiment measures)."""
+    scenes = _sequence(tmp_path, CAMERA, "camera.position = [-2.5, 3.0, 0.9]\n", frames=2, pixels=64)
+    full = _full(scenes)
+    clamped, free = (_amortised(scenes, interleave=16, history_clamp=c)[1] for c in ("minmax", "none"))
+    grid, offset, n = _fresh_grid(full[1].radiance, 16, 1)
+    out = clamped.radiance[::-1]
+    for y in range(full[1].radiance.shape[0]):
+        for x in range(full[1].radiance.shape[1]):
+            bx, by = int(np.floor((x - offset[0]) / n)), int(np.floor((y - offset[1]) / n))
+            ring = grid[np.clip(np.arange(by - 1, by + 3), 0, grid.shape[0] - 1)][
+                :, np.clip(np.arange(bx - 1, bx + 3), 0, grid.shape[1] - 1)].reshape(-1, 3)
+            assert (out[y, x] >= ring.min(0) - 1e-6).all() and (out[y, x] <= ring.max(0) + 1e-6).all(), (x, y)
+    assert rel_l2(clamped.radiance, full[1].radiance) < rel_l2(free.radiance, full[1].radiance)
