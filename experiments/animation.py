@@ -1,6 +1,7 @@
-"""Clouds that move (docs/design.md §16): three sequences of the cumulus, every real-time method and the cached
-variants, which pay their rebuilds in the frames whose sun or cloud changed, each frame scored against the
-quadrature of that frame.
+"""Clouds that move (docs/design.md §16): four sequences of the cumulus, every real-time method, the cached
+variants, which pay their rebuilds in the frames whose sun or cloud changed, and the ray marcher amortised over
+frames (a quarter or a sixteenth of its pixels marched each frame, the rest reprojected: §9), each frame scored
+against the quadrature of that frame.
 
 - `orbit`: the camera circles the cloud under a fixed sun, through the SVS case switch (v . l = 0, where svs and
   half_angle turn their compositing order around). At 15 degrees a frame its largest jump is the slicing
@@ -10,9 +11,11 @@ quadrature of that frame.
 - `sun_sweep`: the sun climbs from 7 to 77 degrees above the horizon under a fixed view: every frame invalidates
   a cached shadow or light volume;
 - `evolving`: the cumulus evolves in time (`volume.time`) under a fixed view and sun: every frame uploads a new
-  density and invalidates every cache.
+  density and invalidates every cache;
+- `cut`: the shipped view, then from half the frames on the cloud's far side: a jump cut, after which what a
+  renderer keeps from earlier frames is wrong (the amortised marcher's ghosting).
 
-Mitsuba renders every frame of the three at quick size, in both runs: the ground truth the quadrature must agree
+Mitsuba renders every frame of the four at quick size, in both runs: the ground truth the quadrature must agree
 with, frame by frame, to within the path tracer's own noise (the verdict).
 """
 
@@ -37,6 +40,10 @@ RADIUS, HEIGHT = 4.03, 0.45  # the scene's camera distance from the box's centre
 ORBIT_FROM, ORBIT_TO = -100.0, -175.0
 SUN_LOW, SUN_HIGH = [0.9, -0.35, 0.12], [0.2, -0.1, 0.97]
 EVOLVE_TO = 2.0  # volume.time at the last frame of `evolving`
+# `cut`: the shipped view, then at half the frames a jump to the cloud's far side (azimuth CUT_TO), held: what a
+# renderer that keeps state across frames (temporal amortisation) shows right after a sudden change
+CUT_TO = 80.0
+GHOST_FRAMES = 4  # the frames from the cut on whose mean error is the ghosting
 
 
 def frames(quick: bool) -> int:
@@ -102,8 +109,17 @@ def sequences(quick: bool) -> dict[str, list[str]]:
     orbit = [{"frame": i, "camera.position": orbit_position(a)} for i, a in enumerate(azimuths)]
     sweep = [{"frame": 0, "sun.direction": SUN_LOW}, {"frame": n - 1, "sun.direction": SUN_HIGH}]
     evolve = [{"frame": 0, "volume.time": 0.0}, {"frame": n - 1, "volume.time": EVOLVE_TO}]
+    c = cut_frame(quick)
+    before, after = orbit_position(ORBIT_FROM), orbit_position(CUT_TO)
+    cut = [{"frame": 0, "camera.position": before}, {"frame": c - 1, "camera.position": before},
+           {"frame": c, "camera.position": after}, {"frame": n - 1, "camera.position": after}]
     return {name: [f"animation.frames={n}", f"animation.key={_keys(keys)}"]
-            for name, keys in (("orbit", orbit), ("sun_sweep", sweep), ("evolving", evolve))}
+            for name, keys in (("orbit", orbit), ("sun_sweep", sweep), ("evolving", evolve), ("cut", cut))}
+
+
+def cut_frame(quick: bool) -> int:
+    """The first frame of `cut` seen from the far side."""
+    return frames(quick) // 2
 
 
 def variants() -> list[tuple[str, dict]]:
@@ -112,6 +128,8 @@ def variants() -> list[tuple[str, dict]]:
     out = [(m, {}) for m in realtime_methods()]
     out.append(("behrens_ratering", {"cache_shadow_volume": True}))
     out += [("raymarch", {"shadow": "volume"}), ("raymarch", {"shadow": "volume", "cache_shadow_volume": True})]
+    # temporal amortisation as engines ship it: a quarter and a sixteenth of the pixels marched each frame
+    out += [("raymarch", {"temporal": "reproject", "interleave": n}) for n in (4, 16)]
     return out
 
 
@@ -221,6 +239,23 @@ def _summary(t):
     later = t[t["frame"] > 0].groupby(["sequence", "variant"])
     out = out.join(later.agg(mean_frame_cost_ms=("frame_cost_ms", "mean"), mean_update_ms=("update_ms", "mean")))
     return out.reset_index()
+
+
+def ghosting(t, quick: bool):
+    """On `cut`, per variant: the mean rel-L2 of the GHOST_FRAMES frames from the cut on (what a renderer that
+    keeps history shows after a sudden change) beside the mean of the frames before it."""
+    import pandas as pd
+
+    s = t[t["sequence"] == "cut"]
+    c = cut_frame(quick)
+    rows = []
+    for variant, g in s.groupby("variant", sort=True):
+        after = g[(g["frame"] >= c) & (g["frame"] < c + GHOST_FRAMES)]
+        rows.append({"variant": variant, "before_cut_rel_l2": float(g[g["frame"] < c]["rel_l2"].mean()),
+                     "ghost_rel_l2": float(after["rel_l2"].mean()), "ghost_frames": len(after),
+                     "cut_frame_rel_l2": float(g[g["frame"] == c]["rel_l2"].mean())})
+    return pd.DataFrame(rows, columns=["variant", "before_cut_rel_l2", "ghost_rel_l2", "ghost_frames",
+                                       "cut_frame_rel_l2"])
 
 
 # each cached variant and its uncached twin, by their series labels (Method.label)
@@ -397,6 +432,16 @@ def report(table, out, quick):
                   f"frames, `pooled_ratio` = sqrt(sum rel_l2^2 / sum noise^2) and the bias it implies, "
                   f"`bias_estimate` = sqrt(mean(rel_l2^2 - noise^2)), 0 where the noise explains it all. Its "
                   f"temporal error is its noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]
+    ghost = ghosting(realtime(t), quick)
+    if len(ghost):
+        lines += [f"The jump cut (`cut`: the camera jumps to the cloud's far side at frame {cut_frame(quick)}): each "
+                  f"variant's mean rel-L2 before it, at the cut's frame, and over the {GHOST_FRAMES} frames from it "
+                  "on (`ghost_rel_l2`: a renderer that keeps history across frames shows the old view there).", "",
+                  markdown(ghost), ""]
+    lines += [figure(out / "animation_error_vs_cost.png", lambda fig, ax: _error_vs_cost(ax, summary)), "",
+              "Mean error per frame against mean frame cost, per sequence: every variant, the ray marcher's full "
+              "and amortised frames joined (each amortised frame marches a quarter or a sixteenth of the pixels "
+              "and reprojects the rest).", ""]
     paid = cache_payment(t)
     if paid:
         lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "
@@ -404,6 +449,26 @@ def report(table, out, quick):
                   "(`paid`, to within the uncached frames' timing spread):", "",
                   markdown(pd.DataFrame(paid)), ""]
     return lines
+
+
+AMORTISED = ("raymarch", "raymarch (reproject 1/4)", "raymarch (reproject 1/16)")  # joined, in this order
+
+
+def _error_vs_cost(ax, summary) -> None:
+    for k, (name, g) in enumerate(summary.groupby("sequence", sort=False)):
+        colour = f"C{k}"
+        ax.scatter(g["mean_frame_cost_ms"], g["mean_rel_l2"], color=colour, s=12, label=name)
+        line = g.set_index("variant").reindex([v for v in AMORTISED if v in set(g["variant"])])
+        ax.plot(line["mean_frame_cost_ms"], line["mean_rel_l2"], color=colour, lw=1)
+        for _, r in g[g["variant"].isin(AMORTISED)].iterrows():
+            ax.annotate(r["variant"].replace("raymarch", "rm"), (r["mean_frame_cost_ms"], r["mean_rel_l2"]),
+                        fontsize=5)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("mean frame cost, update included [ms]")
+    ax.set_ylabel("mean relative L2 error per frame")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
 
 
 def headline(table) -> str:

@@ -111,7 +111,7 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             extras.append("skip")
         if params.get("temporal", "none") != "none":
             clamp = "" if params.get("history_clamp", "minmax") == "minmax" else ", no clamp"
-            extras.append(f"reproject 1/{params.get('interleave', 16)}{clamp}")
+            extras.append(f"reproject 1/{int(params.get('interleave', 16))}{clamp}")
         return (f"{cls.name} ({', '.join(extras)})" if extras else cls.name) + octave_label(params)
 
     def skips(self) -> bool:

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from cloudbench.method import render, render_sequence
+from cloudbench.methods import gl
+from cloudbench.methods.raymarch import BLOCK_ORDER
 from cloudbench.metrics import rel_l2
 from cloudbench.plugins import get_method
-from methods import gl
-from methods.raymarch import BLOCK_ORDER
 
 from .test_sequences import SMALL
 

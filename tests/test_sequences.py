@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from cloudbench.errors import Refused
@@ -311,6 +312,25 @@ def test_the_animation_sequences_cross_the_switch_sweep_the_sun_and_evolve_the_c
     assert elevation[0] < 10 and elevation[-1] > 70 and np.all(np.diff(elevation) > 0)
     evolving = seqs["evolving"]
     assert all(changes(evolving.scene(i), evolving.scene(i + 1)) == {"volume"} for i in range(evolving.frames - 1))
+    # the jump cut: the camera still, one jump into the cut's frame, still again; the far side seen after it
+    cut = [seqs["cut"].scene(i) for i in range(seqs["cut"].frames)]
+    moves = [i + 1 for i, (a, b) in enumerate(zip(cut, cut[1:])) if changes(a, b)]
+    assert moves == [animation.cut_frame(True)] and changes(cut[0], cut[-1]) == {"camera"}
+    assert float(cut[0].camera.forward @ cut[-1].camera.forward) < 0  # a view from the other side
+
+
+def test_the_ghosting_table_is_the_mean_error_of_the_frames_from_the_cut_on():
+    """`ghosting` on rows written here: frames 0-2 before the cut (quick: frame 3), 3-5 after, errors chosen so
+    each column is a different mean."""
+    from cloudbench.experiments import animation
+
+    rows = [{"sequence": "cut", "variant": "v", "frame": f, "rel_l2": e}
+            for f, e in enumerate([0.01, 0.02, 0.03, 0.5, 0.3, 0.1])]
+    rows.append({"sequence": "orbit", "variant": "v", "frame": 3, "rel_l2": 9.0})  # another sequence: not read
+    g = animation.ghosting(pd.DataFrame(rows), quick=True).iloc[0]
+    assert animation.cut_frame(True) == 3 and animation.GHOST_FRAMES == 4
+    assert (g["before_cut_rel_l2"], g["cut_frame_rel_l2"], g["ghost_frames"]) == (pytest.approx(0.02), 0.5, 3)
+    assert g["ghost_rel_l2"] == pytest.approx(0.3)
 
 
 def test_the_popping_gates_orbit_switches_case_at_the_frame_it_gates():
