@@ -78,6 +78,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
               choices=("none", "occupancy")),
         Param("skip_cell", int, 8, "occupancy: voxels per side of a coarse cell", lo=1, hi=256,
               applies=("skip", ("occupancy",))),
+        Param("placement", str, "chord", "what the view march's steps cut: the ray's chord through the occupied box, "
+              "or its occupied length (the parts in occupied coarse cells of the occupancy grid, joined: the empty "
+              "cells between add nothing, so the same steps fall closer together where the cloud is)",
+              choices=("chord", "occupied")),
         Param("temporal", str, "none", "temporal amortisation in a sequence: none, or reproject (each frame after the "
               "first marches one pixel of each block, `interleave` pixels, in a fixed order; the others take the "
               "previous frame's image reprojected to the cloud's front, clamped to the fresh pixels around them "
@@ -109,6 +113,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             extras.append("jitter")
         if params.get("skip", "none") != "none":
             extras.append("skip")
+        if params.get("placement", "chord") != "chord":
+            extras.append("occupied steps")
         if params.get("temporal", "none") != "none":
             clamp = "" if params.get("history_clamp", "minmax") == "minmax" else ", no clamp"
             extras.append(f"reproject 1/{int(params.get('interleave', 16))}{clamp}")
@@ -120,9 +126,17 @@ class Raymarch(ShadowVolumeCache, GLMethod):
     def amortises(self) -> bool:
         return self.p["temporal"] == "reproject"
 
+    def places(self) -> bool:
+        return self.p["placement"] == "occupied"
+
     def needs_occupancy(self) -> bool:
-        """The grid serves the marches' skipping and the temporal resolve's front depth."""
-        return self.skips() or self.amortises()
+        """The grid serves the marches' skipping, the view march's placement and the temporal resolve's front
+        depth."""
+        return self.skips() or self.places() or self.amortises()
+
+    def march_defines(self, use_volume: bool, **extra) -> dict:
+        return self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=self.skips(),
+                            PLACEMENT=self.places(), OCCUPANCY=self.needs_occupancy(), **extra)
 
     def block(self) -> int:
         return int(round(math.sqrt(self.p["interleave"])))
@@ -146,12 +160,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         The images are kept across updates (their size stays): they are the history."""
         cam = self.scene.camera
         sparse = self.make_program("march_sparse", "fullscreen.vert", "raymarch.frag",
-                                   self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=self.skips(),
-                                                SPARSE=True))
+                                   self.march_defines(use_volume, SPARSE=True))
         self.set_common_uniforms(sparse)
-        gl.set_uniforms(sparse, **camera_uniforms, **march_uniforms, u_block=self.block())
-        if self.skips():
-            gl.set_uniforms(sparse, **self.occupancy_uniforms())
+        gl.set_uniforms(sparse, **camera_uniforms, **march_uniforms, **self.occupancy_uniforms(),
+                        u_block=self.block())
         resolve = self.make_program("resolve", "fullscreen.vert", "temporal.frag", self.defines(SKIP=True))
         self.set_common_uniforms(resolve)
         gl.set_uniforms(resolve, **camera_uniforms, **self.occupancy_uniforms(),
@@ -263,7 +275,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             return [(0, intervals)]
         marches_sun = self.scene.sun is not None and not self.uses_volume()
         per_interval = 1 + (self.p["light_steps"] + 1 if marches_sun else 0)
-        per_pass = max(1, (limit - 16) // per_interval)  # 16: the view loop's own exit test, with room
+        # placement walks the grid's cells twice a pass (the occupied length, then the cursor), each walk at most
+        # the cells across the grid plus its exit tests
+        walks = 2 * (sum(self.occupancy_dims()) + 4) if self.places() else 0
+        per_pass = max(1, (limit - 16 - walks) // per_interval)  # 16: the view loop's own exit test, with room
         return [(first, min(per_pass, intervals - first)) for first in range(0, intervals, per_pass)]
 
     def setup(self):
@@ -271,12 +286,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         s, cam = self.scene, self.scene.camera
         use_volume = self.uses_volume()
         skip = self.skips()
-        march = self.make_program("march", "fullscreen.vert", "raymarch.frag",
-                                  self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=skip))
+        march = self.make_program("march", "fullscreen.vert", "raymarch.frag", self.march_defines(use_volume))
         self.set_common_uniforms(march)
-        if skip:
-            gl.set_uniforms(march, **self.occupancy_uniforms())
         if self.needs_occupancy():
+            gl.set_uniforms(march, **self.occupancy_uniforms())
             self.occupancy = self.allocate("occupancy", lambda: self.ctx.texture3d(self.occupancy_dims(), 1,
                                                                                   dtype="f4"))
             if not self.cache_valid("occupancy"):  # an update that changed the density builds it again
@@ -351,7 +364,7 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.volume.use(0)
         if self.uses_volume():
             self.light_volume.use(1)
-        if self.skips():
+        if self.needs_occupancy():
             self.occupancy.use(OCCUPANCY_UNIT)
         vao = self.vertex_array(march)
         import moderngl

@@ -226,3 +226,39 @@ def test_a_cell_wrongly_marked_empty_changes_the_image(holes, monkeypatch):
     monkeypatch.setattr(RAYMARCH, "build_occupancy", wrong)
     skipped = _march(holes, skip="occupancy")
     assert np.abs(skipped.radiance - plain.radiance).max() > 0.01 * float(plain.radiance.max())
+
+
+@pytest.fixture(scope="module")
+def small_clouds():
+    out = {}
+    for name in ("cumulus", "cumulus_vdb"):
+        scene = load_scene(name, ["camera.resolution=[32,32]"])
+        out[name] = scene, reference_for(scene, "reference", {"error_estimate": False})
+    return out
+
+
+def test_steps_placed_on_the_occupied_length_do_better_at_equal_steps_and_converge(small_clouds):
+    """placement = occupied cuts the occupied length (the chord's parts in occupied cells, joined) instead of the
+    chord: the empty cells between add nothing, so leaving them out changes only where the samples fall. At 64
+    steps (32 light) cumulus is 1.03% from the quadrature against 1.27% on the chord, the OpenVDB cloud 0.55% against
+    0.85%; refined to 800 x 128, 1.4e-4 like the chord's (measured, 32x32). The bounds sit between those ratios
+    (0.81, 0.64) and a plant's that cut the whole chord but mapped it onto the occupied segments (0.90, 0.85)."""
+    for name, bound in (("cumulus", 0.86), ("cumulus_vdb", 0.75)):
+        scene, ref = small_clouds[name]
+        chord, occupied = (rel_l2(_march(scene, steps=64, placement=p).radiance, ref.radiance)
+                           for p in ("chord", "occupied"))
+        assert occupied < bound * chord, (name, occupied, chord)
+    scene, ref = small_clouds["cumulus_vdb"]
+    assert rel_l2(_march(scene, steps=800, light_steps=128, placement="occupied").radiance, ref.radiance) < 3e-4
+
+
+def test_placed_steps_split_into_passes_are_the_one_pass_image(small_clouds, monkeypatch):
+    """Each pass of a split march finds its first sample's occupied segment again from the ray's start (the cursor
+    is not carried between passes): 20-interval passes give the one-pass image to float rounding."""
+    scene, _ = small_clouds["cumulus_vdb"]
+    params = {"steps": 100, "placement": "occupied", "jitter": "hash"}
+    one = _march(scene, **params)
+    monkeypatch.setattr(RAYMARCH, "march_passes", _passes_of(20))
+    split = _march(scene, **params)
+    assert split.stats["march_passes"] == 6
+    assert np.allclose(split.radiance, one.radiance, rtol=1e-5, atol=1e-7)

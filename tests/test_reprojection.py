@@ -1,4 +1,4 @@
-"""The ray marcher's temporal amortisation (`temporal = reproject`, docs/design.md §9.4) in sequences: which pixels
+"""The ray marcher's temporal amortisation (`temporal = reproject`, docs/design.md §9) in sequences: which pixels
 a frame marches, what the others take (the reprojected history, clamped where the scene changed; the fresh pixels
 interpolated where the history never saw the point), and that a still sequence converges to the full render.
 Expectations come from the full marcher's own image at the same frame: a fresh pixel is the same ray."""

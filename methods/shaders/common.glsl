@@ -15,10 +15,15 @@
 //                FETCH2D, LOAD3D or TEXEL2D is counted, and a wrapper main adds the counts to cost_counts
 //   FLOOR        the fill-rate floor variant: the shader does only its fetches and writes
 
-//   SKIP         empty-space skipping (the ray marcher, docs/design.md §9.3): marches jump over coarse cells the
+//   SKIP         empty-space skipping (the ray marcher, docs/design.md §9): marches jump over coarse cells the
 //                occupancy grid u_occupancy marks empty, to the first of their samples past the cell
+//   OCCUPANCY    the occupancy grid's uniforms and walk without SKIP's jumps (the march's step placement, the
+//                temporal resolve's front depth)
 #ifndef SKIP
 #define SKIP 0
+#endif
+#ifndef OCCUPANCY
+#define OCCUPANCY 0
 #endif
 
 #if COUNT_FETCHES
@@ -159,7 +164,7 @@ vec2 box_hits(vec3 o, vec3 d) {
     return box_hits_between(o, d, u_box_min, u_box_min + u_box_size);
 }
 
-#if SKIP
+#if SKIP || OCCUPANCY
 uniform sampler3D u_occupancy;    // per coarse cell, the largest density a sample in it can read (occupancy.comp)
 uniform ivec3 u_occupancy_dims;
 uniform vec3 u_occupancy_cell;    // world size of a coarse cell
@@ -171,6 +176,18 @@ float empty_run(vec3 o, vec3 d) {
     if (TEXEL3D(u_occupancy, c).r > 0.0) return -1.0;
     vec3 lo = u_box_min + vec3(c) * u_occupancy_cell;
     return box_hits_between(o, d, lo, lo + u_occupancy_cell).y;
+}
+
+// Where the segment of o + t w from t leaves the coarse cell it enters at t (at most t1), and whether that cell is
+// occupied. The point is taken a hair past t, into the cell the ray enters there (1e-4 of a cell: tens of float
+// steps of t at the distances of a scene, so the point is never rounded back onto the face it crossed).
+float segment_end(vec3 o, vec3 w, float t, float t1, out bool occupied) {
+    float nudge = 1e-4 * min(min(u_occupancy_cell.x, u_occupancy_cell.y), u_occupancy_cell.z);
+    vec3 x = o + (t + nudge) * w;
+    ivec3 c = clamp(ivec3(floor((x - u_box_min) / u_occupancy_cell)), ivec3(0), u_occupancy_dims - 1);
+    occupied = TEXEL3D(u_occupancy, c).r > 0.0;
+    vec3 lo = u_box_min + vec3(c) * u_occupancy_cell;
+    return min(t + nudge + box_hits_between(x, w, lo, lo + u_occupancy_cell).y, t1);
 }
 #endif
 

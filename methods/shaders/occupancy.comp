@@ -1,4 +1,4 @@
-// The ray marcher's occupancy grid (docs/design.md §9.3): per coarse cell of u_cell^3 voxels, the largest density
+// The ray marcher's occupancy grid (docs/design.md §9): per coarse cell of u_cell^3 voxels, the largest density
 // any point of the cell can read. A trilinear fetch at a point whose texel coordinate lies in [c B, (c + 1) B)
 // reads voxels floor(u - 1/2) and the next, so the cell's footprint is voxels c B - 1 .. (c + 1) B on each axis
 // (clamped to the grid, as CLAMP_TO_EDGE clamps): where this maximum is 0, every sample in the cell is exactly 0.

@@ -7,6 +7,9 @@
 //               the sun; 1 = the light-transmittance volume u_light_volume, read trilinearly
 //   JITTER  0 = interval boundaries at t0 + k h, h = chord / u_steps; 1 = shifted back by a per-pixel hash
 //           in [0, 1) of h (one interval more)
+//   PLACEMENT  1 = the u_steps intervals cut the ray's occupied length (the parts of its chord in occupied coarse
+//           cells, joined), not its chord: the empty cells between are left out (they add nothing), so the
+//           budget goes where the cloud is; a sample's position maps back along the occupied segments
 //   SPARSE  1 = temporal amortisation's frame: march one pixel per block (methods/shaders/temporal.frag resolves)
 //   SKIP    1 = at a sample in a coarse cell the occupancy grid marks empty, go on from the first interval whose
 //           sample lies past the cell (the samples between read density 0 exactly, which the march skips anyway)
@@ -58,7 +61,24 @@ void main() {
     vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
     vec2 hit = box_hits_between(u_eye, w, u_occupied_lo, u_occupied_hi);
     float t0 = hit.x, t1 = hit.y;
-    float h = (t1 - t0) / float(u_steps);  // world units, this ray's own
+#if PLACEMENT
+    // s: length along the ray counted in occupied cells only; [0, span] is what the intervals cut
+    int walk = u_occupancy_dims.x + u_occupancy_dims.y + u_occupancy_dims.z + 3;
+    float span = 0.0;
+    bool occupied;
+    for (float t = t0, i = 0.0; i < float(walk) && t < t1; i += 1.0) {
+        float e = segment_end(u_eye, w, t, t1, occupied);
+        span += occupied ? e - t : 0.0;
+        t = e;
+    }
+    // the cursor: the segment [seg_t, seg_end) of the ray, starting at occupied length seg_s
+    float seg_t = t0, seg_s = 0.0;
+    float seg_end = t1 > t0 ? segment_end(u_eye, w, t0, t1, occupied) : t1;
+    bool seg_occupied = occupied;
+#else
+    float span = t1 - t0;
+#endif
+    float h = span / float(u_steps);  // world units, this ray's own
     vec4 state = u_has_prev ? TEXEL2D(u_prev, ivec2(gl_FragCoord.xy)) : vec4(0.0, 0.0, 0.0, 1.0);
     vec3 radiance = state.rgb;
     float T = state.a;
@@ -67,10 +87,28 @@ void main() {
 #else
     float jitter = 0.0;
 #endif
-    int n = t1 > t0 ? u_steps + int(jitter > 0.0) : 0;
+    int n = t1 > t0 && span > 0.0 ? u_steps + int(jitter > 0.0) : 0;
     n = T < u_min_transmittance ? 0 : min(n, u_first + u_count);  // an earlier pass may have stopped the ray
     float cos_theta = dot(w, u_sun);
     for (int k = u_first; k < n; ++k) {
+#if PLACEMENT
+        float a = max(0.0, (float(k) - jitter) * h);  // in occupied length
+        float b = min(span, (float(k) + 1.0 - jitter) * h);
+        float dt = b - a;
+        if (dt <= 0.0) continue;
+#if INTEGRATION == 2
+        float s = 0.5 * (a + b);
+#else
+        float s = a;
+#endif
+        // move the cursor to the occupied segment holding s (segments only ahead: s grows with k)
+        for (int i = 0; i < walk && !(seg_occupied && s < seg_s + (seg_end - seg_t)) && seg_t < t1; ++i) {
+            seg_s += seg_occupied ? seg_end - seg_t : 0.0;
+            seg_t = seg_end;
+            seg_end = segment_end(u_eye, w, seg_t, t1, seg_occupied);
+        }
+        vec3 x = u_eye + min(seg_t + (s - seg_s), t1) * w;
+#else
         float a = max(t0, t0 + (float(k) - jitter) * h);
         float b = min(t1, t0 + (float(k) + 1.0 - jitter) * h);
         float dt = b - a;
@@ -80,9 +118,10 @@ void main() {
 #else
         vec3 x = u_eye + a * w;
 #endif
+#endif
         float sigma = sigma_t(x);
         if (sigma <= 0.0) {  // vacuum: nothing attenuates, nothing scatters, no sun march (exact)
-#if SKIP
+#if SKIP && !PLACEMENT
             // and where the sample's whole coarse cell is empty, go on from the least k' whose unclipped sample
             // t0 + (k' + o - jitter) h is at or past the cell's exit (o = 1/2 for the midpoint, 0 for the start):
             // the intervals between have their samples in [x, exit), inside the cell

@@ -1,4 +1,4 @@
-// Temporal amortisation's resolve (docs/design.md §9.4): each frame after a sequence's first marches one pixel of
+// Temporal amortisation's resolve (docs/design.md §9): each frame after a sequence's first marches one pixel of
 // each u_block x u_block block (u_offset within it, in a fixed order over the frames) into u_fresh, at block
 // coordinates; every other pixel takes the previous frame's resolved image, reprojected with the camera's motion
 // to where the cloud's front (the first occupied coarse cell along the pixel's ray) was seen, and, where the scene
