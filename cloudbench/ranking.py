@@ -180,7 +180,7 @@ def _left_out(table: pd.DataFrame, cost: str, sun: str) -> str:
     return "no valid trial (" + ", ".join(f"{n} {why}" for why, n in counts if n) + ")"
 
 
-RETIME = "retime_of"  # a row that re-measures the trial of this number in its study: no candidate of its own
+RETIME = "retime_of"  # a row that re-measures the row of this cell key: no candidate of its own
 
 
 def retimes(table: pd.DataFrame) -> pd.Series:
@@ -192,26 +192,13 @@ def retimes(table: pd.DataFrame) -> pd.Series:
 
 
 def _retimed_costs(table: pd.DataFrame, cost: str) -> dict:
-    """(study, trial) -> the valid re-measured costs of that trial, from the `retime_of` rows."""
+    """cell key -> the valid re-measured costs of that row, from the `retime_of` rows."""
     again = table[retimes(table)]
     again = again[valid_rows(again, cost)] if len(again) else again
     out: dict = {}
-    for _, r in again.iterrows():
-        out.setdefault((_plain(r.get("study")), _plain(r[RETIME])), []).append(float(r[cost]))
+    for key, value in zip(again[RETIME], again[cost]) if len(again) else ():
+        out.setdefault(str(key), []).append(float(value))
     return out
-
-
-def _no_dearer_when_looser(rows: list[dict]) -> None:
-    """One (scene, method)'s rows of `cheapest`, made monotone: a configuration that reaches a stricter target
-    reaches every looser one, so where its (re-timed) cost is below the looser target's winner's, it is the
-    looser target's winner too. Without re-timings the search costs are monotone already."""
-    best = None
-    for row in sorted(rows, key=lambda r: r["target"]):
-        if row["reached"] and best is not None and best["cost"] < row["cost"]:
-            row.update({k: best[k] for k in ("cost", "search_cost", "retimed", ERROR, "params", "resolved", "config",
-                                              "study", "trial")})
-        if row["reached"] and (best is None or row["cost"] < best["cost"]):
-            best = row
 
 
 def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: str = "static") -> pd.DataFrame:
@@ -223,9 +210,11 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
     Every method that has a row anywhere in the table gets a row on every scene at every target: one that never
     reaches the target has `reached` False and an infinite cost, `best_rel_l2` its lowest error there (NaN when
     it has no competing trial) and `why` says which.
-    A winner re-measured after the search (rows `retime_of` its trial, `retimes`) is costed at the median of
-    those measurements, `search_cost` keeping the one it won on: the least of many noisy timings is biased low
-    (the winner's curse), an independent timing of the configuration chosen is not. `retimed` counts them."""
+    A winner re-measured after the search (rows `retime_of` its cell key, `retimes`) is costed at the median of
+    those measurements, `search_cost` keeping the one it was chosen on: the least of many noisy timings is biased
+    low (the winner's curse), independent timings of the configuration chosen are not. The choice itself stays on
+    the search costs, so each target's cost is its own winner's re-timing: a stricter target's winner may re-time
+    below a looser one's (choosing by the re-timings would select on their noise again). `retimed` counts them."""
     targets = tuple(targets)
     _check(table, cost, sun, targets)
     table = table.reset_index(drop=True)  # a table concatenated from several may repeat index labels
@@ -248,26 +237,26 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                 row = {"scene": scene, "target": float(target), "method": method, "sun": sun, "cost_column": cost,
                        "reached": bool(len(at)), "cost": math.inf, ERROR: math.nan, "study": None, "trial": None,
                        "config": "", "params": {}, f"best_{ERROR}": best, "trials": len(g), "why": "",
-                       "search_cost": math.inf, "retimed": 0, "resolved": {}}
+                       "search_cost": math.inf, "retimed": 0, "resolved": {}, "cell_key": None}
                 if len(at):
                     win = g.iloc[at[0]]
                     params = configuration(win)
                     study, trial = _plain(win.get("study")), _plain(win.get("trial", win.name))
-                    timings = again.get((study, trial), [])
+                    key = win.get("cell_key")
+                    timings = again.get(str(key), []) if not _unset(key) else []
                     row.update({"cost": float(np.median(timings)) if timings else float(win[cost]),
                                 "search_cost": float(win[cost]), "retimed": len(timings), ERROR: float(win[ERROR]),
                                 "params": params, "resolved": resolved_values(win, params),
                                 "config": configuration_text(params, turned[method] or None,
                                                              resolved_values(win, params)),
-                                "study": study, "trial": trial})
+                                "study": study, "trial": trial, "cell_key": None if _unset(key) else key})
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"
                 else:
                     row["why"] = _left_out(every.get((scene, method), table.iloc[:0]), cost, sun)
                 rows.append(row)
-            _no_dearer_when_looser(rows[len(rows) - len(targets):])
     out = pd.DataFrame(rows)
-    for column in ("study", "trial"):  # ids as given (ints or text), never floats padded with NaN
+    for column in ("study", "trial", "cell_key"):  # ids as given (ints or text), never floats padded with NaN
         out[column] = pd.Series([row[column] for row in rows], index=out.index, dtype=object)
     return out
 

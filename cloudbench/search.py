@@ -107,6 +107,22 @@ def suggest(trial, method_cls) -> dict:
     return out
 
 
+def check_transports(study: Study, cls) -> None:
+    """Before anything renders: no value of a choice knob may change the light transport the study is scored for
+    (`check_transport` checks each trial too, for a range knob that does)."""
+    default = cls.transport(cls.resolve_params({}))
+    for p in cls.knobs():
+        for value in p.search_choices() or ():
+            try:
+                here = cls.transport(cls.resolve_params({p.name: value}))
+            except ParameterError:  # a knob that applies only under a mode not set by default
+                continue
+            if here != default:
+                raise ParameterError(f"study {study.name}: knob {p.name} = {value!r} models {here} scattering, the "
+                                     f"method at its defaults {default}: a knob must not change what a study is "
+                                     f"scored against (declare no search on it, or register a variant that pins it)")
+
+
 def check_transport(search: _Search, params: dict) -> None:
     """A study scores every trial against one reference, chosen by the light transport of the method at its
     defaults (`Method.transport`): a knob that changes the transport would score some trials against the wrong
@@ -206,6 +222,7 @@ def _start(study: Study) -> _Search:
     from cloudbench.runner import Frames, load_frames
 
     scene = load_frames(study.scene, list(study.overrides))
+    check_transports(study, plugins.get_method(study.method))
     if isinstance(scene, Frames):
         raise ParameterError(f"study {study.name}: scene {study.scene!r} is animated ({len(scene)} frames); a "
                              f"search scores static scenes")
@@ -245,14 +262,20 @@ def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tupl
     return trial_cell(study, method_cls, twin, trial, {"study": f"{study.name} [per frame]", "twin_of": trial})
 
 
-def winners(table: pd.DataFrame, changing: tuple = ()) -> list[tuple[str, int]]:
-    """(study, trial) of every configuration a ranking of this table names cheapest to some error target
-    (`ranking.cheapest` by each row's study objective): with a static sun over the searched trials, and where the
-    sun is among the `changing` parts with a moving sun over the per-frame twins too. In table order."""
+RETIME_REPETITIONS = 3  # re-timings of each winner and control, in separate sweeps (interleaved in a shuffled order)
+RETIME_SEED = 0
+
+
+def winners(table: pd.DataFrame, keys, changing: tuple = ()) -> list[str]:
+    """The cell keys, among `keys` (this run's trials and twins), of every configuration a ranking of those rows
+    names cheapest to some error target (`ranking.cheapest` by each row's study objective): with a static sun over
+    the searched trials, and where the sun is among the `changing` parts with a moving sun over the per-frame
+    twins too. In table order."""
     from cloudbench import ranking
 
-    rows = table[table["study"].notna() & ~ranking.retimes(table)] if "study" in table else table.iloc[:0]
-    if not len(rows):
+    keys = set(keys)
+    rows = table[table["cell_key"].isin(keys) & ~ranking.retimes(table)] if "cell_key" in table else table.iloc[:0]
+    if ranking.ERROR not in rows:  # every trial refused: nothing won
         return []
     chosen = set()
     for objective, g in rows.groupby("objective", sort=True):
@@ -262,17 +285,47 @@ def winners(table: pd.DataFrame, changing: tuple = ()) -> list[tuple[str, int]]:
         for sun, t in suns.items():
             if len(t):
                 best = ranking.cheapest(t, ranking.TARGETS, objective, sun)
-                chosen |= {(r["study"], int(r["trial"])) for _, r in best[best["reached"]].iterrows()}
-    return [(s, int(n)) for s, n in zip(rows["study"], rows["trial"]) if (s, int(n)) in chosen]
+                chosen |= set(best.loc[best["reached"], "cell_key"])
+    return [k for k in rows["cell_key"] if k in chosen]
 
 
-def retime_cell(cell: Cell, trial: int) -> Cell:
-    """A winning trial's cell again, labelled `retime_of` its trial and at repetition 1 (a cell of its own): the
-    same image, its cost measured a second time, after the search chose it."""
+def controls(table: pd.DataFrame, keys, chosen: list[str]) -> list[str]:
+    """As many valid trials of `keys` that are no winner as there are winners (all there are, if fewer), drawn
+    with a fixed seed: re-timed beside the winners, their ratio of second to first timing is what the winners'
+    would be without selection (machine drift, load), so the winners' excess over it is the winner's curse."""
+    import numpy as np
+
+    from cloudbench import ranking
+
+    if not chosen:
+        return []
+    rows = table[table["cell_key"].isin(set(keys)) & ~ranking.retimes(table)]
+    rows = rows[ranking.valid_rows(rows, "frame_ms")] if len(rows) else rows
+    pool = sorted(set(rows["cell_key"]) - set(chosen))
+    rng = np.random.default_rng(RETIME_SEED)
+    return [pool[i] for i in sorted(rng.choice(len(pool), size=min(len(chosen), len(pool)), replace=False))]
+
+
+def retime_cells(rendered: dict, chosen: list[str], control: list[str]) -> list[Cell]:
+    """The winners' and the controls' cells again, RETIME_REPETITIONS times each (repetition 1, 2, ...: cells of
+    their own), labelled `retime_of` the original row's cell key and `retime_kind` winner or control. Each
+    repetition is one sweep over all of them in its own shuffled order, so no configuration is timed twice in a
+    row and winners and controls share the machine's state (the runner keeps this order within each scene and
+    method)."""
+    import numpy as np
+
     from cloudbench.ranking import RETIME
 
-    labels = tuple(sorted({**dict(cell.labels), RETIME: trial}.items()))
-    return dataclasses.replace(cell, labels=labels, repetition=1)
+    rng = np.random.default_rng(RETIME_SEED)
+    jobs = [(k, "winner") for k in chosen] + [(k, "control") for k in control]
+    out = []
+    for repetition in range(1, RETIME_REPETITIONS + 1):
+        for i in rng.permutation(len(jobs)):
+            key, kind = jobs[i]
+            cell = rendered[key]
+            labels = tuple(sorted({**dict(cell.labels), RETIME: key, "retime_kind": kind}.items()))
+            out.append(dataclasses.replace(cell, labels=labels, repetition=repetition))
+    return out
 
 
 def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,
@@ -285,7 +338,8 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
     fail: what the Optuna study holds). `changing`: scene parts a ranking lets change every frame (the sun): each
     completed trial whose configuration needs one fixed is rendered again without those settings (`twin_cell`),
     after the searches, never told to them. `retime`: then every configuration a ranking names cheapest to a
-    target (`winners`) is rendered once more (`retime_cell`), and the rankings cost it at that timing."""
+    target (`winners`) is rendered again, with as many other trials as controls (`controls`, `retime_cells`), and the
+    rankings cost each winner at the median of its re-timings."""
     import optuna
     import pandas as pd
 
@@ -297,7 +351,7 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
         raise ParameterError("objective fetches_per_pixel needs the counting frame (count=True)")
     searches = [_start(s) for s in studies]
     table = pd.DataFrame()
-    rendered: dict = {}  # (study name, trial) -> the cell of the trial's row, twins too: what a re-timing repeats
+    rendered: dict = {}  # cell key -> this run's cell of each trial and twin: what a re-timing repeats
     while True:
         round_ = []  # (search, optuna trial, number, params, configuration, cell or None)
         for s in searches:
@@ -309,7 +363,7 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                 fresh = config not in s.told and all(r[4] != config for r in round_ if r[0] is s)
                 cell = trial_cell(s.study, s.method_cls, params, trial.number) if fresh else None
                 if cell is not None:
-                    rendered[(s.study.name, trial.number)] = cell
+                    rendered[cell.key(s.scene_hash)] = cell
                 round_.append((s, trial, trial.number, params, config, cell))
                 s.asked += 1
         if not round_:
@@ -343,15 +397,16 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                              ERROR: values[0] if values else math.nan,
                              "cost": values[1] if values else math.nan, "objective": s.study.objective})
     if changing:  # each valid configuration that needs a changing part fixed, again at its per-frame price
-        twins = [twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing)
+        twins = [(s, twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing))
                  for s in searches for r in s.record if r["state"] == "complete"]
-        twins = [c for c in twins if c is not None]
-        rendered.update({(dict(c.labels)["study"], dict(c.labels)["trial"]): c for c in twins})
+        rendered.update({c.key(s.scene_hash): c for s, c in twins if c is not None})
+        twins = [c for _, c in twins if c is not None]
         if twins:
             table = executors.run_cells(twins, out, executor=executor, warmup=warmup, frames=frames,
                                         progress=progress, count=count, **kw)
-    if retime:  # the winners' costs measured again, after every search: what the rankings cost them at
-        again = [retime_cell(rendered[w], w[1]) for w in winners(table, changing) if w in rendered]
+    if retime:  # the winners' costs measured again, with controls, after every search: what the rankings cost them at
+        chosen = winners(table, rendered, changing)
+        again = retime_cells(rendered, chosen, controls(table, rendered, chosen))
         if again:
             table = executors.run_cells(again, out, executor=executor, warmup=warmup, frames=frames,
                                         progress=progress, count=count, **kw)

@@ -12,7 +12,7 @@ import math
 
 import pandas as pd
 
-from cloudbench import plugins, ranking
+from cloudbench import plugins, ranking, search
 from cloudbench.experiment import Experiment, Selection
 from cloudbench.report import markdown
 from cloudbench.search import Study, at_bounds, outcomes
@@ -130,8 +130,7 @@ def report(table, out, quick):
              f"{SIZE['quick' if quick else 'full'][0]} trials each. A configuration that needs the sun fixed (a cached "
              "shadow volume) is also rendered without it, at its per-frame price: the moving-sun ranking compares "
              "those. Frame time on this machine's rasteriser ranks; texture fetches per pixel, which do not depend on "
-             "it, rank below as well. Each configuration named cheapest to a target was rendered once more after "
-             "every search, and is costed at that second timing (the least of many noisy timings is biased low).", "",
+             "it, rank below as well.", "", *retiming(t),
              *references(t), "**Verdict** (written from the tables below):", "", verdict_text(t), ""]
     missing = holes(t)
     if missing:
@@ -167,6 +166,34 @@ def report(table, out, quick):
     return lines
 
 
+def retime_summary(t: pd.DataFrame) -> pd.DataFrame:
+    """Per kind of re-timing (winner, control): configurations, re-timings, and the median over configurations of
+    (median re-timing) / (search timing). Winners above the controls is the winner's curse: selection on noisy
+    timings, beyond whatever moved the machine between the search and the re-timing (which moves both)."""
+    again = t[ranking.retimes(t)] if len(t) else t
+    if not len(again) or "retime_kind" not in again:
+        return pd.DataFrame(columns=["kind", "configurations", "retimings", "median_ratio"])
+    first = t[~ranking.retimes(t)].drop_duplicates("cell_key").set_index("cell_key")["frame_ms"]
+    rows = []
+    for kind, g in again.groupby("retime_kind", sort=True):
+        medians = g.groupby("retime_of")["frame_ms"].median()
+        ratios = medians / first.reindex(medians.index).to_numpy()
+        rows.append({"kind": kind, "configurations": len(medians), "retimings": len(g),
+                     "median_ratio": float(ratios.median())})
+    return pd.DataFrame(rows)
+
+
+def retiming(t: pd.DataFrame) -> list[str]:
+    """What the report says of the re-timing, from the rows: nothing claimed that did not happen."""
+    summary = retime_summary(t)
+    if not len(summary):
+        return ["No configuration was re-timed: each is costed at its search timing.", ""]
+    return [f"Each configuration named cheapest to a target was rendered {search.RETIME_REPETITIONS} more times "
+            "after every search, in shuffled sweeps beside as many other trials as controls, and is costed at "
+            "the median of those timings (the least of many noisy timings is biased low). Their ratios to the "
+            "search's timing (a winner's above the controls' is that bias):", "", markdown(summary), ""]
+
+
 def references(t: pd.DataFrame) -> list[str]:
     """What each method's trials were scored against, from its rows (the quadrature for a method that models
     single scattering, Mitsuba's multiple scattering for one that models every order: `common.reference_for`)."""
@@ -186,13 +213,20 @@ def verdict_text(t: pd.DataFrame) -> str:
 
 def verdict(table) -> list[str]:
     """What fails the run: no trial at all; a (scene, method) of the table with no trial (it would be ranked as
-    failing there); a search that found no configuration (its trials all refused, invalid or flawed)."""
+    failing there); a winner with no valid re-timing (its cost would be the low search draw the others no longer
+    have); a search that found no configuration (its trials all refused, invalid or flawed)."""
     t = trials(table)
     if not len(t):
         return ["no trial in the table: nothing was searched"]
     told = outcomes(searched(t))
+    scored = ranking.ERROR in t and COST in t  # a table of refusals alone has neither
+    unretimed = sorted({f"{r['method']} on {r['scene']} ({r['sun']} sun, trial {r['trial']})"
+                        for sun in ranking.SUNS if scored
+                        for _, r in ranking.cheapest(ranked(t, sun), ranking.TARGETS, COST, sun).iterrows()
+                        if r["reached"] and not r["retimed"]})
     return [*(f"{m} has no trial on {s}: a run of another selection into this folder? (-o keeps one apart)"
               for s, m in holes(t)),
+            *(f"winner not re-timed, costed at its search timing: {w}" for w in unretimed),
             *(f"study {s}: no trial rendered a valid image ({len(g)} failed: {g['failure'].iloc[0]})"
               for s, g in told.groupby("study") if not (g["state"] == "complete").any())]
 

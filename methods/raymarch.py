@@ -224,8 +224,6 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.ctx.memory_barrier()
         self.passes.append("occupancy")
         self.occupancy_built = True
-        peaks = np.frombuffer(self.occupancy.read(), dtype=np.float32)
-        self.empty_cells = float(np.mean(peaks == 0.0))
 
     def cache_built(self, name: str) -> bool:
         if name == "occupancy":
@@ -292,6 +290,7 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             gl.set_uniforms(march, **self.occupancy_uniforms())
             self.occupancy = self.allocate("occupancy", lambda: self.ctx.texture3d(self.occupancy_dims(), 1,
                                                                                   dtype="f4"))
+            self.occupancy_ms = None  # this frame's build, if it builds (a kept grid reports none)
             if not self.cache_valid("occupancy"):  # an update that changed the density builds it again
                 self.occupancy_built = False
                 occupancy = self.make_program("occupancy", None, "occupancy.comp", self.defines())
@@ -299,6 +298,9 @@ class Raymarch(ShadowVolumeCache, GLMethod):
                 gl.set_uniforms(occupancy, u_occupancy_dims=self.occupancy_dims(),
                                 u_occupancy_voxels=self.p["skip_cell"])
                 self.occupancy_ms = self.timed_build(self.build_occupancy)
+                # the share of empty cells, a stat: read back outside the timed build (a sync no renderer makes)
+                peaks = np.frombuffer(self.occupancy.read(), dtype=np.float32)
+                self.empty_cells = float(np.mean(peaks == 0.0))
         tan_half = math.tan(math.radians(cam.fov) / 2.0)
         camera_uniforms = {"u_cam_forward": cam.forward, "u_cam_right": cam.right, "u_cam_up": cam.true_up,
                            "u_screen_scale": np.array([tan_half * cam.width / cam.height, tan_half]),
@@ -431,5 +433,5 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         if self.needs_occupancy():
             out.update(occupancy_dims="x".join(map(str, self.occupancy_dims())),
                        occupancy_empty_fraction=getattr(self, "empty_cells", math.nan),
-                       occupancy_ms=getattr(self, "occupancy_ms", math.nan))
+                       occupancy_ms=self.occupancy_ms)
         return out

@@ -138,23 +138,25 @@ def test_pareto_front_per_scene_and_method():
 def test_a_re_timed_winner_is_costed_at_its_re_timing_and_is_no_candidate_itself():
     """A wins 1% on s at 10 ms in the search, B at 12 ms; re-timed, A's 10 ms is 16 and 18 (median 17): B is then
     the cheaper, by A's independent timing, not by the low draw that chose it. A's re-timing rows are no trials:
-    one at 1 ms does not win, and the count of A's trials stays 2."""
-    t = table(trial("s", "A", 10, 0.009, 0, slices=64), trial("s", "A", 40, 0.004, 1, slices=512),
-              trial("s", "B", 12, 0.008, 0, steps=64),
-              {**trial("s", "A", 16, 0.009, 0, slices=64), "retime_of": 0},
-              {**trial("s", "A", 18, 0.009, 0, slices=64), "retime_of": 0},
-              {**trial("s", "A", 1, 0.004, 1, slices=512), "retime_of": 7})  # a re-timing of no winner
-    c = ranking.cheapest(t, targets=(0.01,))
-    a, b = one(c, method="A"), one(c, method="B")
-    assert (a["cost"], a["search_cost"], a["retimed"], a["trial"], a["trials"]) == (17.0, 10.0, 2, 0, 2)
+    one at 1 ms does not win, and the count of A's trials stays 2. The choice stays on the search costs: A's 0.5%
+    winner re-timed at 1 ms does not become its 1% winner (that would select on the re-timings' noise)."""
+    def keyed(row, key):
+        return {**row, "cell_key": key}
+
+    t = table(keyed(trial("s", "A", 10, 0.009, 0, slices=64), "a0"),
+              keyed(trial("s", "A", 40, 0.004, 1, slices=512), "a1"),
+              keyed(trial("s", "B", 12, 0.008, 0, steps=64), "b0"),
+              {**trial("s", "A", 16, 0.009, 0, slices=64), "retime_of": "a0"},
+              {**trial("s", "A", 18, 0.009, 0, slices=64), "retime_of": "a0"},
+              {**trial("s", "A", 1, 0.004, 1, slices=512), "retime_of": "a1"})
+    c = ranking.cheapest(t, targets=(0.01, 0.005))
+    a, b = one(c, method="A", target=0.01), one(c, method="B", target=0.01)
+    assert (a["cost"], a["search_cost"], a["retimed"], a["trial"], a["cell_key"], a["trials"]) == (
+        17.0, 10.0, 2, 0, "a0", 2)
     assert (b["cost"], b["search_cost"], b["retimed"]) == (12.0, 12.0, 0)
+    assert (one(c, method="A", target=0.005)["cost"], one(c, method="A", target=0.005)["trial"]) == (1.0, 1)
     assert list(ranking.ranking(t, 0.01)["method"]) == ["B", "A"]
     assert set(ranking.pareto(t)["frame_ms"]) == {10, 40, 12}  # the front is the search's, never a re-timing
-    # A's 0.5% winner (trial 1, 40 ms) re-timed at 1 ms: it reaches 1% too, and is then A's cheapest there
-    t.loc[5, "retime_of"] = 1
-    c = ranking.cheapest(t, targets=(0.01, 0.005))
-    assert [(r["target"], r["cost"], r["trial"]) for _, r in c[c["method"] == "A"].iterrows()] == [
-        (0.01, 1.0, 1), (0.005, 1.0, 1)]
 
 
 # ---------------------------------------------------------------------------- profiles and ranking

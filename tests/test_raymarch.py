@@ -169,15 +169,15 @@ def holes():
         "coarse-volume"])
 def test_skipping_empty_space_gives_the_same_image(holes, params, cell):
     """Every sample a march skips lies in a coarse cell whose trilinear footprint is zero, where the march without
-    skipping reads density 0 and adds nothing: the images are the same (bit for bit, measured; the tolerance is
-    float rounding of the jump's arithmetic, which may only re-sample a zero). The coarse cases put samples
-    farther apart than the half voxel past a cell's face that its footprint still covers, so a jump one sample
-    too far loses cloud there."""
+    skipping reads density 0 and adds nothing: the images are the same, bit for bit (the jump's rounding may only
+    re-sample a zero, or skip a sample within a rounding of a cell's face, still in its footprint). The coarse
+    cases put samples farther apart than the half voxel past a cell's face that its footprint still covers, so a
+    jump one sample too far loses cloud there."""
     plain = _march(holes, skip="none", **params)
     skipped = _march(holes, skip="occupancy", skip_cell=cell, **params)
-    scale = float(plain.radiance.max())
-    assert scale > 0 and np.abs(skipped.radiance - plain.radiance).max() <= 1e-6 * scale
-    assert np.abs(skipped.transmittance - plain.transmittance).max() <= 1e-6
+    assert float(plain.radiance.max()) > 0
+    assert np.array_equal(skipped.radiance, plain.radiance) and np.array_equal(skipped.transmittance,
+                                                                               plain.transmittance)
     assert 0.2 < skipped.stats["occupancy_empty_fraction"] < 0.9  # the test crosses empty and occupied cells
 
 

@@ -137,7 +137,7 @@ def test_a_failed_trial_is_told_failed_with_its_reason_never_a_success(tmp_path,
     monkeypatch.setattr(runner, "evaluate", fake(refuse=lambda p: p[res] == 256,
                                                  invalid=lambda p: p[res] == 512 and p["slices"] < 200,
                                                  flawed=lambda p: p[res] == 512 and p["slices"] >= 200))
-    table = run_studies([study("svs", trials=12)], tmp_path, progress=False)
+    table = run_studies([study("svs", trials=12)], tmp_path, progress=False, retime=True)  # as the suite runs it
     trials = table.attrs["trials"].set_index("trial")
     rows = table.set_index("trial")
     assert set(trials["state"]) <= {"complete", "fail"}
@@ -174,7 +174,7 @@ def test_a_search_that_finds_nothing_fails_the_suite_verdict(tmp_path, monkeypat
     monkeypatch.setattr(runner, "evaluate", fake(refuse=lambda p: True))
     from cloudbench.experiments import suite
 
-    table = run_studies([study("svs", trials=2)], tmp_path, progress=False)
+    table = run_studies([study("svs", trials=2)], tmp_path, progress=False, retime=True)
     assert [line.split(":")[0] for line in suite.verdict(table)] == [f"study {study('svs').name}"]
 
 

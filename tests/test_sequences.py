@@ -94,8 +94,9 @@ def test_a_camera_move_keeps_the_caches_and_still_renders_each_frame_fresh(tmp_p
         assert r.timings.get("shadow_volume_ms") is None and r.timings["diffusion_ms"] is None  # nothing rebuilt
         assert r.stats.get("shadow_volume_builds", 0) == 0
         assert "occupancy" not in r.stats["passes"]  # the occupancy grid depends on the density alone
+        assert r.stats.get("occupancy_ms") is None  # and a kept grid reports no build
     if params.get("skip") == "occupancy":
-        assert "occupancy" in sequence[0].stats["passes"]
+        assert "occupancy" in sequence[0].stats["passes"] and sequence[0].stats["occupancy_ms"] > 0
 
 
 def test_an_occupancy_grid_kept_when_the_density_changed_is_caught_stale(tmp_path, monkeypatch):

@@ -130,9 +130,10 @@ def test_the_headline_names_no_winner_where_nobody_reaches_and_twins_rank_only_w
 
 def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(tmp_path, monkeypatch):
     """The faked suite with re-timings that cost three times the search's timing: every configuration the tables
-    name cheapest (static and moving sun, every target) has one re-timing row, no other does, the tables cost
-    each winner at it, and the search's own trials are the same as without re-timing."""
-    from cloudbench import plugins, ranking
+    name cheapest (static and moving sun, every target) is re-timed RETIME_REPETITIONS times, beside as many other
+    trials as controls, the tables cost each winner at the median of its re-timings, and the search's own trials
+    are the same as without re-timing."""
+    from cloudbench import plugins, ranking, search
     from cloudbench.experiments import suite
 
     _faked_quick_suite(monkeypatch, tmp_path, 6)
@@ -154,11 +155,26 @@ def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(t
     for sun in ranking.SUNS:
         c = ranking.cheapest(suite.ranked(t, sun), ranking.TARGETS, "frame_ms", sun)
         reached = c[c["reached"]]
-        assert len(reached) and (reached["retimed"] == 1).all(), sun
+        assert len(reached) and (reached["retimed"] == search.RETIME_REPETITIONS).all(), sun
         assert np.allclose(reached["cost"], 3.0 * reached["search_cost"]), sun
-        winners |= set(zip(reached["study"], reached["trial"]))
-    assert set(zip(again["study"], again["retime_of"].astype(int))) == winners and len(again) == len(winners)
+        winners |= set(reached["cell_key"])
+    kinds = again.groupby("retime_kind")["retime_of"].agg(set).to_dict()
+    assert kinds["winner"] == winners and len(kinds["control"]) == len(winners)  # as many controls, none a winner
+    assert not kinds["control"] & winners and kinds["control"] <= set(t["cell_key"])
+    assert again.groupby(["retime_of", "retime_kind"]).size().eq(search.RETIME_REPETITIONS).all()
+    # in sweeps: within each scene and method (the runner's groups), in the order rendered, every configuration's
+    # first re-timing comes before any one's second, so a configuration's re-timings are apart
+    for _, g in again.groupby(["scene", "method"], sort=False):
+        assert list(g["repetition"]) == sorted(g["repetition"]) and g["repetition"].nunique() == 3
     assert not ranking.retimes(suite.searched(t)).any()
+    # the report says what happened, from the rows: the ratios of each kind (3, the fake's), and nothing claimed or
+    # a verdict passed where the winners were never re-timed
+    summary = suite.retime_summary(t).set_index("kind")
+    assert summary["median_ratio"].tolist() == [3.0, 3.0] and summary.loc["winner", "configurations"] == len(winners)
+    assert suite.verdict(t) == []
+    bare = t[~ranking.retimes(t)]
+    assert suite.retiming(bare)[0].startswith("No configuration was re-timed")
+    assert any(p.startswith("winner not re-timed") for p in suite.verdict(bare))
     # the search itself is the same with or without: re-timing comes after it, and tells it nothing
     plain = run_experiment(dataclasses.replace(exp, retime=False), "suite", quick=True, output=str(tmp_path / "p"),
                            progress=False, selection=selection)
