@@ -262,7 +262,11 @@ def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tupl
     return trial_cell(study, method_cls, twin, trial, {"study": f"{study.name} [per frame]", "twin_of": trial})
 
 
-RETIME_REPETITIONS = 3  # re-timings of each winner and control, in separate sweeps (interleaved in a shuffled order)
+# Re-timings of each winner and control, in separate sweeps (each in a shuffled order): 2 are a median with half
+# the noise of a search's one timing, at a tenth of a full suite's renders (3 were a sixth, with as many controls as
+# winners a third)
+RETIME_REPETITIONS = 2
+RETIME_CONTROLS = 40  # at most: what the drift's median needs, not one per winner
 RETIME_SEED = 0
 
 
@@ -290,9 +294,10 @@ def winners(table: pd.DataFrame, keys, changing: tuple = ()) -> list[str]:
 
 
 def controls(table: pd.DataFrame, keys, chosen: list[str]) -> list[str]:
-    """As many valid trials of `keys` that are no winner as there are winners (all there are, if fewer), drawn
-    with a fixed seed: re-timed beside the winners, their ratio of second to first timing is what the winners'
-    would be without selection (machine drift, load), so the winners' excess over it is the winner's curse."""
+    """As many valid trials of `keys` that are no winner as there are winners, at most RETIME_CONTROLS (all there
+    are, if fewer), drawn with a fixed seed: re-timed beside the winners, their ratio of second to first timing is
+    what the winners' would be without selection (machine drift, load), so the winners' excess over it is the
+    winner's curse."""
     import numpy as np
 
     from cloudbench import ranking
@@ -303,7 +308,8 @@ def controls(table: pd.DataFrame, keys, chosen: list[str]) -> list[str]:
     rows = rows[ranking.valid_rows(rows, "frame_ms")] if len(rows) else rows
     pool = sorted(set(rows["cell_key"]) - set(chosen))
     rng = np.random.default_rng(RETIME_SEED)
-    return [pool[i] for i in sorted(rng.choice(len(pool), size=min(len(chosen), len(pool)), replace=False))]
+    size = min(len(chosen), len(pool), RETIME_CONTROLS)
+    return [pool[i] for i in sorted(rng.choice(len(pool), size=size, replace=False))]
 
 
 def retime_cells(rendered: dict, chosen: list[str], control: list[str]) -> list[Cell]:

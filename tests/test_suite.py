@@ -159,13 +159,15 @@ def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(t
         assert np.allclose(reached["cost"], 3.0 * reached["search_cost"]), sun
         winners |= set(reached["cell_key"])
     kinds = again.groupby("retime_kind")["retime_of"].agg(set).to_dict()
-    assert kinds["winner"] == winners and len(kinds["control"]) == len(winners)  # as many controls, none a winner
+    assert kinds["winner"] == winners  # as many controls (fewer than the cap here), none a winner
+    assert len(kinds["control"]) == min(len(winners), search.RETIME_CONTROLS)
     assert not kinds["control"] & winners and kinds["control"] <= set(t["cell_key"])
     assert again.groupby(["retime_of", "retime_kind"]).size().eq(search.RETIME_REPETITIONS).all()
     # in sweeps: within each scene and method (the runner's groups), in the order rendered, every configuration's
     # first re-timing comes before any one's second, so a configuration's re-timings are apart
     for _, g in again.groupby(["scene", "method"], sort=False):
-        assert list(g["repetition"]) == sorted(g["repetition"]) and g["repetition"].nunique() == 3
+        reps = list(g["repetition"])
+        assert reps == sorted(reps) and len(set(reps)) == search.RETIME_REPETITIONS
     assert not ranking.retimes(suite.searched(t)).any()
     # the report says what happened, from the rows: the ratios of each kind (3, the fake's), and nothing claimed or
     # a verdict passed where the winners were never re-timed
