@@ -241,14 +241,17 @@ def cheapest(table: pd.DataFrame, targets=TARGETS, cost: str = "frame_ms", sun: 
                 if len(at):
                     win = g.iloc[at[0]]
                     params = configuration(win)
+                    # what an automatic setting came to, for the knobs the config shows (another stat_NAME, as a
+                    # path tracer's seed, is no resolution of anything a reader chose)
+                    shown = {k: v for k, v in params.items() if not turned[method] or k in turned[method]}
                     study, trial = _plain(win.get("study")), _plain(win.get("trial", win.name))
                     key = win.get("cell_key")
                     timings = again.get(str(key), []) if not _unset(key) else []
                     row.update({"cost": float(np.median(timings)) if timings else float(win[cost]),
                                 "search_cost": float(win[cost]), "retimed": len(timings), ERROR: float(win[ERROR]),
-                                "params": params, "resolved": resolved_values(win, params),
+                                "params": params, "resolved": resolved_values(win, shown),
                                 "config": configuration_text(params, turned[method] or None,
-                                                             resolved_values(win, params)),
+                                                             resolved_values(win, shown)),
                                 "study": study, "trial": trial, "cell_key": None if _unset(key) else key})
                 elif len(g):
                     row["why"] = f"best {ERROR} {best:.3g} in {len(g)} trial{'s' * (len(g) != 1)}"

@@ -136,15 +136,21 @@ def check_transport(search: _Search, params: dict) -> None:
                              f"against (declare no search on it, or register a variant that pins it)")
 
 
+AT_BOUND = 0.02  # of a knob's searched range (on its log scale where it is searched so): "at" an end of it
+
+
 def at_bounds(method_cls, params: dict) -> list[str]:
-    """The range knobs (`Search(lo, hi)`) of `params` that sit at an end of their searched range: a winner there
-    may do better beyond it, so the range, not the method, may have decided."""
+    """The range knobs (`Search(lo, hi)`) of `params` within AT_BOUND of an end of their searched range (a sampled
+    float never lands on the end itself): a winner there may do better beyond it, so the range, not the method,
+    may have decided."""
     out = []
     for p in method_cls.knobs():
         if p.search_choices() is not None or p.name not in params:
             continue
         lo, hi, v = float(p.search.lo), float(p.search.hi), float(params[p.name])
-        if min(abs(v - lo), abs(v - hi)) <= 1e-9 * (hi - lo):
+        if p.search.log:
+            lo, hi, v = math.log(lo), math.log(hi), math.log(max(v, 1e-300))
+        if min(abs(v - lo), abs(v - hi)) <= AT_BOUND * (hi - lo):
             value = params[p.name]
             out.append(f"{p.name}={value:g}" if isinstance(value, float) else f"{p.name}={value}")
     return out

@@ -251,11 +251,17 @@ def ghosting(t, quick: bool):
     rows = []
     for variant, g in s.groupby("variant", sort=True):
         after = g[(g["frame"] >= c) & (g["frame"] < c + GHOST_FRAMES)]
-        rows.append({"variant": variant, "before_cut_rel_l2": float(g[g["frame"] < c]["rel_l2"].mean()),
+        rows.append({"variant": variant, "method": g["method"].iloc[0],
+                     "before_cut_rel_l2": float(g[g["frame"] < c]["rel_l2"].mean()),
                      "ghost_rel_l2": float(after["rel_l2"].mean()), "ghost_frames": len(after),
                      "cut_frame_rel_l2": float(g[g["frame"] == c]["rel_l2"].mean())})
-    return pd.DataFrame(rows, columns=["variant", "before_cut_rel_l2", "ghost_rel_l2", "ghost_frames",
-                                       "cut_frame_rel_l2"])
+    out = pd.DataFrame(rows, columns=["variant", "method", "before_cut_rel_l2", "ghost_rel_l2", "ghost_frames",
+                                      "cut_frame_rel_l2"])
+    # the ghost itself: what a variant adds over its method's plain series (the same method at its defaults, whose
+    # variant label is the method's name) on the same frames, which the far view's own error is part of
+    plain = out.set_index("variant")["ghost_rel_l2"]
+    out["ghost_over_plain"] = [r["ghost_rel_l2"] - plain.get(r["method"], float("nan")) for _, r in out.iterrows()]
+    return out
 
 
 # each cached variant and its uncached twin, by their series labels (Method.label)
@@ -434,10 +440,12 @@ def report(table, out, quick):
                   f"temporal error is its noise's flicker, not popping.", "", markdown(pd.DataFrame(agreement)), ""]
     ghost = ghosting(realtime(t), quick)
     if len(ghost):
+        counted = int(ghost["ghost_frames"].max())
         lines += [f"The jump cut (`cut`: the camera jumps to the cloud's far side at frame {cut_frame(quick)}): each "
-                  f"variant's mean rel-L2 before it, at the cut's frame, and over the {GHOST_FRAMES} frames from it "
-                  "on (`ghost_rel_l2`: a renderer that keeps history across frames shows the old view there).", "",
-                  markdown(ghost), ""]
+                  f"variant's mean rel-L2 before it, at the cut's frame, and over the {counted} frames from it on "
+                  "(`ghost_rel_l2`: a renderer that keeps history across frames shows the old view there), and "
+                  "`ghost_over_plain`, that less its method's plain series' on the same frames: the ghost itself.",
+                  "", markdown(ghost), ""]
     lines += [figure(out / "animation_error_vs_cost.png", lambda fig, ax: _error_vs_cost(ax, summary)), "",
               "Mean error per frame against mean frame cost, per sequence: every variant, the ray marcher's full "
               "and amortised frames joined (each amortised frame marches a quarter or a sixteenth of the pixels "

@@ -342,4 +342,7 @@ def test_a_winner_at_an_end_of_its_searched_range_is_flagged():
     assert search.at_bounds(svs, {"slices": 1024, "ratio": 0.4, "shadow_resolution": 1024}) == ["slices=1024"]
     assert search.at_bounds(svs, {"slices": 300, "ratio": 0.0}) == ["ratio=0"]
     assert search.at_bounds(svs, {"slices": 16, "ratio": 1.0}) == ["slices=16", "ratio=1"]
-    assert search.at_bounds(svs, {"slices": 1023, "ratio": 0.3, "shadow_resolution": 1024}) == []
+    assert search.at_bounds(svs, {"slices": 900, "ratio": 0.3, "shadow_resolution": 1024}) == []
+    # near is at: a sampled float never lands on the end (2% of the range; slices on its log scale, 16..1024)
+    assert search.at_bounds(svs, {"slices": 1000, "ratio": 0.9995}) == ["slices=1000", "ratio=0.9995"]
+    assert search.at_bounds(svs, {"slices": 17, "ratio": 0.05}) == ["slices=17"]

@@ -325,13 +325,16 @@ def test_the_ghosting_table_is_the_mean_error_of_the_frames_from_the_cut_on():
     each column is a different mean."""
     from cloudbench.experiments import animation
 
-    rows = [{"sequence": "cut", "variant": "v", "frame": f, "rel_l2": e}
+    rows = [{"sequence": "cut", "variant": "m (amortised)", "method": "m", "frame": f, "rel_l2": e}
             for f, e in enumerate([0.01, 0.02, 0.03, 0.5, 0.3, 0.1])]
-    rows.append({"sequence": "orbit", "variant": "v", "frame": 3, "rel_l2": 9.0})  # another sequence: not read
-    g = animation.ghosting(pd.DataFrame(rows), quick=True).iloc[0]
+    rows += [{"sequence": "cut", "variant": "m", "method": "m", "frame": f, "rel_l2": 0.01} for f in range(6)]
+    rows.append({"sequence": "orbit", "variant": "m", "method": "m", "frame": 3, "rel_l2": 9.0})  # not read
+    table = animation.ghosting(pd.DataFrame(rows), quick=True).set_index("variant")
+    g = table.loc["m (amortised)"]
     assert animation.cut_frame(True) == 3 and animation.GHOST_FRAMES == 4
     assert (g["before_cut_rel_l2"], g["cut_frame_rel_l2"], g["ghost_frames"]) == (pytest.approx(0.02), 0.5, 3)
-    assert g["ghost_rel_l2"] == pytest.approx(0.3)
+    assert g["ghost_rel_l2"] == pytest.approx(0.3) and g["ghost_over_plain"] == pytest.approx(0.29)
+    assert table.loc["m", "ghost_over_plain"] == 0.0
 
 
 def test_the_popping_gates_orbit_switches_case_at_the_frame_it_gates():
