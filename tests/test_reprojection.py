@@ -95,12 +95,15 @@ def test_the_pixels_a_frame_marches_are_the_full_renders(tmp_path):
         assert not np.array_equal(amortised[k].radiance[~mask], full[k].radiance[~mask]), k
 
 
-def test_history_is_rejected_where_the_reprojection_leaves_the_image(tmp_path):
-    """The camera turns in place (a pan of 6 degrees toward the cloud, which enters at the right edge): the points
-    along the new edge's rays were never in the previous image. There, every pixel is the interpolation of the
+@pytest.mark.parametrize("before, after", [("[-1.5, 0.0, 0.0]", "[-1.05, 0.0, 0.0]"),
+                                           ("[0.0, 0.0, 1.2]", "[0.0, 0.0, 0.8]")], ids=["pan", "tilt"])
+def test_history_is_rejected_where_the_reprojection_leaves_the_image(tmp_path, before, after):
+    """The camera turns in place, toward the cloud, which enters at an edge (a pan of 6 degrees: the right edge; a
+    tilt down: the bottom edge, so the image's y is read too): the points along the new edge's rays were never in
+    the previous image. There, every pixel is the interpolation of the
     fresh pixels around it (computed here from the full render), not the history's edge."""
-    scenes = _sequence(tmp_path, CAMERA + "camera.look_at = [-1.5, 0.0, 0.0]\n",
-                       CAMERA + "camera.look_at = [-1.05, 0.0, 0.0]\n", frames=2)
+    scenes = _sequence(tmp_path, CAMERA + f"camera.look_at = {before}\n", CAMERA + f"camera.look_at = {after}\n",
+                       frames=2)
     # no clamp: it would pull a wrongly kept history toward the fresh pixels and hide the fault
     full, amortised = _full(scenes), _amortised(scenes, interleave=4, history_clamp="none")
     prev, cam = scenes[0].camera, scenes[1].camera
@@ -150,3 +153,32 @@ def test_after_a_jump_cut_the_clamp_bounds_every_pixel_by_its_fresh_neighbours(t
                 :, np.clip(np.arange(bx - 1, bx + 3), 0, grid.shape[1] - 1)].reshape(-1, 3)
             assert (out[y, x] >= ring.min(0) - 1e-6).all() and (out[y, x] <= ring.max(0) + 1e-6).all(), (x, y)
     assert rel_l2(clamped.radiance, full[1].radiance) < rel_l2(free.radiance, full[1].radiance)
+
+
+def test_a_camera_move_reprojects_the_history_nearer_than_keeping_it(tmp_path):
+    """A step of the camera (0.16 sideways, 0.05 up, 64x64): reprojected to the middle of the occupied cells along
+    each ray, the history is 0.066 rel-L2 from the full render of the new frame at interleave 4, against 0.088 for
+    the old frame kept as it was (measured). Reprojected to the front of the first occupied cell instead (the
+    cloud's radiance comes from inside it), it was 0.213, worse than not reprojecting; a y axis upside down or a
+    depth of 0 are worse still. No clamp, to see the reprojection alone."""
+    scenes = _sequence(tmp_path, CAMERA, "camera.position = [0.45, -3.95, 0.5]\n", frames=2, pixels=64)
+    full = _full(scenes)
+    moved = _amortised(scenes, interleave=4, history_clamp="none")[1]
+    assert rel_l2(moved.radiance, full[1].radiance) < 0.9 * rel_l2(full[0].radiance, full[1].radiance)
+
+
+def test_the_clamp_holds_where_the_sun_moved_under_a_still_camera(tmp_path):
+    """The history is at the same pixels (no reprojection), but lit by the sun before: with the scene changed, each
+    pixel is still bounded by its fresh neighbours."""
+    scenes = _sequence(tmp_path, CAMERA + "sun.direction = [0.4, -0.3, 0.87]\n",
+                       CAMERA + "sun.direction = [0.9, -0.35, 0.3]\n", frames=2)
+    full = _full(scenes)
+    out = _amortised(scenes, interleave=16)[1].radiance[::-1]
+    grid, offset, n = _fresh_grid(full[1].radiance, 16, 1)
+    for y in range(out.shape[0]):
+        for x in range(out.shape[1]):
+            bx, by = int(np.floor((x - offset[0]) / n)), int(np.floor((y - offset[1]) / n))
+            ring = grid[np.clip(np.arange(by - 1, by + 3), 0, grid.shape[0] - 1)][
+                :, np.clip(np.arange(bx - 1, bx + 3), 0, grid.shape[1] - 1)].reshape(-1, 3)
+            assert (out[y, x] >= ring.min(0) - 1e-6).all() and (out[y, x] <= ring.max(0) + 1e-6).all(), (x, y)
+    assert not np.array_equal(out, full[0].radiance[::-1])  # the clamp moved something

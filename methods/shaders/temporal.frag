@@ -29,22 +29,27 @@ vec4 fresh(ivec2 b) {
     return TEXEL2D(u_fresh, clamp(b, ivec2(0), u_fresh_dims - 1));
 }
 
-// Distance along o + t w to the first occupied coarse cell, walked cell by cell through the occupied box; a ray
-// that meets none takes the depth of the occupied box's centre (it sees no cloud: radiance 0 and T 1 whatever
-// depth it is reprojected at, up to the cloud's edges).
-float front_depth(vec3 o, vec3 w) {
-    vec3 centre = 0.5 * (u_occupied_lo + u_occupied_hi);
+// The depth the history is reprojected at: halfway between where the ray enters its first occupied coarse cell
+// and leaves its last (the grid walked cell by cell through the occupied box). A cloud's radiance comes from inside
+// it, not from a surface; on cumulus the front cell's depth reprojected worse than no reprojection at all. A ray
+// that meets no occupied cell takes the depth of the occupied box's centre (it sees no cloud: radiance 0 and T 1
+// whatever depth it is reprojected at, up to the cloud's edges).
+float cloud_depth(vec3 o, vec3 w) {
+    float centre = max(dot(0.5 * (u_occupied_lo + u_occupied_hi) - o, w), 0.0);
     vec2 hit = box_hits_between(o, w, u_occupied_lo, u_occupied_hi);
-    if (hit.y <= hit.x) return max(dot(centre - o, w), 0.0);
-    float t = hit.x;
-    float nudge = 1e-4 * min(min(u_occupancy_cell.x, u_occupancy_cell.y), u_occupancy_cell.z);
-    int cells = u_occupancy_dims.x + u_occupancy_dims.y + u_occupancy_dims.z;
+    if (hit.y <= hit.x) return centre;
+    int cells = u_occupancy_dims.x + u_occupancy_dims.y + u_occupancy_dims.z + 3;
+    float t = hit.x, front = -1.0, back = -1.0;
+    bool occupied;
     for (int i = 0; i < cells && t < hit.y; ++i) {
-        float run = empty_run(o + (t + nudge) * w, w);
-        if (run < 0.0) return t;
-        t += nudge + run;
+        float e = segment_end(o, w, t, hit.y, occupied);
+        if (occupied) {
+            front = front < 0.0 ? t : front;
+            back = e;
+        }
+        t = e;
     }
-    return max(dot(centre - o, w), 0.0);
+    return front < 0.0 ? centre : 0.5 * (front + back);
 }
 
 void main() {
@@ -66,7 +71,7 @@ void main() {
     } else {
         vec2 ndc = (vec2(p) + 0.5) / u_resolution * 2.0 - 1.0;
         vec3 w = normalize(u_cam_forward + ndc.x * u_screen_scale.x * u_cam_right + ndc.y * u_screen_scale.y * u_cam_up);
-        vec3 q = u_eye + front_depth(u_eye, w) * w - u_prev_eye;
+        vec3 q = u_eye + cloud_depth(u_eye, w) * w - u_prev_eye;
         float z = dot(q, u_prev_forward);
         vec2 uv = 0.5 + 0.5 * vec2(dot(q, u_prev_right) / (z * u_prev_screen_scale.x),
                                    dot(q, u_prev_up) / (z * u_prev_screen_scale.y));
