@@ -66,13 +66,18 @@ class CostAccounting:
             return {"floor_frame_ms": self.floor_ms, "fill_rate_floor_ratio": frame_ms / self.floor_ms}
         return {}
 
+    def count_state(self) -> tuple:
+        """What besides the scene and the parameters fixes the draw sequence (a method that keeps state across
+        a sequence's frames says which frame of it this is): part of the counted costs' key."""
+        return ()
+
     def count_frame(self, floor: bool = False):
         """One untimed frame with the COUNT_FETCHES programs (of the FLOOR ones with `floor`: the tests check
         that they fetch what the method does); fills `self.cost`."""
         # The counts are a function of the draw sequence, which the scene and the parameters fix: counted once
         # per session (a sweep's repetitions and a resumed cell's twin share them).
         counted = gl.session_cache("counted")
-        key = (self.name, self.scene.content_hash(), tuple(sorted(self.p.items())), floor)
+        key = (self.name, self.scene.content_hash(), tuple(sorted(self.p.items())), floor, self.count_state())
         if counted is not None and key in counted:
             self.cost.update(counted[key])
             return

@@ -214,6 +214,15 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         self.use_target(self.history_fbos[state["current"]])
         self.draw(self.vertex_array(resolve), 3)
 
+    def count_state(self) -> tuple:
+        """An amortised frame marches a sparse set of pixels, offset by the frame: another draw sequence than a
+        sequence's first frame of the same scene."""
+        state = getattr(self, "temporal", None) if self.amortises() else None
+        if not state or not state["history"]:
+            return ()
+        n = self.block()
+        return ("amortised", BLOCK_ORDER[n][state["frame"] % (n * n)])
+
     def build_occupancy(self):
         """The coarse cells' largest density (occupancy.comp), one dispatch; a barrier before a march reads it."""
         build = self.prog("occupancy")

@@ -182,3 +182,14 @@ def test_the_clamp_holds_where_the_sun_moved_under_a_still_camera(tmp_path):
                 :, np.clip(np.arange(bx - 1, bx + 3), 0, grid.shape[1] - 1)].reshape(-1, 3)
             assert (out[y, x] >= ring.min(0) - 1e-6).all() and (out[y, x] <= ring.max(0) + 1e-6).all(), (x, y)
     assert not np.array_equal(out, full[0].radiance[::-1])  # the clamp moved something
+
+
+def test_an_amortised_frame_counts_its_own_fetches(tmp_path):
+    """The counted costs are kept per session by scene and parameters; a still sequence's frames have the same
+    scene, but an amortised frame marches a sixteenth of the pixels: its counts are its own, not frame 0's."""
+    scenes = _sequence(tmp_path, CAMERA, CAMERA, frames=3)
+    with gl.sharing():
+        sequence = render_sequence(RAYMARCH, scenes, {**FULL, "temporal": "reproject", "interleave": 16}, warmup=0,
+                                   frames=1, count=True)
+    fetches = [r.stats["fetches_per_pixel"] for r in sequence]
+    assert fetches[1] < 0.25 * fetches[0] and fetches[2] < 0.25 * fetches[0]
