@@ -330,7 +330,9 @@ def _case_figure(t: pd.DataFrame, failed: pd.DataFrame, cost: str, label: str, t
                                 marker=MARKERS[variants[method].index(variant) % len(MARKERS)]))
     for method in sorted(t["method"].astype(str).unique()) if front_by == "method" and len(t) else []:
         g = t[t["method"].astype(str) == method]
-        front = report.pareto_rows(g, cost=cost)  # the method's own front over every trial it made here
+        if "twin_of" in g:  # a per-frame twin prices its trial for a moving sun: no point of the same front
+            g = g[g["twin_of"].isna()]
+        front = report.pareto_rows(g, cost=cost)  # the method's own front over every trial it searched here
         p.line(front[cost].to_numpy(float), front[ERROR].to_numpy(float), color=palette[methods.index(method) %
                len(palette)], alpha=0.8, line_width=2, legend_label=method, name="method_front")
     if len(failed):

@@ -250,3 +250,17 @@ def test_a_best_configuration_cell_flags_a_knob_at_its_searched_bound():
     assert suite._cell(row, "ms") == "12.5 ms (slices=1024) [at bound: slices=1024]"
     inside = pd.Series({**row.to_dict(), "params": {"slices": 600, "ratio": 0.4}})
     assert suite._cell(inside, "ms") == "12.5 ms (slices=1024)"
+
+
+def test_a_methods_front_on_the_page_leaves_out_the_per_frame_twins():
+    """A twin prices its trial for a moving sun (here cheaper, by timing noise): it is drawn, but the method's own
+    front is over the trials it searched."""
+    from cloudbench import site
+
+    rows = pd.DataFrame([{"method": "m", "variant": "m", "scene": "s", "scene_overrides": "[]", "rel_l2": e,
+                          "frame_ms": c, "twin_of": w, "commit": "x", "renderer": "r", "case": ""}
+                         for e, c, w in ((0.1, 10.0, None), (0.01, 40.0, None), (0.1, 2.0, 0))])
+    p = site._case_figure(rows, rows.iloc[:0], "frame_ms", "ms", "t", ["m"], {"m": ["m"]}, [], small=True,
+                          front_by="method")
+    (front,) = [r for r in p.renderers if r.name == "method_front"]
+    assert sorted(front.data_source.data["x"]) == [10.0, 40.0]
