@@ -75,9 +75,10 @@ class Experiment:
     # scene parts the experiment's rankings let change every frame (a moving sun): each searched configuration that
     # needs one of them fixed (`Param.static`) is also rendered without that setting (`search.twin_cell`)
     changing: tuple[str, ...] = ()
-    # after the searches, render each configuration a ranking names cheapest once more and cost it at that timing
-    # (`search.winners`): the least of many noisy timings is biased low
-    retime: bool = False
+    # after the searches, render each configuration a ranking names cheapest again, beside controls, and cost it at
+    # the median of those timings (`search.winners`: the least of many noisy timings is biased low): "quick" and
+    # "full" -> (repetitions, most controls); empty: no re-timing
+    retime: dict = field(default_factory=dict)
     # whose own error-cost fronts the site draws on each case's figure: each "variant" (a series), or each "method"
     # (a search's trials, every one a configuration of its method)
     front_by: str = "variant"
@@ -112,7 +113,8 @@ def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str 
     if exp.studies is not None:
         from cloudbench.search import run_studies
 
-        table = run_studies(exp.studies(quick, selection), out, changing=exp.changing, retime=exp.retime,
+        table = run_studies(exp.studies(quick, selection), out, changing=exp.changing,
+                            retime=exp.retime.get("quick" if quick else "full", False),
                             **common)
         write_trials(out, table.attrs.get("trials"))
     if table is None:

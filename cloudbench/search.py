@@ -268,11 +268,11 @@ def twin_cell(study: Study, method_cls, params: dict, trial: int, changing: tupl
     return trial_cell(study, method_cls, twin, trial, {"study": f"{study.name} [per frame]", "twin_of": trial})
 
 
-# Re-timings of each winner and control, in separate sweeps (each in a shuffled order): 2 are a median with half
-# the noise of a search's one timing, at a tenth of a full suite's renders (3 were a sixth, with as many controls as
-# winners a third)
+# A full run's re-timing: each winner and control 2 times, in separate sweeps (each in a shuffled order): a median
+# with half the noise of a search's one timing, at a tenth of a full suite's renders (3 were a sixth, with as many
+# controls as winners a third); at most 40 controls, what the drift's median needs, not one per winner
 RETIME_REPETITIONS = 2
-RETIME_CONTROLS = 40  # at most: what the drift's median needs, not one per winner
+RETIME_CONTROLS = 40
 RETIME_SEED = 0
 
 
@@ -299,9 +299,9 @@ def winners(table: pd.DataFrame, keys, changing: tuple = ()) -> list[str]:
     return [k for k in rows["cell_key"] if k in chosen]
 
 
-def controls(table: pd.DataFrame, keys, chosen: list[str]) -> list[str]:
-    """As many valid trials of `keys` that are no winner as there are winners, at most RETIME_CONTROLS (all there
-    are, if fewer), drawn with a fixed seed: re-timed beside the winners, their ratio of second to first timing is
+def controls(table: pd.DataFrame, keys, chosen: list[str], cap: int = RETIME_CONTROLS) -> list[str]:
+    """As many valid trials of `keys` that are no winner as there are winners, at most `cap` (all there are, if
+    fewer), drawn with a fixed seed: re-timed beside the winners, their ratio of second to first timing is
     what the winners' would be without selection (machine drift, load), so the winners' excess over it is the
     winner's curse."""
     import numpy as np
@@ -314,12 +314,13 @@ def controls(table: pd.DataFrame, keys, chosen: list[str]) -> list[str]:
     rows = rows[ranking.valid_rows(rows, "frame_ms")] if len(rows) else rows
     pool = sorted(set(rows["cell_key"]) - set(chosen))
     rng = np.random.default_rng(RETIME_SEED)
-    size = min(len(chosen), len(pool), RETIME_CONTROLS)
+    size = min(len(chosen), len(pool), cap)
     return [pool[i] for i in sorted(rng.choice(len(pool), size=size, replace=False))]
 
 
-def retime_cells(rendered: dict, chosen: list[str], control: list[str]) -> list[Cell]:
-    """The winners' and the controls' cells again, RETIME_REPETITIONS times each (repetition 1, 2, ...: cells of
+def retime_cells(rendered: dict, chosen: list[str], control: list[str],
+                 repetitions: int = RETIME_REPETITIONS) -> list[Cell]:
+    """The winners' and the controls' cells again, `repetitions` times each (repetition 1, 2, ...: cells of
     their own), labelled `retime_of` the original row's cell key and `retime_kind` winner or control. Each
     repetition is one sweep over all of them in its own shuffled order, so no configuration is timed twice in a
     row and winners and controls share the machine's state (the runner keeps this order within each scene and
@@ -331,7 +332,7 @@ def retime_cells(rendered: dict, chosen: list[str], control: list[str]) -> list[
     rng = np.random.default_rng(RETIME_SEED)
     jobs = [(k, "winner") for k in chosen] + [(k, "control") for k in control]
     out = []
-    for repetition in range(1, RETIME_REPETITIONS + 1):
+    for repetition in range(1, repetitions + 1):
         for i in rng.permutation(len(jobs)):
             key, kind = jobs[i]
             cell = rendered[key]
@@ -342,16 +343,17 @@ def retime_cells(rendered: dict, chosen: list[str], control: list[str]) -> list[
 
 def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, warmup: int | None = None,
                 frames: int | None = None, progress: bool = True, count: bool = True, changing: tuple = (),
-                retime: bool = False, **kw) -> pd.DataFrame:
+                retime: bool | tuple[int, int] = False, **kw) -> pd.DataFrame:
     """Run every study to its trial budget into `out` (one table, one journal); returns the table, whose
     `attrs["trials"]` is every trial of these studies: study, trial, params (JSON), state (complete, fail or
     repeat: a configuration asked before, told the same values and counted in the budget, with no row of its
     own), failure (why), same_as (the trial whose row a repeat is), its values, and sampler_state (complete or
     fail: what the Optuna study holds). `changing`: scene parts a ranking lets change every frame (the sun): each
     completed trial whose configuration needs one fixed is rendered again without those settings (`twin_cell`),
-    after the searches, never told to them. `retime`: then every configuration a ranking names cheapest to a
-    target (`winners`) is rendered again, with as many other trials as controls (`controls`, `retime_cells`), and the
-    rankings cost each winner at the median of its re-timings."""
+    after the searches, never told to them. `retime`, (repetitions, most controls) or True for a full run's
+    (RETIME_REPETITIONS, RETIME_CONTROLS): then every configuration a ranking names cheapest to a target
+    (`winners`) is rendered again, beside other trials as controls (`controls`, `retime_cells`), and the rankings
+    cost each winner at the median of its re-timings."""
     import optuna
     import pandas as pd
 
@@ -417,8 +419,9 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
             table = executors.run_cells(twins, out, executor=executor, warmup=warmup, frames=frames,
                                         progress=progress, count=count, **kw)
     if retime:  # the winners' costs measured again, with controls, after every search: what the rankings cost them at
+        repetitions, cap = (RETIME_REPETITIONS, RETIME_CONTROLS) if retime is True else retime
         chosen = winners(table, rendered, changing)
-        again = retime_cells(rendered, chosen, controls(table, rendered, chosen))
+        again = retime_cells(rendered, chosen, controls(table, rendered, chosen, cap), repetitions)
         if again:
             table = executors.run_cells(again, out, executor=executor, warmup=warmup, frames=frames,
                                         progress=progress, count=count, **kw)

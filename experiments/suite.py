@@ -188,7 +188,8 @@ def retiming(t: pd.DataFrame) -> list[str]:
     summary = retime_summary(t)
     if not len(summary):
         return ["No configuration was re-timed: each is costed at its search timing.", ""]
-    return [f"Each configuration named cheapest to a target was rendered {search.RETIME_REPETITIONS} more times "
+    times = int(t.loc[ranking.retimes(t), "repetition"].max())
+    return [f"Each configuration named cheapest to a target was rendered {times} more time{'s' * (times != 1)} "
             "after every search, in shuffled sweeps beside as many other trials as controls, and is costed at "
             "the median of those timings (the least of many noisy timings is biased low). Their ratios to the "
             "search's timing (a winner's above the controls' is that bias):", "", markdown(summary), ""]
@@ -250,7 +251,8 @@ EXPERIMENT = Experiment(
     cells=None,
     studies=studies,
     changing=("sun",),
-    retime=True,
+    # quick: one re-timing and a few controls (CI checks the stage, at a third of what 2 and 40 would add to it)
+    retime={"quick": (1, 8), "full": (search.RETIME_REPETITIONS, search.RETIME_CONTROLS)},
     front_by="method",
     report=report,
     verdict=verdict,

@@ -146,28 +146,32 @@ def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(t
         return row, image, reference
 
     monkeypatch.setattr(runner, "evaluate", slower_again)
-    out, exp = tmp_path / "suite-quick", plugins.get_experiment("suite")
+    declared = plugins.get_experiment("suite").retime
+    assert declared["full"] == (search.RETIME_REPETITIONS, search.RETIME_CONTROLS) and min(declared["quick"]) >= 1
+    # two re-timings (the sweeps' order shows) and a cap below the winners' count (the cap shows)
+    out, exp = tmp_path / "suite-quick", dataclasses.replace(plugins.get_experiment("suite"), retime={"quick": (2, 3)})
     selection = Selection(("svs", "behrens_ratering"))
     run_experiment(exp, "suite", quick=True, output=str(out), progress=False, selection=selection)
     t = suite.trials(pd.read_parquet(out / "table.parquet"))
     again = t[ranking.retimes(t)]
+    repetitions, cap = exp.retime["quick"]
     winners = set()
     for sun in ranking.SUNS:
         c = ranking.cheapest(suite.ranked(t, sun), ranking.TARGETS, "frame_ms", sun)
         reached = c[c["reached"]]
-        assert len(reached) and (reached["retimed"] == search.RETIME_REPETITIONS).all(), sun
+        assert len(reached) and (reached["retimed"] == repetitions).all(), sun
         assert np.allclose(reached["cost"], 3.0 * reached["search_cost"]), sun
         winners |= set(reached["cell_key"])
     kinds = again.groupby("retime_kind")["retime_of"].agg(set).to_dict()
     assert kinds["winner"] == winners  # as many controls (fewer than the cap here), none a winner
-    assert len(kinds["control"]) == min(len(winners), search.RETIME_CONTROLS)
+    assert len(winners) > cap and len(kinds["control"]) == cap
     assert not kinds["control"] & winners and kinds["control"] <= set(t["cell_key"])
-    assert again.groupby(["retime_of", "retime_kind"]).size().eq(search.RETIME_REPETITIONS).all()
+    assert again.groupby(["retime_of", "retime_kind"]).size().eq(repetitions).all()
     # in sweeps: within each scene and method (the runner's groups), in the order rendered, every configuration's
     # first re-timing comes before any one's second, so a configuration's re-timings are apart
     for _, g in again.groupby(["scene", "method"], sort=False):
         reps = list(g["repetition"])
-        assert reps == sorted(reps) and len(set(reps)) == search.RETIME_REPETITIONS
+        assert reps == sorted(reps) and len(set(reps)) == repetitions
     assert not ranking.retimes(suite.searched(t)).any()
     # the report says what happened, from the rows: the ratios of each kind (3, the fake's), and nothing claimed or
     # a verdict passed where the winners were never re-timed
@@ -178,7 +182,7 @@ def test_every_winner_is_re_timed_after_the_searches_and_ranked_at_that_timing(t
     assert suite.retiming(bare)[0].startswith("No configuration was re-timed")
     assert any(p.startswith("winner not re-timed") for p in suite.verdict(bare))
     # the search itself is the same with or without: re-timing comes after it, and tells it nothing
-    plain = run_experiment(dataclasses.replace(exp, retime=False), "suite", quick=True, output=str(tmp_path / "p"),
+    plain = run_experiment(dataclasses.replace(exp, retime={}), "suite", quick=True, output=str(tmp_path / "p"),
                            progress=False, selection=selection)
     p = suite.trials(pd.read_parquet(plain / "table.parquet"))
     assert not ranking.retimes(p).any()
