@@ -189,10 +189,12 @@ def retiming(t: pd.DataFrame) -> list[str]:
     if not len(summary):
         return ["No configuration was re-timed: each is costed at its search timing.", ""]
     times = int(t.loc[ranking.retimes(t), "repetition"].max())
-    return [f"Each configuration named cheapest to a target was rendered {times} more time{'s' * (times != 1)} "
-            "after every search, in shuffled sweeps beside as many other trials as controls, and is costed at "
-            "the median of those timings (the least of many noisy timings is biased low). Their ratios to the "
-            "search's timing (a winner's above the controls' is that bias):", "", markdown(summary), ""]
+    counts = summary.set_index("kind")["configurations"]
+    return [f"Each of the {int(counts.get('winner', 0))} configurations named cheapest to a target was rendered "
+            f"{times} more time{'s' * (times != 1)} after every search, in shuffled sweeps beside "
+            f"{int(counts.get('control', 0))} other trials as controls, and is costed at the median of those timings "
+            "(the least of many noisy timings is biased low). Their ratios to the search's timing (a winner's above "
+            "the controls' is that bias):", "", markdown(summary), ""]
 
 
 def references(t: pd.DataFrame) -> list[str]:
