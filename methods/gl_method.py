@@ -102,9 +102,12 @@ class GLMethod(CostAccounting, Method):
 
     @classmethod
     def transport(cls, params: dict) -> str:
-        """Multiple where the light model adds orders beyond the first (octaves, diffusion, Kniss's indirect
-        term), single otherwise: what the image is to be scored against."""
-        return "single" if params.get("scattering", "single") == "single" else "multiple"
+        """Multiple where the light model adds orders beyond the first (octaves past the first, diffusion, Kniss's
+        indirect term where it scatters), single otherwise: what the image is to be scored against."""
+        mode = params.get("scattering", "single")
+        adds = {"single": False, "octaves": params.get("octaves", 1) > 1, "diffusion": True,
+                "kniss": params.get("indirect_scattering", 1.0) > 0}
+        return "multiple" if adds.get(mode, True) else "single"
 
     @classmethod
     def refined(cls, params: dict, factor: int) -> dict:

@@ -208,6 +208,11 @@ def test_a_method_that_models_multiple_scattering_is_scored_against_mitsuba_mult
 
     octaves = _variant(monkeypatch, "svs_octaves", fixed_params={"scattering": "octaves"})
     assert octaves.transport(octaves.resolve_params({})) == "multiple"
+    # one octave is the single-scattering term alone; Kniss's indirect term scattering nothing adds no order
+    svs = plugins_svs()
+    assert svs.transport(svs.resolve_params({"scattering": "octaves", "octaves": 1})) == "single"
+    assert svs.transport(svs.resolve_params({"scattering": "kniss", "indirect_scattering": 0.0})) == "single"
+    assert svs.transport(svs.resolve_params({"scattering": "diffusion"})) == "multiple"
     studies = {s.method: s for s in suite.studies(True, Selection(("svs", "svs_octaves")))}
     assert studies["svs"].reference == common.quadrature(True)
     method, params = studies["svs_octaves"].reference
