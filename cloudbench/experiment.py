@@ -116,26 +116,11 @@ def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str 
         table = run_studies(exp.studies(quick, selection), out, changing=exp.changing,
                             retime=exp.retime.get("quick" if quick else "full", False),
                             **common)
-        write_trials(out, table.attrs.get("trials"))
     if table is None:
         raise ParameterError(f"experiment {name!r} declares neither cells nor studies")
     write_harness(out, table, start, time.time())
     write_report(exp, name, table, out, quick)
     return out
-
-
-def write_trials(out: Path, trials: pd.DataFrame | None) -> None:
-    """trials.csv: every trial the searches asked, as they told it (`search.run_studies`' record: a repeat of a
-    configuration has no row of the table but counts toward its study's budget, a failure keeps its reason).
-    Studies of other runs into the folder (other selections) keep their records."""
-    if trials is None or not len(trials):
-        return
-    path = out / "trials.csv"
-    if path.exists():
-        kept = pd.read_csv(path)
-        trials = pd.concat([kept[~kept["study"].isin(set(trials["study"]))], trials], ignore_index=True)
-    with atomic.open_text(path) as f:
-        trials.to_csv(f, index=False)
 
 
 def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> None:

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from cloudbench import atomic, plugins
 from cloudbench import executor as executors
-from cloudbench import plugins
 from cloudbench.errors import ParameterError
 from cloudbench.runner import Cell
 
@@ -410,6 +410,8 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                              "failure": why, "same_as": number if cell is not None else first,
                              ERROR: values[0] if values else math.nan,
                              "cost": values[1] if values else math.nan, "objective": s.study.objective})
+        # told so far, on disk after every round: a run killed later leaves the record of what its journal holds
+        write_trials(out, pd.DataFrame([r for s in searches for r in s.record]))
     if changing:  # each valid configuration that needs a changing part fixed, again at its per-frame price
         twins = [(s, twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing))
                  for s in searches for r in s.record if r["state"] == "complete"]
@@ -431,4 +433,22 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
             r["sampler_state"] = held[r["trial"]]
     table = table.copy()
     table.attrs["trials"] = pd.DataFrame([r for s in searches for r in s.record])
+    write_trials(out, table.attrs["trials"])
     return table
+
+
+def write_trials(out: Path, trials: pd.DataFrame) -> None:
+    """trials.csv: every trial the searches asked, as they told it (`run_studies`' record: a repeat of a
+    configuration has no row of the table but counts toward its study's budget, a failure keeps its reason).
+    Studies of other runs into the folder (other selections) keep their records."""
+    import pandas as pd
+
+    if not len(trials):
+        return
+    path = Path(out) / "trials.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        kept = pd.read_csv(path)
+        trials = pd.concat([kept[~kept["study"].isin(set(trials["study"]))], trials], ignore_index=True)
+    with atomic.open_text(path) as f:
+        trials.to_csv(f, index=False)

@@ -21,12 +21,14 @@ FULL = {"steps": 48}
 CAMERA = "camera.position = [0.3, -4.0, 0.45]\n"
 
 
-def _sequence(tmp_path, keys0: str, keys1: str, frames: int, pixels: int = 32):
-    """The small cumulus (32^2 x 16 voxels) at `pixels` square, animated from keys0 to keys1."""
+def _sequence(tmp_path, keys0: str, keys1: str, frames: int, pixels: int | tuple[int, int] = 32):
+    """The small cumulus (32^2 x 16 voxels) at `pixels` (square, or width and height), animated from keys0 to
+    keys1."""
     from cloudbench.scene import load_sequence
 
-    path = tmp_path / "moving.toml"
-    path.write_text(f"{SMALL.replace('resolution = [24, 24]', f'resolution = [{pixels}, {pixels}]')}\n"
+    width, height = (pixels, pixels) if isinstance(pixels, int) else pixels
+    path = tmp_path / f"moving_{width}x{height}.toml"
+    path.write_text(f"{SMALL.replace('resolution = [24, 24]', f'resolution = [{width}, {height}]')}\n"
                     f"[animation]\nframes = {frames}\n[[animation.key]]\nframe = 0\n{keys0}\n"
                     f"[[animation.key]]\nframe = {frames - 1}\n{keys1}\n")
     seq = load_sequence(path)
@@ -71,12 +73,14 @@ def _interpolated(grid: np.ndarray, offset, n: int, x: int, y: int) -> np.ndarra
     return (1 - ty) * below + ty * above
 
 
-@pytest.mark.parametrize("interleave", [4, 16])
-def test_a_still_sequence_is_the_full_render_at_every_frame(tmp_path, interleave):
+@pytest.mark.parametrize("interleave, pixels", [(4, 32), (16, 32), (16, (30, 23))],
+                         ids=["2x2", "4x4", "4x4-partial-blocks"])
+def test_a_still_sequence_is_the_full_render_at_every_frame(tmp_path, interleave, pixels):
     """Nothing changes: each frame marches its pixels and keeps the rest as they were, so after the first (which
     marches all) every frame is the full render, bit for bit; and the timed repeats of a frame march the same
-    pixels from the same history (3 timed frames give the image 1 gives)."""
-    scenes = _sequence(tmp_path, CAMERA, CAMERA, frames=5)
+    pixels from the same history (3 timed frames give the image 1 gives). At 30x23 the last blocks of a row and
+    of a column are partial: their pixels are marched too."""
+    scenes = _sequence(tmp_path, CAMERA, CAMERA, frames=5, pixels=pixels)
     full = _full(scenes[:1])[0]
     for sequence in (_amortised(scenes, interleave=interleave), _amortised(scenes, frames=3, interleave=interleave)):
         for r in sequence:
@@ -93,6 +97,19 @@ def test_the_pixels_a_frame_marches_are_the_full_renders(tmp_path):
         mask = _fresh_mask(*full[k].radiance.shape[:2], 16, k)
         assert np.array_equal(amortised[k].radiance[mask], full[k].radiance[mask]), k
         assert not np.array_equal(amortised[k].radiance[~mask], full[k].radiance[~mask]), k
+
+
+def test_a_frame_of_another_size_starts_without_history(tmp_path):
+    """The image size changes mid-sequence: the first frame at the new size has no history at that size, so it
+    marches every pixel (the full render); the next one amortises from it."""
+    big = _sequence(tmp_path, CAMERA, CAMERA, frames=2)
+    small = _sequence(tmp_path, CAMERA, CAMERA, frames=2, pixels=(30, 23))
+    sequence = _amortised(big + small, interleave=16)
+    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0, 1.0 / 16, 1.0, 1.0 / 16]
+    full = _full(small[:1])[0]
+    for r in sequence[2:]:
+        assert r.radiance.shape[:2] == (23, 30)
+        assert np.array_equal(r.radiance, full.radiance) and np.array_equal(r.transmittance, full.transmittance)
 
 
 @pytest.mark.parametrize("before, after", [("[-1.5, 0.0, 0.0]", "[-1.05, 0.0, 0.0]"),

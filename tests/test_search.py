@@ -195,12 +195,15 @@ def test_a_killed_search_resumes_by_replay_without_rendering_again(tmp_path, mon
     with pytest.raises(KeyboardInterrupt):
         run_studies(studies, tmp_path / "cut", progress=False)
     assert len(pd.read_parquet(tmp_path / "cut" / "table.parquet")) == 8
+    cols = ["study", "trial", "params", "state", "rel_l2", "cost"]
+    told = pd.read_csv(tmp_path / "cut" / "trials.csv")  # the record of the two rounds told before the kill
+    expected = whole.sort_values(["study", "trial"]).groupby("study").head(4)[cols].reset_index(drop=True)
+    pd.testing.assert_frame_equal(told.sort_values(["study", "trial"])[cols].reset_index(drop=True), expected)
 
     renders.clear()
     monkeypatch.setattr(runner, "evaluate", evaluate)
     resumed = run_studies(studies, tmp_path / "cut", progress=False)
     assert {dict(c.labels)["trial"] for c in renders} <= {4, 5}  # only the last round's trials render
-    cols = ["study", "trial", "params", "state", "rel_l2", "cost"]
     pd.testing.assert_frame_equal(resumed.attrs["trials"][cols], whole[cols])
     again = []
     monkeypatch.setattr(runner, "evaluate", fake(renders=again))
