@@ -123,34 +123,73 @@ def run_experiment(exp: Experiment, name: str, quick: bool = False, output: str 
     return out
 
 
+GAP_S = 300.0  # rows of one run follow each other: a pause this long between two of them is a stop and a resume
+
+
+def _timed_s(rows: pd.DataFrame) -> float:
+    if "frame_ms" not in rows:
+        return 0.0
+    frames = pd.to_numeric(rows["frames"], errors="coerce") if "frames" in rows else 0.0
+    return float((pd.to_numeric(rows["frame_ms"], errors="coerce") * frames).sum()) / 1e3
+
+
 def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> None:
-    """harness.json: this run's wall time and how much of it went into timed frames (the rows it rendered:
-    frames x median frame time). The rest is the harness's own work (set-up, references, scoring, counting
-    frames, images): the share says whether a run measures methods or mostly itself."""
+    """harness.json: the wall time of the runs that made the table and how much of it went into timed frames
+    (the rows rendered: frames x median frame time). The rest is the harness's own work (set-up, references,
+    scoring, counting frames, images): the share says whether a run measures methods or mostly itself.
+
+    A resumed run adds itself to the runs recorded before it whose rows the table still holds (`runs`), so the
+    totals are the whole table's. Rows that no recorded run covers (a run killed before it wrote this file)
+    are grouped into runs by their pauses and timed by their own spans, marked `inferred`: a lower bound."""
     if "timing_start" not in table:
         return
-    rows = table[pd.to_numeric(table["timing_start"], errors="coerce") >= start - 1.0]
-    if not len(rows):  # a resumed run that rendered nothing keeps the figures of the run that did
+    begun = pd.to_numeric(table["timing_start"], errors="coerce")
+    ended = pd.to_numeric(table["timing_end"], errors="coerce") if "timing_end" in table else begun
+    mine = begun >= start - 1.0
+    if not mine.any():  # a resumed run that rendered nothing keeps the figures of the runs that did
         return
-    frames = pd.to_numeric(rows["frames"], errors="coerce") if "frames" in rows else 0.0
-    timed_s = float((pd.to_numeric(rows["frame_ms"], errors="coerce") * frames).sum()) / 1e3 \
-        if "frame_ms" in rows else 0.0
-    info = {"wall_s": round(end - start, 2), "timed_frames_s": round(timed_s, 2), "rows_rendered": int(len(rows)),
-            "timed_share": round(timed_s / (end - start), 4) if end > start else None}
-    with atomic.open_text(out / "harness.json") as f:
+    path = out / "harness.json"
+    runs = json.loads(path.read_text()).get("runs", []) if path.exists() else []
+    covered = pd.Series(False, index=table.index) | mine
+    kept = []
+    for run in runs:
+        inside = (begun >= run["start"] - 1.0) & (begun <= run["end"]) & ~mine
+        if inside.any() and not run.get("inferred"):
+            kept.append(run)
+            covered |= inside
+    loose = table[~covered & begun.notna()].assign(_b=begun, _e=ended).sort_values("_b")
+    if len(loose):
+        group = (loose["_b"] - loose["_e"].cummax().shift()).gt(GAP_S).cumsum()
+        for _, rows in loose.groupby(group):
+            first, last = float(rows["_b"].min()), float(rows["_e"].max())
+            kept.append({"start": first, "end": last, "wall_s": round(last - first, 2),
+                         "timed_frames_s": round(_timed_s(rows), 2), "rows_rendered": int(len(rows)),
+                         "inferred": "from its rows' timings: not recorded by its run (killed before the end?)"})
+    kept.append({"start": start, "end": end, "wall_s": round(end - start, 2),
+                 "timed_frames_s": round(_timed_s(table[mine]), 2), "rows_rendered": int(mine.sum())})
+    kept.sort(key=lambda r: r["start"])
+    wall, timed = sum(r["wall_s"] for r in kept), sum(r["timed_frames_s"] for r in kept)
+    info = {"wall_s": round(wall, 2), "timed_frames_s": round(timed, 2),
+            "rows_rendered": sum(r["rows_rendered"] for r in kept),
+            "timed_share": round(timed / wall, 4) if wall > 0 else None, "runs": kept}
+    with atomic.open_text(path) as f:
         f.write(json.dumps(info, indent=1))
 
 
 def harness_line(out: Path) -> list[str]:
-    """The report footer's line on the harness's share of the run that made the table."""
+    """The report footer's line on the harness's share of the runs that made the table."""
     path = out / "harness.json"
     if not path.exists():
         return []
     h = json.loads(path.read_text())
-    share = h.get("timed_share")
-    return [f"harness: {h['wall_s']:.0f} s wall for {h['rows_rendered']} rows rendered, {h['timed_frames_s']:.0f} s "
-            f"of it in timed frames ({'n/a' if share is None else f'{100 * share:.0f}%'}); the rest is set-up, "
-            f"references, scoring and writing.", ""]
+    share, runs = h.get("timed_share"), h.get("runs", [])
+    inferred = sum(bool(r.get("inferred")) for r in runs)
+    over = (f" over {len(runs)} runs (a run and its resumptions"
+            + (f"; {inferred} of them timed from their rows only, a lower bound" if inferred else "") + ")") \
+        if len(runs) > 1 else ""
+    return [f"harness: {h['wall_s']:.0f} s wall{over} for {h['rows_rendered']} rows rendered, "
+            f"{h['timed_frames_s']:.0f} s of it in timed frames ({'n/a' if share is None else f'{100 * share:.0f}%'}); "
+            f"the rest is set-up, references, scoring and writing.", ""]
 
 
 def write_report(exp: Experiment, name: str, table: pd.DataFrame, out: Path, quick: bool) -> Path:

@@ -153,7 +153,8 @@ def report(table, out, quick):
               "A cell is the method's cheapest trial at or below the target: its cost and the knobs that vary between "
               "the method's trials (an automatic setting with what it resolved to); `never`: no trial reached it (the "
               "best error is given). `[at bound: ...]`: a knob at an end of its searched range, where the range and "
-              "not the method may have decided.", ""]
+              "not the method may have decided. Where its trial was re-timed the cost is the re-timings' median while "
+              "the choice was made on the search's timing, so a stricter target's cell can show less.", ""]
     for sun in ranking.SUNS:
         lines += best_configurations(t, COST, sun)
     lines += ["Every trial the searches asked, as each was told (a repeated configuration, with no row of its own, "

@@ -168,12 +168,13 @@ def test_the_docs_figures_agree_with_the_committed_tables():
 
 def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
     from cloudbench import docfigures
+    from cloudbench.experiment import doc_blocks
 
     text = (ROOT / "README.md").read_text()
     tag = '0.0069<!-- fig animation: one(largest_jump, method="svs", sequence="orbit") -->'
     assert tag in text
     planted = text.replace(tag, tag.replace("0.0069", "0.0079"))
-    problems = docfigures.check_text(planted, "README.md", docfigures.Tables(ROOT), ROOT)
+    problems = docfigures.check_text(planted, "README.md", docfigures.Tables(ROOT), ROOT, doc_blocks())
     line = planted[:planted.index("0.0079<!--")].count("\n") + 1
     assert [str(p) for p in problems] == [f"README.md:{line}: 0.0079 written, the table (results/animation) says "
                                           "0.00694367"]

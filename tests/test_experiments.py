@@ -577,3 +577,30 @@ def test_multiple_scattering_verdict():
     refused = table.copy()
     refused.loc[diffusion, "status"] = "refused"
     assert any("which the cell does not expect" in p for p in ms.verdict(refused))
+
+
+def test_harness_json_sums_a_run_and_its_resumptions_and_infers_an_unrecorded_one(tmp_path):
+    """A resumed run's harness.json is the whole table's: the runs recorded before it whose rows the table still
+    holds, plus rows no run recorded (a run killed before it wrote the file), grouped by their pauses and timed
+    by their own spans. A recorded run whose rows were all replaced counts no more."""
+    import json
+
+    from cloudbench.experiment import harness_line, write_harness
+
+    def rows(start, n):  # n rows of 10 s each, back to back, each 2 timed frames of 1 s
+        return [{"timing_start": start + 10 * i, "timing_end": start + 10 * i + 10, "frames": 2, "frame_ms": 1000.0}
+                for i in range(n)]
+
+    table = pd.DataFrame(rows(1000, 3) + rows(2000, 2) + rows(2600, 1) + rows(9000, 4))
+    (tmp_path / "harness.json").write_text(json.dumps({"runs": [
+        {"start": 995, "end": 1040, "wall_s": 45, "timed_frames_s": 6, "rows_rendered": 3},
+        {"start": 50, "end": 90, "wall_s": 40, "timed_frames_s": 4, "rows_rendered": 4}]}))  # rows all replaced
+    write_harness(tmp_path, table, 8990.0, 9050.0)
+    h = json.loads((tmp_path / "harness.json").read_text())
+    assert [(r["start"], r["wall_s"], r["rows_rendered"], bool(r.get("inferred"))) for r in h["runs"]] == [
+        (995, 45, 3, False), (2000.0, 20.0, 2, True), (2600.0, 10.0, 1, True), (8990.0, 60.0, 4, False)]
+    assert h["wall_s"] == 45 + 20 + 10 + 60 and h["rows_rendered"] == len(table) and h["timed_frames_s"] == 20
+    assert "135 s wall over 4 runs" in harness_line(tmp_path)[0] and "2 of them timed from their rows only" in \
+        harness_line(tmp_path)[0]
+    write_harness(tmp_path, table, 20000.0, 20010.0)  # a resumption that rendered nothing changes nothing
+    assert json.loads((tmp_path / "harness.json").read_text()) == h
