@@ -339,7 +339,10 @@ def _runs(root: Path) -> str:
     for path in (root / "results" / name / "table.parquet" for name in committed_tables(root)):
         t = pd.read_parquet(path, columns=["commit", "date", "cpu"])
         harness = path.parent / "harness.json"
-        wall = f"{json.loads(harness.read_text())['wall_s']:.0f} s" if harness.exists() else "not recorded"
+        wall = "not recorded"
+        if harness.exists():  # a run timed only from its rows (killed before it recorded itself) is a lower bound
+            h = json.loads(harness.read_text())
+            wall = ("at least " if any(r.get("inferred") for r in h.get("runs", [])) else "") + f"{h['wall_s']:.0f} s"
         dates = sorted({str(d)[:10] for d in t["date"]})
         date = dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
         commits = ", ".join(sorted({str(c)[:7] for c in t["commit"]}))

@@ -10,6 +10,7 @@ user's selection of methods and scenes (`Selection`: `cloudbench run NAME -m MET
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -154,12 +155,17 @@ def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> N
     kept = []
     for run in runs:
         inside = (begun >= run["start"] - 1.0) & (begun <= run["end"]) & ~mine
-        if inside.any() and not run.get("inferred"):
-            kept.append(run)
+        if inside.any() and not run.get("inferred"):  # counted by the rows it still has (others were replaced)
+            kept.append({**run, "rows_rendered": int(inside.sum()),
+                         "timed_frames_s": round(_timed_s(table[inside]), 2)})
             covered |= inside
     loose = table[~covered & begun.notna()].assign(_b=begun, _e=ended).sort_values("_b")
     if len(loose):
-        group = (loose["_b"] - loose["_e"].cummax().shift()).gt(GAP_S).cumsum()
+        # a new inferred run after a pause, or where a recorded run (this one too) lies between two rows
+        starts = sorted(r["start"] for r in kept) + [start]
+        before = loose["_e"].cummax().shift()
+        between = [any(b < t <= a for t in starts) for b, a in zip(before.fillna(-math.inf), loose["_b"])]
+        group = ((loose["_b"] - before).gt(GAP_S) | pd.Series(between, index=loose.index)).cumsum()
         for _, rows in loose.groupby(group):
             first, last = float(rows["_b"].min()), float(rows["_e"].max())
             kept.append({"start": first, "end": last, "wall_s": round(last - first, 2),

@@ -385,7 +385,11 @@ def _leaders(rank: pd.DataFrame, within: float) -> str:
     near = int(round(float(top[_tau_name(within)].iloc[0]) * n))
     each = " each" if len(top) > 1 else ""
     verb = "are" if len(top) > 1 else "is"
-    return (f"{_names(top['method'])} {verb}{each} cheapest on {k} of {n} scenes "
+    # another method cheapest on as many scenes ranks below only on the profile's larger factors: a tie there
+    tied = rank[(rank["rank"] != 1) & (rank["fastest_scenes"] == k)] if k else rank.iloc[:0]
+    also = (f", tied there with {_names(tied['method'])}, and {'rank' if each else 'ranks'} first on the "
+            "profile's larger factors") if len(tied) else ""
+    return (f"{_names(top['method'])} {verb}{each} cheapest on {k} of {n} scenes{also} "
             f"({'each ' if each else ''}within {within:g}x of the cheapest on {near})")
 
 

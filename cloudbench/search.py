@@ -411,7 +411,7 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
                              ERROR: values[0] if values else math.nan,
                              "cost": values[1] if values else math.nan, "objective": s.study.objective})
         # told so far, on disk after every round: a run killed later leaves the record of what its journal holds
-        write_trials(out, pd.DataFrame([r for s in searches for r in s.record]))
+        write_trials(out, pd.DataFrame([r for s in searches for r in s.record]), partial=True)
     if changing:  # each valid configuration that needs a changing part fixed, again at its per-frame price
         twins = [(s, twin_cell(s.study, s.method_cls, json.loads(r["params"]), r["trial"], changing))
                  for s in searches for r in s.record if r["state"] == "complete"]
@@ -437,10 +437,12 @@ def run_studies(studies: list[Study], out: Path, *, executor=executors.LOCAL, wa
     return table
 
 
-def write_trials(out: Path, trials: pd.DataFrame) -> None:
+def write_trials(out: Path, trials: pd.DataFrame, partial: bool = False) -> None:
     """trials.csv: every trial the searches asked, as they told it (`run_studies`' record: a repeat of a
     configuration has no row of the table but counts toward its study's budget, a failure keeps its reason).
-    Studies of other runs into the folder (other selections) keep their records."""
+    Studies of other runs into the folder (other selections) keep their records. `partial`: a record still
+    growing (after a round), which replaces the file's trials of the same number only, so a replay of a finished
+    search killed before it caught up leaves the whole record, not its first rounds."""
     import pandas as pd
 
     if not len(trials):
@@ -449,6 +451,15 @@ def write_trials(out: Path, trials: pd.DataFrame) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         kept = pd.read_csv(path)
-        trials = pd.concat([kept[~kept["study"].isin(set(trials["study"]))], trials], ignore_index=True)
+        if partial:  # the file's trial stays where this record told it the same configuration (a replay's)
+            told = dict(zip(zip(trials["study"], trials["trial"]), trials["params"]))
+            same = [told.get((s, t)) == p for s, t, p in zip(kept["study"], kept["trial"], kept["params"])]
+            stale = [(s, t) in told and not k for s, t, k in zip(kept["study"], kept["trial"], same)]
+            on_file = {(s, t) for (s, t), k in zip(zip(kept["study"], kept["trial"]), same) if k}
+            trials = trials[[(s, t) not in on_file for s, t in zip(trials["study"], trials["trial"])]]
+        else:
+            stale = kept["study"].isin(set(trials["study"]))
+        trials = pd.concat([kept[~pd.Series(stale, index=kept.index, dtype=bool)], trials], ignore_index=True)
+        trials = trials.sort_values(["study", "trial"], kind="stable", ignore_index=True)
     with atomic.open_text(path) as f:
         trials.to_csv(f, index=False)

@@ -173,14 +173,16 @@ def retime_summary(t: pd.DataFrame) -> pd.DataFrame:
     timings, beyond whatever moved the machine between the search and the re-timing (which moves both)."""
     again = t[ranking.retimes(t)] if len(t) else t
     if not len(again) or "retime_kind" not in again:
-        return pd.DataFrame(columns=["kind", "configurations", "retimings", "median_ratio"])
+        return pd.DataFrame(columns=["kind", "configurations", "retimings", "median_ratio", "median_spread"])
     first = t[~ranking.retimes(t)].drop_duplicates("cell_key").set_index("cell_key")["frame_ms"]
     rows = []
     for kind, g in again.groupby("retime_kind", sort=True):
         medians = g.groupby("retime_of")["frame_ms"].median()
         ratios = medians / first.reindex(medians.index).to_numpy()
+        spread = g.groupby("retime_of")["frame_ms"].agg(lambda v: (v.max() - v.min()) / v.median()
+                                                         if len(v) > 1 else float("nan"))
         rows.append({"kind": kind, "configurations": len(medians), "retimings": len(g),
-                     "median_ratio": float(ratios.median())})
+                     "median_ratio": float(ratios.median()), "median_spread": float(spread.median())})
     return pd.DataFrame(rows)
 
 
@@ -195,7 +197,21 @@ def retiming(t: pd.DataFrame) -> list[str]:
             f"{times} more time{'s' * (times != 1)} after every search, in shuffled sweeps beside "
             f"{int(counts.get('control', 0))} other trials as controls, and is costed at the median of those timings "
             "(the least of many noisy timings is biased low). Their ratios to the search's timing (a winner's above "
-            "the controls' is that bias):", "", markdown(summary), ""]
+            "the controls' is that bias), and the median spread of one configuration's re-timings (largest less "
+            "least, over their median):", "", markdown(summary), ""] + _spread_sentence(t)
+
+
+def _spread_sentence(t: pd.DataFrame) -> list[str]:
+    """How far two timings of one configuration fall apart, over every re-timed one: the noise a ranking's
+    counts of cheapest scenes sit in."""
+    again = t[ranking.retimes(t)]
+    spread = again.groupby("retime_of")["frame_ms"].agg(lambda v: (v.max() - v.min()) / v.median()
+                                                         if len(v) > 1 else float("nan")).dropna()
+    if not len(spread):
+        return []
+    return [f"Re-timings of one configuration differ by {100 * float(spread.median()):.0f}% at the median here "
+            f"({100 * float(spread.quantile(0.9)):.0f}% at the 90th percentile, over {len(spread)} configurations): "
+            "on a scene whose cheapest methods are closer than that, who is cheapest is a tie in all but name.", ""]
 
 
 def references(t: pd.DataFrame) -> list[str]:

@@ -436,9 +436,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
                    order=ORDER[self.p["integration"]] if self.p["attenuation"] == "exp" else 1)
         if self.uses_volume():
             out["light_volume_dims"] = "x".join(map(str, self.light_volume_dims()))
-        if self.amortises():  # the share of pixels this frame marched (a sequence's first frame: all)
-            amortised = bool(getattr(self, "temporal", {}).get("history"))
-            out["temporal_marched_fraction"] = 1.0 / self.p["interleave"] if amortised else 1.0
+        if self.amortises():  # rays this frame marched per pixel (a sequence's first frame: all); a partial block
+            amortised = bool(getattr(self, "temporal", {}).get("history"))  # at an edge still marches its ray
+            cam, (fw, fh) = self.scene.camera, self.fresh_dims()
+            out["temporal_marched_fraction"] = fw * fh / (cam.width * cam.height) if amortised else 1.0
         if self.needs_occupancy():
             out.update(occupancy_dims="x".join(map(str, self.occupancy_dims())),
                        occupancy_empty_fraction=getattr(self, "empty_cells", math.nan),

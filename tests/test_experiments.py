@@ -604,3 +604,14 @@ def test_harness_json_sums_a_run_and_its_resumptions_and_infers_an_unrecorded_on
         harness_line(tmp_path)[0]
     write_harness(tmp_path, table, 20000.0, 20010.0)  # a resumption that rendered nothing changes nothing
     assert json.loads((tmp_path / "harness.json").read_text()) == h
+
+    # unrecorded rows on both sides of a recorded run, with pauses shorter than a stop: two inferred runs, not one
+    # spanning (and counting again) the recorded one; a recorded run counts the rows it still has
+    (tmp_path / "harness.json").write_text(json.dumps({"runs": [
+        {"start": 1095, "end": 1140, "wall_s": 45, "timed_frames_s": 6, "rows_rendered": 3}]}))
+    table = pd.DataFrame(rows(1000, 6) + rows(1100, 2) + rows(1200, 3) + rows(9000, 1))
+    write_harness(tmp_path, table, 8990.0, 9020.0)
+    h = json.loads((tmp_path / "harness.json").read_text())
+    assert [(r["start"], r["end"], r["rows_rendered"], bool(r.get("inferred"))) for r in h["runs"]] == [
+        (1000.0, 1060.0, 6, True), (1095, 1140, 2, False), (1200.0, 1230.0, 3, True), (8990.0, 9020.0, 1, False)]
+    assert h["wall_s"] == 60 + 45 + 30 + 30 and h["rows_rendered"] == len(table)

@@ -240,6 +240,11 @@ def test_the_verdict_is_written_from_the_tables():
         "To reach 1% with a static sun, A is cheapest on 3 of 3 scenes (within 2x of the cheapest on 3); with a "
         "moving sun, A is cheapest on 2 of 3 scenes (within 2x of the cheapest on 3).",
         "B never reaches 1% on s2 (best 1.5%)."])
+    # A cheapest on s1 (10 against 15), B on s2 (20 against 100): a tie on scenes won, B within 2x on both
+    tie = table(trial("s1", "A", 10, 0.008, 0), trial("s1", "B", 15, 0.008, 0),
+                trial("s2", "A", 100, 0.008, 0), trial("s2", "B", 20, 0.008, 0))
+    assert ("To reach 1% with a static sun, B is cheapest on 1 of 2 scenes, tied there with A, and ranks first on "
+            "the profile's larger factors (within 2x of the cheapest on 2)") in ranking.verdict(tie, targets=(0.01,))
     changed = ranking.verdict(_verdict_table(b_on_s1=5.0), targets=(0.01, 0.02))
     assert "To reach 2% with a static sun, B is cheapest on 2 of 3 scenes (within 2x of the cheapest on 2);" in changed
     assert ranking.verdict(_verdict_table(), targets=(0.01, 0.02)) == v  # deterministic

@@ -85,18 +85,28 @@ def test_a_still_sequence_is_the_full_render_at_every_frame(tmp_path, interleave
     for sequence in (_amortised(scenes, interleave=interleave), _amortised(scenes, frames=3, interleave=interleave)):
         for r in sequence:
             assert np.array_equal(r.radiance, full.radiance) and np.array_equal(r.transmittance, full.transmittance)
-    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0] + [1.0 / interleave] * 4
+    w, h = (pixels, pixels) if isinstance(pixels, int) else pixels
+    n = int(round(np.sqrt(interleave)))
+    marched = -(-w // n) * -(-h // n) / (w * h)  # one ray per block, a partial block's too
+    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0] + [marched] * 4
 
 
-def test_the_pixels_a_frame_marches_are_the_full_renders(tmp_path):
+@pytest.mark.parametrize("pixels", [32, (30, 23)], ids=["whole-blocks", "partial-blocks"])
+def test_the_pixels_a_frame_marches_are_the_full_renders(tmp_path, pixels):
     """The camera moves; at each frame the pixels of that frame's place in the block order are the full marcher's
-    (the same rays), and the others are not all (they are reprojected)."""
-    scenes = _sequence(tmp_path, CAMERA, "camera.position = [0.9, -3.9, 0.5]\n", frames=4)
+    (the same rays), and the others are not all (they are reprojected). At 30x23 the last column and row of
+    blocks are partial: where the frame's place falls inside one, its pixel is marched too."""
+    scenes = _sequence(tmp_path, CAMERA, "camera.position = [0.9, -3.9, 0.5]\n", frames=4, pixels=pixels)
     full, amortised = _full(scenes), _amortised(scenes, interleave=16)
     for k in range(1, len(scenes)):
         mask = _fresh_mask(*full[k].radiance.shape[:2], 16, k)
         assert np.array_equal(amortised[k].radiance[mask], full[k].radiance[mask]), k
         assert not np.array_equal(amortised[k].radiance[~mask], full[k].radiance[~mask]), k
+        if pixels != 32:  # the partial blocks' own fresh pixels, in the last column and the top GL row
+            edge = np.zeros_like(mask)
+            edge[:, 28:] = edge[:3, :] = True  # numpy rows 0..2 are GL rows 20..22: the top, partial, block row
+            assert (mask & edge).any(), k
+            assert np.array_equal(amortised[k].radiance[mask & edge], full[k].radiance[mask & edge]), k
 
 
 def test_a_frame_of_another_size_starts_without_history(tmp_path):
@@ -105,7 +115,7 @@ def test_a_frame_of_another_size_starts_without_history(tmp_path):
     big = _sequence(tmp_path, CAMERA, CAMERA, frames=2)
     small = _sequence(tmp_path, CAMERA, CAMERA, frames=2, pixels=(30, 23))
     sequence = _amortised(big + small, interleave=16)
-    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0, 1.0 / 16, 1.0, 1.0 / 16]
+    assert [r.stats["temporal_marched_fraction"] for r in sequence] == [1.0, 1.0 / 16, 1.0, 8 * 6 / (30 * 23)]
     full = _full(small[:1])[0]
     for r in sequence[2:]:
         assert r.radiance.shape[:2] == (23, 30)

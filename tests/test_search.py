@@ -209,6 +209,22 @@ def test_a_killed_search_resumes_by_replay_without_rendering_again(tmp_path, mon
     monkeypatch.setattr(runner, "evaluate", fake(renders=again))
     run_studies(studies, tmp_path / "cut", progress=False)
     assert again == []  # a finished search renders nothing
+    finished = pd.read_csv(tmp_path / "cut" / "trials.csv")
+    pd.testing.assert_frame_equal(finished[cols], whole.sort_values(["study", "trial"], ignore_index=True)[cols])
+
+    # a replay of the finished search killed in its second round leaves the whole record, not its first round's
+    calls, run_cells = [], search.executors.run_cells
+
+    def killed_in_round_2(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return run_cells(*a, **kw)
+
+    monkeypatch.setattr(search.executors, "run_cells", killed_in_round_2)
+    with pytest.raises(KeyboardInterrupt):
+        run_studies(studies, tmp_path / "cut", progress=False)
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "cut" / "trials.csv"), finished)
 
 
 def test_a_configuration_asked_again_is_told_its_first_values_and_counts_toward_the_budget(tmp_path, monkeypatch):
