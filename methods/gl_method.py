@@ -339,11 +339,12 @@ class GLMethod(CostAccounting, Method):
             self._bound_target = fbo
         fbo.use()
 
-    def draw(self, vao, vertices: int, first: int = 0, fan: bool = False):
+    def draw(self, vao, vertices: int, first: int = 0, fan: bool = False, instances: int = 1):
         import moderngl
 
         self.counts["draw_calls"] += 1
-        vao.render(moderngl.TRIANGLE_FAN if fan else moderngl.TRIANGLES, vertices=vertices, first=first)
+        vao.render(moderngl.TRIANGLE_FAN if fan else moderngl.TRIANGLES, vertices=vertices, first=first,
+                   instances=instances)
 
     def dispatch(self, prog, x: int, y: int = 1, z: int = 1):
         self.counts["dispatches"] += 1

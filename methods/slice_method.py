@@ -34,7 +34,15 @@ SLICE_PARAMS = (
           # 64x64 on llvmpipe (measured), a trial of a minute
           search=Search(choices=(0, 256, 512, 1024))),
     GL_PARAMS["memory_budget_mb"],
+    Param("clip", str, "box", "what a slice is clipped to: the occupied box, or bricks, the occupied coarse cells "
+          "(clip_cell^3 voxels) within it, so a cloud with holes does not shade the air between its parts (the "
+          "same image to float rounding: outside them every sample reads density 0)", choices=("box", "bricks")),
+    Param("clip_cell", int, 8, "bricks: voxels per side of a coarse cell (small cells clip tighter and draw more "
+          "instances a slice)", lo=2, hi=256, applies=("clip", ("bricks",))),
 ) + LIGHT_PARAMS
+
+BRICK_UNIT = 6  # texture unit of the brick corners (slice.vert, clip = bricks)
+BRICK_ORDERS_KEPT = 4  # orientations whose sorted bricks stay uploaded (a still view, BR's light and eye plans)
 
 
 # Measured on cumulus (svs and half_angle, 64x64 and 256x256 alike): with R texels per side against 4096,
@@ -87,13 +95,18 @@ class GLSliceMethod(GLMethod):
         self.ordered: slicing.OrderedAxes | None = None  # the last frame's slicing and its order check
         self._visible_dirs: np.ndarray | None = None
         self.vbo = None
+        # clip = bricks: the scene the bricks are of, the uploaded orders, each program's and vertex array's
+        # (an update releases the GL objects and runs this again)
+        self._bricks_of, self._brick_orders, self._plan_orders, self._vao_keys = None, {}, {}, {}
+        self._bound_bricks = None
 
     @classmethod
     def label(cls, params: dict) -> str:
         """A shadow resolution other than the method's default is its own series."""
         default = cls.param("shadow_resolution").default
         res = params.get("shadow_resolution", default)
-        return (cls.name if res == default else f"{cls.name} (shadow {int(res)})") + octave_label(params)
+        bricks = " (bricks)" if params.get("clip", "box") == "bricks" else ""
+        return (cls.name if res == default else f"{cls.name} (shadow {int(res)})") + bricks + octave_label(params)
 
     def slice_box(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The box the slices and the light passes cover: the occupied part of the scene's (None: the grid is
@@ -132,8 +145,53 @@ class GLSliceMethod(GLMethod):
             self._ordered_key = key
         return self.ordered.axes
 
+    def defines(self, **extra) -> dict:
+        return super().defines(BRICKS=self.clips_bricks(), **extra)
+
+    def clips_bricks(self) -> bool:
+        return self.p["clip"] == "bricks"
+
+    def bricks(self) -> slicing.Bricks:
+        """The occupied bricks of this scene (rebuilt when an update changes it), from Scene.occupancy."""
+        s = self.scene
+        if self._bricks_of is not s:
+            for _, texture in self._brick_orders.values():
+                self.owned.remove(texture)
+                texture.release()
+            cell = self.p["clip_cell"]
+            box = self.slice_box()
+            self._bricks = slicing.bricks(s.occupancy(cell), s.box_min, s.box_max, cell, s.resolution, *box)
+            self._brick_orders, self._bricks_of = {}, s
+        return self._bricks
+
+    def brick_order(self, plan: slicing.SlicePlan):
+        """The bricks sorted along `plan`'s normal and uploaded: made when the orientation changes, kept for the
+        last BRICK_ORDERS_KEPT (a still view uploads nothing after its first frame)."""
+        import moderngl
+
+        bricks = self.bricks()
+        key = (tuple(plan.normal), plan.s_min, plan.spacing, plan.n)
+        if key not in self._brick_orders:
+            while len(self._brick_orders) >= BRICK_ORDERS_KEPT:
+                _, texture = self._brick_orders.pop(next(iter(self._brick_orders)))
+                self.owned.remove(texture)
+                texture.release()
+            order = slicing.brick_order(bricks, plan)
+            rows, width = order.texels.shape[:2]
+            texture = self.own(self.ctx.texture((width, rows), 4, order.texels.tobytes(), dtype="f4"))
+            texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._brick_orders[key] = (order, texture)
+        self.memory["slice_bricks"] = sum(t.size[0] * t.size[1] * 16 for _, t in self._brick_orders.values())
+        return self._brick_orders[key]
+
     def extra_stats(self):
         out = super().extra_stats()
+        if self.clips_bricks() and self.slice_box() is not None:
+            b, (lo, hi) = self.bricks(), self.slice_box()
+            # where the medium reaches a face of the box the slice's rim there carries density, and the bricks' rim
+            # (the same line in rounded pieces) can put a pixel within rounding of it on the other side (§3.9)
+            at_face = bool(np.any(lo <= self.scene.box_min) or np.any(hi >= self.scene.box_max))
+            out.update(bricks=len(b.lo), clip_empty_fraction=b.empty_fraction, clip_medium_at_box_face=at_face)
         if self.ordered is not None:
             axes = self.ordered.axes
             out.update(case=axes.case, ratio_used=self.ordered.ratio_used,
@@ -156,17 +214,39 @@ class GLSliceMethod(GLMethod):
             self.vaos = {}
             self.vbo = self.own(self.ctx.buffer(index.tobytes()))
             self.memory["slice_vertices"] = self.vbo.size
-        return [self.vertex_array(self.prog(key), self.vbo) for key in keys]
+        vaos = [self.vertex_array(self.prog(key), self.vbo) for key in keys]
+        self._vao_keys.update({id(v): key for v, key in zip(vaos, keys)})
+        return vaos
 
     def use_plan(self, plan: slicing.SlicePlan, *keys):
-        """The frame's slices, for each program `key` that draws them: the planes, and the box they cut."""
+        """The frame's slices, for each program `key` that draws them: the planes, and the box they cut (with
+        clip = bricks, the bricks sorted along the plan's normal)."""
         for key in keys:
             gl.set_uniforms(self.prog(key), u_slice_normal=plan.normal, u_slice_s_min=plan.s_min,
                             u_slice_spacing=plan.spacing, u_slice_lo=plan.lo, u_slice_hi=plan.hi)
+        if self.clips_bricks():
+            order = self.brick_order(plan)
+            self._plan_orders.update({key: order for key in keys})
+            for key in keys:
+                gl.set_uniforms(self.prog(key), u_bricks=BRICK_UNIT)
+            self._bound_bricks = None
 
     def draw_slice(self, vao, i: int):
         k = slicing.SLICE_POLYGON_VERTICES
-        self.draw(vao, k, k * i, fan=True)
+        if not self.clips_bricks():
+            self.draw(vao, k, k * i, fan=True)
+            return
+        key = self._vao_keys[id(vao)]
+        order, texture = self._plan_orders[key]
+        n = int(order.count[i])
+        if n == 0:  # the plane crosses no brick: nothing of it can meet medium
+            return
+        if self._bound_bricks is not texture:
+            texture.use(BRICK_UNIT)
+            self._bound_bricks = texture
+        gl.set_uniforms(self.prog(key), u_brick_first=int(order.first[i]))
+        self.draw(vao, k, k * i, fan=True, instances=n)
+        self.counts["brick_instances"] = self.counts.get("brick_instances", 0) + n
 
     def clear_eye(self, back_to_front: bool):
         import moderngl

@@ -100,6 +100,81 @@ def slice_plan(normal: np.ndarray, count: int, box_min: np.ndarray, box_max: np.
                      np.asarray(box_min, np.float64), np.asarray(box_max, np.float64))
 
 
+# Slices clipped to the occupied bricks (clip = bricks, docs/design.md §3.9): texels per row of the brick texture
+# (two a brick: its lo and hi corners), within every GL's minimum of GL_MAX_TEXTURE_SIZE (1024)
+BRICK_TEXTURE_WIDTH = 1024
+
+
+@dataclass(frozen=True)
+class Bricks:
+    """The occupied coarse cells of the density grid, each clipped to the slice box: the only places a slice can
+    meet medium (outside them every sample reads density 0, so a fragment there writes the blend's identity).
+    lo, hi: (M, 3) float32 world corners, taken from one lattice of cell faces per axis, so bricks that share a
+    face share its corners bit for bit; a plane's crossing of a shared edge is then the same point in both, and
+    the rasteriser's rule for shared edges draws a pixel on a seam once (no seam blended twice, none open)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    cells: int  # coarse cells of the grid, occupied or not
+
+    @property
+    def empty_fraction(self) -> float:
+        return 1.0 - len(self.lo) / self.cells if self.cells else 0.0
+
+
+def bricks(occupancy: np.ndarray, box_min: np.ndarray, box_max: np.ndarray, cell: int, resolution,
+           slice_lo: np.ndarray, slice_hi: np.ndarray) -> Bricks:
+    """The bricks of `occupancy` (Scene.occupancy(cell): per coarse cell the largest density a sample in it can
+    read) over the scene box [box_min, box_max] of `resolution` voxels, clipped to the slice box."""
+    size = (np.asarray(box_max, np.float64) - np.asarray(box_min, np.float64)) / np.asarray(resolution, np.float64)
+    faces = []
+    for a in range(3):  # cell faces of axis a, clipped to the slice box: one float32 lattice
+        k = np.arange(occupancy.shape[a] + 1)
+        # a face at or past the grid's end is the box face itself (box_min + N h can round below it, which would
+        # leave the slice box's rim uncovered where the medium reaches it)
+        at = np.where(k * cell >= resolution[a], box_max[a], box_min[a] + k * cell * size[a])
+        faces.append(np.clip(at, slice_lo[a], slice_hi[a]).astype(np.float32))
+    idx = np.argwhere(occupancy > 0)
+    lo = np.stack([faces[a][idx[:, a]] for a in range(3)], axis=1)
+    hi = np.stack([faces[a][idx[:, a] + 1] for a in range(3)], axis=1)
+    keep = np.all(hi > lo, axis=1)  # a cell outside the slice box clips to nothing
+    return Bricks(lo[keep], hi[keep], int(occupancy.size))
+
+
+@dataclass(frozen=True)
+class BrickOrder:
+    """The bricks sorted along one plan's normal, and per slice the run of them its plane can cross: slice i draws
+    bricks first[i] .. first[i] + count[i] - 1 of `texels` (an instanced draw; a brick the plane misses makes an
+    empty polygon). texels: (rows, BRICK_TEXTURE_WIDTH, 4) float32, brick j's lo at texel 2 j and hi at 2 j + 1."""
+
+    texels: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+
+
+def brick_order(bricks: Bricks, plan: SlicePlan) -> BrickOrder:
+    """Brick j spans [smin_j, smax_j] along the normal, at most w wide, so the bricks a plane s crosses have
+    smin in (s - w, s): one contiguous run once sorted by smin. Widened by a float32 rounding of the planes (the
+    GPU places them in float32), which only adds bricks the plane misses."""
+    n = np.asarray(plan.normal, np.float64)
+    lo, hi = bricks.lo.astype(np.float64), bricks.hi.astype(np.float64)
+    smin = np.minimum(lo * n, hi * n).sum(axis=1)
+    smax = np.maximum(lo * n, hi * n).sum(axis=1)
+    width = float((smax - smin).max(initial=0.0))
+    order = np.argsort(smin, kind="stable")
+    smin = smin[order]
+    planes = plan.s_min + (np.arange(plan.n) + 0.5) * plan.spacing
+    margin = 1e-5 * (float(np.abs(planes).max(initial=0.0)) + width + abs(plan.spacing))
+    first = np.searchsorted(smin, planes - width - margin, side="left")
+    count = np.searchsorted(smin, planes + margin, side="right") - first
+    corners = np.zeros((2 * len(order), 4), np.float32)
+    corners[0::2, :3], corners[1::2, :3] = bricks.lo[order], bricks.hi[order]
+    rows = max(1, -(-len(corners) // BRICK_TEXTURE_WIDTH))
+    texels = np.zeros((rows * BRICK_TEXTURE_WIDTH, 4), np.float32)
+    texels[:len(corners)] = corners
+    return BrickOrder(texels.reshape(rows, BRICK_TEXTURE_WIDTH, 4), first.astype(np.int64), count.astype(np.int64))
+
+
 @dataclass(frozen=True)
 class SliceStack:
     """N planes perpendicular to `normal`, at s_i = s_min + (i + 1/2) d, i = 0 (first processed) .. N-1;

@@ -180,6 +180,30 @@ class Scene:
         hi = np.where(hi_i == n - 1, self.box_max, self.box_min + (hi_i + 1.5) / n * size)
         return lo, hi
 
+    def occupancy(self, cell: int) -> np.ndarray:
+        """Per coarse cell of `cell`^3 voxels (ceil(resolution / cell) per axis, x, y, z), the largest density
+        a trilinear sample anywhere in the cell can read: a point whose texel coordinate lies in [c B, (c + 1) B]
+        reads voxels floor(u - 1/2) and the next, so the footprint is voxels c B - 1 .. (c + 1) B, clamped to the
+        grid as CLAMP_TO_EDGE clamps. Where it is 0 every sample in the cell is exactly 0. The same maximum as
+        the ray marcher's occupancy.comp (a maximum of float32 values rounds nothing), made here separably."""
+        cell = int(cell)
+        if cell < 1:
+            raise ValueError(f"occupancy: cell {cell} is not a positive number of voxels")
+        memo = self.__dict__.setdefault("_occupancy", {})
+        if cell not in memo:
+            grid = np.asarray(self.density, np.float32)
+            for axis in range(3):
+                n = grid.shape[axis]
+                cells = -(-n // cell)
+                # voxels -1 .. cells * cell along the axis, the ends repeated (clamped)
+                padded = np.take(grid, np.clip(np.arange(-1, cells * cell + 1), 0, n - 1), axis=axis)
+                moved = np.moveaxis(padded, axis, 0)
+                block = moved[1:-1].reshape(cells, cell, *moved.shape[1:]).max(axis=1)
+                block = np.maximum(block, np.maximum(moved[0:-2:cell][:cells], moved[cell + 1::cell][:cells]))
+                grid = np.moveaxis(block, 0, axis)
+            memo[cell] = grid
+        return memo[cell]
+
 
 # What can differ between two frames of a sequence (docs/design.md §16), in the words a method's caches declare
 # their dependencies in: "volume" is the density grid and its box, "medium" the optical properties, "background"
