@@ -23,7 +23,9 @@ from cloudbench.runner import Cell
 
 from .conftest import cache_entries
 
-pytestmark = pytest.mark.xdist_group("dask")  # one worker runs them all, with the module's one cluster
+# one worker runs them all, with the module's one cluster; `dask`: test.sh leaves them out, CI runs them in its Dask
+# stage (.ci/run), `bash test.sh -m dask` here
+pytestmark = [pytest.mark.xdist_group("dask"), pytest.mark.dask]
 
 SMALL = ("camera.resolution=[24,24]",)
 ERRORS = ["rel_l2", "rmse", "psnr", "delta_e_mean", "flip", "transmittance_mae", "texture_fetches", "fragments"]

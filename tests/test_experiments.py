@@ -232,6 +232,7 @@ def _breaches(*only: str) -> set:
 # what the tests add: each case named fails under its fault, against that baseline.
 
 
+@pytest.mark.gate
 def test_check_runs_no_counting_frame(monkeypatch):
     """The gate reports no cost columns, so it renders no counting frame (about three frames' time a case)."""
     from cloudbench.methods.gl_method import GLMethod
@@ -240,6 +241,7 @@ def test_check_runs_no_counting_frame(monkeypatch):
     assert _breaches("svs-convention-grid") == set()
 
 
+@pytest.mark.gate
 def test_check_catches_constant_eye_interval(monkeypatch):
     """Most on the wide field of view (0.0284), but also on the default view (0.0144 and 0.0187 against the
     maxima 0.0098 and 0.0085, measured), which the maxima of before the occupied-box slices (0.025, 0.022) let
@@ -252,6 +254,7 @@ def test_check_catches_constant_eye_interval(monkeypatch):
     assert _breaches(*cases) == cases
 
 
+@pytest.mark.gate
 def test_check_catches_a_coarse_shadow_buffer(monkeypatch):
     """A shadow buffer fixed at 128 texels a side (the auto size is 512 here) blurs the sun's attenuation: every
     cumulus slice case breaches (svs-default 0.0158, half-angle-default 0.0135, svs-wide-fov 0.0155, measured),
@@ -264,6 +267,7 @@ def test_check_catches_a_coarse_shadow_buffer(monkeypatch):
     assert _breaches(*cases) == cases
 
 
+@pytest.mark.gate
 @pytest.mark.parametrize("weights", ["floor", "round"])
 def test_check_allows_another_gpus_filter_weights(monkeypatch, weights):
     """The maxima allow for hardware that interpolates with 8-bit sub-texel weights (thresholds.toml), emulated:
@@ -297,6 +301,7 @@ vec{n} cb_q8(vec{n} p, ivec{n} size) {{
     assert {"raymarch.frag", "br_eye.frag", "svs_eye.frag"} <= set(planted)
 
 
+@pytest.mark.gate
 def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
     """The diffusion solve with Levermore-Pomraning's free-streaming flux (phi, not phi / sqrt(3)) where milne is
     meant: 0.1894 against the maximum 0.119 (measured, seed 0). Each diffusion gate is planted once (a solve costs
@@ -307,6 +312,7 @@ def test_check_catches_the_unhalved_free_streaming_limit(monkeypatch):
     assert _breaches("svs-diffusion-multiple") == {"svs-diffusion-multiple"}
 
 
+@pytest.mark.gate
 def test_check_catches_a_missing_four_pi(monkeypatch):
     """The diffusion term's fluence re-emitted without its 1 / (4 pi): 12.6x too bright."""
     from cloudbench.methods import gl
@@ -322,6 +328,7 @@ def test_check_catches_a_missing_four_pi(monkeypatch):
     assert _breaches("raymarch-diffusion-multiple") == {"raymarch-diffusion-multiple"}
 
 
+@pytest.mark.gate
 def test_check_catches_a_dropped_p1_term(monkeypatch):
     """The anisotropic diffusion term without its P1 view part 3 g F . w: 0.4342 on B-hg against the maximum 0.333
     (measured, seed 0)."""
@@ -338,6 +345,7 @@ def test_check_catches_a_dropped_p1_term(monkeypatch):
     assert _breaches("svs-diffusion-hg-multiple") == {"svs-diffusion-hg-multiple"}
 
 
+@pytest.mark.gate
 def test_check_catches_wrong_blend_order(monkeypatch):
     from cloudbench.methods.slice_method import GLSliceMethod
 
@@ -346,6 +354,7 @@ def test_check_catches_wrong_blend_order(monkeypatch):
     assert {"svs-default", "svs-back-to-front"} <= _breaches("svs-default", "svs-back-to-front")
 
 
+@pytest.mark.gate
 def test_check_catches_half_voxel_offset(monkeypatch):
     from cloudbench.methods import gl
     from cloudbench.methods.gl_method import GLMethod
@@ -362,6 +371,7 @@ def test_check_catches_half_voxel_offset(monkeypatch):
     assert cases <= _breaches(*cases)
 
 
+@pytest.mark.gate
 def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     """The exact rule reads extinction and sun at each interval's midpoint; at its start (exact_step's
     place) the coarse convention grid is 0.0063 off (measured, steps per chord), 7.4x its threshold."""
@@ -373,6 +383,7 @@ def test_check_catches_a_march_sampled_at_the_interval_start(monkeypatch):
     assert "raymarch-convention-grid" in _breaches("raymarch-convention-grid")
 
 
+@pytest.mark.gate
 def test_check_catches_lost_light_channels(monkeypatch):
     """Octaves with a light buffer of one channel: the shader reads (r, 0, 0, 1) from it, so octaves 1 and 2
     are black and the last is unattenuated."""
@@ -382,6 +393,7 @@ def test_check_catches_lost_light_channels(monkeypatch):
     assert "svs-octaves-multiple" in _breaches("svs-octaves-multiple")
 
 
+@pytest.mark.gate
 def test_check_catches_an_unread_spread_buffer(monkeypatch):
     """Kniss's indirect light blurs in the spread buffer: an eye pass that does not read it takes (0, 0, 1)
     from the one-channel shadow buffer instead."""
@@ -392,6 +404,7 @@ def test_check_catches_an_unread_spread_buffer(monkeypatch):
     assert "svs-kniss-multiple" in _breaches("svs-kniss-multiple")
 
 
+@pytest.mark.gate
 def test_check_catches_the_papers_per_slice_rule_against_mitsuba(monkeypatch):
     """The Riemann rule (integration = riemann, the paper's) in place of the exact one moves both
     multiple-scattering images by 16-18% but their error against Mitsuba only from 0.2835 to 0.3143 and from
@@ -484,6 +497,7 @@ def _one_frame_late(monkeypatch, keep):
     return states
 
 
+@pytest.mark.gate
 def test_check_catches_popping_a_frame_late(monkeypatch):
     """The compositing order switched one frame late on the orbit through the SVS switch: the first frame past
     v . l = 0 (frame 3) slices for its own view but blends in the order of the frame before: a largest jump of
@@ -503,6 +517,7 @@ def test_check_catches_popping_a_frame_late(monkeypatch):
     assert [s["late"][1].back_to_front for s in states.values()] == [False, False]
 
 
+@pytest.mark.gate
 def test_check_catches_the_switch_a_frame_late(monkeypatch):
     """The slicing of the frame before the switch kept for one frame past it (a cache of the slice axes that
     missed one camera move): the pop is the same size (0.00318 and 0.00343, within the maxima) but at frame 4, and
