@@ -95,9 +95,9 @@ class GLSliceMethod(GLMethod):
         self.ordered: slicing.OrderedAxes | None = None  # the last frame's slicing and its order check
         self._visible_dirs: np.ndarray | None = None
         self.vbo = None
-        # clip = bricks: the scene the bricks are of, the uploaded orders, each program's and vertex array's
+        # clip = bricks: what the bricks are of, the uploaded orders, each program's plan and each vertex array's key
         # (an update releases the GL objects and runs this again)
-        self._bricks_of, self._brick_orders, self._plan_orders, self._vao_keys = None, {}, {}, {}
+        self._bricks_key, self._brick_orders, self._plan_orders, self._vao_keys = None, {}, {}, {}
         self._bound_bricks = None
 
     @classmethod
@@ -105,7 +105,9 @@ class GLSliceMethod(GLMethod):
         """A shadow resolution other than the method's default is its own series."""
         default = cls.param("shadow_resolution").default
         res = params.get("shadow_resolution", default)
-        bricks = " (bricks)" if params.get("clip", "box") == "bricks" else ""
+        cell = params.get("clip_cell", cls.param("clip_cell").default)
+        bricks = (f" (bricks{'' if cell == cls.param('clip_cell').default else f' {cell}'})"
+                  if params.get("clip", "box") == "bricks" else "")
         return (cls.name if res == default else f"{cls.name} (shadow {int(res)})") + bricks + octave_label(params)
 
     def slice_box(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -152,21 +154,23 @@ class GLSliceMethod(GLMethod):
         return self.p["clip"] == "bricks"
 
     def bricks(self) -> slicing.Bricks:
-        """The occupied bricks of this scene (rebuilt when an update changes it), from Scene.occupancy."""
-        s = self.scene
-        if self._bricks_of is not s:
+        """The occupied bricks of this scene, from Scene.occupancy: made again only where the density grid, its box
+        or the cell changed (an update that changed nothing keeps them, and their uploaded orders)."""
+        s, cell = self.scene, self.p["clip_cell"]
+        box = self.slice_box() or (s.box_min, s.box_max)  # an empty grid: no occupied cell, no brick
+        key = (id(s.density), cell, tuple(np.concatenate(box)))
+        if self._bricks_key != key:
             for _, texture in self._brick_orders.values():
                 self.owned.remove(texture)
                 texture.release()
-            cell = self.p["clip_cell"]
-            box = self.slice_box()
             self._bricks = slicing.bricks(s.occupancy(cell), s.box_min, s.box_max, cell, s.resolution, *box)
-            self._brick_orders, self._bricks_of = {}, s
+            self._brick_orders, self._bricks_key = {}, key
         return self._bricks
 
     def brick_order(self, plan: slicing.SlicePlan):
-        """The bricks sorted along `plan`'s normal and uploaded: made when the orientation changes, kept for the
-        last BRICK_ORDERS_KEPT (a still view uploads nothing after its first frame)."""
+        """The bricks sorted along `plan`'s normal and uploaded: made when the orientation (or the bricks) change,
+        kept for the last BRICK_ORDERS_KEPT (a still view uploads nothing after its first frame). Asked again at
+        every draw (a dictionary lookup), so a draw never holds an order that was released."""
         import moderngl
 
         bricks = self.bricks()
@@ -225,8 +229,8 @@ class GLSliceMethod(GLMethod):
             gl.set_uniforms(self.prog(key), u_slice_normal=plan.normal, u_slice_s_min=plan.s_min,
                             u_slice_spacing=plan.spacing, u_slice_lo=plan.lo, u_slice_hi=plan.hi)
         if self.clips_bricks():
-            order = self.brick_order(plan)
-            self._plan_orders.update({key: order for key in keys})
+            self.brick_order(plan)
+            self._plan_orders.update({key: plan for key in keys})
             for key in keys:
                 gl.set_uniforms(self.prog(key), u_bricks=BRICK_UNIT)
             self._bound_bricks = None
@@ -237,7 +241,7 @@ class GLSliceMethod(GLMethod):
             self.draw(vao, k, k * i, fan=True)
             return
         key = self._vao_keys[id(vao)]
-        order, texture = self._plan_orders[key]
+        order, texture = self.brick_order(self._plan_orders[key])
         n = int(order.count[i])
         if n == 0:  # the plane crosses no brick: nothing of it can meet medium
             return

@@ -156,6 +156,24 @@ def test_a_sequence_clips_each_frame_to_its_own_orientation():
         assert _rel(b.radiance, a.radiance) < ROUNDING
 
 
+@pytest.mark.parametrize("method", ["svs", "behrens_ratering"])
+def test_an_empty_grid_and_an_update_that_changes_nothing_keep_working(method):
+    """An all-zero grid with a sun has no occupied box and no brick: a clear, as with the box. A sequence whose
+    second frame is the same scene loaded again (an update that changes nothing, with another density array)
+    rebuilds the bricks, and no draw keeps an order that was released (Behrens-Ratering's light plan is set once,
+    in set-up)."""
+    cls = get_method(method)
+    empty = make_scene(np.zeros((8, 8, 8), np.float32), resolution=(16, 16))
+    box, bricks = _pair(method, empty, slices=16)
+    assert np.array_equal(bricks.radiance, box.radiance) and np.array_equal(bricks.transmittance, box.transmittance)
+    scenes = [_vdb((24, 24)), _vdb((24, 24))]
+    params = {"slices": 32, **({"light_slices": 32} if method == "behrens_ratering" else {})}
+    plain = render_sequence(cls, scenes, params, warmup=0, frames=2)
+    clipped = render_sequence(cls, scenes, {**params, "clip": "bricks"}, warmup=0, frames=2)
+    for a, b in zip(plain, clipped):
+        assert _rel(b.radiance, a.radiance) < ROUNDING
+
+
 def test_a_still_view_sorts_its_bricks_once(monkeypatch):
     calls = []
     original = slicing.brick_order
