@@ -179,8 +179,7 @@ def retime_summary(t: pd.DataFrame) -> pd.DataFrame:
     for kind, g in again.groupby("retime_kind", sort=True):
         medians = g.groupby("retime_of")["frame_ms"].median()
         ratios = medians / first.reindex(medians.index).to_numpy()
-        spread = g.groupby("retime_of")["frame_ms"].agg(lambda v: (v.max() - v.min()) / v.median()
-                                                         if len(v) > 1 else float("nan"))
+        spread = _retime_spreads(g)
         rows.append({"kind": kind, "configurations": len(medians), "retimings": len(g),
                      "median_ratio": float(ratios.median()), "median_spread": float(spread.median())})
     return pd.DataFrame(rows)
@@ -201,12 +200,17 @@ def retiming(t: pd.DataFrame) -> list[str]:
             "least, over their median):", "", markdown(summary), ""] + _spread_sentence(t)
 
 
+def _retime_spreads(again: pd.DataFrame) -> pd.Series:
+    """Per re-timed configuration (`retime_of`) with two re-timings or more: their largest less least, over their
+    median."""
+    return again.groupby("retime_of")["frame_ms"].agg(lambda v: (v.max() - v.min()) / v.median()
+                                                      if len(v) > 1 else float("nan")).dropna()
+
+
 def _spread_sentence(t: pd.DataFrame) -> list[str]:
     """How far two timings of one configuration fall apart, over every re-timed one: the noise a ranking's
     counts of cheapest scenes sit in."""
-    again = t[ranking.retimes(t)]
-    spread = again.groupby("retime_of")["frame_ms"].agg(lambda v: (v.max() - v.min()) / v.median()
-                                                         if len(v) > 1 else float("nan")).dropna()
+    spread = _retime_spreads(t[ranking.retimes(t)])
     if not len(spread):
         return []
     return [f"Re-timings of one configuration differ by {100 * float(spread.median()):.0f}% at the median here "
