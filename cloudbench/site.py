@@ -6,7 +6,8 @@ Per experiment, one page: its finding, provenance (commits, dates, CPUs, rendere
 their reasons), error against frame time and against texture fetches as interactive plots (Bokeh: log axes,
 the Pareto front, hover with every parameter, methods toggled from the legend; rows with invalid output as
 failures), the rows as a sortable table with each row's image, its reference and their difference where the
-run kept its renders, and the experiment's own report. An index lists the experiments.
+run kept its renders (a table of more than ROWS_INLINE rows lists them on one page a case), and the
+experiment's own report. An index lists the experiments.
 
 A rebuild never loses what this machine cannot make again: renders and the reference cache are not committed,
 so on a fresh clone a row's images, and a page's report without report.md, stay as the page had them.
@@ -38,6 +39,10 @@ MARKERS = ("circle", "square", "triangle", "diamond", "inverted_triangle", "star
 FAILED_ABOVE = 2.0  # rows with invalid output are drawn at this times the largest error of the scored rows
 THUMBNAIL = 128  # largest side of a row's images in the site, pixels
 DIFF_SCALE = 0.1  # a difference map's colours span +-10% of its reference's peak luminance
+# A table with more rows than this lists them on pages of their own, one a case (rows-NN.html beside the page),
+# linked from the page: the suite's 1827 rows at every column were 4.2 MB of an 8 MB page (the site is
+# committed, and a file over 5 MB is refused), and a case's rows are the ones a reader compares.
+ROWS_INLINE = 500
 ERROR = "rel_l2"
 COSTS = {"frame_ms": "median frame time [ms]", "texture_fetches": "texture fetches per frame (counted)"}
 # Columns the rows table shows when the table has them (then every param_* column), in this order
@@ -144,7 +149,9 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     has neither), and the report when report.md is absent. Only images of rows no longer in the table go."""
     page_dir = root / name
     page_dir.mkdir(parents=True, exist_ok=True)
-    previous = (page_dir / "index.html").read_text() if (page_dir / "index.html").is_file() else ""
+    # the images a rebuild keeps are read from every page that shows rows: the page and its rows pages
+    before = [page_dir / "index.html", *sorted(page_dir.glob(ROWS_PAGES))]
+    previous = "\n".join(p.read_text() for p in before if p.is_file())
     exp = plugins.get_experiment(name)
     ok = report.ok_rows(table)
     from cloudbench.ranking import retimes
@@ -153,6 +160,7 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     scripts, divs = _plots(ok[~retimes(ok)], exp.front_by)
     images = _row_images(ok, folder, page_dir, _shown_images(previous, page_dir))
     _remove_unshown_images(page_dir, images)
+    rows_html, row_pages = _rows_section(name, table, images)
     # the report's own figures and videos, beside the page that shows them
     for asset in sorted([*folder.glob("*.png"), *folder.glob("*.mp4")]):
         atomic.write_bytes(page_dir / asset.name, asset.read_bytes())
@@ -169,13 +177,46 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
         "variants of a method. Hover a point for its case and parameters; click a legend entry to hide or show "
         "that method.</p>" if divs else "",
         *divs,
-        "<h2>Rows</h2>", _rows_table(table, images),
+        "<h2>Rows</h2>", rows_html,
         "<h2>Report</h2>", f'<div class="report">{_report_html(folder, previous)}</div>',
     ]
     text = _page(f"cloudbench: {name}", "\n".join(b for b in body if b), "\n".join(scripts), "../")
+    for file, page in row_pages.items():
+        with atomic.open_text(page_dir / file) as f:
+            f.write(page)
     with atomic.open_text(page_dir / "index.html") as f:
         f.write(text)
+    for stale in sorted(page_dir.glob(ROWS_PAGES)):  # a case gone from the table, or a table now listed inline
+        if stale.name not in row_pages:
+            stale.unlink()
     return page_dir / "index.html"
+
+
+ROWS_PAGES = "rows-*.html"
+
+
+def _rows_section(name: str, table: pd.DataFrame, images: dict[str, tuple[str, str, str]]
+                  ) -> tuple[str, dict[str, str]]:
+    """The page's Rows section and its rows pages (file name -> HTML): the table itself up to ROWS_INLINE rows,
+    else a list of the cases, each linking to the page of its rows."""
+    if len(table) <= ROWS_INLINE:
+        return _rows_table(table, images), {}
+    keys = _case_key(table)
+    links, pages = [], {}
+    for k, case in enumerate(sorted(keys.unique()), start=1):
+        rows = table[keys == case]
+        file, label = f"rows-{k:02d}.html", _case_text(rows.iloc[0])
+        body = ['<nav><a href="../index.html">all experiments</a> · <a href="index.html">'
+                f"{_e(name)}</a></nav>", f"<h1>{_e(name)}: the rows of {_e(label)}</h1>", _rows_table(rows, images)]
+        pages[file] = _page(f"cloudbench: {name}: {label}", "\n".join(body), "", "../")
+        links.append(f'<tr><td data-value="{_e(label)}"><a href="{file}">{_e(label)}</a></td>'
+                     f'<td class="num" data-value="{len(rows)}">{len(rows)}</td></tr>')
+    text = (f"<p>{len(table)} rows, more than a page lists ({ROWS_INLINE}): each case's rows are on a page of "
+            "their own, a sortable table as below it would be. The table itself is the experiment's "
+            "table.parquet.</p>"
+            '<table class="sortable"><thead><tr><th>case</th><th>rows</th></tr></thead><tbody>'
+            + "".join(links) + "</tbody></table>")
+    return text, pages
 
 
 # Pages other CI stages write into the site folder, linked from the index where they are there: the tutorial,

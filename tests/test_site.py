@@ -8,6 +8,7 @@ from __future__ import annotations
 import html.parser
 import io
 import json
+import re
 import shutil
 from pathlib import Path
 from urllib.parse import unquote, urlparse
@@ -60,11 +61,11 @@ class _Refs(html.parser.HTMLParser):
 
 def _pages(root: Path) -> list[Path]:
     """The index, each experiment's page, and the documentation pages (cloudbench.site.DOCS) where present."""
-    from cloudbench.site import DOCS
+    from cloudbench.site import DOCS, ROWS_PAGES
 
     docs = [root / href for href, _ in DOCS]
     return [root / "index.html", *sorted(p for p in root.glob("*/index.html") if p not in docs),
-            *(p for p in docs if p.is_file())]
+            *sorted(root.glob(f"*/{ROWS_PAGES}")), *(p for p in docs if p.is_file())]
 
 
 def _check_links(root: Path) -> None:
@@ -475,6 +476,33 @@ def test_a_rebuild_drops_the_images_of_rows_gone_from_the_table(rebuildable):
     assert sum(name.startswith("fig4/img/") for name in after) == 3 * 2 + 2
 
 
+def test_a_large_table_lists_its_rows_one_page_a_case(rebuildable, monkeypatch):
+    """Over ROWS_INLINE rows, the page links one rows page a case: every row on exactly one of them, with its
+    images; a rebuild without the renders keeps them (read from the rows pages), and back under the limit the
+    rows pages go and the page lists its rows again, as it was."""
+    from cloudbench import site as site_module
+
+    root, results, table = rebuildable
+    inline = _files(root)
+    monkeypatch.setattr(site_module, "ROWS_INLINE", len(table) - 1)
+    build_site({"fig4": results}, root, quick=True)
+    pages = sorted((root / "fig4").glob(site_module.ROWS_PAGES))
+    assert len(pages) == len(site_module._cases(table)) == 3  # slab, slab at another fov, the refused camera
+    main = (root / "fig4" / "index.html").read_text()
+    assert all(f'href="{p.name}"' in main for p in pages) and "data-key=" not in main
+    keys = [k for p in pages for k in re.findall(r'<tr data-key="([^"]*)"', p.read_text())]
+    assert sorted(keys) == sorted(table["cell_key"])
+    assert sum(p.read_text().count('class="thumb"') for p in pages) == 4 * 3
+    _check_links(root)
+    split = _files(root)
+    shutil.rmtree(results / "renders")
+    build_site({"fig4": results}, root, quick=True)
+    assert _files(root) == split
+    monkeypatch.setattr(site_module, "ROWS_INLINE", len(table))
+    build_site({"fig4": results}, root, quick=True)
+    assert _files(root) == inline
+
+
 COMMITTED = Path(__file__).resolve().parent.parent / "results" / "site"
 
 
@@ -511,7 +539,7 @@ def _check_one_page_per_table(site: Path, results: Path) -> None:
 
     stored = {p.parent.name: p for p in sorted(results.glob("*/table.parquet"))
               if not p.parent.name.endswith(("-quick", "-quick-dask"))}
-    from cloudbench.site import DOCS
+    from cloudbench.site import DOCS, ROWS_PAGES
 
     docs = {href.split("/")[0] for href, _ in DOCS if "/" in href}  # the API reference's folder: no table
     pages = {p.parent.name for p in site.glob("*/index.html")} - docs
@@ -523,7 +551,8 @@ def _check_one_page_per_table(site: Path, results: Path) -> None:
     for name, path in stored.items():
         n = len(pd.read_parquet(path))
         page = _TableRows()
-        page.feed((site / name / "index.html").read_text())
+        for shown in [site / name / "index.html", *sorted((site / name).glob(ROWS_PAGES))]:
+            page.feed(shown.read_text())
         assert page.rows == n, f"{name}: the page shows {page.rows} rows, its table has {n}"
         assert index.index.get(name) == str(n), f"{name}: the index says {index.index.get(name)} rows, not {n}"
 
@@ -536,6 +565,15 @@ def test_the_committed_site_passes_the_same_checks():
     _check_one_page_per_table(COMMITTED, COMMITTED.parent)
     _check_links(COMMITTED)
     _check_in_browser(COMMITTED)
+
+
+TRACKED_FILE_LIMIT = 5 * 10**6  # bytes: a larger file is refused where the repository is kept
+
+
+@pytest.mark.committed
+def test_every_committed_site_file_is_under_the_tracked_file_limit():
+    sizes = {str(p.relative_to(COMMITTED)): p.stat().st_size for p in COMMITTED.rglob("*") if p.is_file()}
+    assert sizes and {k: v for k, v in sizes.items() if v >= TRACKED_FILE_LIMIT} == {}
 
 
 @pytest.mark.parametrize("fault", ["page gone", "row gone", "index row count"])
