@@ -50,6 +50,12 @@ def realtime_methods() -> list[str]:
     return [m for m in plugins.method_names(builtin=True) if plugins.get_method(m).kind in REALTIME_KINDS]
 
 
+# The ray marcher as games ship it (docs/design.md §9): empty-space skipping and a sun march of 20 quadratic
+# intervals (shorter near the sample), at fig4's size 0.25% rel-L2 against 0.32% for 32 equal ones; fig4 runs it
+# at 128 view steps beside the 200-step march of before, error_vs_time over the view steps
+SHIPPED_MARCH = {"skip": "occupancy", "light_spacing": "quadratic", "light_steps": 20}
+
+
 def sampling(method: str, n: int) -> dict:
     """The parameters giving `method` n samples along a ray: slices (and light slices), or march steps."""
     return plugins.get_method(method).sampling(n)

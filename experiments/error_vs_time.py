@@ -11,7 +11,7 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import error_vs_time_plot, markdown, ok_rows, pareto_rows, time_to_reach
 from cloudbench.runner import Cell
 
-from .common import realtime_methods, resolution, sampling
+from .common import SHIPPED_MARCH, realtime_methods, resolution, sampling
 
 SCENE = "cumulus"
 TARGETS = (0.05, 0.02, 0.01)
@@ -30,6 +30,7 @@ def cells(quick: bool) -> list[Cell]:
             if method == "behrens_ratering":
                 out.append(Cell.make(SCENE, method, {**p, "cache_shadow_volume": True}, res, labels))
             if method == "raymarch":
+                out.append(Cell.make(SCENE, method, {**p, **SHIPPED_MARCH}, res, labels))
                 for cached in (False, True):
                     out.append(Cell.make(SCENE, method, {**p, "shadow": "volume", "cache_shadow_volume": cached},
                                          res, labels))
@@ -53,7 +54,7 @@ def _floors(t) -> list[str]:
 
     top = int(t["samples"].max())
     auto, fixed, br = at("svs", top), at("svs (shadow 512)", top), at("behrens_ratering", top)
-    rm, rv = at("raymarch", top), at("raymarch (volume)", top)
+    rm, rv, rs = at("raymarch", top), at("raymarch (volume)", top), at("raymarch (skip, quadratic sun)", top)
     return ["Where each curve's floor comes from. SVS and half-angle keep second order out to the highest slice "
             "count because their shadow buffer grows with the slices (default shadow_resolution = 0: 2.5 x slices, "
             "rounded up to a power of two, docs/design.md §3.7); that accuracy costs a light pass of R^2 texels per "
@@ -61,7 +62,9 @@ def _floors(t) -> list[str]:
             f"{fixed[0]:.2g} in {fixed[1]:.0f} ms with a fixed 512-texel one, whose own error is that floor. "
             f"Behrens-Ratering ends at {br[0]:.2g}: from about 512 slices on its error is the floor of its 512-texel "
             "shadow volume, whatever the slice count. The ray marcher's secondary march takes light_steps = 32 "
-            f"samples toward the sun whatever the view steps (at {top} steps: {rm[0]:.2g}); its light volume, at "
+            f"samples toward the sun whatever the view steps (at {top} steps: {rm[0]:.2g}); as games ship it, "
+            f"with skipping and {SHIPPED_MARCH['light_steps']} quadratic sun intervals, shortest at the sample, "
+            f"it floors at {rs[0]:.2g}; its light volume, at "
             f"the density grid's resolution, is read trilinearly, which overstates the sun's transmittance between "
             f"texel centres (at {top} steps: {rv[0]:.2g}). Mitsuba's floor "
             "is its noise, falling as 1/sqrt(spp); the quadrature at coarser steps converges to the reference, "

@@ -1,6 +1,7 @@
 """The paper's figure 4: `cumulus` (128x128x64), SVS with 200 slices at 512x512, beside Behrens-Ratering
 (with and without the cached shadow volume), half-angle, ray marching with 200 steps (secondary march, light
-volume, cached light volume), and Mitsuba single and multiple scattering, all scored against the
+volume, cached light volume) and as games ship it (empty-space skipping, 128 steps, 20 quadratic sun intervals;
+the 200-step march is its baseline), and Mitsuba single and multiple scattering, all scored against the
 single-scattering quadrature. The main job of the README's first command."""
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from cloudbench.experiment import Experiment
 from cloudbench.report import figure, markdown, ok_rows
 from cloudbench.runner import Cell
 
-from .common import resolution
+from .common import SHIPPED_MARCH, resolution
 
 SCENE = "cumulus"
+SHIPPED = {"steps": 128, **SHIPPED_MARCH}  # the marcher as games ship it; the 200-step march is its baseline
 
 
 def cells(quick: bool) -> list[Cell]:
@@ -27,6 +29,7 @@ def cells(quick: bool) -> list[Cell]:
         ("behrens_ratering", {"slices": 200, "light_slices": 200}),
         ("behrens_ratering", {"slices": 200, "light_slices": 200, "cache_shadow_volume": True}),
         ("raymarch", {"steps": 200}),
+        ("raymarch", SHIPPED),
         ("raymarch", {"steps": 200, "shadow": "volume"}),
         ("raymarch", {"steps": 200, "shadow": "volume", "cache_shadow_volume": True}),
         ("mitsuba", {"scattering": "single", "spp": spp}),
@@ -54,8 +57,9 @@ def _gpu_timer_note(t) -> str:
 def report(table, out, quick):
     t = ok_rows(table)
     t["label"] = t.apply(_label, axis=1)
-    order = ["svs", "half_angle", "behrens_ratering", "behrens_ratering (cached)", "raymarch", "raymarch (volume)",
-             "raymarch (volume, cached)", "mitsuba single", "mitsuba multiple"]
+    order = ["svs", "half_angle", "behrens_ratering", "behrens_ratering (cached)", "raymarch",
+             "raymarch (skip, quadratic sun)", "raymarch (volume)", "raymarch (volume, cached)", "mitsuba single",
+             "mitsuba multiple"]
     t = t.assign(_o=t["label"].map({k: i for i, k in enumerate(order)})).sort_values("_o").drop(columns="_o")
     t["fps"] = 1000.0 / t["frame_ms"]
     cols = ["label", "fps", "frame_ms", "frame_ms_spread", "cpu_ms", "gpu_ms", "setup_ms", "shadow_volume_ms", "rel_l2",
@@ -74,7 +78,7 @@ def report(table, out, quick):
              "`cpu_ms` is the part of it spent issuing the frame's commands, before the finish (on llvmpipe a "
              "render-target switch rasterises the queued draws before it returns, so for the slice methods it is "
              "most of the frame, not Python). " + _gpu_timer_note(t), "",
-             markdown(t[[c for c in cols if c in t]]), "",
+             markdown(t[[c for c in cols if c in t]]), "", *_shipped(t),
              "What each GL frame costs whatever the rasteriser (docs/design.md §11): draw calls, render-target "
              "switches, fragments shaded (samples-passed query), texture fetches (3-D and 2-D, counted exactly in "
              "a separate counting frame) and fetches per image pixel; `fill_rate_floor_ratio` is the frame time "
@@ -85,6 +89,21 @@ def report(table, out, quick):
         lines += [grid, "", "The images in row order of the table, then the reference; the second row shows "
                   "|image - reference| in linear radiance at the scene's exposure, scaled by 10.", ""]
     return lines
+
+
+def _shipped(t) -> list[str]:
+    """The marcher as games ship it against its 200-step baseline, in this run (issue 33's bar: half the frame
+    at the baseline's error within 5%)."""
+    base, shipped = (t[t["label"] == k] for k in ("raymarch", "raymarch (skip, quadratic sun)"))
+    if not len(base) or not len(shipped):
+        return []
+    b, s = base.iloc[0], shipped.iloc[0]
+    ratio, error = float(s["frame_ms"] / b["frame_ms"]), float(s["rel_l2"] / b["rel_l2"])
+    verdict = "within" if ratio <= 0.5 and error <= 1.05 else "outside"
+    return [f"The ray marcher as games ship it ({', '.join(f'{k} = {v}' for k, v in SHIPPED.items())}) takes "
+            f"{ratio:.2f} of its 200-step baseline's frame ({s['frame_ms']:.0f} against {b['frame_ms']:.0f} ms) at "
+            f"{error:.2f} of its rel-L2 ({s['rel_l2']:.4f} against {b['rel_l2']:.4f}): {verdict} the bar of half "
+            "the frame at the baseline's error within 5%.", ""]
 
 
 def _image_grid(t, out):

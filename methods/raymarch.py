@@ -61,6 +61,10 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         # `applies`: experiments refine it with the view steps whatever the mode)
         Param("light_steps", int, 32, "midpoint samples of the secondary march, sample to the occupied box's exit",
               lo=1, hi=4096, search=Search(4, 256, log=True)),
+        Param("light_spacing", str, "equal", "the secondary march's intervals: equal, or quadratic (interval j of "
+              "light_steps spans the path's [(j/N)^2, ((j+1)/N)^2]: shortest at the sample, where the transmittance "
+              "is most sensitive to the optical depth)", choices=("equal", "quadratic"),
+              applies=("shadow", ("march",))),
         # a light volume at the grid's resolution (0), or a fixed cube: 256^3 x 32 bits is 64 MiB
         Param("shadow_resolution", int, 0, "light volume texels on every axis; 0 = the density grid's own "
               f"resolution, at least {LIGHT_VOLUME_MIN} on every axis", lo=0, hi=2048, applies=("shadow", ("volume",)),
@@ -113,6 +117,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
             extras.append("jitter")
         if params.get("skip", "none") != "none":
             extras.append("skip")
+        if params.get("light_spacing", "equal") != "equal" and params.get("shadow", "march") == "march":
+            extras.append("quadratic sun")
         if params.get("placement", "chord") != "chord":
             extras.append("occupied steps")
         if params.get("temporal", "none") != "none":
@@ -136,7 +142,8 @@ class Raymarch(ShadowVolumeCache, GLMethod):
 
     def march_defines(self, use_volume: bool, **extra) -> dict:
         return self.defines(SHADOW=use_volume, JITTER=self.p["jitter"] == "hash", SKIP=self.skips(),
-                            PLACEMENT=self.places(), OCCUPANCY=self.needs_occupancy(), **extra)
+                            PLACEMENT=self.places(), OCCUPANCY=self.needs_occupancy(),
+                            LIGHT_SPACING=not use_volume and self.p["light_spacing"] == "quadratic", **extra)
 
     def block(self) -> int:
         return int(round(math.sqrt(self.p["interleave"])))

@@ -151,6 +151,31 @@ def test_llvmpipe_loop_limit_is_split_into_passes_not_truncated(cumulus, monkeyp
     assert rel_l2(whole.radiance, ref.radiance) > 20 * rel_l2(split.radiance, ref.radiance)
 
 
+# ---------------------------------------------------------------------------- quadratic sun intervals
+
+
+def test_quadratic_sun_intervals_tile_the_path():
+    """In a homogeneous medium the midpoint rule is exact whatever the intervals, so long as they tile the path
+    to the box's exit: 3 quadratic intervals give the image of 64 equal ones to float rounding (1.9e-6 of the peak,
+    measured; intervals (2j + 2) units long, a plant, over-attenuate by a third of the path)."""
+    scene = make_scene(resolution=(24, 24))
+    quadratic = _march(scene, steps=64, light_steps=3, light_spacing="quadratic").radiance
+    equal = _march(scene, steps=64, light_steps=64).radiance
+    assert float(equal.max()) > 0 and float(np.abs(quadratic - equal).max()) < 1e-5 * float(equal.max())
+
+
+def test_quadratic_sun_is_more_accurate_at_equal_samples_and_converges(cumulus):
+    """The path to the box's exit is mostly air past the cloud's edge; quadratic intervals put their short ones
+    at the sample, in the cloud. At 200 view steps and 20 sun samples: 0.25% against equal intervals' 1.00%
+    (measured, 96x96; 0.32% at 32 equal samples, the default); refined to 1600 x 256, 3.3e-5."""
+    scene, ref = cumulus
+    equal, quadratic = (rel_l2(_march(scene, light_steps=20, light_spacing=sp).radiance, ref.radiance)
+                        for sp in ("equal", "quadratic"))
+    assert quadratic < 0.4 * equal, (quadratic, equal)
+    fine = _march(scene, steps=1600, light_steps=256, light_spacing="quadratic")
+    assert rel_l2(fine.radiance, ref.radiance) < 1e-4
+
+
 # ---------------------------------------------------------------------------- empty-space skipping
 
 
@@ -164,9 +189,9 @@ def holes():
     ({}, 8), ({"shadow": "volume"}, 8), ({"integration": "riemann", "jitter": "hash"}, 8),
     ({"integration": "exact_step"}, 8), ({}, 1), ({"steps": 300, "light_steps": 64}, 3),
     ({"steps": 24, "light_steps": 6}, 2), ({"steps": 24, "light_steps": 6, "jitter": "hash"}, 8),
-    ({"shadow": "volume", "light_steps": 6}, 2),
+    ({"shadow": "volume", "light_steps": 6}, 2), ({"steps": 24, "light_steps": 6, "light_spacing": "quadratic"}, 2),
 ], ids=["march", "volume", "riemann-jitter", "exact_step", "cell-1", "cell-3", "coarse", "coarse-jitter",
-        "coarse-volume"])
+        "coarse-volume", "coarse-quadratic-sun"])
 def test_skipping_empty_space_gives_the_same_image(holes, params, cell):
     """Every sample a march skips lies in a coarse cell whose trilinear footprint is zero, where the march without
     skipping reads density 0 and adds nothing: the images are the same, bit for bit (the jump's rounding may only

@@ -19,8 +19,13 @@
 //                occupancy grid u_occupancy marks empty, to the first of their samples past the cell
 //   OCCUPANCY    the occupancy grid's uniforms and walk without SKIP's jumps (the march's step placement, the
 //                temporal resolve's front depth)
+//   LIGHT_SPACING  the secondary (sun) march's intervals: 0 = equal, 1 = quadratic (interval j of N spans
+//                path x [(j/N)^2, ((j+1)/N)^2]: short near the sample, long toward the sun; docs/design.md §9)
 #ifndef SKIP
 #define SKIP 0
+#endif
+#ifndef LIGHT_SPACING
+#define LIGHT_SPACING 0
 #endif
 #ifndef OCCUPANCY
 #define OCCUPANCY 0
@@ -195,25 +200,40 @@ float segment_end(vec3 o, vec3 w, float t, float t1, out bool occupied) {
 // sun, stopped once below min_t (the rest could only lower it, by less than itself). A uniform count:
 // with a compile-time count of 32 or fewer Mesa unrolls the loop and the shader runs 2.5-5x slower.
 // Per octave channel (sun_attenuation); it stops once every channel in use is below min_t.
+// LIGHT_SPACING 1: interval j of `steps` is path x [(j/steps)^2, ((j+1)/steps)^2], its midpoint sampled. The
+// intervals near x, where the optical depth so far is small and the transmittance most sensitive to it, are
+// the shortest: at fig4's size 20 such samples are more accurate than 32 equal ones (design §9).
 vec4 sun_march(vec3 x, int steps, float min_t) {
     // to where the sun's ray leaves the occupied box (beyond it nothing attenuates); a ray that misses it has
     // exit <= 0 and T = 1; rounding may put x just outside a face
-    float ds = max(box_hits_between(x, u_sun, u_occupied_lo, u_occupied_hi).y, 0.0) / float(steps);
+    float path = max(box_hits_between(x, u_sun, u_occupied_lo, u_occupied_hi).y, 0.0);
+#if LIGHT_SPACING
+    float unit = path / float(steps * steps);  // interval j is (2j + 1) units long, its midpoint (j^2 + j + 1/2)
+#else
+    float unit = path / float(steps);  // every interval one unit, midpoint j + 1/2
+#endif
     vec4 t = vec4(1.0);
 #if SKIP
-    if (ds <= 0.0) return t;
+    if (unit <= 0.0) return t;
 #endif
     for (int j = 0; j < steps; ++j) {
-        vec3 p = x + (float(j) + 0.5) * ds * u_sun;
+#if LIGHT_SPACING
+        float s = (float(j * j + j) + 0.5) * unit, ds = float(2 * j + 1) * unit;
+#else
+        float s = (float(j) + 0.5) * unit, ds = unit;
+#endif
+        vec3 p = x + s * u_sun;
         float sigma = sigma_t(p);
         if (sigma <= 0.0) {  // attenuates by exp(0) = 1
-#if SKIP
+#if SKIP && !LIGHT_SPACING
             // and where its whole cell is empty, so do the cell's other samples: go on from the first past it, the
-            // least j' with (j' + 1/2) ds >= (j + 1/2) ds + run (the loop's ++j makes j' - 1 the next; at least
-            // j + 1). A sample skipped by rounding lies within a rounding of the cell's face, where the trilinear
-            // footprint is still the cell's.
+            // least j' with (j' + 1/2) ds >= s + run (the loop's ++j makes j' - 1 the next; at least j + 1). A
+            // sample skipped by rounding lies within a rounding of the cell's face, where the trilinear footprint
+            // is still the cell's. Quadratic intervals take no jumps: their far intervals are long, so an empty
+            // cell holds few of their samples, and the walk to its face cost more than the fetches it saved
+            // (fig4's size: 0.68 of today's frame with jumps, 0.40 without, design §9).
             float run = empty_run(p, u_sun);
-            if (run >= 0.0) j = max(j, int(ceil(float(j) + run / ds)) - 1);
+            if (run >= 0.0) j = max(j, int(ceil((s + run) / ds - 0.5)) - 1);
 #endif
             continue;
         }
