@@ -149,16 +149,17 @@ def write_page(name: str, table: pd.DataFrame, folder: Path, root: Path, quick: 
     has neither), and the report when report.md is absent. Only images of rows no longer in the table go."""
     page_dir = root / name
     page_dir.mkdir(parents=True, exist_ok=True)
-    # the images a rebuild keeps are read from every page that shows rows: the page and its rows pages
-    before = [page_dir / "index.html", *sorted(page_dir.glob(ROWS_PAGES))]
-    previous = "\n".join(p.read_text() for p in before if p.is_file())
+    # the images a rebuild keeps are read from every page that shows rows (the page and its rows pages), the
+    # report from the page alone
+    pages = [page_dir / "index.html", *sorted(page_dir.glob(ROWS_PAGES))]
+    previous, *row_pages_before = [p.read_text() if p.is_file() else "" for p in pages]
     exp = plugins.get_experiment(name)
     ok = report.ok_rows(table)
     from cloudbench.ranking import retimes
 
     # a winner's re-timing is its trial measured again, no point of its own (the suite's tables read it)
     scripts, divs = _plots(ok[~retimes(ok)], exp.front_by)
-    images = _row_images(ok, folder, page_dir, _shown_images(previous, page_dir))
+    images = _row_images(ok, folder, page_dir, _shown_images("\n".join([previous, *row_pages_before]), page_dir))
     _remove_unshown_images(page_dir, images)
     rows_html, row_pages = _rows_section(name, table, images)
     # the report's own figures and videos, beside the page that shows them

@@ -62,9 +62,10 @@ def _floors(t) -> list[str]:
             f"{fixed[0]:.2g} in {fixed[1]:.0f} ms with a fixed 512-texel one, whose own error is that floor. "
             f"Behrens-Ratering ends at {br[0]:.2g}: from about 512 slices on its error is the floor of its 512-texel "
             "shadow volume, whatever the slice count. The ray marcher's secondary march takes light_steps = 32 "
-            f"samples toward the sun whatever the view steps (at {top} steps: {rm[0]:.2g}); as games ship it, "
-            f"with skipping and {SHIPPED_MARCH['light_steps']} quadratic sun intervals, shortest at the sample, "
-            f"it floors at {rs[0]:.2g}; its light volume, at "
+            f"samples toward the sun whatever the view steps (at {top} steps: {rm[0]:.2g}); "
+            + (f"as games ship it, with skipping and {SHIPPED_MARCH['light_steps']} quadratic sun intervals, "
+               f"shortest at the sample, it floors at {rs[0]:.2g}; " if rs[0] == rs[0] else "")
+            + "its light volume, at "
             f"the density grid's resolution, is read trilinearly, which overstates the sun's transmittance between "
             f"texel centres (at {top} steps: {rv[0]:.2g}). Mitsuba's floor "
             "is its noise, falling as 1/sqrt(spp); the quadrature at coarser steps converges to the reference, "

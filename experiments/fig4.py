@@ -93,17 +93,32 @@ def report(table, out, quick):
 
 def _shipped(t) -> list[str]:
     """The marcher as games ship it against its 200-step baseline, in this run (issue 33's bar: half the frame
-    at the baseline's error within 5%)."""
+    at the baseline's error within 5%). The verdict allows for each row's interquartile range of frames; rows
+    timed minutes apart can drift more than that (the interleaved probe of docs/design.md §9 does not)."""
     base, shipped = (t[t["label"] == k] for k in ("raymarch", "raymarch (skip, quadratic sun)"))
     if not len(base) or not len(shipped):
         return []
     b, s = base.iloc[0], shipped.iloc[0]
-    ratio, error = float(s["frame_ms"] / b["frame_ms"]), float(s["rel_l2"] / b["rel_l2"])
-    verdict = "within" if ratio <= 0.5 and error <= 1.05 else "outside"
+    values = [float(v) for v in (b["frame_ms"], s["frame_ms"], b["rel_l2"], s["rel_l2"])]
+    if not all(np.isfinite(values)) or min(values) <= 0:
+        return ["The ray marcher as games ship it has no finite frame time or error beside its baseline here: "
+                "no verdict.", ""]
+    ratio, error = values[1] / values[0], values[3] / values[2]
+    half_b, half_s = 0.5 * float(b["frame_ms_spread"]), 0.5 * float(s["frame_ms_spread"])
+    best = (values[1] - half_s) / (values[0] + half_b)
+    worst = (values[1] + half_s) / max(values[0] - half_b, 1e-9)
+    if error > 1.05 or best > 0.5:
+        verdict = "outside the bar"
+    elif worst <= 0.5:
+        verdict = "within the bar"
+    else:
+        verdict = f"the frames' spread leaves it unresolved ({best:.2f} to {worst:.2f})"
+    size = next(("x".join(str(n) for n in json.loads(o.split("=", 1)[1])) for o in json.loads(s["scene_overrides"])
+                 if o.startswith("camera.resolution=")), "the scene's resolution")
     return [f"The ray marcher as games ship it ({', '.join(f'{k} = {v}' for k, v in SHIPPED.items())}) takes "
-            f"{ratio:.2f} of its 200-step baseline's frame ({s['frame_ms']:.0f} against {b['frame_ms']:.0f} ms) at "
-            f"{error:.2f} of its rel-L2 ({s['rel_l2']:.4f} against {b['rel_l2']:.4f}): {verdict} the bar of half "
-            "the frame at the baseline's error within 5%.", ""]
+            f"{ratio:.2f} of its 200-step baseline's frame at {size} ({values[1]:.0f} against {values[0]:.0f} ms) "
+            f"at {error:.2f} of its rel-L2 ({values[3]:.4f} against {values[2]:.4f}). Against the bar of half the "
+            f"frame at the baseline's error within 5%: {verdict}.", ""]
 
 
 def _image_grid(t, out):

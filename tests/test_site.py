@@ -496,6 +496,7 @@ def test_a_large_table_lists_its_rows_one_page_a_case(rebuildable, monkeypatch):
     _check_links(root)
     split = _files(root)
     shutil.rmtree(results / "renders")
+    (results / "report.md").unlink()  # the report is then the page's own, not read from a rows page
     build_site({"fig4": results}, root, quick=True)
     assert _files(root) == split
     monkeypatch.setattr(site_module, "ROWS_INLINE", len(table))
@@ -511,11 +512,12 @@ class _TableRows(html.parser.HTMLParser):
 
     def __init__(self):
         super().__init__()
-        self.rows, self.index, self._cells, self._in_td = 0, {}, None, False
+        self.rows, self.keys, self.index, self._cells, self._in_td = 0, [], {}, None, False
 
     def handle_starttag(self, tag, attrs):
         if tag == "tr":
             self.rows += "data-key" in dict(attrs)
+            self.keys += [dict(attrs)["data-key"]] if "data-key" in dict(attrs) else []
             self._cells = []
         elif tag == "td" and self._cells is not None:
             self._cells.append("")
@@ -554,6 +556,8 @@ def _check_one_page_per_table(site: Path, results: Path) -> None:
         for shown in [site / name / "index.html", *sorted((site / name).glob(ROWS_PAGES))]:
             page.feed(shown.read_text())
         assert page.rows == n, f"{name}: the page shows {page.rows} rows, its table has {n}"
+        keys = pd.read_parquet(path, columns=["cell_key"])["cell_key"].astype(str)
+        assert sorted(page.keys) == sorted(keys), f"{name}: the rows shown are not the table's rows"
         assert index.index.get(name) == str(n), f"{name}: the index says {index.index.get(name)} rows, not {n}"
 
 
@@ -571,19 +575,27 @@ TRACKED_FILE_LIMIT = 5 * 10**6  # bytes: a larger file is refused where the repo
 
 
 @pytest.mark.committed
-def test_every_committed_site_file_is_under_the_tracked_file_limit():
-    sizes = {str(p.relative_to(COMMITTED)): p.stat().st_size for p in COMMITTED.rglob("*") if p.is_file()}
-    assert sizes and {k: v for k, v in sizes.items() if v >= TRACKED_FILE_LIMIT} == {}
+def test_every_tracked_file_is_under_the_tracked_file_limit():
+    """The committed site and results grow with the runs (the suite's page was 8.1 MB with its rows inline)."""
+    import subprocess
+
+    repo = COMMITTED.parent.parent
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=repo, check=True, capture_output=True,
+                           text=True).stdout.split("\0")
+    sizes = {f: (repo / f).stat().st_size for f in files if f and (repo / f).is_file()}
+    assert "results/site/suite/index.html" in sizes
+    assert {k: v for k, v in sizes.items() if v >= TRACKED_FILE_LIMIT} == {}
 
 
-@pytest.mark.parametrize("fault", ["page gone", "row gone", "index row count"])
+@pytest.mark.parametrize("fault", ["page gone", "row gone", "index row count", "row twice on a rows page"])
 def test_the_committed_site_check_fails_on_its_fault(tmp_path, fault):
     """The committed-site check is real: a copy of the committed site with one fault fails it."""
     import pandas as pd
 
     n = len(pd.read_parquet(COMMITTED.parent / "fig4" / "table.parquet"))
     match = {"page gone": "tables without a page: .'fig4'", "row gone": f"fig4: the page shows {n - 1} rows, its "
-             f"table has {n}", "index row count": f"fig4: the index says {n - 1} rows, not {n}"}[fault]
+             f"table has {n}", "index row count": f"fig4: the index says {n - 1} rows, not {n}",
+             "row twice on a rows page": "suite: the rows shown are not the table's rows"}[fault]
     site = tmp_path / "site"
     shutil.copytree(COMMITTED, site)
     results = tmp_path / "results"
@@ -594,6 +606,13 @@ def test_the_committed_site_check_fails_on_its_fault(tmp_path, fault):
     page = site / "fig4" / "index.html"
     if fault == "page gone":
         shutil.rmtree(site / "fig4")
+    elif fault == "row twice on a rows page":  # as many rows as the table, one of them shown twice
+        rows_page = site / "suite" / "rows-01.html"
+        text = rows_page.read_text()
+        first = text.index("<tr data-key=")
+        second = text.index("<tr data-key=", first + 1)
+        end = text.index("</tr>", second) + len("</tr>")
+        rows_page.write_text(text[:second] + text[first:text.index("</tr>", first) + len("</tr>")] + text[end:])
     elif fault == "row gone":
         text = page.read_text()
         start = text.index("<tr data-key=")

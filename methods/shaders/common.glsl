@@ -227,13 +227,13 @@ vec4 sun_march(vec3 x, int steps, float min_t) {
         if (sigma <= 0.0) {  // attenuates by exp(0) = 1
 #if SKIP && !LIGHT_SPACING
             // and where its whole cell is empty, so do the cell's other samples: go on from the first past it, the
-            // least j' with (j' + 1/2) ds >= s + run (the loop's ++j makes j' - 1 the next; at least j + 1). A
-            // sample skipped by rounding lies within a rounding of the cell's face, where the trilinear footprint
-            // is still the cell's. Quadratic intervals take no jumps: their far intervals are long, so an empty
-            // cell holds few of their samples, and the walk to its face cost more than the fetches it saved
-            // (fig4's size: 0.68 of today's frame with jumps, 0.40 without, design §9).
+            // least j' with (j' + 1/2) ds >= (j + 1/2) ds + run (the loop's ++j makes j' - 1 the next; at least
+            // j + 1). A sample skipped by rounding lies within a rounding of the cell's face, where the trilinear
+            // footprint is still the cell's. Quadratic intervals take no jumps: their far intervals are long, so
+            // an empty cell holds few of their samples, and the walk to its face cost more than the fetches it
+            // saved (a variant with the jumps, not kept: 0.68 of today's fig4 frame against 0.40 without).
             float run = empty_run(p, u_sun);
-            if (run >= 0.0) j = max(j, int(ceil((s + run) / ds - 0.5)) - 1);
+            if (run >= 0.0) j = max(j, int(ceil(float(j) + run / ds)) - 1);
 #endif
             continue;
         }
