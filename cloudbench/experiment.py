@@ -159,8 +159,10 @@ def write_harness(out: Path, table: pd.DataFrame, start: float, end: float) -> N
             kept.append({**run, "rows_rendered": int(inside.sum()),
                          "timed_frames_s": round(_timed_s(table[inside]), 2)})
             covered |= inside
-    loose = table[~covered & begun.notna()].assign(_b=begun, _e=ended).sort_values("_b")
-    if len(loose):
+    # selected before `assign`: pandas 3 gives an empty frame assigned a full column that column's rows
+    uncovered = ~covered & begun.notna()
+    loose = table[uncovered].assign(_b=begun[uncovered], _e=ended[uncovered]).sort_values("_b")
+    if uncovered.any():
         # a new inferred run after a pause, or where a recorded run (this one too) lies between two rows
         starts = sorted(r["start"] for r in kept) + [start]
         before = loose["_e"].cummax().shift()

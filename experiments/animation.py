@@ -446,6 +446,14 @@ def report(table, out, quick):
                   "(`ghost_rel_l2`: a renderer that keeps history across frames shows the old view there), and "
                   "`ghost_over_plain`, that less its method's plain series' on the same frames: the ghost itself.",
                   "", markdown(ghost), ""]
+    trade = amortisation(summary)
+    if len(trade):
+        lines += ["Temporal amortisation against the full marcher it amortises, per sequence: its mean frame cost "
+                  "over the full marcher's (`cost_ratio`; issue 33's bar on the orbit: at most a third at 1/16) and "
+                  "both mean errors and temporal errors. Every frame here is a step of about 3 degrees of the orbit "
+                  "or the sun, and at this size a 4x4 block's fresh pixels are 4 pixels apart, so the clamp's "
+                  "neighbourhood spans a fifth of the image: a harsh case for reprojection, measured as it is.", "",
+                  markdown(trade), ""]
     lines += [figure(out / "animation_error_vs_cost.png", lambda fig, ax: _error_vs_cost(ax, summary)), "",
               "Mean error per frame against mean frame cost, per sequence: every variant, the ray marcher's full "
               "and amortised frames joined (each amortised frame marches a quarter or a sixteenth of the pixels "
@@ -460,6 +468,27 @@ def report(table, out, quick):
 
 
 AMORTISED = ("raymarch", "raymarch (reproject 1/4)", "raymarch (reproject 1/16)")  # joined, in this order
+
+
+def amortisation(summary):
+    """Per sequence and amortised variant: its mean frame cost over the full marcher's, and both series' mean and
+    temporal errors (from `_summary`'s rows)."""
+    import pandas as pd
+
+    rows = []
+    for name, g in summary.groupby("sequence", sort=False):
+        g = g.set_index("variant")
+        if AMORTISED[0] not in g.index:
+            continue
+        full = g.loc[AMORTISED[0]]
+        for variant in AMORTISED[1:]:
+            if variant in g.index:
+                r = g.loc[variant]
+                rows.append({"sequence": name, "variant": variant,
+                             "cost_ratio": r["mean_frame_cost_ms"] / full["mean_frame_cost_ms"],
+                             "mean_rel_l2": r["mean_rel_l2"], "full_mean_rel_l2": full["mean_rel_l2"],
+                             "temporal_error": r["temporal_error"], "full_temporal_error": full["temporal_error"]})
+    return pd.DataFrame(rows)
 
 
 def _error_vs_cost(ax, summary) -> None:

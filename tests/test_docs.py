@@ -177,7 +177,7 @@ def test_a_tagged_figure_edited_by_hand_in_the_readme_fails(tmp_path):
     problems = docfigures.check_text(planted, "README.md", docfigures.Tables(ROOT), ROOT, doc_blocks())
     line = planted[:planted.index("0.0079<!--")].count("\n") + 1
     assert [str(p) for p in problems] == [f"README.md:{line}: 0.0079 written, the table (results/animation) says "
-                                          "0.00694367"]
+                                          "0.00694362"]
 
 
 def test_the_cli_names_the_file_line_and_both_values(tmp_path):

@@ -606,6 +606,13 @@ def test_harness_json_sums_a_run_and_its_resumptions_and_infers_an_unrecorded_on
         return [{"timing_start": start + 10 * i, "timing_end": start + 10 * i + 10, "frames": 2, "frame_ms": 1000.0}
                 for i in range(n)]
 
+    # one run that rendered every row: one run, counted once (pandas 3 once made its rows an inferred second run)
+    write_harness(tmp_path, pd.DataFrame(rows(9000, 4)), 8990.0, 9050.0)
+    h = json.loads((tmp_path / "harness.json").read_text())
+    assert [(r["start"], r["wall_s"], r["rows_rendered"]) for r in h["runs"]] == [(8990.0, 60.0, 4)]
+    assert h["wall_s"] == 60 and h["rows_rendered"] == 4 and h["timed_frames_s"] == 8
+    (tmp_path / "harness.json").unlink()
+
     table = pd.DataFrame(rows(1000, 3) + rows(2000, 2) + rows(2600, 1) + rows(9000, 4))
     (tmp_path / "harness.json").write_text(json.dumps({"runs": [
         {"start": 995, "end": 1040, "wall_s": 45, "timed_frames_s": 6, "rows_rendered": 3},
