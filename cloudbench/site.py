@@ -209,7 +209,7 @@ def _rows_section(name: str, table: pd.DataFrame, images: dict[str, tuple[str, s
         file, label = f"rows-{k:02d}.html", _case_text(rows.iloc[0])
         body = ['<nav><a href="../index.html">all experiments</a> · <a href="index.html">'
                 f"{_e(name)}</a></nav>", f"<h1>{_e(name)}: the rows of {_e(label)}</h1>", _rows_table(rows, images)]
-        pages[file] = _page(f"cloudbench: {name}: {label}", "\n".join(body), "", "../")
+        pages[file] = _page(f"cloudbench: {name}: {label}", "\n".join(body), "", "../", plots=False)
         links.append(f'<tr><td data-value="{_e(label)}"><a href="{file}">{_e(label)}</a></td>'
                      f'<td class="num" data-value="{len(rows)}">{len(rows)}</td></tr>')
     text = (f"<p>{len(table)} rows, more than a page lists ({ROWS_INLINE}): each case's rows are on a page of "
@@ -259,9 +259,11 @@ def _write_index(stored: dict[str, Path], root: Path, quick: bool) -> None:
         f.write(_page("cloudbench results", "\n".join(body), "", ""))
 
 
-def _page(title: str, body: str, head_scripts: str, up: str) -> str:
+def _page(title: str, body: str, head_scripts: str, up: str, plots: bool = True) -> str:
+    """A page of the site; `plots`: it loads BokehJS (a rows page has no plots, and no 1.3 MB script to parse)."""
+    bokeh = f'<script src="{up}{ASSETS}/bokeh.js"></script>\n' if plots else ""
     return (f'<!doctype html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>\n'
-            f'<link rel="stylesheet" href="{up}{ASSETS}/site.css">\n<script src="{up}{ASSETS}/bokeh.js"></script>\n'
+            f'<link rel="stylesheet" href="{up}{ASSETS}/site.css">\n{bokeh}'
             f'<script src="{up}{ASSETS}/site.js"></script>\n{head_scripts}\n</head><body>\n{body}\n</body></html>\n')
 
 

@@ -446,14 +446,14 @@ def report(table, out, quick):
                   "(`ghost_rel_l2`: a renderer that keeps history across frames shows the old view there), and "
                   "`ghost_over_plain`, that less its method's plain series' on the same frames: the ghost itself.",
                   "", markdown(ghost), ""]
-    trade = amortisation(summary)
+    trade = amortisation(realtime(t))
     if len(trade):
-        lines += ["Temporal amortisation against the full marcher it amortises, per sequence: its mean frame cost "
-                  "over the full marcher's (`cost_ratio`; issue 33's bar on the orbit: at most a third at 1/16) and "
-                  "both mean errors and temporal errors. Every frame here is a step of about 3 degrees of the orbit "
-                  "or the sun, and at this size a 4x4 block's fresh pixels are 4 pixels apart, so the clamp's "
-                  "neighbourhood spans a fifth of the image: a harsh case for reprojection, measured as it is.", "",
-                  markdown(trade), ""]
+        lines += ["Temporal amortisation against the full marcher it amortises, per sequence, over the frames after "
+                  "the first: its median frame cost (update + frame) over the full marcher's (`cost_ratio`; issue "
+                  "33's bar on the orbit: at most a third at 1/16), both mean errors and both temporal errors. "
+                  "Every frame of the orbit and the sun sweep is a step of about 3 degrees, and at 1/16 a 4x4 "
+                  f"block's fresh pixels are 4 pixels apart, so the clamp's neighbourhood spans 16 of the image's "
+                  f"{size(quick)} pixels.", "", markdown(trade), ""]
     lines += [figure(out / "animation_error_vs_cost.png", lambda fig, ax: _error_vs_cost(ax, summary)), "",
               "Mean error per frame against mean frame cost, per sequence: every variant, the ray marcher's full "
               "and amortised frames joined (each amortised frame marches a quarter or a sixteenth of the pixels "
@@ -470,24 +470,29 @@ def report(table, out, quick):
 AMORTISED = ("raymarch", "raymarch (reproject 1/4)", "raymarch (reproject 1/16)")  # joined, in this order
 
 
-def amortisation(summary):
-    """Per sequence and amortised variant: its mean frame cost over the full marcher's, and both series' mean and
-    temporal errors (from `_summary`'s rows)."""
+def amortisation(t):
+    """Per sequence and amortised variant, over the frames after the first (frame 0 is a full render for every
+    variant, and pays no update): its median frame cost (update + frame) over the full marcher's, the mean
+    rel-L2 of both, and both series' temporal errors. Medians, as the other costs here: one frame that took 25
+    times its update and frame (a sun sweep's first step, 387 ms against 16) once moved a mean ratio from 0.39
+    to 0.74."""
     import pandas as pd
 
     rows = []
-    for name, g in summary.groupby("sequence", sort=False):
-        g = g.set_index("variant")
-        if AMORTISED[0] not in g.index:
+    later = t[t["frame"] > 0]
+    for name, g in later.groupby("sequence", sort=False):
+        by = {v: rows_ for v, rows_ in g.groupby("variant")}
+        if AMORTISED[0] not in by:
             continue
-        full = g.loc[AMORTISED[0]]
+        full = by[AMORTISED[0]]
         for variant in AMORTISED[1:]:
-            if variant in g.index:
-                r = g.loc[variant]
+            if variant in by:
+                r = by[variant]
                 rows.append({"sequence": name, "variant": variant,
-                             "cost_ratio": r["mean_frame_cost_ms"] / full["mean_frame_cost_ms"],
-                             "mean_rel_l2": r["mean_rel_l2"], "full_mean_rel_l2": full["mean_rel_l2"],
-                             "temporal_error": r["temporal_error"], "full_temporal_error": full["temporal_error"]})
+                             "cost_ratio": r["frame_cost_ms"].median() / full["frame_cost_ms"].median(),
+                             "mean_rel_l2": r["rel_l2"].mean(), "full_mean_rel_l2": full["rel_l2"].mean(),
+                             "temporal_error": r["temporal_error"].iloc[0],
+                             "full_temporal_error": full["temporal_error"].iloc[0]})
     return pd.DataFrame(rows)
 
 

@@ -337,6 +337,25 @@ def test_the_ghosting_table_is_the_mean_error_of_the_frames_from_the_cut_on():
     assert table.loc["m", "ghost_over_plain"] == 0.0
 
 
+def test_the_amortisation_table_takes_median_costs_and_mean_errors_after_the_first_frame():
+    """`amortisation` on rows written here: frame 0 (a full render for every variant) is left out, costs are
+    medians (one slow frame does not move them), errors means, each over the frames after the first."""
+    from cloudbench.experiments import animation
+
+    full, quarter = animation.AMORTISED[0], animation.AMORTISED[1]
+    rows = [{"sequence": "orbit", "variant": full, "frame": f, "frame_cost_ms": c, "rel_l2": 0.01,
+             "temporal_error": 0.002} for f, c in enumerate([500.0, 40.0, 40.0, 40.0])]
+    rows += [{"sequence": "orbit", "variant": quarter, "frame": f, "frame_cost_ms": c, "rel_l2": e,
+              "temporal_error": 0.2} for f, c, e in zip(range(4), [500.0, 10.0, 400.0, 10.0], [0.01, 0.1, 0.2, 0.3])]
+    rows.append({"sequence": "evolving", "variant": quarter, "frame": 1, "frame_cost_ms": 1.0, "rel_l2": 1.0,
+                 "temporal_error": 1.0})  # no full marcher on this sequence: no row
+    table = animation.amortisation(pd.DataFrame(rows))
+    assert list(table["sequence"]) == ["orbit"] and list(table["variant"]) == [quarter]
+    r = table.iloc[0]
+    assert r["cost_ratio"] == pytest.approx(10.0 / 40.0) and r["mean_rel_l2"] == pytest.approx(0.2)
+    assert (r["full_mean_rel_l2"], r["temporal_error"], r["full_temporal_error"]) == (0.01, 0.2, 0.002)
+
+
 def test_the_popping_gates_orbit_switches_case_at_the_frame_it_gates():
     """The `*-switch-popping` gates (experiments/thresholds.toml) are the experiment's orbit 0.05 degrees a frame
     around v . l = 0 (`animation.switch_orbit`), and v . l changes sign once, into the frame their `at_frame`

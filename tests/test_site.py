@@ -59,13 +59,18 @@ class _Refs(html.parser.HTMLParser):
                 self.refs.append(value)
 
 
-def _pages(root: Path) -> list[Path]:
-    """The index, each experiment's page, and the documentation pages (cloudbench.site.DOCS) where present."""
+def _pages(root: Path, rows_pages: str = "all") -> list[Path]:
+    """The index, each experiment's page, its rows pages (`rows_pages`: all, or each experiment's first: they are
+    one template over different rows, and the browser check's time grows with pages) and the documentation pages
+    (cloudbench.site.DOCS) where present."""
     from cloudbench.site import DOCS, ROWS_PAGES
 
     docs = [root / href for href, _ in DOCS]
+    rows = sorted(root.glob(f"*/{ROWS_PAGES}"))
+    if rows_pages == "first":
+        rows = [p for p in rows if p == sorted(p.parent.glob(ROWS_PAGES))[0]]
     return [root / "index.html", *sorted(p for p in root.glob("*/index.html") if p not in docs),
-            *sorted(root.glob(f"*/{ROWS_PAGES}")), *(p for p in docs if p.is_file())]
+            *rows, *(p for p in docs if p.is_file())]
 
 
 def _check_links(root: Path) -> None:
@@ -212,7 +217,7 @@ def _check_in_browser(root: Path, hover: list[str] | None = None, only: list[Pat
     with _browser() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
-            for page_path in [p for p in _pages(root) if only is None or p in only]:
+            for page_path in [p for p in _pages(root, rows_pages="first") if only is None or p in only]:
                 page, problems, requests = _watched_page(browser)
                 page.goto(page_path.as_uri(), wait_until="load")
                 plots = page_path.read_text().count("data-root-id=")  # one per figure the page embeds
