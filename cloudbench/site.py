@@ -404,9 +404,10 @@ def _hover_data(g: pd.DataFrame, cost: str, y: np.ndarray, params: list[str], in
     """A scatter's points at (cost, y) with what the hover shows of each row (`invalid`: what its output had)."""
     from cloudbench.metrics import describe_counts
 
+    records = g.to_dict("records")  # not iterrows, a Series a row: 17 s of a 90 s site build
     data = {"x": g[cost].to_numpy(float), "y": y, "variant": g["variant"].astype(str),
-            "method": g["method"].astype(str), "case": [_case_text(r) for _, r in g.iterrows()],
-            "params": [_params_text(r, params) for _, r in g.iterrows()],
+            "method": g["method"].astype(str), "case": [_case_text(r) for r in records],
+            "params": [_params_text(r, params) for r in records],
             "commit": g.get("commit", pd.Series("", index=g.index)).astype(str),
             "renderer": g.get("renderer", pd.Series("", index=g.index)).astype(str)}
     for m in HOVER_METRICS:
@@ -414,7 +415,7 @@ def _hover_data(g: pd.DataFrame, cost: str, y: np.ndarray, params: list[str], in
             data[m] = g[m].to_numpy(float)
     if invalid:
         bad = report.invalid_rows(g)
-        data["invalid"] = [describe_counts(r) if b else "no" for b, (_, r) in zip(bad, g.iterrows())]
+        data["invalid"] = [describe_counts(r) if b else "no" for b, r in zip(bad, records)]
     return data
 
 
@@ -478,9 +479,9 @@ def _provenance(table: pd.DataFrame) -> str:
 def _rows_table(table: pd.DataFrame, images: dict[str, tuple[str, str, str]]) -> str:
     t = table.copy()
     if len(t):
-        t["variant"] = [report.variant_label(r) if r.get("status") == "ok" else r["method"] for _, r in t.iterrows()]
-    if len(t):
-        t["case"] = [_case_text(r) for _, r in t.iterrows()]
+        records = t.to_dict("records")
+        t["variant"] = [report.variant_label(r) if r.get("status") == "ok" else r["method"] for r in records]
+        t["case"] = [_case_text(r) for r in records]
     columns = ["case"] * bool(len(t)) + [c for c in ROW_COLUMNS if c in t] + _param_columns(t)
     bad = report.invalid_rows(t)
     if bad.any():  # beside the status, which is "ok" for them (they rendered); a table with none keeps its columns

@@ -191,13 +191,14 @@ def test_quadrature_reference_error_estimate_bounds_its_true_error():
     the convergence ratio measured over three steps. The committed estimate, (coarse - fine) / 3, assumed the
     ratio 4 of second order where about 3 is measured, and came out below the true error (0.96x)."""
     R = get_method("reference")
-    scene = load_scene("cumulus", ["camera.resolution=[24,24]"])
+    scene = load_scene("cumulus", ["camera.resolution=[16,16]"])
     ref = R.reference(scene, {})
     h = R(scene).auto_step()
     truth = render(R, scene, {"step": h / 16, "shadow_step": h / 16}).radiance
     true = rel_l2(ref.radiance, truth)
-    # measured at 32x32: estimated 3.2e-5 against a true 1.8e-5 (against h / 32); the ratio, 3.0, grows toward 4 as the
-    # step shrinks, so the estimate errs high by a bounded factor
+    # measured at 32x32: estimated 3.2e-5 against a true 1.8e-5 (against h / 32); at 16x16 (this test, 13 s against
+    # 24x24's 23 s) 3.3e-5 against 1.45e-5, ratio 2.7. The ratio grows toward 4 as the step shrinks, so the estimate
+    # errs high by a bounded factor
     assert true <= ref.noise <= 3 * true, (true, ref.noise)
     assert 2.5 < ref.stats["convergence_ratio"] < 4.0, ref.stats
 

@@ -607,7 +607,8 @@ def test_the_committed_site_check_fails_on_its_fault(tmp_path, fault):
     for table in COMMITTED.parent.glob("*/table.parquet"):
         (results / table.parent.name).mkdir(parents=True)
         shutil.copy(table, results / table.parent.name / "table.parquet")
-    _check_one_page_per_table(site, results)  # the copy passes as it is
+    if fault == "page gone":  # the copy passes as it is (checked once: each check reads every page, 3 s)
+        _check_one_page_per_table(site, results)
     page = site / "fig4" / "index.html"
     if fault == "page gone":
         shutil.rmtree(site / "fig4")
