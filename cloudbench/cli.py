@@ -134,7 +134,7 @@ def cmd_run(args) -> int:
     table = api.run(args.experiment, quick=args.quick, out=args.output, executor=_executor(args),
                     methods=args.methods, scenes=args.scenes)
     print(f"wrote {Path(table.attrs['out']) / 'report.md'}")
-    if args.output is None:  # a run into a folder of its own is not the experiment's stored result: no site page
+    if args.output is None and not args.no_site:  # a run into a folder of its own is not the stored result
         print(f"wrote {write_site(args.quick, [args.experiment])}")
     for line in table.attrs["problems"]:
         print(f"{args.experiment}: FAIL {line}")
@@ -262,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scene", action="append", default=[], dest="scenes", metavar="PATH",
                      help="an experiment that searches (suite): add this scene, a name or a scene file, beside its "
                           "own (repeatable)")
+    run.add_argument("--no-site", action="store_true",
+                     help="leave the results site as it is (`report --html` rebuilds it: CI builds it once, after "
+                          "every experiment has run)")
     _executor_arguments(run)
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="sweep any declared parameters of one method on one scene")

@@ -159,3 +159,23 @@ def test_an_unconverged_solve_fails_a_sequence_on_every_frame_it_shows(tmp_path,
     assert sorted(p.name for p in out.iterdir()) == ["frame_0000", "frame_0001"]
     second = json.loads((out / "frame_0001" / "render.json").read_text())
     assert second["timings"]["diffusion_ms"] is None and second["stats"]["changed"] == "camera"  # kept, not solved
+
+
+@pytest.mark.parametrize("no_site", [False, True])
+def test_run_updates_the_site_page_unless_told_not_to(monkeypatch, tmp_path, no_site):
+    """`cloudbench run NAME` rebuilds NAME's page of the results site after writing its table; `--no-site` leaves
+    the site as it is (CI runs every experiment so, then builds the whole site once)."""
+    import pandas as pd
+
+    from cloudbench import api, experiment
+
+    def fake_run(name, **kwargs):  # the experiment's table as a run returns it, nothing rendered
+        table = pd.DataFrame({"method": ["svs"]})
+        table.attrs.update(out=str(tmp_path / name), problems=[])
+        return table
+
+    built = []
+    monkeypatch.setattr(api, "run", fake_run)
+    monkeypatch.setattr(experiment, "write_site", lambda quick, only=None: built.append((quick, only)) or "site")
+    assert main(["run", "interval", "--quick"] + ["--no-site"] * no_site) == 0
+    assert built == ([] if no_site else [(True, ["interval"])])
