@@ -370,6 +370,10 @@ class Solution:
     residual: float  # relative, at the final D
     converged: bool
     damped: bool = False  # whether the sweeps' D was damped (`stalled`)
+    # the work in fine-grid sweep equivalents (methods/multigrid.py's unit): the sweeps' count is their sweeps
+    # and each refresh's two passes (D from phi, the residual); and its breakdown by pass kind
+    sweep_equivalents: float = math.nan
+    work: dict | None = None
 
 
 def solve_reference(problem: Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-10,
@@ -499,7 +503,9 @@ def solve_sweeps(problem: Problem, limiter: str = "milne", sigma_floor: float = 
                 update = (rhs + off) / diag
                 phi = np.where(colour, np.maximum((1.0 - omega) * phi + omega * update, 0.0), phi)  # projected
             sweeps += 1
-    return Solution(phi, d, refreshes, sweeps, residual, residual < tol, damped)
+    return Solution(phi, d, refreshes, sweeps, residual, residual < tol, damped,
+                    sweep_equivalents=float(sweeps + 2 * refreshes),
+                    work={"sweep": float(sweeps), "coefficient": float(refreshes), "residual": float(refreshes)})
 
 
 # The test tooling and report helpers that lived here (diffusion_tools): still importable by their old names

@@ -92,7 +92,7 @@ def _face_fluence(phi, end):
     return (15.0 * a[0] - 10.0 * a[1] + 3.0 * a[2]) / 8.0
 
 
-def _slab_case(source, albedo, g=0.0, sign=1.0, n=100, L=1.0, sigma_t=6.0):
+def _slab_case(source, albedo, g=0.0, sign=1.0, n=100, L=1.0, sigma_t=6.0, solve=None):
     """(u, the solve's phi at the cell centres, the closed form, the cells' source, the closed form's source) of a
     slab of n cells whose only open axis is u (x and y reflect): the sun's first collisions sigma_s e^(-sigma_t u)
     (lit at u = 0, g = 0), or a bump S sin^2(pi u / L) with the first moment S1 = g S0 l, l = `sign` along u (zero
@@ -113,7 +113,8 @@ def _slab_case(source, albedo, g=0.0, sign=1.0, n=100, L=1.0, sigma_t=6.0):
         terms = [(S / 2, 0), (-S / 4, 1j * w), (-S / 4, -1j * w), (-b, 1j * w), (b, -1j * w)]
     p = dm.Problem(np.full((1, 1, n), sigma_t), albedo, g, s0(u)[None, None, :], np.full(3, h), (False, False, True),
                    beam=np.array([0.0, 0.0, sign]) if g else None)
-    phi = dm.solve_reference(p, "none", sigma_floor=1e-9).phi[0, 0]
+    solve = solve or (lambda problem: dm.solve_reference(problem, "none", sigma_floor=1e-9))
+    phi = solve(p).phi[0, 0]
     return u, phi, _marshak_slab(L, D, sigma_a, terms), s0
 
 

@@ -1,0 +1,326 @@
+"""Geometric multigrid for the flux-limited diffusion system of methods/diffusion.py (docs/design.md §14.5): the
+numpy reference of the multigrid solve, level for level and pass for pass.
+
+Three parts, each measured against the red-black sweeps it replaces (docs/probes/multigrid_settings.py):
+
+- **V-cycles at a frozen D.** Cell-centred levels, each axis of at least 4 cells halved (a thinner axis is kept:
+  semi-coarsening, so a thin deck becomes a 2-D problem). Prolongation P is trilinear (weights 3/4 and 1/4 per
+  axis), restriction R is the sum over a coarse cell's children (P0^T), and the coarse operator is R A P, a
+  27-point stencil: the fine operator's cloud-vacuum contrasts (D 150 times larger in vacuum than in cloud on
+  the tests' sphere) are carried down exactly. Rediscretising the coarse levels from averaged D instead made
+  V(1,1) diverge on cumulus (a factor 1.46 a cycle); R A P converges by 0.20 a cycle there.
+- **The lagged limiter loop around them,** one V-cycle per refresh of D. On cumulus the sweeps' 780 are its 40
+  refreshes, not the linear solve; and the refreshes' slow part is the free-streaming D of the vacuum cells (with
+  the vacuum's D frozen at its converged value the loop takes 7 refreshes, not 40). Two things cut them:
+  Anderson mixing of phi over the last `ANDERSON_DEPTH` refreshes, and nested iteration (the same problem on
+  coarser cells solved first, its fluence prolonged as the start). Where a step makes the residual grow, the
+  steps are halved (C-hg's map oscillates from every start), and the fine level's fluence is projected onto
+  phi >= 0 at every update, as the sweeps' is.
+- **Work counted in fine-grid sweep equivalents** (`Work`): a pass over a level counts the stencil entries it
+  reads against one red-black sweep of the fine grid (7 per fine cell). The sweeps' own count, for comparison,
+  is their sweeps plus the two passes of each refresh (D and the residual).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from . import diffusion as dm
+
+ANDERSON_DEPTH = 2  # phi's history the mixing uses: 2 to 8 take 17 to 16 refreshes on cumulus, 2 the least work
+ANDERSON_REGULARISATION = 1e-10  # of the normal equations, relative to their diagonal: dF's columns grow alike
+COARSEST_CELLS = 64  # a level this small is solved by COARSEST_SWEEPS sweeps
+COARSEST_SWEEPS = 20
+# V(0,1) on the fine level, whose first residual is the stopping test's (no pre-sweep): 143 sweep equivalents on
+# cumulus against V(1,1)'s 171 at the same refreshes; a coarse level's V(1,1)
+PRE_SWEEPS, POST_SWEEPS = 1, 1
+# The coarse operators are rebuilt every REBUILD_EVERY refreshes, the fine one at every refresh: between, the
+# coarse levels of an older D still correct the fine level's smooth error (135 against 143; never rebuilt, 163)
+REBUILD_EVERY = 3
+GROWTH, BETA_MIN = 1.5, 1.0 / 16  # a residual GROWTH times the last halves the steps, down to BETA_MIN
+NESTED_CELLS = 16**3  # nested iteration starts on the coarsest problem above this size
+NESTED_USABLE = 0.1  # a coarse level's residual above this gives the next level a cold start
+NESTED_REFRESHES = 30  # a coarse problem's refreshes are capped: it only supplies the next one's start
+
+
+@dataclasses.dataclass
+class Work:
+    """Fine-grid sweep equivalents, by pass kind (a report's breakdown; `total` is what is compared)."""
+
+    fine_cells: int
+    passes: dict = dataclasses.field(default_factory=dict)
+
+    def add(self, kind: str, cells: int, stencil: float = 7.0, count: float = 1.0) -> None:
+        self.passes[kind] = self.passes.get(kind, 0.0) + count * cells * stencil / (7.0 * self.fine_cells)
+
+    @property
+    def total(self) -> float:
+        return float(sum(self.passes.values()))
+
+
+def _prolongation_1d(n: int):
+    """Cell-centred linear interpolation from ceil(n / 2) cells to n (the identity for n < 4: that axis is not
+    coarsened). A fine cell takes 3/4 of its parent and 1/4 of the parent's neighbour on its side; at the grid's
+    faces, all of its parent."""
+    import scipy.sparse as sp
+
+    if n < 4:
+        return sp.identity(n, format="csr")
+    nc = (n + 1) // 2
+    rows, cols, vals = [], [], []
+    for i in range(n):
+        parent = i // 2
+        other = parent - 1 if i % 2 == 0 else parent + 1
+        if 0 <= other < nc:
+            rows += [i, i]
+            cols += [parent, other]
+            vals += [0.75, 0.25]
+        else:
+            rows.append(i)
+            cols.append(parent)
+            vals.append(1.0)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, nc))
+
+
+def _aggregation_1d(n: int):
+    """Each coarse cell's children (0/1): its transpose sums them."""
+    import scipy.sparse as sp
+
+    if n < 4:
+        return sp.identity(n, format="csr")
+    return sp.csr_matrix((np.ones(n), (np.arange(n), np.arange(n) // 2)), shape=(n, (n + 1) // 2))
+
+
+def _kron3(mats):
+    import scipy.sparse as sp
+
+    return sp.kron(sp.kron(mats[0], mats[1]), mats[2]).tocsr()
+
+
+def coarse_shape(shape) -> tuple[int, int, int]:
+    return tuple((n + 1) // 2 if n >= 4 else n for n in shape)
+
+
+def coarsens(shape) -> bool:
+    return any(n >= 4 for n in shape)
+
+
+class Level:
+    """One level's operator and its smoother: Gauss-Seidel in colours no two of which are neighbours in the
+    stencil (red-black for the fine 7-point operator, 8 colours, (i, j, k) mod 2, for the 27-point ones), so
+    every colour's cells update independently, as one GPU dispatch each."""
+
+    def __init__(self, a, shape, colours: int, projected: bool = False):
+        self.a, self.shape, self.cells, self.projected = a, tuple(shape), int(np.prod(shape)), projected
+        self.diag = a.diagonal()
+        self.stencil = a.nnz / self.cells  # stencil entries read per cell by a sweep or a residual
+        ix, iy, iz = np.indices(self.shape)
+        labels = (ix + iy + iz) % 2 if colours == 2 else (ix % 2) * 4 + (iy % 2) * 2 + iz % 2
+        self.colours = [labels.ravel() == c for c in range(colours)]
+
+    def smooth(self, x, b, sweeps: int, work: Work):
+        for _ in range(sweeps):
+            for colour in self.colours:
+                update = x + (b - self.a @ x) / self.diag
+                x = np.where(colour, np.maximum(update, 0.0) if self.projected else update, x)
+        work.add("sweep", self.cells, self.stencil, sweeps)
+        return x
+
+    def residual(self, x, b, work: Work, kind: str = "residual"):
+        work.add(kind, self.cells, self.stencil)
+        return b - self.a @ x
+
+
+class Hierarchy:
+    """The levels of one frozen operator: R A P down to COARSEST_CELLS."""
+
+    def __init__(self, a, shape, work: Work):
+        # the fine level's fluence is projected onto phi >= 0 at every update, as the sweeps' (where the first
+        # moment makes the right-hand side negative, the projection binds; corrections are not projected)
+        self.levels, self.prolong, self.restrict = [Level(a, shape, 2, projected=True)], [], []
+        shape = tuple(shape)
+        while self.levels[-1].cells > COARSEST_CELLS and coarsens(shape):
+            p = _kron3([_prolongation_1d(n) for n in shape])
+            r = _kron3([_aggregation_1d(n) for n in shape]).T.tocsr()
+            finer = self.levels[-1]
+            shape = coarse_shape(shape)
+            # R A P reads the finer level's stencil once per coarse cell's children: one pass of the finer level
+            work.add("coarse operator", finer.cells, finer.stencil)
+            self.levels.append(Level((r @ finer.a @ p).tocsr(), shape, 8))
+            self.prolong.append(p)
+            self.restrict.append(r)
+
+    def vcycle(self, x, b, work: Work, k: int = 0, residual=None):
+        """One V(1,1) cycle on level k from x; the coarsest level by COARSEST_SWEEPS sweeps from zero."""
+        level = self.levels[k]
+        if k == len(self.levels) - 1:
+            return level.smooth(x, b, COARSEST_SWEEPS, work)
+        if residual is None:
+            x = level.smooth(x, b, PRE_SWEEPS, work)
+            r = level.residual(x, b, work)
+        else:
+            r = residual  # the caller's, of this x at this operator: the stopping test's
+        work.add("transfer", level.cells, 1.0)  # the restriction reads each fine cell once
+        coarse = self.levels[k + 1]
+        e = self.vcycle(np.zeros(coarse.cells), self.restrict[k] @ r, work, k + 1)
+        work.add("transfer", level.cells, 8.0)  # the prolongation: 8 coarse cells a fine one
+        x = x + self.prolong[k] @ e
+        return level.smooth(np.maximum(x, 0.0) if level.projected else x, b, POST_SWEEPS, work)
+
+
+
+def coarser_problem(problem: dm.Problem) -> dm.Problem:
+    """The same problem on cells twice as large on every axis that coarsens: sigma_t and the source the means
+    over each coarse cell's volume, so their integrals are kept. Along an odd axis the last coarse cell reaches half
+    a cell beyond the grid, into vacuum: it holds half of its one child's."""
+    shape = problem.sigma_t.shape
+    agg = _kron3([_aggregation_1d(n) for n in shape])
+    factor = np.array([2.0 if n >= 4 else 1.0 for n in shape])
+    cshape = coarse_shape(shape)
+
+    def mean(f):
+        return ((agg.T @ f.ravel()) / np.prod(factor)).reshape(cshape)
+
+    return dataclasses.replace(problem, sigma_t=mean(problem.sigma_t), source=mean(problem.source),
+                               cell=problem.cell * factor)
+
+
+def prolong_fluence(phi: np.ndarray, fine_shape) -> np.ndarray:
+    p = _kron3([_prolongation_1d(n) for n in fine_shape])
+    return np.maximum(p @ phi.ravel(), 0.0).reshape(fine_shape)
+
+
+@dataclasses.dataclass
+class _Anderson:
+    """Anderson mixing (type II) of the fixed-point map phi -> G(phi) over the last `depth` steps: the least-
+    squares combination of the recent steps whose residual G(phi) - phi is smallest. The normal equations are
+    m x m (m <= depth): on the GPU their entries are dot products, and the solve is the CPU's."""
+
+    depth: int
+    xs: list = dataclasses.field(default_factory=list)
+    fs: list = dataclasses.field(default_factory=list)
+
+    def reset(self):
+        self.xs.clear()
+        self.fs.clear()
+
+    def step(self, phi, g, work: Work, cells: int, beta: float = 1.0):
+        """The next fluence from this one and its image g under the map: phi + beta f less the history's
+        least-squares combination (f = g - phi; beta < 1 relaxes the step, as where the map oscillates)."""
+        f = g - phi
+        self.xs.append(phi)
+        self.fs.append(f)
+        if len(self.fs) > self.depth + 1:
+            self.xs.pop(0)
+            self.fs.pop(0)
+        m = len(self.fs) - 1
+        step = np.maximum(phi + beta * f, 0.0)
+        if m == 0:
+            return step
+        df = np.stack([self.fs[i + 1] - self.fs[i] for i in range(m)], 1)
+        dx = np.stack([self.xs[i + 1] - self.xs[i] for i in range(m)], 1)
+        with np.errstate(all="ignore"):
+            gram = df.T @ df
+            gram += ANDERSON_REGULARISATION * np.trace(gram) / m * np.eye(m)
+            # the dot products read f and dF's m columns; the combination reads dX's and dF's and phi and f
+            work.add("mixing", cells, 2.0 * (m + 1))
+            try:
+                mixed = phi + beta * f - (dx + beta * df) @ np.linalg.solve(gram, df.T @ f)
+            except np.linalg.LinAlgError:
+                mixed = None
+        if mixed is None or not np.isfinite(mixed).all():  # steps too far apart to combine: the plain step
+            self.reset()
+            return step
+        return np.maximum(mixed, 0.0)
+
+
+@dataclasses.dataclass
+class _LevelResult:
+    phi: np.ndarray
+    d: np.ndarray
+    refreshes: int
+    cycles: int
+    residual: float
+    damped: bool
+
+
+def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, work: Work, history=None,
+            budget: float = math.inf) -> _LevelResult:
+    """The lagged limiter loop with one V(1,1) cycle per refresh and Anderson mixing of phi, stopped at the first
+    refresh whose residual at the D it refreshed to is below `tol` (the sweeps' test), or at the refresh cap or
+    the work budget."""
+    cells = phi.size
+    mixing, residuals, d, damped, cycles = _Anderson(ANDERSON_DEPTH), [], None, False, 0
+    refreshes, residual, own, hierarchy, beta = 0, math.inf, None, None, 1.0
+    while True:
+        own = dm.diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
+        work.add("coefficient", cells)
+        refreshes += 1
+        work.add("residual", cells)
+        residual = dm.relative_residual(problem, own, phi) if np.any(problem.source > 0) else 0.0
+        residuals.append(residual)
+        if history is not None:
+            history.append((work.total, residual))
+        if residual < tol or refreshes >= max_refreshes or work.total >= budget or not math.isfinite(residual):
+            return _LevelResult(phi, own, refreshes, cycles, residual, damped)
+        if len(residuals) > 1 and residual > GROWTH * residuals[-2] and beta > BETA_MIN:
+            # the last step made the residual grow: the map oscillates (C-hg's does, from every start, where the
+            # first moment leaves much of the grid near 0 and the limiter's D with it); halve the steps
+            beta = max(beta / 2, BETA_MIN)
+            mixing.reset()
+        if not damped and dm.stalled(residuals):
+            damped = True
+            mixing.reset()  # the damped map is another map: its history starts afresh
+        d = np.sqrt(d) * np.sqrt(own) if damped else own  # (the sweeps take their face weights from D as they go)
+        a = dm.operator(problem, d)
+        if hierarchy is None or (refreshes - 1) % REBUILD_EVERY == 0:
+            hierarchy = Hierarchy(a, phi.shape, work)
+        else:  # the coarse levels of an older D: only a preconditioner of the fine correction
+            hierarchy.levels[0] = Level(a, phi.shape, 2, projected=True)
+        b = dm.right_hand_side(problem, d).ravel()
+        if damped:  # the cycle's D is not the one the stopping test measured at
+            r = hierarchy.levels[0].residual(phi.ravel(), b, work)
+        else:
+            r = b - hierarchy.levels[0].a @ phi.ravel()  # the stopping test's, counted there
+        x = hierarchy.vcycle(phi.ravel(), b, work, residual=r)
+        cycles += 1
+        g = np.maximum(x, 0.0)  # the projection onto phi >= 0, as the sweeps'
+        phi = mixing.step(phi.ravel(), g, work, cells, beta).reshape(phi.shape)
+
+
+def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-4,
+                    max_work: float = 4000.0, nested: bool = True, initial: np.ndarray | None = None,
+                    history: list | None = None) -> dm.Solution:
+    """The lagged fixed point by multigrid: with `nested` (and no `initial`), the problem on coarser cells first,
+    each level's fluence prolonged as the next one's start; then the fine level's loop (`_lagged`) to `tol`, within
+    `max_work` fine-grid sweep equivalents in all (the sweeps' `max_sweeps` in the same unit). `history` gets
+    (work so far, relative residual) at each fine refresh. The solution's `iterations` are the fine level's
+    V-cycles and its `sweep_equivalents` the whole solve's work."""
+    from threadpoolctl import threadpool_limits
+
+    work = Work(problem.sigma_t.size)
+    with threadpool_limits(limits=1, user_api="blas"):
+        if initial is not None:
+            phi = np.maximum(np.asarray(initial, np.float64), 0.0)
+        elif nested:
+            chain = [problem]
+            while chain[-1].sigma_t.size > NESTED_CELLS and coarsens(chain[-1].sigma_t.shape):
+                chain.append(coarser_problem(chain[-1]))
+            phi = np.zeros_like(chain[-1].sigma_t)
+            for level in range(len(chain) - 1, 0, -1):  # a coarse level's passes count at its own cells
+                coarse = _lagged(chain[level], phi, limiter, sigma_floor, tol, NESTED_REFRESHES, work,
+                                 budget=max_work)
+                # a coarse problem whose own fixed point is far from solved is no start (C-hg's coarse levels, a
+                # right-hand side negative over much of the grid, are not solved even by the reference)
+                start = coarse.phi if coarse.residual < NESTED_USABLE else np.zeros_like(coarse.phi)
+                phi = prolong_fluence(start, chain[level - 1].sigma_t.shape)
+                work.add("transfer", phi.size)
+            work.passes = {f"nested {k}": v for k, v in work.passes.items()}
+        else:
+            phi = np.zeros_like(problem.sigma_t)
+        result = _lagged(problem, phi, limiter, sigma_floor, tol, math.inf, work, history, budget=max_work)
+    return dm.Solution(result.phi, result.d, result.refreshes, result.cycles, result.residual,
+                       result.residual < tol, result.damped, sweep_equivalents=work.total, work=dict(work.passes))
