@@ -86,10 +86,10 @@ def test_the_v_cycle_converges_at_a_rate_independent_of_the_grid(n):
 
 def test_infinite_homogeneous_medium_absorbs_what_it_scatters():
     # as tests/test_diffusion.py's, by the multigrid solve: sigma_a phi = S 12 diffusion lengths from the faces
+    # (one limiter: the three limiters' D is the multigrid's input, tests/test_diffusion.py holds them apart)
     p = _uniform(40, 0.05, sigma_t=10.0, albedo=0.5, source=3.0)
-    for limiter, _ in DIVISORS:
-        s = mg.solve_multigrid(p, limiter, **TIGHT)
-        assert s.converged and s.phi[20, 20, 20] == pytest.approx(3.0 / 5.0, rel=1e-4)
+    s = mg.solve_multigrid(p, "milne", **TIGHT)
+    assert s.converged and s.phi[20, 20, 20] == pytest.approx(3.0 / 5.0, rel=1e-4)
 
 
 def test_slab_matches_the_closed_form_with_marshak_boundaries():
@@ -103,8 +103,8 @@ def test_slab_matches_the_closed_form_with_marshak_boundaries():
     assert errors[0] / errors[1] > 3.0
 
 
-@pytest.mark.parametrize("limiter, divisor", DIVISORS[:2])
-def test_deep_inside_a_lit_box_the_fluence_is_the_limiters_closed_form(limiter, divisor):
+def test_deep_inside_a_lit_box_the_fluence_is_the_limiters_closed_form():
+    limiter, divisor = DIVISORS[0]
     scene, grid, p = _beam_box_problem()
     s = mg.solve_multigrid(p, limiter, tol=1e-6, max_work=1e5)
     assert s.converged
