@@ -495,36 +495,63 @@ def _diffusion_cost_plot(rows, path):
 
 
 def _convergence_lines(out, quick) -> list[str]:
-    """The solve's residual against sweeps per setting, from the CPU mirror of the GPU sweeps
-    (`diffusion_tools.convergence_history`: the same algorithm in float64), at the experiment's parameters with a
-    tenth of the tolerance."""
+    """The solve's residual against its work in fine-grid sweep equivalents per setting, on the CPU: the red-black
+    sweeps (`solve_sweeps`, the GPU's algorithm in float64) and the multigrid solve (methods/multigrid.py, not yet
+    on the GPU), at the experiment's parameters with a tenth of the tolerance; and the work each took to the
+    default tolerance."""
     from cloudbench import plugins
     from cloudbench.scene import load_scene
 
     method = plugins.get_method(FIT_METHOD)
     p = method.resolve_params(diffusion_params(quick))
-    tol = p["diffusion_tolerance"] / 10
-    curves = {}
+    default = p["diffusion_tolerance"]
+    tol = default / 10
+    curves, multigrid_work = {}, {}
     for setting in settings(quick):
         scene = load_scene(SCENE, overrides(setting, quick))
-        history = method.light_model_type.convergence_history(scene, {**p, "diffusion_tolerance": tol})
-        curves[setting] = np.array(history)
+        for solver in SOLVERS:
+            history = method.light_model_type.convergence_history(scene, {**p, "diffusion_tolerance": tol}, solver)
+            curves[setting, solver] = np.array(history).reshape(-1, 2)
+        # the work table's multigrid solve at the default tolerance: its nested levels solve to the tolerance asked,
+        # so the curve to a tenth of it is another solve (the sweeps' path does not depend on it: their curve's)
+        history = np.array(method.light_model_type.convergence_history(scene, p, "multigrid")).reshape(-1, 2)
+        multigrid_work[setting] = float(history[-1, 0]) if len(history) and history[-1, 1] < default else math.nan
 
     def draw(fig, ax):
-        for setting, h in curves.items():
-            ax.semilogy(h[:, 0], h[:, 1], label=setting, ls="-" if setting.endswith("iso") else "--")
-        ax.axhline(p["diffusion_tolerance"], color="k", lw=0.8, ls=":", label="default tolerance")
-        ax.set_xlabel("red-black sweeps")
+        colours = {}
+        for (setting, solver), h in curves.items():
+            line = ax.semilogy(h[:, 0], h[:, 1], label=f"{setting} {solver}", ls=SOLVERS[solver],
+                               color=colours.get(setting))
+            colours.setdefault(setting, line[0].get_color())
+        ax.axhline(default, color="k", lw=0.8, ls=":", label="default tolerance")
+        ax.set_xscale("log")
+        ax.set_xlabel("fine-grid sweep equivalents")
         ax.set_ylabel("residual / source (2-norms, at the refreshed D)")
-        ax.set_title("diffusion solve: convergence (CPU mirror of the GPU sweeps)")
+        ax.set_title("diffusion solve on the CPU: the GPU's red-black sweeps and the multigrid solve")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
+        ax.legend(fontsize=6, ncol=2)
 
-    reached = [s for s, h in curves.items() if len(h) and h[-1, 1] < tol]
+    def to_default(h):  # the work at the first refresh below the default tolerance (NaN: never)
+        below = np.flatnonzero(h[:, 1] < default) if len(h) else []
+        return float(h[below[0], 0]) if len(below) else math.nan
+
+    import pandas as pd
+
+    work = pd.DataFrame([{"setting": s, "sweeps": to_default(curves[s, "sweeps"]),
+                          "multigrid": multigrid_work[s]} for s in settings(quick)])
+    work["sweeps / multigrid"] = work["sweeps"] / work["multigrid"]
+    reached = [k for k, h in curves.items() if len(h) and h[-1, 1] < tol]
     return [figure(out / "ms_diffusion_convergence.png", draw), "",
-            f"Each curve runs to a tenth of the default tolerance ({tol:g}) or the sweep budget: {len(reached)} of "
-            f"{len(curves)} settings reached it (the first channel; the GPU stops at the default tolerance, at the "
-            "sweeps in the table above). Residual jumps are the limiter's refreshes of D.", ""]
+            f"Each curve runs to a tenth of the default tolerance ({tol:g}) or the budget: {len(reached)} of "
+            f"{len(curves)} reached it (the first channel; the GPU solves by the sweeps and stops at the default "
+            "tolerance, at the sweeps in the table above). Residual jumps are the limiter's refreshes of D. A pass "
+            "over a grid counts the stencil entries it reads against one red-black sweep of the fine grid "
+            "(methods/multigrid.py); the sweeps' count adds each refresh's D and residual passes to the sweeps.", "",
+            f"Work to the default tolerance ({default:g}), fine-grid sweep equivalents:", "",
+            markdown(work, floatfmt=".1f"), ""]
+
+
+SOLVERS = {"sweeps": "-", "multigrid": "--"}  # the diffusion solvers of the convergence plot, and their lines
 
 
 _OCTAVE_KEYS = ("octaves", "octave_scattering", "octave_extinction", "octave_phase")

@@ -115,15 +115,24 @@ def solve_scene(scene, p: dict, reference: bool = True):
     return grid, phi, fluxes, solutions
 
 
-def convergence_history(scene, p: dict) -> list[tuple[int, float]]:
-    """(sweeps, relative residual) at each refresh of the GPU solve's CPU mirror (`solve_sweeps`: the same sweeps
-    in float64) on the first channel, for a method's resolved parameters `p`, for reports' convergence plots; []
+def convergence_history(scene, p: dict, solver: str = "sweeps") -> list[tuple[float, float]]:
+    """(work so far in fine-grid sweep equivalents, relative residual) at each refresh of the first channel's
+    solve on the CPU, for a method's resolved parameters `p`, for reports' convergence plots: `solver` "sweeps",
+    the GPU's red-black sweeps in float64 (`solve_sweeps`: each refresh's D and residual passes counted with the
+    sweeps), or "multigrid" (methods/multigrid.py, its fine level's refreshes after the nested levels' work); []
     where there is nothing to solve (no sun, an empty volume)."""
     grid = None if scene.sun is None else solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
     if grid is None:
         return []
     problem = problems(scene, grid, sun_steps(grid, p["diffusion_sun_steps"]))[0][0]
     history: list = []
+    if solver == "multigrid":
+        from .multigrid import solve_multigrid
+
+        solve_multigrid(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], p["diffusion_tolerance"],
+                        p["diffusion_max_sweeps"], history=history)
+        return history
     solve_sweeps(problem, p["diffusion_limiter"], p["diffusion_sigma_floor"], p["diffusion_tolerance"],
                  p["diffusion_max_sweeps"], p["diffusion_refresh"], history=history)
-    return history
+    # the k-th refresh's residual is measured after its D pass and its residual pass: 2 k passes so far
+    return [(float(sweeps + 2 * (k + 1)), residual) for k, (sweeps, residual) in enumerate(history)]

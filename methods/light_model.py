@@ -145,13 +145,13 @@ class LightModel:
         return {"OCTAVES": self.octaves(), "KNISS": int(self.kniss())}
 
     @staticmethod
-    def convergence_history(scene, params: dict) -> list[tuple[int, float]]:
-        """(sweeps, relative residual) at each refresh of the diffusion solve's CPU mirror, for a report's plot
-        (`diffusion_tools.convergence_history`; experiments reach it through the method class, which they may
-        import, as `light_model_type`)."""
+    def convergence_history(scene, params: dict, solver: str = "sweeps") -> list[tuple[float, float]]:
+        """(fine-grid sweep equivalents, relative residual) at each refresh of the diffusion solve on the CPU, by
+        the GPU's sweeps or the multigrid solve, for a report's plot (`diffusion_tools.convergence_history`;
+        experiments reach it through the method class, which they may import, as `light_model_type`)."""
         from .diffusion_tools import convergence_history
 
-        return convergence_history(scene, params)
+        return convergence_history(scene, params, solver)
 
     @staticmethod
     def reference_fluence(scene, params: dict) -> tuple[float, float]:

@@ -116,7 +116,9 @@ class Level:
     def __init__(self, a, shape, colours: int, projected: bool = False):
         self.a, self.shape, self.cells, self.projected = a, tuple(shape), int(np.prod(shape)), projected
         self.diag = a.diagonal()
-        self.stencil = a.nnz / self.cells  # stencil entries read per cell by a sweep or a residual
+        # stencil entries a sweep or a residual reads per cell: the full stencil, boundary cells too (a GPU pass
+        # reads its 7 or 27 whatever a row holds; nnz / cells would count the boundary's shorter rows as less work)
+        self.stencil = 7.0 if colours == 2 else 27.0
         ix, iy, iz = np.indices(self.shape)
         labels = (ix + iy + iz) % 2 if colours == 2 else (ix % 2) * 4 + (iy % 2) * 2 + iz % 2
         self.colours = [labels.ravel() == c for c in range(colours)]
@@ -147,14 +149,16 @@ class Hierarchy:
             r = _kron3([_aggregation_1d(n) for n in shape]).T.tocsr()
             finer = self.levels[-1]
             shape = coarse_shape(shape)
-            # R A P reads the finer level's stencil once per coarse cell's children: one pass of the finer level
-            work.add("coarse operator", finer.cells, finer.stencil)
+            # R A P: each coarse cell reads its 8 children's stencils and writes its 27 entries
+            work.add("coarse operator", int(np.prod(shape)), 8.0 * finer.stencil + 27.0)
             self.levels.append(Level((r @ finer.a @ p).tocsr(), shape, 8))
             self.prolong.append(p)
             self.restrict.append(r)
 
     def vcycle(self, x, b, work: Work, k: int = 0, residual=None):
-        """One V(1,1) cycle on level k from x; the coarsest level by COARSEST_SWEEPS sweeps from zero."""
+        """One V-cycle on level k from x: PRE_SWEEPS, the coarse correction, POST_SWEEPS; given `residual` (of x, at
+        this operator), the fine level takes it instead of pre-smoothing: V(0, POST_SWEEPS). The coarsest level by
+        COARSEST_SWEEPS sweeps from zero."""
         level = self.levels[k]
         if k == len(self.levels) - 1:
             return level.smooth(x, b, COARSEST_SWEEPS, work)
@@ -225,13 +229,14 @@ class _Anderson:
         with np.errstate(all="ignore"):
             gram = df.T @ df
             gram += ANDERSON_REGULARISATION * np.trace(gram) / m * np.eye(m)
-            # the dot products read f and dF's m columns; the combination reads dX's and dF's and phi and f
-            work.add("mixing", cells, 2.0 * (m + 1))
+            # f = g - phi (2 reads), the new dF and dX columns (4), dF^T [dF f] (m + 1), the combination (phi, f
+            # and dX's and dF's m columns each): 3 m + 8 reads a cell
+            work.add("mixing", cells, 3.0 * m + 8.0)
             try:
                 mixed = phi + beta * f - (dx + beta * df) @ np.linalg.solve(gram, df.T @ f)
             except np.linalg.LinAlgError:
                 mixed = None
-        if mixed is None or not np.isfinite(mixed).all():  # steps too far apart to combine: the plain step
+        if mixed is None or not np.isfinite(mixed).all():  # a singular or overflowing combination: the plain step
             self.reset()
             return step
         return np.maximum(mixed, 0.0)
@@ -249,9 +254,9 @@ class _LevelResult:
 
 def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, work: Work, history=None,
             budget: float = math.inf) -> _LevelResult:
-    """The lagged limiter loop with one V(1,1) cycle per refresh and Anderson mixing of phi, stopped at the first
+    """The lagged limiter loop with one V(0,1) cycle per refresh and Anderson mixing of phi, stopped at the first
     refresh whose residual at the D it refreshed to is below `tol` (the sweeps' test), or at the refresh cap or
-    the work budget."""
+    the work budget (checked at each refresh: a solve may pass its budget by one refresh's work)."""
     cells = phi.size
     mixing, residuals, d, damped, cycles = _Anderson(ANDERSON_DEPTH), [], None, False, 0
     refreshes, residual, own, hierarchy, beta = 0, math.inf, None, None, 1.0
@@ -296,7 +301,8 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
                     history: list | None = None) -> dm.Solution:
     """The lagged fixed point by multigrid: with `nested` (and no `initial`), the problem on coarser cells first,
     each level's fluence prolonged as the next one's start; then the fine level's loop (`_lagged`) to `tol`, within
-    `max_work` fine-grid sweep equivalents in all (the sweeps' `max_sweeps` in the same unit). `history` gets
+    `max_work` fine-grid sweep equivalents in all (the sweeps' `max_sweeps` counts sweeps alone, without each
+    refresh's two passes: the same budget is a little larger for them). `history` gets
     (work so far, relative residual) at each fine refresh. The solution's `iterations` are the fine level's
     V-cycles and its `sweep_equivalents` the whole solve's work."""
     from threadpoolctl import threadpool_limits
@@ -317,7 +323,7 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
                 # right-hand side negative over much of the grid, are not solved even by the reference)
                 start = coarse.phi if coarse.residual < NESTED_USABLE else np.zeros_like(coarse.phi)
                 phi = prolong_fluence(start, chain[level - 1].sigma_t.shape)
-                work.add("transfer", phi.size)
+                work.add("transfer", phi.size, 8.0)
             work.passes = {f"nested {k}": v for k, v in work.passes.items()}
         else:
             phi = np.zeros_like(problem.sigma_t)

@@ -1,0 +1,44 @@
+"""Warm starts of the diffusion solve along the animation's sun sweep (experiments/animation.py: SUN_LOW to
+SUN_HIGH over 24 frames, here the direction interpolated linearly and normalised): each frame's solve from zero
+(the multigrid solve nested, as cold) against the same solve started from the previous frame's fluence, and the
+red-black sweeps both ways, in fine-grid sweep equivalents to the default tolerance (svs at its defaults, one
+channel). Usage: PYTHONPATH=. .venv/bin/python docs/probes/multigrid_warm_start.py [FRAMES]"""
+
+import sys
+
+import numpy as np
+
+from cloudbench.experiments.animation import SUN_HIGH, SUN_LOW
+from cloudbench.methods import diffusion as dm
+from cloudbench.methods import multigrid as mg
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
+
+FRAMES = 24
+params = get_method("svs").resolve_params({"scattering": "diffusion"})
+tol, limiter, budget = params["diffusion_tolerance"], params["diffusion_limiter"], params["diffusion_max_sweeps"]
+shown = int(sys.argv[1]) if len(sys.argv) > 1 else 6
+previous = previous_sweeps = None
+ratios, sweep_ratios = [], []
+print("frame | multigrid cold, warm (work, refreshes) | warm / cold | sweeps cold, warm | warm / cold")
+for frame in range(shown):
+    t = frame / (FRAMES - 1)
+    sun = (1 - t) * np.array(SUN_LOW) + t * np.array(SUN_HIGH)
+    sun /= np.linalg.norm(sun)
+    scene = load_scene("cumulus", [f"sun.direction=[{sun[0]:.6f},{sun[1]:.6f},{sun[2]:.6f}]"])
+    grid = dm.solve_grid(scene, params["diffusion_cell"], params["diffusion_padding"])
+    problem = dm.problems(scene, grid, dm.sun_steps(grid, params["diffusion_sun_steps"]))[0][0]
+    cold = mg.solve_multigrid(problem, limiter, 0.0, tol, budget)
+    sweeps_cold = dm.solve_sweeps(problem, limiter, 0.0, tol, budget, params["diffusion_refresh"])
+    if previous is not None:
+        warm = mg.solve_multigrid(problem, limiter, 0.0, tol, budget, initial=previous.phi)
+        sweeps_warm = dm.solve_sweeps(problem, limiter, 0.0, tol, budget, params["diffusion_refresh"],
+                                      initial=previous_sweeps.phi)
+        ratios.append(warm.sweep_equivalents / cold.sweep_equivalents)
+        sweep_ratios.append(sweeps_warm.sweep_equivalents / sweeps_cold.sweep_equivalents)
+        assert warm.converged and sweeps_warm.converged
+        print(f"{frame} | {cold.sweep_equivalents:.0f} ({cold.refreshes}), {warm.sweep_equivalents:.0f} "
+              f"({warm.refreshes}) | {ratios[-1]:.2f} | {sweeps_cold.sweep_equivalents:.0f}, "
+              f"{sweeps_warm.sweep_equivalents:.0f} | {sweep_ratios[-1]:.2f}", flush=True)
+    previous, previous_sweeps = cold, sweeps_cold
+print(f"median warm / cold: multigrid {np.median(ratios):.2f}, sweeps {np.median(sweep_ratios):.2f}")
