@@ -7,11 +7,13 @@ Three parts, each measured against the red-black sweeps it replaces (docs/probes
   semi-coarsening, so a thin deck becomes a 2-D problem). Prolongation P is trilinear (weights 3/4 and 1/4 per
   axis), restriction R is the sum over a coarse cell's children (P0^T), and the coarse operator is R A P, a
   27-point stencil: the fine operator's cloud-vacuum contrasts (D 150 times larger in vacuum than in cloud on
-  the tests' sphere) are carried down exactly. Rediscretising the coarse levels from averaged D instead made
-  V(1,1) diverge on cumulus (a factor 1.46 a cycle); R A P converges by 0.20 a cycle there.
+  the tests' sphere) are carried down exactly: a V(1,1) cycle cuts the error by 0.19 whatever the grid's size
+  (tests/test_multigrid.py). Coarse levels rediscretised from averaged D instead made V(1,1) diverge on cumulus,
+  and piecewise-constant prolongation converges by only about 0.8 a cycle there (prototypes, not kept).
 - **The lagged limiter loop around them,** one V-cycle per refresh of D. On cumulus the sweeps' 780 are its 40
-  refreshes, not the linear solve; and the refreshes' slow part is the free-streaming D of the vacuum cells (with
-  the vacuum's D frozen at its converged value the loop takes 7 refreshes, not 40). Two things cut them:
+  refreshes, not the linear solve; and the refreshes' slow part is the free-streaming D of the vacuum cells
+  (docs/probes/multigrid_vacuum.py: with a near-exact linear solve a refresh the loop takes 39 refreshes, with the
+  vacuum's D held at its converged value 7). Two things cut them:
   Anderson mixing of phi over the last `ANDERSON_DEPTH` refreshes, and nested iteration (the same problem on
   coarser cells solved first, its fluence prolonged as the start). Where a step makes the residual grow, the
   steps are halved (C-hg's map oscillates from every start), and the fine level's fluence is projected onto
@@ -30,15 +32,16 @@ import numpy as np
 
 from . import diffusion as dm
 
-ANDERSON_DEPTH = 2  # phi's history the mixing uses: 2 to 8 take 17 to 16 refreshes on cumulus, 2 the least work
+ANDERSON_DEPTH = 2  # phi's history the mixing uses: deeper histories took about as many refreshes on cumulus
 ANDERSON_REGULARISATION = 1e-10  # of the normal equations, relative to their diagonal: dF's columns grow alike
 COARSEST_CELLS = 64  # a level this small is solved by COARSEST_SWEEPS sweeps
 COARSEST_SWEEPS = 20
-# V(0,1) on the fine level, whose first residual is the stopping test's (no pre-sweep): 143 sweep equivalents on
-# cumulus against V(1,1)'s 171 at the same refreshes; a coarse level's V(1,1)
+# V(0,1) on the fine level, whose first residual is the stopping test's (no pre-sweep): on cumulus it took about as
+# many refreshes as V(1,1), for a sweep and a residual less each; a coarse level's V(1,1)
 PRE_SWEEPS, POST_SWEEPS = 1, 1
 # The coarse operators are rebuilt every REBUILD_EVERY refreshes, the fine one at every refresh: between, the
-# coarse levels of an older D still correct the fine level's smooth error (135 against 143; never rebuilt, 163)
+# coarse levels of an older D still correct the fine level's smooth error (on cumulus about as many refreshes as
+# a rebuild every refresh; never rebuilt, a third more)
 REBUILD_EVERY = 3
 GROWTH, BETA_MIN = 1.5, 1.0 / 16  # a residual GROWTH times the last halves the steps, down to BETA_MIN
 NESTED_CELLS = 16**3  # nested iteration starts on the coarsest problem above this size
