@@ -527,7 +527,7 @@ def _convergence_lines(out, quick) -> list[str]:
         ax.set_xscale("log")
         ax.set_xlabel("fine-grid sweep equivalents")
         ax.set_ylabel("residual / source (2-norms, at the refreshed D)")
-        ax.set_title("diffusion solve on the CPU: the GPU's red-black sweeps and the multigrid solve")
+        ax.set_title("diffusion solve on the CPU: red-black sweeps (solid), multigrid (dashed)", fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
 
