@@ -95,9 +95,12 @@ def _shipped(t) -> list[str]:
     """The marcher as games ship it against its 200-step baseline, in this run (issue 33's bar: half the frame
     at the baseline's error within 5%). The verdict allows for each row's interquartile range of frames; rows
     timed minutes apart can drift more than that (the interleaved probe of docs/design.md §9 does not)."""
-    base, shipped = (t[t["label"] == k] for k in ("raymarch", "raymarch (skip, quadratic sun)"))
-    if not len(base) or not len(shipped):
-        return []
+    labels = ("raymarch", "raymarch (skip, quadratic sun)")
+    base, shipped = (t[t["label"] == k] for k in labels)
+    missing = [k for k, rows in zip(labels, (base, shipped)) if not len(rows)]
+    if missing:  # a refused or failed row, or a table from before the row existed: said, never left out
+        return [f"The ray marcher as games ship it against its baseline: no verdict, no rendered row of "
+                f"{' or '.join(repr(k) for k in missing)} in this table.", ""]
     b, s = base.iloc[0], shipped.iloc[0]
     values = [float(v) for v in (b["frame_ms"], s["frame_ms"], b["rel_l2"], s["rel_l2"])]
     if not all(np.isfinite(values)) or min(values) <= 0:

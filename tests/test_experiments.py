@@ -637,3 +637,27 @@ def test_harness_json_sums_a_run_and_its_resumptions_and_infers_an_unrecorded_on
     assert [(r["start"], r["end"], r["rows_rendered"], bool(r.get("inferred"))) for r in h["runs"]] == [
         (1000.0, 1060.0, 6, True), (1095, 1140, 2, False), (1200.0, 1230.0, 3, True), (8990.0, 9020.0, 1, False)]
     assert h["wall_s"] == 60 + 45 + 30 + 30 and h["rows_rendered"] == len(table)
+
+
+@pytest.mark.parametrize("shipped_ms, spread, error, says", [
+    (380.0, 20.0, 0.0025, "within the bar"),  # 0.42 of the frame at 0.8 of the error
+    (600.0, 20.0, 0.0025, "outside the bar"),  # 0.67 of the frame
+    (380.0, 20.0, 0.0040, "outside the bar"),  # half the frame, but 1.25 times the error
+    # the frames' spread straddles 0.5: (440 - 60) / (900 + 10) to (440 + 60) / (900 - 10), half of each spread
+    (440.0, 120.0, 0.0025, "unresolved (0.42 to 0.56)"),
+    (None, None, None, "no verdict, no rendered row of 'raymarch (skip, quadratic sun)'"),
+])
+def test_fig4_says_whether_the_shipped_marcher_meets_its_bar(shipped_ms, spread, error, says):
+    """fig4's verdict on the marcher as games ship it against its 200-step baseline (half the frame at the
+    baseline's error within 5%, each row's frame spread allowed for); a missing row is said, never left out."""
+    import pandas as pd
+
+    from cloudbench.experiments.fig4 import _shipped
+
+    rows = [{"label": "raymarch", "frame_ms": 900.0, "frame_ms_spread": 20.0, "rel_l2": 0.0032,
+             "scene_overrides": '["camera.resolution=[512,512]"]'}]
+    if shipped_ms is not None:
+        rows.append({"label": "raymarch (skip, quadratic sun)", "frame_ms": shipped_ms, "frame_ms_spread": spread,
+                     "rel_l2": error, "scene_overrides": '["camera.resolution=[512,512]"]'})
+    text = " ".join(_shipped(pd.DataFrame(rows)))
+    assert says in text, text
