@@ -357,7 +357,11 @@ def right_hand_side(problem: Problem, d: np.ndarray) -> np.ndarray:
 
 def relative_residual(problem: Problem, d: np.ndarray, phi: np.ndarray) -> float:
     """|b - A phi| / |S0| (2-norms, b the right-hand side at D): the GPU's stopping measure."""
-    r = right_hand_side(problem, d).ravel() - operator(problem, d) @ phi.ravel()
+    return residual_norm(problem, right_hand_side(problem, d).ravel() - operator(problem, d) @ phi.ravel())
+
+
+def residual_norm(problem: Problem, r: np.ndarray) -> float:
+    """|r| / |S0| (2-norms) of a residual vector: `relative_residual`'s measure, for a solver that has r."""
     return float(np.linalg.norm(r) / max(np.linalg.norm(problem.source), 1e-300))
 
 

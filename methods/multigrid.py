@@ -26,6 +26,7 @@ Three parts, each measured against the red-black sweeps it replaces (docs/probes
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -103,6 +104,13 @@ def _kron3(mats):
     return sp.kron(sp.kron(mats[0], mats[1]), mats[2]).tocsr()
 
 
+@functools.lru_cache(maxsize=32)
+def _transfers(shape: tuple[int, int, int]):
+    """(P, the children's aggregation) from coarse_shape(shape) to `shape`: a function of the shape alone, built
+    once for all the refreshes' hierarchies."""
+    return _kron3([_prolongation_1d(n) for n in shape]), _kron3([_aggregation_1d(n) for n in shape])
+
+
 def coarse_shape(shape) -> tuple[int, int, int]:
     return tuple((n + 1) // 2 if n >= 4 else n for n in shape)
 
@@ -148,8 +156,8 @@ class Hierarchy:
         self.levels, self.prolong, self.restrict = [Level(a, shape, 2, projected=True)], [], []
         shape = tuple(shape)
         while self.levels[-1].cells > COARSEST_CELLS and coarsens(shape):
-            p = _kron3([_prolongation_1d(n) for n in shape])
-            r = _kron3([_aggregation_1d(n) for n in shape]).T.tocsr()
+            p, aggregation = _transfers(shape)
+            r = aggregation.T.tocsr()
             finer = self.levels[-1]
             shape = coarse_shape(shape)
             # R A P: each coarse cell reads its 8 children's stencils and writes its 27 entries
@@ -184,7 +192,7 @@ def coarser_problem(problem: dm.Problem) -> dm.Problem:
     over each coarse cell's volume, so their integrals are kept. Along an odd axis the last coarse cell reaches half
     a cell beyond the grid, into vacuum: it holds half of its one child's."""
     shape = problem.sigma_t.shape
-    agg = _kron3([_aggregation_1d(n) for n in shape])
+    agg = _transfers(tuple(shape))[1]
     factor = np.array([2.0 if n >= 4 else 1.0 for n in shape])
     cshape = coarse_shape(shape)
 
@@ -196,8 +204,7 @@ def coarser_problem(problem: dm.Problem) -> dm.Problem:
 
 
 def prolong_fluence(phi: np.ndarray, fine_shape) -> np.ndarray:
-    p = _kron3([_prolongation_1d(n) for n in fine_shape])
-    return np.maximum(p @ phi.ravel(), 0.0).reshape(fine_shape)
+    return np.maximum(_transfers(tuple(fine_shape))[0] @ phi.ravel(), 0.0).reshape(fine_shape)
 
 
 @dataclasses.dataclass
@@ -268,7 +275,9 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         work.add("coefficient", cells)
         refreshes += 1
         work.add("residual", cells)
-        residual = dm.relative_residual(problem, own, phi) if np.any(problem.source > 0) else 0.0
+        a, b = dm.operator(problem, own), dm.right_hand_side(problem, own).ravel()
+        r = b - a @ phi.ravel()  # the stopping test's, and the cycle's first residual where D is the limiter's
+        residual = dm.residual_norm(problem, r) if np.any(problem.source > 0) else 0.0
         residuals.append(residual)
         if history is not None:
             history.append((work.total, residual))
@@ -283,16 +292,14 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
             damped = True
             mixing.reset()  # the damped map is another map: its history starts afresh
         d = np.sqrt(d) * np.sqrt(own) if damped else own  # (the sweeps take their face weights from D as they go)
-        a = dm.operator(problem, d)
+        if damped:  # the cycle's D is not the one the stopping test measured at
+            a, b = dm.operator(problem, d), dm.right_hand_side(problem, d).ravel()
         if hierarchy is None or (refreshes - 1) % REBUILD_EVERY == 0:
             hierarchy = Hierarchy(a, phi.shape, work)
         else:  # the coarse levels of an older D: only a preconditioner of the fine correction
             hierarchy.levels[0] = Level(a, phi.shape, 2, projected=True)
-        b = dm.right_hand_side(problem, d).ravel()
-        if damped:  # the cycle's D is not the one the stopping test measured at
+        if damped:
             r = hierarchy.levels[0].residual(phi.ravel(), b, work)
-        else:
-            r = b - hierarchy.levels[0].a @ phi.ravel()  # the stopping test's, counted there
         x = hierarchy.vcycle(phi.ravel(), b, work, residual=r)
         cycles += 1
         g = np.maximum(x, 0.0)  # the projection onto phi >= 0, as the sweeps'
