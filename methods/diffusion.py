@@ -40,6 +40,7 @@ LIMITERS = ("milne", "marshak", "levermore_pomraning", "none")
 # and Levermore and Pomraning's free streaming
 _FREE_STREAMING_DIVISOR = {"milne": math.sqrt(3.0), "marshak": 2.0, "levermore_pomraning": 1.0}
 
+SOLVERS = ("multigrid", "sweeps")
 _APPLIES = ("scattering", ("diffusion",))  # where the solve's parameters do anything
 DIFFUSION_PARAMS = (
     Param("diffusion_cell", int, 2, "diffusion: voxels per side of a solve cell (2 = half the voxel resolution)",
@@ -55,12 +56,17 @@ DIFFUSION_PARAMS = (
           "so that D stays finite in vacuum (a free parameter: a fit, not a default)", lo=0.0, applies=_APPLIES),
     Param("diffusion_tolerance", float, 1e-3, "diffusion: stop once the residual of the solve is below this "
           "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0, applies=_APPLIES),
-    Param("diffusion_max_sweeps", int, 4000, "diffusion: sweep budget; a solve that does not reach the "
-          "tolerance within it is reported (diffusion_converged = false, a problem of the render: exit 1), not "
-          "hidden", lo=1, hi=1_000_000,
+    Param("diffusion_solver", str, "sweeps", "diffusion: the linear solves inside the limiter's lagged loop; "
+          "multigrid = V-cycles over coarser grids with Anderson mixing of the refreshes and nested iteration "
+          "(methods/multigrid.py), sweeps = red-black over-relaxation, the baseline", choices=SOLVERS,
           applies=_APPLIES),
-    Param("diffusion_refresh", int, 20, "diffusion: sweeps between refreshes of the limiter's D from the "
-          "current fluence (lagged); the residual is checked at each refresh", lo=1, hi=10_000,
+    Param("diffusion_max_sweeps", int, 4000, "diffusion: work budget in fine-grid sweep equivalents (the sweeps' "
+          "count is their sweeps); a solve that does not reach the tolerance within it is reported "
+          "(diffusion_converged = false, a problem of the render: exit 1), not hidden", lo=1, hi=1_000_000,
+          applies=_APPLIES),
+    Param("diffusion_refresh", int, 20, "diffusion, solver = sweeps: sweeps between refreshes of the "
+          "limiter's D from the current fluence (lagged; the multigrid solve refreshes before every V-cycle); the "
+          "residual is checked at each refresh", lo=1, hi=10_000,
           applies=_APPLIES),
     Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each solve "
           "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096, applies=_APPLIES),

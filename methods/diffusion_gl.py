@@ -5,9 +5,11 @@ of `methods/diffusion.py` (whose numpy solver is their reference), and the fluen
 the view shaders' `diffusion_term` reads at each sample.
 
 The solve runs once per sun direction and volume, in set-up, timed apart from the frames (`diffusion_ms`), like
-a cached shadow volume: red-black over-relaxation, the limiter's D refreshed every `diffusion_refresh` sweeps,
-the residual read back at each refresh, stopped at the tolerance or the sweep budget. A solve that ends on the
-budget says so in the row (`diffusion_converged` false, with its residual)."""
+a cached shadow volume, by one of two solvers (`diffusion_solver`): multigrid (methods/multigrid_gl.py) or the
+baseline's red-black over-relaxation, the limiter's D refreshed every `diffusion_refresh` sweeps. Either reads
+the residual back at each refresh and stops at the tolerance or the work budget; a solve that ends on the budget
+says so in the row (`diffusion_converged` false, with its residual), and every row has the work in fine-grid
+sweep equivalents (`diffusion_sweep_equivalents`: methods/multigrid.py's unit)."""
 
 from __future__ import annotations
 
@@ -47,8 +49,15 @@ def texture_names(scene) -> tuple:
     return TEXTURES + (FLUX_TEXTURES if anisotropic(scene) else ())
 
 
-def planned_textures(scene, grid: dm.SolveGrid | None) -> dict:
-    return {} if grid is None else {name: (grid.dims, 16) for name in texture_names(scene)}
+def planned_textures(scene, grid: dm.SolveGrid | None, solver: str = "sweeps") -> dict:
+    if grid is None:
+        return {}
+    out = {name: (grid.dims, 16) for name in texture_names(scene)}
+    if solver == "multigrid":
+        from .multigrid_gl import planned_buffers
+
+        out.update(planned_buffers(grid.dims))
+    return out
 
 
 class DiffusionSolve:
@@ -60,6 +69,7 @@ class DiffusionSolve:
         self.stats: dict = {}
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
+        self.history: list | None = None
         ctx, dims = method.ctx, grid.dims
         zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
         self.textures = {}
@@ -85,6 +95,11 @@ class DiffusionSolve:
                             u_mean_cosine=method.scene.medium.hg_g if method.scene.medium.phase == "hg" else 0.0,
                             u_omega=dm.sor_factor(dims))
             self.programs[name] = prog
+        self.multigrid = None
+        if p["diffusion_solver"] == "multigrid":
+            from .multigrid_gl import MultigridGL
+
+            self.multigrid = MultigridGL(self)
 
     def view_uniforms(self) -> dict:
         out = {"u_diffusion": DIFFUSION_UNIT, "u_diffusion_lo": self.grid.lo, "u_diffusion_size": self.grid.size}
@@ -118,6 +133,13 @@ class DiffusionSolve:
         for name in texture_names(self.m.scene):
             self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
         self._run("medium")
+        if self.multigrid is not None:
+            result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"])
+            self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
+            # the fine level's red-black sweeps: one a cycle (a grid too small to coarsen: COARSEST_SWEEPS)
+            self._finish(result["residual"], result["refreshes"], result["damped"], sweeps=result["fine_sweeps"],
+                         cycles=result["cycles"], sweep_equivalents=result["sweep_equivalents"])
+            return self.fluence
         source = self._read("diffusion_medium")[..., 1:]
         source_norm = np.linalg.norm(source.reshape(-1, 3), axis=0)
         lit = source_norm > 0
@@ -144,6 +166,12 @@ class DiffusionSolve:
                     sweep["u_colour"].value = colour
                     self._run("sweep")
                 sweeps += 1
+        # methods/multigrid.py's unit: the sweeps and each refresh's D and residual passes (dm.solve_sweeps's count)
+        self._finish(residual, refreshes, damped, sweeps=sweeps, cycles=0, sweep_equivalents=sweeps + 2 * refreshes)
+        return self.fluence
+
+    def _finish(self, residual: float, refreshes: int, damped: bool, **counts):
+        p = self.m.p
         self.flux = None
         if self.p1:
             self._run("flux")
@@ -153,21 +181,22 @@ class DiffusionSolve:
         # GLSL's max(NaN, 0) may give 0: a NaN in a sweep shows in the residual, not in the fluence
         finite = bool(math.isfinite(residual) and np.isfinite(fluence).all()
                       and (self.flux is None or np.isfinite(self.flux).all()))
-        self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_sweeps": sweeps,
+        self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_solver": p["diffusion_solver"],
+                      "diffusion_sweeps": counts["sweeps"], "diffusion_cycles": counts["cycles"],
+                      "diffusion_sweep_equivalents": float(counts["sweep_equivalents"]),
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual, "diffusion_damped": damped,
                       "diffusion_converged": bool(residual < p["diffusion_tolerance"]),
                       "diffusion_min_fluence": float(fluence.min()), "diffusion_max_fluence": float(fluence.max()),
                       "diffusion_finite": finite}
         if self.flux is not None:  # the largest |F| of any cell and channel (the P1 term's bound)
             self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
-        return fluence
 
 
 # The fluence is a function of the sun, the density and the medium: a frame that changes none keeps the solve.
 CACHES = {"diffusion": ("sun", "volume", "medium")}
 # What a result row holds of the solve under its own names (the rest of its stats are stat_NAME columns)
-COLUMNS = ("diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes",
-           "diffusion_ms")
+COLUMNS = ("diffusion_sweeps", "diffusion_sweep_equivalents", "diffusion_cycles", "diffusion_refreshes",
+           "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes", "diffusion_ms")
 
 
 class Diffusion:
@@ -188,7 +217,7 @@ class Diffusion:
         return grid_for(self.m.scene, self.m.p) if self.active else None
 
     def planned_textures(self) -> dict:
-        return planned_textures(self.m.scene, self.grid())
+        return planned_textures(self.m.scene, self.grid(), self.m.p["diffusion_solver"])
 
     def defines(self) -> dict:
         return {"DIFFUSION": self.solve is not None, "DIFFUSION_P1": self.solve is not None and self.solve.p1}
@@ -255,6 +284,11 @@ class Diffusion:
             return []
         p = self.m.p
         damped = ", damped" if st["diffusion_damped"] else ""
-        return [f"diffusion solve not converged: residual {st['diffusion_residual']:.3g} after "
-                f"{st['diffusion_sweeps']} sweeps{damped} (diffusion_tolerance {p['diffusion_tolerance']:g}, "
+        if st["diffusion_solver"] == "multigrid":
+            spent = (f"{st['diffusion_sweep_equivalents']:.0f} sweep equivalents ({st['diffusion_cycles']} V-cycles "
+                     f"on the fine grid)")
+        else:
+            spent = f"{st['diffusion_sweeps']} sweeps"
+        return [f"diffusion solve not converged: residual {st['diffusion_residual']:.3g} after {spent}{damped} "
+                f"(diffusion_solver {p['diffusion_solver']}, diffusion_tolerance {p['diffusion_tolerance']:g}, "
                 f"diffusion_max_sweeps {p['diffusion_max_sweeps']})"]

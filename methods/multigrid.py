@@ -207,6 +207,13 @@ def prolong_fluence(phi: np.ndarray, fine_shape) -> np.ndarray:
     return np.maximum(_transfers(tuple(fine_shape))[0] @ phi.ravel(), 0.0).reshape(fine_shape)
 
 
+def mixing_reads(m: int) -> float:
+    """Reads a fine cell of one Anderson step with m earlier steps, as the GPU's passes make them
+    (methods/multigrid_gl.py): phi saved before the cycle (1); f = g - phi and the history's m older f for the dot
+    products of the m differences (2 + m); the combination, every x and f of the history (2 m + 2)."""
+    return 3.0 * m + 5.0
+
+
 @dataclasses.dataclass
 class _Anderson:
     """Anderson mixing (type II) of the fixed-point map phi -> G(phi) over the last `depth` steps: the least-
@@ -231,6 +238,7 @@ class _Anderson:
             self.xs.pop(0)
             self.fs.pop(0)
         m = len(self.fs) - 1
+        work.add("mixing", cells, mixing_reads(m))
         step = np.maximum(phi + beta * f, 0.0)
         if m == 0:
             return step
@@ -239,9 +247,6 @@ class _Anderson:
         with np.errstate(all="ignore"):
             gram = df.T @ df
             gram += ANDERSON_REGULARISATION * np.trace(gram) / m * np.eye(m)
-            # f = g - phi (2 reads), the new dF and dX columns (4), dF^T [dF f] (m + 1), the combination (phi, f
-            # and dX's and dF's m columns each): 3 m + 8 reads a cell
-            work.add("mixing", cells, 3.0 * m + 8.0)
             try:
                 mixed = phi + beta * f - (dx + beta * df) @ np.linalg.solve(gram, df.T @ f)
             except np.linalg.LinAlgError:

@@ -9,13 +9,31 @@
 //   4 FLUX         per cell: F = -D grad phi + 3 D S1, per channel, for the view's P1 term (anisotropic phase)
 //   5 DAMP         per cell: D = sqrt(D_lagged D), the geometric mean of the D the last sweeps used and the
 //                  limiter's new one (once the lagged fixed point has stopped converging: diffusion.py)
+// The multigrid solve's passes (methods/multigrid_gl.py; methods/multigrid.py is their numpy reference, pass for
+// pass). A coarse level's arrays are buffers: its 27-point stencil (27 vec4 a cell, the slot of offset (dx, dy, dz)
+// (dx + 1) 9 + (dy + 1) 3 + dz + 1), x, b and r (a vec4 a cell, cell (i, j, k) at i + nx (j + ny k)).
+//   6 STENCIL_FINE   per level-1 cell: R A P from the fine 7-point operator (the D and medium images)
+//   7 STENCIL        per cell of level k + 1: R A P from level k's 27-point stencil
+//   8 RESTRICT_FINE  per level-1 cell: b = the sum of its children's residuals (the residual image)
+//   9 RESTRICT       per cell of level k + 1: b = the sum of its children's r on level k
+//  10 SMOOTH         Gauss-Seidel on level k, the cells of colour u_colour ((i, j, k) mod 2 as 3 bits)
+//  11 RESIDUAL_LEVEL per cell of level k: r = b - A x
+//  12 PROLONG        per cell of level k: x += P e (e: level k + 1's x)
+//  13 PROLONG_FINE   per fine cell: phi = max(phi + P e, 0) (e: level 1's x)
+//  14 COARSEST       one invocation: x = 0, then COARSEST_SWEEPS Gauss-Seidel sweeps of the coarsest level
+//  15 SAVE           per fine cell: the history's newest x = phi (Anderson mixing)
+//  16 MIXING_DOTS    per fine cell: f = phi - x_m (the map's step), stored as the history's newest f; each workgroup's
+//                    sums of dF_i . dF_j and dF_i . f (dF_i = f_(i+1) - f_i), per channel, to u_partials
+//  17 MIX            per fine cell: phi = max(x_m + beta f - sum_i gamma_i (dX_i + beta dF_i), 0)
+//  18 SMOOTH_SMALL   one workgroup: u_sweeps Gauss-Seidel sweeps of a small level, every colour (from x = 0 where
+//                    u_from_zero)
 // With an anisotropic phase function the first-collision source has a first moment S1 = g S0 l (l the direction
 // the sun's light travels): the right-hand side is S0 - div(3 D S1), face values of S1 the mean of two cells'.
 layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
 layout(rgba32f, binding = 0) uniform image3D u_medium;       // (sigma_t, source rgb)
 layout(rgba32f, binding = 1) uniform image3D u_fluence;      // phi rgb
 layout(rgba32f, binding = 2) uniform image3D u_coefficient;  // D rgb
-layout(rgba32f, binding = 3) uniform writeonly image3D u_residual;
+layout(rgba32f, binding = 3) uniform image3D u_residual;          // source - A phi (RESIDUAL; read by RESTRICT_FINE)
 layout(rgba32f, binding = 4) uniform writeonly image3D u_flux_x;  // F . e_x per channel (FLUX)
 layout(rgba32f, binding = 5) uniform writeonly image3D u_flux_y;
 layout(rgba32f, binding = 6) uniform writeonly image3D u_flux_z;
@@ -40,6 +58,19 @@ uniform float u_omega;
 #define RESIDUAL 3
 #define FLUX 4
 #define DAMP 5
+#define STENCIL_FINE 6
+#define STENCIL 7
+#define RESTRICT_FINE 8
+#define RESTRICT 9
+#define SMOOTH 10
+#define RESIDUAL_LEVEL 11
+#define PROLONG 12
+#define PROLONG_FINE 13
+#define COARSEST 14
+#define SAVE 15
+#define MIXING_DOTS 16
+#define MIX 17
+#define SMOOTH_SMALL 18
 
 bool inside(ivec3 c) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, u_grid_dims));
@@ -66,38 +97,339 @@ float lambda_lp(float x) {
     return (1.0 / tanh(min(x, 40.0)) - 1.0 / x) / x;
 }
 
-// The cell's row of A phi = b, per channel: the diagonal (harmonic-mean face D / h^2 to each neighbour,
-// Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, sigma_a), the off-diagonal sum over the neighbours'
-// phi, and b = S0 - div(3 D S1) (the divergence only with an anisotropic phase; vacuum beyond the grid).
-void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 rhs) {
+// The cell's 7-point stencil of A, per channel: the diagonal (harmonic-mean face D / h^2 to each neighbour,
+// Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, sigma_a) and the weight w of each neighbour (-x, +x,
+// -y, +y, -z, +z; A's entry is -w, 0 beyond the grid), with each face's D (the cell's own at an outer face).
+void stencil7(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 w[6], out vec3 d_face[6]) {
     vec3 dc = d_at(c);
-    vec3 beam = -u_sun * u_mean_cosine;  // S1 / S0 = g l
     diag = sigma_a;
-    off = vec3(0.0);
-    rhs = s0;
     for (int axis = 0; axis < 3; ++axis) {
         float h = u_cell[axis];
-        for (int side = -1; side <= 1; side += 2) {
+        for (int side = 0; side < 2; ++side) {
             ivec3 n = c;
-            n[axis] += side;
-            vec3 d_face = dc, s0_n = vec3(0.0);
+            n[axis] += 2 * side - 1;
+            int f = 2 * axis + side;
             if (inside(n)) {
                 vec3 dn = d_at(n);
-                d_face = 2.0 * dc * dn / max(dc + dn, vec3(1e-30));
-                vec3 w = d_face / (h * h);
-                diag += w;
-                off += w * phi_at(n);
-                s0_n = imageLoad(u_medium, n).yzw;
+                d_face[f] = 2.0 * dc * dn / max(dc + dn, vec3(1e-30));
+                w[f] = d_face[f] / (h * h);
+                diag += w[f];
             } else {
+                d_face[f] = dc;
+                w[f] = vec3(0.0);
                 diag += 2.0 * dc / (h * (4.0 * dc + h));
             }
-            if (u_mean_cosine != 0.0)
-                rhs -= float(side) * 3.0 * d_face * 0.5 * (s0 + s0_n) * beam[axis] / h;
         }
     }
 }
 
+// The cell's row of A phi = b, per channel: the diagonal, the off-diagonal sum over the neighbours' phi, and
+// b = S0 - div(3 D S1) (the divergence only with an anisotropic phase; vacuum beyond the grid).
+void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 rhs) {
+    vec3 w[6], d_face[6];
+    stencil7(c, sigma_a, diag, w, d_face);
+    vec3 beam = -u_sun * u_mean_cosine;  // S1 / S0 = g l
+    off = vec3(0.0);
+    rhs = s0;
+    for (int f = 0; f < 6; ++f) {
+        int axis = f / 2, side = 2 * (f % 2) - 1;
+        ivec3 n = c;
+        n[axis] += side;
+        vec3 s0_n = vec3(0.0);
+        if (inside(n)) {
+            off += w[f] * phi_at(n);
+            s0_n = imageLoad(u_medium, n).yzw;
+        }
+        if (u_mean_cosine != 0.0)
+            rhs -= float(side) * 3.0 * d_face[f] * 0.5 * (s0 + s0_n) * beam[axis] / u_cell[axis];
+    }
+}
+
+
+// ---------------------------------------------------------------------------- multigrid (methods/multigrid_gl.py)
+layout(std430, binding = 8) buffer LevelStencil { vec4 level_stencil[]; };      // level k's A
+layout(std430, binding = 9) buffer LevelX { vec4 level_x[]; };
+layout(std430, binding = 10) buffer LevelB { vec4 level_b[]; };
+layout(std430, binding = 11) buffer LevelR { vec4 level_r[]; };
+layout(std430, binding = 12) buffer CoarserStencil { vec4 coarser_stencil[]; };  // level k + 1's
+layout(std430, binding = 13) buffer CoarserX { vec4 coarser_x[]; };
+layout(std430, binding = 14) buffer CoarserB { vec4 coarser_b[]; };
+// Anderson's history, oldest first (u_m + 1 entries: slot u_m is the current phi), and the workgroups' sums
+layout(std430, binding = 15) buffer HistoryX0 { vec4 history_x0[]; };
+layout(std430, binding = 16) buffer HistoryX1 { vec4 history_x1[]; };
+layout(std430, binding = 17) buffer HistoryX2 { vec4 history_x2[]; };
+layout(std430, binding = 18) buffer HistoryF0 { vec4 history_f0[]; };
+layout(std430, binding = 19) buffer HistoryF1 { vec4 history_f1[]; };
+layout(std430, binding = 20) buffer HistoryF2 { vec4 history_f2[]; };
+layout(std430, binding = 21) buffer Partials { vec4 u_partials[]; };
+uniform ivec3 u_level_dims;    // level k (the fine grid's dims for the _FINE passes, SAVE and the mixing)
+uniform ivec3 u_coarser_dims;  // level k + 1
+uniform int u_m;               // Anderson: the history's steps (0 to 2)
+uniform float u_beta;          // Anderson: the step's relaxation
+uniform vec3 u_gamma0;         // Anderson: the least-squares coefficients, per channel
+uniform vec3 u_gamma1;
+uniform int u_sweeps;          // SMOOTH_SMALL
+uniform int u_from_zero;
+#define COARSEST_SWEEPS 20     // methods/multigrid.py's
+#define MIXING_TERMS 5         // dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
+#if PASS == MIXING_DOTS
+shared vec3 mixing_shared[64][MIXING_TERMS];
+#endif
+
+bool inside_dims(ivec3 c, ivec3 dims) {
+    return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, dims));
+}
+int flat_index(ivec3 c, ivec3 dims) { return c.x + dims.x * (c.y + dims.y * c.z); }
+ivec3 slot_offset(int s) { return ivec3(s / 9, (s / 3) % 3, s % 3) - 1; }
+int offset_slot(ivec3 o) { return (o.x + 1) * 9 + (o.y + 1) * 3 + o.z + 1; }
+// an axis of at least 4 cells is halved from level k to k + 1 (methods/multigrid.py's coarse_shape)
+bvec3 coarsened() { return greaterThanEqual(u_level_dims, ivec3(4)); }
+
+// Trilinear prolongation along one axis: fine cell j takes 3/4 of its parent and 1/4 of the parent's neighbour on
+// its side, all of its parent at the grid's faces; itself on an axis not coarsened (multigrid._prolongation_1d)
+void parents(int j, int axis, out ivec2 p, out vec2 w) {
+    if (!coarsened()[axis]) {
+        p = ivec2(j, -1);
+        w = vec2(1.0, 0.0);
+        return;
+    }
+    int parent = j / 2, other = (j % 2 == 0) ? parent - 1 : parent + 1;
+    if (other >= 0 && other < u_coarser_dims[axis]) {
+        p = ivec2(parent, other);
+        w = vec2(0.75, 0.25);
+    } else {
+        p = ivec2(parent, -1);
+        w = vec2(1.0, 0.0);
+    }
+}
+
+// (P e)(j): level k + 1's x at fine cell j of level k
+vec3 prolonged(ivec3 j) {
+    ivec2 px, py, pz;
+    vec2 wx, wy, wz;
+    parents(j.x, 0, px, wx);
+    parents(j.y, 1, py, wy);
+    parents(j.z, 2, pz, wz);
+    vec3 e = vec3(0.0);
+    for (int a = 0; a < 2; ++a)
+        for (int b = 0; b < 2; ++b)
+            for (int d = 0; d < 2; ++d) {
+                float w = wx[a] * wy[b] * wz[d];
+                if (w > 0.0)
+                    e += w * coarser_x[flat_index(ivec3(px[a], py[b], pz[d]), u_coarser_dims)].rgb;
+            }
+    return e;
+}
+
+// P(j, J) along one axis for J = I - 1, I, I + 1: fine cell j's weights on coarse cell I's neighbours
+vec3 coarse_weights(int j, int axis, int I) {
+    ivec2 p;
+    vec2 w;
+    parents(j, axis, p, w);
+    return w.x * vec3(equal(ivec3(p.x - I + 1), ivec3(0, 1, 2))) + w.y * vec3(equal(ivec3(p.y - I + 1), ivec3(0, 1, 2)));
+}
+
+// R A P's row of coarse cell I: entry a = A(i, j) of a child i of I, spread over j's parents J with P(j, J), a
+// tensor product: for each channel and z-offset the 3 x 3 (x, y) block outerProduct(P_x, P_y) (acc[3 channel + z],
+// every index constant: a local array indexed by a computed slot is slow where the compiler spills it, as llvmpipe)
+void spread(ivec3 I, ivec3 j, vec3 a, inout mat3 acc[9]) {
+    vec3 px = coarse_weights(j.x, 0, I.x), py = coarse_weights(j.y, 1, I.y), pz = coarse_weights(j.z, 2, I.z);
+    mat3 block = outerProduct(px, py);  // block[oy][ox] = P_x[ox] P_y[oy]
+    for (int ch = 0; ch < 3; ++ch)
+        for (int oz = 0; oz < 3; ++oz)
+            acc[3 * ch + oz] += (a[ch] * pz[oz]) * block;
+}
+
+// a level-k + 1 cell's children on level k: 2 per coarsened axis (1 at an odd axis's last cell), else itself
+ivec3 first_child(ivec3 I) { return ivec3(mix(I, 2 * I, coarsened())); }
+ivec3 child_count() { return ivec3(mix(ivec3(1), ivec3(2), coarsened())); }
+
+void multigrid_main() {
+    ivec3 id = ivec3(gl_GlobalInvocationID);
+#if PASS == STENCIL_FINE || PASS == STENCIL || PASS == RESTRICT_FINE || PASS == RESTRICT
+    ivec3 I = id;
+    if (!inside_dims(I, u_coarser_dims)) return;
+    int out_index = flat_index(I, u_coarser_dims);
+#if PASS == RESTRICT_FINE || PASS == RESTRICT
+    vec3 sum = vec3(0.0);
+#else
+    mat3 acc[9];
+    for (int t = 0; t < 9; ++t) acc[t] = mat3(0.0);
+#endif
+    ivec3 n = child_count();
+    for (int a = 0; a < n.x; ++a)
+        for (int b = 0; b < n.y; ++b)
+            for (int d = 0; d < n.z; ++d) {
+                ivec3 i = first_child(I) + ivec3(a, b, d);
+                if (!inside_dims(i, u_level_dims)) continue;
+#if PASS == RESTRICT_FINE
+                sum += imageLoad(u_residual, i).rgb;
+#elif PASS == RESTRICT
+                sum += level_r[flat_index(i, u_level_dims)].rgb;
+#elif PASS == STENCIL_FINE
+                float sigma_t = imageLoad(u_medium, i).x;
+                vec3 sigma_a = sigma_t - u_albedo * sigma_t;  // as the other passes round it
+                vec3 diag, w[6], d_face[6];
+                stencil7(i, sigma_a, diag, w, d_face);
+                spread(I, i, diag, acc);
+                for (int f = 0; f < 6; ++f) {
+                    ivec3 j = i;
+                    j[f / 2] += 2 * (f % 2) - 1;
+                    if (inside_dims(j, u_level_dims)) spread(I, j, -w[f], acc);
+                }
+#else
+                int base = 27 * flat_index(i, u_level_dims);
+                for (int s = 0; s < 27; ++s) {
+                    ivec3 j = i + slot_offset(s);
+                    if (inside_dims(j, u_level_dims)) spread(I, j, level_stencil[base + s].rgb, acc);
+                }
+#endif
+            }
+#if PASS == RESTRICT_FINE || PASS == RESTRICT
+    coarser_b[out_index] = vec4(sum, 0.0);
+#else
+    for (int ox = 0; ox < 3; ++ox)
+        for (int oy = 0; oy < 3; ++oy)
+            for (int oz = 0; oz < 3; ++oz)
+                coarser_stencil[27 * out_index + 9 * ox + 3 * oy + oz] =
+                    vec4(acc[oz][oy][ox], acc[3 + oz][oy][ox], acc[6 + oz][oy][ox], 0.0);
+#endif
+#elif PASS == SMOOTH_SMALL
+    // u_sweeps Gauss-Seidel sweeps of a small level in one workgroup (64 invocations, a barrier between colours:
+    // one dispatch instead of 8 a sweep, whose overhead is most of a small level's time); from x = 0 where
+    // u_from_zero
+    ivec3 dims = u_level_dims;
+    int cells = dims.x * dims.y * dims.z;
+    int lane = int(gl_LocalInvocationIndex);
+    if (u_from_zero != 0)
+        for (int index = lane; index < cells; index += 64) level_x[index] = vec4(0.0);
+    memoryBarrierBuffer();
+    barrier();
+    for (int sweep = 0; sweep < u_sweeps; ++sweep)
+        for (int colour = 0; colour < 8; ++colour) {
+            for (int index = lane; index < cells; index += 64) {
+                ivec3 c = ivec3(index % dims.x, (index / dims.x) % dims.y, index / (dims.x * dims.y));
+                if ((((c.x & 1) << 2) | ((c.y & 1) << 1) | (c.z & 1)) != colour) continue;
+                vec3 ax = vec3(0.0);
+                for (int s = 0; s < 27; ++s) {
+                    ivec3 j = c + slot_offset(s);
+                    if (inside_dims(j, dims)) ax += level_stencil[27 * index + s].rgb * level_x[flat_index(j, dims)].rgb;
+                }
+                level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[27 * index + 13].rgb, 0.0);
+            }
+            memoryBarrierBuffer();
+            barrier();
+        }
+#elif PASS == SMOOTH || PASS == RESIDUAL_LEVEL
+#if PASS == SMOOTH
+    ivec3 c = 2 * id + ivec3((u_colour >> 2) & 1, (u_colour >> 1) & 1, u_colour & 1);
+#else
+    ivec3 c = id;
+#endif
+    if (!inside_dims(c, u_level_dims)) return;
+    int index = flat_index(c, u_level_dims), base = 27 * index;
+    vec3 ax = vec3(0.0);
+    for (int s = 0; s < 27; ++s) {
+        ivec3 j = c + slot_offset(s);
+        if (inside_dims(j, u_level_dims)) ax += level_stencil[base + s].rgb * level_x[flat_index(j, u_level_dims)].rgb;
+    }
+#if PASS == SMOOTH
+    level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[base + 13].rgb, 0.0);
+#else
+    level_r[index] = vec4(level_b[index].rgb - ax, 0.0);
+#endif
+#elif PASS == PROLONG
+    if (!inside_dims(id, u_level_dims)) return;
+    int index = flat_index(id, u_level_dims);
+    level_x[index] = vec4(level_x[index].rgb + prolonged(id), 0.0);
+#elif PASS == PROLONG_FINE
+    if (!inside_dims(id, u_level_dims)) return;
+    imageStore(u_fluence, id, vec4(max(phi_at(id) + prolonged(id), 0.0), 0.0));
+#elif PASS == COARSEST
+    // the coarsest level has at most 64 cells (methods/multigrid.py's COARSEST_CELLS): one invocation sweeps them
+    // all, colour by colour (a barrier between colours costs more on llvmpipe than the whole level's arithmetic)
+    if (id != ivec3(0)) return;
+    ivec3 dims = u_level_dims;
+    int cells = dims.x * dims.y * dims.z;
+    for (int index = 0; index < cells; ++index) level_x[index] = vec4(0.0);
+    for (int sweep = 0; sweep < COARSEST_SWEEPS; ++sweep)
+        for (int colour = 0; colour < 8; ++colour)
+            for (int index = 0; index < cells; ++index) {
+                ivec3 c = ivec3(index % dims.x, (index / dims.x) % dims.y, index / (dims.x * dims.y));
+                if ((((c.x & 1) << 2) | ((c.y & 1) << 1) | (c.z & 1)) != colour) continue;
+                vec3 ax = vec3(0.0);
+                for (int s = 0; s < 27; ++s) {
+                    ivec3 j = c + slot_offset(s);
+                    if (inside_dims(j, dims)) ax += level_stencil[27 * index + s].rgb * level_x[flat_index(j, dims)].rgb;
+                }
+                level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[27 * index + 13].rgb, 0.0);
+            }
+#else  // SAVE, MIXING_DOTS, MIX: per fine cell
+    bool live = inside_dims(id, u_level_dims);
+    int index = live ? flat_index(id, u_level_dims) : 0;
+#if PASS == SAVE
+    if (!live) return;
+    vec4 phi = vec4(phi_at(id), 0.0);
+    if (u_m == 0) history_x0[index] = phi;
+    else if (u_m == 1) history_x1[index] = phi;
+    else history_x2[index] = phi;
+#elif PASS == MIXING_DOTS
+    vec3 terms[MIXING_TERMS];
+    for (int t = 0; t < MIXING_TERMS; ++t) terms[t] = vec3(0.0);
+    if (live) {
+        vec3 x_m = u_m == 0 ? history_x0[index].rgb : (u_m == 1 ? history_x1[index].rgb : history_x2[index].rgb);
+        vec3 f = phi_at(id) - x_m;
+        if (u_m == 0) history_f0[index] = vec4(f, 0.0);
+        else if (u_m == 1) history_f1[index] = vec4(f, 0.0);
+        else history_f2[index] = vec4(f, 0.0);
+        if (u_m >= 1) {
+            vec3 df0 = (u_m == 1 ? f : history_f1[index].rgb) - history_f0[index].rgb;
+            terms[0] = df0 * df0;
+            terms[3] = df0 * f;
+            if (u_m == 2) {
+                vec3 df1 = f - history_f1[index].rgb;
+                terms[1] = df0 * df1;
+                terms[2] = df1 * df1;
+                terms[4] = df1 * f;
+            }
+        }
+    }
+    // the workgroup's sums (local size 64), by its first invocation; each workgroup's are read back and summed in
+    // float64 (one barrier: on llvmpipe each costs more than the 64 additions it would spread)
+    for (int t = 0; t < MIXING_TERMS; ++t) mixing_shared[gl_LocalInvocationIndex][t] = terms[t];
+    memoryBarrierShared();
+    barrier();
+    if (gl_LocalInvocationIndex == 0u) {
+        for (uint k = 1u; k < 64u; ++k)
+            for (int t = 0; t < MIXING_TERMS; ++t) terms[t] += mixing_shared[k][t];
+        uint group = gl_WorkGroupID.x + gl_NumWorkGroups.x * (gl_WorkGroupID.y + gl_NumWorkGroups.y * gl_WorkGroupID.z);
+        for (int t = 0; t < MIXING_TERMS; ++t) u_partials[MIXING_TERMS * group + uint(t)] = vec4(terms[t], 0.0);
+    }
+#else  // MIX
+    if (!live) return;
+    vec3 x0 = history_x0[index].rgb, f0 = history_f0[index].rgb;
+    vec3 phi;
+    if (u_m == 0) {
+        phi = x0 + u_beta * f0;
+    } else {
+        vec3 x1 = history_x1[index].rgb, f1 = history_f1[index].rgb;
+        if (u_m == 1) {
+            phi = x1 + u_beta * f1 - u_gamma0 * ((x1 - x0) + u_beta * (f1 - f0));
+        } else {
+            vec3 x2 = history_x2[index].rgb, f2 = history_f2[index].rgb;
+            phi = x2 + u_beta * f2 - u_gamma0 * ((x1 - x0) + u_beta * (f1 - f0))
+                  - u_gamma1 * ((x2 - x1) + u_beta * (f2 - f1));
+        }
+    }
+    imageStore(u_fluence, id, vec4(max(phi, 0.0), 0.0));
+#endif
+#endif
+}
+
 void main() {
+#if PASS >= STENCIL_FINE
+    multigrid_main();
+#else
 #if PASS == SWEEP
     // one invocation per cell of this colour: x runs over every other cell, starting where (x + y + z) has
     // the colour's parity (half the invocations of a dispatch over the whole grid)
@@ -172,6 +504,7 @@ void main() {
     imageStore(u_fluence, c, vec4(max((1.0 - u_omega) * phi + u_omega * (rhs + off) / diag, 0.0), 0.0));
 #else
     imageStore(u_residual, c, vec4(rhs - (diag * phi_at(c) - off), 0.0));
+#endif
 #endif
 #endif
 #endif

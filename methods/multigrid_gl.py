@@ -1,0 +1,396 @@
+"""The multigrid solve on the GPU (docs/design.md §14.5): methods/multigrid.py's algorithm, pass for pass, as the
+compute passes of `shaders/diffusion.comp` (STENCIL_FINE to MIX), for `diffusion_solver = multigrid`.
+
+The fine level is the solve's own images (medium, fluence, D, residual: methods/diffusion_gl.py), its sweeps the
+red-black sweep at omega = 1; every coarser level is buffers (a 27-point stencil, x, b, r). Between refreshes of
+D nothing leaves the GPU but two small readbacks: the residual (the stopping test's, as the sweeps read it) and
+the workgroups' sums of Anderson's dot products, whose 2 x 2 least-squares problem the CPU solves, per channel.
+The nested problems (the same problem on cells 2 and 4 times as large) have images of their own; their medium
+is the finer one's means and their fluence, prolonged, the finer one's start, both moved through the CPU once
+per level (set-up work of a few small grids, timed with the solve).
+
+Where the three channels differ (a coloured albedo), the GPU decides the steps' halving and the damping once, on
+the worst channel's residual, as the sweeps do; the numpy reference solves each channel apart."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import diffusion as dm
+from . import multigrid as mg
+
+# diffusion.comp's PASS of each multigrid pass
+PASSES = {"stencil_fine": 6, "stencil": 7, "restrict_fine": 8, "restrict": 9, "smooth": 10, "residual_level": 11,
+          "prolong": 12, "prolong_fine": 13, "coarsest": 14, "save": 15, "mixing_dots": 16, "mix": 17,
+          "smooth_small": 18}
+# a level of at most this many cells is smoothed in one workgroup, a barrier between colours, instead of a dispatch
+# a colour, whose overhead is most of a small level's sweep; a larger level (cumulus's 1512 cells) took longer in
+# one workgroup on llvmpipe, whose one core then does the level's work
+SMALL_LEVEL = 512
+_GROUP = 4  # diffusion.comp's local size on every axis
+_MIXING_TERMS = 5  # diffusion.comp's: dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
+# SSBO bindings (diffusion.comp)
+_LEVEL = {"stencil": 8, "x": 9, "b": 10, "r": 11}
+_COARSER = {"stencil": 12, "x": 13, "b": 14}
+_HISTORY_X, _HISTORY_F, _PARTIALS = (15, 16, 17), (18, 19, 20), 21
+_NESTED_IMAGES = ("medium", "fluence", "coefficient", "residual", "coefficient_lagged")
+_IMAGE_UNITS = {"medium": 0, "fluence": 1, "coefficient": 2, "residual": 3, "coefficient_lagged": 7}
+
+
+def hierarchy(dims) -> list[tuple[int, int, int]]:
+    """The levels' dims, the fine grid first, as multigrid.Hierarchy makes them."""
+    out = [tuple(dims)]
+    while math.prod(out[-1]) > mg.COARSEST_CELLS and mg.coarsens(out[-1]):
+        out.append(mg.coarse_shape(out[-1]))
+    return out
+
+
+def nested_count(dims) -> int:
+    """How many coarser problems the nested iteration solves first (multigrid.solve_multigrid's chain)."""
+    n, shape = 0, tuple(dims)
+    while math.prod(shape) > mg.NESTED_CELLS and mg.coarsens(shape):
+        shape, n = mg.coarse_shape(shape), n + 1
+    return n
+
+
+def _groups(dims) -> list[int]:
+    return [math.ceil(n / _GROUP) for n in dims]
+
+
+def planned_buffers(dims) -> dict:
+    """Every buffer and image the multigrid solve adds to the sweeps' textures: name -> ((elements,), bytes each),
+    or ((x, y, z), bytes) for the nested problems' images (methods/gl_method.py's plan)."""
+    levels, cells = hierarchy(dims), math.prod(dims)
+    out = {}
+    for k, shape in enumerate(levels[1:], 1):
+        n = math.prod(shape)
+        out[f"multigrid_{k}_stencil"] = ((27 * n,), 16)
+        for name in ("x", "b", "r"):
+            out[f"multigrid_{k}_{name}"] = ((n,), 16)
+    for i in range(mg.ANDERSON_DEPTH + 1):
+        out[f"multigrid_history_x{i}"] = ((cells,), 16)
+        out[f"multigrid_history_f{i}"] = ((cells,), 16)
+    out["multigrid_partials"] = ((_MIXING_TERMS * math.prod(_groups(dims)),), 16)
+    for p in range(1, nested_count(dims) + 1):
+        for name in _NESTED_IMAGES:
+            out[f"multigrid_nested_{p}_{name}"] = (levels[p], 16)
+    return out
+
+
+class _Grid:
+    """One problem's fine-level images, dims and cell: the scene's grid, or a nested coarser one (`level`: its
+    index in the fine grid's hierarchy, whose buffers below it it uses)."""
+
+    def __init__(self, dims, cell, textures: dict, level: int):
+        self.dims, self.cell, self.textures, self.level = tuple(dims), np.asarray(cell, float), textures, level
+        self.cells = math.prod(self.dims)
+        self.d_max = float(np.max(self.cell * np.asarray(self.dims)))  # dm.Problem.d_max
+        self.source_norm = self.lit = None
+
+    def read(self, name: str) -> np.ndarray:
+        nx, ny, nz = self.dims
+        raw = np.frombuffer(self.textures[name].read(), np.float32).reshape(nz, ny, nx, 4)
+        return raw.transpose(2, 1, 0, 3)
+
+    def write(self, name: str, field: np.ndarray) -> None:
+        """An [x, y, z, 4] array into an image (GL stores x fastest)."""
+        self.textures[name].write(np.ascontiguousarray(field.transpose(2, 1, 0, 3), np.float32).tobytes())
+
+    def medium_read(self) -> None:
+        source = self.read("medium")[..., 1:]
+        self.source_norm = np.linalg.norm(source.reshape(-1, 3), axis=0)
+        self.lit = self.source_norm > 0
+
+
+class MultigridGL:
+    """The buffers, programs and loop of one render's multigrid solve (`solve`: a DiffusionSolve, whose textures
+    are the fine level)."""
+
+    def __init__(self, solve):
+        self.s, m = solve, solve.m
+        ctx, dims = m.ctx, solve.grid.dims
+        self.levels = hierarchy(dims)
+        self.buffers = {}
+        for name, (shape, size) in planned_buffers(dims).items():
+            n = math.prod(shape) * size
+            if len(shape) == 3:
+                zeros = np.zeros(n // 4, np.float32).tobytes()
+                tex = m.allocate(name, lambda s=shape, z=zeros: ctx.texture3d(s, 4, data=z, dtype="f4"), initial=zeros)
+                tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+                self.buffers[name] = tex
+            else:
+                self.buffers[name] = m.allocate(name, lambda n=n: ctx.buffer(reserve=n))
+        self.programs = {}
+        for name, index in PASSES.items():
+            prog = m._compile(None, "diffusion.comp", m.defines(PASS=index, ATTENUATION=0))
+            m.set_common_uniforms(prog)
+            self.programs[name] = prog
+        fine = {name: solve.textures[f"diffusion_{name}"] for name in _NESTED_IMAGES}
+        self.fine = _Grid(dims, solve.grid.cell, fine, 0)
+        self.stats: dict = {}
+
+    # ------------------------------------------------------------------------ passes
+
+    def _run(self, name: str, dims, groups=None, **uniforms):
+        """One dispatch of a solve pass (diffusion_gl's programs for the fine level's, this solve's for the rest)
+        over `dims` cells (or `groups`), with a level's uniforms."""
+        prog = self.programs.get(name) or self.s.programs[name]
+        from . import gl
+
+        gl.set_uniforms(prog, **uniforms)
+        g = groups or _groups(dims)
+        self.s.m.dispatch(prog, *g)
+        self.s.m.ctx.memory_barrier()
+
+    def _grid_uniforms(self, grid: _Grid) -> dict:
+        level = grid.level
+        coarser = self.levels[level + 1] if level + 1 < len(self.levels) else grid.dims
+        return {"u_grid_dims": grid.dims, "u_cell": grid.cell, "u_d_max": grid.d_max, "u_level_dims": grid.dims,
+                "u_coarser_dims": coarser}
+
+    def _fine(self, name: str, grid: _Grid, **extra):
+        self._run(name, grid.dims, **self._grid_uniforms(grid), **extra)
+
+    def _bind_grid(self, grid: _Grid):
+        for name, unit in _IMAGE_UNITS.items():
+            grid.textures[name].bind_to_image(unit, read=True, write=True)
+
+    def _bind_level(self, k: int):
+        """Level k's buffers to the LEVEL bindings, level k + 1's to the COARSER ones (k >= 1 a buffer level)."""
+        if k >= 1:
+            for name, binding in _LEVEL.items():
+                self.buffers[f"multigrid_{k}_{name}"].bind_to_storage_buffer(binding)
+        if k + 1 < len(self.levels):
+            for name, binding in _COARSER.items():
+                self.buffers[f"multigrid_{k + 1}_{name}"].bind_to_storage_buffer(binding)
+
+    def _level_uniforms(self, k: int) -> dict:
+        coarser = self.levels[k + 1] if k + 1 < len(self.levels) else self.levels[k]
+        return {"u_level_dims": self.levels[k], "u_coarser_dims": coarser}
+
+    def _residual(self, grid: _Grid) -> float:
+        """The stopping test's measure, as the sweeps': the worst lit channel's |r| / |S0|."""
+        r = grid.read("residual")[..., :3].reshape(-1, 3)
+        lit = grid.lit
+        return float(np.max(np.linalg.norm(r, axis=0)[lit] / grid.source_norm[lit]))
+
+    def _build(self, grid: _Grid, work: mg.Work):
+        """R A P down the hierarchy from the fine level's current D (multigrid.Hierarchy)."""
+        top = grid.level
+        for k in range(top, len(self.levels) - 1):
+            self._bind_level(k)
+            cells = math.prod(self.levels[k + 1])
+            if k == top:
+                self._run("stencil_fine", self.levels[k + 1], **self._grid_uniforms(grid))
+                work.add("coarse operator", cells, 8.0 * 7.0 + 27.0)
+            else:
+                self._run("stencil", self.levels[k + 1], **self._level_uniforms(k))
+                work.add("coarse operator", cells, 8.0 * 27.0 + 27.0)
+
+    def _vcycle(self, k: int, work: mg.Work):
+        """multigrid.Hierarchy.vcycle on buffer level k >= 1, from x = 0."""
+        cells, uniforms = math.prod(self.levels[k]), self._level_uniforms(k)
+        self._bind_level(k)
+        if k == len(self.levels) - 1:
+            self._run("coarsest", None, groups=(1, 1, 1), **uniforms)
+            work.add("sweep", cells, 27.0, mg.COARSEST_SWEEPS)
+            return
+        self._smooth(k, mg.PRE_SWEEPS, work, from_zero=True)
+        self._run("residual_level", self.levels[k], **uniforms)
+        work.add("residual", cells, 27.0)
+        self._run("restrict", self.levels[k + 1], **uniforms)
+        work.add("transfer", cells, 1.0)
+        self._vcycle(k + 1, work)
+        self._bind_level(k)
+        self._run("prolong", self.levels[k], **uniforms)
+        work.add("transfer", cells, 8.0)
+        self._smooth(k, mg.POST_SWEEPS, work)
+
+    def _smooth(self, k: int, sweeps: int, work: mg.Work, from_zero: bool = False):
+        work.add("sweep", math.prod(self.levels[k]), 27.0, sweeps)
+        if math.prod(self.levels[k]) <= SMALL_LEVEL:
+            self._run("smooth_small", None, groups=(1, 1, 1), **self._level_uniforms(k), u_sweeps=sweeps,
+                      u_from_zero=int(from_zero))
+            return
+        if from_zero:
+            self.buffers[f"multigrid_{k}_x"].clear()
+        half = [math.ceil(n / 2) for n in self.levels[k]]
+        for _ in range(sweeps):
+            for colour in range(8):
+                self._run("smooth", half, **self._level_uniforms(k), u_colour=colour)
+
+    def _fine_sweep(self, grid: _Grid, work: mg.Work):
+        """The fine level's red-black Gauss-Seidel sweep, projected (diffusion.comp's SWEEP at omega = 1)."""
+        half = list(grid.dims)
+        half[0] = math.ceil(half[0] / 2)
+        for colour in (0, 1):
+            self._run("sweep", None, groups=_groups(half), **self._grid_uniforms(grid), u_colour=colour, u_omega=1.0)
+        work.add("sweep", grid.cells, 7.0)
+        if grid.level == 0:
+            self.fine_sweeps += 1
+
+    # ------------------------------------------------------------------------ the limiter's loop
+
+    def _lagged(self, grid: _Grid, tol: float, max_refreshes: float, work: mg.Work, budget: float,
+                history: list | None = None) -> dict:
+        """multigrid._lagged on the GPU: the same tests, in the same order, on the worst channel's residual."""
+        cells = grid.cells
+        self._bind_grid(grid)
+        xs, fs = [], []  # Anderson's history: buffer names, oldest first
+        pool_x = [f"multigrid_history_x{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
+        pool_f = [f"multigrid_history_f{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
+        residuals, damped, cycles, refreshes, residual, beta = [], False, 0, 0, math.inf, 1.0
+        while True:
+            self._fine("coefficient", grid)
+            work.add("coefficient", cells)
+            refreshes += 1
+            if not grid.lit.any():
+                residual = 0.0
+                break
+            self._fine("residual", grid)
+            work.add("residual", cells)
+            residual = self._residual(grid)
+            residuals.append(residual)
+            if history is not None:
+                history.append((work.total, residual))
+            if residual < tol or refreshes >= max_refreshes or work.total >= budget or not math.isfinite(residual):
+                break
+            if len(residuals) > 1 and residual > mg.GROWTH * residuals[-2] and beta > mg.BETA_MIN:
+                beta = max(beta / 2, mg.BETA_MIN)
+                xs.clear()
+                fs.clear()
+            if not damped and dm.stalled(residuals):
+                damped = True
+                xs.clear()
+                fs.clear()
+            if damped:
+                self._fine("damp", grid)
+                self._fine("residual", grid)
+                work.add("residual", cells)
+            if (refreshes - 1) % mg.REBUILD_EVERY == 0 and grid.level + 1 < len(self.levels):
+                self._build(grid, work)
+            # Anderson's newest x: the fluence before the cycle (the oldest entry's buffers reused once full)
+            if len(xs) == mg.ANDERSON_DEPTH + 1:
+                xs.pop(0)
+                fs.pop(0)
+            xs.append(next(n for n in pool_x if n not in xs))
+            fs.append(next(n for n in pool_f if n not in fs))
+            self._bind_history(xs, fs)
+            m = len(xs) - 1
+            self._fine("save", grid, u_m=m)
+            # the cycle: V(0, 1) from the stopping test's residual
+            if grid.level + 1 == len(self.levels):  # a grid too small to coarsen is its own coarsest level
+                for _ in range(mg.COARSEST_SWEEPS):
+                    self._fine_sweep(grid, work)
+            else:
+                self._bind_level(grid.level)
+                self._fine("restrict_fine", grid)
+                work.add("transfer", cells, 1.0)
+                self._vcycle(grid.level + 1, work)
+                self._bind_level(grid.level)
+                self._fine("prolong_fine", grid)
+                work.add("transfer", cells, 8.0)
+                self._fine_sweep(grid, work)
+            cycles += 1
+            self._mix(grid, xs, fs, beta, work)
+        return {"refreshes": refreshes, "cycles": cycles, "residual": residual, "damped": damped}
+
+    def _bind_history(self, xs, fs):
+        for names, bindings in ((xs, _HISTORY_X), (fs, _HISTORY_F)):
+            for name, binding in zip(names, bindings):
+                self.buffers[name].bind_to_storage_buffer(binding)
+
+    def _mix(self, grid: _Grid, xs: list, fs: list, beta: float, work: mg.Work):
+        """multigrid._Anderson.step: f = g - phi into the history, the dot products reduced by workgroup and
+        summed here in float64, the m x m least-squares problem per channel, the mixed fluence written."""
+        m = len(xs) - 1
+        self.buffers["multigrid_partials"].bind_to_storage_buffer(_PARTIALS)
+        self._fine("mixing_dots", grid, u_m=m)
+        gammas = [np.zeros(3), np.zeros(3)]
+        if m:
+            groups = math.prod(_groups(grid.dims))
+            raw = np.frombuffer(self.buffers["multigrid_partials"].read(size=groups * _MIXING_TERMS * 16),
+                                np.float32)
+            terms = raw.reshape(groups, _MIXING_TERMS, 4)[..., :3].astype(np.float64).sum(axis=0)  # [term, channel]
+            for c in range(3):
+                t = terms[:, c]
+                gram = np.array([[t[0]]]) if m == 1 else np.array([[t[0], t[1]], [t[1], t[2]]])
+                rhs = t[3:3 + m]
+                gram = gram + mg.ANDERSON_REGULARISATION * np.trace(gram) / m * np.eye(m)
+                try:
+                    with np.errstate(all="ignore"):
+                        gamma = np.linalg.solve(gram, rhs)
+                except np.linalg.LinAlgError:
+                    gamma = np.full(m, np.nan)
+                if not np.isfinite(gamma).all():  # a singular combination: the plain step, the history afresh
+                    gammas = None
+                    break
+                for i in range(m):
+                    gammas[i][c] = gamma[i]
+        work.add("mixing", grid.cells, mg.mixing_reads(m))
+        plain = gammas is None
+        if plain:  # this step's x and f in slot 0, for the plain step phi + beta f
+            self._bind_history(xs[-1:], fs[-1:])
+            m, gammas = 0, [np.zeros(3), np.zeros(3)]
+        self._fine("mix", grid, u_m=m, u_beta=beta, u_gamma0=gammas[0], u_gamma1=gammas[1])
+        if plain:
+            xs.clear()
+            fs.clear()
+
+    # ------------------------------------------------------------------------ the solve
+
+    def _nested_grid(self, p: int) -> _Grid:
+        cell = np.asarray(self.fine.cell, float).copy()
+        for shape in self.levels[:p]:
+            cell *= [2.0 if n >= 4 else 1.0 for n in shape]
+        textures = {name: self.buffers[f"multigrid_nested_{p}_{name}"] for name in _NESTED_IMAGES}
+        return _Grid(self.levels[p], cell, textures, p)
+
+    def solve(self, tol: float, max_work: float, initial: bool = False) -> dict:
+        """The whole solve from the fine grid's medium (already computed): with no `initial` fluence (the image's
+        contents taken as the start), the nested problems first (multigrid.solve_multigrid)."""
+        work = mg.Work(self.fine.cells)
+        self.fine_sweeps = 0
+        self.fine.medium_read()
+        if not initial:
+            medium = self.fine.read("medium")
+            chain = [self.fine]
+            for p in range(1, nested_count(self.fine.dims) + 1):
+                grid = self._nested_grid(p)
+                medium = _restrict_mean(medium, chain[-1].dims)
+                grid.write("medium", medium)
+                grid.write("fluence", np.zeros(grid.dims + (4,)))
+                grid.write("coefficient", np.zeros(grid.dims + (4,)))
+                grid.medium_read()
+                chain.append(grid)
+            for p in range(len(chain) - 1, 0, -1):
+                coarse = self._lagged(chain[p], tol, mg.NESTED_REFRESHES, work, max_work)
+                finer = chain[p - 1]
+                start = chain[p].read("fluence")
+                if not coarse["residual"] < mg.NESTED_USABLE:
+                    start = np.zeros_like(start)
+                phi = np.zeros(finer.dims + (4,))
+                for c in range(3):
+                    phi[..., c] = mg.prolong_fluence(start[..., c].astype(np.float64), finer.dims)
+                finer.write("fluence", phi)
+                work.add("transfer", finer.cells, 8.0)
+            work.passes = {f"nested {k}": v for k, v in work.passes.items()}
+        history: list = []
+        result = self._lagged(self.fine, tol, math.inf, work, max_work, history)
+        self._bind_grid(self.fine)  # the flux pass and the view read the fine images
+        result.update(sweep_equivalents=work.total, work=dict(work.passes), fine_sweeps=self.fine_sweeps,
+                      history=history)
+        return result
+
+
+def _restrict_mean(medium: np.ndarray, dims) -> np.ndarray:
+    """multigrid.coarser_problem's means of sigma_t and the source, for an [x, y, z, 4] medium."""
+    agg = mg._transfers(tuple(dims))[1]
+    factor = math.prod(2.0 if n >= 4 else 1.0 for n in dims)
+    cshape = mg.coarse_shape(dims)
+    out = np.zeros(cshape + (4,))
+    for c in range(4):
+        out[..., c] = ((agg.T @ medium[..., c].astype(np.float64).ravel()) / factor).reshape(cshape)
+    return out

@@ -1,0 +1,126 @@
+"""The GPU multigrid solve (methods/multigrid_gl.py, `diffusion_solver = multigrid`) against its numpy reference
+(methods/multigrid.py), pass for pass: the same refreshes, V-cycles and work, and the same fluence to float32's
+rounding, including nested iteration, damping and a grid too small to coarsen; the closed forms the sweeps are
+held to (tests/test_diffusion_gl.py) by the same tests there, parametrised over the solver; what it allocates is
+what it planned, and a solve out of budget says so."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cloudbench.method import render
+from cloudbench.methods import diffusion as dm
+from cloudbench.methods import diffusion_gl as dg
+from cloudbench.methods import multigrid as mg
+from cloudbench.methods import multigrid_gl as mgl
+from cloudbench.plugins import get_method
+
+from .test_diffusion_gl import _defaults, _gpu_solve, _sphere
+
+
+def _solve(scene, **params):
+    """The GPU solve's fluence, flux, stats and its fine refreshes' (work, residual), from a set-up alone."""
+    m = get_method("svs")(scene, scattering="diffusion", **params)
+    try:
+        m.setup()
+        (solve,) = [c.solve for c in m.components if isinstance(c, dg.Diffusion)]
+        return solve.fluence, solve.flux, dict(solve.stats), solve.history
+    finally:
+        m.close()
+
+
+CASES = {
+    # 32^3 voxels: a 22^3 grid, one nested level (11^3) and three coarse levels below it (11, 6, 3)
+    "isotropic": ({"n": 32}, {}),
+    # the first moment S1 in the right-hand side, and the flux the view reads
+    "hg": ({"n": 32, "phase": "hg", "hg_g": 0.8}, {}),
+    # damped from the third refresh on (dm.stalled forced: with Anderson's mixing no scene here stalls), the D of
+    # every cycle the geometric mean of the last one's and the limiter's. Isotropic: with g = 0.8 on this small
+    # sphere the first moment makes the right-hand side negative over much of the grid, and where the fluence is
+    # held near 0 the limiter's D turns on float32's last bits (the residuals part at the third refresh)
+    "damped": ({"n": 16, "albedo": 0.8}, {}),
+    # no padding: 4^3 cells, the fine grid its own coarsest level (COARSEST_SWEEPS sweeps a refresh)
+    "one level": ({"n": 8}, {"diffusion_padding": 0}),
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_gpu_multigrid_is_the_numpy_multigrid(case, monkeypatch):
+    scene_kw, params = CASES[case]
+    if case == "damped":
+        monkeypatch.setattr(dm, "stalled", lambda residuals: len(residuals) >= 3)
+    scene = _sphere(**scene_kw)
+    p = _defaults(diffusion_tolerance=1e-4, diffusion_solver="multigrid", **params)
+    phi, flux, stats, history = _solve(scene, **p)
+    grid = dm.solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
+    (problem,), _ = dm.problems(scene, grid, dm.sun_steps(grid, 0))  # a grey albedo: one problem
+    numpy_history: list = []
+    expected = mg.solve_multigrid(problem, p["diffusion_limiter"], 0.0, 1e-4, p["diffusion_max_sweeps"],
+                                  history=numpy_history)
+    assert expected.converged and stats["diffusion_converged"]
+    assert stats["diffusion_damped"] == expected.damped == (case == "damped")
+    levels = len(mgl.hierarchy(grid.dims))
+    assert (levels, mgl.nested_count(grid.dims)) == {"one level": (1, 0), "damped": (3, 0)}.get(case, (4, 1))
+    if case == "damped":
+        # the damped map converges slowly and irregularly: float32 and float64 iterates part after about 15
+        # refreshes (measured: the residuals the same to 1e-5 up to refresh 15, then 86 refreshes against 106 in
+        # all); the first 12 are the same solve, and both end at the same fixed point
+        for (w_gpu, r_gpu), (w_cpu, r_cpu) in zip(history[:12], numpy_history[:12]):
+            assert w_gpu == pytest.approx(w_cpu, rel=1e-12) and r_gpu == pytest.approx(r_cpu, rel=1e-4)
+        exact = expected.phi * scene.sun.irradiance[0]
+        assert np.linalg.norm(phi[..., 0] - exact) / np.linalg.norm(exact) < 1e-3
+        return
+    assert len(history) == len(numpy_history) > 5
+    # the same decisions at every refresh (float32 against float64 could flip one only at a threshold's edge)
+    assert stats["diffusion_refreshes"] == expected.refreshes
+    assert stats["diffusion_cycles"] == expected.iterations
+    assert stats["diffusion_sweep_equivalents"] == pytest.approx(expected.sweep_equivalents, rel=1e-12)
+    # the same fluence to float32's rounding over the refreshes (measured 2e-6 isotropic): a wrong weight in R A P,
+    # a transfer or the mixing changes the iterates by far more than the tolerance's 1e-4
+    exact = expected.phi * scene.sun.irradiance[0]
+    assert np.linalg.norm(phi[..., 0] - exact) / np.linalg.norm(exact) < 2e-5
+    assert np.array_equal(phi[..., 0], phi[..., 2])  # grey light: the channels are the same solve
+    if scene.medium.phase == "hg":
+        exact_flux = dm.flux(problem, expected.d, expected.phi) * scene.sun.irradiance[0]
+        assert np.linalg.norm(flux[..., 0, :] - exact_flux) / np.linalg.norm(exact_flux) < 1e-4
+
+
+def test_gpu_multigrid_takes_less_work_and_reaches_the_sweeps_fixed_point():
+    # the two GPU solvers at the same tolerance: the same fixed point (both within about the tolerance of it), the
+    # multigrid solve in less than a quarter of the work (measured 184 against 750 sweep equivalents)
+    scene = _sphere(n=32)
+    multi, _, ms = _gpu_solve(scene, diffusion_solver="multigrid", diffusion_tolerance=1e-4)
+    sweeps, _, ss = _gpu_solve(scene, diffusion_solver="sweeps", diffusion_tolerance=1e-4)
+    assert ms["diffusion_converged"] and ss["diffusion_converged"]
+    assert np.linalg.norm(multi - sweeps) / np.linalg.norm(sweeps) < 2e-4
+    assert ms["diffusion_sweep_equivalents"] < 0.25 * ss["diffusion_sweep_equivalents"]
+    assert ss["diffusion_sweep_equivalents"] == ss["diffusion_sweeps"] + 2 * ss["diffusion_refreshes"]
+
+
+def test_what_the_multigrid_solve_allocates_is_what_it_planned():
+    scene = _sphere(n=32)
+    r = render(get_method("svs"), scene, {"scattering": "diffusion", "diffusion_solver": "multigrid"}, warmup=0,
+               frames=1)
+    grid = dm.solve_grid(scene, 2, 4)
+    planned = mgl.planned_buffers(grid.dims)
+    memory = {k: v for k, v in r.stats["memory"].items() if k.startswith("multigrid_")}
+    assert memory == {name: math.prod(shape) * size for name, (shape, size) in planned.items()}
+    # the coarse levels' stencils are the most of it: 27 entries a cell on an eighth of the cells, and less below
+    assert sum(memory.values()) < 6 * r.stats["memory"]["diffusion_fluence"] * 27 / 8
+    sweeps = render(get_method("svs"), scene, {"scattering": "diffusion", "diffusion_solver": "sweeps"}, warmup=0,
+                    frames=1)
+    assert not any(k.startswith("multigrid_") for k in sweeps.stats["memory"])
+
+
+def test_a_multigrid_solve_out_of_budget_is_reported():
+    r = render(get_method("svs"), _sphere(n=32), {"scattering": "diffusion", "diffusion_solver": "multigrid",
+                                                   "diffusion_max_sweeps": 10}, warmup=0, frames=1)
+    st = r.stats
+    assert not st["diffusion_converged"] and np.isfinite(st["diffusion_residual"])
+    # the budget is checked at each refresh: the solve stops at the first one past it
+    assert 10 <= st["diffusion_sweep_equivalents"] < 40
+    (problem,) = [line for line in st["problems"] if "not converged" in line]
+    assert "sweep equivalents" in problem and "diffusion_solver multigrid" in problem
