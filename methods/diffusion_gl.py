@@ -174,6 +174,8 @@ class DiffusionSolve:
         p = self.m.p
         self.flux = None
         if self.p1:
+            for name in texture_names(self.m.scene):  # the multigrid passes bind other images to these units
+                self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
             self._run("flux")
             # [x, y, z, channel, axis], for tests and reports
             self.flux = np.stack([self._read(name)[..., :3] for name in FLUX_TEXTURES], axis=-1)

@@ -2,7 +2,7 @@
 compute passes of `shaders/diffusion.comp` (STENCIL_FINE to MIX), for `diffusion_solver = multigrid`.
 
 The fine level is the solve's own images (medium, fluence, D, residual: methods/diffusion_gl.py), its sweeps the
-red-black sweep at omega = 1; every coarser level is buffers (a 27-point stencil, x, b, r). Between refreshes of
+red-black sweep at omega = 1; every coarser level is images too (a 27-point stencil, x, b, r). Between refreshes of
 D nothing leaves the GPU but two small readbacks: the residual (the stopping test's, as the sweeps read it) and
 the workgroups' sums of Anderson's dot products, whose 2 x 2 least-squares problem the CPU solves, per channel.
 The nested problems (the same problem on cells 2 and 4 times as large) have images of their own; their medium
@@ -24,19 +24,30 @@ from . import multigrid as mg
 # diffusion.comp's PASS of each multigrid pass
 PASSES = {"stencil_fine": 6, "stencil": 7, "restrict_fine": 8, "restrict": 9, "smooth": 10, "residual_level": 11,
           "prolong": 12, "prolong_fine": 13, "coarsest": 14, "save": 15, "mixing_dots": 16, "mix": 17,
-          "smooth_small": 18}
+          "smooth_small": 18, "zero_level": 19}
 # a level of at most this many cells is smoothed in one workgroup, a barrier between colours, instead of a dispatch
 # a colour, whose overhead is most of a small level's sweep; a larger level (cumulus's 1512 cells) took longer in
 # one workgroup on llvmpipe, whose one core then does the level's work
 SMALL_LEVEL = 512
 _GROUP = 4  # diffusion.comp's local size on every axis
 _MIXING_TERMS = 5  # diffusion.comp's: dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
-# SSBO bindings (diffusion.comp)
-_LEVEL = {"stencil": 8, "x": 9, "b": 10, "r": 11}
-_COARSER = {"stencil": 12, "x": 13, "b": 14}
-_HISTORY_X, _HISTORY_F, _PARTIALS = (15, 16, 17), (18, 19, 20), 21
-_NESTED_IMAGES = ("medium", "fluence", "coefficient", "residual", "coefficient_lagged")
-_IMAGE_UNITS = {"medium": 0, "fluence": 1, "coefficient": 2, "residual": 3, "coefficient_lagged": 7}
+_PARTIALS = 8  # the workgroups' sums: diffusion.comp's buffer binding
+# Each pass's images (diffusion.comp declares the same, each at its unit): a grid's own (medium, fluence, D,
+# residual, the lagged D), level k's and k + 1's, Anderson's steps
+UNITS = {"medium": 0, "fluence": 1, "coefficient": 2, "residual": 3, "coefficient_lagged": 7,
+         "level_stencil": 4, "level_x": 5, "level_b": 6, "level_r": 7,
+         "coarser_stencil": 5, "coarser_b": 6, "coarser_x": 4, "history0": 3, "history1": 4, "history2": 5}
+_GRID = ("medium", "fluence", "coefficient", "residual", "coefficient_lagged")
+_SMOOTHING = ("level_stencil", "level_x", "level_b")
+_HISTORY = ("fluence", "history0", "history1", "history2")
+ROLES = {"coefficient": _GRID, "residual": _GRID, "sweep": _GRID, "damp": _GRID,
+         "stencil_fine": ("medium", "fluence", "coefficient", "coarser_stencil"),
+         "stencil": ("level_stencil", "coarser_stencil"), "restrict_fine": ("residual", "coarser_b"),
+         "restrict": ("level_r", "coarser_b"), "smooth": _SMOOTHING, "coarsest": _SMOOTHING,
+         "smooth_small": _SMOOTHING, "residual_level": _SMOOTHING + ("level_r",), "zero_level": ("level_x",),
+         "prolong": ("level_x", "coarser_x"), "prolong_fine": ("fluence", "coarser_x"), "save": _HISTORY,
+         "mixing_dots": _HISTORY, "mix": _HISTORY}
+_NESTED_IMAGES = _GRID
 
 
 def hierarchy(dims) -> list[tuple[int, int, int]]:
@@ -60,18 +71,17 @@ def _groups(dims) -> list[int]:
 
 
 def planned_buffers(dims) -> dict:
-    """Every buffer and image the multigrid solve adds to the sweeps' textures: name -> ((elements,), bytes each),
-    or ((x, y, z), bytes) for the nested problems' images (methods/gl_method.py's plan)."""
-    levels, cells = hierarchy(dims), math.prod(dims)
+    """Every image and buffer the multigrid solve adds to the sweeps' textures: name -> (dims, bytes per element)
+    (methods/gl_method.py's plan; one dimension a buffer). Level k's stencil is 3 times its dims on each axis (27
+    entries a cell), a history image twice the fine grid's width (x and f)."""
+    levels, (nx, ny, nz) = hierarchy(dims), dims
     out = {}
     for k, shape in enumerate(levels[1:], 1):
-        n = math.prod(shape)
-        out[f"multigrid_{k}_stencil"] = ((27 * n,), 16)
+        out[f"multigrid_{k}_stencil"] = (tuple(3 * n for n in shape), 16)
         for name in ("x", "b", "r"):
-            out[f"multigrid_{k}_{name}"] = ((n,), 16)
+            out[f"multigrid_{k}_{name}"] = (shape, 16)
     for i in range(mg.ANDERSON_DEPTH + 1):
-        out[f"multigrid_history_x{i}"] = ((cells,), 16)
-        out[f"multigrid_history_f{i}"] = ((cells,), 16)
+        out[f"multigrid_history{i}"] = ((2 * nx, ny, nz), 16)
     out["multigrid_partials"] = ((_MIXING_TERMS * math.prod(_groups(dims)),), 16)
     for p in range(1, nested_count(dims) + 1):
         for name in _NESTED_IMAGES:
@@ -105,23 +115,23 @@ class _Grid:
 
 
 class MultigridGL:
-    """The buffers, programs and loop of one render's multigrid solve (`solve`: a DiffusionSolve, whose textures
+    """The images, programs and loop of one render's multigrid solve (`solve`: a DiffusionSolve, whose textures
     are the fine level)."""
 
     def __init__(self, solve):
         self.s, m = solve, solve.m
         ctx, dims = m.ctx, solve.grid.dims
         self.levels = hierarchy(dims)
-        self.buffers = {}
+        self.images = {}
         for name, (shape, size) in planned_buffers(dims).items():
             n = math.prod(shape) * size
-            if len(shape) == 3:
-                zeros = np.zeros(n // 4, np.float32).tobytes()
-                tex = m.allocate(name, lambda s=shape, z=zeros: ctx.texture3d(s, 4, data=z, dtype="f4"), initial=zeros)
-                tex.repeat_x = tex.repeat_y = tex.repeat_z = False
-                self.buffers[name] = tex
-            else:
-                self.buffers[name] = m.allocate(name, lambda n=n: ctx.buffer(reserve=n))
+            if len(shape) == 1:
+                self.images[name] = m.allocate(name, lambda n=n: ctx.buffer(reserve=n))
+                continue
+            zeros = np.zeros(n // 4, np.float32).tobytes()
+            tex = m.allocate(name, lambda s=shape, z=zeros: ctx.texture3d(s, 4, data=z, dtype="f4"), initial=zeros)
+            tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+            self.images[name] = tex
         self.programs = {}
         for name, index in PASSES.items():
             prog = m._compile(None, "diffusion.comp", m.defines(PASS=index, ATTENUATION=0))
@@ -129,46 +139,48 @@ class MultigridGL:
             self.programs[name] = prog
         fine = {name: solve.textures[f"diffusion_{name}"] for name in _NESTED_IMAGES}
         self.fine = _Grid(dims, solve.grid.cell, fine, 0)
-        self.stats: dict = {}
+        self.fine_sweeps = 0
 
     # ------------------------------------------------------------------------ passes
 
-    def _run(self, name: str, dims, groups=None, **uniforms):
+    def _run(self, name: str, dims, groups=None, grid: _Grid | None = None, level: int | None = None,
+             steps: list | None = None, **uniforms):
         """One dispatch of a solve pass (diffusion_gl's programs for the fine level's, this solve's for the rest)
-        over `dims` cells (or `groups`), with a level's uniforms."""
-        prog = self.programs.get(name) or self.s.programs[name]
+        over `dims` cells (or `groups`), its images bound first: a grid's own, level k's and k + 1's (`level`; a
+        grid's passes take its coarser level), Anderson's `steps`."""
         from . import gl
 
+        for role in ROLES[name]:
+            if role in _GRID:
+                tex = grid.textures[role]
+            elif role.startswith("level_"):
+                tex = self.images[f"multigrid_{level}_{role[6:]}"]
+            elif role.startswith("coarser_"):
+                tex = self.images[f"multigrid_{level + 1}_{role[8:]}"]
+            else:
+                i = int(role[-1])
+                if i >= len(steps):
+                    continue
+                tex = self.images[steps[i]]
+            tex.bind_to_image(UNITS[role], read=True, write=True)
+        prog = self.programs.get(name) or self.s.programs[name]
         gl.set_uniforms(prog, **uniforms)
-        g = groups or _groups(dims)
-        self.s.m.dispatch(prog, *g)
+        self.s.m.dispatch(prog, *(groups or _groups(dims)))
         self.s.m.ctx.memory_barrier()
 
-    def _grid_uniforms(self, grid: _Grid) -> dict:
+    def _fine(self, name: str, grid: _Grid, **extra):
+        """A pass over a grid's cells, with its images and uniforms."""
         level = grid.level
         coarser = self.levels[level + 1] if level + 1 < len(self.levels) else grid.dims
-        return {"u_grid_dims": grid.dims, "u_cell": grid.cell, "u_d_max": grid.d_max, "u_level_dims": grid.dims,
-                "u_coarser_dims": coarser}
+        self._run(name, grid.dims, grid=grid, level=level, u_grid_dims=grid.dims, u_cell=grid.cell,
+                  u_d_max=grid.d_max, u_level_dims=grid.dims, u_coarser_dims=coarser,
+                  u_history_width=self.fine.dims[0], **extra)
 
-    def _fine(self, name: str, grid: _Grid, **extra):
-        self._run(name, grid.dims, **self._grid_uniforms(grid), **extra)
-
-    def _bind_grid(self, grid: _Grid):
-        for name, unit in _IMAGE_UNITS.items():
-            grid.textures[name].bind_to_image(unit, read=True, write=True)
-
-    def _bind_level(self, k: int):
-        """Level k's buffers to the LEVEL bindings, level k + 1's to the COARSER ones (k >= 1 a buffer level)."""
-        if k >= 1:
-            for name, binding in _LEVEL.items():
-                self.buffers[f"multigrid_{k}_{name}"].bind_to_storage_buffer(binding)
-        if k + 1 < len(self.levels):
-            for name, binding in _COARSER.items():
-                self.buffers[f"multigrid_{k + 1}_{name}"].bind_to_storage_buffer(binding)
-
-    def _level_uniforms(self, k: int) -> dict:
+    def _level(self, name: str, k: int, dims=None, groups=None, **extra):
+        """A pass over level k's cells (or `dims`: level k + 1's for a restriction or R A P)."""
         coarser = self.levels[k + 1] if k + 1 < len(self.levels) else self.levels[k]
-        return {"u_level_dims": self.levels[k], "u_coarser_dims": coarser}
+        self._run(name, dims or self.levels[k], groups, level=k, u_level_dims=self.levels[k], u_coarser_dims=coarser,
+                  **extra)
 
     def _residual(self, grid: _Grid) -> float:
         """The stopping test's measure, as the sweeps': the worst lit channel's |r| / |S0|."""
@@ -180,53 +192,51 @@ class MultigridGL:
         """R A P down the hierarchy from the fine level's current D (multigrid.Hierarchy)."""
         top = grid.level
         for k in range(top, len(self.levels) - 1):
-            self._bind_level(k)
             cells = math.prod(self.levels[k + 1])
             if k == top:
-                self._run("stencil_fine", self.levels[k + 1], **self._grid_uniforms(grid))
+                self._run("stencil_fine", self.levels[k + 1], grid=grid, level=k, u_grid_dims=grid.dims,
+                          u_cell=grid.cell, u_level_dims=grid.dims, u_coarser_dims=self.levels[k + 1])
                 work.add("coarse operator", cells, 8.0 * 7.0 + 27.0)
             else:
-                self._run("stencil", self.levels[k + 1], **self._level_uniforms(k))
+                self._level("stencil", k, dims=self.levels[k + 1])
                 work.add("coarse operator", cells, 8.0 * 27.0 + 27.0)
 
     def _vcycle(self, k: int, work: mg.Work):
-        """multigrid.Hierarchy.vcycle on buffer level k >= 1, from x = 0."""
-        cells, uniforms = math.prod(self.levels[k]), self._level_uniforms(k)
-        self._bind_level(k)
+        """multigrid.Hierarchy.vcycle on level k >= 1, from x = 0."""
+        cells = math.prod(self.levels[k])
         if k == len(self.levels) - 1:
-            self._run("coarsest", None, groups=(1, 1, 1), **uniforms)
+            self._level("coarsest", k, groups=(1, 1, 1))
             work.add("sweep", cells, 27.0, mg.COARSEST_SWEEPS)
             return
         self._smooth(k, mg.PRE_SWEEPS, work, from_zero=True)
-        self._run("residual_level", self.levels[k], **uniforms)
+        self._level("residual_level", k)
         work.add("residual", cells, 27.0)
-        self._run("restrict", self.levels[k + 1], **uniforms)
+        self._level("restrict", k, dims=self.levels[k + 1])
         work.add("transfer", cells, 1.0)
         self._vcycle(k + 1, work)
-        self._bind_level(k)
-        self._run("prolong", self.levels[k], **uniforms)
+        self._level("prolong", k)
         work.add("transfer", cells, 8.0)
         self._smooth(k, mg.POST_SWEEPS, work)
 
     def _smooth(self, k: int, sweeps: int, work: mg.Work, from_zero: bool = False):
         work.add("sweep", math.prod(self.levels[k]), 27.0, sweeps)
         if math.prod(self.levels[k]) <= SMALL_LEVEL:
-            self._run("smooth_small", None, groups=(1, 1, 1), **self._level_uniforms(k), u_sweeps=sweeps,
-                      u_from_zero=int(from_zero))
+            self._level("smooth_small", k, groups=(1, 1, 1), u_sweeps=sweeps, u_from_zero=int(from_zero))
             return
         if from_zero:
-            self.buffers[f"multigrid_{k}_x"].clear()
+            self._level("zero_level", k)
         half = [math.ceil(n / 2) for n in self.levels[k]]
         for _ in range(sweeps):
             for colour in range(8):
-                self._run("smooth", half, **self._level_uniforms(k), u_colour=colour)
+                self._level("smooth", k, dims=half, u_colour=colour)
 
     def _fine_sweep(self, grid: _Grid, work: mg.Work):
         """The fine level's red-black Gauss-Seidel sweep, projected (diffusion.comp's SWEEP at omega = 1)."""
         half = list(grid.dims)
         half[0] = math.ceil(half[0] / 2)
         for colour in (0, 1):
-            self._run("sweep", None, groups=_groups(half), **self._grid_uniforms(grid), u_colour=colour, u_omega=1.0)
+            self._run("sweep", None, groups=_groups(half), grid=grid, u_grid_dims=grid.dims, u_cell=grid.cell,
+                      u_colour=colour, u_omega=1.0)
         work.add("sweep", grid.cells, 7.0)
         if grid.level == 0:
             self.fine_sweeps += 1
@@ -237,10 +247,8 @@ class MultigridGL:
                 history: list | None = None) -> dict:
         """multigrid._lagged on the GPU: the same tests, in the same order, on the worst channel's residual."""
         cells = grid.cells
-        self._bind_grid(grid)
-        xs, fs = [], []  # Anderson's history: buffer names, oldest first
-        pool_x = [f"multigrid_history_x{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
-        pool_f = [f"multigrid_history_f{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
+        steps: list = []  # Anderson's history: the steps' images, oldest first
+        pool = [f"multigrid_history{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
         residuals, damped, cycles, refreshes, residual, beta = [], False, 0, 0, math.inf, 1.0
         while True:
             self._fine("coefficient", grid)
@@ -259,59 +267,45 @@ class MultigridGL:
                 break
             if len(residuals) > 1 and residual > mg.GROWTH * residuals[-2] and beta > mg.BETA_MIN:
                 beta = max(beta / 2, mg.BETA_MIN)
-                xs.clear()
-                fs.clear()
+                steps.clear()
             if not damped and dm.stalled(residuals):
                 damped = True
-                xs.clear()
-                fs.clear()
+                steps.clear()
             if damped:
                 self._fine("damp", grid)
                 self._fine("residual", grid)
                 work.add("residual", cells)
             if (refreshes - 1) % mg.REBUILD_EVERY == 0 and grid.level + 1 < len(self.levels):
                 self._build(grid, work)
-            # Anderson's newest x: the fluence before the cycle (the oldest entry's buffers reused once full)
-            if len(xs) == mg.ANDERSON_DEPTH + 1:
-                xs.pop(0)
-                fs.pop(0)
-            xs.append(next(n for n in pool_x if n not in xs))
-            fs.append(next(n for n in pool_f if n not in fs))
-            self._bind_history(xs, fs)
-            m = len(xs) - 1
-            self._fine("save", grid, u_m=m)
-            # the cycle: V(0, 1) from the stopping test's residual
+            # Anderson's newest step: the fluence before the cycle (the oldest step's image reused once full)
+            if len(steps) == mg.ANDERSON_DEPTH + 1:
+                steps.pop(0)
+            steps.append(next(n for n in pool if n not in steps))
+            self._fine("save", grid, steps=steps, u_m=len(steps) - 1)
             if grid.level + 1 == len(self.levels):  # a grid too small to coarsen is its own coarsest level
                 for _ in range(mg.COARSEST_SWEEPS):
                     self._fine_sweep(grid, work)
-            else:
-                self._bind_level(grid.level)
+            else:  # the cycle: V(0, 1) from the stopping test's residual
                 self._fine("restrict_fine", grid)
                 work.add("transfer", cells, 1.0)
                 self._vcycle(grid.level + 1, work)
-                self._bind_level(grid.level)
                 self._fine("prolong_fine", grid)
                 work.add("transfer", cells, 8.0)
                 self._fine_sweep(grid, work)
             cycles += 1
-            self._mix(grid, xs, fs, beta, work)
+            self._mix(grid, steps, beta, work)
         return {"refreshes": refreshes, "cycles": cycles, "residual": residual, "damped": damped}
 
-    def _bind_history(self, xs, fs):
-        for names, bindings in ((xs, _HISTORY_X), (fs, _HISTORY_F)):
-            for name, binding in zip(names, bindings):
-                self.buffers[name].bind_to_storage_buffer(binding)
-
-    def _mix(self, grid: _Grid, xs: list, fs: list, beta: float, work: mg.Work):
-        """multigrid._Anderson.step: f = g - phi into the history, the dot products reduced by workgroup and
-        summed here in float64, the m x m least-squares problem per channel, the mixed fluence written."""
-        m = len(xs) - 1
-        self.buffers["multigrid_partials"].bind_to_storage_buffer(_PARTIALS)
-        self._fine("mixing_dots", grid, u_m=m)
+    def _mix(self, grid: _Grid, steps: list, beta: float, work: mg.Work):
+        """multigrid._Anderson.step: f = g - phi into the newest step's image, the dot products reduced by
+        workgroup and summed here in float64, the m x m least-squares problem per channel, the mixed fluence."""
+        m = len(steps) - 1
+        self.images["multigrid_partials"].bind_to_storage_buffer(_PARTIALS)
+        self._fine("mixing_dots", grid, steps=steps, u_m=m)
         gammas = [np.zeros(3), np.zeros(3)]
         if m:
             groups = math.prod(_groups(grid.dims))
-            raw = np.frombuffer(self.buffers["multigrid_partials"].read(size=groups * _MIXING_TERMS * 16),
+            raw = np.frombuffer(self.images["multigrid_partials"].read(size=groups * _MIXING_TERMS * 16),
                                 np.float32)
             terms = raw.reshape(groups, _MIXING_TERMS, 4)[..., :3].astype(np.float64).sum(axis=0)  # [term, channel]
             for c in range(3):
@@ -330,14 +324,11 @@ class MultigridGL:
                 for i in range(m):
                     gammas[i][c] = gamma[i]
         work.add("mixing", grid.cells, mg.mixing_reads(m))
-        plain = gammas is None
-        if plain:  # this step's x and f in slot 0, for the plain step phi + beta f
-            self._bind_history(xs[-1:], fs[-1:])
-            m, gammas = 0, [np.zeros(3), np.zeros(3)]
-        self._fine("mix", grid, u_m=m, u_beta=beta, u_gamma0=gammas[0], u_gamma1=gammas[1])
-        if plain:
-            xs.clear()
-            fs.clear()
+        if gammas is None:  # this step alone, as step 0: phi + beta f
+            self._fine("mix", grid, steps=steps[-1:], u_m=0, u_beta=beta, u_gamma0=np.zeros(3), u_gamma1=np.zeros(3))
+            steps.clear()
+            return
+        self._fine("mix", grid, steps=steps, u_m=m, u_beta=beta, u_gamma0=gammas[0], u_gamma1=gammas[1])
 
     # ------------------------------------------------------------------------ the solve
 
@@ -345,7 +336,7 @@ class MultigridGL:
         cell = np.asarray(self.fine.cell, float).copy()
         for shape in self.levels[:p]:
             cell *= [2.0 if n >= 4 else 1.0 for n in shape]
-        textures = {name: self.buffers[f"multigrid_nested_{p}_{name}"] for name in _NESTED_IMAGES}
+        textures = {name: self.images[f"multigrid_nested_{p}_{name}"] for name in _NESTED_IMAGES}
         return _Grid(self.levels[p], cell, textures, p)
 
     def solve(self, tol: float, max_work: float, initial: bool = False) -> dict:
@@ -379,7 +370,8 @@ class MultigridGL:
             work.passes = {f"nested {k}": v for k, v in work.passes.items()}
         history: list = []
         result = self._lagged(self.fine, tol, math.inf, work, max_work, history)
-        self._bind_grid(self.fine)  # the flux pass and the view read the fine images
+        for role in _GRID:  # the flux pass reads the fine grid's images at these units
+            self.fine.textures[role].bind_to_image(UNITS[role], read=True, write=True)
         result.update(sweep_equivalents=work.total, work=dict(work.passes), fine_sweeps=self.fine_sweeps,
                       history=history)
         return result

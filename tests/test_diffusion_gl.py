@@ -73,23 +73,27 @@ def test_gpu_solve_agrees_with_the_cpu_solvers(g, albedo):
     assert float((flux[..., 0, :] @ -np.asarray(scene.sun.direction)).sum()) > 0
 
 
-def test_gpu_solve_deep_inside_a_lit_box_is_the_limiters_closed_form():
+@pytest.mark.parametrize("solver", dm.SOLVERS)
+def test_gpu_solve_deep_inside_a_lit_box_is_the_limiters_closed_form(solver):
     # the closed form of tests/test_diffusion.py (the beam's exponential, with milne's D at its constant R): float32
     # at the default tolerance meets it as the CPU solver does (measured within 1.6e-3)
     scene = beam_box_scene(irradiance=2.0)
-    phi, _, stats = _gpu_solve(scene)
+    phi, _, stats = _gpu_solve(scene, diffusion_solver=solver)
     assert stats["diffusion_converged"]
     ratio = beam_box_interior(scene, dm.solve_grid(scene, 2, 4), phi[..., 0], 3.0**0.5)
     assert np.abs(ratio - 1.0).max() < 3e-3
 
 
-def test_gpu_solve_of_a_symmetric_cloud_is_symmetric():
+@pytest.mark.parametrize("solver", dm.SOLVERS)
+def test_gpu_solve_of_a_symmetric_cloud_is_symmetric(solver):
     # a sphere lit straight from above: its fluence is unchanged by flipping x or y or swapping them (the grid is
     # symmetric about the sphere). Red-black sweeps keep a symmetric iterate symmetric whatever the order within
     # a colour, so only float32 rounding is left (measured 2.3e-7 of the maximum); an axis or stride mixed up in
-    # the shader is not symmetric
-    scene = _sphere(sun=(0.0, 0.0, 1.0))
-    phi, _, stats = _gpu_solve(scene)
+    # the shader is not symmetric. The multigrid solve's coarse levels are swept in 8 colours, whose order a flip
+    # changes on an even axis: its iterates are symmetric only as far as they are converged (measured: 2.2e-7 of
+    # the maximum at the tolerance of 1e-5, 1.8e-5 at 1e-3)
+    scene = _sphere(n=32, sun=(0.0, 0.0, 1.0))
+    phi, _, stats = _gpu_solve(scene, diffusion_solver=solver, diffusion_tolerance=1e-5)
     assert stats["diffusion_converged"] and phi.max() > 0
     for other in (phi[::-1], phi[:, ::-1], phi.transpose(1, 0, 2, 3)):
         assert np.abs(other - phi).max() < 1e-5 * phi.max()

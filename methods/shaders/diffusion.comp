@@ -10,8 +10,11 @@
 //   5 DAMP         per cell: D = sqrt(D_lagged D), the geometric mean of the D the last sweeps used and the
 //                  limiter's new one (once the lagged fixed point has stopped converging: diffusion.py)
 // The multigrid solve's passes (methods/multigrid_gl.py; methods/multigrid.py is their numpy reference, pass for
-// pass). A coarse level's arrays are buffers: its 27-point stencil (27 vec4 a cell, the slot of offset (dx, dy, dz)
-// (dx + 1) 9 + (dy + 1) 3 + dz + 1), x, b and r (a vec4 a cell, cell (i, j, k) at i + nx (j + ny k)).
+// pass). A coarse level's arrays are images: x, b and r of its dims, and its 27-point stencil three times as large
+// on each axis (the entry of cell c to its neighbour c + o, o in {-1, 0, 1}^3, at 3 c + o + 1); Anderson's
+// history is one image per step, twice the fine grid's width (x at c, f at c + (u_history_width, 0, 0)). Images,
+// not buffers: on llvmpipe a buffer's loads took 3 times an image's. Each pass declares only the images it uses,
+// at most 8 units (the units of methods/multigrid_gl.py's UNITS).
 //   6 STENCIL_FINE   per level-1 cell: R A P from the fine 7-point operator (the D and medium images)
 //   7 STENCIL        per cell of level k + 1: R A P from level k's 27-point stencil
 //   8 RESTRICT_FINE  per level-1 cell: b = the sum of its children's residuals (the residual image)
@@ -27,31 +30,9 @@
 //  17 MIX            per fine cell: phi = max(x_m + beta f - sum_i gamma_i (dX_i + beta dF_i), 0)
 //  18 SMOOTH_SMALL   one workgroup: u_sweeps Gauss-Seidel sweeps of a small level, every colour (from x = 0 where
 //                    u_from_zero)
+//  19 ZERO_LEVEL     per cell of level k: x = 0
 // With an anisotropic phase function the first-collision source has a first moment S1 = g S0 l (l the direction
 // the sun's light travels): the right-hand side is S0 - div(3 D S1), face values of S1 the mean of two cells'.
-layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
-layout(rgba32f, binding = 0) uniform image3D u_medium;       // (sigma_t, source rgb)
-layout(rgba32f, binding = 1) uniform image3D u_fluence;      // phi rgb
-layout(rgba32f, binding = 2) uniform image3D u_coefficient;  // D rgb
-layout(rgba32f, binding = 3) uniform image3D u_residual;          // source - A phi (RESIDUAL; read by RESTRICT_FINE)
-layout(rgba32f, binding = 4) uniform writeonly image3D u_flux_x;  // F . e_x per channel (FLUX)
-layout(rgba32f, binding = 5) uniform writeonly image3D u_flux_y;
-layout(rgba32f, binding = 6) uniform writeonly image3D u_flux_z;
-layout(rgba32f, binding = 7) uniform image3D u_coefficient_lagged;  // the D of the last sweeps (DAMP)
-uniform ivec3 u_grid_dims;
-uniform ivec3 u_voxel_lo;       // voxel index of cell 0's first voxel (negative in the padding)
-uniform int u_cell_voxels;      // k
-uniform vec3 u_grid_lo;         // world position of the grid's low corner
-uniform vec3 u_cell;            // world size of a cell per axis
-uniform int u_sun_steps;
-uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (sqrt 3 Milne, 2 Marshak, 1 Levermore-Pomraning);
-                                 // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
-uniform float u_sigma_floor;
-uniform float u_d_max;          // cap on D where neither medium nor gradient bounds it
-uniform float u_mean_cosine;    // g of the phase function (0 isotropic): sigma_tr = sigma_a + sigma_s (1 - g)
-uniform int u_colour;
-uniform float u_omega;
-
 #define MEDIUM 0
 #define COEFFICIENT 1
 #define SWEEP 2
@@ -71,6 +52,64 @@ uniform float u_omega;
 #define MIXING_DOTS 16
 #define MIX 17
 #define SMOOTH_SMALL 18
+#define ZERO_LEVEL 19
+
+layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
+layout(rgba32f, binding = 0) uniform image3D u_medium;       // (sigma_t, source rgb)
+layout(rgba32f, binding = 1) uniform image3D u_fluence;      // phi rgb
+layout(rgba32f, binding = 2) uniform image3D u_coefficient;  // D rgb
+#if PASS == RESIDUAL || PASS == RESTRICT_FINE
+layout(rgba32f, binding = 3) uniform image3D u_residual;     // source - A phi
+#endif
+#if PASS == FLUX
+layout(rgba32f, binding = 4) uniform writeonly image3D u_flux_x;  // F . e_x per channel
+layout(rgba32f, binding = 5) uniform writeonly image3D u_flux_y;
+layout(rgba32f, binding = 6) uniform writeonly image3D u_flux_z;
+#endif
+#if PASS == COEFFICIENT || PASS == DAMP
+layout(rgba32f, binding = 7) uniform image3D u_coefficient_lagged;  // the D of the last sweeps (DAMP)
+#endif
+// the multigrid passes' images (methods/multigrid_gl.py's UNITS): level k's, level k + 1's, Anderson's history
+#if PASS == STENCIL || PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL
+layout(rgba32f, binding = 4) uniform image3D u_level_stencil;
+#endif
+#if PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL || PASS == PROLONG || PASS == ZERO_LEVEL
+layout(rgba32f, binding = 5) uniform image3D u_level_x;
+#endif
+#if PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL
+layout(rgba32f, binding = 6) uniform image3D u_level_b;
+#endif
+#if PASS == RESIDUAL_LEVEL || PASS == RESTRICT
+layout(rgba32f, binding = 7) uniform image3D u_level_r;
+#endif
+#if PASS == STENCIL_FINE || PASS == STENCIL
+layout(rgba32f, binding = 5) uniform image3D u_coarser_stencil;
+#endif
+#if PASS == RESTRICT_FINE || PASS == RESTRICT
+layout(rgba32f, binding = 6) uniform image3D u_coarser_b;
+#endif
+#if PASS == PROLONG || PASS == PROLONG_FINE
+layout(rgba32f, binding = 4) uniform image3D u_coarser_x;
+#endif
+#if PASS == SAVE || PASS == MIXING_DOTS || PASS == MIX
+layout(rgba32f, binding = 3) uniform image3D u_history0;  // Anderson's steps, oldest first (u_m + 1 of them)
+layout(rgba32f, binding = 4) uniform image3D u_history1;
+layout(rgba32f, binding = 5) uniform image3D u_history2;
+#endif
+uniform ivec3 u_grid_dims;
+uniform ivec3 u_voxel_lo;       // voxel index of cell 0's first voxel (negative in the padding)
+uniform int u_cell_voxels;      // k
+uniform vec3 u_grid_lo;         // world position of the grid's low corner
+uniform vec3 u_cell;            // world size of a cell per axis
+uniform int u_sun_steps;
+uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (sqrt 3 Milne, 2 Marshak, 1 Levermore-Pomraning);
+                                 // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
+uniform float u_sigma_floor;
+uniform float u_d_max;          // cap on D where neither medium nor gradient bounds it
+uniform float u_mean_cosine;    // g of the phase function (0 isotropic): sigma_tr = sigma_a + sigma_s (1 - g)
+uniform int u_colour;
+uniform float u_omega;
+
 
 bool inside(ivec3 c) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, u_grid_dims));
@@ -147,24 +186,13 @@ void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 r
 
 
 // ---------------------------------------------------------------------------- multigrid (methods/multigrid_gl.py)
-layout(std430, binding = 8) buffer LevelStencil { vec4 level_stencil[]; };      // level k's A
-layout(std430, binding = 9) buffer LevelX { vec4 level_x[]; };
-layout(std430, binding = 10) buffer LevelB { vec4 level_b[]; };
-layout(std430, binding = 11) buffer LevelR { vec4 level_r[]; };
-layout(std430, binding = 12) buffer CoarserStencil { vec4 coarser_stencil[]; };  // level k + 1's
-layout(std430, binding = 13) buffer CoarserX { vec4 coarser_x[]; };
-layout(std430, binding = 14) buffer CoarserB { vec4 coarser_b[]; };
-// Anderson's history, oldest first (u_m + 1 entries: slot u_m is the current phi), and the workgroups' sums
-layout(std430, binding = 15) buffer HistoryX0 { vec4 history_x0[]; };
-layout(std430, binding = 16) buffer HistoryX1 { vec4 history_x1[]; };
-layout(std430, binding = 17) buffer HistoryX2 { vec4 history_x2[]; };
-layout(std430, binding = 18) buffer HistoryF0 { vec4 history_f0[]; };
-layout(std430, binding = 19) buffer HistoryF1 { vec4 history_f1[]; };
-layout(std430, binding = 20) buffer HistoryF2 { vec4 history_f2[]; };
-layout(std430, binding = 21) buffer Partials { vec4 u_partials[]; };
+#if PASS == MIXING_DOTS
+layout(std430, binding = 8) buffer Partials { vec4 u_partials[]; };  // each workgroup's MIXING_TERMS sums
+#endif
 uniform ivec3 u_level_dims;    // level k (the fine grid's dims for the _FINE passes, SAVE and the mixing)
 uniform ivec3 u_coarser_dims;  // level k + 1
-uniform int u_m;               // Anderson: the history's steps (0 to 2)
+uniform int u_history_width;   // where f starts in a history image (the fine grid's x extent)
+uniform int u_m;               // Anderson: the history's earlier steps (0 to 2)
 uniform float u_beta;          // Anderson: the step's relaxation
 uniform vec3 u_gamma0;         // Anderson: the least-squares coefficients, per channel
 uniform vec3 u_gamma1;
@@ -179,9 +207,7 @@ shared vec3 mixing_shared[64][MIXING_TERMS];
 bool inside_dims(ivec3 c, ivec3 dims) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, dims));
 }
-int flat_index(ivec3 c, ivec3 dims) { return c.x + dims.x * (c.y + dims.y * c.z); }
 ivec3 slot_offset(int s) { return ivec3(s / 9, (s / 3) % 3, s % 3) - 1; }
-int offset_slot(ivec3 o) { return (o.x + 1) * 9 + (o.y + 1) * 3 + o.z + 1; }
 // an axis of at least 4 cells is halved from level k to k + 1 (methods/multigrid.py's coarse_shape)
 bvec3 coarsened() { return greaterThanEqual(u_level_dims, ivec3(4)); }
 
@@ -203,6 +229,15 @@ void parents(int j, int axis, out ivec2 p, out vec2 w) {
     }
 }
 
+// P(j, J) along one axis for J = I - 1, I, I + 1: fine cell j's weights on coarse cell I's neighbours
+vec3 coarse_weights(int j, int axis, int I) {
+    ivec2 p;
+    vec2 w;
+    parents(j, axis, p, w);
+    return w.x * vec3(equal(ivec3(p.x - I + 1), ivec3(0, 1, 2))) + w.y * vec3(equal(ivec3(p.y - I + 1), ivec3(0, 1, 2)));
+}
+
+#if PASS == PROLONG || PASS == PROLONG_FINE
 // (P e)(j): level k + 1's x at fine cell j of level k
 vec3 prolonged(ivec3 j) {
     ivec2 px, py, pz;
@@ -215,19 +250,11 @@ vec3 prolonged(ivec3 j) {
         for (int b = 0; b < 2; ++b)
             for (int d = 0; d < 2; ++d) {
                 float w = wx[a] * wy[b] * wz[d];
-                if (w > 0.0)
-                    e += w * coarser_x[flat_index(ivec3(px[a], py[b], pz[d]), u_coarser_dims)].rgb;
+                if (w > 0.0) e += w * imageLoad(u_coarser_x, ivec3(px[a], py[b], pz[d])).rgb;
             }
     return e;
 }
-
-// P(j, J) along one axis for J = I - 1, I, I + 1: fine cell j's weights on coarse cell I's neighbours
-vec3 coarse_weights(int j, int axis, int I) {
-    ivec2 p;
-    vec2 w;
-    parents(j, axis, p, w);
-    return w.x * vec3(equal(ivec3(p.x - I + 1), ivec3(0, 1, 2))) + w.y * vec3(equal(ivec3(p.y - I + 1), ivec3(0, 1, 2)));
-}
+#endif
 
 // R A P's row of coarse cell I: entry a = A(i, j) of a child i of I, spread over j's parents J with P(j, J), a
 // tensor product: for each channel and z-offset the 3 x 3 (x, y) block outerProduct(P_x, P_y) (acc[3 channel + z],
@@ -244,12 +271,46 @@ void spread(ivec3 I, ivec3 j, vec3 a, inout mat3 acc[9]) {
 ivec3 first_child(ivec3 I) { return ivec3(mix(I, 2 * I, coarsened())); }
 ivec3 child_count() { return ivec3(mix(ivec3(1), ivec3(2), coarsened())); }
 
+#if PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL
+// (A x)(c) on level k: the 27 entries of its stencil (0 toward a neighbour beyond the grid, which is not read)
+vec3 level_product(ivec3 c) {
+    vec3 ax = vec3(0.0);
+    for (int s = 0; s < 27; ++s) {
+        ivec3 o = slot_offset(s), j = c + o;
+        if (inside_dims(j, u_level_dims)) ax += imageLoad(u_level_stencil, 3 * c + o + 1).rgb * imageLoad(u_level_x, j).rgb;
+    }
+    return ax;
+}
+
+void gauss_seidel(ivec3 c) {
+    vec3 x = imageLoad(u_level_x, c).rgb, diag = imageLoad(u_level_stencil, 3 * c + 1).rgb;
+    imageStore(u_level_x, c, vec4(x + (imageLoad(u_level_b, c).rgb - level_product(c)) / diag, 0.0));
+}
+
+int colour_of(ivec3 c) { return ((c.x & 1) << 2) | ((c.y & 1) << 1) | (c.z & 1); }
+ivec3 cell_of(int index, ivec3 dims) { return ivec3(index % dims.x, (index / dims.x) % dims.y, index / (dims.x * dims.y)); }
+#endif
+
+#if PASS == SAVE || PASS == MIXING_DOTS || PASS == MIX
+// step i's x or f (part 0 or 1) at fine cell c
+vec3 history(int i, int part, ivec3 c) {
+    ivec3 at = c + ivec3(part * u_history_width, 0, 0);
+    return (i == 0 ? imageLoad(u_history0, at) : (i == 1 ? imageLoad(u_history1, at) : imageLoad(u_history2, at))).rgb;
+}
+void store_history(int i, int part, ivec3 c, vec3 v) {
+    ivec3 at = c + ivec3(part * u_history_width, 0, 0);
+    if (i == 0) imageStore(u_history0, at, vec4(v, 0.0));
+    else if (i == 1) imageStore(u_history1, at, vec4(v, 0.0));
+    else imageStore(u_history2, at, vec4(v, 0.0));
+}
+#endif
+
+#if PASS >= STENCIL_FINE
 void multigrid_main() {
     ivec3 id = ivec3(gl_GlobalInvocationID);
 #if PASS == STENCIL_FINE || PASS == STENCIL || PASS == RESTRICT_FINE || PASS == RESTRICT
     ivec3 I = id;
     if (!inside_dims(I, u_coarser_dims)) return;
-    int out_index = flat_index(I, u_coarser_dims);
 #if PASS == RESTRICT_FINE || PASS == RESTRICT
     vec3 sum = vec3(0.0);
 #else
@@ -265,7 +326,7 @@ void multigrid_main() {
 #if PASS == RESTRICT_FINE
                 sum += imageLoad(u_residual, i).rgb;
 #elif PASS == RESTRICT
-                sum += level_r[flat_index(i, u_level_dims)].rgb;
+                sum += imageLoad(u_level_r, i).rgb;
 #elif PASS == STENCIL_FINE
                 float sigma_t = imageLoad(u_medium, i).x;
                 vec3 sigma_a = sigma_t - u_albedo * sigma_t;  // as the other passes round it
@@ -278,70 +339,31 @@ void multigrid_main() {
                     if (inside_dims(j, u_level_dims)) spread(I, j, -w[f], acc);
                 }
 #else
-                int base = 27 * flat_index(i, u_level_dims);
                 for (int s = 0; s < 27; ++s) {
-                    ivec3 j = i + slot_offset(s);
-                    if (inside_dims(j, u_level_dims)) spread(I, j, level_stencil[base + s].rgb, acc);
+                    ivec3 o = slot_offset(s), j = i + o;
+                    if (inside_dims(j, u_level_dims)) spread(I, j, imageLoad(u_level_stencil, 3 * i + o + 1).rgb, acc);
                 }
 #endif
             }
 #if PASS == RESTRICT_FINE || PASS == RESTRICT
-    coarser_b[out_index] = vec4(sum, 0.0);
+    imageStore(u_coarser_b, I, vec4(sum, 0.0));
 #else
     for (int ox = 0; ox < 3; ++ox)
         for (int oy = 0; oy < 3; ++oy)
             for (int oz = 0; oz < 3; ++oz)
-                coarser_stencil[27 * out_index + 9 * ox + 3 * oy + oz] =
-                    vec4(acc[oz][oy][ox], acc[3 + oz][oy][ox], acc[6 + oz][oy][ox], 0.0);
+                imageStore(u_coarser_stencil, 3 * I + ivec3(ox, oy, oz),
+                           vec4(acc[oz][oy][ox], acc[3 + oz][oy][ox], acc[6 + oz][oy][ox], 0.0));
 #endif
-#elif PASS == SMOOTH_SMALL
-    // u_sweeps Gauss-Seidel sweeps of a small level in one workgroup (64 invocations, a barrier between colours:
-    // one dispatch instead of 8 a sweep, whose overhead is most of a small level's time); from x = 0 where
-    // u_from_zero
-    ivec3 dims = u_level_dims;
-    int cells = dims.x * dims.y * dims.z;
-    int lane = int(gl_LocalInvocationIndex);
-    if (u_from_zero != 0)
-        for (int index = lane; index < cells; index += 64) level_x[index] = vec4(0.0);
-    memoryBarrierBuffer();
-    barrier();
-    for (int sweep = 0; sweep < u_sweeps; ++sweep)
-        for (int colour = 0; colour < 8; ++colour) {
-            for (int index = lane; index < cells; index += 64) {
-                ivec3 c = ivec3(index % dims.x, (index / dims.x) % dims.y, index / (dims.x * dims.y));
-                if ((((c.x & 1) << 2) | ((c.y & 1) << 1) | (c.z & 1)) != colour) continue;
-                vec3 ax = vec3(0.0);
-                for (int s = 0; s < 27; ++s) {
-                    ivec3 j = c + slot_offset(s);
-                    if (inside_dims(j, dims)) ax += level_stencil[27 * index + s].rgb * level_x[flat_index(j, dims)].rgb;
-                }
-                level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[27 * index + 13].rgb, 0.0);
-            }
-            memoryBarrierBuffer();
-            barrier();
-        }
-#elif PASS == SMOOTH || PASS == RESIDUAL_LEVEL
-#if PASS == SMOOTH
+#elif PASS == SMOOTH
     ivec3 c = 2 * id + ivec3((u_colour >> 2) & 1, (u_colour >> 1) & 1, u_colour & 1);
-#else
-    ivec3 c = id;
-#endif
-    if (!inside_dims(c, u_level_dims)) return;
-    int index = flat_index(c, u_level_dims), base = 27 * index;
-    vec3 ax = vec3(0.0);
-    for (int s = 0; s < 27; ++s) {
-        ivec3 j = c + slot_offset(s);
-        if (inside_dims(j, u_level_dims)) ax += level_stencil[base + s].rgb * level_x[flat_index(j, u_level_dims)].rgb;
-    }
-#if PASS == SMOOTH
-    level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[base + 13].rgb, 0.0);
-#else
-    level_r[index] = vec4(level_b[index].rgb - ax, 0.0);
-#endif
+    if (inside_dims(c, u_level_dims)) gauss_seidel(c);
+#elif PASS == RESIDUAL_LEVEL
+    if (inside_dims(id, u_level_dims)) imageStore(u_level_r, id, vec4(imageLoad(u_level_b, id).rgb - level_product(id), 0.0));
+#elif PASS == ZERO_LEVEL
+    if (inside_dims(id, u_level_dims)) imageStore(u_level_x, id, vec4(0.0));
 #elif PASS == PROLONG
     if (!inside_dims(id, u_level_dims)) return;
-    int index = flat_index(id, u_level_dims);
-    level_x[index] = vec4(level_x[index].rgb + prolonged(id), 0.0);
+    imageStore(u_level_x, id, vec4(imageLoad(u_level_x, id).rgb + prolonged(id), 0.0));
 #elif PASS == PROLONG_FINE
     if (!inside_dims(id, u_level_dims)) return;
     imageStore(u_fluence, id, vec4(max(phi_at(id) + prolonged(id), 0.0), 0.0));
@@ -349,45 +371,49 @@ void multigrid_main() {
     // the coarsest level has at most 64 cells (methods/multigrid.py's COARSEST_CELLS): one invocation sweeps them
     // all, colour by colour (a barrier between colours costs more on llvmpipe than the whole level's arithmetic)
     if (id != ivec3(0)) return;
-    ivec3 dims = u_level_dims;
-    int cells = dims.x * dims.y * dims.z;
-    for (int index = 0; index < cells; ++index) level_x[index] = vec4(0.0);
+    int cells = u_level_dims.x * u_level_dims.y * u_level_dims.z;
+    for (int index = 0; index < cells; ++index) imageStore(u_level_x, cell_of(index, u_level_dims), vec4(0.0));
     for (int sweep = 0; sweep < COARSEST_SWEEPS; ++sweep)
         for (int colour = 0; colour < 8; ++colour)
             for (int index = 0; index < cells; ++index) {
-                ivec3 c = ivec3(index % dims.x, (index / dims.x) % dims.y, index / (dims.x * dims.y));
-                if ((((c.x & 1) << 2) | ((c.y & 1) << 1) | (c.z & 1)) != colour) continue;
-                vec3 ax = vec3(0.0);
-                for (int s = 0; s < 27; ++s) {
-                    ivec3 j = c + slot_offset(s);
-                    if (inside_dims(j, dims)) ax += level_stencil[27 * index + s].rgb * level_x[flat_index(j, dims)].rgb;
-                }
-                level_x[index] = vec4(level_x[index].rgb + (level_b[index].rgb - ax) / level_stencil[27 * index + 13].rgb, 0.0);
+                ivec3 c = cell_of(index, u_level_dims);
+                if (colour_of(c) == colour) gauss_seidel(c);
             }
+#elif PASS == SMOOTH_SMALL
+    // u_sweeps Gauss-Seidel sweeps of a small level in one workgroup (64 invocations, a barrier between colours:
+    // one dispatch instead of 8 a sweep, whose overhead is most of a small level's time)
+    int cells = u_level_dims.x * u_level_dims.y * u_level_dims.z;
+    int lane = int(gl_LocalInvocationIndex);
+    if (u_from_zero != 0)
+        for (int index = lane; index < cells; index += 64) imageStore(u_level_x, cell_of(index, u_level_dims), vec4(0.0));
+    memoryBarrierImage();
+    barrier();
+    for (int sweep = 0; sweep < u_sweeps; ++sweep)
+        for (int colour = 0; colour < 8; ++colour) {
+            for (int index = lane; index < cells; index += 64) {
+                ivec3 c = cell_of(index, u_level_dims);
+                if (colour_of(c) == colour) gauss_seidel(c);
+            }
+            memoryBarrierImage();
+            barrier();
+        }
 #else  // SAVE, MIXING_DOTS, MIX: per fine cell
     bool live = inside_dims(id, u_level_dims);
-    int index = live ? flat_index(id, u_level_dims) : 0;
 #if PASS == SAVE
-    if (!live) return;
-    vec4 phi = vec4(phi_at(id), 0.0);
-    if (u_m == 0) history_x0[index] = phi;
-    else if (u_m == 1) history_x1[index] = phi;
-    else history_x2[index] = phi;
+    if (live) store_history(u_m, 0, id, phi_at(id));
 #elif PASS == MIXING_DOTS
     vec3 terms[MIXING_TERMS];
     for (int t = 0; t < MIXING_TERMS; ++t) terms[t] = vec3(0.0);
     if (live) {
-        vec3 x_m = u_m == 0 ? history_x0[index].rgb : (u_m == 1 ? history_x1[index].rgb : history_x2[index].rgb);
-        vec3 f = phi_at(id) - x_m;
-        if (u_m == 0) history_f0[index] = vec4(f, 0.0);
-        else if (u_m == 1) history_f1[index] = vec4(f, 0.0);
-        else history_f2[index] = vec4(f, 0.0);
+        vec3 f = phi_at(id) - history(u_m, 0, id);
+        store_history(u_m, 1, id, f);
         if (u_m >= 1) {
-            vec3 df0 = (u_m == 1 ? f : history_f1[index].rgb) - history_f0[index].rgb;
+            vec3 f0 = history(0, 1, id);
+            vec3 df0 = (u_m == 1 ? f : history(1, 1, id)) - f0;
             terms[0] = df0 * df0;
             terms[3] = df0 * f;
             if (u_m == 2) {
-                vec3 df1 = f - history_f1[index].rgb;
+                vec3 df1 = f - history(1, 1, id);
                 terms[1] = df0 * df1;
                 terms[2] = df1 * df1;
                 terms[4] = df1 * f;
@@ -407,16 +433,16 @@ void multigrid_main() {
     }
 #else  // MIX
     if (!live) return;
-    vec3 x0 = history_x0[index].rgb, f0 = history_f0[index].rgb;
+    vec3 x0 = history(0, 0, id), f0 = history(0, 1, id);
     vec3 phi;
     if (u_m == 0) {
         phi = x0 + u_beta * f0;
     } else {
-        vec3 x1 = history_x1[index].rgb, f1 = history_f1[index].rgb;
+        vec3 x1 = history(1, 0, id), f1 = history(1, 1, id);
         if (u_m == 1) {
             phi = x1 + u_beta * f1 - u_gamma0 * ((x1 - x0) + u_beta * (f1 - f0));
         } else {
-            vec3 x2 = history_x2[index].rgb, f2 = history_f2[index].rgb;
+            vec3 x2 = history(2, 0, id), f2 = history(2, 1, id);
             phi = x2 + u_beta * f2 - u_gamma0 * ((x1 - x0) + u_beta * (f1 - f0))
                   - u_gamma1 * ((x2 - x1) + u_beta * (f2 - f1));
         }
@@ -425,6 +451,7 @@ void multigrid_main() {
 #endif
 #endif
 }
+#endif
 
 void main() {
 #if PASS >= STENCIL_FINE
