@@ -31,6 +31,7 @@ PASSES = {"stencil_fine": 6, "stencil": 7, "restrict_fine": 8, "restrict": 9, "s
 SMALL_LEVEL = 512
 _GROUP = 4  # diffusion.comp's local size on every axis
 _MIXING_TERMS = 5  # diffusion.comp's: dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
+MAX_PARTIALS = 65536
 _PARTIALS = 8  # the workgroups' sums: diffusion.comp's buffer binding
 # Each pass's images (diffusion.comp declares the same, each at its unit): a grid's own (medium, fluence, D,
 # residual, the lagged D), level k's and k + 1's, Anderson's steps
@@ -70,6 +71,20 @@ def _groups(dims) -> list[int]:
     return [math.ceil(n / _GROUP) for n in dims]
 
 
+def mixing_run(dims) -> int:
+    """Cells along x one invocation of MIXING_DOTS sums: 8, or more where that keeps the sums read back a refresh
+    to MAX_PARTIALS invocations (5 MiB)."""
+    return max(8, math.ceil(math.prod(dims) / MAX_PARTIALS))
+
+
+def _mixing_groups(dims) -> list[int]:
+    return _groups((math.ceil(dims[0] / mixing_run(dims)), dims[1], dims[2]))
+
+
+def _mixing_invocations(dims) -> int:
+    return math.prod(_mixing_groups(dims)) * _GROUP**3
+
+
 def planned_buffers(dims) -> dict:
     """Every image and buffer the multigrid solve adds to the sweeps' textures: name -> (dims, bytes per element)
     (methods/gl_method.py's plan; one dimension a buffer). Level k's stencil is 3 times its dims on each axis (27
@@ -82,7 +97,7 @@ def planned_buffers(dims) -> dict:
             out[f"multigrid_{k}_{name}"] = (shape, 16)
     for i in range(mg.ANDERSON_DEPTH + 1):
         out[f"multigrid_history{i}"] = ((2 * nx, ny, nz), 16)
-    out["multigrid_partials"] = ((_MIXING_TERMS * math.prod(_groups(dims)),), 16)
+    out["multigrid_partials"] = ((_MIXING_TERMS * _mixing_invocations(dims),), 16)
     for p in range(1, nested_count(dims) + 1):
         for name in _NESTED_IMAGES:
             out[f"multigrid_nested_{p}_{name}"] = (levels[p], 16)
@@ -301,13 +316,16 @@ class MultigridGL:
         workgroup and summed here in float64, the m x m least-squares problem per channel, the mixed fluence."""
         m = len(steps) - 1
         self.images["multigrid_partials"].bind_to_storage_buffer(_PARTIALS)
-        self._fine("mixing_dots", grid, steps=steps, u_m=m)
+        # the fine grid's run length for every grid: a nested grid's sums fit the fine grid's buffer
+        run = mixing_run(self.fine.dims)
+        groups = _groups((math.ceil(grid.dims[0] / run), grid.dims[1], grid.dims[2]))
+        self._run("mixing_dots", None, groups=groups, grid=grid, steps=steps, u_level_dims=grid.dims,
+                  u_history_width=self.fine.dims[0], u_m=m, u_run=run)
         gammas = [np.zeros(3), np.zeros(3)]
         if m:
-            groups = math.prod(_groups(grid.dims))
-            raw = np.frombuffer(self.images["multigrid_partials"].read(size=groups * _MIXING_TERMS * 16),
-                                np.float32)
-            terms = raw.reshape(groups, _MIXING_TERMS, 4)[..., :3].astype(np.float64).sum(axis=0)  # [term, channel]
+            n = math.prod(groups) * _GROUP**3
+            raw = np.frombuffer(self.images["multigrid_partials"].read(size=n * _MIXING_TERMS * 16), np.float32)
+            terms = raw.reshape(n, _MIXING_TERMS, 4)[..., :3].astype(np.float64).sum(axis=0)  # [term, channel]
             for c in range(3):
                 t = terms[:, c]
                 gram = np.array([[t[0]]]) if m == 1 else np.array([[t[0], t[1]], [t[1], t[2]]])

@@ -25,8 +25,9 @@
 //  13 PROLONG_FINE   per fine cell: phi = max(phi + P e, 0) (e: level 1's x)
 //  14 COARSEST       one invocation: x = 0, then COARSEST_SWEEPS Gauss-Seidel sweeps of the coarsest level
 //  15 SAVE           per fine cell: the history's newest x = phi (Anderson mixing)
-//  16 MIXING_DOTS    per fine cell: f = phi - x_m (the map's step), stored as the history's newest f; each workgroup's
-//                    sums of dF_i . dF_j and dF_i . f (dF_i = f_(i+1) - f_i), per channel, to u_partials
+//  16 MIXING_DOTS    per run of u_run fine cells along x: f = phi - x_m (the map's step), stored as the history's
+//                    newest f; the run's sums of dF_i . dF_j and dF_i . f (dF_i = f_(i+1) - f_i), per channel, to
+//                    u_partials
 //  17 MIX            per fine cell: phi = max(x_m + beta f - sum_i gamma_i (dX_i + beta dF_i), 0)
 //  18 SMOOTH_SMALL   one workgroup: u_sweeps Gauss-Seidel sweeps of a small level, every colour (from x = 0 where
 //                    u_from_zero)
@@ -198,11 +199,9 @@ uniform vec3 u_gamma0;         // Anderson: the least-squares coefficients, per 
 uniform vec3 u_gamma1;
 uniform int u_sweeps;          // SMOOTH_SMALL
 uniform int u_from_zero;
+uniform int u_run;             // MIXING_DOTS: cells along x an invocation sums
 #define COARSEST_SWEEPS 20     // methods/multigrid.py's
 #define MIXING_TERMS 5         // dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
-#if PASS == MIXING_DOTS
-shared vec3 mixing_shared[64][MIXING_TERMS];
-#endif
 
 bool inside_dims(ivec3 c, ivec3 dims) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, dims));
@@ -265,6 +264,26 @@ void spread(ivec3 I, ivec3 j, vec3 a, inout mat3 acc[9]) {
     for (int ch = 0; ch < 3; ++ch)
         for (int oz = 0; oz < 3; ++oz)
             acc[3 * ch + oz] += (a[ch] * pz[oz]) * block;
+}
+
+// R A P's row of coarse cell I from a child i's 7-point row (diag, and w toward each neighbour: A's entry is -w, 0
+// beyond the grid): the row's x terms with the diagonal are one tensor product with P's y and z weights at i, and its
+// y and z terms one each (3 instead of 7)
+void spread7(ivec3 I, ivec3 i, vec3 diag, vec3 w[6], inout mat3 acc[9]) {
+    ivec3 lo = max(i - 1, 0), hi = min(i + 1, u_level_dims - 1);  // a neighbour beyond the grid has w = 0
+    vec3 px = coarse_weights(i.x, 0, I.x), py = coarse_weights(i.y, 1, I.y), pz = coarse_weights(i.z, 2, I.z);
+    vec3 pxm = coarse_weights(lo.x, 0, I.x), pxp = coarse_weights(hi.x, 0, I.x);
+    vec3 pym = coarse_weights(lo.y, 1, I.y), pyp = coarse_weights(hi.y, 1, I.y);
+    vec3 pzm = coarse_weights(lo.z, 2, I.z), pzp = coarse_weights(hi.z, 2, I.z);
+    mat3 bxy = outerProduct(px, py);
+    for (int ch = 0; ch < 3; ++ch) {
+        vec3 u = diag[ch] * px - w[0][ch] * pxm - w[1][ch] * pxp;
+        vec3 v = -(w[2][ch] * pym + w[3][ch] * pyp);
+        vec3 t = -(w[4][ch] * pzm + w[5][ch] * pzp);
+        mat3 b = outerProduct(u, py) + outerProduct(px, v);
+        for (int oz = 0; oz < 3; ++oz)
+            acc[3 * ch + oz] += pz[oz] * b + t[oz] * bxy;
+    }
 }
 
 // a level-k + 1 cell's children on level k: 2 per coarsened axis (1 at an odd axis's last cell), else itself
@@ -332,12 +351,7 @@ void multigrid_main() {
                 vec3 sigma_a = sigma_t - u_albedo * sigma_t;  // as the other passes round it
                 vec3 diag, w[6], d_face[6];
                 stencil7(i, sigma_a, diag, w, d_face);
-                spread(I, i, diag, acc);
-                for (int f = 0; f < 6; ++f) {
-                    ivec3 j = i;
-                    j[f / 2] += 2 * (f % 2) - 1;
-                    if (inside_dims(j, u_level_dims)) spread(I, j, -w[f], acc);
-                }
+                spread7(I, i, diag, w, acc);
 #else
                 for (int s = 0; s < 27; ++s) {
                     ivec3 o = slot_offset(s), j = i + o;
@@ -402,35 +416,30 @@ void multigrid_main() {
 #if PASS == SAVE
     if (live) store_history(u_m, 0, id, phi_at(id));
 #elif PASS == MIXING_DOTS
+    // one invocation sums u_run cells along x: a barrier-free reduction (on llvmpipe a workgroup's barrier and
+    // shared sums took 10 times the pass's loads); each invocation's sums are read back and summed in float64
     vec3 terms[MIXING_TERMS];
     for (int t = 0; t < MIXING_TERMS; ++t) terms[t] = vec3(0.0);
-    if (live) {
-        vec3 f = phi_at(id) - history(u_m, 0, id);
-        store_history(u_m, 1, id, f);
+    for (int r = 0; r < u_run; ++r) {
+        ivec3 c = ivec3(u_run * id.x + r, id.y, id.z);
+        if (!inside_dims(c, u_level_dims)) break;
+        vec3 f = phi_at(c) - history(u_m, 0, c);
+        store_history(u_m, 1, c, f);
         if (u_m >= 1) {
-            vec3 f0 = history(0, 1, id);
-            vec3 df0 = (u_m == 1 ? f : history(1, 1, id)) - f0;
-            terms[0] = df0 * df0;
-            terms[3] = df0 * f;
+            vec3 df0 = (u_m == 1 ? f : history(1, 1, c)) - history(0, 1, c);
+            terms[0] += df0 * df0;
+            terms[3] += df0 * f;
             if (u_m == 2) {
-                vec3 df1 = f - history(1, 1, id);
-                terms[1] = df0 * df1;
-                terms[2] = df1 * df1;
-                terms[4] = df1 * f;
+                vec3 df1 = f - history(1, 1, c);
+                terms[1] += df0 * df1;
+                terms[2] += df1 * df1;
+                terms[4] += df1 * f;
             }
         }
     }
-    // the workgroup's sums (local size 64), by its first invocation; each workgroup's are read back and summed in
-    // float64 (one barrier: on llvmpipe each costs more than the 64 additions it would spread)
-    for (int t = 0; t < MIXING_TERMS; ++t) mixing_shared[gl_LocalInvocationIndex][t] = terms[t];
-    memoryBarrierShared();
-    barrier();
-    if (gl_LocalInvocationIndex == 0u) {
-        for (uint k = 1u; k < 64u; ++k)
-            for (int t = 0; t < MIXING_TERMS; ++t) terms[t] += mixing_shared[k][t];
-        uint group = gl_WorkGroupID.x + gl_NumWorkGroups.x * (gl_WorkGroupID.y + gl_NumWorkGroups.y * gl_WorkGroupID.z);
-        for (int t = 0; t < MIXING_TERMS; ++t) u_partials[MIXING_TERMS * group + uint(t)] = vec4(terms[t], 0.0);
-    }
+    uvec3 n = gl_NumWorkGroups * gl_WorkGroupSize;
+    uint invocation = gl_GlobalInvocationID.x + n.x * (gl_GlobalInvocationID.y + n.y * gl_GlobalInvocationID.z);
+    for (int t = 0; t < MIXING_TERMS; ++t) u_partials[MIXING_TERMS * invocation + uint(t)] = vec4(terms[t], 0.0);
 #else  // MIX
     if (!live) return;
     vec3 x0 = history(0, 0, id), f0 = history(0, 1, id);
