@@ -48,6 +48,10 @@ GROWTH, BETA_MIN = 1.5, 1.0 / 16  # a residual GROWTH times the last halves the 
 NESTED_CELLS = 16**3  # nested iteration starts on the coarsest problem above this size
 NESTED_USABLE = 0.1  # a coarse level's residual above this gives the next level a cold start
 NESTED_REFRESHES = 30  # a coarse problem's refreshes are capped: it only supplies the next one's start
+# a coarse problem is solved to this multiple of the tolerance: on every setting A-E the fine level took as many
+# refreshes or fewer from its start as from one solved to the tolerance itself, for 25-45% fewer nested refreshes
+# (multigrid_settings.py's work, A-iso 147 -> 142, D-hg 212 -> 203)
+NESTED_TOLERANCE = 10.0
 
 
 @dataclasses.dataclass
@@ -332,8 +336,8 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
                 chain.append(coarser_problem(chain[-1]))
             phi = np.zeros_like(chain[-1].sigma_t)
             for level in range(len(chain) - 1, 0, -1):  # a coarse level's passes count at its own cells
-                coarse = _lagged(chain[level], phi, limiter, sigma_floor, tol, NESTED_REFRESHES, work,
-                                 budget=max_work)
+                coarse = _lagged(chain[level], phi, limiter, sigma_floor, tol * NESTED_TOLERANCE, NESTED_REFRESHES,
+                                 work, budget=max_work)
                 # a coarse problem whose own fixed point is far from solved is no start (C-hg's coarse levels, a
                 # right-hand side negative over much of the grid, are not solved even by the reference)
                 start = coarse.phi if coarse.residual < NESTED_USABLE else np.zeros_like(coarse.phi)

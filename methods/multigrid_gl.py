@@ -375,7 +375,7 @@ class MultigridGL:
                 grid.medium_read()
                 chain.append(grid)
             for p in range(len(chain) - 1, 0, -1):
-                coarse = self._lagged(chain[p], tol, mg.NESTED_REFRESHES, work, max_work)
+                coarse = self._lagged(chain[p], tol * mg.NESTED_TOLERANCE, mg.NESTED_REFRESHES, work, max_work)
                 finer = chain[p - 1]
                 start = chain[p].read("fluence")
                 if not coarse["residual"] < mg.NESTED_USABLE:
