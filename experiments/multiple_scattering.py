@@ -238,7 +238,12 @@ def approximations(method: str, fits: dict, quick: bool = False) -> list[tuple[s
     if method in SPREADING:
         out += [("kniss (defaults)", {"scattering": "kniss"}), ("kniss (fitted)", fits["kniss"]["params"]),
                 ("octaves + spread (fitted)", fits["octaves_spread"]["params"])]
+    if method == FIT_METHOD:  # the baseline solver at the same tolerance: the solvers compared (`_solver_lines`)
+        out.append((BASELINE_SOLVE, {**diffusion_params(quick), "diffusion_solver": "sweeps"}))
     return out
+
+
+BASELINE_SOLVE = "diffusion (sweeps)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,13 +455,15 @@ def _diffusion_lines(d, out, quick) -> list[str]:
     rows["goal"] = rows["setting"].map(_diffusion_goal)
     rows["met"] = rows["cut"] >= rows["goal"]
     cols = ["method", "setting", "rel_l2", "cut", "goal", "met", "mean_ratio", "frame_ms", "diffusion_ms",
-            "diffusion_sweeps", "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes"]
+            "diffusion_sweep_equivalents", "diffusion_refreshes", "diffusion_residual", "diffusion_converged",
+            "diffusion_damped", "diffusion_bytes"]
     params = diffusion_params(quick)
     lines = [f"Grid diffusion (docs/design.md §14), one configuration for every setting: {_params_text(params)}, "
-             "every other diffusion parameter at its default (none fitted). `cut` is single scattering's rel-L2 "
-             "over diffusion's, same method and setting; the goal is 5x isotropic, 3x on A-hg and 2x on the other "
-             "g = 0.8 settings. `diffusion_ms`: the solve, once per sun and volume, in set-up (its medium and "
-             "source pass, sweeps and residual read-backs); `frame_ms` includes the one extra fetch per sample. "
+             "every other diffusion parameter at its default (none fitted; the solver multigrid). `cut` is single "
+             "scattering's rel-L2 over diffusion's, same method and setting; the goal is 5x isotropic, 3x on A-hg "
+             "and 2x on the other g = 0.8 settings. `diffusion_ms`: the solve, once per sun and volume, in set-up "
+             "(its medium and source pass, cycles and read-backs); `diffusion_sweep_equivalents` its work in "
+             "fine-grid sweeps (methods/multigrid.py); `frame_ms` includes the one extra fetch per sample. "
              "D and E are clouds of other shapes; D's results were read when the limiter was chosen "
              "(docs/design.md §14.1), E is held out.", "",
              markdown(rows.sort_values(["setting", "method"])[[c for c in cols if c in rows]]), ""]
@@ -469,8 +476,49 @@ def _diffusion_lines(d, out, quick) -> list[str]:
         lines += [_diffusion_cost_plot(rows, out / "ms_diffusion_cost.png"), "",
                   "Diffusion's error against the solve's time (left) and the frame's (right), per setting and method.",
                   ""]
+    lines += _solver_lines(d, out)
     lines += _convergence_lines(out, quick)
     return lines
+
+
+def _solver_lines(d, out) -> list[str]:
+    """The two GPU solvers at the same tolerance, `svs` on every setting: their work, their solve's time and the
+    difference of their images (from the saved renders; none where the report is rebuilt without them)."""
+    import pandas as pd
+
+    svs = d[d["method"] == FIT_METHOD].set_index(["setting", "approximation"])
+    rows = []
+    for setting in sorted({s for s, a in svs.index if a == BASELINE_SOLVE}):
+        if (setting, "diffusion") not in svs.index:
+            continue
+        multi, base = svs.loc[(setting, "diffusion")], svs.loc[(setting, BASELINE_SOLVE)]
+        paths = [out / "renders" / r["cell_key"] / "radiance.npy" for r in (multi, base)]
+        images = [np.load(p) for p in paths if p.exists()]
+        difference = (float(np.linalg.norm(images[0] - images[1]) / np.linalg.norm(images[1]))
+                      if len(images) == 2 else math.nan)
+        rows.append({"setting": setting, "multigrid work": multi["diffusion_sweep_equivalents"],
+                     "sweeps work": base["diffusion_sweep_equivalents"],
+                     "work, sweeps / multigrid": base["diffusion_sweep_equivalents"]
+                     / multi["diffusion_sweep_equivalents"],
+                     "multigrid ms": multi["diffusion_ms"], "sweeps ms": base["diffusion_ms"],
+                     "time, sweeps / multigrid": base["diffusion_ms"] / multi["diffusion_ms"],
+                     "multigrid ms / frame_ms": multi["diffusion_ms"] / multi["frame_ms"],
+                     "image rel-L2 between them": difference, "multigrid cut": multi["cut"],
+                     "sweeps cut": base["cut"]})
+    if not rows:
+        return []
+    table = pd.DataFrame(rows)
+    return ["The two solvers of the diffusion system on the GPU (`svs`, each at the same tolerance, in the same run; "
+            "docs/design.md §14.5): the multigrid solve (the default) and the red-black sweeps it replaced. Work in "
+            "fine-grid sweep equivalents; `multigrid ms / frame_ms` the solve against a frame of the same render; "
+            "the image difference between the two renders (rel-L2 against the sweeps' image).", "",
+            markdown(table, floatfmt=".3g"), "",
+            f"- work, sweeps over multigrid: {table['work, sweeps / multigrid'].min():.2f}x to "
+            f"{table['work, sweeps / multigrid'].max():.2f}x; the solve's time: "
+            f"{table['time, sweeps / multigrid'].min():.2f}x to {table['time, sweeps / multigrid'].max():.2f}x; the "
+            f"multigrid solve {table['multigrid ms / frame_ms'].min():.1f} to "
+            f"{table['multigrid ms / frame_ms'].max():.1f} frames; the images within "
+            f"{table['image rel-L2 between them'].max():.2g} of each other.", ""]
 
 
 def _diffusion_cost_plot(rows, path):
@@ -496,9 +544,8 @@ def _diffusion_cost_plot(rows, path):
 
 def _convergence_lines(out, quick) -> list[str]:
     """The solve's residual against its work in fine-grid sweep equivalents per setting, on the CPU: the red-black
-    sweeps (`solve_sweeps`, the GPU's algorithm in float64) and the multigrid solve (methods/multigrid.py, not yet
-    on the GPU), at the experiment's parameters with a tenth of the tolerance; and the work each took to the
-    default tolerance."""
+    sweeps (`solve_sweeps`) and the multigrid solve (methods/multigrid.py), each the GPU's algorithm in float64, at
+    the experiment's parameters with a tenth of the tolerance; and the work each took to the default tolerance."""
     from cloudbench import plugins
     from cloudbench.scene import load_scene
 
@@ -543,8 +590,8 @@ def _convergence_lines(out, quick) -> list[str]:
     reached = [k for k, h in curves.items() if len(h) and h[-1, 1] < tol]
     return [figure(out / "ms_diffusion_convergence.png", draw), "",
             f"Each curve runs to a tenth of the default tolerance ({tol:g}) or the budget: {len(reached)} of "
-            f"{len(curves)} reached it (the first channel; the GPU solves by the sweeps and stops at the default "
-            "tolerance, at the sweeps in the table above). Residual jumps are the limiter's refreshes of D. A pass "
+            f"{len(curves)} reached it (the first channel; the GPU's solves stop at the default tolerance, their "
+            "work in the tables above). Residual jumps are the limiter's refreshes of D. A pass "
             "over a grid counts the stencil entries it reads against one red-black sweep of the fine grid "
             "(methods/multigrid.py); the sweeps' count adds each refresh's D and residual passes to the sweeps.", "",
             f"Work to the default tolerance ({default:g}), fine-grid sweep equivalents:", "",
@@ -645,12 +692,14 @@ def verdict(table) -> list[str]:
     t = ok_rows(table)
     if not len(t):
         return problems
+    solves = t[t["approximation"].isin(["diffusion", BASELINE_SOLVE])]
     rows = t[t["approximation"] == "diffusion"]
-    if "diffusion_converged" in rows:
-        for _, r in rows[~rows["diffusion_converged"].fillna(True).astype(bool)].iterrows():
+    if "diffusion_converged" in solves:
+        for _, r in solves[~solves["diffusion_converged"].fillna(True).astype(bool)].iterrows():
             damped = ", damped" if bool(r.get("diffusion_damped")) else ""
-            problems.append(f"{r['method']} diffusion on {r['setting']}: the solve did not converge (residual "
-                            f"{r['diffusion_residual']:.3g} after {r['diffusion_sweeps']:.0f} sweeps{damped})")
+            problems.append(f"{r['method']} {r['approximation']} on {r['setting']}: the solve did not converge "
+                            f"(residual {r['diffusion_residual']:.3g} after {r['diffusion_sweep_equivalents']:.0f} "
+                            f"sweep equivalents{damped})")
     if not _is_quick(table):
         d = _default_rows(t)
         single = d[d["approximation"] == "single"].set_index(["method", "setting"])["rel_l2"]

@@ -56,7 +56,7 @@ DIFFUSION_PARAMS = (
           "so that D stays finite in vacuum (a free parameter: a fit, not a default)", lo=0.0, applies=_APPLIES),
     Param("diffusion_tolerance", float, 1e-3, "diffusion: stop once the residual of the solve is below this "
           "fraction of the source (both 2-norms, at the current D)", lo=1e-9, hi=1.0, applies=_APPLIES),
-    Param("diffusion_solver", str, "sweeps", "diffusion: the linear solves inside the limiter's lagged loop; "
+    Param("diffusion_solver", str, "multigrid", "diffusion: the linear solves inside the limiter's lagged loop; "
           "multigrid = V-cycles over coarser grids with Anderson mixing of the refreshes and nested iteration "
           "(methods/multigrid.py), sweeps = red-black over-relaxation, the baseline", choices=SOLVERS,
           applies=_APPLIES),

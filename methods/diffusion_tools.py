@@ -93,8 +93,9 @@ def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, 
 
 def solve_scene(scene, p: dict, reference: bool = True):
     """(grid, phi, flux, solutions) for a scene and a method's diffusion parameters, by the CPU reference solver
-    (or its sweeps): phi_d with E in it (dims + 3 channels), the flux F (dims + (3 channels, 3 axes)) where the
-    phase function is anisotropic (else None), the solutions per distinct albedo. phi None: nothing to solve."""
+    (or, `reference` False, the GPU's algorithm of `diffusion_solver` in numpy): phi_d with E in it (dims + 3
+    channels), the flux F (dims + (3 channels, 3 axes)) where the phase function is anisotropic (else None), the
+    solutions per distinct albedo. phi None: nothing to solve."""
     grid = solve_grid(scene, p["diffusion_cell"], p["diffusion_padding"])
     if grid is None or scene.sun is None:
         return grid, None, None, []
@@ -103,6 +104,11 @@ def solve_scene(scene, p: dict, reference: bool = True):
     for prob in probs:
         if reference:
             solutions.append(solve_reference(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"]))
+        elif p.get("diffusion_solver", "sweeps") == "multigrid":
+            from .multigrid import solve_multigrid
+
+            solutions.append(solve_multigrid(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],
+                                             p["diffusion_tolerance"], p["diffusion_max_sweeps"]))
         else:
             solutions.append(solve_sweeps(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],
                                           p["diffusion_tolerance"], p["diffusion_max_sweeps"], p["diffusion_refresh"]))

@@ -103,7 +103,7 @@ def test_an_unconverged_solve_exits_1_naming_residual_and_sweeps(tmp_path, capsy
     assert main(argv) == 1
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("cloudbench: error: svs on homogeneous_box: diffusion solve not converged: residual ")
-    assert "after 2 sweeps" in line and "diffusion_max_sweeps 2" in line and str(out) in line
+    assert "sweep equivalents (" in line and "diffusion_max_sweeps 2" in line and str(out) in line
     record = json.loads((out / "render.json").read_text())
     assert record["stats"]["problems"] == [line.removeprefix("cloudbench: error: svs on homogeneous_box: ")
                                            .removesuffix(f" (files kept in {out})")]
@@ -155,7 +155,7 @@ def test_an_unconverged_solve_fails_a_sequence_on_every_frame_it_shows(tmp_path,
     lines = capsys.readouterr().err.strip().splitlines()
     assert [line.split(":")[2].strip() for line in lines] == ["svs on homogeneous_box, frame 0",
                                                               "svs on homogeneous_box, frame 1"]
-    assert all("diffusion solve not converged" in line and "after 2 sweeps" in line for line in lines)
+    assert all("diffusion solve not converged" in line and "sweep equivalents (" in line for line in lines)
     assert sorted(p.name for p in out.iterdir()) == ["frame_0000", "frame_0001"]
     second = json.loads((out / "frame_0001" / "render.json").read_text())
     assert second["timings"]["diffusion_ms"] is None and second["stats"]["changed"] == "camera"  # kept, not solved

@@ -48,12 +48,14 @@ def _gpu_solve(scene, **params):
 
 @pytest.mark.parametrize("g, albedo", [(0.0, 0.95), (0.8, 0.95), (0.8, 0.8)])
 def test_gpu_solve_agrees_with_the_cpu_solvers(g, albedo):
-    # with g the solve carries the first moment S1 and the flux F the view's P1 term reads; at albedo 0.8 a thin
-    # lit cell's D flips at every refresh and both solves damp it (diffusion.stalled)
+    # the red-black sweeps on the GPU and in numpy (the multigrid solve's own: tests/test_multigrid_gl.py); with g
+    # the solve carries the first moment S1 and the flux F the view's P1 term reads; at albedo 0.8 a thin lit
+    # cell's D flips at every refresh and both solves damp it (diffusion.stalled)
     scene = _sphere(albedo=albedo, **({"phase": "hg", "hg_g": g} if g else {}))
-    phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4)
+    phi, flux, stats = _gpu_solve(scene, diffusion_tolerance=1e-4, diffusion_solver="sweeps")
     assert stats["diffusion_converged"]
-    grid, cpu_sweeps, cpu_flux, sols = dt.solve_scene(scene, _defaults(diffusion_tolerance=1e-4), reference=False)
+    grid, cpu_sweeps, cpu_flux, sols = dt.solve_scene(scene, _defaults(diffusion_tolerance=1e-4,
+                                                                       diffusion_solver="sweeps"), reference=False)
     assert stats["diffusion_damped"] == sols[0].damped == (albedo == 0.8)
     _, exact, exact_flux, exact_solutions = dt.solve_scene(scene, _defaults())
     assert all(s.converged for s in exact_solutions)
@@ -121,14 +123,12 @@ def test_each_method_adds_the_view_integral_of_the_diffuse_fluence(method, g):
     assert np.linalg.norm(term - expected) / np.linalg.norm(expected) < 0.02
     assert np.array_equal(with_term.transmittance, without.transmittance)
     assert with_term.timings["diffusion_ms"] > 0 and with_term.stats["diffusion_converged"]
-    # with g = 0.8 a thin lit cell's D flips at every refresh (tests/test_diffusion.py's sphere): the GPU damps too
-    assert with_term.stats["diffusion_damped"] == bool(g)
     assert without.timings["diffusion_ms"] is None
 
 
 def test_a_solve_out_of_sweeps_is_reported():
-    r = render(get_method("svs"), _sphere(), {"scattering": "diffusion", "diffusion_max_sweeps": 10,
-                                               "diffusion_refresh": 5}, warmup=0, frames=1)
+    r = render(get_method("svs"), _sphere(), {"scattering": "diffusion", "diffusion_solver": "sweeps",
+                                               "diffusion_max_sweeps": 10, "diffusion_refresh": 5}, warmup=0, frames=1)
     assert r.stats["diffusion_sweeps"] == 10
     assert not r.stats["diffusion_converged"] and np.isfinite(r.stats["diffusion_residual"])
 

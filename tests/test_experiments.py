@@ -430,7 +430,7 @@ def test_check_fails_a_case_whose_method_reports_a_problem(tmp_path):
                     'max = 100.0  # measured: no matter, the solve stops on its budget\n')
     (row,) = run_check(path, verbose=False).to_dict("records")
     assert row["result"] == "PROBLEM" and row["value"] < 100.0, row
-    assert "diffusion solve not converged" in row["problems"] and "after 2 sweeps" in row["problems"]
+    assert "diffusion solve not converged" in row["problems"] and "sweep equivalents (" in row["problems"]
     assert main(["check", "--thresholds", str(path)]) == 1
 
 
@@ -564,7 +564,7 @@ def test_a_row_with_an_unconverged_solve_fails_every_verdict(tmp_path, cache):
     exp = Experiment(title="t", cells=lambda quick: cells, report=lambda table, out, quick: [])
     (line,) = problems(exp, table)
     assert line.startswith("svs (scattering=diffusion, diffusion_max_sweeps=2) on homogeneous_box")
-    assert "diffusion solve not converged: residual" in line and "after 2 sweeps" in line
+    assert "diffusion solve not converged: residual" in line and "sweep equivalents (" in line
     assert problems(dataclasses.replace(exp, verdict=lambda table: []), table) == [line]  # its own verdict too
     assert problems(exp, table.assign(expected_problems=True)) == []  # a cell may say it expects one
     assert report.row_problems(table) == [line]  # what `cloudbench sweep` fails on
