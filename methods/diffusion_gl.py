@@ -64,8 +64,10 @@ class DiffusionSolve:
     """The solve of one render: its textures, programs and statistics (`method` is a GLMethod after
     `setup_gl`, which owns and accounts every object made here)."""
 
-    def __init__(self, method, grid: dm.SolveGrid):
+    def __init__(self, method, grid: dm.SolveGrid, warm: bool = False):
+        """`warm`: the fluence image is the previous frame's (a sequence's: `Diffusion.setup`), the solve's start."""
         self.m, self.grid, p = method, grid, method.p
+        self.warm = warm
         self.stats: dict = {}
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
@@ -75,7 +77,8 @@ class DiffusionSolve:
         self.textures = {}
         self.p1 = anisotropic(method.scene)
         for name in texture_names(method.scene):
-            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"), initial=zeros)
+            initial = None if warm and name == "diffusion_fluence" else zeros
+            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"), initial=initial)
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]
@@ -100,6 +103,13 @@ class DiffusionSolve:
             from .multigrid_gl import MultigridGL
 
             self.multigrid = MultigridGL(self)
+
+    def owned_objects(self) -> dict:
+        """Every GL object of the solve by name: its textures, and the multigrid solve's images and buffer."""
+        return {**self.textures, **(self.multigrid.images if self.multigrid is not None else {})}
+
+    def all_programs(self) -> list:
+        return [*self.programs.values(), *(self.multigrid.programs.values() if self.multigrid is not None else ())]
 
     def view_uniforms(self) -> dict:
         out = {"u_diffusion": DIFFUSION_UNIT, "u_diffusion_lo": self.grid.lo, "u_diffusion_size": self.grid.size}
@@ -134,7 +144,7 @@ class DiffusionSolve:
             self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
         self._run("medium")
         if self.multigrid is not None:
-            result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"])
+            result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"], initial=self.warm)
             self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
             # the fine level's red-black sweeps: one a cycle (a grid too small to coarsen: COARSEST_SWEEPS)
             self._finish(result["residual"], result["refreshes"], result["damped"], sweeps=result["fine_sweeps"],
@@ -184,6 +194,7 @@ class DiffusionSolve:
         finite = bool(math.isfinite(residual) and np.isfinite(fluence).all()
                       and (self.flux is None or np.isfinite(self.flux).all()))
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_solver": p["diffusion_solver"],
+                      "diffusion_warm": self.warm,
                       "diffusion_sweeps": counts["sweeps"], "diffusion_cycles": counts["cycles"],
                       "diffusion_sweep_equivalents": float(counts["sweep_equivalents"]),
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual, "diffusion_damped": damped,
@@ -194,11 +205,17 @@ class DiffusionSolve:
             self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
 
 
+def same_grid(a: dm.SolveGrid, b: dm.SolveGrid) -> bool:
+    """Whether two solve grids are the same cells: a fluence on one is a start on the other."""
+    return a.dims == b.dims and np.array_equal(a.lo, b.lo) and np.array_equal(a.cell, b.cell)
+
+
 # The fluence is a function of the sun, the density and the medium: a frame that changes none keeps the solve.
 CACHES = {"diffusion": ("sun", "volume", "medium")}
 # What a result row holds of the solve under its own names (the rest of its stats are stat_NAME columns)
 COLUMNS = ("diffusion_sweeps", "diffusion_sweep_equivalents", "diffusion_cycles", "diffusion_refreshes",
-           "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes", "diffusion_ms")
+           "diffusion_warm", "diffusion_residual", "diffusion_converged", "diffusion_damped", "diffusion_bytes",
+           "diffusion_ms")
 
 
 class Diffusion:
@@ -231,8 +248,14 @@ class Diffusion:
         return name == "diffusion" and self.solve is not None
 
     def keep(self, valid) -> dict:
-        """What an update hands the next set-up: the solve, where nothing it depends on changed."""
-        return {"diffusion": self.solve} if "diffusion" in valid and self.solve is not None else {}
+        """What an update hands the next set-up: the solve, where nothing it depends on changed; else, from a
+        converged solve, its grid, for a warm start from its fluence (`setup`)."""
+        if self.solve is None:
+            return {}
+        if "diffusion" in valid:
+            return {"diffusion": self.solve}
+        st = self.solve.stats
+        return {"diffusion_start": self.solve.grid} if st["diffusion_converged"] and st["diffusion_finite"] else {}
 
     def unchanged(self) -> None:
         """A frame whose scene did not change: it solves nothing, and reports no solve time."""
@@ -249,11 +272,16 @@ class Diffusion:
         if kept is not None:  # an update that left the sun, density and medium as they were: the same fluence
             self.solve = kept
             kept.m = m
-            for name, tex in kept.textures.items():
+            for name, tex in kept.owned_objects().items():
                 m.adopt(name, tex)
-            m.adopt_programs(kept.programs.values())
+            m.adopt_programs(kept.all_programs())
             return
-        solve = DiffusionSolve(m, grid)
+        # a sequence frame whose sun, density or medium changed: from the last frame's fluence where it was solved
+        # on the same grid and converged (its image is handed over, same size: methods/gl_method.py's update)
+        start = m.carried.get("kept", {}).get("diffusion_start")
+        warm = bool(m.p["diffusion_warm_start"] and start is not None and same_grid(start, grid)
+                    and "diffusion_fluence" in m.carried.get("resources", {}))
+        solve = DiffusionSolve(m, grid, warm)
         self.ms = m.timed_build(solve.solve)
         self.solve = solve  # after the solve's own programs compiled: they do not read the fluence
         st = solve.stats
@@ -269,8 +297,7 @@ class Diffusion:
     def stats(self) -> dict:
         if self.solve is None:
             return {}
-        return {**self.solve.stats, "diffusion_bytes": sum(self.m.memory.get(n, 0)
-                                                           for n in texture_names(self.m.scene))}
+        return {**self.solve.stats, "diffusion_bytes": sum(self.m.memory.get(n, 0) for n in self.solve.owned_objects())}
 
     def timings(self) -> dict:
         return {"diffusion_ms": self.ms}

@@ -11,9 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from cloudbench.method import render
+from cloudbench.method import render, render_sequence
 from cloudbench.methods import diffusion as dm
 from cloudbench.methods import diffusion_gl as dg
+from cloudbench.methods import gl
 from cloudbench.methods import multigrid as mg
 from cloudbench.methods import multigrid_gl as mgl
 from cloudbench.plugins import get_method
@@ -124,3 +125,29 @@ def test_a_multigrid_solve_out_of_budget_is_reported():
     assert 10 <= st["diffusion_sweep_equivalents"] < 40
     (problem,) = [line for line in st["problems"] if "not converged" in line]
     assert "sweep equivalents" in problem and "diffusion_solver multigrid" in problem
+
+
+@pytest.mark.parametrize("solver", dm.SOLVERS)
+def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver):
+    # the sun turns 3 degrees a frame over a sphere, whose grid stays: frames 1 and 2 start from the fluence before
+    # (no nested problems for the multigrid solve), each to the same tolerance as its cold solve in a fresh render,
+    # for less work (measured at 1e-4: multigrid 97 against 179 sweep equivalents, 0.54 of cold; the sweeps 266
+    # against 750, 0.35)
+    suns = [(math.sin(a), 0.0, math.cos(a)) for a in np.radians([20.0, 23.0, 26.0])]
+    scenes = [_sphere(n=32, sun=sun) for sun in suns]
+    params = {"scattering": "diffusion", "diffusion_solver": solver, "diffusion_tolerance": 1e-4}
+    with gl.sharing():
+        sequence = render_sequence(get_method("svs"), scenes, params, warmup=0, frames=1)
+        fresh = [render(get_method("svs"), scene, params, warmup=0, frames=1) for scene in scenes]
+        cold = render_sequence(get_method("svs"), scenes, {**params, "diffusion_warm_start": False}, warmup=0,
+                               frames=1)
+    assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True]
+    assert not any(r.stats["diffusion_warm"] for r in cold)
+    work = [r.stats["diffusion_sweep_equivalents"] for r in sequence]
+    for i in (1, 2):
+        assert sequence[i].stats["diffusion_converged"]
+        assert work[i] < 0.65 * fresh[i].stats["diffusion_sweep_equivalents"]
+        # the same fixed point to about the tolerance: the two images' solves each within 1e-4 of it
+        a, b = sequence[i].radiance, fresh[i].radiance
+        assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-4
+        assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render

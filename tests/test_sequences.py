@@ -36,7 +36,9 @@ MOVING = ("camera.position = [0.3, -4.0, 0.45]\nsun.direction = [0.4, -0.3, 0.87
 ORBIT = ("camera.position = [0.3, -4.0, 0.45]", "camera.position = [2.5, -3.0, 0.6]")
 
 # every GL method, and each cache a frame can keep or rebuild: BR's shadow volume, the ray marcher's light volume,
-# the diffusion solve, the spread buffer's plan (svs with spreading octaves)
+# the diffusion solve (cold in every frame: a warm start, from the frame before's fluence, is another solve to the same
+# tolerance, not the fresh render's bits: tests/test_multigrid_gl.py), the spread buffer's plan (svs with spreading
+# octaves)
 CONFIGS = [
     ("svs", {"slices": 32}),
     ("half_angle", {"slices": 32}),
@@ -46,7 +48,7 @@ CONFIGS = [
     ("raymarch", {"steps": 32, "shadow": "volume", "cache_shadow_volume": True}),
     ("raymarch", {"steps": 32, "skip": "occupancy", "skip_cell": 4}),
     ("raymarch", {"steps": 32, "shadow": "volume", "cache_shadow_volume": True, "skip": "occupancy", "skip_cell": 4}),
-    ("svs", {"slices": 32, "scattering": "diffusion", "diffusion_cell": 4}),
+    ("svs", {"slices": 32, "scattering": "diffusion", "diffusion_cell": 4, "diffusion_warm_start": False}),
     ("svs", {"slices": 32, "scattering": "octaves", "octave_spread": 2.0}),
 ]
 
