@@ -1,7 +1,8 @@
 """Clouds that move (docs/design.md §16): four sequences of the cumulus, every real-time method, the cached
 variants, which pay their rebuilds in the frames whose sun or cloud changed, and the ray marcher amortised over
 frames (a quarter or a sixteenth of its pixels marched each frame, the rest reprojected: §9), each frame scored
-against the quadrature of that frame.
+against the quadrature of that frame; and grid diffusion's multiple scattering on the sun sweep and the evolving
+cloud, each frame's solve warm-started against cold (`diffusion_table`).
 
 - `orbit`: the camera circles the cloud under a fixed sun, through the SVS case switch (v . l = 0, where svs and
   half_angle turn their compositing order around). At 15 degrees a frame its largest jump is the slicing
@@ -133,6 +134,20 @@ def variants() -> list[tuple[str, dict]]:
     return out
 
 
+# Multiple scattering in motion: grid diffusion (docs/design.md §14) on the sequences whose sun or cloud changes
+# every frame, each frame's solve warm-started from the frame before's fluence and, beside it, cold (from zero,
+# the multigrid solve's nested problems first), so that `diffusion_table` can pair them frame by frame
+DIFFUSION_METHODS = ("svs", "behrens_ratering", "raymarch")
+DIFFUSION_SEQUENCES = ("sun_sweep", "evolving")
+
+
+def diffusion_variants(quick: bool) -> list[tuple[str, dict]]:
+    """Each DIFFUSION_METHODS method with scattering = diffusion, warm-started and cold; the quick run solves on
+    cells of 4 voxels (CI's budget, as the multiple_scattering experiment's)."""
+    base = {"scattering": "diffusion", **({"diffusion_cell": 4} if quick else {})}
+    return [(m, {**base, **warm}) for m in DIFFUSION_METHODS for warm in ({}, {"diffusion_warm_start": False})]
+
+
 # Mitsuba (single scattering, its default) at quick size in both runs: the ground truth of every frame, beside
 # the quadrature that scores the real-time methods. Its own noise floor comes with every frame (estimate_noise:
 # a second estimate from four quarter-spp seeds), so its difference from the quadrature reads against it.
@@ -173,6 +188,9 @@ def cells(quick: bool) -> list[Cell]:
     out = [Cell.make(SCENE, method, params, (f"camera.resolution=[{n},{n}]", *volume, *over), {"sequence": name},
                      reference=quadrature(quick))
            for name, over in sequences(quick).items() for method, params in variants()]
+    out += [Cell.make(SCENE, method, params, (f"camera.resolution=[{n},{n}]", *volume, *sequences(quick)[name]),
+                      {"sequence": name}, reference=quadrature(quick))
+            for name in DIFFUSION_SEQUENCES for method, params in diffusion_variants(quick)]
     out += [Cell.make(SCENE, "mitsuba", {"spp": MITSUBA_SPP[quick], "estimate_noise": True},
                       (f"camera.resolution=[{q},{q}]", *volume, *over), {"sequence": name}, reference=BOX_QUADRATURE)
             for name, over in sequences(quick).items()]
@@ -180,8 +198,54 @@ def cells(quick: bool) -> list[Cell]:
 
 
 def realtime(t):
-    """The rows of the real-time methods (every variant but the path tracer's)."""
-    return t[t["method"] != "mitsuba"]
+    """The rows of the real-time methods' single scattering, which the quadrature scores (every variant but the
+    path tracer's and the diffusion variants', whose own table is `diffusion_table`)."""
+    return t[(t["method"] != "mitsuba") & ~diffusion_rows(t)]
+
+
+def diffusion_rows(t):
+    return t["param_scattering"].eq("diffusion") if "param_scattering" in t else t["method"].ne(t["method"])
+
+
+def diffusion_table(t, out) -> list[dict]:
+    """Per sequence and method, the warm-started diffusion variant against its cold twin over the frames after the
+    first (frame 0 is cold in both): the means of each one's solve (diffusion_ms), work (fine-grid sweep
+    equivalents) and update_ms, their ratios, and what the warm start does to the images, with the cold frames
+    as the reference: the largest per-frame rel-L2 between the two and the warm series' temporal error against
+    the cold one's (cloudbench.runner.temporal_errors, from the saved renders; NaN where they are not here)."""
+    from cloudbench.metrics import temporal_errors
+
+    d = t[diffusion_rows(t)]
+    rows = []
+    for (name, method), g in d.groupby(["sequence", "method"], sort=True):
+        warm_on = g["param_diffusion_warm_start"].astype(bool) if "param_diffusion_warm_start" in g else True
+        warm, cold = g[warm_on].sort_values("frame"), g[~warm_on].sort_values("frame")
+        if not len(warm) or not len(cold):
+            continue
+        later = [x[x["frame"] > 0] for x in (warm, cold)]
+        means = [{k: float(x[k].mean()) for k in ("diffusion_ms", "diffusion_sweep_equivalents", "update_ms")}
+                 for x in later]
+        images = []
+        for x in (warm, cold):
+            paths = [out / "renders" / str(r["cell_key"]) / f"frame_{int(r['frame']):04d}" / "radiance.npy"
+                     for _, r in x.iterrows()]
+            images.append([np.load(p) for p in paths] if all(p.exists() for p in paths) else None)
+        difference = temporal = math.nan
+        if images[0] is not None and images[1] is not None and len(images[0]) == len(images[1]):
+            difference = max(float(np.linalg.norm(a - b) / np.linalg.norm(b)) for a, b in zip(*images))
+            temporal = float(temporal_errors(images[0], images[1])["temporal_error"])
+        rows.append({"sequence": name, "method": method, "frames": len(warm),
+                     "warm frames": int(warm["diffusion_warm"].fillna(False).astype(bool).sum()),
+                     "cold ms": means[1]["diffusion_ms"], "warm ms": means[0]["diffusion_ms"],
+                     "ms, warm / cold": means[0]["diffusion_ms"] / means[1]["diffusion_ms"],
+                     "cold work": means[1]["diffusion_sweep_equivalents"],
+                     "warm work": means[0]["diffusion_sweep_equivalents"],
+                     "work, warm / cold": means[0]["diffusion_sweep_equivalents"]
+                     / means[1]["diffusion_sweep_equivalents"],
+                     "cold update_ms": means[1]["update_ms"], "warm update_ms": means[0]["update_ms"],
+                     "largest rel-L2, warm vs cold": difference, "temporal error, warm vs cold": temporal,
+                     "all converged": bool(g["diffusion_converged"].fillna(False).astype(bool).all())})
+    return rows
 
 
 def mitsuba_agreement(t) -> list[dict]:
@@ -380,7 +444,7 @@ def report(table, out, quick):
     t = ok_rows(table)
     lines = []
     for name in sequences(quick):
-        s = t[t["sequence"] == name]
+        s = t[(t["sequence"] == name) & ~diffusion_rows(t)]  # what the quadrature scores, and the path tracer
 
         def draw(fig, ax, s=s, name=name):
             for variant, g in s.groupby("variant"):
@@ -458,6 +522,22 @@ def report(table, out, quick):
               "Mean error per frame against mean frame cost, per sequence: every variant, the ray marcher's full "
               "and amortised frames joined (each amortised frame marches a quarter or a sixteenth of the pixels "
               "and reprojects the rest).", ""]
+    warm = diffusion_table(t, out)
+    if warm:
+        w = pd.DataFrame(warm)
+        lines += ["Multiple scattering in motion: grid diffusion (docs/design.md §14, the multigrid solve) on the "
+                  "sequences whose sun or cloud changes every frame, each frame's solve warm-started from the frame "
+                  "before's fluence against the same variant cold, over the frames after the first (frame 0 is cold "
+                  "in both): the solve's time (`diffusion_ms`, inside `update_ms`), its work in fine-grid sweep "
+                  "equivalents, and what the warm start does to the images, the cold frames the reference (the "
+                  "largest per-frame rel-L2 between the two, and the warm series' temporal error against the cold "
+                  "one's). A frame solved on another grid than the frame before's (the evolving cloud's occupied "
+                  "box can grow) starts cold: `warm frames` counts those that did not. Their error against the "
+                  "truth is not here: the frames' reference is single scattering's quadrature, and Mitsuba's "
+                  "multiple scattering of every frame is not rendered.", "", markdown(w, floatfmt=".3g"), "",
+                  f"- warm over cold, the solve's time: {w['ms, warm / cold'].min():.2f} to "
+                  f"{w['ms, warm / cold'].max():.2f}; its work: {w['work, warm / cold'].min():.2f} to "
+                  f"{w['work, warm / cold'].max():.2f}.", ""]
     paid = cache_payment(t)
     if paid:
         lines += ["On the sun sweep (frames after the first, medians): a cached variant rebuilds its cache in the "

@@ -86,6 +86,9 @@ def octave_label(params: dict) -> str:
         defaults = {p.name: p.default for p in diffusion.DIFFUSION_PARAMS}
         changed = [f"{k.removeprefix('diffusion_')} {params[k]}" for k in ("diffusion_limiter", "diffusion_cell")
                    if k in params and params[k] != defaults[k]]
+        changed += [params["diffusion_solver"]] if params.get("diffusion_solver", defaults["diffusion_solver"]) != \
+            defaults["diffusion_solver"] else []
+        changed += ["cold"] if not params.get("diffusion_warm_start", True) else []  # a sequence's frames from zero
         return " + diffusion" + (f" ({', '.join(changed)})" if changed else "")
     if mode != "octaves":
         return ""

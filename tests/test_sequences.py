@@ -358,6 +358,39 @@ def test_the_amortisation_table_takes_median_costs_and_mean_errors_after_the_fir
     assert (r["full_mean_rel_l2"], r["temporal_error"], r["full_temporal_error"]) == (0.01, 0.2, 0.002)
 
 
+def test_the_diffusion_table_pairs_each_warm_series_with_its_cold_twin_after_the_first_frame(tmp_path):
+    """`diffusion_table` on rows and renders written here: frame 0 (cold in both) is left out of the means; the
+    images' difference and temporal error take the cold frames as the reference; the single-scattering tables
+    (`realtime`) leave the diffusion rows out."""
+    from cloudbench.experiments import animation
+
+    rng = np.random.default_rng(0)
+    cold_images = [rng.uniform(0.5, 1.0, (4, 4, 3)) for _ in range(3)]
+    warm_images = [cold_images[0], cold_images[1] * 1.01, cold_images[2]]  # frame 1 1% brighter
+    rows = []
+    for warm, images, ms, work in ((True, warm_images, [900.0, 30.0, 50.0], [140.0, 60.0, 80.0]),
+                                   (False, cold_images, [900.0, 100.0, 100.0], [140.0, 140.0, 140.0])):
+        key = f"cell-{warm}"
+        for f in range(3):
+            folder = tmp_path / "renders" / key / f"frame_{f:04d}"
+            folder.mkdir(parents=True)
+            np.save(folder / "radiance.npy", images[f])
+            rows.append({"sequence": "sun_sweep", "method": "svs", "variant": "svs + diffusion", "frame": f,
+                         "cell_key": key, "param_scattering": "diffusion", "param_diffusion_warm_start": warm,
+                         "diffusion_warm": warm and f > 0, "diffusion_converged": True, "diffusion_ms": ms[f],
+                         "diffusion_sweep_equivalents": work[f], "update_ms": ms[f] + 5.0, "rel_l2": 0.5})
+    rows.append({"sequence": "sun_sweep", "method": "svs", "variant": "svs", "frame": 0, "param_scattering": "single",
+                 "rel_l2": 0.01})
+    t = pd.DataFrame(rows)
+    assert list(animation.realtime(t)["variant"]) == ["svs"]
+    (r,) = animation.diffusion_table(t, tmp_path)
+    assert (r["frames"], r["warm frames"]) == (3, 2)
+    assert r["ms, warm / cold"] == pytest.approx(40.0 / 100.0) and r["work, warm / cold"] == pytest.approx(0.5)
+    assert r["warm update_ms"] == pytest.approx(45.0) and r["cold update_ms"] == pytest.approx(105.0)
+    assert r["largest rel-L2, warm vs cold"] == pytest.approx(0.01)
+    assert r["temporal error, warm vs cold"] > 0.005  # frame 1's step up and frame 2's back, against none
+
+
 def test_the_popping_gates_orbit_switches_case_at_the_frame_it_gates():
     """The `*-switch-popping` gates (experiments/thresholds.toml) are the experiment's orbit 0.05 degrees a frame
     around v . l = 0 (`animation.switch_orbit`), and v . l changes sign once, into the frame their `at_frame`
