@@ -142,10 +142,12 @@ DIFFUSION_SEQUENCES = ("sun_sweep", "evolving")
 
 
 def diffusion_variants(quick: bool) -> list[tuple[str, dict]]:
-    """Each DIFFUSION_METHODS method with scattering = diffusion, warm-started and cold; the quick run solves on
-    cells of 4 voxels (CI's budget, as the multiple_scattering experiment's)."""
+    """Each DIFFUSION_METHODS method with scattering = diffusion, warm-started and cold; the quick run (CI's budget)
+    svs alone, solving on cells of 4 voxels as the multiple_scattering experiment's (the solve is the same code in
+    every GL method)."""
     base = {"scattering": "diffusion", **({"diffusion_cell": 4} if quick else {})}
-    return [(m, {**base, **warm}) for m in DIFFUSION_METHODS for warm in ({}, {"diffusion_warm_start": False})]
+    methods = DIFFUSION_METHODS[:1] if quick else DIFFUSION_METHODS
+    return [(m, {**base, **warm}) for m in methods for warm in ({}, {"diffusion_warm_start": False})]
 
 
 # Mitsuba (single scattering, its default) at quick size in both runs: the ground truth of every frame, beside
