@@ -61,8 +61,8 @@ DIFFUSION_PARAMS = (
           "(methods/multigrid.py), sweeps = red-black over-relaxation, the baseline", choices=SOLVERS,
           applies=_APPLIES),
     Param("diffusion_warm_start", bool, True, "diffusion, in a sequence: a frame whose sun, density or medium "
-          "changed starts its solve from the previous frame's fluence (on the same grid, converged), instead of "
-          "from zero (multigrid: instead of its nested coarser problems)", applies=_APPLIES),
+          "changed starts its solve from the previous frame's converged fluence (resampled onto its grid), instead "
+          "of from zero (multigrid: instead of its nested coarser problems)", applies=_APPLIES),
     Param("diffusion_max_sweeps", int, 4000, "diffusion: work budget in fine-grid sweep equivalents (the sweeps' "
           "count is their sweeps); a solve that does not reach the tolerance within it is reported "
           "(diffusion_converged = false, a problem of the render: exit 1), not hidden", lo=1, hi=1_000_000,

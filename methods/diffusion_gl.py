@@ -64,10 +64,12 @@ class DiffusionSolve:
     """The solve of one render: its textures, programs and statistics (`method` is a GLMethod after
     `setup_gl`, which owns and accounts every object made here)."""
 
-    def __init__(self, method, grid: dm.SolveGrid, warm: bool = False):
-        """`warm`: the fluence image is the previous frame's (a sequence's: `Diffusion.setup`), the solve's start."""
+    def __init__(self, method, grid: dm.SolveGrid, start: tuple | None = None):
+        """`start`: (grid, fluence [x, y, z, rgb]) of the frame before (a sequence's: `Diffusion.setup`), the solve's
+        start, resampled onto this grid."""
         self.m, self.grid, p = method, grid, method.p
-        self.warm = warm
+        self.start = start
+        self.warm = start is not None
         self.stats: dict = {}
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
@@ -77,8 +79,7 @@ class DiffusionSolve:
         self.textures = {}
         self.p1 = anisotropic(method.scene)
         for name in texture_names(method.scene):
-            initial = None if warm and name == "diffusion_fluence" else zeros
-            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"), initial=initial)
+            tex = method.allocate(name, lambda: ctx.texture3d(dims, 4, data=zeros, dtype="f4"), initial=zeros)
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]
@@ -143,6 +144,8 @@ class DiffusionSolve:
         for name in texture_names(self.m.scene):
             self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
         self._run("medium")
+        if self.start is not None:  # timed with the solve: what a warm start costs besides its cycles
+            self.textures["diffusion_fluence"].write(_resampled(*self.start, self.grid))
         if self.multigrid is not None:
             result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"], initial=self.warm)
             self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
@@ -205,9 +208,18 @@ class DiffusionSolve:
             self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
 
 
-def same_grid(a: dm.SolveGrid, b: dm.SolveGrid) -> bool:
-    """Whether two solve grids are the same cells: a fluence on one is a start on the other."""
-    return a.dims == b.dims and np.array_equal(a.lo, b.lo) and np.array_equal(a.cell, b.cell)
+def _resampled(grid: dm.SolveGrid, phi: np.ndarray, onto: dm.SolveGrid) -> bytes:
+    """A fluence [x, y, z, rgb] on `grid` at the cell centres of `onto`, trilinear (clamped to the edge cells: what
+    lies beyond the old grid is vacuum padding), as the bytes of an rgba32f image (x fastest). On the same grid it
+    is the fluence itself."""
+    from .diffusion_tools import fluence_at
+
+    axes = [onto.lo[a] + (np.arange(n) + 0.5) * onto.cell[a] for a, n in enumerate(onto.dims)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    values = fluence_at(grid, np.asarray(phi, np.float64), centres)
+    out = np.zeros(onto.dims + (4,), np.float32)
+    out[..., :3] = np.maximum(values, 0.0)
+    return np.ascontiguousarray(out.transpose(2, 1, 0, 3)).tobytes()
 
 
 # The fluence is a function of the sun, the density and the medium: a frame that changes none keeps the solve.
@@ -255,7 +267,8 @@ class Diffusion:
         if "diffusion" in valid:
             return {"diffusion": self.solve}
         st = self.solve.stats
-        return {"diffusion_start": self.solve.grid} if st["diffusion_converged"] and st["diffusion_finite"] else {}
+        converged = st["diffusion_converged"] and st["diffusion_finite"]
+        return {"diffusion_start": (self.solve.grid, self.solve.fluence)} if converged else {}
 
     def unchanged(self) -> None:
         """A frame whose scene did not change: it solves nothing, and reports no solve time."""
@@ -276,12 +289,10 @@ class Diffusion:
                 m.adopt(name, tex)
             m.adopt_programs(kept.all_programs())
             return
-        # a sequence frame whose sun, density or medium changed: from the last frame's fluence where it was solved
-        # on the same grid and converged (its image is handed over, same size: methods/gl_method.py's update)
-        start = m.carried.get("kept", {}).get("diffusion_start")
-        warm = bool(m.p["diffusion_warm_start"] and start is not None and same_grid(start, grid)
-                    and "diffusion_fluence" in m.carried.get("resources", {}))
-        solve = DiffusionSolve(m, grid, warm)
+        # a sequence frame whose sun, density or medium changed: from the last frame's fluence where that solve
+        # converged, resampled onto this frame's grid (an evolving cloud's occupied box, and the grid with it, moves)
+        start = m.carried.get("kept", {}).get("diffusion_start") if m.p["diffusion_warm_start"] else None
+        solve = DiffusionSolve(m, grid, start)
         self.ms = m.timed_build(solve.solve)
         self.solve = solve  # after the solve's own programs compiled: they do not read the fluence
         st = solve.stats

@@ -19,6 +19,7 @@ from cloudbench.methods import multigrid as mg
 from cloudbench.methods import multigrid_gl as mgl
 from cloudbench.plugins import get_method
 
+from .conftest import make_scene
 from .test_diffusion_gl import _defaults, _gpu_solve, _sphere
 
 
@@ -151,3 +152,25 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
         a, b = sequence[i].radiance, fresh[i].radiance
         assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-4
         assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render
+
+
+def test_a_frame_on_another_grid_starts_from_the_frame_befores_fluence_resampled():
+    # a growing sphere (radius 0.3, 0.34, 0.38): its occupied box, and the solve grid with it, grows every frame
+    # (19^3, 20^3, 21^3 cells from other corners), and the fluence of the frame before is resampled onto the new
+    # cells (measured: 140 against 196 sweep equivalents cold, 0.71; 137 against 202, 0.68)
+    x = (np.arange(32) + 0.5) / 32 - 0.5
+    r = np.sqrt(x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2)
+    scenes = [make_scene(np.clip((radius - r) / 0.1, 0.0, 1.0).astype(np.float32), extinction=20.0, albedo=0.95,
+                         sun=(0.3, -0.2, 0.93), irradiance=2.0, resolution=(32, 32)) for radius in (0.3, 0.34, 0.38)]
+    params = {"scattering": "diffusion", "diffusion_tolerance": 1e-4}
+    with gl.sharing():
+        sequence = render_sequence(get_method("svs"), scenes, params, warmup=0, frames=1)
+        fresh = [render(get_method("svs"), scene, params, warmup=0, frames=1) for scene in scenes]
+    grids = [dm.solve_grid(scene, 2, 4) for scene in scenes]
+    assert not np.array_equal(grids[0].lo, grids[1].lo) and not np.array_equal(grids[1].lo, grids[2].lo)
+    assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True]
+    for i in (1, 2):
+        assert sequence[i].stats["diffusion_converged"]
+        assert sequence[i].stats["diffusion_sweep_equivalents"] < 0.8 * fresh[i].stats["diffusion_sweep_equivalents"]
+        a, b = sequence[i].radiance, fresh[i].radiance
+        assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-4
