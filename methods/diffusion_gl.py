@@ -248,7 +248,8 @@ class Diffusion:
         return grid_for(self.m.scene, self.m.p) if self.active else None
 
     def planned_textures(self) -> dict:
-        return planned_textures(self.m.scene, self.grid(), self.m.p["diffusion_solver"])
+        grid = self.grid()  # None where inactive: a GL method without the light model's parameters has no solver
+        return {} if grid is None else planned_textures(self.m.scene, grid, self.m.p["diffusion_solver"])
 
     def defines(self) -> dict:
         return {"DIFFUSION": self.solve is not None, "DIFFUSION_P1": self.solve is not None and self.solve.p1}

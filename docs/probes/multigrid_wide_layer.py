@@ -1,0 +1,28 @@
+"""The GPU multigrid solve on a layer about 700 solve cells across (issue 32): the stratus deck of the suite at
+1400 x 1400 x 16 voxels (cells of 2 voxels: 708 x 708 x 16 with the padding), HG g = 0.8, at albedo 0.99 and 1,
+svs at its defaults (the multigrid solve, its default budget of 4000 sweep equivalents; a memory budget of 4 GiB,
+as its images take 2.6), at a small image (the solve is what is measured). Prints each solve's convergence, work,
+refreshes and diffusion_ms. Usage: PYTHONPATH=. .venv/bin/python docs/probes/multigrid_wide_layer.py [ALBEDO ...]
+[--solver sweeps]"""
+
+import sys
+import time
+
+from cloudbench.method import render
+from cloudbench.plugins import get_method
+from cloudbench.scene import load_scene
+
+args = [a for a in sys.argv[1:] if not a.startswith("--")]
+solver = "sweeps" if "--solver" in sys.argv and sys.argv[-1] == "sweeps" else "multigrid"
+for albedo in [float(a) for a in args if a != "sweeps"] or [0.99, 1.0]:
+    scene = load_scene("suite_stratus", ["volume.resolution=[1400,1400,16]", f"medium.albedo={albedo}",
+                                         "medium.phase=\"hg\"", "medium.hg_g=0.8", "camera.resolution=[32,32]"])
+    t = time.perf_counter()
+    params = {"scattering": "diffusion", "diffusion_solver": solver, "memory_budget_mb": 4096}
+    r = render(get_method("svs"), scene, params, warmup=0, frames=1)
+    st = r.stats
+    print(f"albedo {albedo:g}, {solver}: grid {st['diffusion_grid']}, converged {st['diffusion_converged']}, residual "
+          f"{st['diffusion_residual']:.2e}, {st['diffusion_sweep_equivalents']:.0f} sweep equivalents, "
+          f"{st['diffusion_refreshes']} refreshes, {st['diffusion_cycles']} V-cycles, diffusion_ms "
+          f"{r.timings['diffusion_ms']:.0f}, frame_ms {r.timings['frame_ms']:.0f} (the render "
+          f"{time.perf_counter() - t:.0f} s)", flush=True)
