@@ -697,9 +697,10 @@ def verdict(table) -> list[str]:
     if "diffusion_converged" in solves:
         for _, r in solves[~solves["diffusion_converged"].fillna(True).astype(bool)].iterrows():
             damped = ", damped" if bool(r.get("diffusion_damped")) else ""
+            work = r.get("diffusion_sweep_equivalents", math.nan)  # a table from before the column: its sweeps
+            spent = f"{work:.0f} sweep equivalents" if work == work else f"{r['diffusion_sweeps']:.0f} sweeps"
             problems.append(f"{r['method']} {r['approximation']} on {r['setting']}: the solve did not converge "
-                            f"(residual {r['diffusion_residual']:.3g} after {r['diffusion_sweep_equivalents']:.0f} "
-                            f"sweep equivalents{damped})")
+                            f"(residual {r['diffusion_residual']:.3g} after {spent}{damped})")
     if not _is_quick(table):
         d = _default_rows(t)
         single = d[d["approximation"] == "single"].set_index(["method", "setting"])["rel_l2"]

@@ -187,9 +187,9 @@ def test_listing_the_multiple_scattering_cells_runs_no_calibration(monkeypatch):
     monkeypatch.setattr(ms, "calibrate", no_calibration)
     cells = ms.cells(True)
     fitted = [c for c in cells if dict(c.labels)["fitted_on"]]
-    # 4 settings (quick: A and B, each iso and hg) x (svs, half_angle: 7 approximations, 3 of them fitted;
-    # behrens_ratering, raymarch: single and diffusion in the quick run)
-    assert len(cells) == 72 and len(fitted) == 24 and all(isinstance(c, ms.FittedCell) for c in fitted)
+    # 4 settings (quick: A and B, each iso and hg) x (svs, half_angle: 7 approximations, 3 of them fitted, and svs
+    # the diffusion solve by the sweeps besides; behrens_ratering, raymarch: single and diffusion in the quick run)
+    assert len(cells) == 76 and len(fitted) == 24 and all(isinstance(c, ms.FittedCell) for c in fitted)
     assert {dict(c.labels)["approximation"] for c in cells} >= {"octaves (fitted)", "kniss (fitted)"}
 
     monkeypatch.setattr(ms, "calibrate", lambda phase, quick: calls.append(phase) or CANNED)
