@@ -533,8 +533,9 @@ def report(table, out, quick):
                   "in both): the solve's time (`diffusion_ms`, inside `update_ms`), its work in fine-grid sweep "
                   "equivalents, and what the warm start does to the images, the cold frames the reference (the "
                   "largest per-frame rel-L2 between the two, and the warm series' temporal error against the cold "
-                  "one's). A frame solved on another grid than the frame before's (the evolving cloud's occupied "
-                  "box can grow) starts cold: `warm frames` counts those that did not. Their error against the "
+                  "one's). A frame starts cold where the solve before it did not converge: `warm frames` counts "
+                  "those that did not (a new grid is no reason: the fluence is resampled onto it). Their error "
+                  "against the "
                   "truth is not here: the frames' reference is single scattering's quadrature, and Mitsuba's "
                   "multiple scattering of every frame is not rendered.", "", markdown(w, floatfmt=".3g"), "",
                   f"- warm over cold, the solve's time: {w['ms, warm / cold'].min():.2f} to "

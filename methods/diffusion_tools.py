@@ -104,7 +104,7 @@ def solve_scene(scene, p: dict, reference: bool = True):
     for prob in probs:
         if reference:
             solutions.append(solve_reference(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"]))
-        elif p.get("diffusion_solver", "sweeps") == "multigrid":
+        elif p["diffusion_solver"] == "multigrid":
             from .multigrid import solve_multigrid
 
             solutions.append(solve_multigrid(prob, p["diffusion_limiter"], p["diffusion_sigma_floor"],

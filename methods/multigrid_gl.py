@@ -3,14 +3,18 @@ compute passes of `shaders/diffusion.comp` (STENCIL_FINE to MIX), for `diffusion
 
 The fine level is the solve's own images (medium, fluence, D, residual: methods/diffusion_gl.py), its sweeps the
 red-black sweep at omega = 1; every coarser level is images too (a 27-point stencil, x, b, r). Between refreshes of
-D nothing leaves the GPU but two small readbacks: the residual (the stopping test's, as the sweeps read it) and
-the workgroups' sums of Anderson's dot products, whose 2 x 2 least-squares problem the CPU solves, per channel.
+D nothing leaves the GPU but two readbacks: the residual image (the stopping test's, as the sweeps read it: 16
+bytes a cell) and the runs' sums of Anderson's dot products, whose 2 x 2 least-squares problem the CPU solves,
+per channel.
 The nested problems (the same problem on cells 2 and 4 times as large) have images of their own; their medium
 is the finer one's means and their fluence, prolonged, the finer one's start, both moved through the CPU once
 per level (set-up work of a few small grids, timed with the solve).
 
-Where the three channels differ (a coloured albedo), the GPU decides the steps' halving and the damping once, on
-the worst channel's residual, as the sweeps do; the numpy reference solves each channel apart."""
+The three channels are solved together. Where they differ (a coloured albedo), the GPU decides the steps'
+halving, the damping and whether a nested level's fluence is a usable start once, on the worst channel's
+residual, as the sweeps decide theirs, and a singular mixing problem in one channel makes the plain step in all
+three; the numpy reference solves each distinct albedo apart. A channel with no source is left out of the
+mixing (its steps are 0)."""
 
 from __future__ import annotations
 
@@ -26,8 +30,8 @@ PASSES = {"stencil_fine": 6, "stencil": 7, "restrict_fine": 8, "restrict": 9, "s
           "prolong": 12, "prolong_fine": 13, "coarsest": 14, "save": 15, "mixing_dots": 16, "mix": 17,
           "smooth_small": 18, "zero_level": 19}
 # a level of at most this many cells is smoothed in one workgroup, a barrier between colours, instead of a dispatch
-# a colour, whose overhead is most of a small level's sweep; a larger level (cumulus's 1512 cells) took longer in
-# one workgroup on llvmpipe, whose one core then does the level's work
+# a colour, whose overhead is most of a small level's sweep; a larger level's work is then one core's (llvmpipe
+# runs a workgroup on one): cumulus's solve was no faster at 4096 than at 512 (measured, not kept)
 SMALL_LEVEL = 512
 _GROUP = 4  # diffusion.comp's local size on every axis
 _MIXING_TERMS = 5  # diffusion.comp's: dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
@@ -72,8 +76,8 @@ def _groups(dims) -> list[int]:
 
 
 def mixing_run(dims) -> int:
-    """Cells along x one invocation of MIXING_DOTS sums: 8, or more where that keeps the sums read back a refresh
-    to MAX_PARTIALS invocations (5 MiB)."""
+    """Cells along x one invocation of MIXING_DOTS sums: 8, or more where that keeps the runs to about
+    MAX_PARTIALS (80 bytes each read back a refresh; the dispatch's padding to workgroups of 4^3 adds some)."""
     return max(8, math.ceil(math.prod(dims) / MAX_PARTIALS))
 
 
@@ -149,7 +153,8 @@ class MultigridGL:
             self.images[name] = tex
         self.programs = {}
         for name, index in PASSES.items():
-            prog = m._compile(None, "diffusion.comp", m.defines(PASS=index, ATTENUATION=0))
+            prog = m._compile(None, "diffusion.comp", m.defines(PASS=index, ATTENUATION=0,
+                                                                COARSEST_SWEEPS=mg.COARSEST_SWEEPS))
             m.set_common_uniforms(prog)
             self.programs[name] = prog
         fine = {name: solve.textures[f"diffusion_{name}"] for name in _NESTED_IMAGES}
@@ -306,7 +311,8 @@ class MultigridGL:
                 self._vcycle(grid.level + 1, work)
                 self._fine("prolong_fine", grid)
                 work.add("transfer", cells, 8.0)
-                self._fine_sweep(grid, work)
+                for _ in range(mg.POST_SWEEPS):
+                    self._fine_sweep(grid, work)
             cycles += 1
             self._mix(grid, steps, beta, work)
         return {"refreshes": refreshes, "cycles": cycles, "residual": residual, "damped": damped}
@@ -326,7 +332,7 @@ class MultigridGL:
             n = math.prod(groups) * _GROUP**3
             raw = np.frombuffer(self.images["multigrid_partials"].read(size=n * _MIXING_TERMS * 16), np.float32)
             terms = raw.reshape(n, _MIXING_TERMS, 4)[..., :3].astype(np.float64).sum(axis=0)  # [term, channel]
-            for c in range(3):
+            for c in np.flatnonzero(grid.lit):  # a channel with no source has nothing to mix: gamma 0
                 t = terms[:, c]
                 gram = np.array([[t[0]]]) if m == 1 else np.array([[t[0], t[1]], [t[1], t[2]]])
                 rhs = t[3:3 + m]

@@ -92,7 +92,7 @@ def test_gpu_multigrid_is_the_numpy_multigrid(case, monkeypatch):
 
 def test_gpu_multigrid_takes_less_work_and_reaches_the_sweeps_fixed_point():
     # the two GPU solvers at the same tolerance: the same fixed point (both within about the tolerance of it), the
-    # multigrid solve in less than a quarter of the work (measured 184 against 750 sweep equivalents)
+    # multigrid solve in less than a quarter of the work (measured 179 against 750 sweep equivalents)
     scene = _sphere(n=32)
     multi, _, ms = _gpu_solve(scene, diffusion_solver="multigrid", diffusion_tolerance=1e-4)
     sweeps, _, ss = _gpu_solve(scene, diffusion_solver="sweeps", diffusion_tolerance=1e-4)
@@ -110,6 +110,16 @@ def test_what_the_multigrid_solve_allocates_is_what_it_planned():
     planned = mgl.planned_buffers(grid.dims)
     memory = {k: v for k, v in r.stats["memory"].items() if k.startswith("multigrid_")}
     assert memory == {name: math.prod(shape) * size for name, (shape, size) in planned.items()}
+    # the plan itself, by hand: 22^3 cells, levels of 11^3, 6^3, 3^3 (each a stencil 3 times as large per axis, and
+    # x, b, r), three Anderson steps twice as wide as the grid, one nested problem of 11^3 (five images), the runs'
+    # sums (22 cells across in runs of 8: 3 runs, one workgroup of 4 across; 6 x 6 in y, z: 4 * 24 * 24 runs)
+    cells = {"multigrid_1": 11**3, "multigrid_2": 6**3, "multigrid_3": 3**3}
+    expected = {f"{k}_stencil": 27 * n * 16 for k, n in cells.items()}
+    expected.update({f"{k}_{v}": n * 16 for k, n in cells.items() for v in "xbr"})
+    expected.update({f"multigrid_history{i}": 2 * 22**3 * 16 for i in range(3)})
+    expected.update({f"multigrid_nested_1_{name}": 11**3 * 16 for name in mgl._GRID})
+    expected["multigrid_partials"] = 5 * 4 * 24 * 24 * 16
+    assert memory == expected
     # the coarse levels' stencils are the most of it: 27 entries a cell on an eighth of the cells, and less below
     assert sum(memory.values()) < 6 * r.stats["memory"]["diffusion_fluence"] * 27 / 8
     sweeps = render(get_method("svs"), scene, {"scattering": "diffusion", "diffusion_solver": "sweeps"}, warmup=0,
@@ -122,6 +132,8 @@ def test_a_multigrid_solve_out_of_budget_is_reported():
                                                    "diffusion_max_sweeps": 10}, warmup=0, frames=1)
     st = r.stats
     assert not st["diffusion_converged"] and np.isfinite(st["diffusion_residual"])
+    # what ran was the multigrid solve: a V-cycle for each of its fine sweeps (the sweeps' path has no cycles)
+    assert st["diffusion_solver"] == "multigrid" and st["diffusion_cycles"] == st["diffusion_sweeps"]
     # the budget is checked at each refresh: the solve stops at the first one past it
     assert 10 <= st["diffusion_sweep_equivalents"] < 40
     (problem,) = [line for line in st["problems"] if "not converged" in line]

@@ -13,7 +13,7 @@
 // pass). A coarse level's arrays are images: x, b and r of its dims, and its 27-point stencil three times as large
 // on each axis (the entry of cell c to its neighbour c + o, o in {-1, 0, 1}^3, at 3 c + o + 1); Anderson's
 // history is one image per step, twice the fine grid's width (x at c, f at c + (u_history_width, 0, 0)). Images,
-// not buffers: on llvmpipe a buffer's loads took 3 times an image's. Each pass declares only the images it uses,
+// not buffers: on llvmpipe a buffer's loads took 3 times an image's (docs/probes/gl_storage.py). Each pass declares only the images it uses,
 // at most 8 units (the units of methods/multigrid_gl.py's UNITS).
 //   6 STENCIL_FINE   per level-1 cell: R A P from the fine 7-point operator (the D and medium images)
 //   7 STENCIL        per cell of level k + 1: R A P from level k's 27-point stencil
@@ -75,7 +75,7 @@ layout(rgba32f, binding = 7) uniform image3D u_coefficient_lagged;  // the D of 
 layout(rgba32f, binding = 4) uniform image3D u_level_stencil;
 #endif
 #if PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL || PASS == PROLONG || PASS == ZERO_LEVEL
-layout(rgba32f, binding = 5) uniform image3D u_level_x;
+layout(rgba32f, binding = 5) uniform coherent image3D u_level_x;  // coherent: SMOOTH_SMALL's invocations read each other's
 #endif
 #if PASS == SMOOTH || PASS == RESIDUAL_LEVEL || PASS == COARSEST || PASS == SMOOTH_SMALL
 layout(rgba32f, binding = 6) uniform image3D u_level_b;
@@ -197,10 +197,9 @@ uniform int u_m;               // Anderson: the history's earlier steps (0 to 2)
 uniform float u_beta;          // Anderson: the step's relaxation
 uniform vec3 u_gamma0;         // Anderson: the least-squares coefficients, per channel
 uniform vec3 u_gamma1;
-uniform int u_sweeps;          // SMOOTH_SMALL
+uniform int u_sweeps;          // SMOOTH_SMALL; COARSEST's sweeps: methods/multigrid.py's COARSEST_SWEEPS, a #define
 uniform int u_from_zero;
 uniform int u_run;             // MIXING_DOTS: cells along x an invocation sums
-#define COARSEST_SWEEPS 20     // methods/multigrid.py's
 #define MIXING_TERMS 5         // dF0.dF0, dF0.dF1, dF1.dF1, dF0.f, dF1.f
 
 bool inside_dims(ivec3 c, ivec3 dims) {
@@ -417,7 +416,7 @@ void multigrid_main() {
     if (live) store_history(u_m, 0, id, phi_at(id));
 #elif PASS == MIXING_DOTS
     // one invocation sums u_run cells along x: a barrier-free reduction (on llvmpipe a workgroup's barrier and
-    // shared sums took 10 times the pass's loads); each invocation's sums are read back and summed in float64
+    // shared sums took 10 times the pass's loads: docs/probes/gl_storage.py); each invocation's sums are read back and summed in float64
     vec3 terms[MIXING_TERMS];
     for (int t = 0; t < MIXING_TERMS; ++t) terms[t] = vec3(0.0);
     for (int r = 0; r < u_run; ++r) {
