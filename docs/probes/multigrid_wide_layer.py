@@ -2,8 +2,8 @@
 1400 x 1400 x 16 voxels (cells of 2 voxels: 708 x 708 x 16 with the padding), HG g = 0.8, at albedo 0.99 and 1,
 svs at its defaults (the multigrid solve, its default budget of 4000 sweep equivalents; a memory budget of 4 GiB,
 as its images take 2.6), at a small image (the solve is what is measured). Prints each solve's convergence, work,
-refreshes and diffusion_ms. Usage: PYTHONPATH=. .venv/bin/python docs/probes/multigrid_wide_layer.py [ALBEDO ...]
-[--solver sweeps]"""
+refreshes and diffusion_ms. `--voxels N`: the deck N voxels across instead (700: 358 cells across). Usage:
+PYTHONPATH=. .venv/bin/python docs/probes/multigrid_wide_layer.py [ALBEDO ...] [--voxels N] [--solver sweeps]"""
 
 import sys
 import time
@@ -12,10 +12,13 @@ from cloudbench.method import render
 from cloudbench.plugins import get_method
 from cloudbench.scene import load_scene
 
-args = [a for a in sys.argv[1:] if not a.startswith("--")]
-solver = "sweeps" if "--solver" in sys.argv and sys.argv[-1] == "sweeps" else "multigrid"
-for albedo in [float(a) for a in args if a != "sweeps"] or [0.99, 1.0]:
-    scene = load_scene("suite_stratus", ["volume.resolution=[1400,1400,16]", f"medium.albedo={albedo}",
+argv = sys.argv[1:]
+options = {argv[i]: argv[i + 1] for i in range(len(argv) - 1) if argv[i].startswith("--")}
+albedos = [float(a) for i, a in enumerate(argv)
+           if not a.startswith("--") and (i == 0 or not argv[i - 1].startswith("--"))]
+solver, voxels = options.get("--solver", "multigrid"), int(options.get("--voxels", 1400))
+for albedo in albedos or [0.99, 1.0]:
+    scene = load_scene("suite_stratus", [f"volume.resolution=[{voxels},{voxels},16]", f"medium.albedo={albedo}",
                                          "medium.phase=\"hg\"", "medium.hg_g=0.8", "camera.resolution=[32,32]"])
     t = time.perf_counter()
     params = {"scattering": "diffusion", "diffusion_solver": solver, "memory_budget_mb": 4096}
