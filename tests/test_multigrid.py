@@ -177,7 +177,7 @@ def test_a_wide_layer_converges_within_the_default_budget(albedo):
     """720 cells across at albedo 0.99 and 1 (sigma_a = 0: Marshak's open faces keep the operator definite): the
     multigrid solve reaches the default tolerance within the default budget, finite. The sweeps given five times
     its work stop far from the tolerance at 0.99 and, at albedo 1, over-relax into a residual beyond 1 (measured:
-    multigrid 97 and 106 sweep equivalents; the sweeps 1058 to converge at 0.99, 10.9 times the multigrid's, and
+    multigrid 92 and 100 sweep equivalents; the sweeps 1058 to converge at 0.99, 11.5 times the multigrid's, and
     a residual of 1e125 after 1062 at albedo 1)."""
     p = _wide_layer(albedo)
     s = mg.solve_multigrid(p, tol=1e-3, max_work=4000)

@@ -416,7 +416,7 @@ void multigrid_main() {
     if (live) store_history(u_m, 0, id, phi_at(id));
 #elif PASS == MIXING_DOTS
     // one invocation sums u_run cells along x: a barrier-free reduction (on llvmpipe a workgroup's barrier and
-    // shared sums took 10 times the pass's loads: docs/probes/gl_storage.py); each invocation's sums are read back and summed in float64
+    // shared sums took 14 times the pass's loads alone: docs/probes/gl_storage.py); each invocation's sums are read back and summed in float64
     vec3 terms[MIXING_TERMS];
     for (int t = 0; t < MIXING_TERMS; ++t) terms[t] = vec3(0.0);
     for (int r = 0; r < u_run; ++r) {
