@@ -123,6 +123,22 @@ def coarsens(shape) -> bool:
     return any(n >= 4 for n in shape)
 
 
+def level_shapes(shape) -> list[tuple[int, int, int]]:
+    """A hierarchy's levels, the fine grid first: coarsened down to COARSEST_CELLS (or until no axis coarsens)."""
+    out = [tuple(shape)]
+    while math.prod(out[-1]) > COARSEST_CELLS and coarsens(out[-1]):
+        out.append(coarse_shape(out[-1]))
+    return out
+
+
+def nested_levels(shape) -> int:
+    """How many coarser problems nested iteration solves before the fine one: down to NESTED_CELLS."""
+    n, shape = 0, tuple(shape)
+    while math.prod(shape) > NESTED_CELLS and coarsens(shape):
+        shape, n = coarse_shape(shape), n + 1
+    return n
+
+
 class Level:
     """One level's operator and its smoother: Gauss-Seidel in colours no two of which are neighbours in the
     stencil (red-black for the fine 7-point operator, 8 colours, (i, j, k) mod 2, for the 27-point ones), so
@@ -158,12 +174,11 @@ class Hierarchy:
         # the fine level's fluence is projected onto phi >= 0 at every update, as the sweeps' (where the first
         # moment makes the right-hand side negative, the projection binds; corrections are not projected)
         self.levels, self.prolong, self.restrict = [Level(a, shape, 2, projected=True)], [], []
-        shape = tuple(shape)
-        while self.levels[-1].cells > COARSEST_CELLS and coarsens(shape):
-            p, aggregation = _transfers(shape)
+        shapes = level_shapes(shape)
+        for finer_shape, shape in zip(shapes, shapes[1:]):
+            p, aggregation = _transfers(finer_shape)
             r = aggregation.T.tocsr()
             finer = self.levels[-1]
-            shape = coarse_shape(shape)
             # R A P: each coarse cell reads its 8 children's stencils and writes its 27 entries
             work.add("coarse operator", int(np.prod(shape)), 8.0 * finer.stencil + 27.0)
             self.levels.append(Level((r @ finer.a @ p).tocsr(), shape, 8))
@@ -332,7 +347,7 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
             phi = np.maximum(np.asarray(initial, np.float64), 0.0)
         elif nested:
             chain = [problem]
-            while chain[-1].sigma_t.size > NESTED_CELLS and coarsens(chain[-1].sigma_t.shape):
+            for _ in range(nested_levels(problem.sigma_t.shape)):
                 chain.append(coarser_problem(chain[-1]))
             phi = np.zeros_like(chain[-1].sigma_t)
             for level in range(len(chain) - 1, 0, -1):  # a coarse level's passes count at its own cells

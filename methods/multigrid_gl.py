@@ -55,20 +55,8 @@ ROLES = {"coefficient": _GRID, "residual": _GRID, "sweep": _GRID, "damp": _GRID,
 _NESTED_IMAGES = _GRID
 
 
-def hierarchy(dims) -> list[tuple[int, int, int]]:
-    """The levels' dims, the fine grid first, as multigrid.Hierarchy makes them."""
-    out = [tuple(dims)]
-    while math.prod(out[-1]) > mg.COARSEST_CELLS and mg.coarsens(out[-1]):
-        out.append(mg.coarse_shape(out[-1]))
-    return out
-
-
-def nested_count(dims) -> int:
-    """How many coarser problems the nested iteration solves first (multigrid.solve_multigrid's chain)."""
-    n, shape = 0, tuple(dims)
-    while math.prod(shape) > mg.NESTED_CELLS and mg.coarsens(shape):
-        shape, n = mg.coarse_shape(shape), n + 1
-    return n
+hierarchy = mg.level_shapes  # the levels' dims, the fine grid first
+nested_count = mg.nested_levels  # the coarser problems nested iteration solves first
 
 
 def _groups(dims) -> list[int]:
