@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 
 import numpy as np
 
@@ -71,8 +72,9 @@ DIFFUSION_PARAMS = (
           "limiter's D from the current fluence (lagged; the multigrid solve refreshes before every V-cycle); the "
           "residual is checked at each refresh", lo=1, hi=10_000,
           applies=_APPLIES),
-    Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each solve "
-          "cell (phi0); 0 = auto: two per cell across the grid's longest side", lo=0, hi=4096, applies=_APPLIES),
+    Param("diffusion_sun_steps", int, 0, "diffusion: midpoint steps of the march toward the sun from each voxel "
+          "of the source (phi0); 0 = auto: two per solve cell of the march's own path", lo=0, hi=4096,
+          applies=_APPLIES),
 )
 
 
@@ -190,7 +192,7 @@ def cell_density(scene, grid: SolveGrid) -> np.ndarray:
     return cell_mean(scene, grid, scene.density)
 
 
-def deposited(scene, grid: SolveGrid, steps: int) -> np.ndarray:
+def deposited(scene, grid: SolveGrid, steps: SunMarch | int) -> np.ndarray:
     """Per cell, the mean over its voxels of density x the sun's transmittance at the voxel's centre: where the
     uncollided sun scatters, voxel by voxel (a cell of about one optical depth does not see one transmittance:
     at the cell centre alone the lit face's source is off, and B-iso's cut 4.7x rather than 5.2x, measured)."""
@@ -214,14 +216,34 @@ def density_at(scene, points: np.ndarray) -> np.ndarray:
     return np.where(inside, values, 0.0).reshape(points.shape[:-1])
 
 
-def sun_steps(grid: SolveGrid, requested: int) -> int:
-    """Midpoint steps of each march toward the sun: as asked, or two per cell across the grid's longest side."""
-    return requested or 2 * max(grid.dims)
+class SunMarch(typing.NamedTuple):
+    """The march toward the sun: `steps` midpoint steps each, or (steps 0) as many as the march's path needs for
+    steps of at most `step_length` [world units]."""
+
+    steps: int
+    step_length: float = 0.0
 
 
-def sun_transmittance(scene, points: np.ndarray, steps: int) -> np.ndarray:
-    """The uncollided sun's transmittance at world points: `steps` midpoint samples from the point to where the
-    sun's ray leaves the occupied box (common.glsl's sun_march without its early stop)."""
+def sun_steps(grid: SolveGrid, requested: int) -> SunMarch:
+    """As asked, or two steps per solve cell of each march's own path (the cell's shortest side: steps as fine
+    as the grid resolves). A march's path is only as long as the way out of the occupied box: a fixed count of
+    two per cell across the grid's longest side took 1416 steps per voxel on a deck 708 cells wide, most of a
+    1000 s solve, to cross its 12 cells of depth."""
+    return SunMarch(requested) if requested else SunMarch(0, 0.5 * float(np.min(grid.cell)))
+
+
+def march_steps(path: np.ndarray, march: SunMarch | int) -> np.ndarray:
+    """Steps per march over `path` (common.glsl's: the same rounding, ceil(path / length) less a thousandth of a
+    step, so a path a whole number of steps long is not a step longer on one side of float32's rounding)."""
+    march = march if isinstance(march, SunMarch) else SunMarch(int(march))
+    if march.steps:
+        return np.full(path.shape, march.steps)
+    return np.maximum(np.ceil(path / march.step_length - 1e-3), 1).astype(np.int64)
+
+
+def sun_transmittance(scene, points: np.ndarray, march: SunMarch | int) -> np.ndarray:
+    """The uncollided sun's transmittance at world points: midpoint samples from the point to where the sun's ray
+    leaves the occupied box, as many as `march` gives (common.glsl's sun_march without its early stop)."""
     from .geometry import ray_box
 
     occupied = scene.occupied_box
@@ -230,10 +252,13 @@ def sun_transmittance(scene, points: np.ndarray, steps: int) -> np.ndarray:
         return np.ones(points.shape[:-1])
     sun = scene.sun.direction
     _, t_exit = ray_box(flat, np.broadcast_to(sun, flat.shape), *occupied)
-    ds = np.maximum(t_exit, 0.0) / steps
+    path = np.maximum(t_exit, 0.0)
+    steps = march_steps(path, march)
+    ds = path / steps
     depth = np.zeros(len(flat))
-    for j in range(steps):
-        depth += density_at(scene, flat + ((j + 0.5) * ds)[:, None] * sun) * ds
+    for j in range(int(steps.max(initial=0))):
+        live = np.flatnonzero(j < steps)
+        depth[live] += density_at(scene, flat[live] + ((j + 0.5) * ds[live])[:, None] * sun) * ds[live]
     return np.exp(-scene.medium.extinction * depth).reshape(points.shape[:-1])
 
 
@@ -270,7 +295,7 @@ class Problem:
         return float(np.max(self.cell * np.asarray(self.sigma_t.shape)))  # the grid's longest side
 
 
-def problems(scene, grid: SolveGrid, steps: int) -> tuple[list[Problem], np.ndarray]:
+def problems(scene, grid: SolveGrid, steps: SunMarch | int) -> tuple[list[Problem], np.ndarray]:
     """Per distinct albedo channel, the problem with E = 1 (phi_d is linear in E), and which problem each RGB
     channel uses; the source sigma_s phi0 from a march toward the sun from every non-empty voxel (`deposited`)."""
     sigma_t = scene.medium.extinction * cell_density(scene, grid)

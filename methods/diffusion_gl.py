@@ -83,6 +83,7 @@ class DiffusionSolve:
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.textures[name] = tex
         limiter = p["diffusion_limiter"]
+        march = dm.sun_steps(grid, p["diffusion_sun_steps"])
         self.programs = {}
         for i, name in enumerate(_PASSES):
             if name == "flux" and not self.p1:
@@ -93,7 +94,7 @@ class DiffusionSolve:
             method.set_common_uniforms(prog)
             gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
                             u_grid_lo=grid.lo, u_cell=grid.cell, u_volume=0,
-                            u_sun_steps=dm.sun_steps(grid, p["diffusion_sun_steps"]),
+                            u_sun_steps=march.steps, u_sun_step_length=march.step_length,
                             u_free_streaming=dm._FREE_STREAMING_DIVISOR.get(limiter, 0.0),
                             u_sigma_floor=p["diffusion_sigma_floor"], u_d_max=float(np.max(grid.size)),
                             u_mean_cosine=method.scene.medium.hg_g if method.scene.medium.phase == "hg" else 0.0,

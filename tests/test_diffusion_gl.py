@@ -147,3 +147,46 @@ def test_nothing_to_solve_renders_single_scattering(case):
 def test_classical_diffusion_needs_a_floor():
     with pytest.raises(ParameterError, match="diffusion_sigma_floor"):
         get_method("svs")(_sphere(), scattering="diffusion", diffusion_limiter="none")
+
+
+@pytest.mark.parametrize("sun_steps", [0, 3])
+def test_gpu_source_is_the_cpu_source_march_for_march(sun_steps, monkeypatch):
+    # The MEDIUM pass's source (sigma_s E T_sun, the mean over each cell's voxels of a march toward the sun from
+    # each) against methods/diffusion.py's, at the automatic march (steps of half a cell along each march's own
+    # path, dm.march_steps) and at a fixed count. Cells of 4 voxels make a step 2 voxels long, so the midpoint
+    # rule's error on this density, which changes within a voxel, is large: a march of other steps than numpy's
+    # moves the source (a GPU march of 2 * max(dims) steps, the rule before, was 8e-2 off somewhere, one step more
+    # than numpy's 9e-2), while the same march agrees to float32's rounding.
+    n = 16
+    z = (np.arange(n) + 0.5) / n
+    density = np.broadcast_to((0.2 + np.abs(np.sin(9.0 * z)))[None, None, :], (n, n, n)).astype(np.float32).copy()
+    density[:3] = 0.0  # a side that is not the box's: the occupied box is narrower than the grid
+    scene = make_scene(density, extinction=12.0, albedo=[0.9, 0.8, 0.7], sun=(0.5, 0.3, 0.81), irradiance=2.0,
+                       resolution=(16, 16))
+    params = {"diffusion_cell": 4, "diffusion_sun_steps": sun_steps}
+    seen = {}
+    solve = dg.DiffusionSolve.solve
+
+    def solve_and_read(self):  # read where the solve reads its images (after the method's set-up, a first
+        fluence = solve(self)  # render's readback of a texture gave stale bytes here, GL_INVALID_OPERATION)
+        seen.update(medium=self._read("diffusion_medium"), grid=self.grid)
+        return fluence
+
+    monkeypatch.setattr(dg.DiffusionSolve, "solve", solve_and_read)
+    m = get_method("svs")(scene, scattering="diffusion", **params)
+    try:
+        m.setup()
+    finally:
+        m.close()
+    gpu, grid = seen["medium"], seen["grid"]
+    march = dm.sun_steps(grid, sun_steps)
+    assert march == ((sun_steps, 0.0) if sun_steps else (0, 2.0 * float(scene.voxel_size[0])))
+    deposited = dm.deposited(scene, grid, march)
+    albedo = np.asarray(scene.medium.albedo)
+    cpu = albedo * scene.medium.extinction * deposited[..., None] * scene.sun.irradiance
+    assert np.allclose(gpu[..., 0], scene.medium.extinction * dm.cell_density(scene, grid), rtol=1e-5)
+    lit = cpu[..., 0] > 0
+    assert lit.sum() > 8
+    assert np.max(np.abs(gpu[..., 1:][lit] / cpu[lit] - 1.0)) < 1e-4
+    # the rule the march follows: each march's own path in steps of at most half a cell, at least one
+    assert list(dm.march_steps(np.array([0.0, 0.1, 1.0, 1.0 + 1e-7]), dm.SunMarch(0, 0.25))) == [1, 1, 4, 4]

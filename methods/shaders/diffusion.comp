@@ -103,6 +103,7 @@ uniform int u_cell_voxels;      // k
 uniform vec3 u_grid_lo;         // world position of the grid's low corner
 uniform vec3 u_cell;            // world size of a cell per axis
 uniform int u_sun_steps;
+uniform float u_sun_step_length;  // world units
 uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (sqrt 3 Milne, 2 Marshak, 1 Levermore-Pomraning);
                                  // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
 uniform float u_sigma_floor;
@@ -488,7 +489,13 @@ void main() {
                 float rho = texelFetch(u_volume, v, 0).r;
                 if (rho <= 0.0) continue;
                 density += rho;
-                lit += rho * sun_march(u_box_min + (vec3(v) + 0.5) / vec3(res) * u_box_size, u_sun_steps, 0.0).x;
+                vec3 x = u_box_min + (vec3(v) + 0.5) / vec3(res) * u_box_size;
+                int steps = u_sun_steps;  // 0: steps of at most u_sun_step_length (methods/diffusion.py's march_steps)
+                if (steps == 0) {
+                    float path = max(box_hits_between(x, u_sun, u_occupied_lo, u_occupied_hi).y, 0.0);
+                    steps = max(int(ceil(path / u_sun_step_length - 1e-3)), 1);
+                }
+                lit += rho * sun_march(x, steps, 0.0).x;
             }
     float n = float(k * k * k);
     imageStore(u_medium, c, vec4(u_extinction * density / n, u_albedo * u_extinction * lit / n * u_irradiance));
