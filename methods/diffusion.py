@@ -114,15 +114,40 @@ def cell_gradient(phi: np.ndarray, cell: np.ndarray) -> np.ndarray:
     return np.sqrt(sum(g * g for g in gradient(phi, cell)))
 
 
+# The limiter's q = |grad phi| / phi divides by phi + PHI_FLOOR x the largest phi of the cell and its neighbours:
+# a cell at phi = 0 beside lit ones otherwise gets D about 1e-30 / |grad phi|, so its row of the operator is about
+# # 0 (sigma_a = 0 in vacuum and at albedo 1), and its phi whatever a sweep's rounding makes it: on a deck 708 cells
+# wide the GPU solve's Anderson sums overflowed float32 on two of its coarse nested grids, and the sweeps
+# over-relaxed a wide layer at albedo 1 into a residual of 1e125 (tests/test_multigrid.py). With the floor such
+# a cell's D is at least about PHI_FLOOR h / (sqrt(3) c); where phi is not far below its neighbours' D changes by
+# about PHI_FLOOR relative. 1e-3 was tried too: the GPU tests' damped sphere at albedo 0.8 then stalled at a
+# residual of 1.2e-4 against their 1e-4 (with no floor its sweeps took 700, with 1e-4 660).
+PHI_FLOOR = 1e-4
+
+
+def neighbourhood_max(phi: np.ndarray) -> np.ndarray:
+    """The largest phi of each cell and its six face neighbours (clamped at the grid's faces, as the gradient):
+    the scale of PHI_FLOOR."""
+    out = phi.copy()
+    for axis in range(phi.ndim):
+        if phi.shape[axis] == 1:
+            continue
+        padded = np.concatenate([np.take(phi, [0], axis), phi, np.take(phi, [-1], axis)], axis)
+        n = phi.shape[axis]
+        out = np.maximum(out, np.maximum(np.take(padded, range(0, n), axis), np.take(padded, range(2, n + 2), axis)))
+    return out
+
+
 def diffusion_coefficient(phi, sigma_tr, cell, limiter: str, sigma_floor: float, d_max: float) -> np.ndarray:
     """D per cell [world units]: lambda(R) / sigma_tr of the limiter, with R = q / sigma_tr, q = |grad phi| /
-    phi; where sigma_tr = 0 (vacuum) its limit 1 / (c q), the free-streaming flux phi / c; capped at d_max,
+    phi (phi + PHI_FLOOR x its neighbourhood's largest); where sigma_tr = 0 (vacuum) its limit 1 / (c q), the
+    free-streaming flux phi / c; capped at d_max,
     which binds where both the medium and the gradient vanish (a flat fluence in vacuum carries no flux
     whatever D is). diffusion.comp's COEFFICIENT pass, in float64."""
     if limiter == "none":
         return np.minimum(1.0 / (3.0 * np.maximum(sigma_tr, sigma_floor)), d_max)
     c = _FREE_STREAMING_DIVISOR[limiter]
-    q = cell_gradient(phi, cell) / np.maximum(phi, 1e-30)
+    q = cell_gradient(phi, cell) / np.maximum(phi + PHI_FLOOR * neighbourhood_max(phi), 1e-30)
     medium = sigma_tr > 0
     s = np.where(medium, sigma_tr, 1.0)
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):

@@ -90,7 +90,8 @@ class DiffusionSolve:
                 continue
             # the source's march toward the sun attenuates by exp whatever the method's `attenuation` (the
             # numpy reference's; linear 1 - tau is a per-slice rule of the view, not the medium)
-            prog = method._compile(None, "diffusion.comp", method.defines(PASS=i, ATTENUATION=0))
+            prog = method._compile(None, "diffusion.comp",
+                                   method.defines(PASS=i, ATTENUATION=0, PHI_FLOOR=repr(dm.PHI_FLOOR)))
             method.set_common_uniforms(prog)
             gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
                             u_grid_lo=grid.lo, u_cell=grid.cell, u_volume=0,

@@ -190,3 +190,33 @@ def test_gpu_source_is_the_cpu_source_march_for_march(sun_steps, monkeypatch):
     assert np.max(np.abs(gpu[..., 1:][lit] / cpu[lit] - 1.0)) < 1e-4
     # the rule the march follows: each march's own path in steps of at most half a cell, at least one
     assert list(dm.march_steps(np.array([0.0, 0.1, 1.0, 1.0 + 1e-7]), dm.SunMarch(0, 0.25))) == [1, 1, 4, 4]
+
+
+def test_gpu_limiter_floors_phi_as_numpy_does(monkeypatch):
+    # The COEFFICIENT pass's D against dm.diffusion_coefficient of the GPU's own fluence, in float64: the same
+    # limiter, the same floor (dm.PHI_FLOOR x the neighbourhood's largest phi). A dense, absorbing sphere puts
+    # cells of its shadowed core far below their neighbours, where the floor sets D (measured: without it in the
+    # shader, D there is up to 58 times numpy's); elsewhere the two agree to float32's rounding.
+    seen = {}
+    solve = dg.DiffusionSolve.solve
+
+    def solve_and_read(self):
+        fluence = solve(self)
+        seen.update(phi=self._read("diffusion_fluence")[..., 0], d=self._read("diffusion_coefficient")[..., 0],
+                    medium=self._read("diffusion_medium")[..., 0], grid=self.grid)
+        return fluence
+
+    monkeypatch.setattr(dg.DiffusionSolve, "solve", solve_and_read)
+    scene = _sphere(extinction=400.0, albedo=0.5)
+    m = get_method("svs")(scene, scattering="diffusion", diffusion_solver="sweeps")
+    try:
+        m.setup()
+    finally:
+        m.close()
+    phi = seen["phi"].astype(np.float64)
+    sigma_tr = seen["medium"].astype(np.float64)  # sigma_a + sigma_s (1 - g) with g = 0: sigma_t
+    grid = seen["grid"]
+    d = dm.diffusion_coefficient(phi, sigma_tr, grid.cell, "milne", 0.0, float(np.max(grid.size)))
+    dark = phi < 1e-2 * dm.neighbourhood_max(phi)
+    assert dark.sum() > 4  # cells where the floor is most of the divisor
+    assert np.max(np.abs(seen["d"] / d - 1.0)) < 1e-3

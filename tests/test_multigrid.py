@@ -176,15 +176,16 @@ def _wide_layer(albedo, n=720):
 def test_a_wide_layer_converges_within_the_default_budget(albedo):
     """720 cells across at albedo 0.99 and 1 (sigma_a = 0: Marshak's open faces keep the operator definite): the
     multigrid solve reaches the default tolerance within the default budget, finite. The sweeps given five times
-    its work stop far from the tolerance at 0.99 and, at albedo 1, over-relax into a residual beyond 1 (measured:
-    multigrid 92 and 100 sweep equivalents; the sweeps 1058 to converge at 0.99, 11.5 times the multigrid's, and
-    a residual of 1e125 after 1062 at albedo 1)."""
+    its work stop far from the tolerance (measured: multigrid 92 and 100 sweep equivalents; the sweeps 1058 to
+    converge at 0.99, 11.5 times the multigrid's). At albedo 1 the sweeps over-relaxed into a residual of 1e125
+    after 1062 before the limiter's phi floor (dm.PHI_FLOOR: a cell at phi = 0 beside lit ones had D about 1e-30,
+    a row of about 0); with it they stop at 0.096."""
     p = _wide_layer(albedo)
     s = mg.solve_multigrid(p, tol=1e-3, max_work=4000)
     assert s.converged and np.isfinite(s.phi).all(), (s.residual, s.sweep_equivalents)
     # the sweeps with five times the multigrid's work: far from the tolerance, or diverging
     sweeps = dm.solve_sweeps(p, tol=1e-3, max_sweeps=int(5 * s.sweep_equivalents))
-    assert not sweeps.converged and not sweeps.residual < (5e-3 if albedo < 1 else 1.0), sweeps.residual
+    assert 5e-3 <= sweeps.residual < 1.0, sweeps.residual
 
 
 def test_the_reports_convergence_histories_count_work_alike_for_both_solvers():

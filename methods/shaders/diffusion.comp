@@ -129,6 +129,18 @@ vec3 phi_gradient(ivec3 c, int axis) {
     return (phi_at(hi) - phi_at(lo)) / (float(hi[axis] - lo[axis]) * u_cell[axis]);
 }
 
+// the largest phi of the cell and its six face neighbours (clamped at the grid's faces, as phi_gradient)
+vec3 phi_neighbourhood_max(ivec3 c) {
+    vec3 out_max = phi_at(c);
+    for (int axis = 0; axis < 3; ++axis) {
+        ivec3 lo = c, hi = c;
+        lo[axis] = max(c[axis] - 1, 0);
+        hi[axis] = min(c[axis] + 1, u_grid_dims[axis] - 1);
+        out_max = max(out_max, max(phi_at(lo), phi_at(hi)));
+    }
+    return out_max;
+}
+
 // (coth x - 1/x) / x: lambda of Levermore-Pomraning at x; a series below 0.5, where the closed form cancels
 float lambda_lp(float x) {
     if (x < 0.5) {
@@ -515,7 +527,8 @@ void main() {
             vec3 g = phi_gradient(c, axis);
             grad2 += g * g;
         }
-        vec3 q = sqrt(grad2) / max(phi, vec3(1e-30));  // |grad phi| / phi; R = q / sigma_tr
+        // |grad phi| / phi; R = q / sigma_tr; phi + PHI_FLOOR x the neighbourhood's largest (methods/diffusion.py)
+        vec3 q = sqrt(grad2) / max(phi + PHI_FLOOR * phi_neighbourhood_max(c), vec3(1e-30));
         for (int ch = 0; ch < 3; ++ch) {
             if (sigma_tr[ch] > 0.0)
                 d[ch] = lambda_lp(u_free_streaming * q[ch] / sigma_tr[ch]) / sigma_tr[ch];
