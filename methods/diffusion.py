@@ -64,6 +64,9 @@ DIFFUSION_PARAMS = (
     Param("diffusion_warm_start", bool, True, "diffusion, in a sequence: a frame whose sun, density or medium "
           "changed starts its solve from the previous frame's converged fluence (resampled onto its grid), instead "
           "of from zero (multigrid: instead of its nested coarser problems)", applies=_APPLIES),
+    Param("diffusion_extrapolate", bool, True, "diffusion, warm starts: where the two frames before both "
+          "converged, the start is their linear extrapolation in time, 2 phi_n - phi_(n-1) (clamped at 0), not "
+          "phi_n alone (docs/probes/multigrid_warm_start.py measures both)", applies=_APPLIES),
     Param("diffusion_max_sweeps", int, 4000, "diffusion: work budget in fine-grid sweep equivalents (the sweeps' "
           "count is their sweeps); a solve that does not reach the tolerance within it is reported "
           "(diffusion_converged = false, a problem of the render: exit 1), not hidden", lo=1, hi=1_000_000,

@@ -64,12 +64,14 @@ class DiffusionSolve:
     """The solve of one render: its textures, programs and statistics (`method` is a GLMethod after
     `setup_gl`, which owns and accounts every object made here)."""
 
-    def __init__(self, method, grid: dm.SolveGrid, start: tuple | None = None):
+    def __init__(self, method, grid: dm.SolveGrid, start: tuple | None = None, before: tuple | None = None):
         """`start`: (grid, fluence [x, y, z, rgb]) of the frame before (a sequence's: `Diffusion.setup`), the solve's
-        start, resampled onto this grid."""
+        start, resampled onto this grid; `before`: the same of the frame before that, where it converged too: the
+        start is then the two's linear extrapolation in time, 2 phi_n - phi_(n-1), clamped at 0."""
         self.m, self.grid, p = method, grid, method.p
-        self.start = start
+        self.start, self.before = start, before
         self.warm = start is not None
+        self.extrapolated = start is not None and before is not None
         self.stats: dict = {}
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
@@ -147,7 +149,12 @@ class DiffusionSolve:
             self.textures[name].bind_to_image(_BINDINGS[name], read=True, write=True)
         self._run("medium")
         if self.start is not None:  # timed with the solve: what a warm start costs besides its cycles
-            self.textures["diffusion_fluence"].write(_resampled(*self.start, self.grid))
+            phi = _resampled(*self.start, self.grid)
+            if self.before is not None:
+                phi = np.maximum(2.0 * phi - _resampled(*self.before, self.grid), 0.0)
+            out = np.zeros(self.grid.dims + (4,), np.float32)
+            out[..., :3] = phi
+            self.textures["diffusion_fluence"].write(np.ascontiguousarray(out.transpose(2, 1, 0, 3)).tobytes())
         if self.multigrid is not None:
             result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"], initial=self.warm)
             self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
@@ -199,7 +206,7 @@ class DiffusionSolve:
         finite = bool(math.isfinite(residual) and np.isfinite(fluence).all()
                       and (self.flux is None or np.isfinite(self.flux).all()))
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_solver": p["diffusion_solver"],
-                      "diffusion_warm": self.warm,
+                      "diffusion_warm": self.warm, "diffusion_extrapolated": self.extrapolated,
                       "diffusion_sweeps": counts["sweeps"], "diffusion_cycles": counts["cycles"],
                       "diffusion_sweep_equivalents": float(counts["sweep_equivalents"]),
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual, "diffusion_damped": damped,
@@ -210,18 +217,22 @@ class DiffusionSolve:
             self.stats["diffusion_max_flux"] = float(np.linalg.norm(self.flux, axis=-1).max())
 
 
-def _resampled(grid: dm.SolveGrid, phi: np.ndarray, onto: dm.SolveGrid) -> bytes:
+def _same_grid(a: dm.SolveGrid, b: dm.SolveGrid) -> bool:
+    return (a.voxel_lo, a.dims, a.k) == (b.voxel_lo, b.dims, b.k) and np.array_equal(a.lo, b.lo) \
+        and np.array_equal(a.cell, b.cell)
+
+
+def _resampled(grid: dm.SolveGrid, phi: np.ndarray, onto: dm.SolveGrid) -> np.ndarray:
     """A fluence [x, y, z, rgb] on `grid` at the cell centres of `onto`, trilinear (clamped to the edge cells: what
-    lies beyond the old grid is vacuum padding), as the bytes of an rgba32f image (x fastest). On the same grid it
-    is the fluence itself."""
+    lies beyond the old grid is vacuum padding), at least 0. On the same grid, the fluence itself (as trilinear
+    interpolation at the centres would give it), without the interpolation's cost."""
     from .diffusion_tools import fluence_at
 
+    if _same_grid(grid, onto):
+        return np.maximum(np.asarray(phi, np.float64), 0.0)
     axes = [onto.lo[a] + (np.arange(n) + 0.5) * onto.cell[a] for a, n in enumerate(onto.dims)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    values = fluence_at(grid, np.asarray(phi, np.float64), centres)
-    out = np.zeros(onto.dims + (4,), np.float32)
-    out[..., :3] = np.maximum(values, 0.0)
-    return np.ascontiguousarray(out.transpose(2, 1, 0, 3)).tobytes()
+    return np.maximum(fluence_at(grid, np.asarray(phi, np.float64), centres), 0.0)
 
 
 # The fluence is a function of the sun, the density and the medium: a frame that changes none keeps the solve.
@@ -271,7 +282,10 @@ class Diffusion:
             return {"diffusion": self.solve}
         st = self.solve.stats
         converged = st["diffusion_converged"] and st["diffusion_finite"]
-        return {"diffusion_start": (self.solve.grid, self.solve.fluence)} if converged else {}
+        if not converged:
+            return {}
+        before = self.solve.start if self.m.p["diffusion_extrapolate"] else None
+        return {"diffusion_start": (self.solve.grid, self.solve.fluence), "diffusion_before": before}
 
     def unchanged(self) -> None:
         """A frame whose scene did not change: it solves nothing, and reports no solve time."""
@@ -295,7 +309,8 @@ class Diffusion:
         # a sequence frame whose sun, density or medium changed: from the last frame's fluence where that solve
         # converged, resampled onto this frame's grid (an evolving cloud's occupied box, and the grid with it, moves)
         start = m.carried.get("kept", {}).get("diffusion_start") if m.p["diffusion_warm_start"] else None
-        solve = DiffusionSolve(m, grid, start)
+        before = m.carried.get("kept", {}).get("diffusion_before") if start is not None else None
+        solve = DiffusionSolve(m, grid, start, before)
         self.ms = m.timed_build(solve.solve)
         self.solve = solve  # after the solve's own programs compiled: they do not read the fluence
         st = solve.stats

@@ -142,11 +142,12 @@ def test_a_multigrid_solve_out_of_budget_is_reported():
 
 @pytest.mark.parametrize("solver", dm.SOLVERS)
 def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver):
-    # the sun turns 3 degrees a frame over a sphere, whose grid stays: frames 1 and 2 start from the fluence before
-    # (no nested problems for the multigrid solve), each to the same tolerance as its cold solve in a fresh render,
-    # for less work (measured at 1e-4: multigrid 97 against 179 sweep equivalents, 0.54 of cold; the sweeps 266
-    # against 750, 0.35)
-    suns = [(math.sin(a), 0.0, math.cos(a)) for a in np.radians([20.0, 23.0, 26.0])]
+    # the sun turns 3 degrees a frame over a sphere, whose grid stays: frames 1 to 3 start from the fluence before
+    # (no nested problems for the multigrid solve), frames 2 and 3 from the two frames before's extrapolation,
+    # each to the same tolerance as its cold solve in a fresh render, for less work (measured at 1e-4: multigrid 97
+    # against 179 sweep equivalents from the frame before, 53 and 63 extrapolated; the sweeps 266 against 750, 156
+    # extrapolated)
+    suns = [(math.sin(a), 0.0, math.cos(a)) for a in np.radians([20.0, 23.0, 26.0, 29.0])]
     scenes = [_sphere(n=32, sun=sun) for sun in suns]
     params = {"scattering": "diffusion", "diffusion_solver": solver, "diffusion_tolerance": 1e-4}
     with gl.sharing():
@@ -154,12 +155,18 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
         fresh = [render(get_method("svs"), scene, params, warmup=0, frames=1) for scene in scenes]
         cold = render_sequence(get_method("svs"), scenes, {**params, "diffusion_warm_start": False}, warmup=0,
                                frames=1)
-    assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True]
+        plain = render_sequence(get_method("svs"), scenes, {**params, "diffusion_extrapolate": False}, warmup=0,
+                                frames=1)
+    assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True, True]
+    assert [r.stats["diffusion_extrapolated"] for r in sequence] == [False, False, True, True]
     assert not any(r.stats["diffusion_warm"] for r in cold)
+    assert not any(r.stats["diffusion_extrapolated"] for r in plain)
     work = [r.stats["diffusion_sweep_equivalents"] for r in sequence]
-    for i in (1, 2):
+    for i in (1, 2, 3):
         assert sequence[i].stats["diffusion_converged"]
-        assert work[i] < 0.65 * fresh[i].stats["diffusion_sweep_equivalents"]
+        assert work[i] < (0.65 if i == 1 else 0.4) * fresh[i].stats["diffusion_sweep_equivalents"]
+        if i > 1:  # the extrapolated start against the frame before's alone
+            assert work[i] < 0.75 * plain[i].stats["diffusion_sweep_equivalents"]
         # the same fixed point to about the tolerance: the two images' solves each within 1e-4 of it
         a, b = sequence[i].radiance, fresh[i].radiance
         assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-4
