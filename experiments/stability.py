@@ -179,14 +179,13 @@ def cells(quick: bool) -> list[Cell]:
     return out
 
 
-def single_scattering_bound(scene, g: float | None = None) -> float:
-    """albedo * max phase * E: a bound on single-scattered radiance, since integral T sigma dt <= 1."""
+def single_scattering_bound(scene, phase_scale: float = 1.0) -> float:
+    """albedo * max phase * E: a bound on single-scattered radiance, since integral T sigma dt <= 1 (the phase
+    function's lobes' asymmetries x `phase_scale`: an octave's)."""
     if scene.sun is None:
         return 0.0
     m = scene.medium
-    g = m.hg_g if g is None else g
-    p_max = 1 / (4 * math.pi) if m.phase == "isotropic" else (1 + abs(g)) / (4 * math.pi * (1 - abs(g)) ** 2)
-    return float(m.albedo.max() * p_max * scene.sun.irradiance.max())
+    return float(m.albedo.max() * m.phase_max(phase_scale) * scene.sun.irradiance.max())
 
 
 def radiance_bound(scene, params: dict, fluence: tuple[float, float] = (0.0, 0.0)) -> float:
@@ -201,7 +200,7 @@ def radiance_bound(scene, params: dict, fluence: tuple[float, float] = (0.0, 0.0
     mode = params.get("scattering")
     if mode == "diffusion":
         phi, flux = (FLUENCE_MARGIN * v for v in fluence)
-        emitted = phi + 3.0 * abs(scene.medium.hg_g if scene.medium.phase == "hg" else 0.0) * flux
+        emitted = phi + 3.0 * abs(scene.medium.mean_cosine) * flux
         return single_scattering_bound(scene) + float(scene.medium.albedo.max()) * emitted / (4 * math.pi)
     if mode == "kniss":
         indirect = 0.0 if scene.sun is None else (float(params["indirect_scattering"]) * scene.medium.albedo.max()
@@ -210,7 +209,7 @@ def radiance_bound(scene, params: dict, fluence: tuple[float, float] = (0.0, 0.0
     if mode != "octaves":
         return single_scattering_bound(scene)
     n, a, c = int(params["octaves"]), float(params["octave_scattering"]), float(params["octave_phase"])
-    return sum(a**i * single_scattering_bound(scene, scene.medium.hg_g * c**i) for i in range(n))
+    return sum(a**i * single_scattering_bound(scene, c**i) for i in range(n))
 
 
 # How far a diffusion row's solve may be from the CPU reference solver's, converged, on the same grid: its max

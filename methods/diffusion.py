@@ -328,7 +328,7 @@ def problems(scene, grid: SolveGrid, steps: SunMarch | int) -> tuple[list[Proble
     channel uses; the source sigma_s phi0 from a march toward the sun from every non-empty voxel (`deposited`)."""
     sigma_t = scene.medium.extinction * cell_density(scene, grid)
     source = scene.medium.extinction * deposited(scene, grid, steps)  # sigma_t T_sun, per unit E
-    g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
+    g = scene.medium.mean_cosine
     albedos, channel = np.unique(np.asarray(scene.medium.albedo, np.float64), return_inverse=True)
     beam = -np.asarray(scene.sun.direction, np.float64)
     out = [Problem(sigma_t, float(a), g, a * source, grid.cell, beam=beam) for a in albedos]

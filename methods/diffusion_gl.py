@@ -42,7 +42,7 @@ def grid_for(scene, p: dict) -> dm.SolveGrid | None:
 
 def anisotropic(scene) -> bool:
     """Whether the solve carries the first moment S1 and the view its P1 term 3 g F . w (docs/design.md §14.3)."""
-    return scene.medium.phase == "hg" and scene.medium.hg_g != 0.0
+    return scene.medium.mean_cosine != 0.0
 
 
 def texture_names(scene) -> tuple:
@@ -100,7 +100,7 @@ class DiffusionSolve:
                             u_sun_steps=march.steps, u_sun_step_length=march.step_length,
                             u_free_streaming=dm._FREE_STREAMING_DIVISOR.get(limiter, 0.0),
                             u_sigma_floor=p["diffusion_sigma_floor"], u_d_max=float(np.max(grid.size)),
-                            u_mean_cosine=method.scene.medium.hg_g if method.scene.medium.phase == "hg" else 0.0,
+                            u_mean_cosine=method.scene.medium.mean_cosine,
                             u_omega=dm.sor_factor(dims))
             self.programs[name] = prog
         self.multigrid = None

@@ -68,7 +68,7 @@ def view_term(scene, grid: SolveGrid, phi_rgb: np.ndarray, subsamples: int = 1, 
     dirs = cam.pixel_directions(subsamples).reshape(-1, 3)
     occupied = scene.occupied_box
     radiance = np.zeros((len(dirs), 3))
-    g = scene.medium.hg_g if scene.medium.phase == "hg" else 0.0
+    g = scene.medium.mean_cosine
     if occupied is not None:
         t0, t1 = ray_box(cam.position[None, :], dirs, *occupied)
         dt = np.maximum(t1 - t0, 0.0) / steps

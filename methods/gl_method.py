@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from cloudbench.method import Method, Param, Refusal, Search
+from cloudbench.scene.model import PHASES
 
 from . import gl
 from .gl import (
@@ -259,7 +260,7 @@ class GLMethod(CostAccounting, Method):
 
     def defines(self, **extra) -> dict:
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": self.scene.medium.phase == "hg", **self.light_model.defines(),
+            self.p["integration"]), "PHASE": PHASES.index(self.scene.medium.phase), **self.light_model.defines(),
             **{k: v for component in self.components for k, v in component.defines().items()}, **extra}
 
     def setup_gl(self):
@@ -292,6 +293,7 @@ class GLMethod(CostAccounting, Method):
         broadcast_uniforms(prog, u_box_min=s.box_min, u_box_size=s.box_max - s.box_min,
                            u_occupied_lo=occupied[0], u_occupied_hi=occupied[1],
                      u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
+                           u_hg_g2=s.medium.hg_g2, u_hg_weight=s.medium.hg_weight, u_mean_cosine=s.medium.mean_cosine,
                      u_eye=s.camera.position, u_volume=0)
         if s.sun is not None:
             broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)

@@ -55,6 +55,17 @@ TAIL_SHARE_LIMIT = 0.25
 SEEDS_PER_FRAME = 5
 
 
+def _phase_plugin(medium) -> dict:
+    """The medium's phase function as Mitsuba's: isotropic, hg, or for two_hg a blendphase of two hg lobes,
+    whose `weight` is the second phase's (tests/test_references.py evaluates each against Medium.phase_value)."""
+    if medium.phase == "isotropic":
+        return {"type": "isotropic"}
+    if medium.phase == "hg":
+        return {"type": "hg", "g": float(medium.hg_g)}
+    return {"type": "blendphase", "weight": 1.0 - float(medium.hg_weight),
+            "phase1": {"type": "hg", "g": float(medium.hg_g)}, "phase2": {"type": "hg", "g": float(medium.hg_g2)}}
+
+
 def frame_seed(seed: int, frame: int) -> int:
     """Frame `frame`'s first seed, for a render of the frame in its sequence or alone (`--frame K`), an export of it
     and the reference cache's key alike: the one place the per-frame seeds are made."""
@@ -192,7 +203,7 @@ class MitsubaVolpath(Method):
             grid = {"grid": self.mi.VolumeGrid(zyx)}
         else:
             grid = {"filename": volume_file}
-        phase = {"type": "isotropic"} if s.medium.phase == "isotropic" else {"type": "hg", "g": s.medium.hg_g}
+        phase = _phase_plugin(s.medium)
         medium = {
             "type": "heterogeneous",
             "albedo": {"type": "rgb", "value": s.medium.albedo.tolist()},

@@ -429,7 +429,7 @@ class Raymarch(ShadowVolumeCache, GLMethod):
         if self.p["attenuation"] == "linear":
             return math.nan
         m = s.medium
-        peak_phase = float(m.phase_value(1.0 if m.phase != "hg" or m.hg_g >= 0 else -1.0))
+        peak_phase = m.phase_max()
         bound = eps * float(np.max(m.albedo)) * peak_phase * float(np.max(s.sun.irradiance))
         if self.p["integration"] == "riemann":
             x = m.extinction * float(s.density.max()) * self.max_step()

@@ -220,3 +220,15 @@ def test_gpu_limiter_floors_phi_as_numpy_does(monkeypatch):
     dark = phi < 1e-2 * dm.neighbourhood_max(phi)
     assert dark.sum() > 4  # cells where the floor is most of the divisor
     assert np.max(np.abs(seen["d"] / d - 1.0)) < 1e-3
+
+
+def test_diffusion_reads_the_phase_function_through_its_mean_cosine():
+    # sigma_tr and the first moment S1 = g S0 l see only the phase's mean cosine: two HG lobes solve exactly as
+    # one lobe of their mean cosine (0.7 x 0.85 + 0.3 x -0.3 = 0.505), and the view's P1 term reads the same g
+    two = _sphere(phase="two_hg", hg_g=0.85, hg_g2=-0.3, hg_weight=0.7)
+    one = _sphere(phase="hg", hg_g=0.7 * 0.85 + 0.3 * -0.3)
+    phi_two, flux_two, _ = _gpu_solve(two)
+    phi_one, flux_one, _ = _gpu_solve(one)
+    assert np.array_equal(phi_two, phi_one) and np.array_equal(flux_two, flux_one)
+    _, cpu_phi, cpu_flux, _ = dt.solve_scene(two, _defaults(), reference=False)
+    assert np.linalg.norm(phi_two - cpu_phi) / np.linalg.norm(cpu_phi) < 2e-3

@@ -338,8 +338,8 @@ def test_check_catches_a_dropped_p1_term(monkeypatch):
 
     def source(name, header, with_common, counting, compute=False):
         text = original(name, header, with_common, counting, compute)
-        assert not with_common or "phi += 3.0 * u_hg_g * (" in text, "common.glsl's P1 term changed"
-        return text.replace("phi += 3.0 * u_hg_g * (", "phi += 0.0 * u_hg_g * (")
+        assert not with_common or "phi += 3.0 * u_mean_cosine * (" in text, "common.glsl's P1 term changed"
+        return text.replace("phi += 3.0 * u_mean_cosine * (", "phi += 0.0 * u_mean_cosine * (")
 
     monkeypatch.setattr(gl, "_source", source)
     assert _breaches("svs-diffusion-hg-multiple") == {"svs-diffusion-hg-multiple"}

@@ -40,13 +40,20 @@ def test_one_octave_is_single_scattering(small_cumulus, method):
     assert np.array_equal(one.transmittance, single.transmittance)  # the view keeps sigma_t
 
 
+# one lobe, and two (a forward lobe and a backward one, as production cloud renderers blend them): each lobe's
+# asymmetry scales by c^i per octave
+SLAB_PHASES = {"hg": ['medium.phase="hg"', "medium.hg_g=0.5"],
+               "two_hg": ['medium.phase="two_hg"', "medium.hg_g=0.8", "medium.hg_g2=-0.4", "medium.hg_weight=0.7"]}
+
+
+@pytest.mark.parametrize("phase", SLAB_PHASES)
 @pytest.mark.parametrize("method", GL)
-def test_octaves_match_the_closed_form_on_the_slab(method):
+def test_octaves_match_the_closed_form_on_the_slab(method, phase):
     """Each octave on the homogeneous slab is single scattering with the sun's extinction scaled by b^i,
     in closed form (conftest.slab_octaves). The slab is 0.2 thick in a box 12 wide, so 200 slices put few
-    across it: the slice methods' single-scattering error there is 4.4% (SVS) and 5.4% (BR), measured; the
-    octaves must be no further off than that, the ray marcher at 1000 steps within 0.5%."""
-    scene = load_scene("slab", ['medium.phase="hg"', "medium.hg_g=0.5"])
+    across it: the slice methods' single-scattering error there is 4.4% (SVS) and 5.4% (BR), measured with
+    HG; the octaves must be no further off than that, the ray marcher at 1000 steps within 0.5%."""
+    scene = load_scene("slab", SLAB_PHASES[phase])
     exact, single_exact = slab_octaves(scene, 3, 0.5, 0.6, 0.7), slab_octaves(scene, 1, 1.0, 1.0, 1.0)
     extra = {"steps": 1000} if method == "raymarch" else {}
     octaves = _render(method, scene, **OCTAVES, **extra)

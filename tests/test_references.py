@@ -370,3 +370,29 @@ def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_on
     # planted: roulette from depth 5, as before; measured scaling 1.25 (noise twice as high, not falling)
     with_roulette = _mitsuba(scene, scattering="multiple", spp=256, estimate_noise=True, rr_depth=5)
     assert "1 / sqrt(spp)" in with_roulette.stats["noise_warning"]
+
+
+@pytest.mark.mitsuba
+@pytest.mark.parametrize("phase", [{"phase": "isotropic"}, {"phase": "hg", "hg_g": 0.7},
+                                   {"phase": "two_hg", "hg_g": 0.85, "hg_g2": -0.3, "hg_weight": 0.75}])
+def test_mitsuba_phase_function_is_the_scene_models(phase):
+    # the plugin Mitsuba renders with (mitsuba_volpath._phase_plugin: blendphase's weight is its second phase's)
+    # evaluated against Medium.phase_value at scattering angles from forward to backward; Mitsuba's wi points
+    # back along the incoming ray, so cos theta = -wi . wo
+    import drjit as dr
+
+    from cloudbench.methods import mitsuba_volpath as mv
+
+    scene = make_scene(**phase)
+    mi = mv.import_mitsuba()
+    mv._set_variant(mi, "llvm_ad_rgb")
+    plugin = mi.load_dict(mv._phase_plugin(scene.medium))
+    interaction = dr.zeros(mi.MediumInteraction3f)
+    interaction.wi = mi.Vector3f(0.0, 0.0, 1.0)
+    interaction.sh_frame = mi.Frame3f(interaction.wi)
+    cos_theta = np.linspace(-1.0, 1.0, 9)
+    wo = mi.Vector3f(np.sqrt(1.0 - cos_theta**2), 0.0 * cos_theta, -cos_theta)
+    value, pdf = plugin.eval_pdf(mi.PhaseFunctionContext(), interaction, wo)
+    expected = scene.medium.phase_value(cos_theta)
+    assert np.allclose(np.asarray(value)[0], expected, rtol=1e-5)
+    assert np.allclose(np.asarray(pdf), expected, rtol=1e-5)  # sampled as it is evaluated

@@ -58,6 +58,12 @@ def test_shipped_scenes_load():
     ({"medium__extinction": -1.0}, "medium.extinction = -1.0: must be >= 0"),
     ({"medium__phase": "rayleigh"}, "medium.phase = 'rayleigh': must be one of"),
     ({"medium__hg_g": 0.5}, "medium.hg_g = 0.5: only used with phase"),
+    ({"medium__phase": "hg", "medium__hg_g2": 0.2}, "medium.hg_g2 = 0.2: only used with phase = \"two_hg\""),
+    ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_weight": 0.5}, "missing required key medium.hg_g2"),
+    ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_g2": -0.3, "medium__hg_weight": 1.5},
+     "medium.hg_weight = 1.5: must be <= 1"),
+    ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_g2": 1.0, "medium__hg_weight": 0.5},
+     "medium.hg_g2 = 1.0: must be < 1"),
     ({"volume__generator": "smoke"}, "volume.generator = 'smoke': must be one of"),
     ({"volume__resolution": [2, 0, 2]}, "volume.resolution = [2, 0, 2]: must be >= 1"),
     ({"volume__box_max": [1, 0, 1]}, "volume.box_max = [1, 0, 1]: must exceed box_min"),
@@ -257,3 +263,27 @@ def test_cumulus_looks_like_a_cumulus():
     strict = (windows == mass[:, :, None, None]).sum(axis=(2, 3)) == 1  # ties of a symmetric blob don't count
     peaks = (mass == windows.max(axis=(2, 3))) & strict & (mass > 0.3 * mass.max())
     assert peaks.sum() >= 4, peaks.sum()
+
+
+def test_two_lobes_are_a_normalised_blend_with_their_mean_cosine():
+    # Medium.phase_value for phase = "two_hg": w HG(g1) + (1 - w) HG(g2), each lobe normalised, so the blend is
+    # (Gauss-Legendre in cos theta, 200 nodes: exact to 1e-9 for these lobes, measured against 400); its mean
+    # cosine, the P1 closure's g, is w g1 + (1 - w) g2; an octave's `scale` multiplies both asymmetries
+    from cloudbench.scene.model import henyey_greenstein
+
+    scene = scene_from_dict(_doc(medium__phase="two_hg", medium__hg_g=0.85, medium__hg_g2=-0.3,
+                                 medium__hg_weight=0.75))
+    m = scene.medium
+    assert (m.hg_g, m.hg_g2, m.hg_weight) == (0.85, -0.3, 0.75)
+    mu, weights = np.polynomial.legendre.leggauss(200)
+    p = m.phase_value(mu)
+    assert 2 * np.pi * np.sum(weights * p) == pytest.approx(1.0, abs=1e-9)
+    assert 2 * np.pi * np.sum(weights * p * mu) == pytest.approx(0.75 * 0.85 + 0.25 * -0.3, abs=1e-9)
+    assert m.mean_cosine == pytest.approx(0.75 * 0.85 + 0.25 * -0.3)
+    assert np.allclose(p, 0.75 * henyey_greenstein(mu, 0.85) + 0.25 * henyey_greenstein(mu, -0.3))
+    halved = 0.75 * henyey_greenstein(mu, 0.425) + 0.25 * henyey_greenstein(mu, -0.15)
+    assert np.allclose(m.phase_value(mu, 0.5), halved)
+    assert np.allclose(m.phase_value(mu, 0.0), 1 / (4 * np.pi))
+    # the largest value is at an end of [-1, 1] (each lobe is convex in cos theta): the forward peak here
+    assert m.phase_max() == pytest.approx(float(m.phase_value(1.0)), rel=1e-12) and m.phase_max() > p.max()
+    assert "two_hg 0.75 x g=0.85 + 0.25 x g=-0.3" in scene.needs

@@ -21,7 +21,7 @@ from cloudbench.errors import SceneError
 
 from . import animation as animation_
 from . import schema
-from .model import Camera, Medium, Scene, Sun, sun_rgb_from_temperature
+from .model import PHASES, Camera, Medium, Scene, Sun, sun_rgb_from_temperature
 from .schema import Table
 from .vdb import read_vdb
 from .volumes import MAX_VOXELS, cache_folder, check_density, read_npy, read_vol
@@ -304,12 +304,19 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
     med = Table(_pop_table(top, "medium"), "medium", where)
     extinction = med.take("extinction", "float", lo=0.0)
     albedo = med.take("albedo", "rgb", lo=0.0, hi=1.0)
-    phase = med.take("phase", "str", "isotropic", choices=("isotropic", "hg"))
-    hg_g = med.take("hg_g", "float", 0.0, lo=-1.0, hi=1.0, lo_open=True, hi_open=True) if phase == "hg" else 0.0
-    if phase != "hg" and med.has("hg_g"):
-        med.fail("hg_g", med.data["hg_g"], "only used with phase = \"hg\"")
+    phase = med.take("phase", "str", "isotropic", choices=PHASES)
+    lobes = {"hg_g": ("hg", "two_hg"), "hg_g2": ("two_hg",), "hg_weight": ("two_hg",)}  # field: its phases
+    for field, phases in lobes.items():
+        if phase not in phases and med.has(field):
+            med.fail(field, med.data[field], "only used with phase = " + " or ".join(f'"{p}"' for p in phases))
+    hg = {}
+    if phase != "isotropic":
+        hg["hg_g"] = med.take("hg_g", "float", 0.0, lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
+    if phase == "two_hg":  # both given: a blend of two lobes has no default
+        hg["hg_g2"] = med.take("hg_g2", "float", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
+        hg["hg_weight"] = med.take("hg_weight", "float", lo=0.0, hi=1.0)
     resolved["medium"] = med.done()
-    medium = Medium(extinction, np.asarray(albedo, np.float64), phase, hg_g)
+    medium = Medium(extinction, np.asarray(albedo, np.float64), phase, **hg)
 
     sun = None
     if "sun" in top.data:
@@ -374,7 +381,7 @@ def scene_to_doc(scene: Scene, volume: dict) -> dict:
         "description": scene.description,
         "volume": dict(volume),
         "medium": {"extinction": float(med.extinction), "albedo": np.asarray(med.albedo, float).tolist(),
-                   "phase": med.phase, **({"hg_g": float(med.hg_g)} if med.phase == "hg" else {})},
+                   "phase": med.phase, **med.phase_fields()},
         "camera": {"position": cam.position.tolist(), "look_at": cam.look_at.tolist(), "up": cam.up.tolist(),
                    "fov": float(cam.fov), "resolution": [int(cam.width), int(cam.height)]},
     }

@@ -12,21 +12,56 @@ from pathlib import Path
 
 import numpy as np
 
+PHASES = ("isotropic", "hg", "two_hg")  # the phase functions every method renders (common.glsl's PHASE, by index)
+
+
+def henyey_greenstein(cos_theta, g: float):
+    """Henyey-Greenstein's phase function [1/sr]: normalised over the sphere, mean cosine g."""
+    return (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * np.asarray(cos_theta, np.float64)) ** 1.5)
+
 
 @dataclass(frozen=True)
 class Medium:
     extinction: float  # sigma_t per world unit at density 1
     albedo: np.ndarray  # single-scattering albedo, RGB
-    phase: str  # "isotropic" | "hg"
-    hg_g: float = 0.0  # Henyey-Greenstein asymmetry, used when phase == "hg"
+    phase: str  # one of PHASES
+    hg_g: float = 0.0  # Henyey-Greenstein asymmetry (phase "hg"), the first lobe's (phase "two_hg")
+    hg_g2: float = 0.0  # phase "two_hg": the second lobe's asymmetry
+    hg_weight: float = 1.0  # phase "two_hg": the first lobe's weight, the second's 1 - hg_weight
 
-    def phase_value(self, cos_theta):
-        """Phase function [1/sr] for cos(theta) = w . l (theta = 0: looking straight at the sun)."""
+    def phase_value(self, cos_theta, scale: float = 1.0):
+        """Phase function [1/sr] for cos(theta) = w . l (theta = 0: looking straight at the sun). `scale`
+        multiplies every lobe's asymmetry (a light model's per-order scaling, docs/design.md §10; 0 is
+        isotropic)."""
         cos_theta = np.asarray(cos_theta, dtype=np.float64)
         if self.phase == "isotropic":
             return np.full_like(cos_theta, 1.0 / (4.0 * math.pi))
-        g = self.hg_g
-        return (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * cos_theta) ** 1.5)
+        first = henyey_greenstein(cos_theta, self.hg_g * scale)
+        if self.phase == "hg":
+            return first
+        return self.hg_weight * first + (1.0 - self.hg_weight) * henyey_greenstein(cos_theta, self.hg_g2 * scale)
+
+    def phase_max(self, scale: float = 1.0) -> float:
+        """The phase function's largest value: at cos = 1 or -1, since each HG lobe is convex in cos theta."""
+        return float(np.max(self.phase_value(np.array([-1.0, 1.0]), scale)))
+
+    @property
+    def mean_cosine(self) -> float:
+        """g, the phase function's mean cosine (its first Legendre moment): what a P1 closure and the transport
+        coefficient sigma_tr = sigma_a + sigma_s (1 - g) read of it."""
+        if self.phase == "isotropic":
+            return 0.0
+        if self.phase == "hg":
+            return float(self.hg_g)
+        return float(self.hg_weight * self.hg_g + (1.0 - self.hg_weight) * self.hg_g2)
+
+    def phase_fields(self) -> dict:
+        """The scene file's fields of the phase function (what `scene_to_dict` writes and `needs` names)."""
+        if self.phase == "hg":
+            return {"hg_g": float(self.hg_g)}
+        if self.phase == "two_hg":
+            return {"hg_g": float(self.hg_g), "hg_g2": float(self.hg_g2), "hg_weight": float(self.hg_weight)}
+        return {}
 
 
 @dataclass(frozen=True)
@@ -140,8 +175,11 @@ class Scene:
         out = ["sun" if self.sun is not None else "no sun"]
         if self.background is not None:
             out.append("background")
-        if self.medium.phase == "hg":
-            out.append(f"hg g={self.medium.hg_g:g}")
+        m = self.medium
+        if m.phase == "hg":
+            out.append(f"hg g={m.hg_g:g}")
+        elif m.phase == "two_hg":
+            out.append(f"two_hg {m.hg_weight:g} x g={m.hg_g:g} + {1.0 - m.hg_weight:g} x g={m.hg_g2:g}")
         return out
 
     @functools.cached_property  # a frozen scene's content never changes; hashing 128^3 voxels takes ~10 ms
@@ -232,7 +270,7 @@ def changes(before: Scene, after: Scene) -> frozenset[str]:
         out.add("volume")
     ma, mb = before.medium, after.medium
     if not (ma.extinction == mb.extinction and same(ma.albedo, mb.albedo) and ma.phase == mb.phase
-            and ma.hg_g == mb.hg_g):
+            and ma.phase_fields() == mb.phase_fields()):
         out.add("medium")
     if not same(before.background, after.background):
         out.add("background")

@@ -3,7 +3,7 @@
 //   ATTENUATION  0 = exp(-sigma dt), 1 = linear 1 - sigma dt (explicit Euler: negative once sigma dt > 1)
 //   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
 //                3 = analytic (view and sun exponentials both integrated over the interval)
-//   PHASE        0 = isotropic, 1 = Henyey-Greenstein
+//   PHASE        0 = isotropic, 1 = Henyey-Greenstein, 2 = two HG lobes (cloudbench/scene/model.py's PHASES)
 //   OCTAVES      0 = single scattering; N = 1..4 octaves of multiple scattering (docs/design.md §10), their
 //                sun transmittances in the channels of the light buffer, volume or march
 //   KNISS        Kniss et al. 2003's indirect term (slice methods): channel 0 the direct sun, channels 1-3
@@ -58,7 +58,10 @@ uniform float u_extinction;      // sigma_t per world unit at density 1
 uniform vec3 u_albedo;
 uniform vec3 u_irradiance;       // sun E, on a plane perpendicular to the rays
 uniform vec3 u_sun;              // l, toward the sun
-uniform float u_hg_g;
+uniform float u_hg_g;       // HG's asymmetry; two_hg: the first lobe's
+uniform float u_hg_g2;      // two_hg: the second lobe's asymmetry
+uniform float u_hg_weight;  // two_hg: the first lobe's weight
+uniform float u_mean_cosine;  // the phase function's mean cosine g (the P1 term's)
 uniform vec3 u_octave;           // (a, b, c) of the octaves: scattering, sun extinction, anisotropy per octave
 uniform vec4 u_light_extinction; // per light channel: the scale of sigma_t on its sun path (1 single)
 uniform float u_indirect;        // KNISS: the indirect term scatters albedo x this of what it extinguishes
@@ -86,7 +89,7 @@ vec3 diffusion_term(vec3 x, vec3 toward_eye, float sigma, float dt, float a) {
     vec3 at = (x - u_diffusion_lo) / u_diffusion_size;
     vec3 phi = FETCH3D(u_diffusion, at).rgb;
 #if DIFFUSION_P1
-    phi += 3.0 * u_hg_g * (FETCH3D(u_diffusion_flux_x, at).rgb * toward_eye.x +
+    phi += 3.0 * u_mean_cosine * (FETCH3D(u_diffusion_flux_x, at).rgb * toward_eye.x +
                            FETCH3D(u_diffusion_flux_y, at).rgb * toward_eye.y +
                            FETCH3D(u_diffusion_flux_z, at).rgb * toward_eye.z);
     phi = max(phi, vec3(0.0));
@@ -128,16 +131,25 @@ float attenuation(float optical_depth) {
 #endif
 }
 
-float phase_g(float cos_theta, float g) {  // cos_theta = w . l, w the view ray direction
-#if PHASE == 1
+float henyey_greenstein(float cos_theta, float g) {
     return (1.0 - g * g) / (4.0 * PI * pow(1.0 + g * g - 2.0 * g * cos_theta, 1.5));
+}
+
+// The phase function with every lobe's asymmetry times `scale` (the octaves' c^i; 0: isotropic), cos_theta =
+// w . l, w the view ray direction (Medium.phase_value)
+float phase_scaled(float cos_theta, float scale) {
+#if PHASE == 1
+    return henyey_greenstein(cos_theta, u_hg_g * scale);
+#elif PHASE == 2
+    return u_hg_weight * henyey_greenstein(cos_theta, u_hg_g * scale)
+           + (1.0 - u_hg_weight) * henyey_greenstein(cos_theta, u_hg_g2 * scale);
 #else
     return 1.0 / (4.0 * PI);
 #endif
 }
 
 float phase(float cos_theta) {
-    return phase_g(cos_theta, u_hg_g);
+    return phase_scaled(cos_theta, 1.0);
 }
 
 // The sun's attenuation over an optical depth, per light channel: channel i with extinction x
@@ -257,11 +269,11 @@ float one_minus_exp_over(float z) {
 // path in the interval; t_sun: sun transmittance where the light enters the interval; back_to_front: the
 // eye is on the far side of the interval from the sun (case (a)), else on the same side (case (b)); a: the
 // interval's view transmittance. The octave scatters albedo x `scatter` of what it extinguishes, its sun
-// path inside the interval has extinction sigma x `sun_scale` and its phase anisotropy is g; single
-// scattering is (1, 1, u_hg_g).
+// path inside the interval has extinction sigma x `sun_scale` and its phase's asymmetries are `phase_scale`
+// times the medium's; single scattering is (1, 1, 1).
 vec3 scattered(float sigma, float dt, float dl, float t_sun, float cos_theta, bool back_to_front, float a,
-               float scatter, float sun_scale, float g) {
-    vec3 source = u_albedo * scatter * phase_g(cos_theta, g) * u_irradiance;
+               float scatter, float sun_scale, float phase_scale) {
+    vec3 source = u_albedo * scatter * phase_scaled(cos_theta, phase_scale) * u_irradiance;
 #if INTEGRATION == 0
     return source * sigma * dt * t_sun;
 #elif INTEGRATION == 1
@@ -280,27 +292,27 @@ vec3 scattered(float sigma, float dt, float dl, float t_sun, float cos_theta, bo
 
 // Returns (C, a): C the scattered RGB of the interval, a its view transmittance. Single scattering reads
 // t_sun.x; with OCTAVES = N (Wrenninge 2013's octaves, docs/design.md §10) octave i reads t_sun[i], the
-// sun's transmittance with extinction x b^i, and scatters with a^i and anisotropy g c^i.
+// sun's transmittance with extinction x b^i, and scatters with a^i and every lobe's anisotropy x c^i.
 vec4 slice_terms(float sigma, float dt, float dl, vec4 t_sun, float cos_theta, bool back_to_front) {
     float a = attenuation(sigma * dt);
 #if OCTAVES
     vec3 c = vec3(0.0);
-    float scatter = 1.0, sun_scale = 1.0, g = u_hg_g;
+    float scatter = 1.0, sun_scale = 1.0, phase_scale = 1.0;
     for (int i = 0; i < OCTAVES; ++i) {
-        c += scattered(sigma, dt, dl, t_sun[i], cos_theta, back_to_front, a, scatter, sun_scale, g);
+        c += scattered(sigma, dt, dl, t_sun[i], cos_theta, back_to_front, a, scatter, sun_scale, phase_scale);
         scatter *= u_octave.x;
         sun_scale *= u_octave.y;
-        g *= u_octave.z;
+        phase_scale *= u_octave.z;
     }
 #elif KNISS
     // The direct sun with the phase function, plus the indirect light, scattered isotropically (Kniss:
     // the indirect light has lost its direction) with its own per-channel sun-path extinction.
-    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, u_hg_g);
+    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, 1.0);
     for (int k = 0; k < 3; ++k)
         c[k] += scattered(sigma, dt, dl, t_sun[k + 1], cos_theta, back_to_front, a, u_indirect,
                           u_light_extinction[k + 1], 0.0)[k];
 #else
-    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, u_hg_g);
+    vec3 c = scattered(sigma, dt, dl, t_sun.x, cos_theta, back_to_front, a, 1.0, 1.0, 1.0);
 #endif
     return vec4(c, a);
 }

@@ -108,7 +108,7 @@ uniform float u_free_streaming;  // c: the limiter's flux tends to phi / c (sqrt
                                  // 0 = classical D = 1 / (3 max(sigma_tr, u_sigma_floor))
 uniform float u_sigma_floor;
 uniform float u_d_max;          // cap on D where neither medium nor gradient bounds it
-uniform float u_mean_cosine;    // g of the phase function (0 isotropic): sigma_tr = sigma_a + sigma_s (1 - g)
+// u_mean_cosine (common.glsl), g of the phase function (0 isotropic): sigma_tr = sigma_a + sigma_s (1 - g)
 uniform int u_colour;
 uniform float u_omega;
 
