@@ -396,3 +396,17 @@ def test_mitsuba_phase_function_is_the_scene_models(phase):
     expected = scene.medium.phase_value(cos_theta)
     assert np.allclose(np.asarray(value)[0], expected, rtol=1e-5)
     assert np.allclose(np.asarray(pdf), expected, rtol=1e-5)  # sampled as it is evaluated
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_multiple_agrees_with_disorts_slab_table():
+    # DISORT's test problem 3 (experiments/disort.py): every intensity within 1% and 3 standard errors of the
+    # table, and at tau = 1, mu = 1 within 2% (the table's own 16-stream value there is 1.3% above an independent
+    # Monte Carlo). At 4096 spp a standard error is 0.2-0.9% (measured); at 32768 (docs/probes/disort_slab.py) 11
+    # values are within 0.25% and tau = 1, mu = 1 is 1.9% low. With g planted at 0.7 every value is 9-31% off.
+    from cloudbench.experiments.disort import LOOSE, TABLE, mitsuba_intensity
+
+    for (tau, mu), expected in TABLE.items():
+        value, error = mitsuba_intensity(tau, mu, 4096)
+        allowed = LOOSE.get((tau, mu), 0.01) * expected + 3.0 * error
+        assert abs(value - expected) < allowed, (tau, mu, value, expected, error)

@@ -306,9 +306,9 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
     albedo = med.take("albedo", "rgb", lo=0.0, hi=1.0)
     phase = med.take("phase", "str", "isotropic", choices=PHASES)
     lobes = {"hg_g": ("hg", "two_hg"), "hg_g2": ("two_hg",), "hg_weight": ("two_hg",)}  # field: its phases
-    for field, phases in lobes.items():
-        if phase not in phases and med.has(field):
-            med.fail(field, med.data[field], "only used with phase = " + " or ".join(f'"{p}"' for p in phases))
+    for key, phases in lobes.items():
+        if phase not in phases and med.has(key):
+            med.fail(key, med.data[key], "only used with phase = " + " or ".join(f'"{p}"' for p in phases))
     hg = {}
     if phase != "isotropic":
         hg["hg_g"] = med.take("hg_g", "float", 0.0, lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
