@@ -28,13 +28,15 @@ LOOSE = {(1.0, 1.0): 0.02}
 HALF_WIDTH, DISTANCE, FOV, PIXELS = 100.0, 20.0, 0.5, 8
 
 
-def slab_scene(tau: float, mu: float, g: float = G):
+def slab_scene(tau: float, mu: float, g: float = G, resolution=(1, 1, 1)):
+    """The slab and its camera for one value; `resolution`, of a homogeneous grid, matters only to a method that
+    solves on the voxels' grid (diffusion: cells of 2 voxels on every axis)."""
     from cloudbench.scene import scene_from_dict
 
     face = np.array([0.0, 0.0, 1.0 if mu > 0 else 0.0])
     eye = face + DISTANCE * np.array([math.sqrt(1.0 - mu * mu), 0.0, mu])
     doc = {"description": f"DISORT test problem 3, tau = {tau:g}, mu = {mu:g}",
-           "volume": {"generator": "homogeneous", "resolution": [1, 1, 1],
+           "volume": {"generator": "homogeneous", "resolution": list(resolution),
                       "box_min": [-HALF_WIDTH, -HALF_WIDTH, 0.0], "box_max": [HALF_WIDTH, HALF_WIDTH, 1.0]},
            "medium": {"extinction": tau, "albedo": 1.0, "phase": "hg", "hg_g": g},
            "sun": {"direction": [0.0, 0.0, 1.0], "irradiance": math.pi},
@@ -51,3 +53,12 @@ def mitsuba_intensity(tau: float, mu: float, spp: int, g: float = G, seed: int =
     r = render(get_method("mitsuba"), slab_scene(tau, mu, g), {"scattering": "multiple", "spp": spp, "seed": seed})
     values = r.radiance[..., 0].ravel().astype(np.float64)
     return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
+
+
+def intensity(method: str, params: dict, tau: float, mu: float, g: float = G, resolution=(1, 1, 1)) -> float:
+    """A method's intensity: its mean radiance over the pixels (one frame)."""
+    from cloudbench.method import render
+    from cloudbench.plugins import get_method
+
+    r = render(get_method(method), slab_scene(tau, mu, g, resolution), params, warmup=0, frames=1)
+    return float(r.radiance[..., 0].mean())

@@ -56,7 +56,7 @@ def planned_textures(scene, grid: dm.SolveGrid | None, solver: str = "sweeps") -
     if solver == "multigrid":
         from .multigrid_gl import planned_buffers
 
-        out.update(planned_buffers(grid.dims))
+        out.update(planned_buffers(grid.dims, grid.cell))
     return out
 
 

@@ -36,6 +36,7 @@ from . import diffusion as dm
 ANDERSON_DEPTH = 2  # phi's history the mixing uses: deeper histories took about as many refreshes on cumulus
 ANDERSON_REGULARISATION = 1e-10  # of the normal equations, relative to their diagonal: dF's columns grow alike
 COARSEST_CELLS = 64  # a level this small is solved by COARSEST_SWEEPS sweeps
+ANISOTROPY = math.sqrt(2.0)  # an axis is halved with the shortest while its cells are at most this much longer
 COARSEST_SWEEPS = 20
 # V(0,1) on the fine level, whose first residual is the stopping test's (no pre-sweep): on cumulus it took about as
 # many refreshes as V(1,1), for a sweep and a residual less each; a coarse level's V(1,1)
@@ -69,13 +70,13 @@ class Work:
         return float(sum(self.passes.values()))
 
 
-def _prolongation_1d(n: int):
-    """Cell-centred linear interpolation from ceil(n / 2) cells to n (the identity for n < 4: that axis is not
-    coarsened). A fine cell takes 3/4 of its parent and 1/4 of the parent's neighbour on its side; at the grid's
-    faces, all of its parent."""
+def _prolongation_1d(n: int, coarsened: bool = True):
+    """Cell-centred linear interpolation from ceil(n / 2) cells to n (the identity on an axis not coarsened). A
+    fine cell takes 3/4 of its parent and 1/4 of the parent's neighbour on its side; at the grid's faces, all of
+    its parent."""
     import scipy.sparse as sp
 
-    if n < 4:
+    if not coarsened:
         return sp.identity(n, format="csr")
     nc = (n + 1) // 2
     rows, cols, vals = [], [], []
@@ -93,11 +94,11 @@ def _prolongation_1d(n: int):
     return sp.csr_matrix((vals, (rows, cols)), shape=(n, nc))
 
 
-def _aggregation_1d(n: int):
+def _aggregation_1d(n: int, coarsened: bool = True):
     """Each coarse cell's children (0/1): its transpose sums them."""
     import scipy.sparse as sp
 
-    if n < 4:
+    if not coarsened:
         return sp.identity(n, format="csr")
     return sp.csr_matrix((np.ones(n), (np.arange(n), np.arange(n) // 2)), shape=(n, (n + 1) // 2))
 
@@ -109,34 +110,59 @@ def _kron3(mats):
 
 
 @functools.lru_cache(maxsize=32)
-def _transfers(shape: tuple[int, int, int]):
-    """(P, the children's aggregation) from coarse_shape(shape) to `shape`: a function of the shape alone, built
-    once for all the refreshes' hierarchies."""
-    return _kron3([_prolongation_1d(n) for n in shape]), _kron3([_aggregation_1d(n) for n in shape])
+def _transfers(shape: tuple[int, int, int], axes: tuple[bool, bool, bool]):
+    """(P, the children's aggregation) from coarse_shape(shape, axes) to `shape`: a function of the shape and the
+    coarsened axes alone, built once for all the refreshes' hierarchies."""
+    return (_kron3([_prolongation_1d(n, a) for n, a in zip(shape, axes)]),
+            _kron3([_aggregation_1d(n, a) for n, a in zip(shape, axes)]))
 
 
-def coarse_shape(shape) -> tuple[int, int, int]:
-    return tuple((n + 1) // 2 if n >= 4 else n for n in shape)
+def coarsened_axes(shape, cell) -> tuple[bool, bool, bool]:
+    """The axes the next level halves (semi-coarsening): of those with at least 4 cells, the ones whose cells are
+    at most ANISOTROPY times the shortest of them. The operator couples cells along an axis as D / h^2, so where
+    the cells are longer on one axis, a point smoother leaves the error smooth only along the others: a level
+    that halved every axis anyway would see an error it cannot represent (the DISORT slab's grid, cells 100 times
+    wider than thick, reached a residual of 10.6 in its whole budget so), while halving the short axes first
+    makes the cells about cubic within a few levels."""
+    can = [n >= 4 for n in shape]
+    if not any(can):
+        return (False, False, False)
+    shortest = min(h for h, c in zip(cell, can) if c)
+    return tuple(bool(c and h <= ANISOTROPY * shortest * (1.0 + 1e-9)) for h, c in zip(cell, can))
+
+
+def coarse_shape(shape, axes) -> tuple[int, int, int]:
+    return tuple((n + 1) // 2 if a else n for n, a in zip(shape, axes))
 
 
 def coarsens(shape) -> bool:
     return any(n >= 4 for n in shape)
 
 
-def level_shapes(shape) -> list[tuple[int, int, int]]:
-    """A hierarchy's levels, the fine grid first: coarsened down to COARSEST_CELLS (or until no axis coarsens)."""
-    out = [tuple(shape)]
-    while math.prod(out[-1]) > COARSEST_CELLS and coarsens(out[-1]):
-        out.append(coarse_shape(out[-1]))
+def axes_between(finer, coarser) -> tuple[bool, bool, bool]:
+    """Which axes a level's coarser neighbour halved (its shape differs there)."""
+    return tuple(bool(a != b) for a, b in zip(finer, coarser))
+
+
+def _coarsened(shape, cell, limit: int) -> list[tuple[int, int, int]]:
+    out, cell = [tuple(shape)], np.asarray(cell, np.float64)
+    while math.prod(out[-1]) > limit and coarsens(out[-1]):
+        axes = coarsened_axes(out[-1], cell)
+        out.append(coarse_shape(out[-1], axes))
+        cell = cell * np.where(axes, 2.0, 1.0)
     return out
 
 
-def nested_levels(shape) -> int:
-    """How many coarser problems nested iteration solves before the fine one: down to NESTED_CELLS."""
-    n, shape = 0, tuple(shape)
-    while math.prod(shape) > NESTED_CELLS and coarsens(shape):
-        shape, n = coarse_shape(shape), n + 1
-    return n
+def level_shapes(shape, cell) -> list[tuple[int, int, int]]:
+    """A hierarchy's levels, the fine grid (of cells `cell`, world units per axis) first: coarsened down to
+    COARSEST_CELLS (or until no axis coarsens), each level's axes by `coarsened_axes`."""
+    return _coarsened(shape, cell, COARSEST_CELLS)
+
+
+def nested_levels(shape, cell) -> int:
+    """How many coarser problems nested iteration solves before the fine one: down to NESTED_CELLS (the same
+    levels as the hierarchy's, as far as they go)."""
+    return len(_coarsened(shape, cell, NESTED_CELLS)) - 1
 
 
 class Level:
@@ -170,13 +196,13 @@ class Level:
 class Hierarchy:
     """The levels of one frozen operator: R A P down to COARSEST_CELLS."""
 
-    def __init__(self, a, shape, work: Work):
+    def __init__(self, a, shape, work: Work, cell):
         # the fine level's fluence is projected onto phi >= 0 at every update, as the sweeps' (where the first
         # moment makes the right-hand side negative, the projection binds; corrections are not projected)
         self.levels, self.prolong, self.restrict = [Level(a, shape, 2, projected=True)], [], []
-        shapes = level_shapes(shape)
+        shapes = level_shapes(shape, cell)
         for finer_shape, shape in zip(shapes, shapes[1:]):
-            p, aggregation = _transfers(finer_shape)
+            p, aggregation = _transfers(finer_shape, axes_between(finer_shape, shape))
             r = aggregation.T.tocsr()
             finer = self.levels[-1]
             # R A P: each coarse cell reads its 8 children's stencils and writes its 27 entries
@@ -207,13 +233,14 @@ class Hierarchy:
 
 
 def coarser_problem(problem: dm.Problem) -> dm.Problem:
-    """The same problem on cells twice as large on every axis that coarsens: sigma_t and the source the means
-    over each coarse cell's volume, so their integrals are kept. Along an odd axis the last coarse cell reaches half
-    a cell beyond the grid, into vacuum: it holds half of its one child's."""
-    shape = problem.sigma_t.shape
-    agg = _transfers(tuple(shape))[1]
-    factor = np.array([2.0 if n >= 4 else 1.0 for n in shape])
-    cshape = coarse_shape(shape)
+    """The same problem on cells twice as large on every axis that coarsens (`coarsened_axes`): sigma_t and the
+    source the means over each coarse cell's volume, so their integrals are kept. Along an odd axis the last coarse
+    cell reaches half a cell beyond the grid, into vacuum: it holds half of its one child's."""
+    shape = tuple(problem.sigma_t.shape)
+    axes = coarsened_axes(shape, problem.cell)
+    agg = _transfers(shape, axes)[1]
+    factor = np.where(axes, 2.0, 1.0)
+    cshape = coarse_shape(shape, axes)
 
     def mean(f):
         return ((agg.T @ f.ravel()) / np.prod(factor)).reshape(cshape)
@@ -223,7 +250,9 @@ def coarser_problem(problem: dm.Problem) -> dm.Problem:
 
 
 def prolong_fluence(phi: np.ndarray, fine_shape) -> np.ndarray:
-    return np.maximum(_transfers(tuple(fine_shape))[0] @ phi.ravel(), 0.0).reshape(fine_shape)
+    """A coarser problem's fluence on the finer grid (the axes it coarsened: where the shapes differ), at least 0."""
+    axes = axes_between(fine_shape, phi.shape)
+    return np.maximum(_transfers(tuple(fine_shape), axes)[0] @ phi.ravel(), 0.0).reshape(fine_shape)
 
 
 def mixing_reads(m: int) -> float:
@@ -319,7 +348,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         if damped:  # the cycle's D is not the one the stopping test measured at
             a, b = dm.operator(problem, d), dm.right_hand_side(problem, d).ravel()
         if hierarchy is None or (refreshes - 1) % REBUILD_EVERY == 0:
-            hierarchy = Hierarchy(a, phi.shape, work)
+            hierarchy = Hierarchy(a, phi.shape, work, problem.cell)
         else:  # the coarse levels of an older D: only a preconditioner of the fine correction
             hierarchy.levels[0] = Level(a, phi.shape, 2, projected=True)
         if damped:
@@ -347,7 +376,7 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
             phi = np.maximum(np.asarray(initial, np.float64), 0.0)
         elif nested:
             chain = [problem]
-            for _ in range(nested_levels(problem.sigma_t.shape)):
+            for _ in range(nested_levels(problem.sigma_t.shape, problem.cell)):
                 chain.append(coarser_problem(chain[-1]))
             phi = np.zeros_like(chain[-1].sigma_t)
             for level in range(len(chain) - 1, 0, -1):  # a coarse level's passes count at its own cells

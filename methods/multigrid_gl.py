@@ -55,7 +55,7 @@ ROLES = {"coefficient": _GRID, "residual": _GRID, "sweep": _GRID, "damp": _GRID,
 _NESTED_IMAGES = _GRID
 
 
-hierarchy = mg.level_shapes  # the levels' dims, the fine grid first
+hierarchy = mg.level_shapes  # the levels' dims, the fine grid first (of the fine grid's dims and cell)
 nested_count = mg.nested_levels  # the coarser problems nested iteration solves first
 
 
@@ -77,11 +77,11 @@ def _mixing_invocations(dims) -> int:
     return math.prod(_mixing_groups(dims)) * _GROUP**3
 
 
-def planned_buffers(dims) -> dict:
+def planned_buffers(dims, cell) -> dict:
     """Every image and buffer the multigrid solve adds to the sweeps' textures: name -> (dims, bytes per element)
     (methods/gl_method.py's plan; one dimension a buffer). Level k's stencil is 3 times its dims on each axis (27
     entries a cell), a history image twice the fine grid's width (x and f)."""
-    levels, (nx, ny, nz) = hierarchy(dims), dims
+    levels, (nx, ny, nz) = hierarchy(dims, cell), dims
     out = {}
     for k, shape in enumerate(levels[1:], 1):
         out[f"multigrid_{k}_stencil"] = (tuple(3 * n for n in shape), 16)
@@ -90,7 +90,7 @@ def planned_buffers(dims) -> dict:
     for i in range(mg.ANDERSON_DEPTH + 1):
         out[f"multigrid_history{i}"] = ((2 * nx, ny, nz), 16)
     out["multigrid_partials"] = ((_MIXING_TERMS * _mixing_invocations(dims),), 16)
-    for p in range(1, nested_count(dims) + 1):
+    for p in range(1, nested_count(dims, cell) + 1):
         for name in _NESTED_IMAGES:
             out[f"multigrid_nested_{p}_{name}"] = (levels[p], 16)
     return out
@@ -128,9 +128,9 @@ class MultigridGL:
     def __init__(self, solve):
         self.s, m = solve, solve.m
         ctx, dims = m.ctx, solve.grid.dims
-        self.levels = hierarchy(dims)
+        self.levels = hierarchy(dims, solve.grid.cell)
         self.images = {}
-        for name, (shape, size) in planned_buffers(dims).items():
+        for name, (shape, size) in planned_buffers(dims, solve.grid.cell).items():
             n = math.prod(shape) * size
             if len(shape) == 1:
                 self.images[name] = m.allocate(name, lambda n=n: ctx.buffer(reserve=n))
@@ -346,8 +346,8 @@ class MultigridGL:
 
     def _nested_grid(self, p: int) -> _Grid:
         cell = np.asarray(self.fine.cell, float).copy()
-        for shape in self.levels[:p]:
-            cell *= [2.0 if n >= 4 else 1.0 for n in shape]
+        for finer, coarser in zip(self.levels[:p], self.levels[1:p + 1]):
+            cell *= np.where(mg.axes_between(finer, coarser), 2.0, 1.0)
         textures = {name: self.images[f"multigrid_nested_{p}_{name}"] for name in _NESTED_IMAGES}
         return _Grid(self.levels[p], cell, textures, p)
 
@@ -360,9 +360,9 @@ class MultigridGL:
         if not initial:
             medium = self.fine.read("medium")
             chain = [self.fine]
-            for p in range(1, nested_count(self.fine.dims) + 1):
+            for p in range(1, nested_count(self.fine.dims, self.fine.cell) + 1):
                 grid = self._nested_grid(p)
-                medium = _restrict_mean(medium, chain[-1].dims)
+                medium = _restrict_mean(medium, chain[-1].dims, grid.dims)
                 grid.write("medium", medium)
                 grid.write("fluence", np.zeros(grid.dims + (4,)))
                 grid.write("coefficient", np.zeros(grid.dims + (4,)))
@@ -389,11 +389,13 @@ class MultigridGL:
         return result
 
 
-def _restrict_mean(medium: np.ndarray, dims) -> np.ndarray:
-    """multigrid.coarser_problem's means of sigma_t and the source, for an [x, y, z, 4] medium."""
-    agg = mg._transfers(tuple(dims))[1]
-    factor = math.prod(2.0 if n >= 4 else 1.0 for n in dims)
-    cshape = mg.coarse_shape(dims)
+def _restrict_mean(medium: np.ndarray, dims, coarse) -> np.ndarray:
+    """multigrid.coarser_problem's means of sigma_t and the source, for an [x, y, z, 4] medium on `dims`, onto the
+    coarser grid `coarse`."""
+    axes = mg.axes_between(dims, coarse)
+    agg = mg._transfers(tuple(dims), axes)[1]
+    factor = math.prod(2.0 if a else 1.0 for a in axes)
+    cshape = tuple(coarse)
     out = np.zeros(cshape + (4,))
     for c in range(4):
         out[..., c] = ((agg.T @ medium[..., c].astype(np.float64).ravel()) / factor).reshape(cshape)

@@ -21,9 +21,10 @@ def test_prolongation_is_exact_on_linear_fields_and_keeps_constants():
     # cell-centred trilinear interpolation: a linear field on the coarse centres gives the same linear field on
     # the fine centres (away from the outermost fine cells, which take their parent's value: a constant there)
     shape = (12, 9, 3)  # odd and thin axes: 9 -> 5 cells, 3 kept as it is
-    cshape = mg.coarse_shape(shape)
-    assert cshape == (6, 5, 3)
-    p = mg._kron3([mg._prolongation_1d(n) for n in shape])
+    axes = mg.coarsened_axes(shape, (1.0, 1.0, 1.0))
+    cshape = mg.coarse_shape(shape, axes)
+    assert axes == (True, True, False) and cshape == (6, 5, 3)
+    p = mg._kron3([mg._prolongation_1d(n, a) for n, a in zip(shape, axes)])
     fine_x = [(np.arange(n) + 0.5) for n in shape]
     coarse_x = [(np.arange(c) + 0.5) * (2 if n >= 4 else 1) for n, c in zip(shape, cshape)]
     linear = lambda x, y, z: 1.0 + 2.0 * x - 3.0 * y + 0.5 * z  # noqa: E731
@@ -42,9 +43,9 @@ def test_the_coarse_problem_keeps_the_sources_integral():
     on both grids (a restriction that summed the children would give 8 times it; a thin axis is not coarsened)."""
     rng = np.random.default_rng(3)
     shape = (10, 7, 2)
-    p = dm.Problem(rng.uniform(0, 5, shape), 0.9, 0.0, rng.uniform(0, 2, shape), np.array([0.1, 0.2, 0.3]))
+    p = dm.Problem(rng.uniform(0, 5, shape), 0.9, 0.0, rng.uniform(0, 2, shape), np.array([0.1, 0.12, 0.3]))
     c = mg.coarser_problem(p)
-    assert c.sigma_t.shape == (5, 4, 2) and np.allclose(c.cell, [0.2, 0.4, 0.3])
+    assert c.sigma_t.shape == (5, 4, 2) and np.allclose(c.cell, [0.2, 0.24, 0.3])
     power = lambda q: q.source.sum() * np.prod(q.cell)  # noqa: E731
     assert power(c) == pytest.approx(power(p), rel=1e-12)
     # and cell by cell, in place: a coarse cell is the mean over its volume of the children in it (x: 2I, 2I + 1;
@@ -62,7 +63,7 @@ def _frozen_rate(problem, d, cycles=10):
     a = dm.operator(problem, d)
     b = dm.right_hand_side(problem, d).ravel()
     exact = sla.spsolve(a.tocsc(), b)
-    h = mg.Hierarchy(a, d.shape, mg.Work(d.size))
+    h = mg.Hierarchy(a, d.shape, mg.Work(d.size), problem.cell)
     x, errors = np.zeros_like(b), []
     for _ in range(cycles):
         x = h.vcycle(x, b, mg.Work(d.size))
@@ -207,3 +208,26 @@ def test_the_reports_convergence_histories_count_work_alike_for_both_solvers():
     solved = mg.solve_multigrid(problem, p["diffusion_limiter"], 0.0, tol, p["diffusion_max_sweeps"])
     assert multi[-1, 0] == pytest.approx(solved.sweep_equivalents)
     assert dm.solve_sweeps(problem, tol=tol).sweep_equivalents == sweeps[-1, 0]
+
+
+def test_semi_coarsening_keeps_the_v_cycle_fast_on_cells_three_times_taller():
+    """Cells of 1 x 1 x 3 (a deck's voxels are often taller or flatter than wide): the operator couples them along
+    z 9 times more weakly, so a point smoother leaves the error rough along z; halving only x and y until the cells
+    are about cubic (coarsened_axes) keeps V(1,1) at the rate of cubic cells (measured 0.158, against 0.175 on
+    cubic cells). Halving every axis anyway gives 0.70 (measured, mg.ANISOTROPY planted at infinity)."""
+    from .conftest import make_scene
+
+    n, nz = 32, 12
+    x, z = (np.arange(n) + 0.5) / n - 0.5, (np.arange(nz) + 0.5) / nz - 0.5
+    r = np.sqrt(x[:, None, None] ** 2 + x[None, :, None] ** 2 + z[None, None, :] ** 2)
+    density = np.clip((0.4 - r) / 0.1, 0.0, 1.0).astype(np.float32)
+    half_height = 0.5 * nz * 3.0 / n
+    scene = make_scene(density, box_min=(-0.5, -0.5, -half_height), box_max=(0.5, 0.5, half_height),
+                       extinction=40.0, albedo=0.99, sun=(0.0, 0.0, 1.0))
+    grid = dm.solve_grid(scene, 1, 3)
+    assert np.allclose(grid.cell / grid.cell[0], [1.0, 1.0, 3.0])
+    problem = dm.problems(scene, grid, dm.sun_steps(grid, 0))[0][0]
+    d = mg.solve_multigrid(problem, "milne", tol=1e-4).d
+    rate, _ = _frozen_rate(problem, d, cycles=12)
+    assert rate < 0.3, rate
+    assert mg.level_shapes(grid.dims, grid.cell)[:3] == [(34, 34, 18), (17, 17, 18), (9, 9, 18)]

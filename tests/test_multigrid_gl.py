@@ -46,6 +46,9 @@ CASES = {
     "damped": ({"n": 16, "albedo": 0.8}, {}),
     # no padding: 4^3 cells, the fine grid its own coarsest level (COARSEST_SWEEPS sweeps a refresh)
     "one level": ({"n": 8}, {"diffusion_padding": 0}),
+    # cells 3 times taller than wide: semi-coarsening (x and y halved alone until the cells are about cubic:
+    # 22^3, 11 x 11 x 22, 6 x 6 x 22, then every axis), the passes' coarsened axes read from the levels' dims
+    "anisotropic": ({"n": 32, "box_min": (-0.5, -0.5, -1.5), "box_max": (0.5, 0.5, 1.5)}, {}),
 }
 
 
@@ -64,8 +67,11 @@ def test_gpu_multigrid_is_the_numpy_multigrid(case, monkeypatch):
                                   history=numpy_history)
     assert expected.converged and stats["diffusion_converged"]
     assert stats["diffusion_damped"] == expected.damped == (case == "damped")
-    levels = len(mgl.hierarchy(grid.dims))
-    assert (levels, mgl.nested_count(grid.dims)) == {"one level": (1, 0), "damped": (3, 0)}.get(case, (4, 1))
+    levels = len(mgl.hierarchy(grid.dims, grid.cell))
+    assert (levels, mgl.nested_count(grid.dims, grid.cell)) == {"one level": (1, 0), "damped": (3, 0),
+                                                                  "anisotropic": (5, 1)}.get(case, (4, 1))
+    if case == "anisotropic":
+        assert mgl.hierarchy(grid.dims, grid.cell)[:4] == [(22, 22, 22), (11, 11, 22), (6, 6, 22), (3, 3, 11)]
     if case == "damped":
         # the damped map converges slowly and irregularly: float32 and float64 iterates part after about 15
         # refreshes (measured: the residuals the same to 1e-5 up to refresh 15, then 86 refreshes against 106 in
@@ -107,7 +113,7 @@ def test_what_the_multigrid_solve_allocates_is_what_it_planned():
     r = render(get_method("svs"), scene, {"scattering": "diffusion", "diffusion_solver": "multigrid"}, warmup=0,
                frames=1)
     grid = dm.solve_grid(scene, 2, 4)
-    planned = mgl.planned_buffers(grid.dims)
+    planned = mgl.planned_buffers(grid.dims, grid.cell)
     memory = {k: v for k, v in r.stats["memory"].items() if k.startswith("multigrid_")}
     assert memory == {name: math.prod(shape) * size for name, (shape, size) in planned.items()}
     # the plan itself, by hand: 22^3 cells, levels of 11^3, 6^3, 3^3 (each a stencil 3 times as large per axis, and

@@ -38,7 +38,7 @@ def refreshes(held: np.ndarray | None, cycles: int = 4, most: int = 200) -> int:
             return refresh
         a = dm.operator(problem, d)
         b = dm.right_hand_side(problem, d).ravel()
-        hierarchy = mg.Hierarchy(a, phi.shape, mg.Work(phi.size))
+        hierarchy = mg.Hierarchy(a, phi.shape, mg.Work(phi.size), problem.cell)
         x = phi.ravel()
         for _ in range(cycles):
             x = hierarchy.vcycle(x, b, mg.Work(phi.size))
