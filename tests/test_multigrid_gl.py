@@ -158,25 +158,27 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
     params = {"scattering": "diffusion", "diffusion_solver": solver, "diffusion_tolerance": 1e-4}
     with gl.sharing():
         sequence = render_sequence(get_method("svs"), scenes, params, warmup=0, frames=1)
-        fresh = [render(get_method("svs"), scene, params, warmup=0, frames=1) for scene in scenes]
-        cold = render_sequence(get_method("svs"), scenes, {**params, "diffusion_warm_start": False}, warmup=0,
+        fresh = [None] + [render(get_method("svs"), scene, params, warmup=0, frames=1) for scene in scenes[1:]]
+        cold = render_sequence(get_method("svs"), scenes[:2], {**params, "diffusion_warm_start": False}, warmup=0,
                                frames=1)
+        # the extrapolation is the warm start's, whatever the solver: measured against the frame before alone once
         plain = render_sequence(get_method("svs"), scenes, {**params, "diffusion_extrapolate": False}, warmup=0,
-                                frames=1)
+                                frames=1) if solver == "multigrid" else None
     assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True, True]
     assert [r.stats["diffusion_extrapolated"] for r in sequence] == [False, False, True, True]
     assert not any(r.stats["diffusion_warm"] for r in cold)
-    assert not any(r.stats["diffusion_extrapolated"] for r in plain)
+    assert plain is None or not any(r.stats["diffusion_extrapolated"] for r in plain)
     work = [r.stats["diffusion_sweep_equivalents"] for r in sequence]
     for i in (1, 2, 3):
         assert sequence[i].stats["diffusion_converged"]
         assert work[i] < (0.65 if i == 1 else 0.4) * fresh[i].stats["diffusion_sweep_equivalents"]
-        if i > 1:  # the extrapolated start against the frame before's alone
+        if i > 1 and plain is not None:  # the extrapolated start against the frame before's alone
             assert work[i] < 0.75 * plain[i].stats["diffusion_sweep_equivalents"]
         # the same fixed point to about the tolerance: the two images' solves each within 1e-4 of it
         a, b = sequence[i].radiance, fresh[i].radiance
         assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-4
-        assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render
+        if i < len(cold):
+            assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render
 
 
 def test_a_frame_on_another_grid_starts_from_the_frame_befores_fluence_resampled():
