@@ -287,3 +287,17 @@ def test_two_lobes_are_a_normalised_blend_with_their_mean_cosine():
     # the largest value is at an end of [-1, 1] (each lobe is convex in cos theta): the forward peak here
     assert m.phase_max() == pytest.approx(float(m.phase_value(1.0)), rel=1e-12) and m.phase_max() > p.max()
     assert "two_hg 0.75 x g=0.85 + 0.25 x g=-0.3" in scene.needs
+
+
+def test_two_lobes_survive_an_export():
+    # scene_to_doc (what `cloudbench export` writes) names every lobe, and the written scene loads as the same
+    from cloudbench.scene.loader import scene_to_doc
+
+    scene = scene_from_dict(_doc(medium__phase="two_hg", medium__hg_g=0.85, medium__hg_g2=-0.3,
+                                 medium__hg_weight=0.75))
+    doc = scene_to_doc(scene, {"generator": "homogeneous", "resolution": [2, 2, 2], "box_min": [0, 0, 0],
+                               "box_max": [1, 1, 1]})
+    assert doc["medium"] == {"extinction": 1.0, "albedo": [0.5, 0.5, 0.5], "phase": "two_hg", "hg_g": 0.85,
+                             "hg_g2": -0.3, "hg_weight": 0.75}
+    again = scene_from_dict(doc)
+    assert again.medium.phase_fields() == scene.medium.phase_fields() and again.medium.phase == "two_hg"
