@@ -2,7 +2,7 @@
 multiple scattering with a forward-peaked phase (issue 34): a plane-parallel slab, Henyey-Greenstein g = 0.75,
 albedo 1, a beam at mu0 = 1 of flux pi, no ground, optical depth 1 and 8. `TABLE` holds its intensities; the
 values are DISORT's own 16-stream answer: at tau = 1, mu = 1 an independent Monte Carlo of the slab gives 0.0390,
-1.3% below it.
+1.4% below it (issue 34 says 1.3%, against the rounded 0.0395).
 
 The scene (`slab_scene`): the slab 1 thick and 200 wide (its sides 100 optical depths of tau = 1 away), the sun at
 the zenith with irradiance pi (the beam's flux through a horizontal plane), a camera 20 away with a 0.5-degree
@@ -22,15 +22,16 @@ TABLE = {(1.0, 0.1): 0.151159, (1.0, 0.5): 0.101103, (1.0, 1.0): 0.0395460,
          (1.0, -1.0): 3.05855, (1.0, -0.5): 0.266648, (1.0, -0.1): 0.213750,
          (8.0, 0.1): 0.379740, (8.0, 0.5): 0.519598, (8.0, 1.0): 0.493302,
          (8.0, -1.0): 0.669581, (8.0, -0.5): 0.422350, (8.0, -0.1): 0.236362}
-UPWARD_FLUX = {1.0: 0.247374, 8.0: 1.59096}  # at the top, per unit area, for the beam's flux pi
-# the value the table's own accuracy limits: an independent Monte Carlo is 1.3% below DISORT there
+# the value the table's own accuracy limits: an independent Monte Carlo is 1.4% below DISORT there
 LOOSE = {(1.0, 1.0): 0.02}
 HALF_WIDTH, DISTANCE, FOV, PIXELS = 100.0, 20.0, 0.5, 8
 
 
 def slab_scene(tau: float, mu: float, g: float = G, resolution=(1, 1, 1)):
     """The slab and its camera for one value; `resolution`, of a homogeneous grid, matters only to a method that
-    solves on the voxels' grid (diffusion: cells of 2 voxels on every axis)."""
+    solves on the voxels' grid (diffusion: cells of 2 voxels on every axis; a GL method on this slab is not yet
+    measured: a grid fine enough across its thickness has cells 100 times wider than thick, and the solve there
+    ends above its tolerance)."""
     from cloudbench.scene import scene_from_dict
 
     face = np.array([0.0, 0.0, 1.0 if mu > 0 else 0.0])
@@ -54,11 +55,3 @@ def mitsuba_intensity(tau: float, mu: float, spp: int, g: float = G, seed: int =
     values = r.radiance[..., 0].ravel().astype(np.float64)
     return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
 
-
-def intensity(method: str, params: dict, tau: float, mu: float, g: float = G, resolution=(1, 1, 1)) -> float:
-    """A method's intensity: its mean radiance over the pixels (one frame)."""
-    from cloudbench.method import render
-    from cloudbench.plugins import get_method
-
-    r = render(get_method(method), slab_scene(tau, mu, g, resolution), params, warmup=0, frames=1)
-    return float(r.radiance[..., 0].mean())

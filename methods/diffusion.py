@@ -246,27 +246,38 @@ def density_at(scene, points: np.ndarray) -> np.ndarray:
 
 class SunMarch(typing.NamedTuple):
     """The march toward the sun: `steps` midpoint steps each, or (steps 0) as many as the march's path needs for
-    steps of at most `step_length` [world units]."""
+    two steps per solve cell (of size `cell`, world units per axis) that the march crosses (`step_length`)."""
 
     steps: int
-    step_length: float = 0.0
+    cell: tuple = ()
+
+    def step_length(self, sun) -> float:
+        """Half the path between two of the grid's planes the sun's ray crosses, on the axis it crosses them most
+        often: min over axes of h_a / |l_a|, halved [world units] (two steps per cell crossed, in any direction:
+        half the shortest side alone would take about 2 x 100 steps a cell for a low sun over cells 100 times
+        wider than thick)."""
+        l = np.abs(np.asarray(sun, np.float64))
+        h = np.asarray(self.cell, np.float64)
+        crossing = h[l > 0] / l[l > 0]
+        return 0.5 * float(np.min(crossing))
 
 
 def sun_steps(grid: SolveGrid, requested: int) -> SunMarch:
-    """As asked, or two steps per solve cell of each march's own path (the cell's shortest side: steps as fine
-    as the grid resolves). A march's path is only as long as the way out of the occupied box: a fixed count of
-    two per cell across the grid's longest side took 1416 steps per voxel on a deck 708 cells wide, most of a
-    1000 s solve, to cross its 12 cells of depth."""
-    return SunMarch(requested) if requested else SunMarch(0, 0.5 * float(np.min(grid.cell)))
+    """As asked, or two steps per solve cell each march crosses (`SunMarch.step_length`: steps as fine as the
+    grid resolves). A march's path is only as long as the way out of the occupied box: a fixed count of two per
+    cell across the grid's longest side took 1416 steps per voxel on a deck 708 cells wide, most of a 1000 s
+    solve, to cross its 12 cells of depth."""
+    return SunMarch(requested) if requested else SunMarch(0, tuple(float(h) for h in grid.cell))
 
 
-def march_steps(path: np.ndarray, march: SunMarch | int) -> np.ndarray:
-    """Steps per march over `path` (common.glsl's: the same rounding, ceil(path / length) less a thousandth of a
-    step, so a path a whole number of steps long is not a step longer on one side of float32's rounding)."""
+def march_steps(path: np.ndarray, march: SunMarch | int, sun=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Steps per march over `path` toward `sun` (common.glsl's: the same rounding, ceil(path / length) less a
+    thousandth of a step, so a path a whole number of steps long is not a step longer on one side of float32's
+    rounding)."""
     march = march if isinstance(march, SunMarch) else SunMarch(int(march))
     if march.steps:
         return np.full(path.shape, march.steps)
-    return np.maximum(np.ceil(path / march.step_length - 1e-3), 1).astype(np.int64)
+    return np.maximum(np.ceil(path / march.step_length(sun) - 1e-3), 1).astype(np.int64)
 
 
 def sun_transmittance(scene, points: np.ndarray, march: SunMarch | int) -> np.ndarray:
@@ -281,7 +292,7 @@ def sun_transmittance(scene, points: np.ndarray, march: SunMarch | int) -> np.nd
     sun = scene.sun.direction
     _, t_exit = ray_box(flat, np.broadcast_to(sun, flat.shape), *occupied)
     path = np.maximum(t_exit, 0.0)
-    steps = march_steps(path, march)
+    steps = march_steps(path, march, sun)
     ds = path / steps
     depth = np.zeros(len(flat))
     for j in range(int(steps.max(initial=0))):

@@ -97,7 +97,8 @@ class DiffusionSolve:
             method.set_common_uniforms(prog)
             gl.set_uniforms(prog, u_grid_dims=dims, u_voxel_lo=grid.voxel_lo, u_cell_voxels=grid.k,
                             u_grid_lo=grid.lo, u_cell=grid.cell, u_volume=0,
-                            u_sun_steps=march.steps, u_sun_step_length=march.step_length,
+                            u_sun_steps=march.steps,
+                            u_sun_step_length=march.step_length(method.scene.sun.direction) if not march.steps else 0.0,
                             u_free_streaming=dm._FREE_STREAMING_DIVISOR.get(limiter, 0.0),
                             u_sigma_floor=p["diffusion_sigma_floor"], u_d_max=float(np.max(grid.size)),
                             u_mean_cosine=method.scene.medium.mean_cosine,
@@ -255,6 +256,7 @@ class Diffusion:
     def __init__(self, method, active: bool):
         self.m, self.active = method, active
         self.solve: DiffusionSolve | None = None
+        self.held = False  # this frame kept the frame before's solve (nothing it depends on changed)
         self.ms: float | None = None
 
     def grid(self):
@@ -284,12 +286,13 @@ class Diffusion:
         converged = st["diffusion_converged"] and st["diffusion_finite"]
         if not converged:
             return {}
-        before = self.solve.start if self.m.p["diffusion_extrapolate"] else None
+        # a frame that held the solve broke the steady motion an extrapolation assumes: the next starts from it alone
+        before = self.solve.start if self.m.p["diffusion_extrapolate"] and not self.held else None
         return {"diffusion_start": (self.solve.grid, self.solve.fluence), "diffusion_before": before}
 
     def unchanged(self) -> None:
         """A frame whose scene did not change: it solves nothing, and reports no solve time."""
-        self.ms = None
+        self.ms, self.held = None, True
 
     def setup(self) -> None:
         from cloudbench.errors import CloudbenchError
@@ -300,7 +303,7 @@ class Diffusion:
             return
         kept = m.carried.get("kept", {}).get("diffusion")
         if kept is not None:  # an update that left the sun, density and medium as they were: the same fluence
-            self.solve = kept
+            self.solve, self.held = kept, True
             kept.m = m
             for name, tex in kept.owned_objects().items():
                 m.adopt(name, tex)
@@ -308,6 +311,7 @@ class Diffusion:
             return
         # a sequence frame whose sun, density or medium changed: from the last frame's fluence where that solve
         # converged, resampled onto this frame's grid (an evolving cloud's occupied box, and the grid with it, moves)
+        self.held = False
         start = m.carried.get("kept", {}).get("diffusion_start") if m.p["diffusion_warm_start"] else None
         before = m.carried.get("kept", {}).get("diffusion_before") if start is not None else None
         solve = DiffusionSolve(m, grid, start, before)

@@ -89,6 +89,7 @@ def octave_label(params: dict) -> str:
         changed += [params["diffusion_solver"]] if params.get("diffusion_solver", defaults["diffusion_solver"]) != \
             defaults["diffusion_solver"] else []
         changed += ["cold"] if not params.get("diffusion_warm_start", True) else []  # a sequence's frames from zero
+        changed += ["no extrapolation"] if not params.get("diffusion_extrapolate", True) else []
         return " + diffusion" + (f" ({', '.join(changed)})" if changed else "")
     if mode != "octaves":
         return ""

@@ -3,12 +3,13 @@ numpy reference of the multigrid solve, level for level and pass for pass.
 
 Three parts, each measured against the red-black sweeps it replaces (docs/probes/multigrid_settings.py):
 
-- **V-cycles at a frozen D.** Cell-centred levels, each axis of at least 4 cells halved (a thinner axis is kept:
-  semi-coarsening, so a thin deck becomes a 2-D problem). Prolongation P is trilinear (weights 3/4 and 1/4 per
-  axis), restriction R is the sum over a coarse cell's children (P0^T), and the coarse operator is R A P, a
-  27-point stencil: the fine operator's cloud-vacuum contrasts (D 150 times larger in vacuum than in cloud on
-  the tests' sphere) are carried down exactly: a V(1,1) cycle cuts the error by 0.19 whatever the grid's size
-  (tests/test_multigrid.py). Coarse levels rediscretised from averaged D instead made V(1,1) diverge on cumulus,
+- **V-cycles at a frozen D.** Cell-centred levels, each axis of at least 4 cells halved where its cells are at
+  most ANISOTROPY times the shortest (semi-coarsening: a thinner axis is kept, so a thin deck becomes a 2-D
+  problem, and cells longer on one axis are halved on the others first). Prolongation P is trilinear (weights
+  3/4 and 1/4 per axis), restriction R is the sum over a coarse cell's children (P0^T), and the coarse operator
+  is R A P, a 27-point stencil: the fine operator's cloud-vacuum contrasts (D 150 times larger in vacuum than in
+  cloud on the tests' sphere) are carried down exactly: a V(1,1) cycle cuts the error by 0.19 whatever the grid's
+  size (tests/test_multigrid.py). Coarse levels rediscretised from averaged D instead made V(1,1) diverge on cumulus,
   and piecewise-constant prolongation converges by only about 0.8 a cycle there (prototypes, not kept).
 - **The lagged limiter loop around them,** one V-cycle per refresh of D. On cumulus the sweeps' 780 are its 40
   refreshes, not the linear solve; and the refreshes' slow part is the free-streaming D of the vacuum cells

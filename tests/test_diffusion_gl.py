@@ -7,6 +7,8 @@ padding on every side and no reflecting axis, so no scene is a 1-D slab with Mar
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -180,7 +182,10 @@ def test_gpu_source_is_the_cpu_source_march_for_march(sun_steps, monkeypatch):
         m.close()
     gpu, grid = seen["medium"], seen["grid"]
     march = dm.sun_steps(grid, sun_steps)
-    assert march == ((sun_steps, 0.0) if sun_steps else (0, 2.0 * float(scene.voxel_size[0])))
+    assert march.steps == sun_steps
+    if not sun_steps:  # cubic cells of 4 voxels, 0.25 across: the sun crosses the z planes most often
+        sun = np.array([0.5, 0.3, 0.81]) / np.linalg.norm([0.5, 0.3, 0.81])
+        assert march.step_length(scene.sun.direction) == pytest.approx(0.5 * 0.25 / sun[2], rel=1e-9)
     deposited = dm.deposited(scene, grid, march)
     albedo = np.asarray(scene.medium.albedo)
     cpu = albedo * scene.medium.extinction * deposited[..., None] * scene.sun.irradiance
@@ -188,8 +193,13 @@ def test_gpu_source_is_the_cpu_source_march_for_march(sun_steps, monkeypatch):
     lit = cpu[..., 0] > 0
     assert lit.sum() > 8
     assert np.max(np.abs(gpu[..., 1:][lit] / cpu[lit] - 1.0)) < 1e-4
-    # the rule the march follows: each march's own path in steps of at most half a cell, at least one
-    assert list(dm.march_steps(np.array([0.0, 0.1, 1.0, 1.0 + 1e-7]), dm.SunMarch(0, 0.25))) == [1, 1, 4, 4]
+    # the rule the march follows: each march's own path in steps of half the path between the planes it crosses
+    # most often (a vertical sun over cells 0.5 tall: 0.25; a sun at 60 degrees from the vertical over cells
+    # 0.5 wide and 0.1 tall: min(0.5 / sin 60, 0.1 / cos 60) / 2 = 0.1), at least one step
+    vertical = dm.SunMarch(0, (0.5, 0.5, 0.5))
+    assert list(dm.march_steps(np.array([0.0, 0.1, 1.0, 1.0 + 1e-7]), vertical, (0.0, 0.0, 1.0))) == [1, 1, 4, 4]
+    low = (math.sin(math.radians(60.0)), 0.0, math.cos(math.radians(60.0)))
+    assert dm.SunMarch(0, (0.5, 0.5, 0.1)).step_length(low) == pytest.approx(0.1)
 
 
 def test_gpu_limiter_floors_phi_as_numpy_does(monkeypatch):

@@ -181,6 +181,19 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
             assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render
 
 
+def test_a_frame_after_a_held_one_starts_from_it_alone():
+    # frame 2 repeats frame 1 and keeps its solve; frame 3 moves on: its start is frame 1's fluence alone, not
+    # frame 1 extrapolated along frames 0 -> 1 (the held frame broke the steady motion an extrapolation assumes)
+    suns = [(math.sin(a), 0.0, math.cos(a)) for a in np.radians([20.0, 23.0, 23.0, 26.0])]
+    scenes = [_sphere(n=16, sun=sun) for sun in suns]
+    with gl.sharing():
+        sequence = render_sequence(get_method("svs"), scenes, {"scattering": "diffusion"}, warmup=0, frames=1)
+    assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True, True]
+    assert sequence[2].timings["diffusion_ms"] is None  # held: no solve
+    assert [r.stats["diffusion_extrapolated"] for r in sequence] == [False, False, False, False]
+    assert all(r.stats["diffusion_converged"] for r in sequence)
+
+
 def test_a_frame_on_another_grid_starts_from_the_frame_befores_fluence_resampled():
     # a growing sphere (radius 0.3, 0.34, 0.38): its occupied box, and the solve grid with it, grows every frame
     # (19^3, 20^3, 21^3 cells from other corners), and the fluence of the frame before is resampled onto the new

@@ -60,6 +60,7 @@ def test_shipped_scenes_load():
     ({"medium__hg_g": 0.5}, "medium.hg_g = 0.5: only used with phase"),
     ({"medium__phase": "hg", "medium__hg_g2": 0.2}, "medium.hg_g2 = 0.2: only used with phase = \"two_hg\""),
     ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_weight": 0.5}, "missing required key medium.hg_g2"),
+    ({"medium__phase": "two_hg", "medium__hg_g2": 0.8, "medium__hg_weight": 0.5}, "missing required key medium.hg_g"),
     ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_g2": -0.3, "medium__hg_weight": 1.5},
      "medium.hg_weight = 1.5: must be <= 1"),
     ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_g2": 1.0, "medium__hg_weight": 0.5},

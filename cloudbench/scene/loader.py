@@ -310,9 +310,10 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
         if phase not in phases and med.has(key):
             med.fail(key, med.data[key], "only used with phase = " + " or ".join(f'"{p}"' for p in phases))
     hg = {}
-    if phase != "isotropic":
+    if phase == "hg":
         hg["hg_g"] = med.take("hg_g", "float", 0.0, lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
-    if phase == "two_hg":  # both given: a blend of two lobes has no default
+    if phase == "two_hg":  # every field given: a blend of two lobes has no default
+        hg["hg_g"] = med.take("hg_g", "float", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
         hg["hg_g2"] = med.take("hg_g2", "float", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
         hg["hg_weight"] = med.take("hg_weight", "float", lo=0.0, hi=1.0)
     resolved["medium"] = med.done()

@@ -29,6 +29,10 @@ class Medium:
     hg_g2: float = 0.0  # phase "two_hg": the second lobe's asymmetry
     hg_weight: float = 1.0  # phase "two_hg": the first lobe's weight, the second's 1 - hg_weight
 
+    def __post_init__(self):
+        if self.phase not in PHASES:  # every method branches on it: an unknown name would render as two lobes
+            raise ValueError(f"Medium.phase = {self.phase!r}: must be one of {', '.join(PHASES)}")
+
     def phase_value(self, cos_theta, scale: float = 1.0):
         """Phase function [1/sr] for cos(theta) = w . l (theta = 0: looking straight at the sun). `scale`
         multiplies every lobe's asymmetry (a light model's per-order scaling, docs/design.md §10; 0 is

@@ -219,8 +219,7 @@ bool inside_dims(ivec3 c, ivec3 dims) {
     return all(greaterThanEqual(c, ivec3(0))) && all(lessThan(c, dims));
 }
 ivec3 slot_offset(int s) { return ivec3(s / 9, (s / 3) % 3, s % 3) - 1; }
-// an axis of at least 4 cells is halved from level k to k + 1 (methods/multigrid.py's coarse_shape)
-// the axes level k + 1 halved (semi-coarsening: methods/multigrid.py's coarsened_axes): where its dims differ
+// the axes level k + 1 halved (semi-coarsening: methods/multigrid.py's coarsened_axes), where its dims differ
 bvec3 coarsened() { return notEqual(u_level_dims, u_coarser_dims); }
 
 // Trilinear prolongation along one axis: fine cell j takes 3/4 of its parent and 1/4 of the parent's neighbour on
