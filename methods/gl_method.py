@@ -39,6 +39,11 @@ from .light_model import LightModel
 INTEGRATION = ("riemann", "exact_step", "exact", "analytic")
 ORDER = {"riemann": 1, "exact_step": 1, "exact": 2, "analytic": 2}
 
+# A tabulated phase function (Mie) as a 2-D texture of one float a texel, in rows of this many (a 1-D texture's
+# width is bounded by GL_MAX_TEXTURE_SIZE, 16384 on llvmpipe, and the table has 2^18 + 1 entries)
+PHASE_TABLE_WIDTH = 4096
+PHASE_UNIT = 11  # its texture unit (0-10 are the methods' and the diffusion's)
+
 # Parameters every GL method has, whatever its sampling, by name (a method lists the ones it takes).
 GL_PARAMS = {p.name: p for p in (
     Param("attenuation", str, "exp", "per-sample transmittance: exp, or linear 1 - sigma dt (explicit Euler)",
@@ -74,6 +79,7 @@ class GLMethod(CostAccounting, Method):
         self.components = self.light_model.components(self)  # parts of the render with their own set-up
         self.ctx = None  # set up by setup_gl; None again after close
         self.ctx_shared = self.volume_shared = False
+        self.phase_table = None  # a tabulated phase function's texture (Mie), made by setup_gl
         self.owned: list = []  # GL objects this render made and releases; a shared context and volume are not
         self.gpu_ns: list[int] = []  # timer query results, one per frame
         self.cpu_ns: list[int] = []  # per frame: the time to issue its commands, before the finish
@@ -129,6 +135,8 @@ class GLMethod(CostAccounting, Method):
         one dimension is a buffer, which the texture size limits do not bound."""
         cam, bits = self.scene.camera, PRECISION[self.p["precision"]][1]
         out = {"density_texture": (self.scene.resolution, 4), "eye_buffer": ((cam.width, cam.height), 4 * bits)}
+        if self.scene.medium.phase == "mie":
+            out["phase_table"] = (self._phase_table_dims(), 4)
         for component in self.components:
             out.update(component.planned_textures())
         return out
@@ -258,9 +266,20 @@ class GLMethod(CostAccounting, Method):
         self.ctx.finish()
         return (time.perf_counter() - t0) * 1e3
 
+    def _phase_table_dims(self) -> tuple[int, int]:
+        from cloudbench.scene.mie import TABLE_SIZE
+
+        return PHASE_TABLE_WIDTH, -(-TABLE_SIZE // PHASE_TABLE_WIDTH)
+
     def defines(self, **extra) -> dict:
+        table = {}
+        if self.scene.medium.phase == "mie":
+            from cloudbench.scene.mie import TABLE_SIZE
+
+            table = {"PHASE_TABLE_SIZE": TABLE_SIZE, "PHASE_TABLE_WIDTH": PHASE_TABLE_WIDTH}
         return {"ATTENUATION": self.p["attenuation"] == "linear", "INTEGRATION": INTEGRATION.index(
-            self.p["integration"]), "PHASE": PHASES.index(self.scene.medium.phase), **self.light_model.defines(),
+            self.p["integration"]), "PHASE": PHASES.index(self.scene.medium.phase), **table,
+            **self.light_model.defines(),
             **{k: v for component in self.components for k, v in component.defines().items()}, **extra}
 
     def setup_gl(self):
@@ -281,6 +300,14 @@ class GLMethod(CostAccounting, Method):
         cam = s.camera
         self.eye_target = self.allocate("eye_buffer", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
+        self.phase_table = None
+        if s.medium.phase == "mie":  # written over a kept texture too: a sequence's droplets may change
+            dims = self._phase_table_dims()
+            values = np.zeros(math.prod(dims), np.float32)
+            values[:s.medium.mie_table.values.size] = s.medium.mie_table.values
+            self.phase_table = self.allocate("phase_table", lambda: self.ctx.texture(dims, 1, values.tobytes(),
+                                                                                     dtype="f4"),
+                                             initial=values.tobytes())
         self.query, self.query_pending = self.carried.get("query"), False
         self._bound_target = None
         for component in self.components:  # last: their passes use the context, volume and common uniforms
@@ -294,7 +321,7 @@ class GLMethod(CostAccounting, Method):
                            u_occupied_lo=occupied[0], u_occupied_hi=occupied[1],
                      u_extinction=s.medium.extinction, u_albedo=s.medium.albedo, u_hg_g=s.medium.hg_g,
                            u_hg_g2=s.medium.hg_g2, u_hg_weight=s.medium.hg_weight, u_mean_cosine=s.medium.mean_cosine,
-                     u_eye=s.camera.position, u_volume=0)
+                     u_eye=s.camera.position, u_volume=0, u_phase_table=PHASE_UNIT)
         if s.sun is not None:
             broadcast_uniforms(prog, u_irradiance=s.sun.irradiance, u_sun=s.sun.direction)
         broadcast_uniforms(prog, **self.light_model.uniforms())
@@ -362,6 +389,8 @@ class GLMethod(CostAccounting, Method):
         self._bound_target = None
         t0 = time.perf_counter_ns()
         with self.query:
+            if self.phase_table is not None:
+                self.phase_table.use(PHASE_UNIT)
             for component in self.components:
                 component.bind()
             self.draw_frame()

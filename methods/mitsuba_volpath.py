@@ -57,7 +57,10 @@ SEEDS_PER_FRAME = 5
 
 def _phase_plugin(medium) -> dict:
     """The medium's phase function as Mitsuba's: isotropic, hg, or for two_hg a blendphase of two hg lobes,
-    whose `weight` is the second phase's (tests/test_references.py evaluates each against Medium.phase_value)."""
+    whose `weight` is the second phase's, for mie a tabphase of the very table (regular cosines on [-1, 1], linear
+    between: tests/test_references.py evaluates each against Medium.phase_value, and samples the table)."""
+    if medium.phase == "mie":  # nine digits: float32's rounding and more, 2.6 MB of text for 2^18 + 1 values
+        return {"type": "tabphase", "values": ",".join(f"{v:.9g}" for v in medium.mie_table.values)}
     if medium.phase == "isotropic":
         return {"type": "isotropic"}
     if medium.phase == "hg":

@@ -69,8 +69,8 @@ def cache_entries(folder: Path) -> list[Path]:
 
 
 def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0.5), extinction=2.0, albedo=0.9,
-               phase="isotropic", hg_g=None, hg_g2=None, hg_weight=None, sun=(0.3, -0.5, 0.81), irradiance=1.0,
-               position=(0.9, -2.6, 1.1),
+               phase="isotropic", hg_g=None, hg_g2=None, hg_weight=None, mie_effective_radius=None,
+               mie_effective_variance=None, sun=(0.3, -0.5, 0.81), irradiance=1.0, position=(0.9, -2.6, 1.1),
                look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=40.0, resolution=(32, 32), name="test"):
     """A scene from keyword arguments; `density` is an [x, y, z] array (default: a constant 2x2x2 grid)."""
     density = np.ones((2, 2, 2), np.float32) if density is None else density
@@ -81,7 +81,9 @@ def make_scene(density=None, *, box_min=(-0.5, -0.5, -0.5), box_max=(0.5, 0.5, 0
         "camera": {"position": list(position), "look_at": list(look_at), "up": list(up), "fov": fov,
                    "resolution": list(resolution)},
     }
-    for key, value in (("hg_g", hg_g), ("hg_g2", hg_g2), ("hg_weight", hg_weight)):
+    for key, value in (("hg_g", hg_g), ("hg_g2", hg_g2), ("hg_weight", hg_weight),
+                       ("mie_effective_radius", mie_effective_radius),
+                       ("mie_effective_variance", mie_effective_variance)):
         if value is not None:
             doc["medium"][key] = value
     if sun is not None:
@@ -98,17 +100,20 @@ def beer_lambert(scene, subsamples: int = 1) -> np.ndarray:
     return T if subsamples == 1 else T.mean(axis=-1)
 
 
-def slab_single_scattering(scene, sun_scale: float = 1.0, phase_scale: float = 1.0) -> np.ndarray:
+def slab_single_scattering(scene, sun_scale: float = 1.0, phase_scale: float = 1.0,
+                           subsamples: int = 1) -> np.ndarray:
     """Closed-form single scattering from a homogeneous slab (box spanning z), camera above, sun above:
     L = albedo p E mu0 / (mu0 + b mu) (1 - exp(-tau (1/mu + b/mu0))), per pixel and channel, with the
     sun path's extinction scaled by b = `sun_scale` (1: single scattering) and the phase's lobes' asymmetries
-    by `phase_scale`."""
-    d = scene.camera.pixel_directions()
+    by `phase_scale`; at pixel centres, or averaged over n x n sub-pixel rays (a box-filtered path tracer's)."""
+    d = scene.camera.pixel_directions(subsamples)
     mu, mu0 = -d[..., 2], scene.sun.direction[2]
     tau = scene.medium.extinction * float(scene.density.mean()) * (scene.box_max[2] - scene.box_min[2])
     p = scene.medium.phase_value(d @ scene.sun.direction, phase_scale)
     b = sun_scale
     shape = mu0 / (mu0 + b * mu) * (1.0 - np.exp(-tau * (1.0 / mu + b / mu0))) * p
+    if subsamples > 1:
+        shape = shape.mean(axis=-1)
     return shape[..., None] * scene.medium.albedo * scene.sun.irradiance
 
 

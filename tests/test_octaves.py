@@ -43,7 +43,9 @@ def test_one_octave_is_single_scattering(small_cumulus, method):
 # one lobe, and two (a forward lobe and a backward one, as production cloud renderers blend them): each lobe's
 # asymmetry scales by c^i per octave
 SLAB_PHASES = {"hg": ['medium.phase="hg"', "medium.hg_g=0.5"],
-               "two_hg": ['medium.phase="two_hg"', "medium.hg_g=0.8", "medium.hg_g2=-0.4", "medium.hg_weight=0.7"]}
+               "two_hg": ['medium.phase="two_hg"', "medium.hg_g=0.8", "medium.hg_g2=-0.4", "medium.hg_weight=0.7"],
+               # small droplets: a table like a cumulus's (every entry read by the same lookup), sooner computed
+               "mie": ['medium.phase="mie"', "medium.mie_effective_radius=2", "medium.mie_effective_variance=0.1"]}
 
 
 @pytest.mark.parametrize("phase", SLAB_PHASES)

@@ -92,6 +92,27 @@ def test_hg_phase_matches_slab_closed_form():
     np.testing.assert_allclose(r.radiance, slab_single_scattering(scene), rtol=1e-3)
 
 
+@pytest.mark.parametrize("back_end", ["reference", "mitsuba"])
+def test_mie_single_scattering_matches_slab_closed_form(back_end):
+    """The Mie table (cumulus droplets) through each back end's own phase function, at scattering angles of 70
+    to 98 degrees, where the droplets' phase function has ripples a degree or so wide, narrower than a pixel:
+    the quadrature (pixel centres) at rtol 1e-3 as with HG; Mitsuba's tabphase, single scattering alone
+    (max_depth 2), against the closed form averaged over 16 x 16 rays a pixel (its box filter: at pixel centres
+    the closed form is up to 12% off Mitsuba's, in the rows where a ripple falls), its image mean within 3
+    standard errors (seen 1.0 below) and its pixels' RMS within 1.5 times their noise (seen 1.03)."""
+    scene = make_scene(box_min=(-6, -6, -0.1), box_max=(6, 6, 0.1), extinction=5.0, albedo=0.8, phase="mie",
+                       sun=(0.0, 0.9, 0.45), position=(0.05, -1.3, 2.0), fov=30.0, resolution=(16, 16))
+    if back_end == "reference":
+        r = render(get_method("reference"), scene, {"step": 0.005})
+        np.testing.assert_allclose(r.radiance, slab_single_scattering(scene), rtol=1e-3)
+        return
+    exact = slab_single_scattering(scene, subsamples=16)[..., 0]
+    r = _mitsuba(scene, max_depth=2, spp=1024, estimate_noise=True)
+    per_pixel, radiance = r.stats["noise_rmse"], r.radiance[..., 0]  # the three channels are one: grey albedo
+    assert abs(float(radiance.mean()) - exact.mean()) < 3 * per_pixel / np.sqrt(exact.size)
+    assert np.sqrt(np.mean((radiance - exact) ** 2)) < 1.5 * per_pixel
+
+
 # ---------------------------------------------------------------------------- grid convention
 
 
@@ -374,7 +395,8 @@ def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_on
 
 @pytest.mark.mitsuba
 @pytest.mark.parametrize("phase", [{"phase": "isotropic"}, {"phase": "hg", "hg_g": 0.7},
-                                   {"phase": "two_hg", "hg_g": 0.85, "hg_g2": -0.3, "hg_weight": 0.75}])
+                                   {"phase": "two_hg", "hg_g": 0.85, "hg_g2": -0.3, "hg_weight": 0.75},
+                                   {"phase": "mie", "mie_effective_radius": 10.0, "mie_effective_variance": 0.1}])
 def test_mitsuba_phase_function_is_the_scene_models(phase):
     # the plugin Mitsuba renders with (mitsuba_volpath._phase_plugin: blendphase's weight is its second phase's)
     # evaluated against Medium.phase_value at scattering angles from forward to backward; Mitsuba's wi points
@@ -390,12 +412,59 @@ def test_mitsuba_phase_function_is_the_scene_models(phase):
     interaction = dr.zeros(mi.MediumInteraction3f)
     interaction.wi = mi.Vector3f(0.0, 0.0, 1.0)
     interaction.sh_frame = mi.Frame3f(interaction.wi)
-    cos_theta = np.linspace(-1.0, 1.0, 9)
+    # and inside a table's forward peak (a Mie table's entries are 7.6e-6 apart in cos theta)
+    cos_theta = np.concatenate([np.linspace(-1.0, 1.0, 9), 1.0 - np.geomspace(1e-6, 1e-2, 9)])
     wo = mi.Vector3f(np.sqrt(1.0 - cos_theta**2), 0.0 * cos_theta, -cos_theta)
     value, pdf = plugin.eval_pdf(mi.PhaseFunctionContext(), interaction, wo)
     expected = scene.medium.phase_value(cos_theta)
-    assert np.allclose(np.asarray(value)[0], expected, rtol=1e-5)
-    assert np.allclose(np.asarray(pdf), expected, rtol=1e-5)  # sampled as it is evaluated
+    # 1e-5: float32's rounding. In a table's peak float32 places cos theta to 6e-8 and, as an index into 2^18
+    # entries, to 1/64 of an entry, where the peak's value changes by up to 5% an entry: 9.4e-4 seen at 1 - 3e-4
+    rtol = 2e-3 if phase["phase"] == "mie" else 1e-5
+    assert np.allclose(np.asarray(value)[0], expected, rtol=rtol)
+    assert np.allclose(np.asarray(pdf), expected, rtol=rtol)  # sampled as it is evaluated
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_samples_the_mie_table():
+    # Mitsuba's tabphase draws directions by its own inversion of the table: 2^20 of them, binned in cos theta on
+    # the table's own entries (so a bin's probability, 2 pi x the trapezoid over the entries it spans, is exact
+    # for the piecewise-linear function), must fit the table by a chi-square test, the bins finest in the peak.
+    # The same samples against the table with 5% of its light moved out of the peak into isotropic scattering
+    # (Medium.phase_value at scale 0.95) fail it: chi-square 19753 for 198 degrees of freedom, against its own
+    # table 205 (measured).
+    import drjit as dr
+
+    from cloudbench.methods import mitsuba_volpath as mv
+    from cloudbench.scene import mie
+
+    medium = make_scene(phase="mie", mie_effective_radius=10.0, mie_effective_variance=0.1).medium
+    mi = mv.import_mitsuba()
+    mv._set_variant(mi, "llvm_ad_rgb")
+    plugin = mi.load_dict(mv._phase_plugin(medium))
+    n = 2**20
+    rng = np.random.default_rng(7)
+    interaction = dr.zeros(mi.MediumInteraction3f, n)
+    interaction.wi = mi.Vector3f(0.0, 0.0, 1.0)
+    interaction.sh_frame = mi.Frame3f(interaction.wi)
+    u = rng.random((3, n))
+    wo, *_ = plugin.sample(mi.PhaseFunctionContext(), interaction, mi.Float(u[0]), mi.Point2f(u[1], u[2]))
+    cos_theta = -np.asarray(wo.z, np.float64)
+    last = mie.TABLE_SIZE - 1
+    # entries: bins regular in theta (dense in cos theta toward the peak), at most about 64 a bin's share
+    edges = np.unique(np.round((1.0 - np.cos(np.linspace(np.pi, 0.0, 200))) / 2.0 * last).astype(int))
+    grid = mie.cosines()
+
+    def chi_square(values):
+        mass = np.concatenate([[0.0], np.cumsum((values[1:] + values[:-1]) / 2.0 * (grid[1] - grid[0]))])
+        expected = np.diff(2.0 * np.pi * mass[edges]) * n
+        counts, _ = np.histogram(cos_theta, bins=grid[edges])
+        keep = expected > 20  # chi-square's normal approximation
+        return float(np.sum((counts[keep] - expected[keep]) ** 2 / expected[keep])), int(keep.sum()) - 1
+
+    statistic, dof = chi_square(medium.mie_table.values)
+    assert statistic < dof + 5.0 * np.sqrt(2.0 * dof), (statistic, dof)
+    flattened, _ = chi_square(medium.phase_value(grid, 0.95))
+    assert flattened > dof + 5.0 * np.sqrt(2.0 * dof)  # the test tells the tables apart
 
 
 @pytest.mark.mitsuba

@@ -65,6 +65,10 @@ def test_shipped_scenes_load():
      "medium.hg_weight = 1.5: must be <= 1"),
     ({"medium__phase": "two_hg", "medium__hg_g": 0.8, "medium__hg_g2": 1.0, "medium__hg_weight": 0.5},
      "medium.hg_g2 = 1.0: must be < 1"),
+    ({"medium__mie_effective_radius": 8.0}, "medium.mie_effective_radius = 8.0: only used with phase = \"mie\""),
+    ({"medium__phase": "mie", "medium__mie_effective_radius": 0.0}, "medium.mie_effective_radius = 0.0: must be >="),
+    ({"medium__phase": "mie", "medium__mie_effective_variance": 0.5},
+     "medium.mie_effective_variance = 0.5: must be <= 0.4"),
     ({"volume__generator": "smoke"}, "volume.generator = 'smoke': must be one of"),
     ({"volume__resolution": [2, 0, 2]}, "volume.resolution = [2, 0, 2]: must be >= 1"),
     ({"volume__box_max": [1, 0, 1]}, "volume.box_max = [1, 0, 1]: must exceed box_min"),
@@ -302,3 +306,79 @@ def test_two_lobes_survive_an_export():
                              "hg_g2": -0.3, "hg_weight": 0.75}
     again = scene_from_dict(doc)
     assert again.medium.phase_fields() == scene.medium.phase_fields() and again.medium.phase == "two_hg"
+
+
+def test_mie_table_is_normalised_and_holds_mie_theorys_asymmetry():
+    # phase = "mie" (cloudbench/scene/mie.py): the table of cumulus droplets (the defaults, r_eff = 10 um,
+    # v_eff = 0.1) integrates to 1 over the sphere exactly as the piecewise-linear function every method
+    # interpolates (its trapezoid on the entries), and its mean cosine is Mie theory's within mie.RESOLVED_G;
+    # water droplets of 10 um scatter with g = 0.86-0.87 in the visible (Hansen & Travis 1974, fig. 6)
+    from cloudbench.scene import mie
+
+    scene = scene_from_dict(_doc(medium__phase="mie"))
+    m = scene.medium
+    assert (m.mie_effective_radius, m.mie_effective_variance) == (10.0, 0.1)  # the loader's defaults
+    zeroth, first = mie.moments(m.mie_table.values)
+    assert zeroth == pytest.approx(1.0, abs=1e-12) and first == pytest.approx(m.mean_cosine, abs=1e-12)
+    assert abs(m.mean_cosine - m.mie_table.mie_mean_cosine) <= mie.RESOLVED_G and 0.86 < m.mean_cosine < 0.87
+    grid = mie.cosines()
+    halfway = (grid[:-1] + grid[1:]) / 2.0  # linear between entries
+    assert np.allclose(m.phase_value(halfway[::997]), (m.mie_table.values[:-1] + m.mie_table.values[1:])[::997] / 2)
+    # an octave's scale blends toward isotropic: every moment scaled alike, the normalisation kept
+    assert np.allclose(m.phase_value(grid, 0.25), 0.25 * m.mie_table.values + 0.75 / (4.0 * np.pi))
+    assert m.phase_max() == pytest.approx(float(m.mie_table.values.max())) and m.phase_max() > 300.0
+    assert any(line.startswith("mie r_eff=10um") for line in scene.needs)
+
+
+def test_mie_table_of_tiny_droplets_is_rayleighs():
+    # far below the wavelength (x = 2 pi r / lambda = 0.03 at r = 0.002 um) Mie theory is Rayleigh scattering,
+    # p = 3 (1 + cos^2) / (16 pi), g = 0; its next term is of order x^2 = 1e-3
+    from cloudbench.scene import mie
+
+    t = mie.table(0.002, 0.1)
+    mu = mie.cosines()
+    assert np.allclose(t.values, 3.0 * (1.0 + mu**2) / (16.0 * np.pi), rtol=2e-3)
+    assert abs(t.mean_cosine) < 1e-3
+
+
+def test_mie_table_refuses_a_peak_it_cannot_resolve(monkeypatch):
+    # the same droplets on a table of 4097 entries: the peak's linear interpolation overestimates its mean cosine
+    # by 0.05; and any refusal at load names the radius and the variance
+    from cloudbench.scene import mie
+
+    coarse = mie.table(10.0, 0.1, size=4097)
+    assert coarse.mean_cosine - coarse.mie_mean_cosine > 0.02
+    with pytest.raises(SceneError, match="narrower than the 4097-point phase table resolves"):
+        mie.check_resolved(coarse, "here")
+    monkeypatch.setattr(mie, "RESOLVED_G", 0.0)
+    with pytest.raises(SceneError, match=r"medium.mie_effective_radius = 3 \(mie_effective_variance = 0.2\)"):
+        scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=3.0,
+                             medium__mie_effective_variance=0.2))
+
+
+def test_mie_table_is_computed_once_and_read_from_its_cache(tmp_path, monkeypatch):
+    from cloudbench.scene import mie
+
+    monkeypatch.setenv("CLOUDBENCH_CACHE", str(tmp_path))
+    first = mie.table.__wrapped__(1.5, 0.1)
+    assert len(list((tmp_path / "mie").glob("*.npz"))) == 1
+
+    def computed(*_):
+        raise AssertionError("computed again")
+
+    monkeypatch.setattr(mie, "_compute", computed)
+    again = mie.table.__wrapped__(1.5, 0.1)
+    assert np.array_equal(again.values, first.values) and again.mie_mean_cosine == first.mie_mean_cosine
+
+
+def test_mie_droplets_survive_an_export():
+    from cloudbench.scene.loader import scene_to_doc
+
+    scene = scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=6.0,
+                                 medium__mie_effective_variance=0.15))
+    doc = scene_to_doc(scene, {"generator": "homogeneous", "resolution": [2, 2, 2], "box_min": [0, 0, 0],
+                               "box_max": [1, 1, 1]})
+    assert doc["medium"] == {"extinction": 1.0, "albedo": [0.5, 0.5, 0.5], "phase": "mie",
+                             "mie_effective_radius": 6.0, "mie_effective_variance": 0.15}
+    again = scene_from_dict(doc)
+    assert np.array_equal(again.medium.mie_table.values, scene.medium.mie_table.values)

@@ -20,7 +20,7 @@ from cloudbench import atomic, plugins
 from cloudbench.errors import SceneError
 
 from . import animation as animation_
-from . import schema
+from . import mie, schema
 from .model import PHASES, Camera, Medium, Scene, Sun, sun_rgb_from_temperature
 from .schema import Table
 from .vdb import read_vdb
@@ -305,7 +305,8 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
     extinction = med.take("extinction", "float", lo=0.0)
     albedo = med.take("albedo", "rgb", lo=0.0, hi=1.0)
     phase = med.take("phase", "str", "isotropic", choices=PHASES)
-    lobes = {"hg_g": ("hg", "two_hg"), "hg_g2": ("two_hg",), "hg_weight": ("two_hg",)}  # field: its phases
+    lobes = {"hg_g": ("hg", "two_hg"), "hg_g2": ("two_hg",), "hg_weight": ("two_hg",),  # field: its phases
+             "mie_effective_radius": ("mie",), "mie_effective_variance": ("mie",)}
     for key, phases in lobes.items():
         if phase not in phases and med.has(key):
             med.fail(key, med.data[key], "only used with phase = " + " or ".join(f'"{p}"' for p in phases))
@@ -316,8 +317,16 @@ def scene_from_dict(doc: dict, name: str = "scene", base_dir: Path | None = None
         hg["hg_g"] = med.take("hg_g", "float", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
         hg["hg_g2"] = med.take("hg_g2", "float", lo=-1.0, hi=1.0, lo_open=True, hi_open=True)
         hg["hg_weight"] = med.take("hg_weight", "float", lo=0.0, hi=1.0)
+    if phase == "mie":  # the defaults: a cumulus's droplets (Hansen & Travis 1974's standard water cloud)
+        hg["mie_effective_radius"] = med.take("mie_effective_radius", "float", 10.0, lo=mie.RADIUS_RANGE_UM[0],
+                                              hi=mie.RADIUS_RANGE_UM[1])
+        hg["mie_effective_variance"] = med.take("mie_effective_variance", "float", 0.1, lo=mie.VARIANCE_RANGE[0],
+                                                hi=mie.VARIANCE_RANGE[1])
     resolved["medium"] = med.done()
     medium = Medium(extinction, np.asarray(albedo, np.float64), phase, **hg)
+    if phase == "mie":  # the table is computed (or read from its cache) here, so a peak it cannot hold fails the load
+        mie.check_resolved(medium.mie_table, f"{where}: medium.mie_effective_radius = {medium.mie_effective_radius:g} "
+                           f"(mie_effective_variance = {medium.mie_effective_variance:g})")
 
     sun = None
     if "sun" in top.data:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-PHASES = ("isotropic", "hg", "two_hg")  # the phase functions every method renders (common.glsl's PHASE, by index)
+# the phase functions every method renders (common.glsl's PHASE, by index)
+PHASES = ("isotropic", "hg", "two_hg", "mie")
 
 
 def henyey_greenstein(cos_theta, g: float):
@@ -28,10 +29,19 @@ class Medium:
     hg_g: float = 0.0  # Henyey-Greenstein asymmetry (phase "hg"), the first lobe's (phase "two_hg")
     hg_g2: float = 0.0  # phase "two_hg": the second lobe's asymmetry
     hg_weight: float = 1.0  # phase "two_hg": the first lobe's weight, the second's 1 - hg_weight
+    mie_effective_radius: float = 10.0  # phase "mie": the droplets' effective radius [um] (cloudbench/scene/mie.py)
+    mie_effective_variance: float = 0.1  # phase "mie": their effective variance
 
     def __post_init__(self):
         if self.phase not in PHASES:  # every method branches on it: an unknown name would render as two lobes
             raise ValueError(f"Medium.phase = {self.phase!r}: must be one of {', '.join(PHASES)}")
+
+    @property
+    def mie_table(self):
+        """phase "mie": the droplets' phase table (computed once per distribution, cached on disk)."""
+        from cloudbench.scene import mie
+
+        return mie.table(float(self.mie_effective_radius), float(self.mie_effective_variance))
 
     def phase_value(self, cos_theta, scale: float = 1.0):
         """Phase function [1/sr] for cos(theta) = w . l (theta = 0: looking straight at the sun). `scale`
@@ -40,13 +50,20 @@ class Medium:
         cos_theta = np.asarray(cos_theta, dtype=np.float64)
         if self.phase == "isotropic":
             return np.full_like(cos_theta, 1.0 / (4.0 * math.pi))
+        if self.phase == "mie":  # no lobes to scale: blended toward isotropic, which scales every moment alike
+            from cloudbench.scene import mie
+
+            return scale * mie.interpolate(self.mie_table.values, cos_theta) + (1.0 - scale) / (4.0 * math.pi)
         first = henyey_greenstein(cos_theta, self.hg_g * scale)
         if self.phase == "hg":
             return first
         return self.hg_weight * first + (1.0 - self.hg_weight) * henyey_greenstein(cos_theta, self.hg_g2 * scale)
 
     def phase_max(self, scale: float = 1.0) -> float:
-        """The phase function's largest value: at cos = 1 or -1, since each HG lobe is convex in cos theta."""
+        """The phase function's largest value: at cos = 1 or -1, since each HG lobe is convex in cos theta; a
+        table's largest entry."""
+        if self.phase == "mie":
+            return float(scale * self.mie_table.values.max() + (1.0 - scale) / (4.0 * math.pi))
         return float(np.max(self.phase_value(np.array([-1.0, 1.0]), scale)))
 
     @property
@@ -57,6 +74,8 @@ class Medium:
             return 0.0
         if self.phase == "hg":
             return float(self.hg_g)
+        if self.phase == "mie":
+            return float(self.mie_table.mean_cosine)
         return float(self.hg_weight * self.hg_g + (1.0 - self.hg_weight) * self.hg_g2)
 
     def phase_fields(self) -> dict:
@@ -65,6 +84,9 @@ class Medium:
             return {"hg_g": float(self.hg_g)}
         if self.phase == "two_hg":
             return {"hg_g": float(self.hg_g), "hg_g2": float(self.hg_g2), "hg_weight": float(self.hg_weight)}
+        if self.phase == "mie":
+            return {"mie_effective_radius": float(self.mie_effective_radius),
+                    "mie_effective_variance": float(self.mie_effective_variance)}
         return {}
 
 
@@ -184,6 +206,9 @@ class Scene:
             out.append(f"hg g={m.hg_g:g}")
         elif m.phase == "two_hg":
             out.append(f"two_hg {m.hg_weight:g} x g={m.hg_g:g} + {1.0 - m.hg_weight:g} x g={m.hg_g2:g}")
+        elif m.phase == "mie":
+            out.append(f"mie r_eff={m.mie_effective_radius:g}um v_eff={m.mie_effective_variance:g} "
+                       f"(g={m.mean_cosine:.3f}, a phase table)")
         return out
 
     @functools.cached_property  # a frozen scene's content never changes; hashing 128^3 voxels takes ~10 ms

@@ -3,7 +3,8 @@
 //   ATTENUATION  0 = exp(-sigma dt), 1 = linear 1 - sigma dt (explicit Euler: negative once sigma dt > 1)
 //   INTEGRATION  0 = riemann (the paper), 1 = exact_step, 2 = exact (exact step, sun half an interval in),
 //                3 = analytic (view and sun exponentials both integrated over the interval)
-//   PHASE        0 = isotropic, 1 = Henyey-Greenstein, 2 = two HG lobes (cloudbench/scene/model.py's PHASES)
+//   PHASE        0 = isotropic, 1 = Henyey-Greenstein, 2 = two HG lobes, 3 = a table (Mie: cloudbench/scene/mie.py,
+//                its PHASE_TABLE_SIZE values in rows of PHASE_TABLE_WIDTH texels; model.py's PHASES, by index)
 //   OCTAVES      0 = single scattering; N = 1..4 octaves of multiple scattering (docs/design.md §10), their
 //                sun transmittances in the channels of the light buffer, volume or march
 //   KNISS        Kniss et al. 2003's indirect term (slice methods): channel 0 the direct sun, channels 1-3
@@ -62,6 +63,9 @@ uniform float u_hg_g;       // HG's asymmetry; two_hg: the first lobe's
 uniform float u_hg_g2;      // two_hg: the second lobe's asymmetry
 uniform float u_hg_weight;  // two_hg: the first lobe's weight
 uniform float u_mean_cosine;  // the phase function's mean cosine g (the P1 term's)
+#if PHASE == 3
+uniform sampler2D u_phase_table;  // p [1/sr] at cos theta = -1 + 2 i / (PHASE_TABLE_SIZE - 1), one float a texel
+#endif
 uniform vec3 u_octave;           // (a, b, c) of the octaves: scattering, sun extinction, anisotropy per octave
 uniform vec4 u_light_extinction; // per light channel: the scale of sigma_t on its sun path (1 single)
 uniform float u_indirect;        // KNISS: the indirect term scatters albedo x this of what it extinguishes
@@ -138,7 +142,15 @@ float henyey_greenstein(float cos_theta, float g) {
 // The phase function with every lobe's asymmetry times `scale` (the octaves' c^i; 0: isotropic), cos_theta =
 // w . l, w the view ray direction (Medium.phase_value)
 float phase_scaled(float cos_theta, float scale) {
-#if PHASE == 1
+#if PHASE == 3
+    // linear in cos theta between the table's entries (mie.interpolate); no lobes to scale, so blended toward
+    // isotropic, which scales every moment alike (Medium.phase_value)
+    float x = (clamp(cos_theta, -1.0, 1.0) + 1.0) * (0.5 * float(PHASE_TABLE_SIZE - 1));
+    int i = min(int(x), PHASE_TABLE_SIZE - 2);
+    float a = TEXEL2D(u_phase_table, ivec2(i % PHASE_TABLE_WIDTH, i / PHASE_TABLE_WIDTH)).r;
+    float b = TEXEL2D(u_phase_table, ivec2((i + 1) % PHASE_TABLE_WIDTH, (i + 1) / PHASE_TABLE_WIDTH)).r;
+    return scale * mix(a, b, x - float(i)) + (1.0 - scale) / (4.0 * PI);
+#elif PHASE == 1
     return henyey_greenstein(cos_theta, u_hg_g * scale);
 #elif PHASE == 2
     return u_hg_weight * henyey_greenstein(cos_theta, u_hg_g * scale)

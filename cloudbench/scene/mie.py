@@ -1,0 +1,165 @@
+"""The phase function of a cloud's water droplets by Mie theory (docs/design.md §2, the medium): a gamma distribution of
+droplet radii, its scattering-weighted phase function computed with miepython, tabulated as every method reads it.
+
+The table is the scene model's phase function itself, not an approximation each method makes of it: values at
+TABLE_SIZE cosines regularly spaced on [-1, 1], linear in cos theta between them, normalised so that
+2 pi int p d(cos theta) = 1 exactly. That is Mitsuba's `tabphase` (regular points on [-1, 1], a piecewise-linear
+density it normalises itself), so the path tracer gets the very function the quadrature reference and the GL
+methods interpolate. A droplet's diffraction peak is narrow (about lambda / (2 r) radians, 0.03 for 10 um at 550 nm),
+hence the size: over 2^16 intervals the 10 um peak's integral comes out 0.41% high, over 2^18 0.063%
+(docs/probes/mie_table.py).
+
+Mie theory is evaluated at MIE_NODES angles regularly spaced in theta (dense in cos theta near the peak) and
+linearly interpolated in cos theta onto the table. Whether the table holds the droplets' phase function is
+checked, not assumed: its mean cosine must be within RESOLVED_G of miepython's asymmetry parameter of the same
+distribution (`check_resolved`); a distribution whose peak is too narrow is refused, naming the radius.
+
+One table serves the three colour channels: Mitsuba's `tabphase` holds one table in its RGB variants, so the
+phase functions at the channels' wavelengths (WAVELENGTHS_UM) are averaged, weighted by their scattering cross
+sections. Mie theory's albedo and extinction are not used: the scene gives those (the medium's `albedo` and
+`extinction`), and water's absorption in the visible (k about 1e-9) is neglected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+TABLE_SIZE = 2**18 + 1  # the model's table: p at cos theta = -1 + 2 i / (TABLE_SIZE - 1), linear in between
+MIE_NODES = 4097  # Mie theory's angles, regular in theta: 2049 left the peak's integral 0.15% high at 10 um
+# the size distribution's quadrature: regular radii between its QUANTILES. Each radius has resonances narrower than
+# the step, so the sum carries their aliasing: at 10 um the side-scattering ripples (20-170 degrees) were 7.6% (200
+# radii), 2.1% (800) and 1.5% (1600) at most off 3200 radii's, at 26 s a table for 800 (docs/probes/mie_radii.py)
+RADII = 800
+QUANTILES = (1e-4, 1.0 - 1e-4)
+WAVELENGTHS_UM = (0.65, 0.55, 0.45)  # the R, G and B channels' wavelengths [um]
+# water's real refractive index at those wavelengths (Hale & Querry 1973, at 25 C)
+WATER_INDEX = (1.331, 1.333, 1.337)
+RESOLVED_G = 1e-3  # the table's mean cosine may differ from Mie theory's by this much at most
+RADIUS_RANGE_UM = (0.001, 50.0)  # the effective radii the loader accepts (the table refuses what it cannot resolve)
+VARIANCE_RANGE = (0.01, 0.4)  # effective variances: the gamma distribution needs v < 1/2 (a finite shape 1/v - 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class MieTable:
+    values: np.ndarray  # p [1/sr] at the table's cosines (float64, TABLE_SIZE)
+    mean_cosine: float  # the table's g: its first moment, exact for the piecewise-linear function
+    mie_mean_cosine: float  # Mie theory's g of the same distribution (miepython), the table's check
+
+
+def cosines(size: int = TABLE_SIZE) -> np.ndarray:
+    return np.linspace(-1.0, 1.0, size)
+
+
+def interpolate(values: np.ndarray, cos_theta) -> np.ndarray:
+    """The table's phase function [1/sr] at cos_theta (linear between the table's regular cosines)."""
+    n = values.size
+    x = (np.clip(np.asarray(cos_theta, np.float64), -1.0, 1.0) + 1.0) * (0.5 * (n - 1))
+    i = np.minimum(x.astype(np.int64), n - 2)
+    f = x - i
+    return values[i] * (1.0 - f) + values[i + 1] * f
+
+
+def moments(values: np.ndarray) -> tuple[float, float]:
+    """(2 pi int p dmu, g) of the piecewise-linear function through `values` at regular cosines: both exact (a
+    segment's integral of mu p is h (a (2 m0 + m1) + b (m0 + 2 m1)) / 6 for p linear from a to b)."""
+    mu = cosines(values.size)
+    h = mu[1] - mu[0]
+    a, b, m0, m1 = values[:-1], values[1:], mu[:-1], mu[1:]
+    zeroth = 2.0 * math.pi * h * float(np.sum(a + b)) / 2.0
+    first = 2.0 * math.pi * h * float(np.sum(a * (2.0 * m0 + m1) + b * (m0 + 2.0 * m1))) / 6.0
+    return zeroth, first / zeroth
+
+
+def size_distribution(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray]:
+    """Radii [um] and quadrature weights of the gamma distribution of effective radius r_eff and effective
+    variance v_eff (Hansen & Travis 1974: n(r) ~ r^((1 - 3 v) / v) exp(-r / (r_eff v)), a gamma density of shape
+    (1 - 2 v) / v and scale r_eff v), by the trapezoidal rule between its QUANTILES."""
+    from scipy import stats
+
+    shape, scale = (1.0 - 2.0 * v_eff) / v_eff, r_eff * v_eff
+    lo, hi = stats.gamma.ppf(QUANTILES, shape, scale=scale)
+    radii = np.linspace(lo, hi, RADII)
+    step = np.full(RADII, (hi - lo) / (RADII - 1))
+    step[[0, -1]] /= 2.0
+    return radii, stats.gamma.pdf(radii, shape, scale=scale) * step
+
+
+def _compute(r_eff: float, v_eff: float, size: int) -> tuple[np.ndarray, float]:
+    """The distribution's phase function on the table's cosines (not yet normalised) and Mie theory's g."""
+    nodes, phase, g = at_nodes(r_eff, v_eff)
+    return np.interp(cosines(size), nodes, phase), g
+
+
+def at_nodes(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mie theory's phase function of the distribution [1/sr] at MIE_NODES ascending cosines (regular in theta),
+    and its asymmetry parameter g."""
+    os.environ.setdefault("MIEPYTHON_USE_JIT", "1")  # numba: about 50x faster than its pure-Python twin here
+    import miepython
+
+    nodes = np.cos(np.linspace(math.pi, 0.0, MIE_NODES))  # ascending cosines, regular in theta
+    radii, weights = size_distribution(r_eff, v_eff)
+    phase, scattering, first = np.zeros(MIE_NODES), 0.0, 0.0
+    for wavelength, index in zip(WAVELENGTHS_UM, WATER_INDEX):
+        m = complex(index, 0.0)
+        x = 2.0 * math.pi * radii / wavelength
+        _, qsca, _, g = miepython.efficiencies_mx(m, x)
+        cross = weights * math.pi * radii**2 * qsca  # each radius's share of the scattering [um^2]
+        for xi, ci, qi in zip(x, cross, qsca):
+            # norm "qsca": the intensity integrates to Q_sca over the sphere; / Q_sca x C_sca weights it
+            phase += ci / qi * miepython.i_unpolarized(m, xi, nodes, norm="qsca")
+        scattering += float(np.sum(cross))
+        first += float(np.sum(cross * g))
+    return nodes, phase / scattering, first / scattering
+
+
+def _cache_key(r_eff: float, v_eff: float, size: int) -> str:
+    from importlib.metadata import version
+
+    parts = {"r_eff": r_eff, "v_eff": v_eff, "size": size, "miepython": version("miepython"), "nodes": MIE_NODES,
+             "radii": RADII, "quantiles": QUANTILES, "wavelengths": WAVELENGTHS_UM, "index": WATER_INDEX,
+             "code": hashlib.sha256(Path(__file__).read_bytes()).hexdigest()}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
+
+
+@functools.lru_cache(maxsize=16)
+def table(r_eff: float, v_eff: float, size: int = TABLE_SIZE) -> MieTable:
+    """The Mie table of droplets of effective radius r_eff [um] and effective variance v_eff, computed once and
+    cached on disk by content (the parameters, this module's code, miepython's version)."""
+    from cloudbench import atomic
+    from cloudbench.scene.volumes import cache_folder
+
+    path = cache_folder("mie") / f"{_cache_key(r_eff, v_eff, size)}.npz"
+    try:
+        with np.load(path) as stored:
+            values, mie_g = np.array(stored["values"], np.float64), float(stored["mie_mean_cosine"])
+        if values.shape != (size,) or not np.isfinite(values).all():
+            raise ValueError(path)
+    except (OSError, ValueError, KeyError):
+        values, mie_g = _compute(r_eff, v_eff, size)
+        buffer = io.BytesIO()
+        np.savez(buffer, values=values, mie_mean_cosine=mie_g)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic.write_bytes(path, buffer.getvalue())
+    zeroth, _ = moments(values)
+    values = values / zeroth
+    values.setflags(write=False)
+    return MieTable(values, moments(values)[1], mie_g)
+
+
+def check_resolved(t: MieTable, where: str) -> None:
+    """Refuse a table whose mean cosine is off Mie theory's: a forward peak narrower than the table resolves."""
+    if abs(t.mean_cosine - t.mie_mean_cosine) > RESOLVED_G:
+        from cloudbench.errors import SceneError
+
+        raise SceneError(f"{where}: the droplets' forward peak is narrower than the {t.values.size}-point phase "
+                         f"table resolves (its mean cosine {t.mean_cosine:.5f}, Mie theory's "
+                         f"{t.mie_mean_cosine:.5f}, differ by more than {RESOLVED_G:g}); use a smaller radius")
