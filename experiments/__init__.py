@@ -4,4 +4,4 @@ gate that `cloudbench check` reads; tests read their thresholds from it too."""
 
 REGISTRY: dict[str, str] = {name: f"cloudbench.experiments.{name}:EXPERIMENT" for name in
                             ("fig4", "error_vs_time", "angle_ratio", "sun_angle", "interval", "shadow_memory",
-                             "stability", "multiple_scattering", "frame_cost", "animation", "suite")}
+                             "stability", "multiple_scattering", "disort", "frame_cost", "animation", "suite")}

@@ -4,17 +4,26 @@ albedo 1, a beam at mu0 = 1 of flux pi, no ground, optical depth 1 and 8. `TABLE
 values are DISORT's own 16-stream answer: at tau = 1, mu = 1 an independent Monte Carlo of the slab gives 0.0390,
 1.4% below it (issue 34 says 1.3%, against the rounded 0.0395).
 
-The scene (`slab_scene`): the slab 1 thick and 200 wide (its sides 100 optical depths of tau = 1 away), the sun at
-the zenith with irradiance pi (the beam's flux through a horizontal plane), a camera 20 away with a 0.5-degree
-field of view, near-orthographic, looking at the middle of the top face (mu > 0: upward intensity) or of the
-bottom face (mu < 0: diffuse downward intensity; the sun is a directional light, a delta no camera ray hits, so a
-camera below sees only the diffuse light)."""
+The scene (scenes/disort_slab.toml, `slab_scene`): the slab 1 thick and 40 wide (its sides 20 optical depths of
+tau = 1 away), the sun at the zenith with irradiance pi (the beam's flux through a horizontal plane), a camera 20
+away with a 0.5-degree field of view, near-orthographic, looking at the middle of a face (`overrides`).
+
+The experiment: every real-time method, single scattering and grid diffusion at their defaults, on every value,
+scored against Mitsuba multiple on the same scene; the report sets each beside the table. Mitsuba's own agreement
+with the table is tests/test_references.py's (1% and three standard errors)."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pandas as pd
+
+from cloudbench.experiment import Experiment
+from cloudbench.report import markdown, ok_rows
+from cloudbench.runner import Cell
+
+from .common import realtime_methods
 
 G = 0.75
 # (tau, mu): the intensity; mu > 0 upward at the top, mu < 0 diffuse downward at the bottom
@@ -24,26 +33,24 @@ TABLE = {(1.0, 0.1): 0.151159, (1.0, 0.5): 0.101103, (1.0, 1.0): 0.0395460,
          (8.0, -1.0): 0.669581, (8.0, -0.5): 0.422350, (8.0, -0.1): 0.236362}
 # the value the table's own accuracy limits: an independent Monte Carlo is 1.4% below DISORT there
 LOOSE = {(1.0, 1.0): 0.02}
-HALF_WIDTH, DISTANCE, FOV, PIXELS = 100.0, 20.0, 0.5, 8
+SCENE = "disort_slab"  # scenes/disort_slab.toml: the slab at tau = 1, its camera above looking down
+DISTANCE = 20.0  # the camera's distance from the face it looks at: with the scene's 0.5-degree view, near-orthographic
 
 
-def slab_scene(tau: float, mu: float, g: float = G, resolution=(1, 1, 1)):
-    """The slab and its camera for one value; `resolution`, of a homogeneous grid, matters only to a method that
-    solves on the voxels' grid (diffusion: cells of 2 voxels on every axis; a GL method on this slab is not yet
-    measured: a grid fine enough across its thickness has cells 100 times wider than thick, and the solve there
-    ends above its tolerance)."""
-    from cloudbench.scene import scene_from_dict
-
+def overrides(tau: float, mu: float) -> list[str]:
+    """The scene's overrides for one value: the optical depth, and a camera at mu looking at the middle of the top
+    face (mu > 0: upward intensity) or of the bottom face (mu < 0: diffuse downward intensity; the sun is a
+    directional light, a delta no camera ray hits, so a camera below sees only the diffuse light)."""
     face = np.array([0.0, 0.0, 1.0 if mu > 0 else 0.0])
     eye = face + DISTANCE * np.array([math.sqrt(1.0 - mu * mu), 0.0, mu])
-    doc = {"description": f"DISORT test problem 3, tau = {tau:g}, mu = {mu:g}",
-           "volume": {"generator": "homogeneous", "resolution": list(resolution),
-                      "box_min": [-HALF_WIDTH, -HALF_WIDTH, 0.0], "box_max": [HALF_WIDTH, HALF_WIDTH, 1.0]},
-           "medium": {"extinction": tau, "albedo": 1.0, "phase": "hg", "hg_g": g},
-           "sun": {"direction": [0.0, 0.0, 1.0], "irradiance": math.pi},
-           "camera": {"position": eye.tolist(), "look_at": face.tolist(), "up": [0.0, 1.0, 0.0], "fov": FOV,
-                      "resolution": [PIXELS, PIXELS]}}
-    return scene_from_dict(doc, name=f"disort_tau{tau:g}_mu{mu:g}")
+    vector = lambda v: "[" + ",".join(f"{x:.9g}" for x in v) + "]"  # noqa: E731
+    return [f"medium.extinction={tau:g}", f"camera.position={vector(eye)}", f"camera.look_at={vector(face)}"]
+
+
+def slab_scene(tau: float, mu: float, g: float = G):
+    from cloudbench.scene import load_scene
+
+    return load_scene(SCENE, [*overrides(tau, mu), f"medium.hg_g={g:g}"])
 
 
 def mitsuba_intensity(tau: float, mu: float, spp: int, g: float = G, seed: int = 0) -> tuple[float, float]:
@@ -55,3 +62,69 @@ def mitsuba_intensity(tau: float, mu: float, spp: int, g: float = G, seed: int =
     values = r.radiance[..., 0].ravel().astype(np.float64)
     return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
 
+
+# quick (CI): both depths, a view from above and one from below, two methods; the full run every value and method
+QUICK_VALUES = ((1.0, 0.5), (1.0, -0.5), (8.0, 0.5), (8.0, -0.5))
+QUICK_METHODS = ("svs", "raymarch")
+MODELS = ("single", "diffusion")  # `scattering` at each method's defaults
+
+
+def reference(quick: bool) -> tuple[str, dict]:
+    """Mitsuba multiple at 8x8: 4096 spp gives a standard error of 0.2-0.9% a value, 32768 about a third of it."""
+    return "mitsuba", {"scattering": "multiple", "spp": 4096 if quick else 32768}
+
+
+def cells(quick: bool) -> list[Cell]:
+    values = QUICK_VALUES if quick else tuple(TABLE)
+    methods = QUICK_METHODS if quick else realtime_methods()
+    return [Cell.make(SCENE, method, {"scattering": model}, overrides(tau, mu), {"tau": tau, "mu": mu},
+                      reference=reference(quick))
+            for tau, mu in values for method in methods for model in MODELS]
+
+
+def intensities(table: pd.DataFrame, quick: bool) -> pd.DataFrame:
+    """One row a value: DISORT's, Mitsuba's (the reference's mean over its pixels, and its standard error from
+    their spread) and each series' (its image mean: the row's mean_ratio x the reference's mean), each as a
+    ratio to DISORT's."""
+    from cloudbench.refcache import reference_for
+
+    t = ok_rows(table)
+    t["series"] = t["method"] + " " + t["param_scattering"]
+    ref_method, ref_params = reference(quick)
+    rows = []
+    for (tau, mu), g in t.groupby(["tau", "mu"], sort=False):
+        expected = TABLE[(tau, mu)]
+        values = reference_for(slab_scene(tau, mu), ref_method, ref_params).radiance[..., 0].ravel().astype(float)
+        mitsuba = float(values.mean())
+        row = {"tau": tau, "mu": mu, "DISORT": expected, "mitsuba": mitsuba / expected - 1.0,
+               "mitsuba_se": float(values.std(ddof=1) / math.sqrt(values.size)) / expected}
+        for _, r in g.iterrows():
+            row[r["series"]] = r["mean_ratio"] * mitsuba / expected - 1.0
+        rows.append(row)
+    return pd.DataFrame(rows).sort_values(["tau", "mu"], ascending=[True, False])
+
+
+def report(table, out, quick):
+    df = intensities(table, quick)
+    series = [c for c in df.columns if c not in ("tau", "mu", "DISORT", "mitsuba", "mitsuba_se")]
+    diffusion = [c for c in series if c.endswith(" diffusion")]
+    worst = df[diffusion].abs().max(axis=1)
+    ref_params = reference(quick)[1]
+    return ["DISORT's test problem 3 (van de Hulst 1980, table 37): a plane-parallel slab, HG g = 0.75, albedo 1, "
+            "a beam at mu0 = 1 of flux pi, no ground; upward intensity at the top (mu > 0) and diffuse downward "
+            "intensity at the bottom (mu < 0), near-orthographic cameras at 8x8 (experiments/disort.py). Every "
+            "column after DISORT's value is a relative difference from it: Mitsuba multiple "
+            f"({ref_params['spp']} spp, `mitsuba_se` its standard error), then each real-time method at its "
+            "defaults, single scattering and grid diffusion (the P1 field of docs/design.md §14.3), from its "
+            "image mean (mean_ratio against Mitsuba's image, times Mitsuba's mean).", "",
+            markdown(df, floatfmt=".4f"), "",
+            f"Grid diffusion is off DISORT by {worst.min():.1%} to {worst.max():.1%} at worst over the methods, "
+            "value by value; single scattering lacks every higher order. DISORT's 16 streams are not exact either: "
+            "at tau = 1, mu = 1 an independent Monte Carlo is 1.4% below it.", ""]
+
+
+EXPERIMENT = Experiment(
+    title="DISORT's slab: Mitsuba and the real-time multiple-scattering models against a published table",
+    cells=cells,
+    report=report,
+)

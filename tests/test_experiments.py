@@ -661,3 +661,26 @@ def test_fig4_says_whether_the_shipped_marcher_meets_its_bar(shipped_ms, spread,
                      "rel_l2": error, "scene_overrides": '["camera.resolution=[512,512]"]'})
     text = " ".join(_shipped(pd.DataFrame(rows)))
     assert says in text, text
+
+
+def test_disort_report_scales_each_image_mean_by_mitsubas_and_compares_with_the_table(monkeypatch):
+    """experiments/disort.py: a value's intensity is the row's mean_ratio (its image mean over the reference's)
+    times the reference's mean, each as a relative difference from DISORT's; Mitsuba's standard error from its
+    pixels' spread. A fake reference of known pixels and a fake table of known ratios: the arithmetic alone."""
+    from types import SimpleNamespace
+
+    from cloudbench import refcache
+    from cloudbench.experiments import disort
+
+    pixels = np.linspace(0.9, 1.1, 64).reshape(8, 8, 1).repeat(3, axis=2)
+    mitsuba = pixels * 1.02 * disort.TABLE[(8.0, 0.5)]  # 2% above the table
+    monkeypatch.setattr(refcache, "reference_for", lambda scene, method, params: SimpleNamespace(radiance=mitsuba))
+    table = pd.DataFrame([{"status": "ok", "method": "svs", "param_scattering": model, "tau": 8.0, "mu": 0.5,
+                           "mean_ratio": ratio, "variant": ""}
+                          for model, ratio in (("single", 0.5), ("diffusion", 1.2))])
+    monkeypatch.setattr(disort, "ok_rows", lambda t: t)
+    (row,) = disort.intensities(table, quick=True).to_dict("records")
+    assert row["DISORT"] == disort.TABLE[(8.0, 0.5)] and row["mitsuba"] == pytest.approx(0.02)
+    assert row["svs single"] == pytest.approx(0.5 * 1.02 - 1.0)
+    assert row["svs diffusion"] == pytest.approx(1.2 * 1.02 - 1.0)
+    assert row["mitsuba_se"] == pytest.approx(1.02 * np.std(pixels[..., 0], ddof=1) / 8.0)
