@@ -17,7 +17,7 @@ from pathlib import Path
 
 # The source checkout, when the package runs from one (an editable install); an installed copy has none.
 ROOT = Path(__file__).resolve().parent.parent
-_PACKAGES = ("cloudbench", "numpy", "moderngl", "mitsuba", "drjit", "colour-science", "pandas", "miepython")
+_PACKAGES = ("cloudbench", "numpy", "moderngl", "mitsuba", "drjit", "colour-science", "pandas")
 
 
 @functools.lru_cache(maxsize=1)

@@ -82,45 +82,71 @@ def cells(quick: bool) -> list[Cell]:
             for tau, mu in values for method in methods for model in MODELS]
 
 
-def intensities(table: pd.DataFrame, quick: bool) -> pd.DataFrame:
-    """One row a value: DISORT's, Mitsuba's (the reference's mean over its pixels, and its standard error from
-    their spread) and each series' (its image mean: the row's mean_ratio x the reference's mean), each as a
-    ratio to DISORT's."""
+def intensities(table: pd.DataFrame, quick: bool) -> tuple[pd.DataFrame, list[str]]:
+    """One row a value: DISORT's, the quadrature's exact single scattering and Mitsuba's (the references' means
+    over their pixels; Mitsuba's standard error from their spread), and each series' image mean (the row's
+    mean_ratio x Mitsuba's mean), all as intensities; and the lines naming what a full table would have but this
+    one lacks (a failed or refused cell)."""
     from cloudbench.refcache import reference_for
 
     t = ok_rows(table)
     t["series"] = t["method"] + " " + t["param_scattering"]
+    wanted = {(c.labels[1][1], c.labels[0][1], f"{c.method} {dict(c.params)['scattering']}") for c in cells(quick)}
+    missing = sorted(wanted - set(zip(t["tau"], t["mu"], t["series"])))
+    twice = t.groupby(["tau", "mu", "series"]).size()
+    if (twice > 1).any():
+        raise ValueError(f"disort: more than one row for {twice[twice > 1].index.tolist()}")
     ref_method, ref_params = reference(quick)
     rows = []
     for (tau, mu), g in t.groupby(["tau", "mu"], sort=False):
-        expected = TABLE[(tau, mu)]
-        values = reference_for(slab_scene(tau, mu), ref_method, ref_params).radiance[..., 0].ravel().astype(float)
+        scene = slab_scene(tau, mu)
+        values = reference_for(scene, ref_method, ref_params).radiance[..., 0].ravel().astype(np.float64)
+        single = reference_for(scene, "reference", {"error_estimate": False}).radiance[..., 0].mean()
         mitsuba = float(values.mean())
-        row = {"tau": tau, "mu": mu, "DISORT": expected, "mitsuba": mitsuba / expected - 1.0,
-               "mitsuba_se": float(values.std(ddof=1) / math.sqrt(values.size)) / expected}
+        row = {"tau": tau, "mu": mu, "DISORT": TABLE[(tau, mu)], "exact single": float(single), "mitsuba": mitsuba,
+               "mitsuba_se": float(values.std(ddof=1) / math.sqrt(values.size))}
         for _, r in g.iterrows():
-            row[r["series"]] = r["mean_ratio"] * mitsuba / expected - 1.0
+            row[r["series"]] = r["mean_ratio"] * mitsuba
         rows.append(row)
-    return pd.DataFrame(rows).sort_values(["tau", "mu"], ascending=[True, False])
+    lines = [f"missing: {method_model} at tau = {tau:g}, mu = {mu:g}" for tau, mu, method_model in missing]
+    return pd.DataFrame(rows).sort_values(["tau", "mu"], ascending=[True, False]), lines
 
 
 def report(table, out, quick):
-    df = intensities(table, quick)
-    series = [c for c in df.columns if c not in ("tau", "mu", "DISORT", "mitsuba", "mitsuba_se")]
-    diffusion = [c for c in series if c.endswith(" diffusion")]
-    worst = df[diffusion].abs().max(axis=1)
+    df, missing = intensities(table, quick)
+    methods = sorted({c.method for c in cells(quick)})
+    values = df[["tau", "mu", "DISORT"]].copy()
+    values["exact single / DISORT"] = df["exact single"] / df["DISORT"]
+    values["mitsuba - DISORT"] = df["mitsuba"] / df["DISORT"] - 1.0
+    values["mitsuba_se"] = df["mitsuba_se"] / df["DISORT"]
+    single, model = df[["tau", "mu"]].copy(), df[["tau", "mu"]].copy()
+    for m in methods:
+        if f"{m} single" in df:
+            single[m] = df[f"{m} single"] / df["exact single"] - 1.0
+        if f"{m} single" in df and f"{m} diffusion" in df:
+            # the light model's own error: the method's single scattering replaced by the exact one
+            model[m] = (df[f"{m} diffusion"] - df[f"{m} single"] + df["exact single"]) / df["DISORT"] - 1.0
     ref_params = reference(quick)[1]
-    return ["DISORT's test problem 3 (van de Hulst 1980, table 37): a plane-parallel slab, HG g = 0.75, albedo 1, "
-            "a beam at mu0 = 1 of flux pi, no ground; upward intensity at the top (mu > 0) and diffuse downward "
-            "intensity at the bottom (mu < 0), near-orthographic cameras at 8x8 (experiments/disort.py). Every "
-            "column after DISORT's value is a relative difference from it: Mitsuba multiple "
-            f"({ref_params['spp']} spp, `mitsuba_se` its standard error), then each real-time method at its "
-            "defaults, single scattering and grid diffusion (the P1 field of docs/design.md §14.3), from its "
-            "image mean (mean_ratio against Mitsuba's image, times Mitsuba's mean).", "",
-            markdown(df, floatfmt=".4f"), "",
-            f"Grid diffusion is off DISORT by {worst.min():.1%} to {worst.max():.1%} at worst over the methods, "
-            "value by value; single scattering lacks every higher order. DISORT's 16 streams are not exact either: "
-            "at tau = 1, mu = 1 an independent Monte Carlo is 1.4% below it.", ""]
+    lines = ["DISORT's test problem 3 (van de Hulst 1980, table 37): a plane-parallel slab, HG g = 0.75, albedo 1, "
+             "a beam at mu0 = 1 of flux pi, no ground; upward intensity at the top (mu > 0) and diffuse downward "
+             "intensity at the bottom (mu < 0), near-orthographic cameras at 8x8 (experiments/disort.py). The "
+             "table's value, the share of it single scattering holds (the quadrature's exact single scattering), "
+             f"and Mitsuba multiple's relative difference from it ({ref_params['spp']} spp, `mitsuba_se` its "
+             "standard error):", "", markdown(values, floatfmt=".4f"), "",
+             "Each real-time method's single scattering at its defaults against the exact: its own sampling's "
+             "error (a slice method's slices span the 40-wide slab's extent along the slicing axis, so few cross "
+             "its thickness where the view is oblique):", "", markdown(single, floatfmt=".4f"), "",
+             "Grid diffusion (the P1 field of docs/design.md §14.3) at the defaults, the light model's own error: "
+             "each method's image (its mean_ratio against Mitsuba's image, times Mitsuba's mean) with its single "
+             "scattering replaced by the exact, against DISORT's value:", "", markdown(model, floatfmt=".4f"), ""]
+    errors = model.drop(columns=["tau", "mu"]).abs()
+    if errors.size and errors.notna().all().all():
+        lines += [f"Grid diffusion's light model is off DISORT by {errors.min().min():.1%} to {errors.max().max():.1%} "
+                  "over the values and methods. DISORT's 16 streams are not exact either: at tau = 1, mu = 1 an "
+                  "independent Monte Carlo is 1.4% below it.", ""]
+    if missing:
+        lines += ["Not rendered (so not in the tables above):", "", *[f"- {line}" for line in missing], ""]
+    return lines
 
 
 EXPERIMENT = Experiment(

@@ -86,9 +86,11 @@ def cases(quick: bool, res: str) -> list[Case]:
         Case("albedo 1", ("medium.albedo=1.0",)),
         Case("hg g=+0.99", ("medium.phase=\"hg\"", "medium.hg_g=0.99")),
         Case("hg g=-0.99", ("medium.phase=\"hg\"", "medium.hg_g=-0.99")),
-        # the sharpest forward peak the Mie table resolves (cloudbench/scene/mie.py: at 20 um its mean cosine is
-        # 6.5e-4 off Mie theory's, at 25 um 1.35e-3, refused): a peak of 2474 per steradian
-        Case("mie r_eff=20um", ("medium.phase=\"mie\"", "medium.mie_effective_radius=20")),
+        # about the sharpest forward peak the Mie table holds (cloudbench/scene/mie.py: at 12.5 um Mie theory's phase
+        # function integrates to 1.0012 on it, at 15 um to 1.0021, refused), a peak of 981 per steradian, in view:
+        # the sun in front
+        Case("mie r_eff=12.5um, sun in front", ("medium.phase=\"mie\"", "medium.mie_effective_radius=12.5",
+                                                 angle(180.0))),
     ]
     for n in (1, 2, 4096):
         # 4096 slices' stiffness is in the eye and light buffers' per-slice opacity (about 1e-3), whatever the

@@ -246,7 +246,7 @@ class GLMethod(CostAccounting, Method):
         self.gpu_ns, self.cpu_ns, self.samples = measured
         self.in_sequence = True
         self.carried = {"ctx": (ctx, ctx_shared), "volume": (volume, volume_shared), "resources": keep,
-                        "valid": valid, "kept": kept_caches, "programs": programs, "query": query}
+                        "changed": changed, "valid": valid, "kept": kept_caches, "programs": programs, "query": query}
         try:
             self.setup()
         finally:  # kept for a resource or a program this set-up did not make again
@@ -301,13 +301,17 @@ class GLMethod(CostAccounting, Method):
         self.eye_target = self.allocate("eye_buffer", lambda: self.ctx.texture((cam.width, cam.height), 4, dtype=dtype))
         self.eye_fbo = self.own(self.ctx.framebuffer([self.eye_target]))
         self.phase_table = None
-        if s.medium.phase == "mie":  # written over a kept texture too: a sequence's droplets may change
+        if s.medium.phase == "mie":
             dims = self._phase_table_dims()
             values = np.zeros(math.prod(dims), np.float32)
             values[:s.medium.mie_table.values.size] = s.medium.mie_table.values
+            # a sequence's frame keeps the texture of the frame before, written again only where the medium (its
+            # droplets) changed: 1 MiB inside the update's time otherwise
+            kept = "phase_table" in self.carried.get("resources", {})
+            again = not kept or "medium" in self.carried.get("changed", ())
             self.phase_table = self.allocate("phase_table", lambda: self.ctx.texture(dims, 1, values.tobytes(),
                                                                                      dtype="f4"),
-                                             initial=values.tobytes())
+                                             initial=values.tobytes() if again else None)
         self.query, self.query_pending = self.carried.get("query"), False
         self._bound_target = None
         for component in self.components:  # last: their passes use the context, volume and common uniforms

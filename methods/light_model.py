@@ -27,7 +27,8 @@ OCTAVE_PARAMS = (
           applies=("scattering", ("octaves",))),
     Param("octave_extinction", float, 0.5, "b: octave i's sun path has extinction sigma_t b^i (a <= b: no "
           "energy created)", lo=0.0, hi=1.0, applies=("scattering", ("octaves",))),
-    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i", lo=0.0, hi=1.0,
+    Param("octave_phase", float, 0.5, "c: octave i's Henyey-Greenstein anisotropy is g c^i (every lobe's; a "
+          "tabulated phase, mie, is blended toward isotropic instead: c^i p + (1 - c^i) / (4 pi))", lo=0.0, hi=1.0,
           applies=("scattering", ("octaves",))),
 )
 

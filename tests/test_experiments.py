@@ -663,24 +663,32 @@ def test_fig4_says_whether_the_shipped_marcher_meets_its_bar(shipped_ms, spread,
     assert says in text, text
 
 
-def test_disort_report_scales_each_image_mean_by_mitsubas_and_compares_with_the_table(monkeypatch):
+def test_disort_report_scales_each_image_mean_by_mitsubas_and_compares_with_the_table(monkeypatch, tmp_path):
     """experiments/disort.py: a value's intensity is the row's mean_ratio (its image mean over the reference's)
-    times the reference's mean, each as a relative difference from DISORT's; Mitsuba's standard error from its
-    pixels' spread. A fake reference of known pixels and a fake table of known ratios: the arithmetic alone."""
+    times the reference's mean; the light model's error is the diffusion image's with the method's single
+    scattering replaced by the quadrature's, against DISORT's; Mitsuba's standard error from its pixels' spread;
+    a cell that did not render is named. A fake Mitsuba 2% above the table, a fake quadrature at 30% of it."""
     from types import SimpleNamespace
 
     from cloudbench import refcache
     from cloudbench.experiments import disort
 
+    expected = disort.TABLE[(8.0, 0.5)]
     pixels = np.linspace(0.9, 1.1, 64).reshape(8, 8, 1).repeat(3, axis=2)
-    mitsuba = pixels * 1.02 * disort.TABLE[(8.0, 0.5)]  # 2% above the table
-    monkeypatch.setattr(refcache, "reference_for", lambda scene, method, params: SimpleNamespace(radiance=mitsuba))
+    images = {"mitsuba": pixels * 1.02 * expected, "reference": np.full((8, 8, 3), 0.3 * expected)}
+    monkeypatch.setattr(refcache, "reference_for",
+                        lambda scene, method, params: SimpleNamespace(radiance=images[method]))
     table = pd.DataFrame([{"status": "ok", "method": "svs", "param_scattering": model, "tau": 8.0, "mu": 0.5,
                            "mean_ratio": ratio, "variant": ""}
-                          for model, ratio in (("single", 0.5), ("diffusion", 1.2))])
+                          for model, ratio in (("single", 0.25), ("diffusion", 1.2))])
     monkeypatch.setattr(disort, "ok_rows", lambda t: t)
-    (row,) = disort.intensities(table, quick=True).to_dict("records")
-    assert row["DISORT"] == disort.TABLE[(8.0, 0.5)] and row["mitsuba"] == pytest.approx(0.02)
-    assert row["svs single"] == pytest.approx(0.5 * 1.02 - 1.0)
-    assert row["svs diffusion"] == pytest.approx(1.2 * 1.02 - 1.0)
-    assert row["mitsuba_se"] == pytest.approx(1.02 * np.std(pixels[..., 0], ddof=1) / 8.0)
+    frame, missing = disort.intensities(table, quick=True)
+    (row,) = frame.to_dict("records")
+    assert row["DISORT"] == expected and row["mitsuba"] == pytest.approx(1.02 * expected)
+    assert row["svs single"] == pytest.approx(0.25 * 1.02 * expected)
+    assert row["svs diffusion"] == pytest.approx(1.2 * 1.02 * expected)
+    assert row["mitsuba_se"] == pytest.approx(1.02 * expected * np.std(pixels[..., 0], ddof=1) / 8.0)
+    assert "missing: raymarch diffusion at tau = 8, mu = 0.5" in missing  # the quick run's other cells
+    lines = "\n".join(disort.report(table, tmp_path, quick=True))
+    light_model = (1.2 * 1.02 - 0.25 * 1.02 + 0.3) - 1.0  # svs's diffusion, its own single swapped for the exact
+    assert f"{light_model:.4f}" in lines and f"{0.25 * 1.02 / 0.3 - 1.0:.4f}" in lines  # and its single's error

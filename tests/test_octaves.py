@@ -65,6 +65,41 @@ def test_octaves_match_the_closed_form_on_the_slab(method, phase):
     assert octaves.radiance.mean() > 1.2 * single.radiance.mean()  # the octaves add light
 
 
+def test_gl_reads_the_mie_tables_forward_peak():
+    """The GL table lookup inside the peak, where it matters most and changes fastest: cumulus droplets (10 um),
+    a thin slab seen from below looking up at the zenith sun through a 6-degree view, so the pixels' scattering
+    angles run from 0.2 to 4.2 degrees, where p falls from 580 to 1.9 per steradian. The ray marcher at 1000 steps
+    against the quadrature (numpy's interpolation of the same table): within 2e-3, for float32's placing of cos
+    theta among 2^18 entries and the march's steps (9.3e-4 at most, measured); the lookup one entry off is 6.3e-3
+    off (measured)."""
+    scene = make_scene(box_min=(-6, -6, -0.1), box_max=(6, 6, 0.1), extinction=5.0, albedo=0.8, phase="mie",
+                       sun=(0.0, 0.0, 1.0), position=(0.0, 0.0, -2.0), look_at=(0.01, 0.0, 0.0), up=(0.0, 1.0, 0.0),
+                       fov=6.0, resolution=(16, 16))
+    cos = scene.camera.pixel_directions() @ scene.sun.direction
+    assert np.degrees(np.arccos(cos.max())) < 0.5 and np.degrees(np.arccos(cos.min())) > 3.0
+    gl = _render("raymarch", scene, steps=1000)
+    quadrature = render(get_method("reference"), scene, {"step": 0.001})
+    np.testing.assert_allclose(gl.radiance, quadrature.radiance, rtol=2e-3)
+
+
+def test_a_sequence_rewrites_the_phase_table_where_the_droplets_change():
+    """render_sequence keeps a frame's textures for the next: the Mie table's must follow the droplets (2 um, then
+    3 um, then the sun moved and the droplets kept), each frame as a render of its own scene alone."""
+    from cloudbench.method import render_sequence
+    from cloudbench.methods import gl
+
+    droplets = [("2", (0.3, -0.5, 0.81)), ("3", (0.3, -0.5, 0.81)), ("3", (0.1, -0.4, 0.9))]
+    scenes = [load_scene("slab", ['medium.phase="mie"', f"medium.mie_effective_radius={r}", "camera.resolution=[16,16]",
+                                  f"sun.direction=[{x},{y},{z}]"]) for r, (x, y, z) in droplets]
+    with gl.sharing():
+        sequence = render_sequence(get_method("raymarch"), scenes, {}, warmup=0, frames=1)
+        alone = [_render("raymarch", scene) for scene in scenes]
+    assert [sorted(f.stats.get("changed", "").split(",")) for f in sequence[1:]] == [["medium"], ["sun"]]
+    for frame, single in zip(sequence, alone):
+        np.testing.assert_allclose(frame.radiance, single.radiance, rtol=1e-6)
+    assert not np.allclose(sequence[0].radiance, sequence[1].radiance, rtol=1e-2)  # the droplets do show
+
+
 @pytest.mark.parametrize("method", GL)
 def test_light_channels_only_where_used(method):
     scene = make_scene(resolution=(16, 16))

@@ -92,7 +92,7 @@ def test_hg_phase_matches_slab_closed_form():
     np.testing.assert_allclose(r.radiance, slab_single_scattering(scene), rtol=1e-3)
 
 
-@pytest.mark.parametrize("back_end", ["reference", "mitsuba"])
+@pytest.mark.parametrize("back_end", ["reference", pytest.param("mitsuba", marks=pytest.mark.mitsuba)])
 def test_mie_single_scattering_matches_slab_closed_form(back_end):
     """The Mie table (cumulus droplets) through each back end's own phase function, at scattering angles of 70
     to 98 degrees, where the droplets' phase function has ripples a degree or so wide, narrower than a pixel:
@@ -418,7 +418,7 @@ def test_mitsuba_phase_function_is_the_scene_models(phase):
     value, pdf = plugin.eval_pdf(mi.PhaseFunctionContext(), interaction, wo)
     expected = scene.medium.phase_value(cos_theta)
     # 1e-5: float32's rounding. In a table's peak float32 places cos theta to 6e-8 and, as an index into 2^18
-    # entries, to 1/64 of an entry, where the peak's value changes by up to 5% an entry: 9.4e-4 seen at 1 - 3e-4
+    # entries, to 1/64 of an entry, where the peak's value changes by up to 9.5% an entry: 9.4e-4 seen at 1 - 3e-4
     rtol = 2e-3 if phase["phase"] == "mie" else 1e-5
     assert np.allclose(np.asarray(value)[0], expected, rtol=rtol)
     assert np.allclose(np.asarray(pdf), expected, rtol=rtol)  # sampled as it is evaluated
@@ -471,8 +471,9 @@ def test_mitsuba_samples_the_mie_table():
 def test_mitsuba_multiple_agrees_with_disorts_slab_table():
     # DISORT's test problem 3 (experiments/disort.py): every intensity within 1% and 3 standard errors of the
     # table, and at tau = 1, mu = 1 within 2% (the table's own 16-stream value there is 1.3% above an independent
-    # Monte Carlo). At 4096 spp a standard error is 0.2-0.9% (measured); at 32768 (docs/probes/disort_slab.py) 11
-    # values are within 0.25% and tau = 1, mu = 1 is 1.9% low. With g planted at 0.7 every value is 9-31% off.
+    # Monte Carlo). At 4096 spp a standard error is 0.2-0.9% (measured); at 32768 (the disort experiment's report)
+    # 11 values are within 0.34% and tau = 1, mu = 1 is 1.8% low. With g planted at 0.7 every value is 8-32% off
+    # (docs/probes/disort_slab.py 4096 --g 0.7).
     from cloudbench.experiments.disort import LOOSE, TABLE, mitsuba_intensity
 
     for (tau, mu), expected in TABLE.items():

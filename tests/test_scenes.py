@@ -342,12 +342,12 @@ def test_mie_table_of_tiny_droplets_is_rayleighs():
 
 
 def test_mie_table_refuses_a_peak_it_cannot_resolve(monkeypatch):
-    # the same droplets on a table of 4097 entries: the peak's linear interpolation overestimates its mean cosine
-    # by 0.05; and any refusal at load names the radius and the variance
+    # the same droplets on a table of 4097 entries: the peak's linear interpolation overestimates its integral by
+    # half and its mean cosine by 0.05; and any refusal at load names the radius and the variance
     from cloudbench.scene import mie
 
     coarse = mie.table(10.0, 0.1, size=4097)
-    assert coarse.mean_cosine - coarse.mie_mean_cosine > 0.02
+    assert coarse.mean_cosine - coarse.mie_mean_cosine > 0.02 and coarse.raw_integral > 1.5
     with pytest.raises(SceneError, match="narrower than the 4097-point phase table resolves"):
         mie.check_resolved(coarse, "here")
     monkeypatch.setattr(mie, "RESOLVED_G", 0.0)

@@ -34,17 +34,25 @@ from pathlib import Path
 import numpy as np
 
 TABLE_SIZE = 2**18 + 1  # the model's table: p at cos theta = -1 + 2 i / (TABLE_SIZE - 1), linear in between
-MIE_NODES = 4097  # Mie theory's angles, regular in theta: 2049 left the peak's integral 0.15% high at 10 um
-# the size distribution's quadrature: regular radii between its QUANTILES. Each radius has resonances narrower than
-# the step, so the sum carries their aliasing: at 10 um the side-scattering ripples (20-170 degrees) were 7.6% (200
-# radii), 2.1% (800) and 1.5% (1600) at most off 3200 radii's, at 26 s a table for 800 (docs/probes/mie_radii.py)
+MIE_NODES = 4097  # Mie theory's angles, regular in theta (the raw integral, RESOLVED_INTEGRAL, holds them to account)
+# the size distribution's quadrature: regular radii between the QUANTILES of its cross-section-weighted density
+# (r^2 n(r), which is what the phase function averages over). Each radius has resonances narrower than
+# the step, so the sum carries their aliasing: at 10 um the side-scattering ripples (20-170 degrees) were 9.2% (200
+# radii), 3.1% (800) and 1.75% (1600) at most off 3200 radii's, at 26 s a table for 800 (docs/probes/mie_radii.py)
 RADII = 800
 QUANTILES = (1e-4, 1.0 - 1e-4)
 WAVELENGTHS_UM = (0.65, 0.55, 0.45)  # the R, G and B channels' wavelengths [um]
 # water's real refractive index at those wavelengths (Hale & Querry 1973, at 25 C)
 WATER_INDEX = (1.331, 1.333, 1.337)
 RESOLVED_G = 1e-3  # the table's mean cosine may differ from Mie theory's by this much at most
-RADIUS_RANGE_UM = (0.001, 50.0)  # the effective radii the loader accepts (the table refuses what it cannot resolve)
+# Mie theory's phase function integrates to 1 over the sphere; interpolated linearly onto the table it integrates
+# to a little more where the peak is convex. The table is normalised, so that excess is taken from every other
+# angle: it may be this much at most (a tighter check than the mean cosine's, whose error is about the excess
+# times 1 - g, 7 times smaller)
+RESOLVED_INTEGRAL = 2e-3
+# the effective radii the loader accepts: beyond this the table is refused anyway, after minutes of computing
+RADIUS_RANGE_UM = (0.001, 20.0)
+DISTRIBUTION_TOLERANCE = 0.01  # the quadrature's own r_eff and v_eff, relative to the ones asked for
 VARIANCE_RANGE = (0.01, 0.4)  # effective variances: the gamma distribution needs v < 1/2 (a finite shape 1/v - 2)
 
 
@@ -53,6 +61,8 @@ class MieTable:
     values: np.ndarray  # p [1/sr] at the table's cosines (float64, TABLE_SIZE)
     mean_cosine: float  # the table's g: its first moment, exact for the piecewise-linear function
     mie_mean_cosine: float  # Mie theory's g of the same distribution (miepython), the table's check
+    raw_integral: float  # Mie theory's phase function, interpolated onto the table, over the sphere (before
+    # the table's normalisation: 1 where the table resolves it)
 
 
 def cosines(size: int = TABLE_SIZE) -> np.ndarray:
@@ -81,16 +91,26 @@ def moments(values: np.ndarray) -> tuple[float, float]:
 
 def size_distribution(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray]:
     """Radii [um] and quadrature weights of the gamma distribution of effective radius r_eff and effective
-    variance v_eff (Hansen & Travis 1974: n(r) ~ r^((1 - 3 v) / v) exp(-r / (r_eff v)), a gamma density of shape
-    (1 - 2 v) / v and scale r_eff v), by the trapezoidal rule between its QUANTILES."""
+    variance v_eff, weighted by the droplets' geometric cross section: Hansen & Travis 1974's n(r) ~
+    r^((1 - 3 v) / v) exp(-r / (r_eff v)) is a gamma density of shape (1 - 2 v) / v and scale r_eff v, so r^2 n(r)
+    is one of shape (1 - 2 v) / v + 2 (no singularity at r = 0 for any v < 1/2). The trapezoidal rule between its
+    QUANTILES; the weights sum to 1. Refused (ValueError) where the quadrature's own r_eff = int r^3 n / int r^2 n
+    or v_eff is off the asked ones by more than DISTRIBUTION_TOLERANCE."""
     from scipy import stats
 
-    shape, scale = (1.0 - 2.0 * v_eff) / v_eff, r_eff * v_eff
+    shape, scale = (1.0 - 2.0 * v_eff) / v_eff + 2.0, r_eff * v_eff
     lo, hi = stats.gamma.ppf(QUANTILES, shape, scale=scale)
     radii = np.linspace(lo, hi, RADII)
     step = np.full(RADII, (hi - lo) / (RADII - 1))
     step[[0, -1]] /= 2.0
-    return radii, stats.gamma.pdf(radii, shape, scale=scale) * step
+    weights = stats.gamma.pdf(radii, shape, scale=scale) * step
+    weights /= weights.sum()
+    got_r = float(np.sum(weights * radii))
+    got_v = float(np.sum(weights * (radii - got_r) ** 2)) / got_r**2
+    if abs(got_r / r_eff - 1.0) > DISTRIBUTION_TOLERANCE or abs(got_v / v_eff - 1.0) > DISTRIBUTION_TOLERANCE:
+        raise ValueError(f"the size quadrature gives r_eff {got_r:.4g} and v_eff {got_v:.4g} for {r_eff:g} and "
+                         f"{v_eff:g}")
+    return radii, weights
 
 
 def _compute(r_eff: float, v_eff: float, size: int) -> tuple[np.ndarray, float]:
@@ -102,7 +122,9 @@ def _compute(r_eff: float, v_eff: float, size: int) -> tuple[np.ndarray, float]:
 def at_nodes(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Mie theory's phase function of the distribution [1/sr] at MIE_NODES ascending cosines (regular in theta),
     and its asymmetry parameter g."""
-    os.environ.setdefault("MIEPYTHON_USE_JIT", "1")  # numba: about 50x faster than its pure-Python twin here
+    # numba's kernels (read when miepython is first imported, so set for the whole process): one droplet size at
+    # x = 114 on 16385 angles took 25 ms against its pure-Python twin's 1.2 s here
+    os.environ.setdefault("MIEPYTHON_USE_JIT", "1")
     import miepython
 
     nodes = np.cos(np.linspace(math.pi, 0.0, MIE_NODES))  # ascending cosines, regular in theta
@@ -112,7 +134,7 @@ def at_nodes(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray, float]
         m = complex(index, 0.0)
         x = 2.0 * math.pi * radii / wavelength
         _, qsca, _, g = miepython.efficiencies_mx(m, x)
-        cross = weights * math.pi * radii**2 * qsca  # each radius's share of the scattering [um^2]
+        cross = weights * qsca  # each radius's share of the scattering (the weights hold pi r^2 n(r) dr)
         for xi, ci, qi in zip(x, cross, qsca):
             # norm "qsca": the intensity integrates to Q_sca over the sphere; / Q_sca x C_sca weights it
             phase += ci / qi * miepython.i_unpolarized(m, xi, nodes, norm="qsca")
@@ -124,7 +146,8 @@ def at_nodes(r_eff: float, v_eff: float) -> tuple[np.ndarray, np.ndarray, float]
 def _cache_key(r_eff: float, v_eff: float, size: int) -> str:
     from importlib.metadata import version
 
-    parts = {"r_eff": r_eff, "v_eff": v_eff, "size": size, "miepython": version("miepython"), "nodes": MIE_NODES,
+    parts = {"r_eff": float(r_eff), "v_eff": float(v_eff), "size": int(size), "miepython": version("miepython"),
+             "nodes": MIE_NODES,
              "radii": RADII, "quantiles": QUANTILES, "wavelengths": WAVELENGTHS_UM, "index": WATER_INDEX,
              "code": hashlib.sha256(Path(__file__).read_bytes()).hexdigest()}
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
@@ -143,7 +166,7 @@ def table(r_eff: float, v_eff: float, size: int = TABLE_SIZE) -> MieTable:
             values, mie_g = np.array(stored["values"], np.float64), float(stored["mie_mean_cosine"])
         if values.shape != (size,) or not np.isfinite(values).all():
             raise ValueError(path)
-    except (OSError, ValueError, KeyError):
+    except Exception:  # absent, unreadable, truncated (a zip's EOFError, BadZipFile), or not a table: again
         values, mie_g = _compute(r_eff, v_eff, size)
         buffer = io.BytesIO()
         np.savez(buffer, values=values, mie_mean_cosine=mie_g)
@@ -152,14 +175,18 @@ def table(r_eff: float, v_eff: float, size: int = TABLE_SIZE) -> MieTable:
     zeroth, _ = moments(values)
     values = values / zeroth
     values.setflags(write=False)
-    return MieTable(values, moments(values)[1], mie_g)
+    return MieTable(values, moments(values)[1], mie_g, zeroth)
 
 
 def check_resolved(t: MieTable, where: str) -> None:
-    """Refuse a table whose mean cosine is off Mie theory's: a forward peak narrower than the table resolves."""
-    if abs(t.mean_cosine - t.mie_mean_cosine) > RESOLVED_G:
+    """Refuse a table that does not hold Mie theory's phase function: its raw integral off 1 by more than
+    RESOLVED_INTEGRAL, or its mean cosine off Mie theory's by more than RESOLVED_G (a forward peak narrower than
+    the table resolves)."""
+    excess, off = t.raw_integral - 1.0, t.mean_cosine - t.mie_mean_cosine
+    if abs(excess) > RESOLVED_INTEGRAL or abs(off) > RESOLVED_G:
         from cloudbench.errors import SceneError
 
         raise SceneError(f"{where}: the droplets' forward peak is narrower than the {t.values.size}-point phase "
-                         f"table resolves (its mean cosine {t.mean_cosine:.5f}, Mie theory's "
-                         f"{t.mie_mean_cosine:.5f}, differ by more than {RESOLVED_G:g}); use a smaller radius")
+                         f"table resolves (Mie theory's phase function integrates to {t.raw_integral:.5f} on it, "
+                         f"at most 1 +- {RESOLVED_INTEGRAL:g}; its mean cosine {t.mean_cosine:.5f} against Mie "
+                         f"theory's {t.mie_mean_cosine:.5f}, at most {RESOLVED_G:g} apart); use a smaller radius")

@@ -217,6 +217,8 @@ class Scene:
         physical = {k: v for k, v in self.source.items() if k != "description"}
         h.update(json.dumps(physical, sort_keys=True, default=str).encode())
         h.update(np.ascontiguousarray(self.density).tobytes())
+        if self.medium.phase == "mie":  # the table itself (what miepython's version or the quadrature make of it)
+            h.update(np.ascontiguousarray(self.medium.mie_table.values).tobytes())
         return h.hexdigest()[:16]
 
     def content_hash(self) -> str:

@@ -5,12 +5,13 @@ PYTHONPATH=. .venv/bin/python docs/probes/disort_slab.py [SPP] [--g G]"""
 
 import sys
 
-from cloudbench.experiments.disort import PIXELS, TABLE, G, mitsuba_intensity
+from cloudbench.experiments.disort import TABLE, G, mitsuba_intensity, slab_scene
 
 argv = sys.argv[1:]
 g = float(argv[argv.index("--g") + 1]) if "--g" in argv else G
 spp = int(next((a for i, a in enumerate(argv) if not a.startswith("--") and (i == 0 or argv[i - 1] != "--g")), 32768))
-print(f"Mitsuba multiple, {PIXELS}x{PIXELS} pixels at {spp} spp, HG g = {g:g}")
+camera = slab_scene(1.0, 1.0).camera
+print(f"Mitsuba multiple, {camera.width}x{camera.height} pixels at {spp} spp, HG g = {g:g}")
 print("tau | mu | DISORT | Mitsuba | standard error | difference")
 for (tau, mu), expected in TABLE.items():
     value, error = mitsuba_intensity(tau, mu, spp, g)
