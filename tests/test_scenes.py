@@ -342,43 +342,44 @@ def test_mie_table_of_tiny_droplets_is_rayleighs():
 
 
 def test_mie_table_refuses_a_peak_it_cannot_resolve(monkeypatch):
-    # the same droplets on a table of 4097 entries: the peak's linear interpolation overestimates its integral by
-    # half and its mean cosine by 0.05; and any refusal at load names the radius and the variance
+    # 2 um droplets (cheaper than a cumulus's to compute) on a table of 1025 entries: the peak's linear
+    # interpolation overestimates its integral by 2.7% and its mean cosine by 4.8e-3 (measured); and any refusal
+    # at load names the radius and the variance
     from cloudbench.scene import mie
 
-    coarse = mie.table(10.0, 0.1, size=4097)
-    assert coarse.mean_cosine - coarse.mie_mean_cosine > 0.02 and coarse.raw_integral > 1.5
-    with pytest.raises(SceneError, match="narrower than the 4097-point phase table resolves"):
+    coarse = mie.table(2.0, 0.1, size=1025)
+    assert coarse.raw_integral > 1.02 and coarse.mean_cosine - coarse.mie_mean_cosine > 3e-3
+    with pytest.raises(SceneError, match="narrower than the 1025-point phase table resolves"):
         mie.check_resolved(coarse, "here")
     monkeypatch.setattr(mie, "RESOLVED_G", 0.0)
-    with pytest.raises(SceneError, match=r"medium.mie_effective_radius = 3 \(mie_effective_variance = 0.2\)"):
-        scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=3.0,
-                             medium__mie_effective_variance=0.2))
+    with pytest.raises(SceneError, match=r"medium.mie_effective_radius = 2 \(mie_effective_variance = 0.1\)"):
+        scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=2.0,
+                             medium__mie_effective_variance=0.1))
 
 
 def test_mie_table_is_computed_once_and_read_from_its_cache(tmp_path, monkeypatch):
     from cloudbench.scene import mie
 
     monkeypatch.setenv("CLOUDBENCH_CACHE", str(tmp_path))
-    first = mie.table.__wrapped__(1.5, 0.1)
+    first = mie.table.__wrapped__(0.5, 0.1)
     assert len(list((tmp_path / "mie").glob("*.npz"))) == 1
 
     def computed(*_):
         raise AssertionError("computed again")
 
     monkeypatch.setattr(mie, "_compute", computed)
-    again = mie.table.__wrapped__(1.5, 0.1)
+    again = mie.table.__wrapped__(0.5, 0.1)
     assert np.array_equal(again.values, first.values) and again.mie_mean_cosine == first.mie_mean_cosine
 
 
 def test_mie_droplets_survive_an_export():
     from cloudbench.scene.loader import scene_to_doc
 
-    scene = scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=6.0,
+    scene = scene_from_dict(_doc(medium__phase="mie", medium__mie_effective_radius=2.0,
                                  medium__mie_effective_variance=0.15))
     doc = scene_to_doc(scene, {"generator": "homogeneous", "resolution": [2, 2, 2], "box_min": [0, 0, 0],
                                "box_max": [1, 1, 1]})
     assert doc["medium"] == {"extinction": 1.0, "albedo": [0.5, 0.5, 0.5], "phase": "mie",
-                             "mie_effective_radius": 6.0, "mie_effective_variance": 0.15}
+                             "mie_effective_radius": 2.0, "mie_effective_variance": 0.15}
     again = scene_from_dict(doc)
     assert np.array_equal(again.medium.mie_table.values, scene.medium.mie_table.values)
