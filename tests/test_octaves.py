@@ -66,20 +66,20 @@ def test_octaves_match_the_closed_form_on_the_slab(method, phase):
 
 
 def test_gl_reads_the_mie_tables_forward_peak():
-    """The GL table lookup inside the peak, where it matters most and changes fastest: cumulus droplets (10 um),
-    a thin slab seen from below looking up at the zenith sun through a 6-degree view, so the pixels' scattering
-    angles run from 0.2 to 4.2 degrees, where p falls from 580 to 1.9 per steradian. The ray marcher at 1000 steps
-    against the quadrature (numpy's interpolation of the same table): within 2e-3, for float32's placing of cos
-    theta among 2^18 entries and the march's steps (9.3e-4 at most, measured); the lookup one entry off is 6.3e-3
-    off (measured)."""
+    """The GL table lookup inside the peak, where it matters most and changes fastest: the sharpest droplets the
+    table holds (12.5 um, the stability suite's), a thin slab seen from below looking up at the zenith sun
+    through a 6-degree view, so the pixels' scattering angles run from 0.2 to 4.2 degrees, where p falls from 865
+    to 1.6 per steradian. The ray marcher at 1000 steps against the quadrature (numpy's interpolation of the same
+    table): within 4e-3, for float32's placing of cos theta among 2^18 entries and the march's steps (1.4e-3 at
+    most, measured); the lookup one entry off is 1.36e-2 off (measured)."""
     scene = make_scene(box_min=(-6, -6, -0.1), box_max=(6, 6, 0.1), extinction=5.0, albedo=0.8, phase="mie",
-                       sun=(0.0, 0.0, 1.0), position=(0.0, 0.0, -2.0), look_at=(0.01, 0.0, 0.0), up=(0.0, 1.0, 0.0),
-                       fov=6.0, resolution=(16, 16))
+                       mie_effective_radius=12.5, sun=(0.0, 0.0, 1.0), position=(0.0, 0.0, -2.0),
+                       look_at=(0.01, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov=6.0, resolution=(16, 16))
     cos = scene.camera.pixel_directions() @ scene.sun.direction
     assert np.degrees(np.arccos(cos.max())) < 0.5 and np.degrees(np.arccos(cos.min())) > 3.0
     gl = _render("raymarch", scene, steps=1000)
     quadrature = render(get_method("reference"), scene, {"step": 0.001})
-    np.testing.assert_allclose(gl.radiance, quadrature.radiance, rtol=2e-3)
+    np.testing.assert_allclose(gl.radiance, quadrature.radiance, rtol=4e-3)
 
 
 def test_a_sequence_rewrites_the_phase_table_where_the_droplets_change():

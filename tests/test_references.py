@@ -396,7 +396,7 @@ def test_mitsuba_multiple_scattering_has_roulette_off_and_noise_that_falls_as_on
 @pytest.mark.mitsuba
 @pytest.mark.parametrize("phase", [{"phase": "isotropic"}, {"phase": "hg", "hg_g": 0.7},
                                    {"phase": "two_hg", "hg_g": 0.85, "hg_g2": -0.3, "hg_weight": 0.75},
-                                   {"phase": "mie", "mie_effective_radius": 10.0, "mie_effective_variance": 0.1}])
+                                   {"phase": "mie", "mie_effective_radius": 12.5, "mie_effective_variance": 0.1}])
 def test_mitsuba_phase_function_is_the_scene_models(phase):
     # the plugin Mitsuba renders with (mitsuba_volpath._phase_plugin: blendphase's weight is its second phase's)
     # evaluated against Medium.phase_value at scattering angles from forward to backward; Mitsuba's wi points
@@ -418,7 +418,7 @@ def test_mitsuba_phase_function_is_the_scene_models(phase):
     value, pdf = plugin.eval_pdf(mi.PhaseFunctionContext(), interaction, wo)
     expected = scene.medium.phase_value(cos_theta)
     # 1e-5: float32's rounding. In a table's peak float32 places cos theta to 6e-8 and, as an index into 2^18
-    # entries, to 1/64 of an entry, where the peak's value changes by up to 9.5% an entry: 9.4e-4 seen at 1 - 3e-4
+    # entries, to 1/64 of an entry, where the peak's value changes by up to 15% an entry: 1.4e-3 seen (12.5 um)
     rtol = 2e-3 if phase["phase"] == "mie" else 1e-5
     assert np.allclose(np.asarray(value)[0], expected, rtol=rtol)
     assert np.allclose(np.asarray(pdf), expected, rtol=rtol)  # sampled as it is evaluated
@@ -430,14 +430,14 @@ def test_mitsuba_samples_the_mie_table():
     # the table's own entries (so a bin's probability, 2 pi x the trapezoid over the entries it spans, is exact
     # for the piecewise-linear function), must fit the table by a chi-square test, the bins finest in the peak.
     # The same samples against the table with 5% of its light moved out of the peak into isotropic scattering
-    # (Medium.phase_value at scale 0.95) fail it: chi-square 19753 for 198 degrees of freedom, against its own
-    # table 205 (measured).
+    # (Medium.phase_value at scale 0.95) fail it: chi-square 20404 for 198 degrees of freedom, against its own
+    # table 209 (measured; the sharpest droplets the table holds, 12.5 um).
     import drjit as dr
 
     from cloudbench.methods import mitsuba_volpath as mv
     from cloudbench.scene import mie
 
-    medium = make_scene(phase="mie", mie_effective_radius=10.0, mie_effective_variance=0.1).medium
+    medium = make_scene(phase="mie", mie_effective_radius=12.5, mie_effective_variance=0.1).medium
     mi = mv.import_mitsuba()
     mv._set_variant(mi, "llvm_ad_rgb")
     plugin = mi.load_dict(mv._phase_plugin(medium))
