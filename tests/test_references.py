@@ -94,14 +94,15 @@ def test_hg_phase_matches_slab_closed_form():
 
 @pytest.mark.parametrize("back_end", ["reference", pytest.param("mitsuba", marks=pytest.mark.mitsuba)])
 def test_mie_single_scattering_matches_slab_closed_form(back_end):
-    """The Mie table (cumulus droplets) through each back end's own phase function, at scattering angles of 70
+    """The Mie table (12.5 um droplets) through each back end's own phase function, at scattering angles of 70
     to 98 degrees, where the droplets' phase function has ripples a degree or so wide, narrower than a pixel:
     the quadrature (pixel centres) at rtol 1e-3 as with HG; Mitsuba's tabphase, single scattering alone
     (max_depth 2), against the closed form averaged over 16 x 16 rays a pixel (its box filter: at pixel centres
     the closed form is up to 12% off Mitsuba's, in the rows where a ripple falls), its image mean within 3
-    standard errors (seen 1.0 below) and its pixels' RMS within 1.5 times their noise (seen 1.03)."""
+    standard errors (seen 1.0 below) and its pixels' RMS within 1.5 times their noise (seen 1.04)."""
     scene = make_scene(box_min=(-6, -6, -0.1), box_max=(6, 6, 0.1), extinction=5.0, albedo=0.8, phase="mie",
-                       sun=(0.0, 0.9, 0.45), position=(0.05, -1.3, 2.0), fov=30.0, resolution=(16, 16))
+                       mie_effective_radius=12.5, sun=(0.0, 0.9, 0.45), position=(0.05, -1.3, 2.0), fov=30.0,
+                       resolution=(16, 16))
     if back_end == "reference":
         r = render(get_method("reference"), scene, {"step": 0.005})
         np.testing.assert_allclose(r.radiance, slab_single_scattering(scene), rtol=1e-3)
