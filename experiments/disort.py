@@ -91,7 +91,8 @@ def intensities(table: pd.DataFrame, quick: bool) -> tuple[pd.DataFrame, list[st
 
     t = ok_rows(table)
     t["series"] = t["method"] + " " + t["param_scattering"]
-    wanted = {(c.labels[1][1], c.labels[0][1], f"{c.method} {dict(c.params)['scattering']}") for c in cells(quick)}
+    wanted = {(dict(c.labels)["tau"], dict(c.labels)["mu"], f"{c.method} {dict(c.params)['scattering']}")
+              for c in cells(quick)}
     missing = sorted(wanted - set(zip(t["tau"], t["mu"], t["series"])))
     twice = t.groupby(["tau", "mu", "series"]).size()
     if (twice > 1).any():
