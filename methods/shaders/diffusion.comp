@@ -153,9 +153,10 @@ float lambda_lp(float x) {
 // The cell's 7-point stencil of A, per channel: the diagonal (harmonic-mean face D / h^2 to each neighbour,
 // Marshak's 2 D / (h (4 D + h)) at the grid's outer faces, sigma_a) and the weight w of each neighbour (-x, +x,
 // -y, +y, -z, +z; A's entry is -w, 0 beyond the grid), with each face's D (the cell's own at an outer face).
-void stencil7(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 w[6], out vec3 d_face[6]) {
+void stencil7(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 own, out vec3 w[6], out vec3 d_face[6]) {
     vec3 dc = d_at(c);
     diag = sigma_a;
+    own = sigma_a;  // the diagonal less the neighbours' weights, summed apart: A phi = own phi + sum w (phi - phi_n)
     for (int axis = 0; axis < 3; ++axis) {
         float h = u_cell[axis];
         for (int side = 0; side < 2; ++side) {
@@ -170,19 +171,26 @@ void stencil7(ivec3 c, vec3 sigma_a, out vec3 diag, out vec3 w[6], out vec3 d_fa
             } else {
                 d_face[f] = dc;
                 w[f] = vec3(0.0);
-                diag += 2.0 * dc / (h * (4.0 * dc + h));
+                vec3 marshak = 2.0 * dc / (h * (4.0 * dc + h));
+                diag += marshak;
+                own += marshak;
             }
         }
     }
 }
 
-// The cell's row of A phi = b, per channel: the diagonal, the off-diagonal sum over the neighbours' phi, and
-// b = S0 - div(3 D S1) (the divergence only with an anisotropic phase; vacuum beyond the grid).
-void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 rhs) {
-    vec3 w[6], d_face[6];
-    stencil7(c, sigma_a, diag, w, d_face);
+// The cell's row of A phi = b, per channel: the diagonal, the off-diagonal sum over the neighbours' phi,
+// b = S0 - div(3 D S1) (the divergence only with an anisotropic phase; vacuum beyond the grid), and A phi itself
+// summed as own phi + sum w (phi - phi_n). The residual takes that last: diag phi - off cancels in float32 where
+// D / h^2 phi is far larger than the source, and on the suite's stratus deck 708 cells across its rounding alone
+// was 6.9e-4 of |S0| against the tolerance of 1e-3, the differences' 2.6e-7 (docs/design.md §14.5).
+void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 rhs, out vec3 a_phi) {
+    vec3 w[6], d_face[6], own;
+    stencil7(c, sigma_a, diag, own, w, d_face);
     vec3 beam = -u_sun * u_mean_cosine;  // S1 / S0 = g l
+    vec3 phi = phi_at(c);
     off = vec3(0.0);
+    a_phi = own * phi;
     rhs = s0;
     for (int f = 0; f < 6; ++f) {
         int axis = f / 2, side = 2 * (f % 2) - 1;
@@ -190,7 +198,9 @@ void row(ivec3 c, vec3 sigma_a, vec3 s0, out vec3 diag, out vec3 off, out vec3 r
         n[axis] += side;
         vec3 s0_n = vec3(0.0);
         if (inside(n)) {
-            off += w[f] * phi_at(n);
+            vec3 phi_n = phi_at(n);
+            off += w[f] * phi_n;
+            a_phi += w[f] * (phi - phi_n);
             s0_n = imageLoad(u_medium, n).yzw;
         }
         if (u_mean_cosine != 0.0)
@@ -361,8 +371,8 @@ void multigrid_main() {
 #elif PASS == STENCIL_FINE
                 float sigma_t = imageLoad(u_medium, i).x;
                 vec3 sigma_a = sigma_t - u_albedo * sigma_t;  // as the other passes round it
-                vec3 diag, w[6], d_face[6];
-                stencil7(i, sigma_a, diag, w, d_face);
+                vec3 diag, own, w[6], d_face[6];
+                stencil7(i, sigma_a, diag, own, w, d_face);
                 spread7(I, i, diag, w, acc);
 #else
                 for (int s = 0; s < 27; ++s) {
@@ -550,15 +560,15 @@ void main() {
     imageStore(u_flux_y, c, vec4(f[1], 0.0));
     imageStore(u_flux_z, c, vec4(f[2], 0.0));
 #else
-    vec3 diag, off, rhs;
-    row(c, sigma_a, m.yzw, diag, off, rhs);
+    vec3 diag, off, rhs, a_phi;
+    row(c, sigma_a, m.yzw, diag, off, rhs, a_phi);
 #if PASS == SWEEP
     vec3 phi = phi_at(c);
     // projected onto phi >= 0: without S1 the solution is non-negative (A is an M-matrix, the source is), an
     // overshoot is not; with S1 a negative fluence has no meaning, where the P1 closure would give one
     imageStore(u_fluence, c, vec4(max((1.0 - u_omega) * phi + u_omega * (rhs + off) / diag, 0.0), 0.0));
 #else
-    imageStore(u_residual, c, vec4(rhs - (diag * phi_at(c) - off), 0.0));
+    imageStore(u_residual, c, vec4(rhs - a_phi, 0.0));
 #endif
 #endif
 #endif
