@@ -451,6 +451,7 @@ class Solution:
     # and each refresh's two passes (D from phi, the residual); and its breakdown by pass kind
     sweep_equivalents: float = math.nan
     work: dict | None = None
+    levels: object = None  # the multigrid solve's last coarse levels (multigrid.Hierarchy), for a warm start
 
 
 def solve_reference(problem: Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-10,

@@ -64,10 +64,12 @@ class DiffusionSolve:
     """The solve of one render: its textures, programs and statistics (`method` is a GLMethod after
     `setup_gl`, which owns and accounts every object made here)."""
 
-    def __init__(self, method, grid: dm.SolveGrid, start: tuple | None = None, before: tuple | None = None):
+    def __init__(self, method, grid: dm.SolveGrid, start: tuple | None = None, before: tuple | None = None,
+                 levels: bool = False):
         """`start`: (grid, fluence [x, y, z, rgb]) of the frame before (a sequence's: `Diffusion.setup`), the solve's
         start, resampled onto this grid; `before`: the same of the frame before that, where it converged too: the
-        start is then the two's linear extrapolation in time, 2 phi_n - phi_(n-1), clamped at 0."""
+        start is then the two's linear extrapolation in time, 2 phi_n - phi_(n-1), clamped at 0; `levels`: the frame
+        before's multigrid images end holding its fine grid's coarse levels (`MultigridGL.levels_fine`)."""
         self.m, self.grid, p = method, grid, method.p
         self.start, self.before = start, before
         self.warm = start is not None
@@ -76,6 +78,7 @@ class DiffusionSolve:
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
         self.history: list | None = None
+        self.work: dict | None = None
         ctx, dims = method.ctx, grid.dims
         zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
         self.textures = {}
@@ -108,7 +111,10 @@ class DiffusionSolve:
         if p["diffusion_solver"] == "multigrid":
             from .multigrid_gl import MultigridGL
 
-            self.multigrid = MultigridGL(self)
+            # the frame before's coarse levels serve this solve's first cycles where it solved on this grid (its
+            # R A P is of a D close to this frame's start): a build less a warm frame (docs/design.md §14.5)
+            same = start is not None and levels and _same_grid(start[0], grid)
+            self.multigrid = MultigridGL(self, carry_levels=same)
 
     def owned_objects(self) -> dict:
         """Every GL object of the solve by name: its textures, and the multigrid solve's images and buffer."""
@@ -159,9 +165,11 @@ class DiffusionSolve:
         if self.multigrid is not None:
             result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"], initial=self.warm)
             self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
+            self.work = result["work"]  # the work by pass kind, for tests
             # the fine level's red-black sweeps: one a cycle (a grid too small to coarsen: COARSEST_SWEEPS)
             self._finish(result["residual"], result["refreshes"], result["damped"], sweeps=result["fine_sweeps"],
-                         cycles=result["cycles"], sweep_equivalents=result["sweep_equivalents"])
+                         cycles=result["cycles"], sweep_equivalents=result["sweep_equivalents"],
+                         builds=result["fine_builds"])
             return self.fluence
         source = self._read("diffusion_medium")[..., 1:]
         source_norm = np.linalg.norm(source.reshape(-1, 3), axis=0)
@@ -190,7 +198,8 @@ class DiffusionSolve:
                     self._run("sweep")
                 sweeps += 1
         # methods/multigrid.py's unit: the sweeps and each refresh's D and residual passes (dm.solve_sweeps's count)
-        self._finish(residual, refreshes, damped, sweeps=sweeps, cycles=0, sweep_equivalents=sweeps + 2 * refreshes)
+        self._finish(residual, refreshes, damped, sweeps=sweeps, cycles=0, sweep_equivalents=sweeps + 2 * refreshes,
+                     builds=0)
         return self.fluence
 
     def _finish(self, residual: float, refreshes: int, damped: bool, **counts):
@@ -208,7 +217,10 @@ class DiffusionSolve:
                       and (self.flux is None or np.isfinite(self.flux).all()))
         self.stats = {"diffusion_grid": "x".join(map(str, self.grid.dims)), "diffusion_solver": p["diffusion_solver"],
                       "diffusion_warm": self.warm, "diffusion_extrapolated": self.extrapolated,
+                      "diffusion_levels_carried": self.multigrid is not None and self.multigrid.levels_carried,
                       "diffusion_sweeps": counts["sweeps"], "diffusion_cycles": counts["cycles"],
+                      # the fine loop's R A P builds (the nested problems' not counted): a carried frame's one fewer
+                      "diffusion_builds": counts["builds"],
                       "diffusion_sweep_equivalents": float(counts["sweep_equivalents"]),
                       "diffusion_refreshes": refreshes, "diffusion_residual": residual, "diffusion_damped": damped,
                       "diffusion_converged": bool(residual < p["diffusion_tolerance"]),
@@ -288,7 +300,9 @@ class Diffusion:
             return {}
         # a frame that held the solve broke the steady motion an extrapolation assumes: the next starts from it alone
         before = self.solve.start if self.m.p["diffusion_extrapolate"] and not self.held else None
-        return {"diffusion_start": (self.solve.grid, self.solve.fluence), "diffusion_before": before}
+        levels = self.solve.multigrid is not None and self.solve.multigrid.levels_fine
+        return {"diffusion_start": (self.solve.grid, self.solve.fluence), "diffusion_before": before,
+                "diffusion_levels": levels}
 
     def unchanged(self) -> None:
         """A frame whose scene did not change: it solves nothing, and reports no solve time."""
@@ -314,7 +328,8 @@ class Diffusion:
         self.held = False
         start = m.carried.get("kept", {}).get("diffusion_start") if m.p["diffusion_warm_start"] else None
         before = m.carried.get("kept", {}).get("diffusion_before") if start is not None else None
-        solve = DiffusionSolve(m, grid, start, before)
+        levels = start is not None and m.carried.get("kept", {}).get("diffusion_levels", False)
+        solve = DiffusionSolve(m, grid, start, before, levels)
         self.ms = m.timed_build(solve.solve)
         self.solve = solve  # after the solve's own programs compiled: they do not read the fluence
         st = solve.stats

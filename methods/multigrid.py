@@ -314,16 +314,20 @@ class _LevelResult:
     cycles: int
     residual: float
     damped: bool
+    hierarchy: Hierarchy | None
 
 
 def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, work: Work, history=None,
-            budget: float = math.inf) -> _LevelResult:
+            budget: float = math.inf, coarse: Hierarchy | None = None) -> _LevelResult:
     """The lagged limiter loop with one V(0,1) cycle per refresh and Anderson mixing of phi, stopped at the first
     refresh whose residual at the D it refreshed to is below `tol` (the sweeps' test), or at the refresh cap or
-    the work budget (checked at each refresh: a solve may pass its budget by one refresh's work)."""
+    the work budget (checked at each refresh: a solve may pass its budget by one refresh's work). `coarse`: the
+    coarse levels of the frame before's solve on this grid, which stand in for the first build (the next is
+    REBUILD_EVERY refreshes later, as after any build)."""
     cells = phi.size
     mixing, residuals, d, damped, cycles = _Anderson(ANDERSON_DEPTH), [], None, False, 0
-    refreshes, residual, own, hierarchy, beta = 0, math.inf, None, None, 1.0
+    carried = coarse is not None and coarse.levels[0].shape == tuple(phi.shape)
+    refreshes, residual, own, hierarchy, beta = 0, math.inf, None, coarse if carried else None, 1.0
     while True:
         own = dm.diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         work.add("coefficient", cells)
@@ -336,7 +340,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         if history is not None:
             history.append((work.total, residual))
         if residual < tol or refreshes >= max_refreshes or work.total >= budget or not math.isfinite(residual):
-            return _LevelResult(phi, own, refreshes, cycles, residual, damped)
+            return _LevelResult(phi, own, refreshes, cycles, residual, damped, hierarchy)
         if len(residuals) > 1 and residual > GROWTH * residuals[-2] and beta > BETA_MIN:
             # the last step made the residual grow: the map oscillates (C-hg's does, from every start, where the
             # first moment leaves much of the grid near 0 and the limiter's D with it); halve the steps
@@ -348,7 +352,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         d = np.sqrt(d) * np.sqrt(own) if damped else own  # (the sweeps take their face weights from D as they go)
         if damped:  # the cycle's D is not the one the stopping test measured at
             a, b = dm.operator(problem, d), dm.right_hand_side(problem, d).ravel()
-        if hierarchy is None or (refreshes - 1) % REBUILD_EVERY == 0:
+        if hierarchy is None or ((refreshes - 1) % REBUILD_EVERY == 0 and not (carried and refreshes == 1)):
             hierarchy = Hierarchy(a, phi.shape, work, problem.cell)
         else:  # the coarse levels of an older D: only a preconditioner of the fine correction
             hierarchy.levels[0] = Level(a, phi.shape, 2, projected=True)
@@ -362,13 +366,15 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
 
 def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: float = 0.0, tol: float = 1e-4,
                     max_work: float = 4000.0, nested: bool = True, initial: np.ndarray | None = None,
-                    history: list | None = None) -> dm.Solution:
+                    history: list | None = None, coarse: Hierarchy | None = None) -> dm.Solution:
     """The lagged fixed point by multigrid: with `nested` (and no `initial`), the problem on coarser cells first,
     each level's fluence prolonged as the next one's start; then the fine level's loop (`_lagged`) to `tol`, within
     `max_work` fine-grid sweep equivalents in all (the sweeps' `max_sweeps` counts sweeps alone, without each
     refresh's two passes: the same budget is a little larger for them). `history` gets
-    (work so far, relative residual) at each fine refresh. The solution's `iterations` are the fine level's
-    V-cycles and its `sweep_equivalents` the whole solve's work."""
+    (work so far, relative residual) at each fine refresh. `coarse`, with `initial`: the frame before's last coarse
+    levels (its solution's `levels`), where its grid is this one, for the fine loop's first cycles. The solution's
+    `iterations` are the fine level's V-cycles, its `sweep_equivalents` the whole solve's work and its `levels` the
+    fine loop's last coarse levels."""
     from threadpoolctl import threadpool_limits
 
     work = Work(problem.sigma_t.size)
@@ -391,6 +397,8 @@ def solve_multigrid(problem: dm.Problem, limiter: str = "milne", sigma_floor: fl
             work.passes = {f"nested {k}": v for k, v in work.passes.items()}
         else:
             phi = np.zeros_like(problem.sigma_t)
-        result = _lagged(problem, phi, limiter, sigma_floor, tol, math.inf, work, history, budget=max_work)
+        result = _lagged(problem, phi, limiter, sigma_floor, tol, math.inf, work, history, budget=max_work,
+                         coarse=coarse if initial is not None else None)
     return dm.Solution(result.phi, result.d, result.refreshes, result.cycles, result.residual,
-                       result.residual < tol, result.damped, sweep_equivalents=work.total, work=dict(work.passes))
+                       result.residual < tol, result.damped, sweep_equivalents=work.total, work=dict(work.passes),
+                       levels=result.hierarchy)

@@ -125,18 +125,28 @@ class MultigridGL:
     """The images, programs and loop of one render's multigrid solve (`solve`: a DiffusionSolve, whose textures
     are the fine level)."""
 
-    def __init__(self, solve):
+    def __init__(self, solve, carry_levels: bool = False):
+        """`carry_levels`: a warm start on the frame before's grid, whose coarse levels (its last R A P) this solve's
+        first cycles take where an update kept their images (`levels_carried`), instead of a build."""
         self.s, m = solve, solve.m
         ctx, dims = m.ctx, solve.grid.dims
         self.levels = hierarchy(dims, solve.grid.cell)
         self.images = {}
-        for name, (shape, size) in planned_buffers(dims, solve.grid.cell).items():
+        planned = planned_buffers(dims, solve.grid.cell)
+        stencils = [f"multigrid_{k}_stencil" for k in range(1, len(self.levels))]
+        kept = m.carried.get("resources", {})
+        self.levels_carried = bool(carry_levels and stencils and all(name in kept for name in stencils))
+        # whether the level images end as the fine grid's coarse levels (carried, or built by the fine loop): a
+        # solve whose fine loop converged before any build leaves the nested problems' there, no frame's to carry
+        self.levels_fine = self.levels_carried
+        for name, (shape, size) in planned.items():
             n = math.prod(shape) * size
             if len(shape) == 1:
                 self.images[name] = m.allocate(name, lambda n=n: ctx.buffer(reserve=n))
                 continue
             zeros = np.zeros(n // 4, np.float32).tobytes()
-            tex = m.allocate(name, lambda s=shape, z=zeros: ctx.texture3d(s, 4, data=z, dtype="f4"), initial=zeros)
+            initial = None if self.levels_carried and name in stencils else zeros  # None: the frame before's
+            tex = m.allocate(name, lambda s=shape, z=zeros: ctx.texture3d(s, 4, data=z, dtype="f4"), initial=initial)
             tex.repeat_x = tex.repeat_y = tex.repeat_z = False
             self.images[name] = tex
         self.programs = {}
@@ -147,7 +157,7 @@ class MultigridGL:
             self.programs[name] = prog
         fine = {name: solve.textures[f"diffusion_{name}"] for name in _NESTED_IMAGES}
         self.fine = _Grid(dims, solve.grid.cell, fine, 0)
-        self.fine_sweeps = 0
+        self.fine_sweeps = self.fine_builds = 0
 
     # ------------------------------------------------------------------------ passes
 
@@ -252,8 +262,9 @@ class MultigridGL:
     # ------------------------------------------------------------------------ the limiter's loop
 
     def _lagged(self, grid: _Grid, tol: float, max_refreshes: float, work: mg.Work, budget: float,
-                history: list | None = None) -> dict:
-        """multigrid._lagged on the GPU: the same tests, in the same order, on the worst channel's residual."""
+                history: list | None = None, carried: bool = False) -> dict:
+        """multigrid._lagged on the GPU: the same tests, in the same order, on the worst channel's residual
+        (`carried`: the level images hold the frame before's coarse levels, which stand in for the first build)."""
         cells = grid.cells
         steps: list = []  # Anderson's history: the steps' images, oldest first
         pool = [f"multigrid_history{i}" for i in range(mg.ANDERSON_DEPTH + 1)]
@@ -283,8 +294,11 @@ class MultigridGL:
                 self._fine("damp", grid)
                 self._fine("residual", grid)
                 work.add("residual", cells)
-            if (refreshes - 1) % mg.REBUILD_EVERY == 0 and grid.level + 1 < len(self.levels):
+            scheduled = (refreshes - 1) % mg.REBUILD_EVERY == 0 and not (carried and refreshes == 1)
+            if scheduled and grid.level + 1 < len(self.levels):
                 self._build(grid, work)
+                if grid.level == 0:
+                    self.levels_fine, self.fine_builds = True, self.fine_builds + 1
             # Anderson's newest step: the fluence before the cycle (the oldest step's image reused once full)
             if len(steps) == mg.ANDERSON_DEPTH + 1:
                 steps.pop(0)
@@ -355,7 +369,7 @@ class MultigridGL:
         """The whole solve from the fine grid's medium (already computed): with no `initial` fluence (the image's
         contents taken as the start), the nested problems first (multigrid.solve_multigrid)."""
         work = mg.Work(self.fine.cells)
-        self.fine_sweeps = 0
+        self.fine_sweeps = self.fine_builds = 0
         self.fine.medium_read()
         if not initial:
             medium = self.fine.read("medium")
@@ -381,10 +395,12 @@ class MultigridGL:
                 work.add("transfer", finer.cells, 8.0)
             work.passes = {f"nested {k}": v for k, v in work.passes.items()}
         history: list = []
-        result = self._lagged(self.fine, tol, math.inf, work, max_work, history)
+        result = self._lagged(self.fine, tol, math.inf, work, max_work, history,
+                              carried=initial and self.levels_carried)
         for role in _GRID:  # the flux pass reads the fine grid's images at these units
             self.fine.textures[role].bind_to_image(UNITS[role], read=True, write=True)
         result.update(sweep_equivalents=work.total, work=dict(work.passes), fine_sweeps=self.fine_sweeps,
+                      fine_builds=self.fine_builds,
                       history=history)
         return result
 

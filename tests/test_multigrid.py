@@ -6,6 +6,8 @@ wide thin layer it converges within the budget, where the red-black sweeps given
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -151,6 +153,29 @@ def test_multigrid_converges_to_the_reference_solve_in_less_work_than_the_sweeps
         errors.append(np.linalg.norm(s.phi - exact) / np.linalg.norm(exact))
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] < 1e-3
+
+
+def test_a_warm_solve_takes_the_frame_befores_coarse_levels_for_its_first_build():
+    """A warm start on the frame before's grid (a sequence's next frame) takes that solve's last coarse levels for
+    its first cycles instead of building them: the same fixed point to the tolerance, as many refreshes here, and
+    exactly one build's work less (R A P down the levels, as Hierarchy counts it). Levels of another grid's shape
+    are not taken."""
+    _, _, before = _cloud_problem(0.99)
+    x = (np.arange(before.sigma_t.shape[0]) + 0.5) / before.sigma_t.shape[0]
+    after = dataclasses.replace(before, source=before.source * (1.0 + 0.2 * x)[:, None, None])  # the sun moved
+    first = mg.solve_multigrid(before, tol=1e-4)
+    assert first.converged and first.levels is not None
+    plain = mg.solve_multigrid(after, tol=1e-4, initial=first.phi)
+    carried = mg.solve_multigrid(after, tol=1e-4, initial=first.phi, coarse=first.levels)
+    assert plain.converged and carried.converged and carried.refreshes == plain.refreshes > 1
+    build = mg.Work(after.sigma_t.size)
+    mg.Hierarchy(dm.operator(after, carried.d), after.sigma_t.shape, build, after.cell)
+    assert plain.sweep_equivalents - carried.sweep_equivalents == pytest.approx(build.total, rel=1e-12)
+    assert np.linalg.norm(carried.phi - plain.phi) / np.linalg.norm(plain.phi) < 1e-3
+    narrower = dataclasses.replace(after, sigma_t=after.sigma_t[:-1], source=after.source[:-1])
+    start = first.phi[:-1]
+    assert mg.solve_multigrid(narrower, tol=1e-4, initial=start, coarse=carried.levels).sweep_equivalents == \
+        mg.solve_multigrid(narrower, tol=1e-4, initial=start).sweep_equivalents
 
 
 def test_a_work_budget_that_is_too_small_is_reported():

@@ -166,6 +166,14 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
                                 frames=1) if solver == "multigrid" else None
     assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True, True]
     assert [r.stats["diffusion_extrapolated"] for r in sequence] == [False, False, True, True]
+    # the grid stays: each warm multigrid frame's first cycles take the frame before's coarse levels, its first
+    # build skipped (a fine build at refresh 1, 1 + REBUILD_EVERY, ... before the last refresh's test)
+    carried = [r.stats["diffusion_levels_carried"] for r in sequence]
+    assert carried == ([False, True, True, True] if solver == "multigrid" else [False] * 4)
+    for r, took in zip(sequence, carried):
+        refreshes = r.stats["diffusion_refreshes"]
+        builds = sum((k - 1) % mg.REBUILD_EVERY == 0 and not (took and k == 1) for k in range(1, refreshes))
+        assert r.stats["diffusion_builds"] == (builds if solver == "multigrid" else 0), (r.stats, builds)
     assert not any(r.stats["diffusion_warm"] for r in cold)
     assert plain is None or not any(r.stats["diffusion_extrapolated"] for r in plain)
     work = [r.stats["diffusion_sweep_equivalents"] for r in sequence]
@@ -209,6 +217,7 @@ def test_a_frame_on_another_grid_starts_from_the_frame_befores_fluence_resampled
     grids = [dm.solve_grid(scene, 2, 4) for scene in scenes]
     assert not np.array_equal(grids[0].lo, grids[1].lo) and not np.array_equal(grids[1].lo, grids[2].lo)
     assert [r.stats["diffusion_warm"] for r in sequence] == [False, True, True]
+    assert not any(r.stats["diffusion_levels_carried"] for r in sequence)  # the frame before's are another grid's
     for i in (1, 2):
         assert sequence[i].stats["diffusion_converged"]
         assert sequence[i].stats["diffusion_sweep_equivalents"] < 0.8 * fresh[i].stats["diffusion_sweep_equivalents"]
