@@ -238,6 +238,9 @@ def diffusion_table(t, out) -> list[dict]:
             temporal = float(temporal_errors(images[0], images[1])["temporal_error"])
         rows.append({"sequence": name, "method": method, "frames": len(warm),
                      "warm frames": int(warm["diffusion_warm"].fillna(False).astype(bool).sum()),
+                     # frames whose first cycles took the frame before's coarse levels (its grid, the multigrid's)
+                     "levels carried": int(warm["stat_diffusion_levels_carried"].fillna(False).astype(bool).sum())
+                     if "stat_diffusion_levels_carried" in warm else 0,
                      "cold ms": means[1]["diffusion_ms"], "warm ms": means[0]["diffusion_ms"],
                      "ms, warm / cold": means[0]["diffusion_ms"] / means[1]["diffusion_ms"],
                      "cold work": means[1]["diffusion_sweep_equivalents"],
@@ -534,7 +537,9 @@ def report(table, out, quick):
                   "equivalents, and what the warm start does to the images, the cold frames the reference (the "
                   "largest per-frame rel-L2 between the two, and the warm series' temporal error against the cold "
                   "one's). A frame starts cold where the solve before it did not converge: `warm frames` counts "
-                  "those that did not (a new grid is no reason: the fluence is resampled onto it). Their error "
+                  "those that did not (a new grid is no reason: the fluence is resampled onto it), and `levels "
+                  "carried` those whose first cycles took the frame before's coarse levels instead of building "
+                  "them (where its grid is the frame's: the evolving cloud's moves). Their error "
                   "against the "
                   "truth is not here: the frames' reference is single scattering's quadrature, and Mitsuba's "
                   "multiple scattering of every frame is not rendered.", "", markdown(w, floatfmt=".3g"), "",

@@ -493,6 +493,13 @@ def _diffusion_goal(setting: str) -> float:
     return DIFFUSION_GOAL.get(setting, DIFFUSION_GOAL.get(phase_of(setting), math.nan))
 
 
+def _blank_goals(table):
+    """The table as shown: a setting with no goal (the two lobes) has a blank goal, not NaN."""
+    shown = table.copy()
+    shown["goal"] = [f"{g:g}" if g == g else "" for g in shown["goal"]]
+    return shown
+
+
 def _diffusion_lines(d, out, quick, present) -> list[str]:
     """The grid diffusion rows: error, cut and the goal per setting and method, the solve's cost, and the
     CPU mirror's convergence."""
@@ -522,7 +529,7 @@ def _diffusion_lines(d, out, quick, present) -> list[str]:
              "(docs/design.md §14.1), E is held out. `cut_cap` is single scattering's rel-L2 over the reference's own "
              "noise: the largest cut that reference can show, since its noise adds to every image's error in "
              "quadrature; where it is below the goal, the goal cannot be judged at the reference's samples.", "",
-             markdown(rows.sort_values(["setting", "method"])[[c for c in cols if c in rows]]), ""]
+             markdown(_blank_goals(rows.sort_values(["setting", "method"])[[c for c in cols if c in rows]])), ""]
     phase = rows["setting"].map(phase_of)
     held = phase.isin(ENFORCED_GOALS)
     for part, where in ((rows[held], "of the isotropic and g = 0.8 settings (the full run's verdict holds them)"),

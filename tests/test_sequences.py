@@ -378,13 +378,14 @@ def test_the_diffusion_table_pairs_each_warm_series_with_its_cold_twin_after_the
             rows.append({"sequence": "sun_sweep", "method": "svs", "variant": "svs + diffusion", "frame": f,
                          "cell_key": key, "param_scattering": "diffusion", "param_diffusion_warm_start": warm,
                          "diffusion_warm": warm and f > 0, "diffusion_converged": True, "diffusion_ms": ms[f],
-                         "diffusion_sweep_equivalents": work[f], "update_ms": ms[f] + 5.0, "rel_l2": 0.5})
+                         "diffusion_sweep_equivalents": work[f], "update_ms": ms[f] + 5.0, "rel_l2": 0.5,
+                         "stat_diffusion_levels_carried": warm and f == 2})
     rows.append({"sequence": "sun_sweep", "method": "svs", "variant": "svs", "frame": 0, "param_scattering": "single",
                  "rel_l2": 0.01})
     t = pd.DataFrame(rows)
     assert list(animation.realtime(t)["variant"]) == ["svs"]
     (r,) = animation.diffusion_table(t, tmp_path)
-    assert (r["frames"], r["warm frames"]) == (3, 2)
+    assert (r["frames"], r["warm frames"], r["levels carried"]) == (3, 2, 1)
     assert r["ms, warm / cold"] == pytest.approx(40.0 / 100.0) and r["work, warm / cold"] == pytest.approx(0.5)
     assert r["warm update_ms"] == pytest.approx(45.0) and r["cold update_ms"] == pytest.approx(105.0)
     assert r["largest rel-L2, warm vs cold"] == pytest.approx(0.01)
