@@ -240,7 +240,7 @@ def diffusion_table(t, out) -> list[dict]:
                      "warm frames": int(warm["diffusion_warm"].fillna(False).astype(bool).sum()),
                      # frames whose first cycles took the frame before's coarse levels (its grid, the multigrid's)
                      "levels carried": int(warm["stat_diffusion_levels_carried"].fillna(False).astype(bool).sum())
-                     if "stat_diffusion_levels_carried" in warm else 0,
+                     if "stat_diffusion_levels_carried" in warm else math.nan,  # a table from before the stat
                      "cold ms": means[1]["diffusion_ms"], "warm ms": means[0]["diffusion_ms"],
                      "ms, warm / cold": means[0]["diffusion_ms"] / means[1]["diffusion_ms"],
                      "cold work": means[1]["diffusion_sweep_equivalents"],

@@ -26,6 +26,7 @@ Three parts, each measured against the red-black sweeps it replaces (docs/probes
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -327,7 +328,11 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
     cells = phi.size
     mixing, residuals, d, damped, cycles = _Anderson(ANDERSON_DEPTH), [], None, False, 0
     carried = coarse is not None and coarse.levels[0].shape == tuple(phi.shape)
+    if carried:  # a copy: the fine level is this loop's own, the frame before's solution keeps its levels
+        coarse = copy.copy(coarse)
+        coarse.levels = list(coarse.levels)
     refreshes, residual, own, hierarchy, beta = 0, math.inf, None, coarse if carried else None, 1.0
+    built = None  # the levels this loop built last: the only ones it hands on (carried ones would go stale)
     while True:
         own = dm.diffusion_coefficient(phi, problem.sigma_tr, problem.cell, limiter, sigma_floor, problem.d_max)
         work.add("coefficient", cells)
@@ -340,7 +345,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         if history is not None:
             history.append((work.total, residual))
         if residual < tol or refreshes >= max_refreshes or work.total >= budget or not math.isfinite(residual):
-            return _LevelResult(phi, own, refreshes, cycles, residual, damped, hierarchy)
+            return _LevelResult(phi, own, refreshes, cycles, residual, damped, built)
         if len(residuals) > 1 and residual > GROWTH * residuals[-2] and beta > BETA_MIN:
             # the last step made the residual grow: the map oscillates (C-hg's does, from every start, where the
             # first moment leaves much of the grid near 0 and the limiter's D with it); halve the steps
@@ -353,7 +358,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
         if damped:  # the cycle's D is not the one the stopping test measured at
             a, b = dm.operator(problem, d), dm.right_hand_side(problem, d).ravel()
         if hierarchy is None or ((refreshes - 1) % REBUILD_EVERY == 0 and not (carried and refreshes == 1)):
-            hierarchy = Hierarchy(a, phi.shape, work, problem.cell)
+            hierarchy = built = Hierarchy(a, phi.shape, work, problem.cell)
         else:  # the coarse levels of an older D: only a preconditioner of the fine correction
             hierarchy.levels[0] = Level(a, phi.shape, 2, projected=True)
         if damped:

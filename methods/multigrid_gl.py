@@ -136,9 +136,10 @@ class MultigridGL:
         stencils = [f"multigrid_{k}_stencil" for k in range(1, len(self.levels))]
         kept = m.carried.get("resources", {})
         self.levels_carried = bool(carry_levels and stencils and all(name in kept for name in stencils))
-        # whether the level images end as the fine grid's coarse levels (carried, or built by the fine loop): a
-        # solve whose fine loop converged before any build leaves the nested problems' there, no frame's to carry
-        self.levels_fine = self.levels_carried
+        # whether the level images end as coarse levels this solve's fine loop built, the only ones it hands on: a
+        # fine loop that converged before building leaves the nested problems' there, or (carried) levels of an
+        # older frame, which along a chain of such frames would go stale (docs/probes/multigrid_warm_levels.py)
+        self.levels_fine = False
         for name, (shape, size) in planned.items():
             n = math.prod(shape) * size
             if len(shape) == 1:

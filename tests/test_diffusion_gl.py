@@ -232,23 +232,27 @@ def test_gpu_limiter_floors_phi_as_numpy_does(monkeypatch):
     assert np.max(np.abs(seen["d"] / d - 1.0)) < 1e-3
 
 
-def _deck(n=128, depth=4, extinction=50.0, albedo=1.0):
-    """A conservative deck n voxels across and `depth` of 8 voxels thick, in a box 8 / n as tall as it is wide,
-    cells of 2 voxels: D / h^2 phi is large against the deck's sources."""
+def _deck(n=128, depth=4, extinction=50.0, albedo=1.0, g=0.0):
+    """A deck n voxels across and `depth` of 8 voxels thick, in a box 8 / n as tall as it is wide, cells of 2
+    voxels: D / h^2 phi is large against the deck's sources."""
     density = np.zeros((n, n, 8), np.float32)
     density[:, :, (8 - depth) // 2:(8 + depth) // 2] = 1.0
+    phase = {"phase": "hg", "hg_g": g} if g else {}
     return make_scene(density, box_min=(-0.5, -0.5, -4.0 / n), box_max=(0.5, 0.5, 4.0 / n), extinction=extinction,
-                      albedo=albedo, sun=(0.3, -0.2, 0.93))
+                      albedo=albedo, sun=(0.3, -0.2, 0.93), **phase)
 
 
+@pytest.mark.parametrize("albedo, g", [(1.0, 0.0), (0.9, 0.8)])
 @pytest.mark.parametrize("solver", dm.SOLVERS)
-def test_gpu_residual_is_b_minus_a_phi_of_its_own_images(solver, monkeypatch):
+def test_gpu_residual_is_b_minus_a_phi_of_its_own_images(solver, albedo, g, monkeypatch):
     # The RESIDUAL pass's r, the stopping test's and the V-cycle's, against b - A phi in float64 of the GPU's own
-    # medium, D and fluence, on a wide deck (73 x 73 x 11 cells). The pass sums A phi as own phi + sum w (phi - phi_n)
-    # (diffusion.comp's row): measured, 1.9e-7 of |S0| from float64's; as diag phi - off, the form before, 1.2e-5,
-    # where float32's rounding of diag phi alone is 1.1e-5. The bound of 1e-6 holds the first and fails the second.
-    # On the suite's stratus deck 708 cells across the second form's error is what held the GPU solve just above its
-    # tolerance (docs/design.md §14.5).
+    # medium, D and fluence, on a wide deck (73 x 73 x 11 cells): conservative and isotropic, and absorbing with the
+    # first moment S1 in b. The pass sums A phi as own phi + sum w (phi - phi_n) (diffusion.comp's row): measured,
+    # 1.9e-7 and 3.0e-7 of |S0| from float64's; as diag phi - off, the form before, 1.2e-5 at albedo 1, where
+    # float32's rounding of diag phi alone is 1.1e-5 (7.9e-5 on the other). The bound of 1e-6 holds the first and
+    # fails the second; without sigma_a in `own`, the absorbing case fails too. Every channel is checked.
+    # On the suite's stratus deck 708 cells across the second form's error was 6.9e-4 of |S0| at the converged
+    # fluence, against the tolerance of 1e-3 (docs/design.md §14.5).
     seen = {}
     solve = dg.DiffusionSolve.solve
 
@@ -259,21 +263,23 @@ def test_gpu_residual_is_b_minus_a_phi_of_its_own_images(solver, monkeypatch):
         return fluence
 
     monkeypatch.setattr(dg.DiffusionSolve, "solve", solve_and_read)
-    scene = _deck()
+    scene = _deck(albedo=albedo, g=g)
     m = get_method("svs")(scene, scattering="diffusion", diffusion_solver=solver)
     try:
         m.setup()
     finally:
         m.close()
     grid, medium = seen["grid"], seen["medium"]
-    problem = dm.Problem(medium[..., 0], 1.0, 0.0, medium[..., 1], grid.cell, beam=-np.asarray(scene.sun.direction))
-    d, phi = seen["coefficient"][..., 0], seen["fluence"][..., 0]
-    a = dm.operator(problem, d)
-    exact = dm.right_hand_side(problem, d) - (a @ phi.ravel()).reshape(phi.shape)
-    scale = np.linalg.norm(problem.source)
-    assert 2.0**-24 * np.linalg.norm(a.diagonal() * phi.ravel()) / scale > 1e-5  # what the old form's sum rounds
-    assert np.linalg.norm(exact) / scale > 1e-4  # a residual to compare (the solve stops below 1e-3)
-    assert np.linalg.norm(seen["residual"][..., 0] - exact) / scale < 1e-6
+    for c in range(3):
+        problem = dm.Problem(medium[..., 0], albedo, g, medium[..., 1 + c], grid.cell,
+                             beam=-np.asarray(scene.sun.direction))
+        d, phi = seen["coefficient"][..., c], seen["fluence"][..., c]
+        a = dm.operator(problem, d)
+        exact = dm.right_hand_side(problem, d) - (a @ phi.ravel()).reshape(phi.shape)
+        scale = np.linalg.norm(problem.source)
+        assert 2.0**-24 * np.linalg.norm(a.diagonal() * phi.ravel()) / scale > 1e-5  # what the old form's sum rounds
+        assert np.linalg.norm(exact) / scale > 1e-4  # a residual to compare (the solve stops below 1e-3)
+        assert np.linalg.norm(seen["residual"][..., c] - exact) / scale < 1e-6
 
 
 def test_diffusion_reads_the_phase_function_through_its_mean_cosine():

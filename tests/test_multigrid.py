@@ -174,7 +174,7 @@ def test_a_warm_solve_takes_the_frame_befores_coarse_levels_for_its_first_build(
     assert np.linalg.norm(carried.phi - plain.phi) / np.linalg.norm(plain.phi) < 1e-3
     narrower = dataclasses.replace(after, sigma_t=after.sigma_t[:-1], source=after.source[:-1])
     start = first.phi[:-1]
-    assert mg.solve_multigrid(narrower, tol=1e-4, initial=start, coarse=carried.levels).sweep_equivalents == \
+    assert mg.solve_multigrid(narrower, tol=1e-4, initial=start, coarse=first.levels).sweep_equivalents == \
         mg.solve_multigrid(narrower, tol=1e-4, initial=start).sweep_equivalents
 
 

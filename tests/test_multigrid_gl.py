@@ -189,6 +189,41 @@ def test_a_sequence_frame_starts_its_solve_from_the_frame_befores_fluence(solver
             assert np.array_equal(cold[i].radiance, fresh[i].radiance)  # off: every frame its fresh render
 
 
+def test_carried_coarse_levels_are_the_frame_befores_own(monkeypatch):
+    # Level 1's R A P image at the start of each carried frame's solve is, bit for bit, what the frame before's
+    # solve left there, and a frame hands its levels on only where its own fine loop built them: a warm frame that
+    # converged on carried levels alone hands on none (levels carried along a chain go stale: 0.62 of the cold
+    # work along the sun sweep against 0.34, docs/probes/multigrid_warm_levels.py). Small and large sun steps give
+    # frames of both kinds.
+    seen = []
+    solve = mgl.MultigridGL.solve
+
+    def recorded(self, tol, max_work, initial=False):
+        image = self.images["multigrid_1_stencil"]
+        start = np.frombuffer(image.read(), np.float32).copy()
+        out = solve(self, tol, max_work, initial)
+        seen.append((start, np.frombuffer(image.read(), np.float32).copy(), self.levels_carried))
+        return out
+
+    monkeypatch.setattr(mgl.MultigridGL, "solve", recorded)
+    suns = [(math.sin(a), 0.0, math.cos(a)) for a in np.radians(ANGLES)]
+    with gl.sharing():
+        sequence = render_sequence(get_method("svs"), [_sphere(n=32, sun=sun) for sun in suns],
+                                   {"scattering": "diffusion"}, warmup=0, frames=1)
+    builds = [r.stats["diffusion_builds"] for r in sequence]
+    carried = [r.stats["diffusion_levels_carried"] for r in sequence]
+    assert all(r.stats["diffusion_converged"] for r in sequence)
+    assert carried == [False] + [b > 0 for b in builds[:-1]]
+    assert set(carried[1:]) == {True, False}  # both kinds
+    assert [took for _, _, took in seen] == carried
+    for i in range(1, len(seen)):
+        if carried[i]:
+            assert np.array_equal(seen[i][0], seen[i - 1][1]) and np.any(seen[i][0] != 0.0)
+
+
+ANGLES = [20.0, 23.0, 23.2, 23.4, 26.0, 29.0]
+
+
 def test_a_frame_after_a_held_one_starts_from_it_alone():
     # frame 2 repeats frame 1 and keeps its solve; frame 3 moves on: its start is frame 1's fluence alone, not
     # frame 1 extrapolated along frames 0 -> 1 (the held frame broke the steady motion an extrapolation assumes)
@@ -200,6 +235,9 @@ def test_a_frame_after_a_held_one_starts_from_it_alone():
     assert sequence[2].timings["diffusion_ms"] is None  # held: no solve
     assert [r.stats["diffusion_extrapolated"] for r in sequence] == [False, False, False, False]
     assert all(r.stats["diffusion_converged"] for r in sequence)
+    # the held frame's levels are frame 1's solve's: frame 3 takes them where that solve built its own
+    carried = [r.stats["diffusion_levels_carried"] for r in sequence]
+    assert carried[3] == (sequence[1].stats["diffusion_builds"] > 0) and carried[1]
 
 
 def test_a_frame_on_another_grid_starts_from_the_frame_befores_fluence_resampled():
