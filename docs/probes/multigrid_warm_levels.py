@@ -6,7 +6,8 @@ coarse levels of the first cycles:
 - `carried`: the frame before's last levels stand in for that first build (`solve_multigrid(coarse=...)`, the
   shipped rule), the next build REBUILD_EVERY refreshes later;
 - `never rebuilt`: the carried levels kept for the whole warm solve and handed on (a rule not shipped, here
-  because its levels go stale along the chain).
+  because its levels go stale along the chain; the shipped solve hands on only levels it built, so the probe
+  hands these on itself).
 Usage: PYTHONPATH=. .venv/bin/python docs/probes/multigrid_warm_levels.py [FRAMES]"""
 
 import sys
@@ -51,7 +52,7 @@ for frame in range(frames):
                                    coarse=levels if rule != "built" else None)
         assert s.converged
         ratios[rule].append(s.sweep_equivalents / cold.sweep_equivalents)
-        state[rule] = (s.phi, phi, s.levels)
+        state[rule] = (s.phi, phi, levels if rule == "never rebuilt" else s.levels)
         cells.append(f"{s.sweep_equivalents:.1f} ({s.refreshes})")
     print(f"{frame} | {cold.sweep_equivalents:.1f} | " + " | ".join(cells or ["-"] * 3), flush=True)
 print("mean warm work over cold, frames 1 on: "
