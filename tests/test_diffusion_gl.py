@@ -242,8 +242,8 @@ def _deck(n=128, depth=4, extinction=50.0, albedo=1.0, g=0.0):
                       albedo=albedo, sun=(0.3, -0.2, 0.93), **phase)
 
 
-@pytest.mark.parametrize("albedo, g", [(1.0, 0.0), (0.9, 0.8)])
-@pytest.mark.parametrize("solver", dm.SOLVERS)
+# the sweeps read the same pass: one case of theirs (the absorbing one took them 5.7 s on llvmpipe, the test budget's)
+@pytest.mark.parametrize("solver, albedo, g", [("multigrid", 1.0, 0.0), ("multigrid", 0.9, 0.8), ("sweeps", 1.0, 0.0)])
 def test_gpu_residual_is_b_minus_a_phi_of_its_own_images(solver, albedo, g, monkeypatch):
     # The RESIDUAL pass's r, the stopping test's and the V-cycle's, against b - A phi in float64 of the GPU's own
     # medium, D and fluence, on a wide deck (73 x 73 x 11 cells): conservative and isotropic, and absorbing with the
