@@ -69,7 +69,7 @@ class DiffusionSolve:
         """`start`: (grid, fluence [x, y, z, rgb]) of the frame before (a sequence's: `Diffusion.setup`), the solve's
         start, resampled onto this grid; `before`: the same of the frame before that, where it converged too: the
         start is then the two's linear extrapolation in time, 2 phi_n - phi_(n-1), clamped at 0; `levels`: the frame
-        before's multigrid images end holding its fine grid's coarse levels (`MultigridGL.levels_fine`)."""
+        before's multigrid images end holding its fine grid's coarse levels (`MultigridGL.levels_built`)."""
         self.m, self.grid, p = method, grid, method.p
         self.start, self.before = start, before
         self.warm = start is not None
@@ -78,7 +78,6 @@ class DiffusionSolve:
         self.fluence: np.ndarray | None = None
         self.flux: np.ndarray | None = None
         self.history: list | None = None
-        self.work: dict | None = None
         ctx, dims = method.ctx, grid.dims
         zeros = np.zeros(grid.cells * 4, np.float32).tobytes()
         self.textures = {}
@@ -165,7 +164,6 @@ class DiffusionSolve:
         if self.multigrid is not None:
             result = self.multigrid.solve(p["diffusion_tolerance"], p["diffusion_max_sweeps"], initial=self.warm)
             self.history = result["history"]  # (work, residual) at each fine refresh, for tests and reports
-            self.work = result["work"]  # the work by pass kind, for tests
             # the fine level's red-black sweeps: one a cycle (a grid too small to coarsen: COARSEST_SWEEPS)
             self._finish(result["residual"], result["refreshes"], result["damped"], sweeps=result["fine_sweeps"],
                          cycles=result["cycles"], sweep_equivalents=result["sweep_equivalents"],
@@ -300,7 +298,7 @@ class Diffusion:
             return {}
         # a frame that held the solve broke the steady motion an extrapolation assumes: the next starts from it alone
         before = self.solve.start if self.m.p["diffusion_extrapolate"] and not self.held else None
-        levels = self.solve.multigrid is not None and self.solve.multigrid.levels_fine
+        levels = self.solve.multigrid is not None and self.solve.multigrid.levels_built
         return {"diffusion_start": (self.solve.grid, self.solve.fluence), "diffusion_before": before,
                 "diffusion_levels": levels}
 

@@ -136,10 +136,6 @@ class MultigridGL:
         stencils = [f"multigrid_{k}_stencil" for k in range(1, len(self.levels))]
         kept = m.carried.get("resources", {})
         self.levels_carried = bool(carry_levels and stencils and all(name in kept for name in stencils))
-        # whether the level images end as coarse levels this solve's fine loop built, the only ones it hands on: a
-        # fine loop that converged before building leaves the nested problems' there, or (carried) levels of an
-        # older frame, which along a chain of such frames would go stale (docs/probes/multigrid_warm_levels.py)
-        self.levels_fine = False
         for name, (shape, size) in planned.items():
             n = math.prod(shape) * size
             if len(shape) == 1:
@@ -159,6 +155,13 @@ class MultigridGL:
         fine = {name: solve.textures[f"diffusion_{name}"] for name in _NESTED_IMAGES}
         self.fine = _Grid(dims, solve.grid.cell, fine, 0)
         self.fine_sweeps = self.fine_builds = 0
+
+    @property
+    def levels_built(self) -> bool:
+        """Whether the level images end as coarse levels this solve's fine loop built, the only ones it hands on: a
+        fine loop that converged before building leaves the nested problems' there, or (carried) levels of an
+        older frame, which along a chain of such frames would go stale (docs/probes/multigrid_warm_levels.py)."""
+        return self.fine_builds > 0
 
     # ------------------------------------------------------------------------ passes
 
@@ -299,7 +302,7 @@ class MultigridGL:
             if scheduled and grid.level + 1 < len(self.levels):
                 self._build(grid, work)
                 if grid.level == 0:
-                    self.levels_fine, self.fine_builds = True, self.fine_builds + 1
+                    self.fine_builds += 1
             # Anderson's newest step: the fluence before the cycle (the oldest step's image reused once full)
             if len(steps) == mg.ANDERSON_DEPTH + 1:
                 steps.pop(0)
@@ -370,6 +373,7 @@ class MultigridGL:
         """The whole solve from the fine grid's medium (already computed): with no `initial` fluence (the image's
         contents taken as the start), the nested problems first (multigrid.solve_multigrid)."""
         work = mg.Work(self.fine.cells)
+        # the fine loop's R A P builds: only a solve that built its levels hands them on (`levels_built`)
         self.fine_sweeps = self.fine_builds = 0
         self.fine.medium_read()
         if not initial:
