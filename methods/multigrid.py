@@ -307,6 +307,25 @@ class _Anderson:
         return np.maximum(mixed, 0.0)
 
 
+# The multigrid loop's stall window: a loop whose last STALL_REFRESHES refreshes make no new best is stalled. Five,
+# the sweeps' window, fired on a transient: at albedo 1 the GPU's wide layer of tests/test_multigrid_gl.py rose from
+# 0.52 to 5.6 and back below 0.52 in six refreshes, and damped from there it took 128 refreshes against 52 undamped
+STALL_REFRESHES = 10
+
+
+def stalled(residuals: list) -> bool:
+    """The multigrid loop's stall test: none of the last STALL_REFRESHES refreshes has a residual below the
+    smallest before them (a fixed point that flips between two states, or stands still, makes no new best). Not the
+    sweeps' test (`dm.stalled`), which asks the window maxima to fall by a tenth every five refreshes: the tail of
+    the stratus deck 708 cells wide falls by about 2% a refresh, and unevenly (Anderson's mixing), so on the GPU
+    that test called it stalled at refresh 42, and the damping it switched on threw the loop between 1.7e-3 and
+    7.4e-3; with this test the loop converges (docs/design.md §14.5). From then on the cycles use the geometric
+    mean of the last D and the limiter's, as the sweeps do. With Anderson's mixing no scene measured here stalls
+    (the tests force it)."""
+    w = STALL_REFRESHES
+    return len(residuals) >= 2 * w and min(residuals[-w:]) >= min(residuals[:-w])
+
+
 @dataclasses.dataclass
 class _LevelResult:
     phi: np.ndarray
@@ -351,7 +370,7 @@ def _lagged(problem: dm.Problem, phi, limiter, sigma_floor, tol, max_refreshes, 
             # first moment leaves much of the grid near 0 and the limiter's D with it); halve the steps
             beta = max(beta / 2, BETA_MIN)
             mixing.reset()
-        if not damped and dm.stalled(residuals):
+        if not damped and stalled(residuals):
             damped = True
             mixing.reset()  # the damped map is another map: its history starts afresh
         d = np.sqrt(d) * np.sqrt(own) if damped else own  # (the sweeps take their face weights from D as they go)

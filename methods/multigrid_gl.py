@@ -22,7 +22,6 @@ import math
 
 import numpy as np
 
-from . import diffusion as dm
 from . import multigrid as mg
 
 # diffusion.comp's PASS of each multigrid pass
@@ -291,7 +290,7 @@ class MultigridGL:
             if len(residuals) > 1 and residual > mg.GROWTH * residuals[-2] and beta > mg.BETA_MIN:
                 beta = max(beta / 2, mg.BETA_MIN)
                 steps.clear()
-            if not damped and dm.stalled(residuals):
+            if not damped and mg.stalled(residuals):
                 damped = True
                 steps.clear()
             if damped:

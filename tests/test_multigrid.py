@@ -178,6 +178,31 @@ def test_a_warm_solve_takes_the_frame_befores_coarse_levels_for_its_first_build(
         mg.solve_multigrid(narrower, tol=1e-4, initial=start).sweep_equivalents
 
 
+# The GPU's residuals on the stratus deck 708 cells wide at albedo 0.99 (docs/probes/multigrid_wide_layer.py
+# --progress 1 with this stall test, at 8a3e2be), every refresh of its fine loop; the 64th met the tolerance: its
+# tail falls about 2% a refresh, unevenly
+DECK_RESIDUALS = [1.4063e-01, 7.2310e-02, 4.8694e-02, 3.9389e-02, 3.6636e-02, 2.1049e-02, 1.7906e-02, 1.4642e-02,
+                  1.3893e-02, 1.1614e-02, 8.6040e-03, 8.5401e-03, 6.1299e-03, 6.4100e-03, 5.2854e-03, 5.1249e-03,
+                  4.6915e-03, 4.0675e-03, 3.6017e-03, 3.1170e-03, 3.2231e-03, 2.9478e-03, 2.5928e-03, 2.2454e-03,
+                  2.4415e-03, 2.2773e-03, 1.9728e-03, 1.8719e-03, 1.9632e-03, 1.8319e-03, 1.7479e-03, 1.6892e-03,
+                  1.6664e-03, 1.6459e-03, 1.5387e-03, 1.5588e-03, 1.5540e-03, 1.5052e-03, 1.4314e-03, 1.4899e-03,
+                  1.4017e-03, 1.4414e-03, 1.3733e-03, 1.3618e-03, 1.3280e-03, 1.3122e-03, 1.3036e-03, 1.2795e-03,
+                  1.2856e-03, 1.2244e-03, 1.2437e-03, 1.1988e-03, 1.2213e-03, 1.1626e-03, 1.1560e-03, 1.1432e-03,
+                  1.1337e-03, 1.0731e-03, 1.0716e-03, 1.0938e-03, 1.0131e-03, 1.0639e-03, 1.0195e-03, 9.6934e-04]
+
+
+def test_the_multigrid_stall_test_reads_a_slow_uneven_tail_as_converging_and_a_flip_as_stalled():
+    """mg.stalled: no new best residual in the last ten refreshes. The deck's tail makes one every few refreshes,
+    so it is never stalled, where the sweeps' window-maxima test (dm.stalled) calls it stalled at refresh 41 (in
+    the run before, at 42, the damping that switched on then threw the loop); a loop that flips between two
+    residuals, or stands, is stalled once it has run two windows."""
+    assert not any(mg.stalled(DECK_RESIDUALS[:k]) for k in range(1, len(DECK_RESIDUALS) + 1))
+    assert [k for k in range(1, 42) if dm.stalled(DECK_RESIDUALS[:k])] == [41]
+    flip = [0.11, 0.12] * 10
+    assert not mg.stalled(flip[:19]) and mg.stalled(flip)
+    assert mg.stalled([0.5] * 20) and not mg.stalled([0.5] * 19 + [0.49])
+
+
 def test_a_work_budget_that_is_too_small_is_reported():
     _, _, p = _cloud_problem(0.99)
     s = mg.solve_multigrid(p, tol=1e-6, max_work=20)

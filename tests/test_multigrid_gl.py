@@ -39,7 +39,7 @@ CASES = {
     "isotropic": ({"n": 32}, {}),
     # the first moment S1 in the right-hand side, and the flux the view reads
     "hg": ({"n": 32, "phase": "hg", "hg_g": 0.8}, {}),
-    # damped from the third refresh on (dm.stalled forced: with Anderson's mixing no scene here stalls), the D of
+    # damped from the third refresh on (multigrid.stalled forced: with Anderson's mixing no scene here stalls), the D of
     # every cycle the geometric mean of the last one's and the limiter's. Isotropic: with g = 0.8 on this small
     # sphere the first moment makes the right-hand side negative over much of the grid, and where the fluence is
     # held near 0 the limiter's D turns on float32's last bits (the residuals part at the third refresh)
@@ -56,7 +56,7 @@ CASES = {
 def test_gpu_multigrid_is_the_numpy_multigrid(case, monkeypatch):
     scene_kw, params = CASES[case]
     if case == "damped":
-        monkeypatch.setattr(dm, "stalled", lambda residuals: len(residuals) >= 3)
+        monkeypatch.setattr(mg, "stalled", lambda residuals: len(residuals) >= 3)
     scene = _sphere(**scene_kw)
     p = _defaults(diffusion_tolerance=1e-4, diffusion_solver="multigrid", **params)
     phi, flux, stats, history = _solve(scene, **p)
@@ -106,6 +106,35 @@ def test_gpu_multigrid_takes_less_work_and_reaches_the_sweeps_fixed_point():
     assert np.linalg.norm(multi - sweeps) / np.linalg.norm(sweeps) < 2e-4
     assert ms["diffusion_sweep_equivalents"] < 0.25 * ss["diffusion_sweep_equivalents"]
     assert ss["diffusion_sweep_equivalents"] == ss["diffusion_sweeps"] + 2 * ss["diffusion_refreshes"]
+
+
+def _wide_layer(albedo):
+    """A layer 1440 voxels wide (720 solve cells at the default cell of 2, 729 with the padding), 8 across and 24
+    deep, its top lumpy and its first eighth thinner, HG g = 0.8: the shape of issue 32's wide layer at the size a
+    test can solve on llvmpipe (tests/test_multigrid.py has the numpy solve's; docs/design.md §14.5 the deck 708
+    cells across, by a probe)."""
+    nx, ny, nz = 1440, 8, 24
+    x, z = (np.arange(nx) + 0.5) / nx, (np.arange(nz) + 0.5) / nz
+    top = 0.55 + 0.2 * np.sin(14 * np.pi * x) * np.sin(6 * np.pi * x + 1)
+    density = np.broadcast_to(((z > 0.25) & (z < top[:, None]))[:, None, :], (nx, ny, nz)).astype(np.float32)
+    density[: nx // 8] *= 0.2
+    half = 12.0 * np.array([1, ny / nx, nz / nx])
+    return make_scene(density, box_min=tuple(-half), box_max=tuple(half), extinction=60.0, albedo=albedo,
+                      phase="hg", hg_g=0.8, sun=(0.4, 0.1, 0.91), resolution=(16, 16))
+
+
+@pytest.mark.parametrize("albedo", [0.99, 1.0])
+def test_a_wide_layer_converges_undamped_within_the_default_budget(albedo):
+    """At the defaults the GPU solve of the wide layer converges, finite, and is not damped: its loop makes a new
+    best residual every few refreshes (mg.stalled). Measured 26 and 52 refreshes, 265 and 500 sweep equivalents of
+    the budget's 4000. With the sweeps' stall test in its place (dm.stalled), or this one over five refreshes, the
+    loop at albedo 1 is damped at a transient (its residual 0.52, then up to 5.6 and back within six refreshes) and
+    takes 107 and 128 refreshes."""
+    _, _, stats = _gpu_solve(_wide_layer(albedo), diffusion_solver="multigrid")
+    assert stats["diffusion_grid"] == "729x13x15"
+    assert stats["diffusion_converged"] and stats["diffusion_finite"], stats["diffusion_residual"]
+    assert not stats["diffusion_damped"]
+    assert stats["diffusion_sweep_equivalents"] < _defaults()["diffusion_max_sweeps"]
 
 
 def test_what_the_multigrid_solve_allocates_is_what_it_planned():
