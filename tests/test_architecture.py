@@ -44,8 +44,15 @@ def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
     """EGL made unavailable: every command that would render a slice method exits non-zero, says why, and
     leaves no report behind (the runs before this design reported 99 of 99 passing), and no table but one of
     the rows it scored before the failure (before, a run that failed at its first cell left an empty table)."""
+    from cloudbench.scene.volumes import cache_folder
+
     out = tmp_path / "out"
     env = {**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": "/nonexistent", "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
+    # the references' cache is the run's own, the droplets' Mie tables the session's (keyed by content, published
+    # atomically): stability's 12.5 um table took 35 of this run's 38 s, computed again in every fresh cache
+    cache_folder("mie").mkdir(parents=True, exist_ok=True)
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "mie").symlink_to(cache_folder("mie"), target_is_directory=True)
     full = [*argv, "-o", str(out)] if argv[0] == "run" else argv
     done = subprocess.run([sys.executable, "-m", "cloudbench.cli", *full], capture_output=True, text=True,
                           timeout=300, env=env, cwd=tmp_path)
