@@ -307,23 +307,26 @@ class _Anderson:
         return np.maximum(mixed, 0.0)
 
 
-# The multigrid loop's stall window: a loop whose last STALL_REFRESHES refreshes make no new best is stalled. Five,
-# the sweeps' window, fired on a transient: at albedo 1 the GPU's wide layer of tests/test_multigrid_gl.py rose from
-# 0.52 to 5.6 and back below 0.52 in six refreshes, and damped from there it took 128 refreshes against 52 undamped
-STALL_REFRESHES = 10
+# The multigrid loop's stall test: its last STALL_REFRESHES refreshes do not improve on the best residual before
+# them by STALL_PROGRESS. A window of five, the sweeps', fired on a transient: at albedo 1 the GPU's wide layer of
+# tests/test_multigrid_gl.py rose from 0.52 to 5.6 and back below 0.52 in six refreshes, and damped from there it
+# took 128 refreshes against 52 undamped. Without the margin a flip whose low value drifts down by a rounding each
+# period would never be stalled; a loop that gains less than 2% in ten refreshes needs over a thousand for a factor
+# of ten, past any budget (the deck 708 cells wide gains at least 10.6% in every ten, docs/design.md §14.5)
+STALL_REFRESHES, STALL_PROGRESS = 10, 0.02
 
 
 def stalled(residuals: list) -> bool:
-    """The multigrid loop's stall test: none of the last STALL_REFRESHES refreshes has a residual below the
-    smallest before them (a fixed point that flips between two states, or stands still, makes no new best). Not the
-    sweeps' test (`dm.stalled`), which asks the window maxima to fall by a tenth every five refreshes: the tail of
-    the stratus deck 708 cells wide falls by about 2% a refresh, and unevenly (Anderson's mixing), so on the GPU
-    that test called it stalled at refresh 42, and the damping it switched on threw the loop between 1.7e-3 and
-    7.4e-3; with this test the loop converges (docs/design.md §14.5). From then on the cycles use the geometric
-    mean of the last D and the limiter's, as the sweeps do. With Anderson's mixing no scene measured here stalls
-    (the tests force it)."""
+    """The multigrid loop's stall test: none of the last STALL_REFRESHES refreshes has a residual below
+    (1 - STALL_PROGRESS) times the smallest before them (a fixed point that flips between two states, or stands
+    still, makes no new best). Not the sweeps' test (`dm.stalled`), which asks the window maxima to fall by a tenth
+    every five refreshes: the tail of the stratus deck 708 cells wide falls by about 2% a refresh, and unevenly
+    (Anderson's mixing), so on the GPU that test called it stalled at refresh 41, and the damping it switched on
+    threw the loop between 1.7e-3 and 7.4e-3; with this test the loop converges (docs/design.md §14.5). From then
+    on the cycles use the geometric mean of the last D and the limiter's, as the sweeps do. With Anderson's mixing
+    no setting measured here stalls (the tests force it)."""
     w = STALL_REFRESHES
-    return len(residuals) >= 2 * w and min(residuals[-w:]) >= min(residuals[:-w])
+    return len(residuals) >= 2 * w and min(residuals[-w:]) > (1.0 - STALL_PROGRESS) * min(residuals[:-w])
 
 
 @dataclasses.dataclass

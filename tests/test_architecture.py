@@ -48,8 +48,8 @@ def test_without_gl_runs_and_the_gate_fail_naming_it(tmp_path, argv):
 
     out = tmp_path / "out"
     env = {**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": "/nonexistent", "CLOUDBENCH_CACHE": str(tmp_path / "cache")}
-    # the references' cache is the run's own, the droplets' Mie tables the session's (keyed by content, published
-    # atomically): stability's 12.5 um table took 35 of this run's 38 s, computed again in every fresh cache
+    # the references' cache is the run's own, the droplets' Mie tables this test process's (keyed by content,
+    # published atomically): stability's 12.5 um table took 35 of this run's 38 s, computed again in every fresh cache
     cache_folder("mie").mkdir(parents=True, exist_ok=True)
     (tmp_path / "cache").mkdir()
     (tmp_path / "cache" / "mie").symlink_to(cache_folder("mie"), target_is_directory=True)

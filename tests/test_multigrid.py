@@ -192,15 +192,20 @@ DECK_RESIDUALS = [1.4063e-01, 7.2310e-02, 4.8694e-02, 3.9389e-02, 3.6636e-02, 2.
 
 
 def test_the_multigrid_stall_test_reads_a_slow_uneven_tail_as_converging_and_a_flip_as_stalled():
-    """mg.stalled: no new best residual in the last ten refreshes. The deck's tail makes one every few refreshes,
-    so it is never stalled, where the sweeps' window-maxima test (dm.stalled) calls it stalled at refresh 41 (in
-    the run before, at 42, the damping that switched on then threw the loop); a loop that flips between two
-    residuals, or stands, is stalled once it has run two windows."""
+    """mg.stalled: no residual in the last ten refreshes 2% below the best before them. The deck's tail makes a new
+    best every few refreshes, so it is never stalled, where the sweeps' window-maxima test (dm.stalled) calls it
+    stalled at refresh 41 (where, in the run before, the damping it switched on threw the loop); a loop that flips
+    between two residuals, stands, or creeps down by less than the margin, is stalled once it has run two
+    windows."""
     assert not any(mg.stalled(DECK_RESIDUALS[:k]) for k in range(1, len(DECK_RESIDUALS) + 1))
     assert [k for k in range(1, 42) if dm.stalled(DECK_RESIDUALS[:k])] == [41]
     flip = [0.11, 0.12] * 10
     assert not mg.stalled(flip[:19]) and mg.stalled(flip)
-    assert mg.stalled([0.5] * 20) and not mg.stalled([0.5] * 19 + [0.49])
+    creeping = [0.11 * (1 - 1e-9 * k) if k % 2 else 0.12 for k in range(20)]  # a new best every other refresh
+    assert mg.stalled(creeping)
+    assert mg.stalled([0.5] * 20) and not mg.stalled([0.5] * 19 + [0.48])
+    # the window is ten: a run of nine refreshes without progress is not a stall
+    assert not mg.stalled([0.5] * 10 + [0.6] * 9 + [0.45]) and mg.stalled([0.5] * 10 + [0.6] * 10)
 
 
 def test_a_work_budget_that_is_too_small_is_reported():

@@ -111,8 +111,8 @@ def test_gpu_multigrid_takes_less_work_and_reaches_the_sweeps_fixed_point():
 def _wide_layer(albedo):
     """A layer 1440 voxels wide (720 solve cells at the default cell of 2, 729 with the padding), 8 across and 24
     deep, its top lumpy and its first eighth thinner, HG g = 0.8: the shape of issue 32's wide layer at the size a
-    test can solve on llvmpipe (tests/test_multigrid.py has the numpy solve's; docs/design.md §14.5 the deck 708
-    cells across, by a probe)."""
+    test can solve on llvmpipe (tests/test_multigrid.py solves a flat slab of that width in numpy, a problem of
+    its own; docs/design.md §14.5 the deck 708 cells across, by a probe)."""
     nx, ny, nz = 1440, 8, 24
     x, z = (np.arange(nx) + 0.5) / nx, (np.arange(nz) + 0.5) / nz
     top = 0.55 + 0.2 * np.sin(14 * np.pi * x) * np.sin(6 * np.pi * x + 1)
