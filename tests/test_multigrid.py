@@ -208,6 +208,23 @@ def test_the_multigrid_stall_test_reads_a_slow_uneven_tail_as_converging_and_a_f
     assert not mg.stalled([0.5] * 10 + [0.6] * 9 + [0.45]) and mg.stalled([0.5] * 10 + [0.6] * 10)
 
 
+def test_the_multigrid_loop_damps_on_its_own_stall_test_and_reaches_the_same_fixed_point(monkeypatch):
+    """The numpy loop reads mg.stalled, not the sweeps' dm.stalled (the GPU's twin is held to it by
+    tests/test_multigrid_gl.py's damped case): the sweeps' test always true changes nothing; its own forced from
+    the third refresh damps the loop, which still converges to the undamped solve's fixed point."""
+    _, _, p = _cloud_problem(0.95)
+    plain = mg.solve_multigrid(p, tol=1e-4)
+    assert plain.converged and not plain.damped
+    monkeypatch.setattr(dm, "stalled", lambda residuals: True)
+    same = mg.solve_multigrid(p, tol=1e-4)
+    assert not same.damped and same.refreshes == plain.refreshes and np.array_equal(same.phi, plain.phi)
+    monkeypatch.setattr(mg, "stalled", lambda residuals: len(residuals) >= 3)
+    damped = mg.solve_multigrid(p, tol=1e-4)
+    assert damped.converged and damped.damped and damped.refreshes != plain.refreshes
+    # both within about the tolerance of the fixed point (measured 4.0e-5 apart, 22 refreshes undamped, 74 damped)
+    assert np.linalg.norm(damped.phi - plain.phi) / np.linalg.norm(plain.phi) < 1e-3
+
+
 def test_a_work_budget_that_is_too_small_is_reported():
     _, _, p = _cloud_problem(0.99)
     s = mg.solve_multigrid(p, tol=1e-6, max_work=20)
